@@ -1,0 +1,3 @@
+from kalmanbc.cli import main
+
+raise SystemExit(main())
