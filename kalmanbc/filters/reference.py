@@ -1,0 +1,350 @@
+"""The numpy reference Kalman filter, in float64.
+
+Model (one step k = 1..T, the prior x0, P0 being the state *before* the first observation)::
+
+    x_k = F_k x_{k-1} + B_k u_k + w_k,   w_k ~ N(0, Q_k)
+    z_k = H_k x_k + v_k,                 v_k ~ N(0, R_k)
+
+Each step predicts, then updates with z_k, exactly as filterpy's ``KalmanFilter.batch_filter``
+(with ``update_first=False``) does. Predict::
+
+    x⁻ = F x + B u
+    P⁻ = F P Fᵀ + Q
+
+Update (S is Cholesky-factorised, S = L Lᵀ, and solved; never inverted)::
+
+    y = z - H x⁻                  innovation
+    S = H P⁻ Hᵀ + R               innovation covariance
+    K = P⁻ Hᵀ S⁻¹                 gain
+    x = x⁻ + K y
+    P = (I - K H) P⁻ (I - K H)ᵀ + K R Kᵀ    Joseph form, then symmetrised
+    log p(z | past) = -½ (m log 2π + log det S + yᵀ S⁻¹ y),   NIS = yᵀ S⁻¹ y
+
+A step whose observation is missing (NaN in any entry of z, or ``mask`` False) is predicted but not
+updated; it adds nothing to the log-likelihood and its NIS is NaN.
+
+Everything is batched over leading dimensions ``...`` that broadcast (see
+:mod:`kalmanbc.filters._checks` for the shapes). The covariances do not depend on the observed
+values, so when F, H, Q, R and P0 have no batch dimensions and nothing is missing, P, S and K are
+computed once for the whole batch and only the means are batched; the returned covariances are
+then read-only broadcast views.
+
+:mod:`kalmanbc.filters.torchkf` implements the same equations on tensors.
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+from kalmanbc.filters._checks import (
+    check_control,
+    check_covariance,
+    check_filter_inputs,
+    check_finite,
+    check_last2,
+    check_matrix_shape,
+    check_state_shape,
+    not_positive_definite,
+)
+
+_LOG_2PI = float(np.log(2.0 * np.pi))
+_EPS64 = float(np.finfo(np.float64).eps)
+
+
+class Update(NamedTuple):
+    """Result of :func:`update`: posterior and innovation statistics."""
+
+    x: np.ndarray  # (..., n) posterior mean
+    P: np.ndarray  # (..., n, n) posterior covariance
+    y: np.ndarray  # (..., m) innovation z - H x⁻
+    S: np.ndarray  # (..., m, m) innovation covariance
+    K: np.ndarray  # (..., n, m) Kalman gain
+    log_likelihood: np.ndarray  # (...) log N(y; 0, S); 0 where missing
+    nis: np.ndarray  # (...) yᵀ S⁻¹ y; NaN where missing
+
+
+class FilterResult(NamedTuple):
+    """Result of :func:`kalman_filter` over a sequence of T observations."""
+
+    x_prior: np.ndarray  # (..., T, n) predicted means x⁻_k
+    P_prior: np.ndarray  # (..., T, n, n) predicted covariances P⁻_k
+    x: np.ndarray  # (..., T, n) filtered means
+    P: np.ndarray  # (..., T, n, n) filtered covariances
+    log_likelihoods: np.ndarray  # (..., T) per-step log-likelihood, 0 where missing
+    nis: np.ndarray  # (..., T) normalised innovation squared, NaN where missing
+    log_likelihood: np.ndarray  # (...) sum of the per-step log-likelihoods
+
+
+class SmootherResult(NamedTuple):
+    """Result of :func:`rts_smoother`."""
+
+    x: np.ndarray  # (..., T, n) smoothed means
+    P: np.ndarray  # (..., T, n, n) smoothed covariances
+    G: np.ndarray  # (..., T, n, n) smoother gains (the last one is zero)
+
+
+def _mT(a: np.ndarray) -> np.ndarray:
+    return np.swapaxes(a, -1, -2)
+
+
+def _sym(a: np.ndarray) -> np.ndarray:
+    return 0.5 * (a + _mT(a))
+
+
+def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
+    return (A @ v[..., None])[..., 0]
+
+
+def _at(a: np.ndarray, k: int) -> np.ndarray:
+    """Step k of a constant (ndim 2) or time-varying (time axis -3) matrix."""
+    return a if a.ndim == 2 else a[..., k, :, :]
+
+
+def _predict(x, P, F, Q, Bu):
+    x = _mv(F, x) if Bu is None else _mv(F, x) + Bu
+    return x, _sym(F @ P @ _mT(F) + Q)
+
+
+def _update(x, P, z, H, R, observed, step: int):
+    """One update. ``observed`` is None (all observed) or a bool array of P's batch shape."""
+    m = z.shape[-1]
+    S = _sym(H @ P @ _mT(H) + R)
+    try:
+        L = np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        bad = np.linalg.eigvalsh(S)[..., 0] <= 0
+        idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else None
+        raise not_positive_definite(step, idx) from None
+    HP = H @ P
+    # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (numpy's batched solve).
+    K = _mT(np.linalg.solve(_mT(L), np.linalg.solve(L, HP)))
+    y = z - _mv(H, x)
+    x_post = x + _mv(K, y)
+    I_KH = np.eye(P.shape[-1]) - K @ H
+    P_post = _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
+    w = np.linalg.solve(L, y[..., None])[..., 0]  # L w = y, so |w|² = yᵀ S⁻¹ y
+    nis = np.sum(w * w, axis=-1)
+    logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
+    ll = -0.5 * (m * _LOG_2PI + logdet + nis)
+    if observed is not None:
+        o = np.broadcast_to(observed, np.broadcast_shapes(observed.shape, x_post.shape[:-1]))
+        x_post = np.where(o[..., None], x_post, x)
+        P_post = np.where(observed[..., None, None], P_post, P)
+        ll = np.where(o, ll, 0.0)
+        nis = np.where(o, nis, np.nan)
+    return Update(x_post, P_post, y, S, K, ll, nis)
+
+
+def predict(
+    x: np.ndarray,
+    P: np.ndarray,
+    F: np.ndarray,
+    Q: np.ndarray,
+    B: np.ndarray | None = None,
+    u: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Predict one step: ``x⁻ = F x + B u``, ``P⁻ = F P Fᵀ + Q`` (symmetrised).
+
+    Shapes: x (..., n), P (..., n, n), F and Q (..., n, n), B (..., n, k), u (..., k).
+    """
+    x, P, F, Q = (np.asarray(a, dtype=np.float64) for a in (x, P, F, Q))
+    n = _check_state(x, P)
+    check_last2("F", F, n, n)
+    check_last2("Q", Q, n, n)
+    check_finite("F", F)
+    check_covariance("Q", Q, _EPS64)
+    Bu = None
+    if (B is None) != (u is None):
+        raise ValueError("B and u: expected both or neither")
+    if B is not None:
+        B, u = np.asarray(B, dtype=np.float64), np.asarray(u, dtype=np.float64)
+        check_control(B, u, n)
+        Bu = _mv(B, u)
+    return _predict(x, P, F, Q, Bu)
+
+
+def update(
+    x: np.ndarray,
+    P: np.ndarray,
+    z: np.ndarray,
+    H: np.ndarray,
+    R: np.ndarray,
+    mask: np.ndarray | None = None,
+) -> Update:
+    """Update with one observation (equations in the module docstring).
+
+    Shapes: x (..., n), P (..., n, n), z (..., m), H (..., m, n), R (..., m, m), mask (...) bool
+    with True where z is used. A z with any NaN entry counts as missing: x and P are returned
+    unchanged, the log-likelihood is 0 and the NIS NaN.
+    """
+    x, P, z, H, R = (np.asarray(a, dtype=np.float64) for a in (x, P, z, H, R))
+    n = _check_state(x, P)
+    if z.ndim < 1:
+        raise ValueError(f"z: expected shape (..., m), got {tuple(z.shape)}")
+    m = z.shape[-1]
+    check_last2("H", H, m, n)
+    check_last2("R", R, m, m)
+    check_finite("z", z, allow_nan=True)
+    check_finite("H", H)
+    check_covariance("R", R, _EPS64)
+    observed = ~np.isnan(z).any(axis=-1)
+    if mask is not None:
+        observed = observed & np.asarray(mask, dtype=bool)
+    batch = np.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
+    P = np.broadcast_to(P, (*batch, n, n))
+    return _update(x, P, np.where(np.isnan(z), 0.0, z), H, R, observed, step=0)
+
+
+def _check_state(x: np.ndarray, P: np.ndarray) -> int:
+    n = check_state_shape(x, P)
+    check_finite("x", x)
+    check_covariance("P", P, _EPS64)
+    return n
+
+
+def kalman_filter(
+    zs: np.ndarray,
+    F: np.ndarray,
+    H: np.ndarray,
+    Q: np.ndarray,
+    R: np.ndarray,
+    x0: np.ndarray,
+    P0: np.ndarray,
+    B: np.ndarray | None = None,
+    us: np.ndarray | None = None,
+    mask: np.ndarray | None = None,
+    validate: bool = True,
+) -> FilterResult:
+    """Filter a whole sequence: for k = 1..T, predict with F_k, Q_k, B_k u_k, then update with z_k.
+
+    Shapes: zs (..., T, m); x0 (..., n); P0 (..., n, n); F (n, n) or (..., T, n, n);
+    H (m, n) or (..., T, m, n); Q (n, n) or (..., T, n, n); R (m, m) or (..., T, m, m);
+    B (n, k) or (..., T, n, k) with us (..., T, k); mask (..., T) bool, True where z_k is used.
+    (x0, P0) is the prior before the first observation. Raises ``ValueError`` on bad input before
+    any work, and names the step where S is not positive definite.
+    """
+    zs, F, H, Q, R, x0, P0 = (np.asarray(a, dtype=np.float64) for a in (zs, F, H, Q, R, x0, P0))
+    if B is not None:
+        B = np.asarray(B, dtype=np.float64)
+    if us is not None:
+        us = np.asarray(us, dtype=np.float64)
+    if mask is not None:
+        mask = np.asarray(mask, dtype=bool)
+    d = check_filter_inputs(zs, F, H, Q, R, x0, P0, B, us, mask, values=validate)
+    nan = np.isnan(zs).any(axis=-1)
+    observed = None
+    if nan.any() or mask is not None:
+        observed = ~nan if mask is None else (~nan & mask)
+        zs = np.where(np.isnan(zs), 0.0, zs)
+    # The covariance recursion depends on F, H, Q, R, P0 and which steps are observed, never on
+    # the observed values: run it at the batch shape of those arguments only.
+    cov_batch = np.broadcast_shapes(
+        *(a.shape[:-3] for a in (F, H, Q, R) if a.ndim > 2),
+        P0.shape[:-2],
+        () if observed is None else observed.shape[:-1],
+    )
+    x = np.broadcast_to(x0, (*d.batch, d.n))
+    P = np.broadcast_to(P0, (*cov_batch, d.n, d.n))
+    xs_p, Ps_p, xs, Ps, lls, niss = [], [], [], [], [], []
+    for k in range(d.T):
+        Bu = None if B is None else _mv(_at(B, k), us[..., k, :])
+        x, P = _predict(x, P, _at(F, k), _at(Q, k), Bu)
+        xs_p.append(x)
+        Ps_p.append(P)
+        obs_k = None if observed is None else observed[..., k]
+        u = _update(x, P, zs[..., k, :], _at(H, k), _at(R, k), obs_k, step=k)
+        x, P = u.x, u.P
+        xs.append(x)
+        Ps.append(P)
+        lls.append(u.log_likelihood)
+        niss.append(u.nis)
+
+    def stack_cov(seq):
+        out = np.stack(seq, axis=-3)
+        return np.broadcast_to(out, (*d.batch, d.T, d.n, d.n))
+
+    ll = np.stack([np.broadcast_to(v, d.batch) for v in lls], axis=-1)
+    return FilterResult(
+        x_prior=np.stack([np.broadcast_to(v, (*d.batch, d.n)) for v in xs_p], axis=-2),
+        P_prior=stack_cov(Ps_p),
+        x=np.stack([np.broadcast_to(v, (*d.batch, d.n)) for v in xs], axis=-2),
+        P=stack_cov(Ps),
+        log_likelihoods=ll,
+        nis=np.stack([np.broadcast_to(v, d.batch) for v in niss], axis=-1),
+        log_likelihood=ll.sum(axis=-1),
+    )
+
+
+def rts_smoother(result: FilterResult, F: np.ndarray) -> SmootherResult:
+    """Rauch-Tung-Striebel smoother over a :func:`kalman_filter` result.
+
+    For k = T-1 down to 1, with F_{k+1} the transition into step k+1::
+
+        G_k  = P_k F_{k+1}ᵀ (P⁻_{k+1})⁻¹        (solved, never inverted)
+        xs_k = x_k + G_k (xs_{k+1} - x⁻_{k+1})
+        Ps_k = P_k + G_k (Ps_{k+1} - P⁻_{k+1}) G_kᵀ   (symmetrised)
+
+    F is (n, n) or (..., T, n, n), as given to the filter. Matches filterpy's ``rts_smoother``.
+    """
+    F = np.asarray(F, dtype=np.float64)
+    T, n = result.x.shape[-2:]
+    check_matrix_shape("F", F, n, n, T)
+    xs = [None] * T
+    Ps = [None] * T
+    Gs = [np.zeros_like(result.P[..., 0, :, :])] * T
+    xs[-1] = result.x[..., -1, :]
+    Ps[-1] = result.P[..., -1, :, :]
+    for k in range(T - 2, -1, -1):
+        Fk = _at(F, k + 1)
+        P = result.P[..., k, :, :]
+        Pp = result.P_prior[..., k + 1, :, :]
+        # P⁻ is symmetric, so Gᵀ = (P⁻)⁻¹ F P solves one linear system.
+        G = _mT(np.linalg.solve(Pp, Fk @ P))
+        xs[k] = result.x[..., k, :] + _mv(G, xs[k + 1] - result.x_prior[..., k + 1, :])
+        Ps[k] = _sym(P + G @ (Ps[k + 1] - Pp) @ _mT(G))
+        Gs[k] = G
+    return SmootherResult(np.stack(xs, axis=-2), np.stack(Ps, axis=-3), np.stack(Gs, axis=-3))
+
+
+class KalmanFilter:
+    """A thin stateful wrapper in filterpy's style: ``kf.predict(); kf.update(z)``.
+
+    Attributes use textbook names: ``x (n,)``, ``P (n, n)``, ``F``, ``H (m, n)``, ``Q``, ``R``,
+    ``B (n, k)``, and after an update ``y``, ``S``, ``K``, ``log_likelihood``, ``nis``.
+    """
+
+    def __init__(self, dim_x: int, dim_z: int, dim_u: int = 0) -> None:
+        if dim_x < 1 or dim_z < 1 or dim_u < 0:
+            raise ValueError(
+                f"dim_x, dim_z >= 1 and dim_u >= 0 expected, got {dim_x}, {dim_z}, {dim_u}"
+            )
+        self.x = np.zeros(dim_x)
+        self.P = np.eye(dim_x)
+        self.F = np.eye(dim_x)
+        self.H = np.zeros((dim_z, dim_x))
+        self.Q = np.eye(dim_x)
+        self.R = np.eye(dim_z)
+        self.B = np.zeros((dim_x, dim_u)) if dim_u else None
+        self.y = np.zeros(dim_z)
+        self.S = np.zeros((dim_z, dim_z))
+        self.K = np.zeros((dim_x, dim_z))
+        self.log_likelihood = 0.0
+        self.nis = float("nan")
+
+    def predict(self, u: np.ndarray | None = None) -> None:
+        B = None if u is None else self.B
+        self.x, self.P = predict(self.x, self.P, self.F, self.Q, B, u)
+
+    def update(self, z: np.ndarray | None) -> None:
+        if z is None:
+            return
+        u = update(self.x, self.P, z, self.H, self.R)
+        self.x, self.P, self.y, self.S, self.K = u.x, u.P, u.y, u.S, u.K
+        self.log_likelihood, self.nis = float(u.log_likelihood), float(u.nis)
+
+    def filter(self, zs: np.ndarray, us: np.ndarray | None = None) -> FilterResult:
+        """Filter ``zs (T, m)`` from the current state with the current matrices."""
+        B = None if us is None else self.B
+        return kalman_filter(zs, self.F, self.H, self.Q, self.R, self.x, self.P, B, us)
