@@ -94,7 +94,8 @@ def _sym(a: np.ndarray) -> np.ndarray:
 
 
 def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    return (A @ v[..., None])[..., 0]
+    """A v for A (..., r, c) and v (..., c); one matmul in row form when A is unbatched."""
+    return v @ A.T if A.ndim == 2 else (A @ v[..., None])[..., 0]
 
 
 def _at(a: np.ndarray, k: int) -> np.ndarray:
@@ -108,33 +109,46 @@ def _predict(x, P, F, Q, Bu):
 
 
 def _update(x, P, z, H, R, observed, step: int):
-    """One update. ``observed`` is None (all observed) or a bool array of P's batch shape."""
-    m = z.shape[-1]
-    S = _sym(H @ P @ _mT(H) + R)
+    """One update without the innovation statistics: (x, P, y, S, L, K).
+
+    ``observed`` is None (all observed) or a bool array of P's batch shape.
+    """
+    HP = H @ P
+    S = _sym(HP @ _mT(H) + R)
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
         bad = np.linalg.eigvalsh(S)[..., 0] <= 0
-        idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else None
-        raise not_positive_definite(step, idx) from None
-    HP = H @ P
+        if observed is not None:
+            bad = bad & observed
+        if bad.any() or observed is None:
+            idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else None
+            raise not_positive_definite(step, idx) from None
+        # S is only bad where the step is not used: factorise a stand-in there.
+        S_ok = np.where(observed[..., None, None], S, np.eye(S.shape[-1]))
+        L = np.linalg.cholesky(S_ok)
     # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (numpy's batched solve).
     K = _mT(np.linalg.solve(_mT(L), np.linalg.solve(L, HP)))
     y = z - _mv(H, x)
     x_post = x + _mv(K, y)
     I_KH = np.eye(P.shape[-1]) - K @ H
     P_post = _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
+    if observed is not None:
+        x_post = np.where(observed[..., None], x_post, x)
+        P_post = np.where(observed[..., None, None], P_post, P)
+    return x_post, P_post, y, S, L, K
+
+
+def _innovation_stats(y, L, observed):
+    """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included)."""
     w = np.linalg.solve(L, y[..., None])[..., 0]  # L w = y, so |w|² = yᵀ S⁻¹ y
     nis = np.sum(w * w, axis=-1)
     logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-    ll = -0.5 * (m * _LOG_2PI + logdet + nis)
+    ll = -0.5 * (y.shape[-1] * _LOG_2PI + logdet + nis)
     if observed is not None:
-        o = np.broadcast_to(observed, np.broadcast_shapes(observed.shape, x_post.shape[:-1]))
-        x_post = np.where(o[..., None], x_post, x)
-        P_post = np.where(observed[..., None, None], P_post, P)
-        ll = np.where(o, ll, 0.0)
-        nis = np.where(o, nis, np.nan)
-    return Update(x_post, P_post, y, S, K, ll, nis)
+        ll = np.where(observed, ll, 0.0)
+        nis = np.where(observed, nis, np.nan)
+    return ll, nis
 
 
 def predict(
@@ -194,7 +208,9 @@ def update(
         observed = observed & np.asarray(mask, dtype=bool)
     batch = np.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
     P = np.broadcast_to(P, (*batch, n, n))
-    return _update(x, P, np.where(np.isnan(z), 0.0, z), H, R, observed, step=0)
+    x, P, y, S, L, K = _update(x, P, np.where(np.isnan(z), 0.0, z), H, R, observed, step=0)
+    ll, nis = _innovation_stats(y, L, observed)
+    return Update(x, P, y, S, K, ll, nis)
 
 
 def _check_state(x: np.ndarray, P: np.ndarray) -> int:
@@ -247,32 +263,28 @@ def kalman_filter(
     )
     x = np.broadcast_to(x0, (*d.batch, d.n))
     P = np.broadcast_to(P0, (*cov_batch, d.n, d.n))
-    xs_p, Ps_p, xs, Ps, lls, niss = [], [], [], [], [], []
+    xs_p, Ps_p, xs, Ps, ys, Ls = [], [], [], [], [], []
     for k in range(d.T):
         Bu = None if B is None else _mv(_at(B, k), us[..., k, :])
         x, P = _predict(x, P, _at(F, k), _at(Q, k), Bu)
         xs_p.append(x)
         Ps_p.append(P)
         obs_k = None if observed is None else observed[..., k]
-        u = _update(x, P, zs[..., k, :], _at(H, k), _at(R, k), obs_k, step=k)
-        x, P = u.x, u.P
+        x, P, y, _, L, _ = _update(x, P, zs[..., k, :], _at(H, k), _at(R, k), obs_k, step=k)
         xs.append(x)
         Ps.append(P)
-        lls.append(u.log_likelihood)
-        niss.append(u.nis)
-
-    def stack_cov(seq):
-        out = np.stack(seq, axis=-3)
-        return np.broadcast_to(out, (*d.batch, d.T, d.n, d.n))
-
-    ll = np.stack([np.broadcast_to(v, d.batch) for v in lls], axis=-1)
+        ys.append(y)
+        Ls.append(L)
+    # The innovation statistics need no recursion: one batched solve over all steps.
+    ll, nis = _innovation_stats(np.stack(ys, axis=-2), np.stack(Ls, axis=-3), observed)
+    ll = np.broadcast_to(ll, (*d.batch, d.T))
     return FilterResult(
-        x_prior=np.stack([np.broadcast_to(v, (*d.batch, d.n)) for v in xs_p], axis=-2),
-        P_prior=stack_cov(Ps_p),
-        x=np.stack([np.broadcast_to(v, (*d.batch, d.n)) for v in xs], axis=-2),
-        P=stack_cov(Ps),
+        x_prior=np.broadcast_to(np.stack(xs_p, axis=-2), (*d.batch, d.T, d.n)),
+        P_prior=np.broadcast_to(np.stack(Ps_p, axis=-3), (*d.batch, d.T, d.n, d.n)),
+        x=np.broadcast_to(np.stack(xs, axis=-2), (*d.batch, d.T, d.n)),
+        P=np.broadcast_to(np.stack(Ps, axis=-3), (*d.batch, d.T, d.n, d.n)),
         log_likelihoods=ll,
-        nis=np.stack([np.broadcast_to(v, d.batch) for v in niss], axis=-1),
+        nis=np.broadcast_to(nis, (*d.batch, d.T)),
         log_likelihood=ll.sum(axis=-1),
     )
 
