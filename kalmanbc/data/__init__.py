@@ -1,0 +1,53 @@
+"""Environments, wrappers, experts, collection and datasets (layer 4).
+
+* :mod:`~kalmanbc.data.envs`: ``make_env`` / ``make_vec_env`` by gymnasium id with a
+  serialisable wrapper spec (mask, noise, physics); the true state rides in ``info["state"]``.
+* :mod:`~kalmanbc.data.experts`: DQN experts (SB3 training, torch-only loading), epsilon-greedy.
+* :mod:`~kalmanbc.data.rollout`: ``run_episodes``, the one vectorised rollout loop, with
+  per-episode seeds; ``evaluate_policy``.
+* :mod:`~kalmanbc.data.collect`: ``collect`` an expert's dataset.
+* :mod:`~kalmanbc.data.dataset`: the ``.npz`` format, ``load_dataset`` / ``save_dataset``.
+* :mod:`~kalmanbc.data.windows`: ``WindowDataset``, ``split_episodes``, ``SlidingWindow`` and
+  the padding rule ``window_mask``.
+"""
+
+from kalmanbc.data.collect import CARTPOLE_VELOCITIES, collect
+from kalmanbc.data.dataset import SCHEMA_VERSION, Dataset, load_dataset, save_dataset
+from kalmanbc.data.envs import (
+    env_dt,
+    env_info,
+    make_env,
+    make_vec_env,
+    parse_wrapper_args,
+    validate_wrappers,
+)
+from kalmanbc.data.experts import Expert, QNetwork, load_expert, train_until_solved
+from kalmanbc.data.rollout import VecPolicy, episode_seeds, evaluate_policy, run_episodes
+from kalmanbc.data.windows import SlidingWindow, WindowDataset, split_episodes, window_mask
+
+__all__ = [
+    "CARTPOLE_VELOCITIES",
+    "SCHEMA_VERSION",
+    "Dataset",
+    "Expert",
+    "QNetwork",
+    "SlidingWindow",
+    "VecPolicy",
+    "WindowDataset",
+    "collect",
+    "env_dt",
+    "env_info",
+    "episode_seeds",
+    "evaluate_policy",
+    "load_dataset",
+    "load_expert",
+    "make_env",
+    "make_vec_env",
+    "parse_wrapper_args",
+    "run_episodes",
+    "save_dataset",
+    "split_episodes",
+    "train_until_solved",
+    "validate_wrappers",
+    "window_mask",
+]

@@ -1,0 +1,83 @@
+"""Collection of offline datasets: an expert rolled out in wrapped, vectorised environments.
+
+The expert picks ``a_t = argmax_a Q(s_t, a)`` (or epsilon-greedy) from the TRUE state ``s_t``;
+the dataset stores the observation ``o_t`` that the wrappers (mask, noise) produce, so a policy
+cloned from it must infer what the wrappers hide. Default sizes follow the thesis: 800 training
+and 400 test episodes, collected with different seeds (which share no episode).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+from kalmanbc.data.dataset import SCHEMA_VERSION, Dataset
+from kalmanbc.data.envs import env_info, validate_wrappers
+from kalmanbc.data.experts import Expert, library_versions, load_expert
+from kalmanbc.data.rollout import run_episodes
+
+DEFAULT_TRAIN_EPISODES = 800
+DEFAULT_TEST_EPISODES = 400
+
+#: The standard partially observed CartPole: cart velocity and pole angular velocity hidden.
+CARTPOLE_VELOCITIES = [1, 3]
+
+
+def collect(
+    env_id: str,
+    n_episodes: int = DEFAULT_TRAIN_EPISODES,
+    seed: int = 0,
+    wrappers: Sequence[dict[str, Any]] | None = None,
+    epsilon: float = 0.0,
+    expert: Expert | str | Path | None = None,
+    n_envs: int = 16,
+    record_state: bool | None = None,
+    command: str | None = None,
+    progress: bool = False,
+) -> Dataset:
+    """Roll out the expert for ``n_episodes`` episodes and return the :class:`Dataset`.
+
+    ``expert``: an :class:`Expert`, a path to a Q-network ``.pt`` or folder, or ``None`` for the
+    shipped expert of ``env_id``. ``record_state`` (default: whenever a mask or noise wrapper
+    changes the observation) also stores the true states ``state, next_state``.
+    """
+    spec = validate_wrappers(wrappers)
+    info = env_info(env_id, spec)  # also checks the env id and the wrappers against obs_dim
+    if not 0.0 <= epsilon <= 1.0:
+        raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
+    if isinstance(expert, Expert):
+        policy = Expert(expert.qnet, env_id=env_id, epsilon=epsilon, manifest=expert.manifest)
+    else:
+        policy = load_expert(env_id, epsilon=epsilon, path=expert)
+    if policy.qnet.config["obs_dim"] != info["obs_dim"] or (
+        policy.qnet.config["n_actions"] != info["n_actions"]
+    ):
+        raise ValueError(
+            f"expert: Q-network maps {policy.qnet.config['obs_dim']} -> "
+            f"{policy.qnet.config['n_actions']}, but {env_id} has obs_dim {info['obs_dim']} and "
+            f"{info['n_actions']} actions"
+        )
+    if record_state is None:
+        record_state = any(w["kind"] in ("mask", "noise") for w in spec)
+    r = run_episodes(env_id, policy, n_episodes, seed, wrappers=spec, n_envs=n_envs,
+                     record=True, record_state=record_state, progress=progress)
+    metadata = {
+        **info,
+        "wrappers": spec,
+        "expert": policy.describe(),
+        "seed": int(seed),
+        "n_episodes": int(n_episodes),
+        "n_envs": int(n_envs),
+        "schema_version": SCHEMA_VERSION,
+        "command": command,
+        "versions": library_versions(),
+    }
+    assert r.obs is not None and r.action is not None and r.reward is not None
+    assert r.next_obs is not None and r.terminated is not None and r.truncated is not None
+    assert r.episode is not None
+    return Dataset(
+        obs=r.obs, action=r.action, reward=r.reward, next_obs=r.next_obs,
+        terminated=r.terminated, truncated=r.truncated, episode=r.episode, metadata=metadata,
+        episode_seed=r.seeds, state=r.state, next_state=r.next_state,
+    )

@@ -1,0 +1,241 @@
+"""The offline dataset: per-step arrays plus metadata, stored as one ``.npz`` file.
+
+File format (schema version :data:`SCHEMA_VERSION`), an uncompressed numpy ``.npz`` whose
+members are plain arrays (it loads with ``allow_pickle=False``):
+
+=================  ===========  =========  ===================================================
+member             shape        dtype      meaning
+=================  ===========  =========  ===================================================
+``format``         ()           str        ``"kalmanbc.dataset"``
+``schema_version`` ()           int64      :data:`SCHEMA_VERSION`
+``metadata``       ()           str        JSON: env id, wrappers, dt, expert, seed, versions...
+``obs``            (N, d)       float32    observation ``o_t`` as the agent sees it (wrapped)
+``action``         (N,)         int64      ``a_t`` taken by the expert (from the TRUE state)
+``reward``         (N,)         float32    ``r_{t+1}``
+``next_obs``       (N, d)       float32    ``o_{t+1}`` (the true final observation at the end)
+``terminated``     (N,)         bool       the episode ended in a terminal state after ``a_t``
+``truncated``      (N,)         bool       the episode hit the time limit after ``a_t``
+``episode``        (N,)         int64      episode id ``0..E-1``, non-decreasing, contiguous
+``episode_seed``   (E,)         int64      the reset seed of each episode
+``state``          (N, d)       float32    optional: true state ``s_t`` (when obs is wrapped)
+``next_state``     (N, d)       float32    optional: true state ``s_{t+1}``
+=================  ===========  =========  ===================================================
+
+Steps are stored episode-major, in time order within each episode.
+"""
+
+from __future__ import annotations
+
+import json
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kalmanbc._io import _json_default, atomic_save
+
+FORMAT = "kalmanbc.dataset"
+SCHEMA_VERSION = 1
+
+_STEP_FIELDS: dict[str, type] = {
+    "obs": np.float32, "action": np.int64, "reward": np.float32, "next_obs": np.float32,
+    "terminated": np.bool_, "truncated": np.bool_, "episode": np.int64,
+}
+_OPTIONAL_FIELDS: dict[str, type] = {"state": np.float32, "next_state": np.float32}
+
+
+@dataclass
+class Dataset:
+    """Per-step arrays of ``N`` transitions in ``E`` episodes (see the module docstring)."""
+
+    obs: np.ndarray
+    action: np.ndarray
+    reward: np.ndarray
+    next_obs: np.ndarray
+    terminated: np.ndarray
+    truncated: np.ndarray
+    episode: np.ndarray
+    metadata: dict[str, Any] = field(default_factory=dict)
+    episode_seed: np.ndarray | None = None
+    state: np.ndarray | None = None
+    next_state: np.ndarray | None = None
+
+    def __post_init__(self) -> None:
+        for name, dtype in {**_STEP_FIELDS, **_OPTIONAL_FIELDS}.items():
+            value = getattr(self, name)
+            if value is not None:
+                setattr(self, name, np.ascontiguousarray(value, dtype=dtype))
+        if self.episode_seed is not None:
+            self.episode_seed = np.asarray(self.episode_seed, dtype=np.int64)
+        self._validate()
+        # Episode boundaries: episode e is steps starts[e] .. starts[e] + lengths[e] - 1.
+        self._lengths = np.bincount(self.episode, minlength=self.n_episodes).astype(np.int64)
+        self._starts = np.concatenate([[0], np.cumsum(self._lengths)[:-1]]).astype(np.int64)
+
+    def _validate(self) -> None:
+        n = self.obs.shape[0]
+        if self.obs.ndim != 2 or n == 0:
+            raise ValueError(f"obs must have shape (N, d) with N >= 1, got {self.obs.shape}")
+        d = self.obs.shape[1]
+        for name in ("next_obs", "state", "next_state"):
+            value = getattr(self, name)
+            if value is not None and value.shape != (n, d):
+                raise ValueError(f"{name} must have shape ({n}, {d}), got {value.shape}")
+        for name in ("action", "reward", "terminated", "truncated", "episode"):
+            value = getattr(self, name)
+            if value.shape != (n,):
+                raise ValueError(f"{name} must have shape ({n},), got {value.shape}")
+        ep = self.episode
+        if ep[0] != 0 or np.any(np.diff(ep) < 0) or np.any(np.diff(ep) > 1):
+            raise ValueError(
+                "episode ids must start at 0, be non-decreasing and contiguous (0, 0, 1, 1, 2...)"
+            )
+        n_ep = int(ep[-1]) + 1
+        if self.episode_seed is not None and self.episode_seed.shape != (n_ep,):
+            raise ValueError(
+                f"episode_seed must have shape ({n_ep},), got {self.episode_seed.shape}"
+            )
+        last = np.ones(n, dtype=bool)
+        last[:-1] = ep[1:] != ep[:-1]
+        done = self.terminated | self.truncated
+        if np.any(done & ~last):
+            raise ValueError("terminated/truncated is set on a step that is not its episode's last")
+        if np.any(self.action < 0):
+            raise ValueError("action must be >= 0")
+        if not (np.all(np.isfinite(self.obs)) and np.all(np.isfinite(self.reward))):
+            raise ValueError("obs and reward must be finite")
+
+    # ----------------------------------------------------------------------- shape and summary
+    @property
+    def n_transitions(self) -> int:
+        return int(self.obs.shape[0])
+
+    @property
+    def n_episodes(self) -> int:
+        return int(self.episode[-1]) + 1
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.obs.shape[1])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.metadata.get("n_actions", int(self.action.max()) + 1))
+
+    @property
+    def episode_starts(self) -> np.ndarray:
+        """Index of each episode's first step, ``(E,)``."""
+        return self._starts.copy()
+
+    @property
+    def episode_lengths(self) -> np.ndarray:
+        return self._lengths.copy()
+
+    def step_in_episode(self) -> np.ndarray:
+        """``t`` of every step within its episode, ``(N,)`` (0 at each episode's start)."""
+        return np.arange(self.n_transitions, dtype=np.int64) - self._starts[self.episode]
+
+    def episode_returns(self) -> np.ndarray:
+        """Undiscounted return ``sum_t r_t`` of each episode, ``(E,)`` float64."""
+        return np.bincount(self.episode, weights=self.reward.astype(np.float64),
+                           minlength=self.n_episodes)
+
+    def summary(self) -> dict[str, Any]:
+        """Episodes, transitions, returns (mean, std, min, max), lengths and the metadata."""
+        from kalmanbc.data.rollout import summarize_returns
+
+        returns = self.episode_returns()
+        return {
+            "episodes": self.n_episodes,
+            "transitions": self.n_transitions,
+            "obs_dim": self.obs_dim,
+            "returns": summarize_returns(returns),
+            "length": {"mean": float(self._lengths.mean()), "min": int(self._lengths.min()),
+                       "max": int(self._lengths.max())},
+            "terminated_episodes": int(self.terminated.sum()),
+            "truncated_episodes": int(self.truncated.sum()),
+            "action_counts": np.bincount(self.action, minlength=self.n_actions).tolist(),
+            "has_state": self.state is not None,
+            "metadata": self.metadata,
+        }
+
+    def subset(self, episodes: np.ndarray | list[int]) -> Dataset:
+        """A new dataset of the given episodes (in the given order, renumbered ``0..k-1``)."""
+        eps = np.asarray(episodes, dtype=np.int64)
+        if eps.ndim != 1 or eps.size == 0 or eps.min() < 0 or eps.max() >= self.n_episodes:
+            raise ValueError(
+                f"episodes must be a non-empty 1-d list of ids in [0, {self.n_episodes}), "
+                f"got {eps if eps.size < 10 else eps.shape}"
+            )
+        idx = np.concatenate([np.arange(self._starts[e], self._starts[e] + self._lengths[e])
+                              for e in eps])
+        new_ep = np.repeat(np.arange(eps.size), self._lengths[eps])
+        meta = {**self.metadata, "subset_of_episodes": int(self.n_episodes)}
+        return Dataset(
+            obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
+            next_obs=self.next_obs[idx], terminated=self.terminated[idx],
+            truncated=self.truncated[idx], episode=new_ep, metadata=meta,
+            episode_seed=None if self.episode_seed is None else self.episode_seed[eps],
+            state=None if self.state is None else self.state[idx],
+            next_state=None if self.next_state is None else self.next_state[idx],
+        )
+
+    # ----------------------------------------------------------------------- file
+    def save(self, path: str | Path) -> None:
+        save_dataset(self, path)
+
+
+def save_dataset(ds: Dataset, path: str | Path) -> None:
+    """Write ``ds`` to ``path`` (``.npz``) atomically, in schema :data:`SCHEMA_VERSION`."""
+    arrays: dict[str, np.ndarray] = {
+        "format": np.array(FORMAT),
+        "schema_version": np.array(SCHEMA_VERSION, dtype=np.int64),
+        "metadata": np.array(json.dumps(ds.metadata, sort_keys=True, default=_json_default)),
+    }
+    for name in (*_STEP_FIELDS, *_OPTIONAL_FIELDS, "episode_seed"):
+        value = getattr(ds, name)
+        if value is not None:
+            arrays[name] = value
+    atomic_save(path, lambda f: np.savez(f, **arrays))
+
+
+def load_dataset(path: str | Path) -> Dataset:
+    """Read a dataset written by :func:`save_dataset`.
+
+    Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a file of another
+    format or schema version, or one that is truncated or corrupt.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no dataset file at {path}")
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            members = set(z.files)
+            if "format" not in members or str(z["format"]) != FORMAT:
+                raise ValueError(f"{path} is not a kalmanbc dataset (no format {FORMAT!r})")
+            version = int(z["schema_version"])
+            if version != SCHEMA_VERSION:
+                raise ValueError(
+                    f"{path} has dataset schema version {version}; this kalmanbc reads version "
+                    f"{SCHEMA_VERSION}"
+                )
+            missing = [k for k in (*_STEP_FIELDS, "metadata") if k not in members]
+            if missing:
+                raise ValueError(f"{path} lacks dataset member(s) {missing}")
+            fields = {k: z[k] for k in (*_STEP_FIELDS, *_OPTIONAL_FIELDS, "episode_seed")
+                      if k in members}
+            metadata = json.loads(str(z["metadata"]))
+    except ValueError as exc:
+        if str(path) in str(exc):
+            raise
+        raise ValueError(f"{path} is not a readable kalmanbc dataset: {exc}") from exc
+    except (zipfile.BadZipFile, OSError, EOFError, KeyError, json.JSONDecodeError) as exc:
+        raise ValueError(
+            f"{path} is not a readable kalmanbc dataset (truncated or corrupt?): {exc}"
+        ) from exc
+    try:
+        return Dataset(metadata=metadata, **fields)
+    except ValueError as exc:
+        raise ValueError(f"{path}: inconsistent dataset: {exc}") from exc

@@ -1,0 +1,297 @@
+"""Environments by gymnasium id, with composable wrappers recorded as a serialisable spec.
+
+A wrapper spec is a list of dicts, applied in order, that :func:`make_env` and
+:func:`make_vec_env` rebuild environments from (it is stored in every dataset's metadata):
+
+* ``{"kind": "mask", "indices": [1, 3]}``: the observed entries ``o_t[i]`` for ``i`` in
+  ``indices`` are set to 0 (the dimension ``d`` is kept). ``[1, 3]`` on CartPole hides the cart
+  and pole velocities: the standard partially observed CartPole.
+* ``{"kind": "noise", "std": 0.005}``: ``o_t <- o_t + eps_t``, ``eps_t ~ N(0, diag(std^2))``;
+  ``std`` is a scalar or one value per entry. The generator is re-seeded from the episode's seed
+  at every seeded ``reset`` (so the same seed gives the same noise).
+* ``{"kind": "physics", "params": {"length": 1.0, "masspole": 0.2}}``: changes the simulator's
+  constants (distribution shift). CartPole: ``gravity, masscart, masspole, length`` (HALF the
+  pole's length, 0.5 by default), ``force_mag``; Acrobot: ``LINK_MASS_1, LINK_MASS_2,
+  LINK_LENGTH_1, LINK_LENGTH_2, LINK_COM_POS_1, LINK_COM_POS_2, LINK_MOI``. Any other numeric
+  attribute of the unwrapped environment can be set too.
+
+The expert always acts on the true state: every environment built here carries the (physics-
+changed) state ``s_t`` in ``info["state"]``, taken BEFORE the observation wrappers; the
+observation ``o_t`` it returns is what the agent would see.
+"""
+
+from __future__ import annotations
+
+import copy
+import numbers
+from collections.abc import Sequence
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+
+WrapperSpec = list[dict[str, Any]]
+
+_KINDS = ("mask", "noise", "physics")
+# CartPole caches quantities derived from its constants in __init__; recompute them.
+_CARTPOLE_DERIVED = {
+    "total_mass": lambda e: e.masspole + e.masscart,
+    "polemass_length": lambda e: e.masspole * e.length,
+}
+
+
+def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | None = None
+                      ) -> WrapperSpec:
+    """Check a wrapper spec and return a normalised deep copy (plain lists, floats, ints).
+
+    Raises ``ValueError`` naming the offending entry. With ``obs_dim``, indices and per-entry
+    standard deviations are checked against the observation dimension.
+    """
+    if wrappers is None:
+        return []
+    if not isinstance(wrappers, (list, tuple)):
+        raise ValueError(f"wrappers must be a list of dicts, got {type(wrappers).__name__}")
+    out: WrapperSpec = []
+    for i, w in enumerate(wrappers):
+        if not isinstance(w, dict) or w.get("kind") not in _KINDS:
+            raise ValueError(f"wrappers[{i}] must be a dict with 'kind' in {_KINDS}, got {w!r}")
+        kind = w["kind"]
+        if kind == "mask":
+            extra = set(w) - {"kind", "indices"}
+            idx = w.get("indices")
+            if extra or not isinstance(idx, (list, tuple)) or not idx or not all(
+                isinstance(j, numbers.Integral) and not isinstance(j, bool) for j in idx
+            ):
+                raise ValueError(
+                    f"wrappers[{i}] (mask) needs 'indices': a non-empty list of ints, got {w!r}"
+                )
+            idx = sorted({int(j) for j in idx})
+            if obs_dim is not None and (idx[0] < 0 or idx[-1] >= obs_dim):
+                raise ValueError(
+                    f"wrappers[{i}] (mask) indices must lie in [0, {obs_dim}), got {idx}"
+                )
+            out.append({"kind": "mask", "indices": idx})
+        elif kind == "noise":
+            extra = set(w) - {"kind", "std"}
+            std = w.get("std")
+            std_arr = np.asarray(std, dtype=np.float64) if std is not None else None
+            if (extra or std_arr is None or std_arr.ndim > 1 or not np.all(np.isfinite(std_arr))
+                    or np.any(std_arr < 0)):
+                raise ValueError(
+                    f"wrappers[{i}] (noise) needs 'std': a finite number >= 0 or a list of them, "
+                    f"got {w!r}"
+                )
+            if obs_dim is not None and std_arr.ndim == 1 and std_arr.shape != (obs_dim,):
+                raise ValueError(
+                    f"wrappers[{i}] (noise) std must be a scalar or have shape ({obs_dim},), "
+                    f"got shape {std_arr.shape}"
+                )
+            out.append({"kind": "noise", "std": std_arr.tolist()})
+        else:
+            extra = set(w) - {"kind", "params"}
+            params = w.get("params")
+            if extra or not isinstance(params, dict) or not params or not all(
+                isinstance(k, str) and isinstance(v, numbers.Real) and not isinstance(v, bool)
+                and np.isfinite(v) for k, v in params.items()
+            ):
+                raise ValueError(
+                    f"wrappers[{i}] (physics) needs 'params': a non-empty dict of name -> finite "
+                    f"number, got {w!r}"
+                )
+            out.append({"kind": "physics", "params": {k: float(v) for k, v in params.items()}})
+    return out
+
+
+def parse_wrapper_args(mask: str | None = None, noise: str | None = None,
+                       physics: Sequence[str] | None = None) -> WrapperSpec:
+    """Build a spec from CLI strings: ``mask="1,3"``, ``noise="0.005"``, ``physics=["length=1"]``.
+
+    The order is physics, noise, mask: masked entries stay exactly 0 (no noise on them).
+    """
+    spec: WrapperSpec = []
+    if physics:
+        params: dict[str, float] = {}
+        for item in physics:
+            name, sep, value = item.partition("=")
+            try:
+                params[name.strip()] = float(value)
+            except ValueError:
+                sep = ""
+            if not sep or not name.strip():
+                raise ValueError(f"--physics expects NAME=VALUE, got {item!r}") from None
+        spec.append({"kind": "physics", "params": params})
+    if noise is not None:
+        try:
+            std: Any = [float(s) for s in noise.split(",")]
+        except ValueError:
+            raise ValueError(f"--noise expects a number or comma-separated numbers, got {noise!r}"
+                             ) from None
+        spec.append({"kind": "noise", "std": std[0] if len(std) == 1 else std})
+    if mask is not None:
+        try:
+            idx = [int(s) for s in mask.split(",") if s.strip()]
+        except ValueError:
+            raise ValueError(f"--mask expects comma-separated ints, got {mask!r}") from None
+        spec.append({"kind": "mask", "indices": idx})
+    return validate_wrappers(spec)
+
+
+class TrueStateInfo(gym.Wrapper):
+    """Puts a copy of the true state ``s_t`` (d,) float32 in ``info["state"]`` at reset and step."""
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        info["state"] = np.array(obs, dtype=np.float32)
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        info["state"] = np.array(obs, dtype=np.float32)
+        return obs, reward, terminated, truncated, info
+
+
+class MaskObservation(gym.ObservationWrapper):
+    """``o_t[i] = 0`` for ``i`` in ``indices``; shape ``(d,)`` unchanged."""
+
+    def __init__(self, env: gym.Env, indices: Sequence[int]) -> None:
+        super().__init__(env)
+        self.indices = np.asarray(sorted(indices), dtype=np.int64)
+        space = env.observation_space
+        low, high = space.low.copy(), space.high.copy()
+        low[self.indices] = 0.0
+        high[self.indices] = 0.0
+        self.observation_space = gym.spaces.Box(low, high, dtype=space.dtype)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        out = np.array(observation, copy=True)
+        out[self.indices] = 0.0
+        return out
+
+
+class GaussianObservationNoise(gym.ObservationWrapper):
+    """``o_t = x_t + eps_t``, ``eps_t ~ N(0, diag(std^2))`` from a generator re-seeded at each
+    seeded reset (``default_rng([seed, tag])``, a stream apart from the environment's)."""
+
+    _TAG = 0x6E6F6973  # "nois"
+
+    def __init__(self, env: gym.Env, std: float | Sequence[float]) -> None:
+        super().__init__(env)
+        space = env.observation_space
+        self.std = np.broadcast_to(np.asarray(std, dtype=np.float64), space.shape).copy()
+        self.rng = np.random.default_rng([0, self._TAG])
+        # Noise can push an entry past the true state's bounds.
+        self.observation_space = gym.spaces.Box(-np.inf, np.inf, space.shape, dtype=space.dtype)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
+              ) -> tuple[np.ndarray, dict[str, Any]]:
+        if seed is not None:
+            self.rng = np.random.default_rng([int(seed), self._TAG])
+        return super().reset(seed=seed, options=options)
+
+    def observation(self, observation: np.ndarray) -> np.ndarray:
+        noise = self.rng.normal(0.0, 1.0, self.std.shape) * self.std
+        return (observation + noise).astype(observation.dtype)
+
+
+def apply_physics(env: gym.Env, params: dict[str, float]) -> None:
+    """Set simulator constants on ``env.unwrapped`` (and recompute CartPole's derived ones)."""
+    base = env.unwrapped
+    for name, value in params.items():
+        current = getattr(base, name, None)
+        if not isinstance(current, numbers.Real) or isinstance(current, bool):
+            raise ValueError(
+                f"physics param {name!r} is not a numeric attribute of "
+                f"{type(base).__name__} (got {current!r})"
+            )
+        setattr(base, name, type(current)(value) if isinstance(current, float) else value)
+    for name, fn in _CARTPOLE_DERIVED.items():
+        if hasattr(base, name) and all(hasattr(base, a) for a in ("masspole", "masscart",
+                                                                  "length")):
+            setattr(base, name, fn(base))
+
+
+def _check_spaces(env_id: str, env: gym.Env) -> None:
+    if not isinstance(env.action_space, gym.spaces.Discrete):
+        raise ValueError(
+            f"env_id {env_id!r}: kalmanbc needs a Discrete action space, got {env.action_space}"
+        )
+    if not isinstance(env.observation_space, gym.spaces.Box) or len(
+        env.observation_space.shape
+    ) != 1:
+        raise ValueError(
+            f"env_id {env_id!r}: kalmanbc needs a 1-d Box observation space, got "
+            f"{env.observation_space}"
+        )
+
+
+def make_env(env_id: str, wrappers: Sequence[dict[str, Any]] | None = None,
+             **make_kwargs: Any) -> gym.Env:
+    """``gym.make(env_id)`` with the physics change, :class:`TrueStateInfo`, then the
+    observation wrappers of ``wrappers`` in their order."""
+    try:
+        env = gym.make(env_id, **make_kwargs)
+    except gym.error.Error as exc:
+        raise ValueError(f"env_id: gymnasium cannot make {env_id!r} ({exc})") from exc
+    _check_spaces(env_id, env)
+    spec = validate_wrappers(wrappers, obs_dim=env.observation_space.shape[0])
+    for w in spec:
+        if w["kind"] == "physics":
+            apply_physics(env, w["params"])
+    env = TrueStateInfo(env)
+    for w in spec:
+        if w["kind"] == "mask":
+            env = MaskObservation(env, w["indices"])
+        elif w["kind"] == "noise":
+            env = GaussianObservationNoise(env, w["std"])
+    return env
+
+
+def make_vec_env(
+    env_id: str,
+    wrappers: Sequence[dict[str, Any]] | None = None,
+    n_envs: int = 8,
+    autoreset_mode: gym.vector.AutoresetMode | str = gym.vector.AutoresetMode.DISABLED,
+    **make_kwargs: Any,
+) -> gym.vector.SyncVectorEnv:
+    """``n_envs`` copies of :func:`make_env` in a ``SyncVectorEnv``.
+
+    The default ``DISABLED`` autoreset lets the caller reset finished slots itself with explicit
+    seeds (``reset(seed=[...], options={"reset_mask": done})``), as :func:`run_episodes` does,
+    so an episode depends only on its own seed. Observations ``(n_envs, d)`` come through the
+    wrappers; ``info["state"] (n_envs, d)`` holds the true states.
+    """
+    if not isinstance(n_envs, numbers.Integral) or n_envs < 1:
+        raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+    spec = validate_wrappers(wrappers)
+    mode = gym.vector.AutoresetMode(autoreset_mode)
+    return gym.vector.SyncVectorEnv(
+        [lambda: make_env(env_id, copy.deepcopy(spec), **make_kwargs) for _ in range(n_envs)],
+        autoreset_mode=mode,
+    )
+
+
+def env_dt(env: gym.Env) -> float | None:
+    """The simulator's time step in seconds: ``dt`` (Acrobot 0.2) or ``tau`` (CartPole 0.02)."""
+    base = env.unwrapped
+    for name in ("dt", "tau"):
+        value = getattr(base, name, None)
+        if isinstance(value, numbers.Real) and not isinstance(value, bool):
+            return float(value)
+    return None
+
+
+def env_info(env_id: str, wrappers: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
+    """``{env_id, obs_dim, n_actions, max_episode_steps, reward_threshold, dt}`` of ``env_id``."""
+    env = make_env(env_id, wrappers)
+    try:
+        spec = env.spec
+        return {
+            "env_id": env_id,
+            "obs_dim": int(env.observation_space.shape[0]),
+            "n_actions": int(env.action_space.n),
+            "max_episode_steps": None if spec is None else spec.max_episode_steps,
+            "reward_threshold": None if spec is None else spec.reward_threshold,
+            "dt": env_dt(env),
+        }
+    finally:
+        env.close()

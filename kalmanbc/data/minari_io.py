@@ -1,0 +1,140 @@
+"""Export to and import from Minari, the gymnasium ecosystem's offline-RL dataset standard.
+
+Optional: needs the ``minari`` extra (``pip install "kalmanbc[minari]"``, which brings minari
+with its HDF5 backend). Minari stores per episode ``T + 1`` observations (``o_0 .. o_T``) and
+``T`` actions, rewards and flags; our ``next_obs`` of an episode's last step is its ``o_T``.
+The kalmanbc metadata travels as JSON in the Minari dataset's ``description`` (after the line
+:data:`_META_TAG`), the true states (when stored) in each episode's ``infos["state"]`` and the
+reset seed in the episode's ``seed``, so an import gives back the same arrays.
+"""
+
+from __future__ import annotations
+
+import json
+import warnings
+from typing import Any
+
+import numpy as np
+
+from kalmanbc._io import _json_default
+from kalmanbc.data.dataset import Dataset
+
+_META_TAG = "kalmanbc-metadata:"
+
+
+def _require_minari() -> Any:
+    try:
+        import minari
+    except ImportError as exc:  # the extra is optional
+        raise ImportError(
+            "Minari export/import needs the optional extra: pip install 'kalmanbc[minari]'"
+        ) from exc
+    return minari
+
+
+def export_minari(ds: Dataset, dataset_id: str, author: str | None = None,
+                  data_format: str = "hdf5") -> Any:
+    """Write ``ds`` as the local Minari dataset ``dataset_id`` (under ``MINARI_DATASETS_PATH``,
+    default ``~/.minari/datasets``); returns the ``MinariDataset``."""
+    minari = _require_minari()
+    from minari.data_collector import EpisodeBuffer
+
+    from kalmanbc.data.envs import make_env
+
+    env_id = ds.metadata.get("env_id")
+    if not isinstance(env_id, str):
+        raise ValueError("ds.metadata must name the 'env_id' the dataset was collected in")
+    env = make_env(env_id, ds.metadata.get("wrappers"))
+    starts, lengths = ds.episode_starts, ds.episode_lengths
+    buffers = []
+    for e in range(ds.n_episodes):
+        sl = slice(int(starts[e]), int(starts[e] + lengths[e]))
+        obs = np.concatenate([ds.obs[sl], ds.next_obs[sl][-1:]])
+        infos: dict[str, Any] = {}
+        if ds.state is not None and ds.next_state is not None:
+            infos["state"] = np.concatenate([ds.state[sl], ds.next_state[sl][-1:]])
+        buffers.append(EpisodeBuffer(
+            id=e,
+            seed=None if ds.episode_seed is None else int(ds.episode_seed[e]),
+            observations=obs,
+            actions=ds.action[sl],
+            rewards=ds.reward[sl].astype(np.float64),
+            terminations=ds.terminated[sl],
+            truncations=ds.truncated[sl],
+            infos=infos,
+        ))
+    expert = ds.metadata.get("expert", {})
+    description = (
+        f"kalmanbc dataset of {env_id} with wrappers {ds.metadata.get('wrappers')}, expert "
+        f"epsilon {expert.get('epsilon')}, seed {ds.metadata.get('seed')}.\n"
+        f"{_META_TAG}{json.dumps(ds.metadata, sort_keys=True, default=_json_default)}"
+    )
+    try:
+        with warnings.catch_warnings():
+            # Minari recommends author/e-mail/permalink fields; their absence is not an error here.
+            warnings.filterwarnings("ignore", message=".*is set to None", category=UserWarning)
+            return minari.create_dataset_from_buffers(
+                dataset_id=dataset_id,
+                buffer=buffers,
+                env=env_id,
+                algorithm_name="kalmanbc DQN expert",
+                author=author,
+                observation_space=env.observation_space,
+                action_space=env.action_space,
+                description=description,
+                data_format=data_format,
+            )
+    finally:
+        env.close()
+
+
+def import_minari(dataset_id: str) -> Dataset:
+    """Read the local Minari dataset ``dataset_id`` (any discrete-action, Box-observation one)
+    as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from us."""
+    minari = _require_minari()
+    mds = minari.load_dataset(dataset_id)
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
+        "obs", "next_obs", "action", "reward", "terminated", "truncated", "episode",
+        "state", "next_state")}
+    seeds: list[int] = []
+    for k, ep in enumerate(mds.iterate_episodes()):
+        obs = np.asarray(ep.observations, dtype=np.float32)
+        if obs.ndim != 2 or obs.shape[0] != len(ep) + 1:
+            raise ValueError(
+                f"Minari dataset {dataset_id!r}: episode {ep.id} observations must have shape "
+                f"(T + 1, d) = ({len(ep) + 1}, d), got {obs.shape}"
+            )
+        cols["obs"].append(obs[:-1])
+        cols["next_obs"].append(obs[1:])
+        cols["action"].append(np.asarray(ep.actions, dtype=np.int64).reshape(-1))
+        cols["reward"].append(np.asarray(ep.rewards, dtype=np.float32))
+        cols["terminated"].append(np.asarray(ep.terminations, dtype=bool))
+        cols["truncated"].append(np.asarray(ep.truncations, dtype=bool))
+        cols["episode"].append(np.full(len(ep), k, dtype=np.int64))
+        if "state" in ep.infos:
+            st = np.asarray(ep.infos["state"], dtype=np.float32)
+            cols["state"].append(st[:-1])
+            cols["next_state"].append(st[1:])
+        seeds.append(-1)
+    # Seeds are per episode in Minari's storage metadata.
+    for k, meta in enumerate(mds.storage.get_episode_metadata(range(mds.total_episodes))):
+        if meta.get("seed") is not None:
+            seeds[k] = int(meta["seed"])
+    description = mds.storage.metadata.get("description") or ""
+    metadata: dict[str, Any] = {"imported_from_minari": dataset_id}
+    if _META_TAG in description:
+        metadata = {**json.loads(description.split(_META_TAG, 1)[1]), **metadata}
+    else:
+        spec = mds.env_spec
+        metadata["env_id"] = None if spec is None else spec.id
+    has_state = len(cols["state"]) == len(cols["obs"]) and cols["state"]
+    return Dataset(
+        obs=np.concatenate(cols["obs"]), action=np.concatenate(cols["action"]),
+        reward=np.concatenate(cols["reward"]), next_obs=np.concatenate(cols["next_obs"]),
+        terminated=np.concatenate(cols["terminated"]),
+        truncated=np.concatenate(cols["truncated"]), episode=np.concatenate(cols["episode"]),
+        metadata=metadata,
+        episode_seed=np.asarray(seeds, dtype=np.int64) if all(s >= 0 for s in seeds) else None,
+        state=np.concatenate(cols["state"]) if has_state else None,
+        next_state=np.concatenate(cols["next_state"]) if has_state else None,
+    )

@@ -1,0 +1,149 @@
+"""Windows of observations for sequence policies, offline (training) and online (deployment).
+
+The padding rule, in ONE place (:func:`window_mask`): the window of length ``L`` ending at step
+``t`` of an episode (``t = 0`` at its first step) holds the steps ``t - L + 1, ..., t``;
+positions before the episode's start (step index < 0) are zeros with mask False. So the first
+``L - 1`` steps of every episode are left-padded, the last position is always real, and a window
+never crosses an episode boundary. :class:`WindowDataset` (offline) and :class:`SlidingWindow`
+(one window per environment while rolling out) both build their masks with it, so training
+sees exactly what deployment sees.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import torch
+from torch.utils.data import Dataset as TorchDataset
+
+from kalmanbc.data.dataset import Dataset
+
+
+def window_mask(t: np.ndarray, length: int) -> np.ndarray:
+    """Mask ``(n, L)`` of the windows ending at in-episode steps ``t (n,)``.
+
+    Position ``j`` (0 = oldest) holds step ``t - (L - 1) + j``; it is real (True) iff that step
+    index is ``>= 0``. The last position (``j = L - 1``) is real for every ``t >= 0``.
+    """
+    t = np.asarray(t, dtype=np.int64)
+    if length < 1:
+        raise ValueError(f"window length L must be >= 1, got {length}")
+    if t.ndim != 1 or (t.size and t.min() < 0):
+        raise ValueError(f"t must be a 1-d array of step indices >= 0, got shape {t.shape}")
+    return (t[:, None] - (length - 1) + np.arange(length)[None, :]) >= 0
+
+
+def split_episodes(ds: Dataset, val_fraction: float = 0.2, seed: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Random split BY EPISODE: ``(train_episodes, val_episodes)``, disjoint sorted id arrays.
+
+    ``round(val_fraction * E)`` episodes (at least 1, at most ``E - 1``) go to validation.
+    """
+    if not 0.0 < val_fraction < 1.0:
+        raise ValueError(f"val_fraction must be in (0, 1), got {val_fraction!r}")
+    n = ds.n_episodes
+    if n < 2:
+        raise ValueError(f"split_episodes needs at least 2 episodes, the dataset has {n}")
+    n_val = int(min(max(round(val_fraction * n), 1), n - 1))
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+class WindowDataset(TorchDataset):
+    """Windows of length ``L`` ending at EVERY step of the chosen episodes.
+
+    Item ``i``: ``(obs (L, d) float32, mask (L,) bool, action () int64)`` where ``action`` is
+    the expert's action at the window's last step. :meth:`get_batch` returns the same stacked:
+    ``obs (B, L, d)``, ``mask (B, L)``, ``action (B,)`` (the training contract).
+    """
+
+    def __init__(self, ds: Dataset, length: int, episodes: Sequence[int] | np.ndarray | None = None
+                 ) -> None:
+        if not isinstance(length, (int, np.integer)) or length < 1:
+            raise ValueError(f"window length L must be an int >= 1, got {length!r}")
+        self.length = int(length)
+        if episodes is None:
+            eps = np.arange(ds.n_episodes)
+        else:
+            eps = np.unique(np.asarray(episodes, dtype=np.int64))
+            if eps.size == 0 or eps.min() < 0 or eps.max() >= ds.n_episodes:
+                raise ValueError(
+                    f"episodes must be a non-empty list of ids in [0, {ds.n_episodes}), got "
+                    f"{len(eps)} ids ranging {eps.min() if eps.size else None}.."
+                    f"{eps.max() if eps.size else None}"
+                )
+        self.episodes = eps
+        steps = np.flatnonzero(np.isin(ds.episode, eps))
+        self._step = steps  # global index of each window's last step
+        self._t = ds.step_in_episode()[steps]
+        self._obs = torch.from_numpy(ds.obs)
+        self._action = torch.from_numpy(ds.action)
+        self.obs_dim = ds.obs_dim
+
+    def __len__(self) -> int:
+        return int(self._step.size)
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray | torch.Tensor
+                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(obs (B, L, d) float32, mask (B, L) bool, action (B,) int64)`` for window indices."""
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
+            raise IndexError(f"window index out of range [0, {len(self)})")
+        step, t = self._step[idx], self._t[idx]
+        mask = window_mask(t, self.length)
+        # Global index of each position; padded ones point at the episode's first step and are
+        # zeroed below, so no window reads across an episode boundary.
+        pos = step[:, None] - (self.length - 1) + np.arange(self.length)[None, :]
+        pos = np.where(mask, pos, (step - t)[:, None])
+        mask_t = torch.from_numpy(mask)
+        obs = self._obs[torch.from_numpy(pos)] * mask_t.unsqueeze(-1)
+        return obs, mask_t, self._action[torch.from_numpy(step)]
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        obs, mask, action = self.get_batch([i])
+        return obs[0], mask[0], action[0]
+
+    def __getitems__(self, indices: list[int]
+                     ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+        # DataLoader's batched fetch: one vectorised gather instead of B calls.
+        obs, mask, action = self.get_batch(indices)
+        return list(zip(obs, mask, action, strict=True))
+
+
+class SlidingWindow:
+    """The last ``L`` observations of each of ``n_envs`` environments while rolling out.
+
+    ``reset_env(i)`` when an episode starts in slot ``i``; ``push(obs (n, d), env_indices (n,))``
+    appends each slot's newest observation and returns ``(obs (n, L, d) float32, mask (n, L)
+    bool)`` for those slots, padded by :func:`window_mask` exactly like :class:`WindowDataset`.
+    """
+
+    def __init__(self, n_envs: int, length: int, obs_dim: int) -> None:
+        if n_envs < 1 or length < 1 or obs_dim < 1:
+            raise ValueError(
+                f"n_envs, length and obs_dim must be >= 1, got {n_envs}, {length}, {obs_dim}"
+            )
+        self.length, self.obs_dim = int(length), int(obs_dim)
+        self._buf = np.zeros((n_envs, length, obs_dim), dtype=np.float32)
+        self._count = np.zeros(n_envs, dtype=np.int64)  # steps seen since the slot's reset
+
+    def reset_env(self, env_index: int) -> None:
+        self._buf[env_index] = 0.0
+        self._count[env_index] = 0
+
+    def push(self, obs: np.ndarray, env_indices: Sequence[int] | np.ndarray | None = None
+             ) -> tuple[np.ndarray, np.ndarray]:
+        idx = (np.arange(self._buf.shape[0]) if env_indices is None
+               else np.asarray(env_indices, dtype=np.int64))
+        obs = np.asarray(obs, dtype=np.float32)
+        if obs.shape != (idx.size, self.obs_dim):
+            raise ValueError(f"obs must have shape ({idx.size}, {self.obs_dim}), got {obs.shape}")
+        buf = self._buf[idx]
+        buf[:, :-1] = buf[:, 1:]
+        buf[:, -1] = obs
+        self._buf[idx] = buf
+        t = self._count[idx]
+        self._count[idx] = t + 1
+        mask = window_mask(t, self.length)
+        return buf * mask[:, :, None], mask
