@@ -1,0 +1,506 @@
+"""Behavioural cloning by mini-batch Adam on the cross-entropy, with a resumable run directory.
+
+The loop, in the order it runs (CleanRL style: one readable function, :func:`fit`)::
+
+    for epoch e:
+        order = permutation of the training windows drawn from seed (cfg.seed, e)
+        for batch b in order:                    # skipped up to the saved position on resume
+            loss = CE(policy(obs, mask), action) = -(1/B) Σ_i log softmax(z_i)_{a_i}
+            g = ∇loss, clipped to ‖g‖₂ ≤ grad_clip;  Adam step
+            every checkpoint_every batches: checkpoint.pt   (mid-epoch position)
+        validation metrics (accuracy, NLL, ECE, Brier, AUROC: evaluation.metrics.offline_report)
+        better by cfg.select ?  ->  best.pt
+        metrics.jsonl, checkpoint.pt (start of epoch e + 1)
+        no improvement for cfg.patience epochs ?  ->  stop
+    last.pt, result.json; the policy is left holding the best weights
+
+The run directory (every file written atomically through :mod:`kalmanbc._io`):
+
+===================  ========================================================================
+``config.json``      the resolved configuration: ``train`` (:class:`TrainConfig`), ``policy``
+                     (class and ``policy.config``), ``data`` (what the caller passes as metadata)
+``metrics.jsonl``    one JSON object per finished epoch
+``checkpoint.pt``    everything needed to continue: the position (epoch, batch), model and
+                     optimizer state, the torch / numpy / Python RNG states, the running sums of
+                     the epoch, the best model so far, the history
+``best.pt``          the policy (``policy.save``) at the best validation epoch
+``last.pt``          the policy at the end of training
+``result.json``      summary: best epoch and its metrics, epochs run, early stop, wall time
+===================  ========================================================================
+
+Exact resume. The order of the windows in epoch e is ``randperm(n)`` from a torch generator
+seeded with ``cfg.seed`` and e alone, so the sampler's state *is* (epoch, batch): a checkpoint
+stores that position and nothing else is needed to rebuild the order. Everything else random
+(dropout, sampling inside a policy) draws from the global generators, whose states the checkpoint
+restores. So on CPU a run interrupted at any moment and resumed ends with the same weights,
+tensor for tensor, as an uninterrupted one (``tests/test_training.py`` proves it).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import random
+import sys
+import time
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+from torch.utils.data import Dataset, default_collate
+from tqdm.auto import tqdm
+
+from kalmanbc import __version__
+from kalmanbc._io import atomic_save, atomic_write_json, atomic_write_text, seed_everything
+from kalmanbc.evaluation.metrics import offline_report
+
+CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
+CHECKPOINT_VERSION = 1
+SELECT_METRICS = ("accuracy", "loss")
+
+# The validation figures logged each epoch (from offline_report's "raw" part).
+_VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of :func:`fit` (the policy's own live in ``policy.config``).
+
+    ``patience``: stop after this many epochs without a better validation score (``None``: run
+    all ``epochs``). ``select``: ``"accuracy"`` (higher is better, ties broken by lower loss, the
+    thesis's rule) or ``"loss"`` (the validation NLL; ties broken by higher accuracy).
+    ``grad_clip``: the largest ℓ2 norm of the whole gradient (``None``: no clipping).
+    ``checkpoint_every``: also checkpoint after every this many batches (0: at epoch ends only).
+    """
+
+    lr: float = 1e-3
+    batch_size: int = 32
+    epochs: int = 20
+    patience: int | None = 5
+    select: str = "accuracy"
+    grad_clip: float | None = 1.0
+    seed: int = 0
+    checkpoint_every: int = 200
+    eval_batch_size: int = 4096
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
+            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+        for name in ("batch_size", "epochs", "eval_batch_size"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
+        if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
+            raise ValueError(f"patience must be None or an int >= 1, got {self.patience!r}")
+        if self.select not in SELECT_METRICS:
+            raise ValueError(f"select must be one of {SELECT_METRICS}, got {self.select!r}")
+        if self.grad_clip is not None and not (
+            isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0
+        ):
+            raise ValueError(f"grad_clip must be None or a number > 0, got {self.grad_clip!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
+        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
+            raise ValueError(f"checkpoint_every must be an int >= 0, got {self.checkpoint_every!r}")
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown training options {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns; ``history`` has one dict per finished epoch."""
+
+    run_dir: Path
+    best_epoch: int
+    best: dict[str, Any]
+    history: list[dict[str, Any]] = field(repr=False)
+    epochs_run: int
+    stopped_early: bool
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run_dir": str(self.run_dir),
+            "best_epoch": self.best_epoch,
+            "best": self.best,
+            "epochs_run": self.epochs_run,
+            "stopped_early": self.stopped_early,
+            "wall_s": self.wall_s,
+        }
+
+
+# --------------------------------------------------------------------------- helpers
+def _check_policy(policy: Any) -> None:
+    if not isinstance(policy, nn.Module):
+        raise ValueError(f"policy must be a torch.nn.Module, got {type(policy).__name__}")
+    missing = [a for a in ("save", "config") if not hasattr(policy, a)]
+    if missing:
+        raise ValueError(
+            f"policy must follow the kalmanbc policy interface (save(path), config); "
+            f"{type(policy).__name__} lacks {missing}"
+        )
+    if not any(p.requires_grad for p in policy.parameters()):
+        raise ValueError(f"policy {type(policy).__name__} has no trainable parameters")
+
+
+def _fetch(windows: Dataset, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Batch ``(obs (B, L, d), mask (B, L), action (B,))`` of the windows at ``idx``."""
+    get_batch = getattr(windows, "get_batch", None)
+    if callable(get_batch):  # WindowDataset: one vectorised gather
+        obs, mask, action = get_batch(idx.numpy())
+    else:
+        obs, mask, action = default_collate([windows[int(i)] for i in idx])
+    return obs, mask, action
+
+
+def _check_windows(
+    windows: Any, name: str, obs_shape: tuple[int, ...] | None = None
+) -> tuple[int, ...]:
+    """Check the window contract on the first item; return its ``obs`` shape ``(L, d)``."""
+    if not hasattr(windows, "__len__") or not hasattr(windows, "__getitem__"):
+        raise ValueError(f"{name} must be a torch Dataset of windows, got {type(windows).__name__}")
+    if len(windows) < 1:
+        raise ValueError(f"{name} is empty")
+    obs, mask, action = _fetch(windows, torch.tensor([0]))
+    if obs.ndim != 3 or obs.dtype != torch.float32:
+        raise ValueError(
+            f"{name}: obs must be float32 of shape (L, d) per window, got "
+            f"{tuple(obs.shape[1:])} {obs.dtype}"
+        )
+    if mask.shape != obs.shape[:2] or mask.dtype != torch.bool:
+        raise ValueError(
+            f"{name}: mask must be bool of shape {tuple(obs.shape[1:2])}, got "
+            f"{tuple(mask.shape[1:])} {mask.dtype}"
+        )
+    if action.shape != (1,) or action.dtype != torch.int64:
+        raise ValueError(
+            f"{name}: action must be an int64 scalar per window, got "
+            f"{tuple(action.shape[1:])} {action.dtype}"
+        )
+    if obs_shape is not None and tuple(obs.shape[1:]) != obs_shape:
+        raise ValueError(
+            f"{name}: windows of shape {tuple(obs.shape[1:])} do not match the "
+            f"training windows' {obs_shape}"
+        )
+    return tuple(obs.shape[1:])
+
+
+@torch.no_grad()
+def predict(
+    policy: nn.Module, windows: Dataset, batch_size: int = 4096
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Logits ``(N, A)`` of ``policy`` on every window, in order, and the labels ``(N,)``.
+
+    The policy is put in eval mode for the pass and returned to the mode it was in.
+    """
+    was_training = policy.training
+    policy.eval()
+    try:
+        logits, labels = [], []
+        for start in range(0, len(windows), batch_size):
+            idx = torch.arange(start, min(start + batch_size, len(windows)))
+            obs, mask, action = _fetch(windows, idx)
+            logits.append(policy(obs, mask).float())
+            labels.append(action)
+    finally:
+        policy.train(was_training)
+    return torch.cat(logits), torch.cat(labels)
+
+
+def _epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
+    """The epoch's window order: a permutation of ``n`` that depends on (seed, epoch) only."""
+    g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
+    return torch.randperm(n, generator=g)
+
+
+def _score(metrics: Mapping[str, Any], select: str) -> tuple[float, float]:
+    """Larger is better: (accuracy, -loss) or (-loss, accuracy)."""
+    acc, loss = float(metrics["val_accuracy"]), float(metrics["val_loss"])
+    return (acc, -loss) if select == "accuracy" else (-loss, acc)
+
+
+def _rng_state() -> dict[str, Any]:
+    kind, keys, pos, has_gauss, cached = np.random.get_state()
+    return {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "kind": kind,
+            "keys": torch.from_numpy(keys.astype(np.int64)),
+            "pos": int(pos),
+            "has_gauss": int(has_gauss),
+            "cached_gaussian": float(cached),
+        },
+        "python": random.getstate(),
+    }
+
+
+def _set_rng_state(s: Mapping[str, Any]) -> None:
+    torch.set_rng_state(s["torch"])
+    n = s["numpy"]
+    np.random.set_state(
+        (
+            n["kind"],
+            n["keys"].numpy().astype(np.uint32),
+            n["pos"],
+            n["has_gauss"],
+            n["cached_gaussian"],
+        )
+    )
+    version, internal, gauss = s["python"]
+    random.setstate((version, tuple(internal), gauss))
+
+
+def _clone_state(module: nn.Module) -> dict[str, torch.Tensor]:
+    return {k: v.detach().clone() for k, v in module.state_dict().items()}
+
+
+def _resolved_config(
+    cfg: TrainConfig, policy: nn.Module, metadata: Mapping[str, Any] | None
+) -> dict[str, Any]:
+    return {
+        "train": dataclasses.asdict(cfg),
+        "policy": {"class": type(policy).__name__, "config": dict(policy.config)},
+        "data": dict(metadata or {}),
+        "kalmanbc_version": __version__,
+    }
+
+
+def _check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
+    # Compare through JSON so that tuples/lists and numpy scalars compare as they were written.
+    def norm(x: Any) -> Any:
+        from kalmanbc._io import _json_default
+
+        return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
+
+    diffs = []
+    for section in ("train", "policy", "data"):
+        a, b = norm(stored.get(section, {})), norm(new.get(section, {}))
+        diffs += [
+            f"{section}.{k}: {a.get(k)!r} in the run, {b.get(k)!r} now"
+            for k in sorted(set(a) | set(b))
+            if a.get(k) != b.get(k)
+        ]
+    if diffs:
+        raise ValueError(f"cannot resume {run_dir}: its configuration differs: " + "; ".join(diffs))
+
+
+def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    from kalmanbc._io import _json_default
+
+    text = "".join(json.dumps(r, sort_keys=True, default=_json_default) + "\n" for r in history)
+    atomic_write_text(run_dir / "metrics.jsonl", text)
+
+
+def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
+    atomic_save(path, lambda f: torch.save(state, f))
+
+
+def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
+    """The resume state of a run directory (see the module docstring)."""
+    path = Path(run_dir) / "checkpoint.pt"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: no checkpoint to resume from")
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        raise ValueError(f"{path} is not a readable training checkpoint: {exc}") from exc
+    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{path} is not a kalmanbc training checkpoint")
+    if state.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(
+            f"{path} has checkpoint version {state.get('version')!r}, this kalmanbc "
+            f"reads version {CHECKPOINT_VERSION}"
+        )
+    return state
+
+
+# --------------------------------------------------------------------------- fit
+def fit(
+    policy: nn.Module,
+    train_windows: Dataset,
+    val_windows: Dataset,
+    config: TrainConfig | Mapping[str, Any],
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    metadata: Mapping[str, Any] | None = None,
+) -> FitResult:
+    """Train ``policy`` by behavioural cloning; write and (with ``resume``) continue ``run_dir``.
+
+    ``train_windows`` / ``val_windows``: torch Datasets of ``(obs (L, d) float32, mask (L,) bool,
+    action int64)`` (for example :class:`kalmanbc.data.WindowDataset`). ``metadata`` (JSON-able:
+    dataset path, split...) is stored in ``config.json`` under ``data`` and must match on resume.
+
+    A fresh run refuses a directory that already holds a checkpoint; ``resume=True`` continues
+    from it (or starts fresh if the run died before its first checkpoint) after checking that the
+    configuration is the same. On return the policy holds the best validation weights.
+    """
+    cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
+    _check_policy(policy)
+    obs_shape = _check_windows(train_windows, "train_windows")
+    _check_windows(val_windows, "val_windows", obs_shape)
+    run_dir = Path(run_dir)
+    ckpt_path = run_dir / "checkpoint.pt"
+    resolved = _resolved_config(cfg, policy, metadata)
+    params = [p for p in policy.parameters() if p.requires_grad]
+    optimizer = torch.optim.Adam(params, lr=cfg.lr)
+
+    if ckpt_path.exists() and not resume:
+        raise ValueError(
+            f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
+            f"resume=True (kalmanbc train --resume) or choose a new directory"
+        )
+    if resume and ckpt_path.exists():
+        stored = json.loads((run_dir / "config.json").read_text())
+        _check_same_config(stored, resolved, run_dir)
+        state = load_checkpoint(run_dir)
+        policy.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        _set_rng_state(state["rng"])
+    else:
+        run_dir.mkdir(parents=True, exist_ok=True)
+        atomic_write_json(run_dir / "config.json", resolved)
+        seed_everything(cfg.seed)
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "version": CHECKPOINT_VERSION,
+            "epoch": 0,
+            "batch": 0,
+            "running": None,
+            "history": [],
+            "best": None,
+            "since_best": 0,
+            "finished": False,
+            "stopped_early": False,
+            "wall_s": 0.0,
+        }
+
+    n = len(train_windows)
+    n_batches = math.ceil(n / cfg.batch_size)
+    t_session = time.perf_counter()
+    wall_before = float(state["wall_s"])
+
+    def checkpoint(epoch: int, batch: int, running: dict[str, float] | None) -> None:
+        state.update(
+            epoch=epoch,
+            batch=batch,
+            running=running,
+            model=policy.state_dict(),
+            optimizer=optimizer.state_dict(),
+            rng=_rng_state(),
+            wall_s=wall_before + time.perf_counter() - t_session,
+        )
+        _save_checkpoint(ckpt_path, state)
+
+    show = progress and sys.stderr.isatty()
+    epochs_bar = tqdm(
+        total=cfg.epochs,
+        initial=state["epoch"],
+        desc="epochs",
+        unit="epoch",
+        disable=not show or state["finished"],
+    )
+    policy.train()
+    epoch = state["epoch"]
+    while not state["finished"] and epoch < cfg.epochs:
+        order = _epoch_order(cfg.seed, epoch, n)
+        run = state["running"] or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
+        t_epoch = time.perf_counter()
+        batches_bar = tqdm(
+            total=n_batches,
+            initial=state["batch"],
+            desc=f"epoch {epoch}",
+            unit="batch",
+            leave=False,
+            disable=not show,
+        )
+        for b in range(state["batch"], n_batches):
+            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+            obs, mask, action = _fetch(train_windows, idx)
+            logits = policy(obs, mask)
+            loss = F.cross_entropy(logits, action)
+            if not torch.isfinite(loss):
+                raise RuntimeError(
+                    f"training diverged: loss {loss.item()} at epoch {epoch}, batch {b}; try a "
+                    f"lower lr than {cfg.lr} (the last checkpoint is in {run_dir})"
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
+            grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+            optimizer.step()
+            bsz = len(action)
+            run["loss_sum"] += loss.item() * bsz
+            run["correct"] += int((logits.argmax(1) == action).sum())
+            run["count"] += bsz
+            run["grad_norm_sum"] += float(grad_norm)
+            batches_bar.update(1)
+            batches_bar.set_postfix(loss=f"{run['loss_sum'] / run['count']:.4f}", refresh=False)
+            if cfg.checkpoint_every and (b + 1) % cfg.checkpoint_every == 0 and b + 1 < n_batches:
+                checkpoint(epoch, b + 1, run)
+        batches_bar.close()
+
+        val_logits, val_labels = predict(policy, val_windows, cfg.eval_batch_size)
+        val = offline_report(val_logits, val_labels)["raw"]
+        record: dict[str, Any] = {
+            "epoch": epoch,
+            "train_loss": run["loss_sum"] / run["count"],
+            "train_accuracy": run["correct"] / run["count"],
+            "grad_norm_mean": run["grad_norm_sum"] / n_batches,
+            "val_loss": val["nll"],
+            "val_accuracy": val["accuracy"],
+            **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
+            "epoch_wall_s": time.perf_counter() - t_epoch,
+        }
+        best = state["best"]
+        improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
+        record["best"] = improved
+        if improved:
+            state["best"] = {"epoch": epoch, "metrics": record, "model": _clone_state(policy)}
+            state["since_best"] = 0
+            policy.save(run_dir / "best.pt")
+        else:
+            state["since_best"] += 1
+        state["history"].append(record)
+        _write_metrics(run_dir, state["history"])
+        stop = cfg.patience is not None and state["since_best"] >= cfg.patience
+        epoch += 1
+        state["finished"] = stop or epoch >= cfg.epochs
+        state["stopped_early"] = stop and epoch < cfg.epochs
+        checkpoint(epoch, 0, None)
+        epochs_bar.update(1)
+        epochs_bar.set_postfix(
+            val_acc=f"{record['val_accuracy']:.4f}",
+            val_loss=f"{record['val_loss']:.4f}",
+            refresh=False,
+        )
+    epochs_bar.close()
+
+    # The last weights, then the best ones back into the policy (idempotent, so a run killed
+    # here and resumed just redoes it).
+    policy.load_state_dict(state["model"])
+    policy.save(run_dir / "last.pt")
+    policy.load_state_dict(state["best"]["model"])
+    result = FitResult(
+        run_dir=run_dir,
+        best_epoch=int(state["best"]["epoch"]),
+        best=dict(state["best"]["metrics"]),
+        history=list(state["history"]),
+        epochs_run=len(state["history"]),
+        stopped_early=bool(state["stopped_early"]),
+        wall_s=float(state["wall_s"]),
+    )
+    atomic_write_json(run_dir / "result.json", result.to_dict())
+    return result
