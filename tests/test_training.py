@@ -27,13 +27,26 @@ class TinyPolicy(nn.Module):
     """A stand-in following the policy interface: masked mean of the window and its last
     frame through a small MLP with dropout (so that resuming must restore torch's RNG)."""
 
-    def __init__(self, obs_dim: int, n_actions: int, hidden: int = 8, dropout: float = 0.2,
-                 ) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        hidden: int = 8,
+        dropout: float = 0.2,
+    ) -> None:
         super().__init__()
-        self.config = {"obs_dim": obs_dim, "n_actions": n_actions, "hidden": hidden,
-                       "dropout": dropout}
-        self.net = nn.Sequential(nn.Linear(2 * obs_dim, hidden), nn.ReLU(), nn.Dropout(dropout),
-                                 nn.Linear(hidden, n_actions))
+        self.config = {
+            "obs_dim": obs_dim,
+            "n_actions": n_actions,
+            "hidden": hidden,
+            "dropout": dropout,
+        }
+        self.net = nn.Sequential(
+            nn.Linear(2 * obs_dim, hidden),
+            nn.ReLU(),
+            nn.Dropout(dropout),
+            nn.Linear(hidden, n_actions),
+        )
 
     def forward(self, obs: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         m = mask.unsqueeze(-1).to(obs.dtype)
@@ -134,8 +147,14 @@ def reference_run(tmp_path_factory) -> tuple[Path, Any, TinyPolicy]:
 def test_fit_learns_and_writes_the_run_directory(reference_run) -> None:
     run, result, policy = reference_run
     names = {p.name for p in run.iterdir()}
-    assert names == {"config.json", "metrics.jsonl", "checkpoint.pt", "best.pt", "last.pt",
-                     "result.json"}  # and no temporary files left behind
+    assert names == {
+        "config.json",
+        "metrics.jsonl",
+        "checkpoint.pt",
+        "best.pt",
+        "last.pt",
+        "result.json",
+    }  # and no temporary files left behind
     config = json.loads((run / "config.json").read_text())
     assert config["train"]["lr"] == CFG.lr and config["train"]["select"] == "accuracy"
     assert config["policy"] == {"class": "TinyPolicy", "config": policy.config}
@@ -173,10 +192,12 @@ def test_same_seed_same_weights_and_seed_matters(tmp_path) -> None:
 
 def test_early_stopping_by_loss_and_patience(tmp_path) -> None:
     # lr so large that the validation loss gets worse after the first epochs; patience 1 stops.
-    cfg = TrainConfig(lr=0.5, batch_size=8, epochs=30, patience=1, select="loss", seed=0,
-                      grad_clip=None)
-    res = fit(_policy(), make_windows(160, 1), make_windows(40, 2), cfg, tmp_path / "r",
-              progress=False)
+    cfg = TrainConfig(
+        lr=0.5, batch_size=8, epochs=30, patience=1, select="loss", seed=0, grad_clip=None
+    )
+    res = fit(
+        _policy(), make_windows(160, 1), make_windows(40, 2), cfg, tmp_path / "r", progress=False
+    )
     assert res.stopped_early and res.epochs_run < 30
     losses = [r["val_loss"] for r in res.history]
     assert res.best["val_loss"] == min(losses)
@@ -190,8 +211,11 @@ def test_gradient_clipping_bounds_the_gradient(tmp_path) -> None:
     base = dict(lr=1e-2, batch_size=16, epochs=1, patience=None, seed=0)
 
     def last_grad_norm(policy: TinyPolicy) -> float:
-        return float(torch.linalg.vector_norm(torch.stack(
-            [torch.linalg.vector_norm(p.grad) for p in policy.parameters()])))
+        return float(
+            torch.linalg.vector_norm(
+                torch.stack([torch.linalg.vector_norm(p.grad) for p in policy.parameters()])
+            )
+        )
 
     a, b = _policy(), _policy()
     ra = fit(a, tr, va, TrainConfig(**base, grad_clip=None), tmp_path / "a", progress=False)
@@ -212,15 +236,27 @@ def test_resume_with_other_config_is_refused(reference_run) -> None:
     run, _, _ = reference_run
     other = TrainConfig(**{**CFG.__dict__, "lr": 0.5})
     with pytest.raises(ValueError, match=r"train.lr: 0.01 in the run, 0.5 now"):
-        fit(_policy(), make_windows(N_TRAIN, 1), make_windows(80, 2), other, run, resume=True,
-            progress=False)
+        fit(
+            _policy(),
+            make_windows(N_TRAIN, 1),
+            make_windows(80, 2),
+            other,
+            run,
+            resume=True,
+            progress=False,
+        )
 
 
 @pytest.mark.parametrize(
     ("kwargs", "match"),
-    [({"lr": 0.0}, "lr must be"), ({"batch_size": 0}, "batch_size"),
-     ({"select": "f1"}, "select must be one of"), ({"patience": 0}, "patience"),
-     ({"grad_clip": -1.0}, "grad_clip"), ({"seed": -1}, "seed")],
+    [
+        ({"lr": 0.0}, "lr must be"),
+        ({"batch_size": 0}, "batch_size"),
+        ({"select": "f1"}, "select must be one of"),
+        ({"patience": 0}, "patience"),
+        ({"grad_clip": -1.0}, "grad_clip"),
+        ({"seed": -1}, "seed"),
+    ],
 )
 def test_bad_config(kwargs, match) -> None:
     with pytest.raises(ValueError, match=match):
@@ -255,19 +291,29 @@ def test_resume_after_crash_mid_epoch_gives_the_same_weights(reference_run, tmp_
     assert len(state["history"]) == 1
     # A differently initialised policy: everything must come from the checkpoint.
     policy = _policy(seed=99)
-    result = fit(policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True,
-                 progress=False)
+    result = fit(
+        policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True, progress=False
+    )
     _same_state(policy.state_dict(), ref_policy.state_dict())
-    _same_state(TinyPolicy.load(run / "last.pt").state_dict(),
-                TinyPolicy.load(ref_dir / "last.pt").state_dict())
+    _same_state(
+        TinyPolicy.load(run / "last.pt").state_dict(),
+        TinyPolicy.load(ref_dir / "last.pt").state_dict(),
+    )
     a, b = load_checkpoint(run), load_checkpoint(ref_dir)
     _same_state(a["model"], b["model"])
     _same_optimizer(a["optimizer"], b["optimizer"])
     assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
     assert _strip_wall(result.history) == _strip_wall(ref_result.history)
     # Resuming a finished run changes nothing.
-    again = fit(_policy(seed=7), make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run,
-                resume=True, progress=False)
+    again = fit(
+        _policy(seed=7),
+        make_windows(N_TRAIN, 1),
+        make_windows(80, 2),
+        CFG,
+        run,
+        resume=True,
+        progress=False,
+    )
     assert _strip_wall(again.history) == _strip_wall(result.history)
 
 
@@ -298,8 +344,9 @@ def test_resume_after_sigkill_mid_epoch_gives_the_same_weights(reference_run, tm
     state = load_checkpoint(run)
     assert state["batch"] > 0 and not state["finished"]  # killed mid-epoch
     policy = _policy(seed=99)
-    result = fit(policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True,
-                 progress=False)
+    result = fit(
+        policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True, progress=False
+    )
     _same_state(policy.state_dict(), ref_policy.state_dict())
     _same_state(load_checkpoint(run)["model"], load_checkpoint(ref_dir)["model"])
     assert _strip_wall(result.history) == _strip_wall(ref_result.history)

@@ -368,17 +368,45 @@ def plot_reliability_diagram(
     for ax, (name, b) in zip(axes, bins.items(), strict=True):
         width = np.diff(b.edges)
         full = b.count > 0
-        ax.bar(b.edges[:-1][full], b.accuracy[full], width=width[full], align="edge",
-               color="tab:blue", edgecolor="black", linewidth=0.5, label="accuracy")
+        ax.bar(
+            b.edges[:-1][full],
+            b.accuracy[full],
+            width=width[full],
+            align="edge",
+            color="tab:blue",
+            edgecolor="black",
+            linewidth=0.5,
+            label="accuracy",
+        )
         gap = b.confidence[full] - b.accuracy[full]
-        ax.bar(b.edges[:-1][full], gap, bottom=b.accuracy[full], width=width[full], align="edge",
-               color="tab:red", alpha=0.35, edgecolor="tab:red", label="gap to confidence")
+        ax.bar(
+            b.edges[:-1][full],
+            gap,
+            bottom=b.accuracy[full],
+            width=width[full],
+            align="edge",
+            color="tab:red",
+            alpha=0.35,
+            edgecolor="tab:red",
+            label="gap to confidence",
+        )
         ax.plot([0, 1], [0, 1], "k--", linewidth=1, label="perfect calibration")
         share = b.count / b.count.sum()
-        ax.step(b.edges[:-1], share, where="post", color="tab:gray", linewidth=1,
-                label="share of predictions")
-        ax.set(xlim=(0, 1), ylim=(0, 1), xlabel="top-1 confidence", ylabel="accuracy",
-               title=f"{name}: ECE {b.ece:.4f} (n = {int(b.count.sum())})")
+        ax.step(
+            b.edges[:-1],
+            share,
+            where="post",
+            color="tab:gray",
+            linewidth=1,
+            label="share of predictions",
+        )
+        ax.set(
+            xlim=(0, 1),
+            ylim=(0, 1),
+            xlabel="top-1 confidence",
+            ylabel="accuracy",
+            title=f"{name}: ECE {b.ece:.4f} (n = {int(b.count.sum())})",
+        )
         ax.legend(loc="upper left", fontsize=7)
     if title:
         fig.suptitle(title)

@@ -155,25 +155,50 @@ def _check_policy(policy: Any) -> None:
         raise ValueError(f"policy {type(policy).__name__} has no trainable parameters")
 
 
-def _fetch(windows: Dataset, idx: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Batch ``(obs (B, L, d), mask (B, L), action (B,))`` of the windows at ``idx``."""
+Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
+
+
+def _fetch(windows: Dataset, idx: torch.Tensor) -> Batch:
+    """``(obs (B, L, d), mask (B, L), action (B,), prev_action (B, L) | None)`` at ``idx``.
+
+    Windows are ``(obs, mask, action)`` or, for policies with a control input,
+    ``(obs, mask, action, prev_action)``.
+    """
     get_batch = getattr(windows, "get_batch", None)
     if callable(get_batch):  # WindowDataset: one vectorised gather
-        obs, mask, action = get_batch(idx.numpy())
+        items = get_batch(idx.numpy())
     else:
-        obs, mask, action = default_collate([windows[int(i)] for i in idx])
-    return obs, mask, action
+        items = default_collate([windows[int(i)] for i in idx])
+    if len(items) not in (3, 4):
+        raise ValueError(
+            f"a window must be (obs, mask, action[, prev_action]), got {len(items)} entries"
+        )
+    return items[0], items[1], items[2], (items[3] if len(items) == 4 else None)
+
+
+def _logits(
+    policy: nn.Module, obs: torch.Tensor, mask: torch.Tensor, prev_action: torch.Tensor | None
+) -> torch.Tensor:
+    # Only policies with a control input take prev_action (the policy interface).
+    if prev_action is None:
+        return policy(obs, mask)
+    return policy(obs, mask, prev_action)
 
 
 def _check_windows(
-    windows: Any, name: str, obs_shape: tuple[int, ...] | None = None
+    windows: Any, name: str, policy: nn.Module, obs_shape: tuple[int, ...] | None = None
 ) -> tuple[int, ...]:
     """Check the window contract on the first item; return its ``obs`` shape ``(L, d)``."""
     if not hasattr(windows, "__len__") or not hasattr(windows, "__getitem__"):
         raise ValueError(f"{name} must be a torch Dataset of windows, got {type(windows).__name__}")
     if len(windows) < 1:
         raise ValueError(f"{name} is empty")
-    obs, mask, action = _fetch(windows, torch.tensor([0]))
+    obs, mask, action, prev_action = _fetch(windows, torch.tensor([0]))
+    if getattr(policy, "uses_prev_action", False) and prev_action is None:
+        raise ValueError(
+            f"{name}: the policy uses the previous action, so windows must be "
+            f"(obs, mask, action, prev_action); they have no prev_action"
+        )
     if obs.ndim != 3 or obs.dtype != torch.float32:
         raise ValueError(
             f"{name}: obs must be float32 of shape (L, d) per window, got "
@@ -211,8 +236,8 @@ def predict(
         logits, labels = [], []
         for start in range(0, len(windows), batch_size):
             idx = torch.arange(start, min(start + batch_size, len(windows)))
-            obs, mask, action = _fetch(windows, idx)
-            logits.append(policy(obs, mask).float())
+            obs, mask, action, prev_action = _fetch(windows, idx)
+            logits.append(_logits(policy, obs, mask, prev_action).float())
             labels.append(action)
     finally:
         policy.train(was_training)
@@ -349,8 +374,8 @@ def fit(
     """
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
-    obs_shape = _check_windows(train_windows, "train_windows")
-    _check_windows(val_windows, "val_windows", obs_shape)
+    obs_shape = _check_windows(train_windows, "train_windows", policy)
+    _check_windows(val_windows, "val_windows", policy, obs_shape)
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     resolved = _resolved_config(cfg, policy, metadata)
@@ -428,8 +453,8 @@ def fit(
         )
         for b in range(state["batch"], n_batches):
             idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-            obs, mask, action = _fetch(train_windows, idx)
-            logits = policy(obs, mask)
+            obs, mask, action, prev_action = _fetch(train_windows, idx)
+            logits = _logits(policy, obs, mask, prev_action)
             loss = F.cross_entropy(logits, action)
             if not torch.isfinite(loss):
                 raise RuntimeError(
