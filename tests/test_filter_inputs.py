@@ -1,0 +1,109 @@
+"""Bad input: a ValueError naming the argument, the expected and the given, before any work."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from filterpy.common import Q_discrete_white_noise
+
+from kalmanbc.filters import reference, torchkf
+
+n, m, T = 3, 2, 10
+
+
+def _good():
+    rng = np.random.default_rng(0)
+    return {
+        "zs": rng.standard_normal((T, m)),
+        "F": np.eye(n),
+        "H": rng.standard_normal((m, n)),
+        "Q": 0.1 * np.eye(n),
+        "R": np.eye(m),
+        "x0": np.zeros(n),
+        "P0": np.eye(n),
+    }
+
+
+def _call(module, **kw):
+    if module is torchkf:
+        kw = {k: None if v is None else torch.as_tensor(v) for k, v in kw.items()}
+    return module.kalman_filter(**kw)
+
+
+def _asym(k: int) -> np.ndarray:
+    A = np.eye(k)
+    A[0, -1] += 0.5
+    return A
+
+
+BAD = [
+    ("zs", np.zeros(m), r"zs: expected shape \(\.\.\., T, m\), got \(2,\)"),
+    ("F", np.eye(n + 1), r"F: expected shape \(3, 3\) or \(\.\.\., T=10, 3, 3\), got \(4, 4\)"),
+    ("H", np.ones((m, n + 1)), r"H: expected shape \(2, 3\)"),
+    ("R", np.eye(m + 1), r"R: expected shape \(2, 2\)"),
+    ("Q", np.tile(np.eye(n), (T + 1, 1, 1)), r"Q: a time-varying Q needs T=10 on axis -3"),
+    ("P0", np.eye(n + 1), r"P0: expected shape \(\.\.\., 3, 3\) with n=3 from x0, got \(4, 4\)"),
+    ("x0", np.zeros(()), r"x0: expected shape \(\.\.\., n\), got \(\)"),
+    ("Q", _asym(n), r"Q: expected a symmetric matrix"),
+    ("R", _asym(m), r"R: expected a symmetric matrix"),
+    ("P0", _asym(n), r"P0: expected a symmetric matrix"),
+    ("Q", np.diag([1.0, -0.5, 1.0]), r"Q: expected a positive semi-definite matrix, got .* -0.5"),
+    ("P0", -np.eye(n), r"P0: expected a positive semi-definite matrix"),
+    ("R", np.diag([1.0, -1.0]), r"R: expected a positive semi-definite matrix"),
+    ("F", np.full((n, n), np.nan), r"F: expected finite entries, got a non-finite value nan at"),
+    ("x0", np.array([0.0, np.inf, 0.0]), r"x0: expected finite entries"),
+    ("zs", np.full((T, m), np.inf), r"zs: expected finite entries, got a infinite value"),
+]  # fmt: skip
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+@pytest.mark.parametrize(
+    ("arg", "value", "message"), BAD, ids=[f"{b[0]}-{i}" for i, b in enumerate(BAD)]
+)
+def test_bad_argument_is_named(module, arg, value, message):
+    kw = _good() | {arg: value}
+    with pytest.raises(ValueError, match=message):
+        _call(module, **kw)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_control_and_mask_shapes(module):
+    with pytest.raises(ValueError, match="B and us: expected both or neither"):
+        _call(module, **_good(), B=np.ones((n, 1)))
+    with pytest.raises(ValueError, match=r"us: expected shape \(\.\.\., T=10, k=1\), got \(9, 1\)"):
+        _call(module, **_good(), B=np.ones((n, 1)), us=np.ones((T - 1, 1)))
+    with pytest.raises(ValueError, match=r"mask: expected shape \(\.\.\., T=10\)"):
+        _call(module, **_good(), mask=np.ones(T + 1, bool))
+    with pytest.raises(ValueError, match="batch dimensions do not broadcast"):
+        _call(module, **_good() | {"zs": np.zeros((4, T, m)), "x0": np.zeros((3, n))})
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_singular_psd_q_and_p0_are_accepted(module):
+    Q = np.zeros((n, n))
+    Q[:2, :2] = Q_discrete_white_noise(2, 0.1, 1.0)  # rank 1 in a 3x3 matrix
+    P0 = np.diag([1.0, 0.0, 1.0])
+    r = _call(module, **_good() | {"Q": Q, "P0": P0})
+    assert np.isfinite(np.asarray(r.log_likelihood))
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_innovation_covariance_not_pd_names_the_step(module):
+    """Zero R and an H that sees nothing at step 6 make S = 0 there."""
+    H = np.tile(np.eye(m, n), (T, 1, 1))
+    H[6] = 0.0
+    R = np.tile(np.eye(m), (T, 1, 1))
+    R[6] = 0.0
+    with pytest.raises(ValueError, match="not positive definite at step 6"):
+        _call(module, **_good() | {"H": H, "R": R})
+
+
+def test_step_functions_check_shapes():
+    x = np.zeros(n)
+    with pytest.raises(ValueError, match=r"P: expected shape \(\.\.\., 3, 3\) with n=3 from x"):
+        reference.predict(x, np.eye(2), np.eye(n), np.eye(n))
+    with pytest.raises(ValueError, match=r"H: expected shape \(\.\.\., 2, 3\), got \(2, 2\)"):
+        torchkf.update(torch.zeros(n), torch.eye(n), torch.zeros(m), torch.eye(m), torch.eye(m))
+    with pytest.raises(ValueError, match="Q: expected a symmetric matrix"):
+        torchkf.predict(torch.zeros(n), torch.eye(n), torch.eye(n), torch.as_tensor(_asym(n)))

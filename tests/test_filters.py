@@ -1,0 +1,216 @@
+"""The reference and torch Kalman filters: agreement with filterpy and each other, structure
+(batching, time variation, missing data), numerical health, gradients and torch.compile."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from filterpy.common import Q_discrete_white_noise
+from filterpy.kalman import KalmanFilter as FilterpyKF
+
+from kalmanbc.evaluation.validate import random_system, run_validation
+from kalmanbc.filters import KalmanFilter, reference, torchkf
+
+
+def _system(seed: int = 0, n: int = 4, m: int = 2, T: int = 30):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((n, n))
+    F = A / np.abs(np.linalg.eigvals(A)).max() * 0.9
+    H = rng.standard_normal((m, n))
+    Q = 0.1 * (lambda G: G @ G.T)(rng.standard_normal((n, n)))
+    R = np.eye(m) * 0.5
+    x0, P0 = rng.standard_normal(n), np.eye(n)
+    zs = rng.standard_normal((T, m))
+    return F, H, Q, R, x0, P0, zs
+
+
+def _t(*arrays, dtype=torch.float64):
+    return [
+        None if a is None else torch.as_tensor(np.ascontiguousarray(a), dtype=dtype) for a in arrays
+    ]
+
+
+def test_validation_against_filterpy_small():
+    """A smaller version of `kalmanbc validate`: every comparison within its tolerance."""
+    report = run_validation(n_cases=40, max_length=200, seed=1, progress=False, dkf_cases=0)
+    rows = report["comparisons"]
+    for name in ("filter_vs_filterpy", "smoother_vs_filterpy", "torch64_vs_reference",
+                 "torch32_vs_reference", "torch64_smoother_vs_reference"):  # fmt: skip
+        assert rows[name]["cases"] > 0, name
+    bad = {k: v.get("worst", v) for k, v in rows.items() if not v["passed"]}
+    assert report["passed"], bad
+    assert {"control", "time-varying", "missing", "ill-conditioned R"} <= set(report["tags"])
+
+
+def test_step_functions_match_filterpy_predict_update():
+    F, H, Q, R, x0, P0, zs = _system()
+    kf = FilterpyKF(dim_x=4, dim_z=2)
+    kf.F, kf.H, kf.Q, kf.R, kf.x, kf.P = F, H, Q, R, x0[:, None].copy(), P0.copy()
+    ours = KalmanFilter(4, 2)
+    ours.F, ours.H, ours.Q, ours.R, ours.x, ours.P = F, H, Q, R, x0.copy(), P0.copy()
+    x_t, P_t = _t(x0, P0)
+    for z in zs:
+        kf.predict()
+        kf.update(z[:, None])
+        ours.predict()
+        ours.update(z)
+        x_t, P_t = torchkf.predict(x_t, P_t, *_t(F, Q))
+        u = torchkf.update(x_t, P_t, *_t(z, H, R))
+        x_t, P_t = u.x, u.P
+        np.testing.assert_allclose(ours.x, kf.x[:, 0], rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ours.P, kf.P, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(ours.log_likelihood, kf.log_likelihood, rtol=1e-12)
+        np.testing.assert_allclose(ours.K, kf.K, rtol=1e-10, atol=1e-12)
+        np.testing.assert_allclose(x_t.numpy(), ours.x, rtol=1e-12, atol=1e-12)
+        np.testing.assert_allclose(float(u.log_likelihood), ours.log_likelihood, rtol=1e-12)
+    np.testing.assert_allclose(ours.nis, float(u.nis), rtol=1e-12)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_batch_equals_loop_over_sequences(module):
+    """A (3, 2) batch with per-sequence P0 gives what each sequence gives alone."""
+    F, H, Q, R, x0, P0, _ = _system(T=25)
+    rng = np.random.default_rng(5)
+    zs = rng.standard_normal((3, 2, 25, 2))
+    P0s = np.stack([P0 * (1 + i) for i in range(2)])  # (2, n, n) broadcasts against (3, 2)
+    conv = (lambda *a: _t(*a)) if module is torchkf else (lambda *a: a)
+    res = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0s))
+    for i in range(3):
+        for j in range(2):
+            one = module.kalman_filter(*conv(zs[i, j], F, H, Q, R, x0, P0s[j]))
+            for a, b in zip(res, one, strict=True):
+                np.testing.assert_allclose(
+                    np.asarray(a[i, j]), np.asarray(b), rtol=1e-12, atol=1e-12
+                )
+
+
+def test_shared_covariance_path_equals_general_path():
+    """Shared matrices run the covariance recursion once; forcing a batched P0 must agree."""
+    F, H, Q, R, x0, P0, _ = _system()
+    zs = np.random.default_rng(2).standard_normal((8, 30, 2))
+    for module, conv in ((reference, lambda *a: a), (torchkf, _t)):
+        shared = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0))
+        general = module.kalman_filter(*conv(zs, F, H, Q, R, x0, np.broadcast_to(P0, (8, 4, 4))))
+        for a, b in zip(shared, general, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-13)
+
+
+def test_time_varying_constant_matrices_equal_constant():
+    F, H, Q, R, x0, P0, zs = _system()
+    T = zs.shape[0]
+    tile = lambda a: np.broadcast_to(a, (T, *a.shape)).copy()  # noqa: E731
+    a = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    b = reference.kalman_filter(zs, tile(F), tile(H), tile(Q), tile(R), x0, P0)
+    for u, v in zip(a, b, strict=True):
+        np.testing.assert_allclose(u, v, rtol=1e-13, atol=1e-13)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_missing_observations_predict_only(module):
+    F, H, Q, R, x0, P0, zs = _system()
+    conv = _t if module is torchkf else (lambda *a: a)
+    z_nan = zs.copy()
+    z_nan[[0, 7, 8]] = np.nan
+    mask = np.ones(zs.shape[0], bool)
+    mask[[0, 7, 8]] = False
+    r_nan = module.kalman_filter(*conv(z_nan, F, H, Q, R, x0, P0))
+    mask_arg = torch.as_tensor(mask) if module is torchkf else mask
+    r_mask = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0), mask=mask_arg)
+    for a, b in zip(r_nan, r_mask, strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-13, atol=1e-13)
+    x, P = np.asarray(r_nan.x), np.asarray(r_nan.P)
+    np.testing.assert_allclose(x[7], np.asarray(r_nan.x_prior)[7])  # not updated
+    np.testing.assert_allclose(P[8], np.asarray(r_nan.P_prior)[8])
+    ll = np.asarray(r_nan.log_likelihoods)
+    assert ll[[0, 7, 8]].tolist() == [0.0, 0.0, 0.0]
+    assert np.isnan(np.asarray(r_nan.nis)[[0, 7, 8]]).all()
+    assert np.isfinite(np.asarray(r_nan.nis)[1:7]).all()
+    np.testing.assert_allclose(float(r_nan.log_likelihood), ll.sum(), rtol=1e-13)
+
+
+def test_joseph_form_keeps_long_tracking_symmetric_positive_definite():
+    """The 2-D constant-velocity tracker over 2,000 steps: P symmetric PD throughout."""
+    dt = 0.1
+    F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
+    Q = np.kron(np.eye(2), Q_discrete_white_noise(2, dt, 0.1))  # rank-deficient blocks: PSD
+    H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    zs = np.random.default_rng(0).standard_normal((2000, 2)) * 5
+    for P in (
+        reference.kalman_filter(zs, F, H, Q, np.eye(2), np.zeros(4), 100 * np.eye(4)).P,
+        torchkf.kalman_filter(*_t(zs, F, H, Q, np.eye(2), np.zeros(4), 100 * np.eye(4))).P.numpy(),
+    ):
+        assert np.array_equal(P, np.swapaxes(P, -1, -2))
+        assert np.linalg.eigvalsh(P).min() > 0
+        assert np.abs(P).max() < 1e3
+
+
+def test_float32_close_to_float64_and_keeps_dtype():
+    F, H, Q, R, x0, P0, zs = _system(T=200)
+    r64 = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    r32 = torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0, dtype=torch.float32))
+    assert r32.x.dtype == torch.float32 and r32.log_likelihood.dtype == torch.float32
+    np.testing.assert_allclose(r32.x.numpy(), r64.x, rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(float(r32.log_likelihood), r64.log_likelihood, rtol=1e-5)
+
+
+def test_gradcheck_every_input_including_control_and_observations():
+    rng = np.random.default_rng(3)
+    s = random_system(rng, 6, 1)
+    while s.B is None:
+        s = random_system(rng, 6, 1)
+    n, m, k = s.x0.shape[0], s.zs.shape[1], s.B.shape[-1]
+    T = s.T
+    F = s.F if s.F.ndim == 2 else s.F[0]
+    B = s.B if s.B.ndim == 2 else s.B[0]
+    H = s.H if s.H.ndim == 2 else s.H[0]
+    inputs = _t(
+        np.nan_to_num(s.zs), F, H, np.eye(n) * 0.3, np.eye(m) * 0.5, s.x0, np.eye(n), B, s.us
+    )
+    inputs = [a.requires_grad_(True) for a in inputs]
+    assert inputs[-1].shape == (T, k)
+
+    def f(zs, F, H, Q, R, x0, P0, B, us):
+        sym = torchkf._sym
+        r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), B, us, validate=False)
+        sm = torchkf.rts_smoother(r, F)
+        return r.log_likelihood, sm.x, sm.P
+
+    assert torch.autograd.gradcheck(f, tuple(inputs), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_torch_compile_traces_the_filter():
+    """The filter runs under torch.compile (validate=False); aot_eager keeps the test fast."""
+    F, H, Q, R, x0, P0, zs = _system(T=8)
+    args = _t(zs, F, H, Q, R, x0, P0)
+
+    def ll(*a):
+        return torchkf.kalman_filter(*a, validate=False).log_likelihood
+
+    compiled = torch.compile(ll, backend="aot_eager")
+    torch.testing.assert_close(compiled(*args), ll(*args))
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
+def test_cuda_matches_cpu():
+    F, H, Q, R, x0, P0, zs = _system()
+    cpu = torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0))
+    gpu = torchkf.kalman_filter(*[a.cuda() for a in _t(zs, F, H, Q, R, x0, P0)])
+    torch.testing.assert_close(gpu.x.cpu(), cpu.x, rtol=1e-10, atol=1e-10)
+
+
+def test_rts_smoother_matches_filterpy_on_its_test_scenario():
+    """filterpy's test_rts.py system, smoothed by filterpy and by both of ours."""
+    rng = np.random.default_rng(0)
+    zs = (np.arange(40) + 4.0 * rng.standard_normal(40))[:, None]
+    F, H = np.array([[1.0, 1.0], [0.0, 1.0]]), np.array([[1.0, 0.0]])
+    Q, R, x0, P0 = 0.001 * np.eye(2), 5.0 * np.eye(1), np.array([-10.0, 0.0]), 0.01 * np.eye(2)
+    kf = FilterpyKF(dim_x=2, dim_z=1)
+    kf.F, kf.H, kf.Q, kf.R, kf.x, kf.P = F, H, Q, R, x0[:, None].copy(), P0.copy()
+    mu, cov, _, _ = kf.batch_filter(zs[:, :, None])
+    xs, Ps, _, _ = kf.rts_smoother(mu, cov)
+    ours = reference.rts_smoother(reference.kalman_filter(zs, F, H, Q, R, x0, P0), F)
+    np.testing.assert_allclose(ours.x, xs[..., 0], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(ours.P, Ps, rtol=1e-12, atol=1e-12)
+    tor = torchkf.rts_smoother(torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0)), _t(F)[0])
+    np.testing.assert_allclose(tor.x.numpy(), ours.x, rtol=1e-12, atol=1e-12)
