@@ -1,0 +1,27 @@
+"""Neural-ODE models of the Kalman filter's noise covariances (layer 2, on top of the filters).
+
+- :mod:`kalmanbc.dynamics.cholesky`: covariances from unconstrained Cholesky parameters, SPD by
+  construction.
+- :mod:`kalmanbc.dynamics.covariance_ode`: :class:`CovarianceODE`, Q(t) and R(t) from
+  ``torchdiffeq.odeint`` (autonomous or innovation-driven).
+"""
+
+from kalmanbc.dynamics.cholesky import (
+    cholesky_factor,
+    covariance,
+    isotropic_params,
+    num_params,
+    params_from_covariance,
+)
+from kalmanbc.dynamics.covariance_ode import MODES, CovarianceODE, normalised_innovation
+
+__all__ = [
+    "MODES",
+    "CovarianceODE",
+    "cholesky_factor",
+    "covariance",
+    "isotropic_params",
+    "normalised_innovation",
+    "num_params",
+    "params_from_covariance",
+]
