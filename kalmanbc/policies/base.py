@@ -1,0 +1,289 @@
+"""The interface every policy implements, window checks, and the policy file format.
+
+A policy is a ``torch.nn.Module`` mapping a window of observations to action logits::
+
+    forward(obs (B, L, d) float, mask (B, L) bool, prev_action (B, L) int64 | None) -> (B, A)
+
+``mask`` is True at real steps; padding is at the FRONT only (a window from the first L-1 steps
+of an episode is left-padded) and the last step is always real. ``prev_action[:, k]`` is the
+action taken just before observation k (-1 where there is none: the first step of an episode,
+and padding); only policies with ``uses_prev_action`` read it.
+
+Streaming (deployment, O(1) per step): ``reset(batch_size)``, then ``step(obs (B, d),
+prev_action (B,) | None) -> (B, A)`` once per environment step; ``reset_where(done (B,))``
+restarts chosen environments. Streaming the first k ≤ L steps of an episode gives the same logits
+as ``forward`` on the left-padded window of those k steps: padded steps leave the recurrent
+state untouched.
+
+Files: ``save(path)`` writes, atomically (:func:`kalmanbc._io.atomic_save`), a torch file holding
+``{"format": "kalmanbc.policy", "format_version", "kind", "config", "state_dict",
+"kalmanbc_version", "torch_version", "metadata"}``; ``Policy.load(path)`` (on the right class) or
+:func:`kalmanbc.policies.load_policy` reads it back, and raises ``ValueError`` on a corrupted
+file or a file of another kind.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any, ClassVar
+
+import torch
+from torch import Tensor, nn
+
+import kalmanbc
+from kalmanbc._io import atomic_save
+
+FILE_FORMAT = "kalmanbc.policy"
+FILE_FORMAT_VERSION = 1
+
+
+def check_positive_int(name: str, v: object) -> int:
+    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
+        raise ValueError(f"{name}: expected a positive int, got {v!r}")
+    return v
+
+
+class Policy(nn.Module):
+    """Base class: config bookkeeping, window checks, streaming state, save/load."""
+
+    kind: ClassVar[str] = ""
+    uses_prev_action: bool = False
+
+    def __init__(self, obs_dim: int, n_actions: int, **config: Any) -> None:
+        super().__init__()
+        self.obs_dim = check_positive_int("obs_dim", obs_dim)
+        self.n_actions = check_positive_int("n_actions", n_actions)
+        if n_actions < 2:
+            raise ValueError(f"n_actions: expected at least 2 discrete actions, got {n_actions}")
+        self._config: dict[str, Any] = {"obs_dim": obs_dim, "n_actions": n_actions, **config}
+        self._state: dict[str, Tensor] | None = None
+        self.metadata: dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def config(self) -> dict[str, Any]:
+        """The constructor's arguments (JSON-able): ``type(self)(**config)`` rebuilds it."""
+        return dict(self._config)
+
+    @property
+    def context_length(self) -> int:
+        """The window length L the policy is meant to see (the training context)."""
+        raise NotImplementedError
+
+    def _dtype(self) -> torch.dtype:
+        return next(self.parameters()).dtype
+
+    def _device(self) -> torch.device:
+        return next(self.parameters()).device
+
+    # ------------------------------------------------------------------ input checks
+    def check_window(
+        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
+    ) -> tuple[Tensor, Tensor, Tensor | None]:
+        """Validate a window batch against the contract; return obs in the policy's dtype.
+
+        Raises ValueError naming the argument, the expected and the given shape or value.
+        """
+        if not isinstance(obs, Tensor) or obs.dim() != 3 or obs.shape[-1] != self.obs_dim:
+            got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
+            raise ValueError(f"obs: expected a tensor shaped (B, L, {self.obs_dim}), got {got}")
+        if not obs.is_floating_point():
+            raise ValueError(f"obs: expected a floating-point tensor, got dtype {obs.dtype}")
+        B, L = obs.shape[:2]
+        if B < 1 or L < 1:
+            raise ValueError(f"obs: expected B >= 1 and L >= 1, got shape {tuple(obs.shape)}")
+        if not isinstance(mask, Tensor) or mask.shape != (B, L) or mask.dtype != torch.bool:
+            got = (
+                f"{tuple(mask.shape)} {mask.dtype}"
+                if isinstance(mask, Tensor)
+                else type(mask).__name__
+            )
+            raise ValueError(f"mask: expected a bool tensor shaped ({B}, {L}), got {got}")
+        if not bool(mask[:, -1].all()):
+            raise ValueError(
+                "mask: expected the last step of every window to be real (True), "
+                f"got False in {int((~mask[:, -1]).sum())} window(s)"
+            )
+        if L > 1 and not bool((mask[:, 1:] >= mask[:, :-1]).all()):
+            raise ValueError(
+                "mask: expected padding at the front only (False...False True...True)"
+                ", got a False after a True"
+            )
+        if prev_action is not None:
+            if (
+                not isinstance(prev_action, Tensor)
+                or prev_action.shape != (B, L)
+                or prev_action.dtype != torch.int64
+            ):
+                got = (
+                    f"{tuple(prev_action.shape)} {prev_action.dtype}"
+                    if isinstance(prev_action, Tensor)
+                    else type(prev_action).__name__
+                )
+                raise ValueError(
+                    f"prev_action: expected an int64 tensor shaped ({B}, {L}), got {got}"
+                )
+            self._check_action_values(prev_action)
+        elif self.uses_prev_action:
+            raise ValueError(
+                "prev_action: this policy uses the previous action (control input); "
+                f"expected an int64 tensor shaped ({B}, {L}), got None"
+            )
+        if not torch.isfinite(obs).all():
+            raise ValueError("obs: expected finite values, got NaN or inf")
+        return obs.to(self._dtype()), mask, prev_action
+
+    def check_step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """Validate one streaming step; return obs in the policy's dtype."""
+        if self._state is None:
+            raise ValueError("step: call reset(batch_size) before the first step")
+        B = self._batch_size
+        if not isinstance(obs, Tensor) or obs.shape != (B, self.obs_dim):
+            got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
+            raise ValueError(
+                f"obs: expected a tensor shaped ({B}, {self.obs_dim}) (the batch "
+                f"size given to reset), got {got}"
+            )
+        if not obs.is_floating_point() or not bool(torch.isfinite(obs).all()):
+            raise ValueError("obs: expected finite floating-point values")
+        if prev_action is not None:
+            if (
+                not isinstance(prev_action, Tensor)
+                or prev_action.shape != (B,)
+                or prev_action.dtype != torch.int64
+            ):
+                got = (
+                    f"{tuple(prev_action.shape)} {prev_action.dtype}"
+                    if isinstance(prev_action, Tensor)
+                    else type(prev_action).__name__
+                )
+                raise ValueError(f"prev_action: expected an int64 tensor shaped ({B},), got {got}")
+            self._check_action_values(prev_action)
+        elif self.uses_prev_action:
+            raise ValueError(
+                "prev_action: this policy uses the previous action (control input); "
+                f"expected an int64 tensor shaped ({B},) (-1 for none), got None"
+            )
+        return obs.to(self._dtype())
+
+    def _check_action_values(self, a: Tensor) -> None:
+        if a.numel() and (int(a.min()) < -1 or int(a.max()) >= self.n_actions):
+            raise ValueError(
+                f"prev_action: expected values in [-1, {self.n_actions - 1}] "
+                f"(-1 = none), got range [{int(a.min())}, {int(a.max())}]"
+            )
+
+    # ------------------------------------------------------------------ streaming
+    def initial_state(self, batch_size: int) -> dict[str, Tensor]:
+        """The streaming state of ``batch_size`` fresh episodes; every tensor is batch-first."""
+        raise NotImplementedError
+
+    @property
+    def _batch_size(self) -> int:
+        assert self._state is not None
+        return self._state["steps"].shape[0]
+
+    def reset(self, batch_size: int) -> None:
+        """Start ``batch_size`` new episodes for :meth:`step`."""
+        check_positive_int("batch_size", batch_size)
+        state = self.initial_state(batch_size)
+        state["steps"] = torch.zeros(batch_size, dtype=torch.long, device=self._device())
+        self._state = state
+
+    def reset_where(self, done: Tensor) -> None:
+        """Restart the episodes where ``done`` (B,) bool is True; the others keep their state."""
+        if self._state is None:
+            raise ValueError("reset_where: call reset(batch_size) first")
+        B = self._batch_size
+        if not isinstance(done, Tensor) or done.shape != (B,) or done.dtype != torch.bool:
+            got = (
+                f"{tuple(done.shape)} {done.dtype}"
+                if isinstance(done, Tensor)
+                else type(done).__name__
+            )
+            raise ValueError(f"done: expected a bool tensor shaped ({B},), got {got}")
+        fresh = self.initial_state(B)
+        fresh["steps"] = torch.zeros_like(self._state["steps"])
+        for key, value in self._state.items():
+            d = done.view(B, *([1] * (value.dim() - 1)))
+            self._state[key] = torch.where(d, fresh[key], value)
+
+    def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """Logits (B, A) for the next observation of each episode; O(1) per step."""
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ files
+    def save(self, path: str | os.PathLike[str], metadata: dict[str, Any] | None = None) -> None:
+        """Write the policy (kind, hyperparameters, weights, library version) atomically.
+
+        ``metadata`` (JSON-like: dicts, lists, str, numbers, bool, None) is stored alongside and
+        comes back as ``policy.metadata``.
+        """
+        blob = {
+            "format": FILE_FORMAT,
+            "format_version": FILE_FORMAT_VERSION,
+            "kind": self.kind,
+            "config": self.config,
+            "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
+            "kalmanbc_version": kalmanbc.__version__,
+            "torch_version": torch.__version__,
+            "metadata": dict(metadata if metadata is not None else self.metadata),
+        }
+        atomic_save(path, lambda f: torch.save(blob, f))
+
+    @classmethod
+    def load(cls, path: str | os.PathLike[str]) -> Policy:
+        """Read a file written by :meth:`save`; ValueError if it is corrupted or of another kind."""
+        blob = read_policy_file(path)
+        if cls.kind and blob["kind"] != cls.kind:
+            raise ValueError(
+                f"{path}: expected a policy file of kind {cls.kind!r}, got kind {blob['kind']!r}"
+            )
+        from kalmanbc.policies.registry import policy_class
+
+        klass = policy_class(blob["kind"]) if not cls.kind else cls
+        try:
+            policy = klass(**blob["config"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(
+                f"{path}: the stored hyperparameters do not build a {blob['kind']!r} policy: {exc}"
+            ) from None
+        try:
+            policy.load_state_dict(blob["state_dict"])
+        except (RuntimeError, KeyError) as exc:
+            raise ValueError(
+                f"{path}: the stored weights do not fit a {blob['kind']!r} policy "
+                f"with these hyperparameters: {exc}"
+            ) from None
+        policy.metadata = dict(blob.get("metadata") or {})
+        policy.metadata.setdefault("kalmanbc_version", blob["kalmanbc_version"])
+        return policy
+
+
+def read_policy_file(path: str | os.PathLike[str]) -> dict[str, Any]:
+    """The checked contents of a policy file (no module is built); ValueError if unreadable."""
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"{path}: no such policy file")
+    try:
+        blob = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types on a damaged file
+        raise ValueError(
+            f"{path}: not a readable kalmanbc policy file (corrupted or not a "
+            f"torch file): {type(exc).__name__}: {exc}"
+        ) from None
+    if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
+        raise ValueError(
+            f"{path}: not a kalmanbc policy file (expected format {FILE_FORMAT!r}, "
+            f"got {blob.get('format') if isinstance(blob, dict) else type(blob)!r})"
+        )
+    if blob.get("format_version") != FILE_FORMAT_VERSION:
+        raise ValueError(
+            f"{path}: expected policy file format version {FILE_FORMAT_VERSION}, "
+            f"got {blob.get('format_version')!r}"
+        )
+    missing = [k for k in ("kind", "config", "state_dict", "kalmanbc_version") if k not in blob]
+    if missing:
+        raise ValueError(f"{path}: policy file lacks the entries {missing}")
+    if not isinstance(blob["config"], dict) or not isinstance(blob["state_dict"], dict):
+        raise ValueError(f"{path}: policy file has a malformed config or state_dict")
+    return blob

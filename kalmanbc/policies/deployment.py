@@ -1,0 +1,125 @@
+"""Running a policy in an environment loop: a sliding window (default) or streaming.
+
+Two modes, for a batch of B environments stepped together:
+
+``window`` (default)
+    Keep the last L observations (L = ``policy.context_length``, the training context) and call
+    ``policy.forward`` on them every step, left-padded at the start of an episode. The policy sees
+    exactly the kind of input it was trained on. Cost O(L) per step.
+``stream``
+    ``policy.reset`` then ``policy.step`` every step: the recurrent state (the filter's (x, P), the
+    LSTM's (h, c)) carries the whole history since the episode began. Cost O(1) per step. For the
+    first L steps both modes give the same logits; after that, streaming sees more than the
+    training context did.
+
+:meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from kalmanbc.policies.base import Policy, check_positive_int
+
+MODES = ("window", "stream")
+
+
+class PolicyRunner:
+    """Feed observations one environment step at a time; get logits or greedy actions.
+
+    Usage::
+
+        runner = PolicyRunner(policy, mode="window")
+        runner.reset(n_envs)
+        while ...:
+            actions = runner.act(obs)            # (B,) int64, greedy
+            ...
+            runner.reset_where(done)             # restart finished environments
+
+    The previous action (the DKF's control input) is tracked by :meth:`act`; callers of
+    :meth:`logits` pass it themselves. Everything runs under ``torch.inference_mode``.
+    """
+
+    def __init__(self, policy: Policy, mode: str = "window", window: int | None = None) -> None:
+        if not isinstance(policy, Policy):
+            raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
+        if mode not in MODES:
+            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        self.policy = policy
+        self.mode = mode
+        self.window = check_positive_int(
+            "window", policy.context_length if window is None else window)
+        self._obs: Tensor | None = None
+        self._mask: Tensor | None = None
+        self._prev: Tensor | None = None  # previous-action history (window) or last action
+        self._last_action: Tensor | None = None
+
+    def describe(self) -> dict[str, Any]:
+        """{"policy": kind, "mode": "window"|"stream", "window": L or None}."""
+        return {"policy": self.policy.kind, "mode": self.mode,
+                "window": self.window if self.mode == "window" else None}
+
+    @property
+    def batch_size(self) -> int:
+        if self._last_action is None:
+            raise ValueError("call reset(batch_size) first")
+        return self._last_action.shape[0]
+
+    def reset(self, batch_size: int) -> None:
+        """Start ``batch_size`` new episodes."""
+        check_positive_int("batch_size", batch_size)
+        p = self.policy
+        dtype = next(p.parameters()).dtype
+        device = next(p.parameters()).device
+        self._last_action = torch.full((batch_size,), -1, dtype=torch.long, device=device)
+        if self.mode == "stream":
+            p.reset(batch_size)
+            return
+        L = self.window
+        self._obs = torch.zeros(batch_size, L, p.obs_dim, dtype=dtype, device=device)
+        self._mask = torch.zeros(batch_size, L, dtype=torch.bool, device=device)
+        self._prev = torch.full((batch_size, L), -1, dtype=torch.long, device=device)
+
+    def reset_where(self, done: Tensor) -> None:
+        """Restart the episodes where ``done`` (B,) bool is True."""
+        B = self.batch_size
+        if not isinstance(done, Tensor) or done.shape != (B,) or done.dtype != torch.bool:
+            got = (f"{tuple(done.shape)} {done.dtype}" if isinstance(done, Tensor)
+                   else type(done).__name__)
+            raise ValueError(f"done: expected a bool tensor shaped ({B},), got {got}")
+        assert self._last_action is not None
+        self._last_action = torch.where(done, -1, self._last_action)
+        if self.mode == "stream":
+            self.policy.reset_where(done)
+            return
+        assert self._obs is not None and self._mask is not None and self._prev is not None
+        self._obs = torch.where(done[:, None, None], 0.0, self._obs)
+        self._mask = self._mask & ~done[:, None]
+        self._prev = torch.where(done[:, None], -1, self._prev)
+
+    @torch.inference_mode()
+    def logits(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """Logits (B, A) after observing obs (B, d); ``prev_action`` (B,) int64, -1 for none."""
+        B = self.batch_size
+        if self.mode == "stream":
+            return self.policy.step(obs, prev_action if self.policy.uses_prev_action else None)
+        assert self._obs is not None and self._mask is not None and self._prev is not None
+        if not isinstance(obs, Tensor) or obs.shape != (B, self.policy.obs_dim):
+            got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
+            raise ValueError(f"obs: expected a tensor shaped ({B}, {self.policy.obs_dim}), "
+                             f"got {got}")
+        self._obs = torch.cat([self._obs[:, 1:], obs[:, None].to(self._obs.dtype)], 1)
+        self._mask = torch.cat([self._mask[:, 1:], self._mask.new_ones(B, 1)], 1)
+        prev = self._prev.new_full((B,), -1) if prev_action is None else prev_action
+        self._prev = torch.cat([self._prev[:, 1:], prev[:, None]], 1)
+        return self.policy(self._obs, self._mask,
+                           self._prev if self.policy.uses_prev_action else None)
+
+    def act(self, obs: Tensor) -> Tensor:
+        """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action."""
+        action = self.logits(obs, self._last_action).argmax(-1)
+        self._last_action = action
+        return action

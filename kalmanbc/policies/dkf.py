@@ -1,0 +1,347 @@
+"""The Deep Kalman Filter policy: a learned linear-Gaussian latent model, filtered exactly.
+
+Model, latent state x ∈ Rⁿ (n = ``latent_dim``, the thesis's "hidden nodes"), observation
+z = o ∈ R^d::
+
+    x_k = F x_{k-1} + B u_k + w_k,   w_k ~ N(0, Q(t_k))      u_k = one-hot(a_{k-1}) (``control``)
+    z_k = H x_k + v_k,               v_k ~ N(0, R(t_k))
+    (x_0, P_0) the prior before the first real step;  t_k = k·dt, k = 0, 1, … over real steps
+
+F (initialised near the identity), H, B, x_0 and P_0 (Cholesky-parameterised, SPD) are learned;
+Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.CovarianceODE` (autonomous, or
+driven by the previous step's normalised innovation). A window of L observations is filtered by
+the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at every real
+step), and the last filtered state goes through a linear head::
+
+    logits = W [x_L | log diag P_L | F x_L] + b        (the parts named in ``head_inputs``)
+
+Padding. A padded step (mask False, at the front of a window) is neither predicted nor updated
+and does not advance ODE time: the filter starts from (x_0, P_0) at the window's first real step.
+So streaming (:meth:`DKFPolicy.step`) over the first k ≤ L steps of an episode gives the logits
+of :meth:`DKFPolicy.forward` on the left-padded window. Internally each window is shifted so that
+its real steps come first; real step j then has ODE time j·dt in every row, so in the autonomous
+mode Q(t_j), R(t_j) are shared by the whole batch and the filter's covariance recursion runs once
+per step for the batch (only the means are batched).
+
+Zeroed vector field (``zero_init=True``, the default, or ``policy.ode.zero_vector_field_()``):
+Q(t) ≡ Q(0), R(t) ≡ R(0) and the DKF is exactly the classical Kalman filter with (F, H, Q(0),
+R(0), x_0, P_0); :func:`kalmanbc.policies._regression.dkf_regression_check` checks this against
+the numpy reference filter and filterpy.
+
+The thesis's Algorithm 9 is a sketch (it adds ODE outputs to the weights, not a Kalman filter);
+this module implements the filter it describes in words.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import torch
+import torch.nn.functional as nnf
+from torch import Tensor, nn
+
+from kalmanbc.dynamics import CovarianceODE, normalised_innovation
+from kalmanbc.dynamics.cholesky import covariance, isotropic_params
+from kalmanbc.filters import torchkf
+from kalmanbc.policies.base import Policy, check_positive_int
+from kalmanbc.policies.lstm import shift_real_steps_first
+
+HEAD_INPUTS = ("mean", "logvar", "prediction")
+
+
+class DKFWindow(NamedTuple):
+    """Result of :meth:`DKFPolicy.filter_window`, aligned with the window (B, L).
+
+    At padded steps the state is the prior (x_0, P_0) (untouched) and the log-likelihood is 0.
+    """
+
+    x: Tensor  # (B, L, n) filtered means
+    P: Tensor  # (B, L, n, n) filtered covariances
+    log_likelihoods: Tensor  # (B, L) log N(y_k; 0, S_k)
+    x_last: Tensor  # (B, n) filtered mean at the last step
+    P_last: Tensor  # (B, n, n) filtered covariance at the last step
+
+
+class _Run(NamedTuple):
+    # Filter outputs in shifted order: index j is the j-th real step of each row.
+    x: Tensor  # (B, T, n)
+    P: Tensor  # (B, T, n, n), possibly an expanded view
+    log_likelihoods: Tensor  # (B, T)
+    lengths: Tensor  # (B,) number of real steps
+
+
+class DKFPolicy(Policy):
+    """Deep Kalman Filter policy (module docstring).
+
+    Args:
+        obs_dim: d (= m, the observation dimension of the filter). n_actions: A.
+        dt: the environment's time step in seconds (dataset ``metadata["dt"]``: 0.02 CartPole,
+            0.2 Acrobot). Required.
+        latent_dim: n. window: the training context L (for deployment's sliding window).
+        mode, diagonal, ode_hidden, ode_depth, ode_activation, time_input, method, step_size,
+            rtol, atol, min_eigenvalue, q_init, r_init, relaxation, zero_init: the
+            :class:`~kalmanbc.dynamics.CovarianceODE` (``ode_*`` are its hidden/depth/activation).
+        p0_init: P_0 = p0_init·I at initialisation.
+        control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
+        head_inputs: which of ``("mean", "logvar", "prediction")`` feed the head.
+        f_init_scale: F = I + f_init_scale·N(0, 1) at initialisation.
+        seed: seed of the initialisation.
+    """
+
+    kind = "dkf"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        dt: float | None = None,
+        latent_dim: int = 16,
+        window: int = 16,
+        mode: str = "autonomous",
+        diagonal: bool = False,
+        ode_hidden: int = 32,
+        ode_depth: int = 1,
+        ode_activation: str = "tanh",
+        time_input: bool = False,
+        method: str = "rk4",
+        step_size: float | None = None,
+        rtol: float = 1e-5,
+        atol: float = 1e-7,
+        min_eigenvalue: float = 1e-4,
+        q_init: float = 0.01,
+        r_init: float = 0.1,
+        p0_init: float = 1.0,
+        relaxation: float = 0.0,
+        zero_init: bool = True,
+        control: bool = False,
+        head_inputs: Sequence[str] = ("mean",),
+        f_init_scale: float = 0.01,
+        seed: int = 0,
+    ) -> None:
+        if dt is None or not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
+            raise ValueError("dt: expected the environment's time step in seconds (> 0; the "
+                             f"dataset's metadata['dt'], 0.02 for CartPole), got {dt!r}")
+        if isinstance(head_inputs, str):
+            head_inputs = (head_inputs,)
+        head_inputs = list(head_inputs)
+        if not head_inputs or len(set(head_inputs)) != len(head_inputs) or any(
+            h not in HEAD_INPUTS for h in head_inputs
+        ):
+            raise ValueError(f"head_inputs: expected distinct names from {HEAD_INPUTS}, "
+                             f"got {head_inputs!r}")
+        if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
+            raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
+        ode_args: dict[str, Any] = dict(
+            mode=mode, diagonal=diagonal, hidden=ode_hidden, depth=ode_depth,
+            activation=ode_activation, time_input=time_input, method=method,
+            step_size=step_size, rtol=rtol, atol=atol, min_eigenvalue=min_eigenvalue,
+            q_init=q_init, r_init=r_init, relaxation=relaxation, zero_init=zero_init,
+        )
+        super().__init__(
+            obs_dim, n_actions, dt=float(dt), latent_dim=latent_dim, window=window,
+            ode_hidden=ode_hidden, ode_depth=ode_depth, ode_activation=ode_activation,
+            p0_init=p0_init, control=control, head_inputs=head_inputs,
+            f_init_scale=f_init_scale, seed=seed,
+            **{k: v for k, v in ode_args.items() if k not in ("hidden", "depth", "activation")},
+        )
+        n = self.n = check_positive_int("latent_dim", latent_dim)
+        self.m = obs_dim
+        self.dt = float(dt)
+        self.window = check_positive_int("window", window)
+        self.control = bool(control)
+        self.uses_prev_action = self.control
+        self.head_inputs = tuple(head_inputs)
+        self.min_eigenvalue = float(min_eigenvalue)
+        if not (isinstance(p0_init, (int, float)) and p0_init > min_eigenvalue):
+            raise ValueError(f"p0_init: expected a number > min_eigenvalue={min_eigenvalue}, "
+                             f"got {p0_init!r}")
+        # The ODE has its own seeded initialisation; derive its seed so that it differs from
+        # ours but is fixed by ours.
+        self.ode = CovarianceODE(n, obs_dim, seed=seed + 1, **ode_args)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.F = nn.Parameter(torch.eye(n) + f_init_scale * torch.randn(n, n))
+            self.H = nn.Parameter(torch.randn(obs_dim, n) / n**0.5)
+            self.x0 = nn.Parameter(torch.zeros(n))
+            self.p0_theta = nn.Parameter(isotropic_params(n, float(p0_init), False,
+                                                          self.min_eigenvalue))
+            self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
+            features = n * len(self.head_inputs)
+            self.head = nn.Linear(features, n_actions)
+        self._grid_cache: dict[str, Any] | None = None
+
+    @property
+    def context_length(self) -> int:
+        return self.window
+
+    # ------------------------------------------------------------------ model pieces
+    def P0(self) -> Tensor:
+        """The prior covariance P_0 (n, n), SPD by construction."""
+        return covariance(self.p0_theta, self.n, False, self.min_eigenvalue)
+
+    def _controls(self, prev_action: Tensor | None) -> Tensor | None:
+        """u = one-hot(prev_action) (..., A) in the model's dtype; zeros where prev_action is -1."""
+        if not self.control:
+            return None
+        assert prev_action is not None
+        u = nnf.one_hot(prev_action.clamp(min=0), self.n_actions).to(self._dtype())
+        return u * (prev_action >= 0).unsqueeze(-1).to(u.dtype)
+
+    def _covariance_grid(self, T: int) -> tuple[Tensor, Tensor]:
+        """Autonomous mode: (Q (≥T, n, n), R (≥T, m, m)) at t_j = j·dt, j = 0, 1, ….
+
+        With autograd on, computed afresh (training: the weights change every step). Without it
+        (evaluation, streaming), the grid is cached, extended by doubling, and recomputed when
+        any ODE weight changes (tracked by tensor versions) or the dtype or device does; this
+        makes a streaming step O(1) and the extended grid equals the one-shot grid exactly.
+        """
+        if torch.is_grad_enabled():
+            theta = self.ode.trajectory(T, self.dt)
+            return self.ode.covariances(theta)
+        params = list(self.ode.parameters())
+        key = (tuple(p._version for p in params), tuple(id(p) for p in params),
+               params[0].dtype, params[0].device, torch.is_inference_mode_enabled())
+        cache = self._grid_cache
+        if cache is None or cache["key"] != key:
+            theta = self.ode.trajectory(max(T, 64), self.dt)
+            Q, R = self.ode.covariances(theta)
+            cache = self._grid_cache = {"key": key, "theta": theta, "Q": Q, "R": R}
+        K = cache["theta"].shape[0]
+        if K < T:
+            K_new = max(T, 2 * K)
+            more = self.ode.trajectory(K_new - K + 1, self.dt, theta_start=cache["theta"][-1],
+                                       start_step=K - 1)[1:]
+            Q, R = self.ode.covariances(more)
+            cache["theta"] = torch.cat([cache["theta"], more])
+            cache["Q"] = torch.cat([cache["Q"], Q])
+            cache["R"] = torch.cat([cache["R"], R])
+        return cache["Q"], cache["R"]
+
+    # ------------------------------------------------------------------ window filtering
+    def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
+        """Filter the real steps of each (checked) window, shifted to the front."""
+        B, L = mask.shape
+        lengths = mask.sum(1)
+        padded = not bool(mask.all())
+        T = int(lengths.max()) if padded else L
+        z = shift_real_steps_first(obs, lengths)[:, :T] if padded else obs
+        u = self._controls(prev_action)
+        if u is not None and padded:
+            u = shift_real_steps_first(u, lengths)[:, :T]
+        F, H, x0, P0 = self.F, self.H, self.x0, self.P0()
+        if self.ode.mode == "autonomous":
+            Q, R = self._covariance_grid(T)
+            # Steps past a row's length are filtered padding: finite, and never read.
+            res = torchkf.kalman_filter(z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u,
+                                        validate=False)
+            return _Run(res.x, res.P, res.log_likelihoods, lengths)
+        # Innovation-driven: θ depends on the filter's innovations, so integrate step by step.
+        x, P = x0.expand(B, self.n), P0
+        theta = self.ode.theta0.expand(B, self.ode.p)
+        c = None
+        xs, Ps, lls = [], [], []
+        for j in range(T):
+            if j > 0:
+                theta = self.ode.advance(theta, self.dt, c=c, t=(j - 1) * self.dt)
+            Q, R = self.ode.covariances(theta)
+            x, P = torchkf.predict(x, P, F, Q, self.B, None if u is None else u[:, j],
+                                   validate=False)
+            up = torchkf.update(x, P, z[:, j], H, R, validate=False)
+            x, P = up.x, up.P
+            c = normalised_innovation(up.y, up.S)
+            xs.append(x)
+            Ps.append(P)
+            lls.append(up.log_likelihood)
+        return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
+
+    def _head(self, x: Tensor, P: Tensor) -> Tensor:
+        parts = []
+        for name in self.head_inputs:
+            if name == "mean":
+                parts.append(x)
+            elif name == "logvar":
+                parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)))
+            else:  # one-step prediction F x
+                parts.append(x @ self.F.mT)
+        return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, -1))
+
+    def forward(
+        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
+    ) -> Tensor:
+        """Logits (B, A) from obs (B, L, d), mask (B, L), prev_action (B, L) (with ``control``)."""
+        obs, mask, prev_action = self.check_window(obs, mask, prev_action)
+        run = self._run(obs, mask, prev_action)
+        rows = torch.arange(obs.shape[0], device=obs.device)
+        last = run.lengths - 1
+        return self._head(run.x[rows, last], run.P[rows, last])
+
+    def filter_window(
+        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
+    ) -> DKFWindow:
+        """The filtered means, covariances and log-likelihoods at every step of the windows."""
+        obs, mask, prev_action = self.check_window(obs, mask, prev_action)
+        run = self._run(obs, mask, prev_action)
+        B, L = mask.shape
+        T = run.x.shape[1]
+        pad = (L - run.lengths).view(B, 1)
+        j = torch.arange(L, device=obs.device).view(1, L) - pad  # real-step index of position i
+        real = j >= 0
+        jj = j.clamp(0, T - 1)
+        x = run.x.gather(1, jj.unsqueeze(-1).expand(B, L, self.n))
+        P = torch.broadcast_to(run.P, (B, T, self.n, self.n)).gather(
+            1, jj[..., None, None].expand(B, L, self.n, self.n))
+        x = torch.where(real.unsqueeze(-1), x, self.x0)
+        P = torch.where(real[..., None, None], P, self.P0())
+        ll = torch.where(real, run.log_likelihoods.gather(1, jj), x.new_zeros(()))
+        return DKFWindow(x, P, ll, x[:, -1], P[:, -1])
+
+    # ------------------------------------------------------------------ streaming
+    def initial_state(self, batch_size: int) -> dict[str, Tensor]:
+        with torch.no_grad():
+            P0 = self.P0()
+        # P starts as a broadcast view: while every episode is at the same step (no
+        # reset_where), the covariance recursion is shared by the whole batch.
+        state = {"x": self.x0.detach().expand(batch_size, self.n),
+                 "P": P0.expand(batch_size, self.n, self.n)}
+        if self.ode.mode == "innovation":
+            state["theta"] = self.ode.theta0.detach().expand(batch_size, self.ode.p)
+            state["c"] = torch.zeros(batch_size, self.m, dtype=P0.dtype, device=P0.device)
+        return state
+
+    def reset(self, batch_size: int) -> None:
+        super().reset(batch_size)
+        self._grid_cache = None
+
+    def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """One filter step per episode from the kept (x, P, t[, θ, c]); O(1) per step."""
+        obs = self.check_step(obs, prev_action)
+        s = self._state
+        assert s is not None
+        k = s["steps"]
+        u = self._controls(prev_action)
+        if self.ode.mode == "autonomous":
+            Qg, Rg = self._covariance_grid(int(k.max()) + 1)
+            P = s["P"]
+            if P.stride(0) == 0 and bool((k == k[0]).all()):
+                k0 = int(k[0])  # in step: one shared covariance recursion
+                Q, R, P = Qg[k0], Rg[k0], P[0]
+            else:
+                Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
+            res = torchkf.kalman_filter(obs[:, None], self.F, self.H, Q, R, s["x"], P,
+                                        B=self.B, us=None if u is None else u[:, None],
+                                        validate=False)
+            x, P = res.x[:, 0], res.P[:, 0]
+        else:
+            adv = self.ode.advance(s["theta"], self.dt, c=s["c"],
+                                   t=(k - 1).clamp(min=0).to(s["c"].dtype) * self.dt)
+            theta = torch.where((k > 0).unsqueeze(-1), adv, s["theta"])
+            Q, R = self.ode.covariances(theta)
+            x, P = torchkf.predict(s["x"], s["P"], self.F, Q, self.B, u, validate=False)
+            up = torchkf.update(x, P, obs, self.H, R, validate=False)
+            x, P = up.x, up.P
+            s["theta"] = theta
+            s["c"] = normalised_innovation(up.y, up.S)
+        s["x"], s["P"], s["steps"] = x, P, k + 1
+        return self._head(x, P)

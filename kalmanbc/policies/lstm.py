@@ -1,0 +1,96 @@
+"""The LSTM baseline (thesis Algorithm 13): an LSTM encoder over the window, last output → linear.
+
+    (h_k, c_k) = LSTM(o_k, (h_{k-1}, c_{k-1})),  (h_0, c_0) = 0,   logits = W h_L + b
+
+Padded (mask False) steps keep (h, c) unchanged: the recurrence starts from zeros at the first
+real step of the window. Since padding is at the front, each window is shifted so that its real
+steps come first and the batch is run as a packed sequence, one LSTM call over the whole batch.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor, nn
+from torch.nn.utils.rnn import pack_padded_sequence
+
+from kalmanbc.policies.base import Policy, check_positive_int
+
+
+def shift_real_steps_first(x: Tensor, lengths: Tensor) -> Tensor:
+    """Move each row's real steps (the last ``lengths[b]`` of L) to the front: (B, L, ...).
+
+    Row b of the result is x[b, L-len:], then x[b, :L-len] (the padding, now at the back).
+    """
+    B, L = x.shape[:2]
+    pad = (L - lengths).view(B, 1)
+    idx = (torch.arange(L, device=x.device).view(1, L) + pad) % L
+    return x.gather(1, idx.view(B, L, *([1] * (x.dim() - 2))).expand_as(x))
+
+
+class LSTMPolicy(Policy):
+    """LSTM encoder + linear head.
+
+    Args:
+        obs_dim: d. n_actions: A.
+        hidden: LSTM hidden size ("hidden nodes"; the thesis selected 16).
+        num_layers: stacked LSTM layers.
+        window: the training context L (used by deployment's sliding window; the thesis's
+            LSTM used 4).
+        seed: seed of the weight initialisation.
+    """
+
+    kind = "lstm"
+
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        *,
+        hidden: int = 16,
+        num_layers: int = 1,
+        window: int = 16,
+        seed: int = 0,
+    ) -> None:
+        super().__init__(obs_dim, n_actions, hidden=hidden, num_layers=num_layers, window=window,
+                         seed=seed)
+        self.hidden = check_positive_int("hidden", hidden)
+        self.num_layers = check_positive_int("num_layers", num_layers)
+        self.window = check_positive_int("window", window)
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            self.encoder = nn.LSTM(obs_dim, hidden, num_layers, batch_first=True)
+            self.head = nn.Linear(hidden, n_actions)
+
+    @property
+    def context_length(self) -> int:
+        return self.window
+
+    def forward(
+        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
+    ) -> Tensor:
+        """Logits (B, A) from obs (B, L, d) and mask (B, L) (front padding)."""
+        obs, mask, _ = self.check_window(obs, mask, prev_action)
+        if bool(mask.all()):
+            out, _ = self.encoder(obs)
+            return self.head(out[:, -1])
+        lengths = mask.sum(1)
+        packed = pack_padded_sequence(shift_real_steps_first(obs, lengths), lengths.cpu(),
+                                      batch_first=True, enforce_sorted=False)
+        _, (h_n, _) = self.encoder(packed)  # h_n is returned in the original batch order
+        return self.head(h_n[-1])
+
+    def initial_state(self, batch_size: int) -> dict[str, Tensor]:
+        z = torch.zeros(batch_size, self.num_layers, self.hidden, dtype=self._dtype(),
+                        device=self._device())
+        return {"h": z, "c": z.clone()}
+
+    def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        obs = self.check_step(obs, prev_action)
+        assert self._state is not None
+        h0 = self._state["h"].transpose(0, 1).contiguous()
+        c0 = self._state["c"].transpose(0, 1).contiguous()
+        out, (h, c) = self.encoder(obs[:, None], (h0, c0))
+        self._state["h"] = h.transpose(0, 1)
+        self._state["c"] = c.transpose(0, 1)
+        self._state["steps"] = self._state["steps"] + 1
+        return self.head(out[:, -1])

@@ -1,0 +1,52 @@
+"""The policy registry: ``make_policy(name, obs_dim, n_actions, **hparams)`` and ``load_policy``."""
+
+from __future__ import annotations
+
+import inspect
+import os
+from typing import Any
+
+from kalmanbc.policies.base import Policy, read_policy_file
+from kalmanbc.policies.dkf import DKFPolicy
+from kalmanbc.policies.ff import FFPolicy
+from kalmanbc.policies.lstm import LSTMPolicy
+
+POLICIES: dict[str, type[Policy]] = {"ff": FFPolicy, "lstm": LSTMPolicy, "dkf": DKFPolicy}
+
+
+def policy_class(name: str) -> type[Policy]:
+    """The class registered as ``name`` ("ff", "lstm", "dkf")."""
+    try:
+        return POLICIES[name]
+    except (KeyError, TypeError):
+        raise ValueError(f"policy name: expected one of {tuple(POLICIES)}, got {name!r}") from None
+
+
+def hyperparameters(name: str) -> dict[str, Any]:
+    """The hyperparameters of policy ``name`` and their defaults (``inspect.Parameter.empty``
+    for none)."""
+    sig = inspect.signature(policy_class(name).__init__)
+    return {k: p.default for k, p in sig.parameters.items()
+            if k not in ("self", "obs_dim", "n_actions")}
+
+
+def make_policy(name: str, obs_dim: int, n_actions: int, **hparams: Any) -> Policy:
+    """Build policy ``name`` for observations of dimension ``obs_dim`` and ``n_actions`` actions.
+
+    Unknown hyperparameters are a ValueError listing the accepted ones.
+    """
+    cls = policy_class(name)
+    accepted = hyperparameters(name)
+    unknown = sorted(set(hparams) - set(accepted))
+    if unknown:
+        raise ValueError(f"hparams: {name!r} policy does not take {unknown}; it accepts "
+                         f"{sorted(accepted)}")
+    return cls(obs_dim, n_actions, **hparams)
+
+
+def load_policy(path: str | os.PathLike[str]) -> Policy:
+    """Load any policy file written by ``Policy.save``, dispatching on the stored kind."""
+    kind = read_policy_file(path)["kind"]
+    if kind not in POLICIES:
+        raise ValueError(f"{path}: unknown policy kind {kind!r}; expected one of {tuple(POLICIES)}")
+    return POLICIES[kind].load(path)
