@@ -12,7 +12,13 @@
 """
 
 from kalmanbc.data.collect import CARTPOLE_VELOCITIES, collect
-from kalmanbc.data.dataset import SCHEMA_VERSION, Dataset, load_dataset, save_dataset
+from kalmanbc.data.dataset import (
+    SCHEMA_VERSION,
+    Dataset,
+    load_dataset,
+    save_dataset,
+    synthetic_dataset,
+)
 from kalmanbc.data.envs import (
     env_dt,
     env_info,
@@ -47,6 +53,7 @@ __all__ = [
     "run_episodes",
     "save_dataset",
     "split_episodes",
+    "synthetic_dataset",
     "train_until_solved",
     "validate_wrappers",
     "window_mask",

@@ -60,8 +60,17 @@ def collect(
         )
     if record_state is None:
         record_state = any(w["kind"] in ("mask", "noise") for w in spec)
-    r = run_episodes(env_id, policy, n_episodes, seed, wrappers=spec, n_envs=n_envs,
-                     record=True, record_state=record_state, progress=progress)
+    r = run_episodes(
+        env_id,
+        policy,
+        n_episodes,
+        seed,
+        wrappers=spec,
+        n_envs=n_envs,
+        record=True,
+        record_state=record_state,
+        progress=progress,
+    )
     metadata = {
         **info,
         "wrappers": spec,
@@ -77,7 +86,15 @@ def collect(
     assert r.next_obs is not None and r.terminated is not None and r.truncated is not None
     assert r.episode is not None
     return Dataset(
-        obs=r.obs, action=r.action, reward=r.reward, next_obs=r.next_obs,
-        terminated=r.terminated, truncated=r.truncated, episode=r.episode, metadata=metadata,
-        episode_seed=r.seeds, state=r.state, next_state=r.next_state,
+        obs=r.obs,
+        action=r.action,
+        reward=r.reward,
+        next_obs=r.next_obs,
+        terminated=r.terminated,
+        truncated=r.truncated,
+        episode=r.episode,
+        metadata=metadata,
+        episode_seed=r.seeds,
+        state=r.state,
+        next_state=r.next_state,
     )

@@ -40,8 +40,13 @@ FORMAT = "kalmanbc.dataset"
 SCHEMA_VERSION = 1
 
 _STEP_FIELDS: dict[str, type] = {
-    "obs": np.float32, "action": np.int64, "reward": np.float32, "next_obs": np.float32,
-    "terminated": np.bool_, "truncated": np.bool_, "episode": np.int64,
+    "obs": np.float32,
+    "action": np.int64,
+    "reward": np.float32,
+    "next_obs": np.float32,
+    "terminated": np.bool_,
+    "truncated": np.bool_,
+    "episode": np.int64,
 }
 _OPTIONAL_FIELDS: dict[str, type] = {"state": np.float32, "next_state": np.float32}
 
@@ -139,8 +144,9 @@ class Dataset:
 
     def episode_returns(self) -> np.ndarray:
         """Undiscounted return ``sum_t r_t`` of each episode, ``(E,)`` float64."""
-        return np.bincount(self.episode, weights=self.reward.astype(np.float64),
-                           minlength=self.n_episodes)
+        return np.bincount(
+            self.episode, weights=self.reward.astype(np.float64), minlength=self.n_episodes
+        )
 
     def summary(self) -> dict[str, Any]:
         """Episodes, transitions, returns (mean, std, min, max), lengths and the metadata."""
@@ -152,8 +158,11 @@ class Dataset:
             "transitions": self.n_transitions,
             "obs_dim": self.obs_dim,
             "returns": summarize_returns(returns),
-            "length": {"mean": float(self._lengths.mean()), "min": int(self._lengths.min()),
-                       "max": int(self._lengths.max())},
+            "length": {
+                "mean": float(self._lengths.mean()),
+                "min": int(self._lengths.min()),
+                "max": int(self._lengths.max()),
+            },
             "terminated_episodes": int(self.terminated.sum()),
             "truncated_episodes": int(self.truncated.sum()),
             "action_counts": np.bincount(self.action, minlength=self.n_actions).tolist(),
@@ -169,14 +178,20 @@ class Dataset:
                 f"episodes must be a non-empty 1-d list of ids in [0, {self.n_episodes}), "
                 f"got {eps if eps.size < 10 else eps.shape}"
             )
-        idx = np.concatenate([np.arange(self._starts[e], self._starts[e] + self._lengths[e])
-                              for e in eps])
+        idx = np.concatenate(
+            [np.arange(self._starts[e], self._starts[e] + self._lengths[e]) for e in eps]
+        )
         new_ep = np.repeat(np.arange(eps.size), self._lengths[eps])
         meta = {**self.metadata, "subset_of_episodes": int(self.n_episodes)}
         return Dataset(
-            obs=self.obs[idx], action=self.action[idx], reward=self.reward[idx],
-            next_obs=self.next_obs[idx], terminated=self.terminated[idx],
-            truncated=self.truncated[idx], episode=new_ep, metadata=meta,
+            obs=self.obs[idx],
+            action=self.action[idx],
+            reward=self.reward[idx],
+            next_obs=self.next_obs[idx],
+            terminated=self.terminated[idx],
+            truncated=self.truncated[idx],
+            episode=new_ep,
+            metadata=meta,
             episode_seed=None if self.episode_seed is None else self.episode_seed[eps],
             state=None if self.state is None else self.state[idx],
             next_state=None if self.next_state is None else self.next_state[idx],
@@ -224,8 +239,9 @@ def load_dataset(path: str | Path) -> Dataset:
             missing = [k for k in (*_STEP_FIELDS, "metadata") if k not in members]
             if missing:
                 raise ValueError(f"{path} lacks dataset member(s) {missing}")
-            fields = {k: z[k] for k in (*_STEP_FIELDS, *_OPTIONAL_FIELDS, "episode_seed")
-                      if k in members}
+            fields = {
+                k: z[k] for k in (*_STEP_FIELDS, *_OPTIONAL_FIELDS, "episode_seed") if k in members
+            }
             metadata = json.loads(str(z["metadata"]))
     except ValueError as exc:
         if str(path) in str(exc):
@@ -239,3 +255,43 @@ def load_dataset(path: str | Path) -> Dataset:
         return Dataset(metadata=metadata, **fields)
     except ValueError as exc:
         raise ValueError(f"{path}: inconsistent dataset: {exc}") from exc
+
+
+def synthetic_dataset(
+    lengths: list[int],
+    obs_dim: int = 3,
+    n_actions: int = 2,
+    seed: int = 0,
+    done: str = "terminated",
+) -> Dataset:
+    """A small dataset with episodes of the given ``lengths``, for tests and examples.
+
+    Every step says where it is: ``obs[:, 0] = 1000 e + t + 1`` (episode ``e``, step ``t``), the
+    other entries are standard normal; actions are uniform; rewards 1; the last step of each
+    episode is flagged ``done`` (``"terminated"`` or ``"truncated"``).
+    """
+    if not lengths or min(lengths) < 1 or obs_dim < 1 or done not in ("terminated", "truncated"):
+        raise ValueError(
+            f"need lengths >= 1, obs_dim >= 1 and done in (terminated, truncated), got "
+            f"lengths={lengths}, obs_dim={obs_dim}, done={done!r}"
+        )
+    rng = np.random.default_rng(seed)
+    ep = np.repeat(np.arange(len(lengths)), lengths)
+    t = np.concatenate([np.arange(n) for n in lengths])
+    obs = np.zeros((ep.size, obs_dim), dtype=np.float32)
+    obs[:, 0] = 1000 * ep + t + 1
+    obs[:, 1:] = rng.normal(size=(ep.size, obs_dim - 1))
+    next_obs = np.roll(obs, -1, axis=0)
+    last = np.r_[ep[1:] != ep[:-1], True]
+    flags = {"terminated": np.zeros(ep.size, bool), "truncated": np.zeros(ep.size, bool)}
+    flags[done][last] = True
+    return Dataset(
+        obs=obs,
+        action=rng.integers(0, n_actions, ep.size),
+        reward=np.ones(ep.size),
+        next_obs=next_obs,
+        episode=ep,
+        metadata={"env_id": "Synthetic", "n_actions": n_actions, "wrappers": []},
+        episode_seed=np.arange(len(lengths)) + 100,
+        **flags,
+    )

@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 import numbers
+import warnings
 from collections.abc import Sequence
 from typing import Any
 
@@ -40,8 +41,9 @@ _CARTPOLE_DERIVED = {
 }
 
 
-def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | None = None
-                      ) -> WrapperSpec:
+def validate_wrappers(
+    wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | None = None
+) -> WrapperSpec:
     """Check a wrapper spec and return a normalised deep copy (plain lists, floats, ints).
 
     Raises ``ValueError`` naming the offending entry. With ``obs_dim``, indices and per-entry
@@ -59,8 +61,11 @@ def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | 
         if kind == "mask":
             extra = set(w) - {"kind", "indices"}
             idx = w.get("indices")
-            if extra or not isinstance(idx, (list, tuple)) or not idx or not all(
-                isinstance(j, numbers.Integral) and not isinstance(j, bool) for j in idx
+            if (
+                extra
+                or not isinstance(idx, (list, tuple))
+                or not idx
+                or not all(isinstance(j, numbers.Integral) and not isinstance(j, bool) for j in idx)
             ):
                 raise ValueError(
                     f"wrappers[{i}] (mask) needs 'indices': a non-empty list of ints, got {w!r}"
@@ -75,8 +80,13 @@ def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | 
             extra = set(w) - {"kind", "std"}
             std = w.get("std")
             std_arr = np.asarray(std, dtype=np.float64) if std is not None else None
-            if (extra or std_arr is None or std_arr.ndim > 1 or not np.all(np.isfinite(std_arr))
-                    or np.any(std_arr < 0)):
+            if (
+                extra
+                or std_arr is None
+                or std_arr.ndim > 1
+                or not np.all(np.isfinite(std_arr))
+                or np.any(std_arr < 0)
+            ):
                 raise ValueError(
                     f"wrappers[{i}] (noise) needs 'std': a finite number >= 0 or a list of them, "
                     f"got {w!r}"
@@ -90,9 +100,17 @@ def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | 
         else:
             extra = set(w) - {"kind", "params"}
             params = w.get("params")
-            if extra or not isinstance(params, dict) or not params or not all(
-                isinstance(k, str) and isinstance(v, numbers.Real) and not isinstance(v, bool)
-                and np.isfinite(v) for k, v in params.items()
+            if (
+                extra
+                or not isinstance(params, dict)
+                or not params
+                or not all(
+                    isinstance(k, str)
+                    and isinstance(v, numbers.Real)
+                    and not isinstance(v, bool)
+                    and np.isfinite(v)
+                    for k, v in params.items()
+                )
             ):
                 raise ValueError(
                     f"wrappers[{i}] (physics) needs 'params': a non-empty dict of name -> finite "
@@ -102,8 +120,9 @@ def validate_wrappers(wrappers: Sequence[dict[str, Any]] | None, obs_dim: int | 
     return out
 
 
-def parse_wrapper_args(mask: str | None = None, noise: str | None = None,
-                       physics: Sequence[str] | None = None) -> WrapperSpec:
+def parse_wrapper_args(
+    mask: str | None = None, noise: str | None = None, physics: Sequence[str] | None = None
+) -> WrapperSpec:
     """Build a spec from CLI strings: ``mask="1,3"``, ``noise="0.005"``, ``physics=["length=1"]``.
 
     The order is physics, noise, mask: masked entries stay exactly 0 (no noise on them).
@@ -124,8 +143,9 @@ def parse_wrapper_args(mask: str | None = None, noise: str | None = None,
         try:
             std: Any = [float(s) for s in noise.split(",")]
         except ValueError:
-            raise ValueError(f"--noise expects a number or comma-separated numbers, got {noise!r}"
-                             ) from None
+            raise ValueError(
+                f"--noise expects a number or comma-separated numbers, got {noise!r}"
+            ) from None
         spec.append({"kind": "noise", "std": std[0] if len(std) == 1 else std})
     if mask is not None:
         try:
@@ -182,8 +202,9 @@ class GaussianObservationNoise(gym.ObservationWrapper):
         # Noise can push an entry past the true state's bounds.
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, space.shape, dtype=space.dtype)
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None
-              ) -> tuple[np.ndarray, dict[str, Any]]:
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
             self.rng = np.random.default_rng([int(seed), self._TAG])
         return super().reset(seed=seed, options=options)
@@ -205,8 +226,9 @@ def apply_physics(env: gym.Env, params: dict[str, float]) -> None:
             )
         setattr(base, name, type(current)(value) if isinstance(current, float) else value)
     for name, fn in _CARTPOLE_DERIVED.items():
-        if hasattr(base, name) and all(hasattr(base, a) for a in ("masspole", "masscart",
-                                                                  "length")):
+        if hasattr(base, name) and all(
+            hasattr(base, a) for a in ("masspole", "masscart", "length")
+        ):
             setattr(base, name, fn(base))
 
 
@@ -215,21 +237,28 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
         raise ValueError(
             f"env_id {env_id!r}: kalmanbc needs a Discrete action space, got {env.action_space}"
         )
-    if not isinstance(env.observation_space, gym.spaces.Box) or len(
-        env.observation_space.shape
-    ) != 1:
+    if (
+        not isinstance(env.observation_space, gym.spaces.Box)
+        or len(env.observation_space.shape) != 1
+    ):
         raise ValueError(
             f"env_id {env_id!r}: kalmanbc needs a 1-d Box observation space, got "
             f"{env.observation_space}"
         )
 
 
-def make_env(env_id: str, wrappers: Sequence[dict[str, Any]] | None = None,
-             **make_kwargs: Any) -> gym.Env:
+def make_env(
+    env_id: str, wrappers: Sequence[dict[str, Any]] | None = None, **make_kwargs: Any
+) -> gym.Env:
     """``gym.make(env_id)`` with the physics change, :class:`TrueStateInfo`, then the
     observation wrappers of ``wrappers`` in their order."""
     try:
-        env = gym.make(env_id, **make_kwargs)
+        with warnings.catch_warnings():
+            # CartPole-v0 is the thesis's environment on purpose; gymnasium calls it outdated.
+            warnings.filterwarnings(
+                "ignore", message=".*is out of date", category=DeprecationWarning
+            )
+            env = gym.make(env_id, **make_kwargs)
     except gym.error.Error as exc:
         raise ValueError(f"env_id: gymnasium cannot make {env_id!r} ({exc})") from exc
     _check_spaces(env_id, env)

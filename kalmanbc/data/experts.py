@@ -98,8 +98,11 @@ class QNetwork(nn.Module):
             raise ValueError(
                 f"obs_dim and n_actions must be >= 1, got obs_dim={obs_dim}, n_actions={n_actions}"
             )
-        self.config = {"obs_dim": int(obs_dim), "n_actions": int(n_actions),
-                       "hidden": [int(h) for h in hidden]}
+        self.config = {
+            "obs_dim": int(obs_dim),
+            "n_actions": int(n_actions),
+            "hidden": [int(h) for h in hidden],
+        }
         layers: list[nn.Module] = []
         width = obs_dim
         for h in hidden:
@@ -166,11 +169,17 @@ class Expert:
 
     def describe(self) -> dict[str, Any]:
         """What the dataset's metadata records about this expert."""
-        out: dict[str, Any] = {"env_id": self.env_id, "epsilon": self.epsilon,
-                               "qnet": dict(self.qnet.config)}
+        out: dict[str, Any] = {
+            "env_id": self.env_id,
+            "epsilon": self.epsilon,
+            "qnet": dict(self.qnet.config),
+        }
         if self.manifest is not None:
-            out["manifest"] = {k: self.manifest[k] for k in
-                               ("seed", "eval", "command", "file") if k in self.manifest}
+            out["manifest"] = {
+                k: self.manifest[k]
+                for k in ("seed", "eval", "command", "file")
+                if k in self.manifest
+            }
         return out
 
 
@@ -201,9 +210,7 @@ def expert_paths(env_id: str, directory: str | Path | None = None) -> tuple[Path
     return d / f"{stem}.pt", d / f"{stem}.json"
 
 
-def load_expert(
-    env_id: str, epsilon: float = 0.0, path: str | Path | None = None
-) -> Expert:
+def load_expert(env_id: str, epsilon: float = 0.0, path: str | Path | None = None) -> Expert:
     """The shipped (or ``path``'s) expert for ``env_id`` as an :class:`Expert`.
 
     ``path`` may be a ``.pt`` file written by :func:`save_qnetwork` or a folder holding
@@ -228,9 +235,13 @@ def library_versions() -> dict[str, str]:
 
     import kalmanbc
 
-    out = {"python": platform.python_version(), "numpy": np.__version__,
-           "torch": torch.__version__, "gymnasium": gymnasium.__version__,
-           "kalmanbc": kalmanbc.__version__}
+    out = {
+        "python": platform.python_version(),
+        "numpy": np.__version__,
+        "torch": torch.__version__,
+        "gymnasium": gymnasium.__version__,
+        "kalmanbc": kalmanbc.__version__,
+    }
     try:
         import stable_baselines3
 
@@ -263,8 +274,15 @@ def train_dqn(
     env = gym.make(env_id)
     obs_dim = int(np.prod(env.observation_space.shape))
     n_actions = int(env.action_space.n)
-    model = DQN("MlpPolicy", env, seed=seed, verbose=0, device="cpu",
-                policy_kwargs={"net_arch": net_arch}, **hp)
+    model = DQN(
+        "MlpPolicy",
+        env,
+        seed=seed,
+        verbose=0,
+        device="cpu",
+        policy_kwargs={"net_arch": net_arch},
+        **hp,
+    )
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     seconds = time.perf_counter() - t0
@@ -325,9 +343,11 @@ def train_until_solved(
         hp["n_timesteps"] = int(total_timesteps)
 
     if evaluate is None:
+
         def evaluate(qnet: QNetwork) -> dict[str, float]:
-            return evaluate_policy(Expert(qnet, train_env), train_env, n_episodes=eval_episodes,
-                                   seed=eval_seed)
+            return evaluate_policy(
+                Expert(qnet, train_env), train_env, n_episodes=eval_episodes, seed=eval_seed
+            )
 
     t_start = time.perf_counter()
     attempts: list[dict[str, Any]] = []
@@ -343,16 +363,19 @@ def train_until_solved(
         attempt = {"seed": seed, "train_seconds": round(seconds, 1), **ev}
         attempts.append(attempt)
         ok = threshold is not None and ev["mean_return"] >= threshold
-        log(f"  seed {seed}: mean return {ev['mean_return']:.2f} ± {ev['std_return']:.2f} over "
+        log(
+            f"  seed {seed}: mean return {ev['mean_return']:.2f} ± {ev['std_return']:.2f} over "
             f"{eval_episodes} episodes ({seconds:.0f} s); threshold {threshold}: "
-            f"{'met' if ok else 'NOT met'}")
+            f"{'met' if ok else 'NOT met'}"
+        )
         if best is None or ev["mean_return"] > best[0]:
             best = (ev["mean_return"], seed, qnet, ev, seconds)
             save_qnetwork(qnet, weights_path)
             manifest = {
                 "env_id": train_env,
-                "serves": sorted([train_env, *[k for k, v in EXPERT_ALIASES.items()
-                                               if v == train_env]]),
+                "serves": sorted(
+                    [train_env, *[k for k, v in EXPERT_ALIASES.items() if v == train_env]]
+                ),
                 "algorithm": "stable_baselines3.DQN",
                 "hyperparams": hp,
                 "seed": seed,
@@ -377,6 +400,8 @@ def train_until_solved(
     assert best is not None
     solved = threshold is not None and best[0] >= threshold
     if not solved:
-        log(f"NO seed met the threshold {threshold} for {train_env} (best {best[0]:.2f}, seed "
-            f"{best[1]}); the best network is saved but does not meet the threshold")
+        log(
+            f"NO seed met the threshold {threshold} for {train_env} (best {best[0]:.2f}, seed "
+            f"{best[1]}); the best network is saved but does not meet the threshold"
+        )
     return TrainResult(solved, best[1], best[3], attempts, weights_path, manifest_path)

@@ -32,8 +32,9 @@ def _require_minari() -> Any:
     return minari
 
 
-def export_minari(ds: Dataset, dataset_id: str, author: str | None = None,
-                  data_format: str = "hdf5") -> Any:
+def export_minari(
+    ds: Dataset, dataset_id: str, author: str | None = None, data_format: str = "hdf5"
+) -> Any:
     """Write ``ds`` as the local Minari dataset ``dataset_id`` (under ``MINARI_DATASETS_PATH``,
     default ``~/.minari/datasets``); returns the ``MinariDataset``."""
     minari = _require_minari()
@@ -53,16 +54,18 @@ def export_minari(ds: Dataset, dataset_id: str, author: str | None = None,
         infos: dict[str, Any] = {}
         if ds.state is not None and ds.next_state is not None:
             infos["state"] = np.concatenate([ds.state[sl], ds.next_state[sl][-1:]])
-        buffers.append(EpisodeBuffer(
-            id=e,
-            seed=None if ds.episode_seed is None else int(ds.episode_seed[e]),
-            observations=obs,
-            actions=ds.action[sl],
-            rewards=ds.reward[sl].astype(np.float64),
-            terminations=ds.terminated[sl],
-            truncations=ds.truncated[sl],
-            infos=infos,
-        ))
+        buffers.append(
+            EpisodeBuffer(
+                id=e,
+                seed=None if ds.episode_seed is None else int(ds.episode_seed[e]),
+                observations=obs,
+                actions=ds.action[sl],
+                rewards=ds.reward[sl].astype(np.float64),
+                terminations=ds.terminated[sl],
+                truncations=ds.truncated[sl],
+                infos=infos,
+            )
+        )
     expert = ds.metadata.get("expert", {})
     description = (
         f"kalmanbc dataset of {env_id} with wrappers {ds.metadata.get('wrappers')}, expert "
@@ -93,9 +96,20 @@ def import_minari(dataset_id: str) -> Dataset:
     as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from us."""
     minari = _require_minari()
     mds = minari.load_dataset(dataset_id)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "obs", "next_obs", "action", "reward", "terminated", "truncated", "episode",
-        "state", "next_state")}
+    cols: dict[str, list[np.ndarray]] = {
+        k: []
+        for k in (
+            "obs",
+            "next_obs",
+            "action",
+            "reward",
+            "terminated",
+            "truncated",
+            "episode",
+            "state",
+            "next_state",
+        )
+    }
     seeds: list[int] = []
     for k, ep in enumerate(mds.iterate_episodes()):
         obs = np.asarray(ep.observations, dtype=np.float32)
@@ -129,10 +143,13 @@ def import_minari(dataset_id: str) -> Dataset:
         metadata["env_id"] = None if spec is None else spec.id
     has_state = len(cols["state"]) == len(cols["obs"]) and cols["state"]
     return Dataset(
-        obs=np.concatenate(cols["obs"]), action=np.concatenate(cols["action"]),
-        reward=np.concatenate(cols["reward"]), next_obs=np.concatenate(cols["next_obs"]),
+        obs=np.concatenate(cols["obs"]),
+        action=np.concatenate(cols["action"]),
+        reward=np.concatenate(cols["reward"]),
+        next_obs=np.concatenate(cols["next_obs"]),
         terminated=np.concatenate(cols["terminated"]),
-        truncated=np.concatenate(cols["truncated"]), episode=np.concatenate(cols["episode"]),
+        truncated=np.concatenate(cols["truncated"]),
+        episode=np.concatenate(cols["episode"]),
         metadata=metadata,
         episode_seed=np.asarray(seeds, dtype=np.int64) if all(s >= 0 for s in seeds) else None,
         state=np.concatenate(cols["state"]) if has_state else None,

@@ -46,8 +46,10 @@ def episode_seeds(seed: int, n_episodes: int) -> np.ndarray:
     if n_episodes < 0:
         raise ValueError(f"n_episodes must be >= 0, got {n_episodes}")
     return np.array(
-        [np.random.SeedSequence([int(seed), k]).generate_state(1, np.uint64)[0] >> np.uint64(1)
-         for k in range(n_episodes)],
+        [
+            np.random.SeedSequence([int(seed), k]).generate_state(1, np.uint64)[0] >> np.uint64(1)
+            for k in range(n_episodes)
+        ],
         dtype=np.int64,
     )
 
@@ -100,9 +102,20 @@ def run_episodes(
     vec = make_vec_env(env_id, spec, n_envs=n_envs)
     returns = np.zeros(n_episodes, dtype=np.float64)
     lengths = np.zeros(n_episodes, dtype=np.int64)
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in (
-        "obs", "action", "reward", "next_obs", "terminated", "truncated", "episode",
-        "state", "next_state")}
+    cols: dict[str, list[np.ndarray]] = {
+        k: []
+        for k in (
+            "obs",
+            "action",
+            "reward",
+            "next_obs",
+            "terminated",
+            "truncated",
+            "episode",
+            "state",
+            "next_state",
+        )
+    }
 
     bar = None
     if progress:
@@ -183,12 +196,15 @@ def run_episodes(
     return out
 
 
-def summarize_returns(returns: np.ndarray, lengths: np.ndarray | None = None
-                      ) -> dict[str, float]:
+def summarize_returns(returns: np.ndarray, lengths: np.ndarray | None = None) -> dict[str, float]:
     """``{mean_return, std_return, min_return, max_return[, mean_length]}`` of ``returns (E,)``."""
     r = np.asarray(returns, dtype=np.float64)
-    out = {"mean_return": float(r.mean()), "std_return": float(r.std()),
-           "min_return": float(r.min()), "max_return": float(r.max())}
+    out = {
+        "mean_return": float(r.mean()),
+        "std_return": float(r.std()),
+        "min_return": float(r.min()),
+        "max_return": float(r.max()),
+    }
     if lengths is not None:
         out["mean_length"] = float(np.mean(lengths))
     return out
@@ -204,7 +220,18 @@ def evaluate_policy(
     progress: bool = False,
 ) -> dict[str, float]:
     """Mean, std, min, max return (and mean length) of ``policy`` over ``n_episodes``."""
-    r = run_episodes(env_id, policy, n_episodes, seed, wrappers=wrappers, n_envs=n_envs,
-                     record=False, progress=progress)
-    return {**summarize_returns(r.returns, r.lengths), "episodes": n_episodes,
-            "seconds": round(r.seconds, 2)}
+    r = run_episodes(
+        env_id,
+        policy,
+        n_episodes,
+        seed,
+        wrappers=wrappers,
+        n_envs=n_envs,
+        record=False,
+        progress=progress,
+    )
+    return {
+        **summarize_returns(r.returns, r.lengths),
+        "episodes": n_episodes,
+        "seconds": round(r.seconds, 2),
+    }

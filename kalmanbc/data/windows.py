@@ -34,8 +34,9 @@ def window_mask(t: np.ndarray, length: int) -> np.ndarray:
     return (t[:, None] - (length - 1) + np.arange(length)[None, :]) >= 0
 
 
-def split_episodes(ds: Dataset, val_fraction: float = 0.2, seed: int = 0
-                   ) -> tuple[np.ndarray, np.ndarray]:
+def split_episodes(
+    ds: Dataset, val_fraction: float = 0.2, seed: int = 0
+) -> tuple[np.ndarray, np.ndarray]:
     """Random split BY EPISODE: ``(train_episodes, val_episodes)``, disjoint sorted id arrays.
 
     ``round(val_fraction * E)`` episodes (at least 1, at most ``E - 1``) go to validation.
@@ -58,8 +59,9 @@ class WindowDataset(TorchDataset):
     ``obs (B, L, d)``, ``mask (B, L)``, ``action (B,)`` (the training contract).
     """
 
-    def __init__(self, ds: Dataset, length: int, episodes: Sequence[int] | np.ndarray | None = None
-                 ) -> None:
+    def __init__(
+        self, ds: Dataset, length: int, episodes: Sequence[int] | np.ndarray | None = None
+    ) -> None:
         if not isinstance(length, (int, np.integer)) or length < 1:
             raise ValueError(f"window length L must be an int >= 1, got {length!r}")
         self.length = int(length)
@@ -84,8 +86,9 @@ class WindowDataset(TorchDataset):
     def __len__(self) -> int:
         return int(self._step.size)
 
-    def get_batch(self, indices: Sequence[int] | np.ndarray | torch.Tensor
-                  ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    def get_batch(
+        self, indices: Sequence[int] | np.ndarray | torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """``(obs (B, L, d) float32, mask (B, L) bool, action (B,) int64)`` for window indices."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
@@ -104,8 +107,9 @@ class WindowDataset(TorchDataset):
         obs, mask, action = self.get_batch([i])
         return obs[0], mask[0], action[0]
 
-    def __getitems__(self, indices: list[int]
-                     ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def __getitems__(
+        self, indices: list[int]
+    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
         # DataLoader's batched fetch: one vectorised gather instead of B calls.
         obs, mask, action = self.get_batch(indices)
         return list(zip(obs, mask, action, strict=True))
@@ -132,10 +136,14 @@ class SlidingWindow:
         self._buf[env_index] = 0.0
         self._count[env_index] = 0
 
-    def push(self, obs: np.ndarray, env_indices: Sequence[int] | np.ndarray | None = None
-             ) -> tuple[np.ndarray, np.ndarray]:
-        idx = (np.arange(self._buf.shape[0]) if env_indices is None
-               else np.asarray(env_indices, dtype=np.int64))
+    def push(
+        self, obs: np.ndarray, env_indices: Sequence[int] | np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
+        idx = (
+            np.arange(self._buf.shape[0])
+            if env_indices is None
+            else np.asarray(env_indices, dtype=np.int64)
+        )
         obs = np.asarray(obs, dtype=np.float32)
         if obs.shape != (idx.size, self.obs_dim):
             raise ValueError(f"obs must have shape ({idx.size}, {self.obs_dim}), got {obs.shape}")
