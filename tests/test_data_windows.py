@@ -97,3 +97,51 @@ def test_dataloader_batches_follow_the_contract() -> None:
     assert obs.shape == (4, 5, 3) and mask.shape == (4, 5) and action.shape == (4,)
     assert mask.dtype == torch.bool and action.dtype == torch.int64
     assert bool(mask[:, -1].all())
+
+
+def test_prev_action_windows_hold_the_action_before_each_step() -> None:
+    ds = synthetic_dataset([4, 3], seed=2)
+    L = 3
+    *_, prev = WindowDataset(ds, L, prev_action=True).get_batch(np.arange(7))
+    assert prev.shape == (7, L) and prev.dtype == torch.int64
+    a = ds.action
+    # Episode 0 (steps 0..3), episode 1 (global 4..6); -1 at padding and each first step.
+    expect = np.array(
+        [
+            [-1, -1, -1],
+            [-1, -1, a[0]],
+            [-1, a[0], a[1]],
+            [a[0], a[1], a[2]],
+            [-1, -1, -1],
+            [-1, -1, a[4]],
+            [-1, a[4], a[5]],
+        ]
+    )
+    np.testing.assert_array_equal(prev.numpy(), expect)
+    item = WindowDataset(ds, L, prev_action=True)[3]
+    assert len(item) == 4 and item[3].tolist() == expect[3].tolist()
+
+
+def test_policy_runner_windows_equal_the_training_windows() -> None:
+    """The deployment runner of the policies layer pads exactly like WindowDataset."""
+    policies = pytest.importorskip("kalmanbc.policies")
+    ds = synthetic_dataset([5, 2], obs_dim=3)
+    L = 3
+    offline = WindowDataset(ds, L).get_batch(np.arange(ds.n_transitions))
+    policy = policies.make_policy("ff", obs_dim=3, n_actions=2)
+    seen: list[tuple[torch.Tensor, torch.Tensor]] = []
+
+    def capture(obs: torch.Tensor, mask: torch.Tensor, *rest: object) -> torch.Tensor:
+        seen.append((obs.clone(), mask.clone()))
+        return torch.zeros(obs.shape[0], 2)
+
+    policy.forward = capture  # type: ignore[method-assign]
+    runner = policies.PolicyRunner(policy, mode="window", window=L)
+    runner.reset(1)
+    for i in range(ds.n_transitions):
+        if i in ds.episode_starts.tolist() and i > 0:
+            runner.reset_where(torch.tensor([True]))
+        runner.logits(torch.from_numpy(ds.obs[i : i + 1]))
+    for i, (o, m) in enumerate(seen):
+        torch.testing.assert_close(o[0], offline[0][i])
+        assert torch.equal(m[0], offline[1][i])

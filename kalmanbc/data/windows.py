@@ -57,10 +57,18 @@ class WindowDataset(TorchDataset):
     Item ``i``: ``(obs (L, d) float32, mask (L,) bool, action () int64)`` where ``action`` is
     the expert's action at the window's last step. :meth:`get_batch` returns the same stacked:
     ``obs (B, L, d)``, ``mask (B, L)``, ``action (B,)`` (the training contract).
+
+    With ``prev_action=True`` (policies with a control input, e.g. the DKF) items gain a 4th
+    entry ``prev_action (L,) int64``: at the position of step ``s`` the action taken at step
+    ``s - 1``, and -1 where there is none (``s = 0``, the episode's first step, and padding).
     """
 
     def __init__(
-        self, ds: Dataset, length: int, episodes: Sequence[int] | np.ndarray | None = None
+        self,
+        ds: Dataset,
+        length: int,
+        episodes: Sequence[int] | np.ndarray | None = None,
+        prev_action: bool = False,
     ) -> None:
         if not isinstance(length, (int, np.integer)) or length < 1:
             raise ValueError(f"window length L must be an int >= 1, got {length!r}")
@@ -82,14 +90,16 @@ class WindowDataset(TorchDataset):
         self._obs = torch.from_numpy(ds.obs)
         self._action = torch.from_numpy(ds.action)
         self.obs_dim = ds.obs_dim
+        self.prev_action = bool(prev_action)
 
     def __len__(self) -> int:
         return int(self._step.size)
 
     def get_batch(
         self, indices: Sequence[int] | np.ndarray | torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """``(obs (B, L, d) float32, mask (B, L) bool, action (B,) int64)`` for window indices."""
+    ) -> tuple[torch.Tensor, ...]:
+        """``(obs (B, L, d) float32, mask (B, L) bool, action (B,) int64[, prev_action (B, L)
+        int64])`` for window indices."""
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size and (idx.min() < -len(self) or idx.max() >= len(self)):
             raise IndexError(f"window index out of range [0, {len(self)})")
@@ -101,18 +111,21 @@ class WindowDataset(TorchDataset):
         pos = np.where(mask, pos, (step - t)[:, None])
         mask_t = torch.from_numpy(mask)
         obs = self._obs[torch.from_numpy(pos)] * mask_t.unsqueeze(-1)
-        return obs, mask_t, self._action[torch.from_numpy(step)]
+        out: tuple[torch.Tensor, ...] = (obs, mask_t, self._action[torch.from_numpy(step)])
+        if self.prev_action:
+            # A position has a previous action iff it is past its episode's first step (padded
+            # positions point at that first step); the action is then at pos - 1, same episode.
+            has_prev = pos > (step - t)[:, None]
+            prev = self._action[torch.from_numpy(np.maximum(pos - 1, 0))]
+            out = (*out, torch.where(torch.from_numpy(has_prev), prev, -1))
+        return out
 
-    def __getitem__(self, i: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        obs, mask, action = self.get_batch([i])
-        return obs[0], mask[0], action[0]
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        return tuple(x[0] for x in self.get_batch([i]))
 
-    def __getitems__(
-        self, indices: list[int]
-    ) -> list[tuple[torch.Tensor, torch.Tensor, torch.Tensor]]:
+    def __getitems__(self, indices: list[int]) -> list[tuple[torch.Tensor, ...]]:
         # DataLoader's batched fetch: one vectorised gather instead of B calls.
-        obs, mask, action = self.get_batch(indices)
-        return list(zip(obs, mask, action, strict=True))
+        return list(zip(*self.get_batch(indices), strict=True))
 
 
 class SlidingWindow:
