@@ -24,10 +24,13 @@ A step whose observation is missing (NaN in any entry of z, or ``mask`` False) i
 updated; it adds nothing to the log-likelihood and its NIS is NaN.
 
 Everything is batched over leading dimensions ``...`` that broadcast (see
-:mod:`kalmanbc.filters._checks` for the shapes). The covariances do not depend on the observed
-values, so when F, H, Q, R and P0 have no batch dimensions and nothing is missing, P, S and K are
-computed once for the whole batch and only the means are batched; the returned covariances are
-then read-only broadcast views.
+:mod:`kalmanbc.filters._checks` for the shapes). The whole-sequence filter runs in two passes.
+The covariances do not depend on the observed values, so the first pass computes P⁻, S, K and P
+at the batch shape of (F, H, Q, R, P0, mask) only: with shared matrices and nothing missing, once
+for the whole batch (the returned covariances are then read-only broadcast views). The second
+pass runs the means as the equivalent linear recursion x_k = (I - K_k H_k)(F_k x_{k-1} + B_k u_k)
++ K_k z_k, one matrix-vector product a step; priors, innovations, log-likelihoods and NIS then
+follow for all steps at once.
 
 :mod:`kalmanbc.filters.torchkf` implements the same equations on tensors.
 """
@@ -93,9 +96,21 @@ def _sym(a: np.ndarray) -> np.ndarray:
     return 0.5 * (a + _mT(a))
 
 
-def _mv(A: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """A v for A (..., r, c) and v (..., c); one matmul in row form when A is unbatched."""
-    return v @ A.T if A.ndim == 2 else (A @ v[..., None])[..., 0]
+def _mv(A: np.ndarray, v: np.ndarray, op=np.matmul) -> np.ndarray:
+    """``op(A, v)`` for A (..., r, c) and v (..., c) with broadcasting batch dimensions.
+
+    ``op`` is ``np.matmul`` (A v) or a solve. When A has fewer batch dimensions than v and they
+    match v's trailing ones (a matrix shared by a batch), v's extra dimensions become columns of
+    one right-hand side: one call per A instead of one per vector.
+    """
+    extra = v.ndim - (A.ndim - 1)
+    if extra > 0 and A.shape[:-2] == v.shape[extra:-1]:
+        if A.ndim == 2 and op is np.matmul:
+            return v @ A.T
+        cols = np.moveaxis(v.reshape(-1, *v.shape[extra:]), 0, -1)  # (*A batch, c, B)
+        out = np.moveaxis(op(A, cols), -1, 0)
+        return out.reshape(*v.shape[:-1], out.shape[-1])
+    return op(A, v[..., None])[..., 0]
 
 
 def _at(a: np.ndarray, k: int) -> np.ndarray:
@@ -108,40 +123,34 @@ def _predict(x, P, F, Q, Bu):
     return x, _sym(F @ P @ _mT(F) + Q)
 
 
-def _update(x, P, z, H, R, observed, step: int):
-    """One update without the innovation statistics: (x, P, y, S, L, K).
+def _gain(P, H, R, observed, step: int):
+    """The covariance half of an update: (S, L, K, P) with S = L Lᵀ and the Joseph-form P.
 
-    ``observed`` is None (all observed) or a bool array of P's batch shape.
+    ``observed`` is None (all observed) or a bool array of P's batch shape; where a step is not
+    observed, S may be anything and is replaced by I before factorising (its K is unused). S is
+    left as computed: the Cholesky factorisation reads only its lower triangle.
     """
     HP = H @ P
-    S = _sym(HP @ _mT(H) + R)
+    S = HP @ _mT(H) + R
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        bad = np.linalg.eigvalsh(S)[..., 0] <= 0
+        bad = np.linalg.eigvalsh(_sym(S))[..., 0] <= 0
         if observed is not None:
             bad = bad & observed
         if bad.any() or observed is None:
             idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else None
             raise not_positive_definite(step, idx) from None
-        # S is only bad where the step is not used: factorise a stand-in there.
-        S_ok = np.where(observed[..., None, None], S, np.eye(S.shape[-1]))
-        L = np.linalg.cholesky(S_ok)
+        L = np.linalg.cholesky(np.where(observed[..., None, None], S, np.eye(S.shape[-1])))
     # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (numpy's batched solve).
     K = _mT(np.linalg.solve(_mT(L), np.linalg.solve(L, HP)))
-    y = z - _mv(H, x)
-    x_post = x + _mv(K, y)
     I_KH = np.eye(P.shape[-1]) - K @ H
-    P_post = _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
-    if observed is not None:
-        x_post = np.where(observed[..., None], x_post, x)
-        P_post = np.where(observed[..., None, None], P_post, P)
-    return x_post, P_post, y, S, L, K
+    return S, L, K, _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
 
 
 def _innovation_stats(y, L, observed):
     """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included)."""
-    w = np.linalg.solve(L, y[..., None])[..., 0]  # L w = y, so |w|² = yᵀ S⁻¹ y
+    w = _mv(L, y, np.linalg.solve)  # L w = y, so |w|² = yᵀ S⁻¹ y
     nis = np.sum(w * w, axis=-1)
     logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
     ll = -0.5 * (y.shape[-1] * _LOG_2PI + logdet + nis)
@@ -208,9 +217,12 @@ def update(
         observed = observed & np.asarray(mask, dtype=bool)
     batch = np.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
     P = np.broadcast_to(P, (*batch, n, n))
-    x, P, y, S, L, K = _update(x, P, np.where(np.isnan(z), 0.0, z), H, R, observed, step=0)
+    S, L, K, P_post = _gain(P, H, R, observed, step=0)
+    y = np.where(np.isnan(z), 0.0, z) - _mv(H, x)
+    x_post = np.where(observed[..., None], x + _mv(K, y), x)
+    P_post = np.where(observed[..., None, None], P_post, P)
     ll, nis = _innovation_stats(y, L, observed)
-    return Update(x, P, y, S, K, ll, nis)
+    return Update(x_post, P_post, y, _sym(S), K, ll, nis)
 
 
 def _check_state(x: np.ndarray, P: np.ndarray) -> int:
@@ -261,28 +273,54 @@ def kalman_filter(
         P0.shape[:-2],
         () if observed is None else observed.shape[:-1],
     )
-    x = np.broadcast_to(x0, (*d.batch, d.n))
+    # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
+    # missing (then P_k = P⁻_k).
     P = np.broadcast_to(P0, (*cov_batch, d.n, d.n))
-    xs_p, Ps_p, xs, Ps, ys, Ls = [], [], [], [], [], []
+    Pps, Ps, Ls, Ks = [], [], [], []
     for k in range(d.T):
-        Bu = None if B is None else _mv(_at(B, k), us[..., k, :])
-        x, P = _predict(x, P, _at(F, k), _at(Q, k), Bu)
-        xs_p.append(x)
-        Ps_p.append(P)
+        Fk = _at(F, k)
+        Pp = _sym(Fk @ P @ _mT(Fk) + _at(Q, k))
         obs_k = None if observed is None else observed[..., k]
-        x, P, y, _, L, _ = _update(x, P, zs[..., k, :], _at(H, k), _at(R, k), obs_k, step=k)
-        xs.append(x)
+        _, L, K, P = _gain(Pp, _at(H, k), _at(R, k), obs_k, step=k)
+        if obs_k is not None:
+            K = np.where(obs_k[..., None, None], K, 0.0)
+            P = np.where(obs_k[..., None, None], P, Pp)
+        Pps.append(Pp)
         Ps.append(P)
-        ys.append(y)
         Ls.append(L)
-    # The innovation statistics need no recursion: one batched solve over all steps.
-    ll, nis = _innovation_stats(np.stack(ys, axis=-2), np.stack(Ls, axis=-3), observed)
+        Ks.append(K)
+    P_prior, P_post = np.stack(Pps, axis=-3), np.stack(Ps, axis=-3)
+    L, K = np.stack(Ls, axis=-3), np.stack(Ks, axis=-3)
+    # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
+    # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
+    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step.
+    I_KH = np.eye(d.n) - K @ H
+    A = I_KH @ F
+    c = _mv(K, zs)
+    Bu = None
+    if B is not None:
+        Bu = _mv(B, us)
+        c = c + _mv(I_KH, Bu)
+    c = np.broadcast_to(c, (*d.batch, d.T, d.n))
+    x = np.broadcast_to(x0, (*d.batch, d.n))
+    xs = []
+    for k in range(d.T):
+        x = _mv(A[..., k, :, :], x) + c[..., k, :]
+        xs.append(x)
+    x_post = np.stack(xs, axis=-2)
+    # The priors and innovations follow without recursion.
+    x_prev = np.concatenate(
+        [np.broadcast_to(x0, (*d.batch, d.n))[..., None, :], x_post[..., :-1, :]], -2
+    )
+    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
+    y = zs - _mv(H, x_prior)
+    ll, nis = _innovation_stats(y, L, observed)
     ll = np.broadcast_to(ll, (*d.batch, d.T))
     return FilterResult(
-        x_prior=np.broadcast_to(np.stack(xs_p, axis=-2), (*d.batch, d.T, d.n)),
-        P_prior=np.broadcast_to(np.stack(Ps_p, axis=-3), (*d.batch, d.T, d.n, d.n)),
-        x=np.broadcast_to(np.stack(xs, axis=-2), (*d.batch, d.T, d.n)),
-        P=np.broadcast_to(np.stack(Ps, axis=-3), (*d.batch, d.T, d.n, d.n)),
+        x_prior=np.broadcast_to(x_prior, (*d.batch, d.T, d.n)),
+        P_prior=np.broadcast_to(P_prior, (*d.batch, d.T, d.n, d.n)),
+        x=x_post,
+        P=np.broadcast_to(P_post, (*d.batch, d.T, d.n, d.n)),
         log_likelihoods=ll,
         nis=np.broadcast_to(nis, (*d.batch, d.T)),
         log_likelihood=ll.sum(axis=-1),

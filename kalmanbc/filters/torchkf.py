@@ -75,9 +75,25 @@ def _sym(a: Tensor) -> Tensor:
     return 0.5 * (a + a.mT)
 
 
-def _mv(A: Tensor, v: Tensor) -> Tensor:
-    """A v for A (..., r, c) and v (..., c); one matmul in row form when A is unbatched."""
-    return v @ A.mT if A.dim() == 2 else (A @ v.unsqueeze(-1)).squeeze(-1)
+def _mv(A: Tensor, v: Tensor, op=torch.matmul) -> Tensor:
+    """``op(A, v)`` for A (..., r, c) and v (..., c) with broadcasting batch dimensions.
+
+    ``op`` is ``torch.matmul`` (A v) or a solve. When A has fewer batch dimensions than v and they
+    match v's trailing ones (a matrix shared by a batch), v's extra dimensions become columns of
+    one right-hand side: one call per A instead of one per vector.
+    """
+    extra = v.dim() - (A.dim() - 1)
+    if extra > 0 and A.shape[:-2] == v.shape[extra:-1]:
+        if A.dim() == 2 and op is torch.matmul:
+            return v @ A.mT
+        cols = v.reshape(-1, *v.shape[extra:]).movedim(0, -1)  # (*A batch, c, B)
+        out = op(A, cols).movedim(-1, 0)
+        return out.reshape(*v.shape[:-1], out.shape[-1])
+    return op(A, v.unsqueeze(-1)).squeeze(-1)
+
+
+def _solve_lower(L: Tensor, b: Tensor) -> Tensor:
+    return torch.linalg.solve_triangular(L, b, upper=False)
 
 
 def _at(a: Tensor, k: int) -> Tensor:
@@ -111,38 +127,51 @@ def _predict(
     return x, _sym(F @ P @ F.mT + Q)
 
 
-class _Step(NamedTuple):
-    x: Tensor
-    P: Tensor
-    y: Tensor
-    S: Tensor
-    L: Tensor  # Cholesky factor of S
-    K: Tensor
-    info: Tensor  # non-zero where S is not positive definite
+class _Gain(NamedTuple):
+    S: Tensor  # (..., m, m) innovation covariance
+    L: Tensor  # (..., m, m) its Cholesky factor
+    K: Tensor  # (..., n, m) gain
+    P: Tensor  # (..., n, n) posterior covariance (Joseph form)
+    info: Tensor  # (...) non-zero where S is not positive definite
 
 
-def _update(
-    x: Tensor, P: Tensor, z: Tensor, H: Tensor, R: Tensor, observed: Tensor | None, eye: Tensor
-) -> _Step:
-    """One update without the innovation statistics (see :func:`_innovation_stats`)."""
+def _addmm(C: Tensor, A: Tensor, B: Tensor, alpha: float = 1.0) -> Tensor:
+    """C + alpha A B as one fused op where the shapes allow (2-D or 3-D), else three."""
+    if A.dim() == B.dim() == C.dim() == 2:
+        return torch.addmm(C, A, B, alpha=alpha)
+    if A.dim() == B.dim() == C.dim() == 3 and A.shape[0] == B.shape[0] == C.shape[0]:
+        return torch.baddbmm(C, A, B, alpha=alpha)
+    return C + alpha * (A @ B)
+
+
+def _gain(P: Tensor, H: Tensor, R: Tensor, eye: Tensor) -> _Gain:
+    """The covariance half of an update: S, its Cholesky factor, K and the Joseph-form P.
+
+    S is left as computed (not symmetrised): the Cholesky factorisation reads only its lower
+    triangle, the same in numpy and torch.
+    """
     HP = H @ P
-    S = _sym(HP @ H.mT + R)
+    S = _addmm(R, HP, H.mT) if R.dim() >= HP.dim() else HP @ H.mT + R
     L, info = torch.linalg.cholesky_ex(S)
     K = torch.cholesky_solve(HP, L).mT  # K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ
-    y = z - _mv(H, x)
-    x_post = x + _mv(K, y)
-    I_KH = eye - K @ H
-    P_post = _sym(I_KH @ P @ I_KH.mT + K @ R @ K.mT)
-    if observed is not None:
-        x_post = torch.where(observed.unsqueeze(-1), x_post, x)
-        P_post = torch.where(observed[..., None, None], P_post, P)
-        info = torch.where(observed, info, torch.zeros_like(info))  # an unused S may be anything
-    return _Step(x_post, P_post, y, S, L, K, info)
+    I_KH = _addmm(eye.expand(K.shape[:-2] + eye.shape), K, H, alpha=-1.0)
+    KR = K @ R
+    P_post = (
+        _addmm(I_KH @ P @ I_KH.mT, KR, K.mT)
+        if KR.dim() == P.dim()
+        else (I_KH @ P @ I_KH.mT + KR @ K.mT)
+    )
+    return _Gain(S, L, K, _sym(P_post), info)
 
 
 def _innovation_stats(y: Tensor, L: Tensor, observed: Tensor | None) -> tuple[Tensor, Tensor]:
-    """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included)."""
-    w = torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
+    """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included).
+
+    y is (..., m) and L (..., m, m) with batch dimensions that broadcast. When L has fewer batch
+    dimensions than y (shared covariances), y's extra ones become right-hand-side columns, so
+    that there is one triangular solve per L rather than one per observation.
+    """
+    w = _mv(L, y, _solve_lower)
     nis = (w * w).sum(-1)
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     ll = -0.5 * (y.shape[-1] * _LOG_2PI + logdet + nis)
@@ -152,13 +181,13 @@ def _innovation_stats(y: Tensor, L: Tensor, observed: Tensor | None) -> tuple[Te
     return ll, nis
 
 
-def _raise_if_not_pd(infos: list[Tensor]) -> None:
-    """Raise, naming the first step where S was not positive definite (one host sync)."""
-    bad = torch.stack([(i != 0).reshape(-1).any() for i in infos])
+def _raise_if_not_pd(info: Tensor) -> None:
+    """Raise, naming the first step where S was not PD; ``info`` is (T, ...) (one host sync)."""
+    bad = (info != 0).reshape(info.shape[0], -1).any(-1)
     if bool(bad.any()):
         step = int(torch.nonzero(bad)[0, 0])
-        where = torch.nonzero(infos[step] != 0)
-        idx = tuple(int(i) for i in where[0]) if where.numel() and infos[step].dim() else None
+        where = torch.nonzero(info[step] != 0)
+        idx = tuple(int(i) for i in where[0]) if where.numel() and info[step].dim() else None
         raise not_positive_definite(step, idx)
 
 
@@ -227,11 +256,13 @@ def update(
         observed = observed & mask.to(device=device, dtype=torch.bool)
     batch = torch.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
     P = P.expand(*batch, n, n)
-    eye = torch.eye(n, dtype=dtype, device=device)
-    st = _update(x, P, torch.where(nan, torch.zeros_like(z), z), H, R, observed, eye)
-    _raise_if_not_pd([st.info])
-    ll, nis = _innovation_stats(st.y, st.L, observed)
-    return Update(st.x, st.P, st.y, st.S, st.K, ll, nis)
+    g = _gain(P, H, R, torch.eye(n, dtype=dtype, device=device))
+    _raise_if_not_pd(torch.where(observed, g.info, torch.zeros_like(g.info)).unsqueeze(0))
+    y = torch.where(nan, torch.zeros_like(z), z) - _mv(H, x)
+    x_post = torch.where(observed.unsqueeze(-1), x + _mv(g.K, y), x)
+    P_post = torch.where(observed[..., None, None], g.P, P)
+    ll, nis = _innovation_stats(y, g.L, observed)
+    return Update(x_post, P_post, y, _sym(g.S), g.K, ll, nis)
 
 
 def kalman_filter(
@@ -273,32 +304,59 @@ def kalman_filter(
         P0.shape[:-2],
         () if observed is None else observed.shape[:-1],
     )
-    x = x0.expand(*d.batch, d.n)
-    P = P0.expand(*cov_batch, d.n, d.n)
     eye = torch.eye(d.n, dtype=dtype, device=device)
-    xs_p, Ps_p, xs, Ps, ys, Ls, infos = [], [], [], [], [], [], []
+    # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
+    # missing (then P_k = P⁻_k).
+    P = P0.expand(*cov_batch, d.n, d.n)
+    Pps, Ps, Ls, Ks, infos = [], [], [], [], []
     for k in range(d.T):
-        Bu = None if B is None else _mv(_at(B, k), us[..., k, :])
-        x, P = _predict(x, P, _at(F, k), _at(Q, k), Bu)
-        xs_p.append(x)
-        Ps_p.append(P)
-        obs_k = None if observed is None else observed[..., k]
-        st = _update(x, P, zs[..., k, :], _at(H, k), _at(R, k), obs_k, eye)
-        x, P = st.x, st.P
-        xs.append(x)
+        Fk = _at(F, k)
+        Qk = _at(Q, k)
+        FP = Fk @ P
+        Pp = _sym(_addmm(Qk, FP, Fk.mT) if Qk.dim() >= FP.dim() else FP @ Fk.mT + Qk)
+        g = _gain(Pp, _at(H, k), _at(R, k), eye)
+        K, P, info = g.K, g.P, g.info
+        if observed is not None:
+            o = observed[..., k]
+            K = torch.where(o[..., None, None], K, torch.zeros_like(K))
+            P = torch.where(o[..., None, None], P, Pp)
+            info = torch.where(o, info, torch.zeros_like(info))  # an unused S may be anything
+        Pps.append(Pp)
         Ps.append(P)
-        ys.append(st.y)
-        Ls.append(st.L)
-        infos.append(st.info)
-    _raise_if_not_pd(infos)
-    # The innovation statistics need no recursion: one batched solve over all steps.
-    ll, nis = _innovation_stats(torch.stack(ys, -2), torch.stack(Ls, -3), observed)
+        Ls.append(g.L)
+        Ks.append(K)
+        infos.append(info)
+    _raise_if_not_pd(torch.stack(infos))
+    P_prior, P_post = torch.stack(Pps, -3), torch.stack(Ps, -3)
+    L, K = torch.stack(Ls, -3), torch.stack(Ks, -3)
+    # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
+    # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
+    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step.
+    I_KH = eye - K @ H
+    A = I_KH @ F
+    c = _mv(K, zs)
+    Bu = None
+    if B is not None:
+        Bu = _mv(B, us)
+        c = c + _mv(I_KH, Bu)
+    c = c.expand(*d.batch, d.T, d.n)
+    x = x0.expand(*d.batch, d.n)
+    xs = []
+    for k in range(d.T):
+        x = _mv(A[..., k, :, :], x) + c[..., k, :]
+        xs.append(x)
+    x_post = torch.stack(xs, -2)
+    # The priors and innovations follow without recursion.
+    x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
+    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
+    y = zs - _mv(H, x_prior)
+    ll, nis = _innovation_stats(y, L, observed)
     ll = ll.expand(*d.batch, d.T)
     return FilterResult(
-        x_prior=torch.stack(xs_p, dim=-2).expand(*d.batch, d.T, d.n),
-        P_prior=torch.stack(Ps_p, dim=-3).expand(*d.batch, d.T, d.n, d.n),
-        x=torch.stack(xs, dim=-2).expand(*d.batch, d.T, d.n),
-        P=torch.stack(Ps, dim=-3).expand(*d.batch, d.T, d.n, d.n),
+        x_prior=x_prior.expand(*d.batch, d.T, d.n),
+        P_prior=P_prior.expand(*d.batch, d.T, d.n, d.n),
+        x=x_post,
+        P=P_post.expand(*d.batch, d.T, d.n, d.n),
         log_likelihoods=ll,
         nis=nis.expand(*d.batch, d.T),
         log_likelihood=ll.sum(-1),
