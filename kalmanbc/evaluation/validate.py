@@ -10,8 +10,12 @@ scenarios, and reports, for each comparison, the largest error
 next to its tolerance. The tolerances are those of the design: reference vs filterpy 1e-9 where
 the innovation covariance is well conditioned (cond(S) < 1e4) and 1e-6 where it is not (filterpy
 inverts S, we solve, so round-off differs in proportion to cond(S)); torch float64 vs reference
-1e-10; torch float32 vs reference 1e-4 (on well-conditioned cases: float32 cannot hold an R of
-condition 1e8). ``torch.autograd.gradcheck`` is run in float64 with respect to F, H, Q, R, x0, P0.
+1e-10 where cond(S) < 1e4 and 1e-6 where not (two LAPACK builds' Cholesky factors differ in
+round-off in proportion to cond(S), as filterpy's inverse does); torch float32 vs reference 1e-4
+(on well-conditioned cases: float32 cannot hold an R of condition 1e8). Smoother rows are split by
+cond(P⁻) instead, since the smoother solves with P⁻; above cond(P⁻) = 1e8 its gain is not
+determined in float64 and the case is counted as skipped. ``torch.autograd.gradcheck`` is run
+in float64 with respect to F, H, Q, R, x0, P0.
 """
 
 from __future__ import annotations
@@ -385,7 +389,10 @@ def run_validation(
         "smoother_vs_filterpy_ill": C(
             TOL_FILTERPY_ILL, "smoother: reference vs filterpy, 1e4<=cond(P⁻)<1e8"
         ),
-        "torch64_vs_reference": C(TOL_TORCH64, "filter: torch float64 vs reference"),
+        "torch64_vs_reference": C(TOL_TORCH64, "filter: torch float64 vs reference, cond(S)<1e4"),
+        "torch64_vs_reference_ill": C(
+            TOL_FILTERPY_ILL, "filter: torch float64 vs reference, cond(S)>=1e4"
+        ),
         "torch64_smoother_vs_reference": C(
             TOL_TORCH64, "smoother: torch float64 vs reference, cond(P⁻)<1e4"
         ),
@@ -416,7 +423,7 @@ def run_validation(
         else:
             skipped_smoother += 1
         tor = _run_torch(s, torch.float64)
-        rows["torch64_vs_reference"].add(
+        rows["torch64_vs_reference" if well_S else "torch64_vs_reference_ill"].add(
             s.name, {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
         )
         if well_Pp:
