@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pytest
 import torch
 from torch import nn
@@ -104,6 +105,13 @@ N_TRAIN = 300  # 19 batches per epoch, the last one of 12
 def _policy(seed: int = 0) -> TinyPolicy:
     torch.manual_seed(seed)
     return TinyPolicy(3, 2)
+
+
+def _policy_weights(path: Path) -> dict[str, torch.Tensor]:
+    """The weights in a kalmanbc policy file (best.pt, last.pt)."""
+    from kalmanbc.policies import load_policy
+
+    return load_policy(path).state_dict()
 
 
 def _same_state(a: dict[str, torch.Tensor], b: dict[str, torch.Tensor]) -> None:
@@ -317,36 +325,340 @@ def test_resume_after_crash_mid_epoch_gives_the_same_weights(reference_run, tmp_
     assert _strip_wall(again.history) == _strip_wall(result.history)
 
 
-_CHILD = """
-import sys, torch
-sys.path.insert(0, {tests!r})
-torch.set_num_threads(1)
-from test_training import CFG, N_TRAIN, CrashAfter, _policy, make_windows
-from kalmanbc.training import fit
-slow = CrashAfter(make_windows(N_TRAIN, 1), 10**9, sleep_s=0.002)
-fit(_policy(), slow, make_windows(80, 2), CFG, {run!r}, progress=False)
-"""
+class PrevActionPolicy(TinyPolicy):
+    """A stand-in with a control input: it reads the previous actions of the window."""
+
+    uses_prev_action = True
+
+    def forward(self, obs, mask, prev_action=None):  # type: ignore[override]
+        assert prev_action is not None and prev_action.shape == mask.shape
+        return super().forward(obs, mask) + 0.1 * prev_action[:, -1:].float()
 
 
-def test_resume_after_sigkill_mid_epoch_gives_the_same_weights(reference_run, tmp_path) -> None:
-    ref_dir, ref_result, ref_policy = reference_run
+def test_prev_action_windows_reach_policies_with_a_control_input(tmp_path) -> None:
+    obs, mask, action = make_windows(64, 1).tensors
+    prev = torch.where(mask, torch.randint(0, 2, mask.shape), torch.full_like(action[:1], -1))
+    with_prev = TensorDataset(obs, mask, action, prev)
+    cfg = TrainConfig(epochs=1, patience=None, batch_size=16)
+    torch.manual_seed(0)
+    res = fit(PrevActionPolicy(3, 2), with_prev, with_prev, cfg, tmp_path / "a", progress=False)
+    assert res.epochs_run == 1
+    with pytest.raises(ValueError, match="no prev_action"):
+        fit(
+            PrevActionPolicy(3, 2),
+            make_windows(64, 1),
+            with_prev,
+            cfg,
+            tmp_path / "b",
+            progress=False,
+        )
+
+
+# --------------------------------------------------------------------------- real policies, data
+def _synthetic_dataset(path: Path, n_episodes: int, seed: int) -> Path:
+    """A dataset file in the `kalmanbc collect` format; the action depends on the last two
+    observations (a velocity sign), so a window helps."""
+    from kalmanbc.data import Dataset as BCDataset
+    from kalmanbc.data import save_dataset
+
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(15, 35, size=n_episodes)
+    obs = rng.normal(size=(int(lengths.sum()), 3)).astype(np.float32)
+    episode = np.repeat(np.arange(n_episodes), lengths)
+    prev = np.roll(obs[:, 0], 1)
+    prev[np.r_[0, np.cumsum(lengths)[:-1]]] = 0.0  # no previous step at an episode's start
+    action = ((obs[:, 0] - prev) + 0.3 * obs[:, 1] > 0).astype(np.int64)
+    last = np.r_[episode[1:] != episode[:-1], True]
+    ds = BCDataset(
+        obs=obs,
+        action=action,
+        reward=np.ones(len(obs), np.float32),
+        next_obs=np.roll(obs, -1, axis=0),
+        terminated=last,
+        truncated=np.zeros(len(obs), bool),
+        episode=episode,
+        metadata={"env_id": "Synthetic-v0", "dt": 0.02, "seed": seed},
+    )
+    save_dataset(ds, path)
+    return path
+
+
+@pytest.fixture(scope="module")
+def small_dataset(tmp_path_factory) -> Path:
+    return _synthetic_dataset(tmp_path_factory.mktemp("data") / "small.npz", 40, 0)
+
+
+@pytest.mark.parametrize(
+    ("name", "kwargs"),
+    [
+        ("lstm", {"hidden": 8, "window": 4}),
+        ("dkf", {"latent_dim": 2, "window": 4, "dt": 0.02}),
+        ("ff", {"hidden": 8, "frame_stack": 2}),
+    ],
+)
+def test_real_policies_resume_after_crash(small_dataset, tmp_path, name, kwargs) -> None:
+    from kalmanbc.data import WindowDataset, load_dataset, split_episodes
+    from kalmanbc.policies import make_policy
+
+    ds = load_dataset(small_dataset)
+    tr_eps, va_eps = split_episodes(ds, 0.25, seed=0)
+    tr, va = WindowDataset(ds, 4, episodes=tr_eps), WindowDataset(ds, 4, episodes=va_eps)
+    cfg = TrainConfig(lr=1e-2, batch_size=32, epochs=2, patience=None, checkpoint_every=3)
+    n_batches = -(-len(tr) // 32)
+    ref = make_policy(name, 3, 2, **kwargs)
+    ref_res = fit(ref, tr, va, cfg, tmp_path / "ref", progress=False)
+    # Crash in epoch 1, a little after its 4th batch: resume from the checkpoint after batch 3.
+    crash = CrashAfter(tr, len(tr) + 4 * 32 + 7)
+    with pytest.raises(CrashAfter.Crash):
+        fit(make_policy(name, 3, 2, **kwargs), crash, va, cfg, tmp_path / "run", progress=False)
+    assert (
+        load_checkpoint(tmp_path / "run")["epoch"],
+        load_checkpoint(tmp_path / "run")["batch"],
+    ) == (1, 3) and n_batches > 4
+    policy = make_policy(name, 3, 2, **kwargs)
+    with torch.no_grad():  # other weights: everything must come from the checkpoint
+        for p in policy.parameters():
+            p.add_(1.0)
+    res = fit(policy, tr, va, cfg, tmp_path / "run", resume=True, progress=False)
+    _same_state(policy.state_dict(), ref.state_dict())
+    _same_state(
+        _policy_weights(tmp_path / "run" / "last.pt"), _policy_weights(tmp_path / "ref" / "last.pt")
+    )
+    assert _strip_wall(res.history) == _strip_wall(ref_res.history)
+    assert res.best["val_accuracy"] > 0.6  # it learned something in two epochs
+
+
+# --------------------------------------------------------------------------- the CLI
+def _cli(*argv: str) -> int:
+    from kalmanbc.cli import main
+
+    return main(list(argv))
+
+
+TRAIN_ARGS = (
+    "--policy",
+    "lstm",
+    "--hidden",
+    "8",
+    "--seq-len",
+    "4",
+    "--epochs",
+    "2",
+    "--batch-size",
+    "16",
+    "--lr",
+    "1e-2",
+    "--checkpoint-every",
+    "5",
+    "--quiet",
+)
+
+
+def test_cli_train_writes_a_run_and_refuses_options_with_resume(
+    small_dataset, tmp_path, capsys
+) -> None:
+    from kalmanbc.policies import load_policy
+
     run = tmp_path / "run"
-    child = subprocess.Popen([sys.executable, "-c", _CHILD.format(tests=str(TESTS), run=str(run))])
+    assert _cli("train", str(small_dataset), *TRAIN_ARGS, "--out", str(run), "--json") == 0
+    summary = json.loads(capsys.readouterr().out)
+    assert summary["epochs_run"] == 2 and summary["best"]["val_accuracy"] > 0.6
+    config = json.loads((run / "config.json").read_text())
+    assert config["data"]["policy"] == "lstm" and config["data"]["seq_len"] == 4
+    assert config["data"]["policy_args"] == {"hidden": 8, "window": 4, "seed": 0}
+    assert config["train"]["lr"] == 1e-2 and config["train"]["patience"] == 5
+    best = load_policy(run / "best.pt")
+    assert best.config["hidden"] == 8 and best.metadata["env_id"] == "Synthetic-v0"
+    # Resuming a finished run is a no-op that prints the same result.
+    assert _cli("train", "--resume", str(run), "--quiet", "--json") == 0
+    assert json.loads(capsys.readouterr().out)["best"] == summary["best"]
+    assert _cli("train", "--resume", str(run), "--lr", "0.1") == 2
+    assert "drop ['lr']" in capsys.readouterr().err
+    assert _cli("train", str(small_dataset), "--out", str(tmp_path / "x")) == 2
+    assert "--policy" in capsys.readouterr().err
+    assert _cli("train", str(small_dataset), *TRAIN_ARGS, "--out", str(run)) == 2
+    assert "already holds a run" in capsys.readouterr().err
+    assert (
+        _cli(
+            "train",
+            str(small_dataset),
+            "--policy",
+            "dkf",
+            "--policy-arg",
+            "nodes=3",
+            "--out",
+            str(tmp_path / "y"),
+        )
+        == 2
+    )
+    assert "does not take ['nodes']" in capsys.readouterr().err
+
+
+def test_cli_train_dkf_with_control_input(small_dataset, tmp_path, capsys) -> None:
+    run = tmp_path / "dkf"
+    argv = (
+        "train",
+        str(small_dataset),
+        "--policy",
+        "dkf",
+        "--hidden",
+        "2",
+        "--seq-len",
+        "3",
+        "--epochs",
+        "1",
+        "--policy-arg",
+        "control=true",
+        "--out",
+        str(run),
+        "--quiet",
+    )
+    assert _cli(*argv) == 0
+    data = json.loads((run / "config.json").read_text())["data"]
+    # dt from the dataset's metadata; the control input gets prev_action windows.
+    assert data["policy_args"] == {
+        "latent_dim": 2,
+        "window": 3,
+        "control": True,
+        "seed": 0,
+        "dt": 0.02,
+    }
+    assert "best epoch 0 of 1" in capsys.readouterr().out
+
+
+def test_cli_train_killed_mid_epoch_resumes_to_the_same_weights(tmp_path, capsys) -> None:
+    data = _synthetic_dataset(tmp_path / "big.npz", 150, 1)  # ~3,600 windows, 180 batches
+    ref, run = tmp_path / "ref", tmp_path / "run"
+    assert _cli("train", str(data), *TRAIN_ARGS, "--out", str(ref)) == 0
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}  # the same thread count as this process
+    child = subprocess.Popen(
+        [sys.executable, "-m", "kalmanbc", "train", str(data), *TRAIN_ARGS, "--out", str(run)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     try:
         deadline = time.monotonic() + 60
         while not (run / "checkpoint.pt").exists():
             assert child.poll() is None, "the training process ended before its first checkpoint"
             assert time.monotonic() < deadline, "no checkpoint within 60 s"
-            time.sleep(0.01)
+            time.sleep(0.005)
         os.kill(child.pid, signal.SIGKILL)
     finally:
         child.wait(timeout=30)
+    assert child.returncode == -signal.SIGKILL
     state = load_checkpoint(run)
-    assert state["batch"] > 0 and not state["finished"]  # killed mid-epoch
-    policy = _policy(seed=99)
-    result = fit(
-        policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True, progress=False
+    assert state["epoch"] == 0 and state["batch"] > 0  # killed in the middle of the first epoch
+    assert not (run / "last.pt").exists()
+    assert _cli("train", "--resume", str(run), "--quiet") == 0
+    for name in ("best.pt", "last.pt"):
+        _same_state(_policy_weights(run / name), _policy_weights(ref / name))
+    a, b = load_checkpoint(run), load_checkpoint(ref)
+    _same_optimizer(a["optimizer"], b["optimizer"])
+    assert _strip_wall(a["history"]) == _strip_wall(b["history"])
+
+
+# --------------------------------------------------------------------------- tune
+def test_rank_is_accuracy_then_loss() -> None:
+    from kalmanbc.training.tune import rank
+
+    trials = [
+        {"key": "a", "val_accuracy": 0.90, "val_loss": 0.20},
+        {"key": "b", "val_accuracy": 0.95, "val_loss": 0.40},
+        {"key": "c", "val_accuracy": 0.95, "val_loss": 0.30},
+    ]
+    assert [t["key"] for t in rank(trials)] == ["c", "b", "a"]
+
+
+def test_grid_parsing_and_validation(tmp_path) -> None:
+    from kalmanbc.training.tune import check_grid, load_grid, parse_values
+
+    assert parse_values("1e-3, 1e-2", "lr") == [0.001, 0.01]
+    assert parse_values("4,16", "hidden") == [4, 16]
+    with pytest.raises(ValueError, match="--seq-len: expected comma-separated ints"):
+        parse_values("4,x", "seq_len")
+    with pytest.raises(ValueError, match="missing \\['seq_len'\\]"):
+        check_grid({"lr": [1e-3], "hidden": [4]})
+    with pytest.raises(ValueError, match="ints >= 1"):
+        check_grid({"lr": [1e-3], "hidden": [0], "seq_len": [4]})
+    (tmp_path / "g.json").write_text('{"lr": [0.001], "hidden": [4, 8], "seq_len": [2]}')
+    assert load_grid(tmp_path / "g.json") == {"lr": [0.001], "hidden": [4, 8], "seq_len": [2]}
+
+
+def test_cli_tune_parallel_ranked_and_resumable(small_dataset, tmp_path, capsys) -> None:
+    out = tmp_path / "search"
+    common = (
+        "tune",
+        str(small_dataset),
+        "--policy",
+        "lstm",
+        "--lr",
+        "1e-2,3e-2",
+        "--seq-len",
+        "3",
+        "--epochs",
+        "1",
+        "--batch-size",
+        "32",
+        "--workers",
+        "2",
+        "--out",
+        str(out),
+        "--quiet",
+        "--json",
     )
-    _same_state(policy.state_dict(), ref_policy.state_dict())
-    _same_state(load_checkpoint(run)["model"], load_checkpoint(ref_dir)["model"])
-    assert _strip_wall(result.history) == _strip_wall(ref_result.history)
+    assert _cli(*common, "--hidden", "4,8") == 0
+    state = json.loads(capsys.readouterr().out)
+    keys = {"lr0.01_h4_L3", "lr0.01_h8_L3", "lr0.03_h4_L3", "lr0.03_h8_L3"}
+    assert set(state["trials"]) == keys
+    ranked = [state["trials"][k] for k in state["ranking"]]
+    assert [(-t["val_accuracy"], t["val_loss"]) for t in ranked] == sorted(
+        (-t["val_accuracy"], t["val_loss"]) for t in ranked
+    )
+    assert state["best"]["key"] == state["ranking"][0]
+    on_disk = json.loads((out / "tune.json").read_text())
+    assert on_disk["trials"] == state["trials"]
+    # Each trial is a training run of its own configuration.
+    cfg = json.loads((out / "trials" / "lr0.03_h8_L3" / "config.json").read_text())
+    assert cfg["train"]["lr"] == 0.03 and cfg["data"]["policy_args"]["hidden"] == 8
+    assert cfg["data"]["policy_args"]["window"] == 3 and cfg["train"]["patience"] is None
+    # Running again with one more hidden size trains only the two new configurations.
+    stamps = {k: (out / "trials" / k / "result.json").stat().st_mtime_ns for k in keys}
+    assert _cli(*common, "--hidden", "4,8,2") == 0
+    again = json.loads(capsys.readouterr().out)
+    assert set(again["trials"]) == keys | {"lr0.01_h2_L3", "lr0.03_h2_L3"}
+    assert {k: again["trials"][k] for k in keys} == state["trials"]
+    assert stamps == {k: (out / "trials" / k / "result.json").stat().st_mtime_ns for k in keys}
+    # A different search in the same directory is refused.
+    assert _cli(*common[:-4], "--epochs", "2", "--out", str(out), "--hidden", "4") == 2
+    assert "different search" in capsys.readouterr().err
+
+
+def test_cli_tune_errors(small_dataset, tmp_path, capsys) -> None:
+    base = ("tune", str(small_dataset), "--out", str(tmp_path / "s"), "--quiet")
+    assert _cli(*base, "--backend", "ray", "--hidden", "4", "--lr", "1e-3", "--seq-len", "2") == 2
+    err = capsys.readouterr().err
+    assert "kalmanbc[ray]" in err and "not installed" in err
+    assert _cli(*base, "--lr", "fast") == 2
+    assert "--lr: expected comma-separated floats" in capsys.readouterr().err
+    (tmp_path / "g.json").write_text('{"lr": [0.001], "hidden": [4], "seq_len": [2]}')
+    assert _cli(*base, "--grid", str(tmp_path / "g.json"), "--lr", "1e-3") == 2
+    assert "not both" in capsys.readouterr().err
+    assert (
+        _cli(
+            *base,
+            "--policy",
+            "dkf",
+            "--policy-arg",
+            "mode=bogus",
+            "--lr",
+            "1e-3",
+            "--hidden",
+            "2",
+            "--seq-len",
+            "2",
+        )
+        == 2
+    )
+    assert "configuration lr0.001_h2_L2" in capsys.readouterr().err
+    assert not (tmp_path / "s").exists()  # nothing was started

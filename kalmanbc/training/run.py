@@ -1,0 +1,176 @@
+"""From a dataset file to a trained policy: what ``kalmanbc train`` and each ``tune`` trial run.
+
+:func:`train_bc` loads a dataset written by ``kalmanbc collect``, splits it BY EPISODE into
+training and validation (:func:`kalmanbc.data.split_episodes`), builds the policy with
+:func:`kalmanbc.policies.make_policy`, cuts windows of the policy's context length
+(:class:`kalmanbc.data.WindowDataset`) and calls :func:`kalmanbc.training.fit`. Everything needed
+to redo this is stored in the run's ``config.json`` (section ``data``), so :func:`resume_bc`
+continues a run from its directory alone.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from kalmanbc.training.fit import FitResult, TrainConfig, fit
+
+POLICY_NAMES = ("ff", "lstm", "dkf")
+# The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
+# "seq_len" (the window length L, the policy's context_length) for each policy.
+HIDDEN_ARG = {"ff": "hidden", "lstm": "hidden", "dkf": "latent_dim"}
+SEQ_LEN_ARG = {"ff": "frame_stack", "lstm": "window", "dkf": "window"}
+
+
+def policy_kwargs(
+    policy: str,
+    hidden: int | None = None,
+    seq_len: int | None = None,
+    policy_args: Mapping[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Constructor arguments of ``policy`` from the common names and any extra ones.
+
+    ``hidden`` and ``seq_len`` map to the policy's own names (:data:`HIDDEN_ARG`,
+    :data:`SEQ_LEN_ARG`); giving both a common name and its own name is an error.
+    """
+    if policy not in POLICY_NAMES:
+        raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
+    kwargs = dict(policy_args or {})
+    for common, value, own in (
+        ("hidden", hidden, HIDDEN_ARG[policy]),
+        ("seq_len", seq_len, SEQ_LEN_ARG[policy]),
+    ):
+        if value is None:
+            continue
+        if own in kwargs and kwargs[own] != value:
+            raise ValueError(
+                f"{common}={value} and policy argument {own}={kwargs[own]} disagree "
+                f"({common} is {policy}'s {own})"
+            )
+        kwargs[own] = value
+    return kwargs
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
+    """``make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)``; fills the DKF's ``dt`` into
+    ``kwargs`` from the dataset's metadata unless given. Bad arguments raise ValueError."""
+    from kalmanbc.policies import make_policy
+
+    if policy == "dkf" and "dt" not in kwargs:
+        if ds.metadata.get("dt") is None:
+            raise ValueError(
+                "the dataset's metadata has no time step dt, which the DKF needs; "
+                "pass it as a policy argument (dt=...)"
+            )
+        kwargs["dt"] = float(ds.metadata["dt"])
+    try:
+        return make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)
+    except TypeError as exc:  # an unknown keyword: bad input, not a bug
+        raise ValueError(
+            f"policy arguments {sorted(kwargs)} do not fit {policy!r}: {exc}"
+        ) from None
+
+
+def train_bc(
+    dataset: str | Path,
+    policy: str,
+    run_dir: str | Path,
+    train: TrainConfig,
+    hidden: int | None = None,
+    seq_len: int | None = None,
+    policy_args: Mapping[str, Any] | None = None,
+    val_fraction: float = 0.2,
+    split_seed: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> FitResult:
+    """Train policy ``policy`` ("ff", "lstm", "dkf") on the dataset file ``dataset``.
+
+    ``split_seed`` (default: ``train.seed``) draws the validation episodes; the policy's weights
+    are initialised from ``train.seed`` unless ``policy_args`` sets ``seed``. The DKF's time step
+    ``dt`` comes from the dataset's metadata unless ``policy_args`` sets it.
+    """
+    from kalmanbc.data import WindowDataset, load_dataset, split_episodes
+
+    kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
+    kwargs.setdefault("seed", train.seed)
+    split_seed = train.seed if split_seed is None else split_seed
+    path = Path(dataset).resolve()
+    ds = load_dataset(path)
+    model = build_policy(policy, ds, kwargs)
+    length = int(model.context_length)
+    train_eps, val_eps = split_episodes(ds, val_fraction, split_seed)
+    # Policies with a control input (the DKF with control=True) also see the previous actions.
+    control = bool(getattr(model, "uses_prev_action", False))
+    train_windows = WindowDataset(ds, length, episodes=train_eps, prev_action=control)
+    val_windows = WindowDataset(ds, length, episodes=val_eps, prev_action=control)
+    metadata = {
+        "dataset": str(path),
+        "dataset_sha256": file_sha256(path),
+        "env_id": ds.metadata.get("env_id"),
+        "policy": policy,
+        "policy_args": kwargs,
+        "seq_len": length,
+        "val_fraction": val_fraction,
+        "split_seed": split_seed,
+        "train_episodes": len(train_eps),
+        "val_episode_ids": [int(e) for e in val_eps],
+        "train_windows": len(train_windows),
+        "val_windows": len(val_windows),
+    }
+    # Provenance inside the policy files (best.pt, last.pt) too.
+    model.metadata = {
+        "run_dir": str(Path(run_dir).resolve()),
+        "dataset": str(path),
+        "dataset_sha256": metadata["dataset_sha256"],
+        "env_id": metadata["env_id"],
+    }
+    return fit(
+        model,
+        train_windows,
+        val_windows,
+        train,
+        run_dir,
+        resume=resume,
+        progress=progress,
+        metadata=metadata,
+    )
+
+
+def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
+    """Continue (or, if it finished, just reload) the run in ``run_dir``."""
+    run_dir = Path(run_dir)
+    config_path = run_dir / "config.json"
+    if not config_path.is_file():
+        raise FileNotFoundError(f"{config_path} does not exist: {run_dir} is not a training run")
+    config = json.loads(config_path.read_text())
+    data = config.get("data") or {}
+    if "dataset" not in data or "policy" not in data:
+        raise ValueError(f"{config_path} was not written by kalmanbc train (no dataset/policy)")
+    if Path(data["dataset"]).is_file() and file_sha256(data["dataset"]) != data["dataset_sha256"]:
+        raise ValueError(
+            f"cannot resume {run_dir}: {data['dataset']} changed since the run began "
+            "(its sha256 differs)"
+        )
+    return train_bc(
+        data["dataset"],
+        data["policy"],
+        run_dir,
+        TrainConfig.from_dict(config["train"]),
+        policy_args=data["policy_args"],
+        val_fraction=data["val_fraction"],
+        split_seed=data["split_seed"],
+        resume=True,
+        progress=progress,
+    )

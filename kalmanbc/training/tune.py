@@ -1,0 +1,349 @@
+"""Grid search over learning rate × hidden size × sequence length (the thesis's Algorithm 14).
+
+Every configuration of the grid trains for a few epochs (:func:`kalmanbc.training.run.train_bc`,
+same seed and same split for all) and is scored on the validation split; configurations are
+ranked by validation accuracy, then by lowest validation loss (NLL), as the thesis selects
+(Tables 4.2 and 4.3). Configurations run in parallel processes on one machine
+(``concurrent.futures.ProcessPoolExecutor``, each worker with one torch thread), or on Ray Tune
+with ``backend="ray"`` (the optional extra ``kalmanbc[ray]``).
+
+The search directory ``out_dir`` holds ``tune.json`` (every configuration's score, the ranking
+and the best; rewritten atomically after each configuration finishes) and ``trials/<key>/``, one
+training run directory per configuration. Running the same search again skips the
+configurations already scored and resumes the interrupted ones from their checkpoints; a grid
+may be extended between runs.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import sys
+from collections.abc import Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import asdict, replace
+from pathlib import Path
+from typing import Any
+
+from tqdm.auto import tqdm
+
+from kalmanbc._io import atomic_write_json
+from kalmanbc.training.fit import TrainConfig
+from kalmanbc.training.run import (
+    POLICY_NAMES,
+    build_policy,
+    file_sha256,
+    policy_kwargs,
+    train_bc,
+)
+
+GRID_KEYS = ("lr", "hidden", "seq_len")
+# Values that appear in the thesis's Tables 4.2 and 4.3 (it does not list its whole grid).
+DEFAULT_GRID: dict[str, list[Any]] = {
+    "lr": [1e-3, 1e-2],
+    "hidden": [16, 64, 256],
+    "seq_len": [4, 16, 32],
+}
+RESULT_KEYS = (
+    "key",
+    "lr",
+    "hidden",
+    "seq_len",
+    "val_accuracy",
+    "val_loss",
+    "val_ece",
+    "best_epoch",
+    "epochs_run",
+    "wall_s",
+    "run_dir",
+)
+
+
+class MissingExtraError(ImportError):
+    """An optional dependency (a setup.cfg extra) is not installed."""
+
+
+# --------------------------------------------------------------------------- the grid
+def parse_values(text: str, name: str) -> list[float] | list[int]:
+    """``"1e-3,1e-2"`` -> ``[0.001, 0.01]`` (floats for ``lr``, ints otherwise)."""
+    kind = float if name == "lr" else int
+    try:
+        values = [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise ValueError(
+            f"--{name.replace('_', '-')}: expected comma-separated {kind.__name__}s, got {text!r}"
+        ) from None
+    if not values:
+        raise ValueError(f"--{name.replace('_', '-')}: expected at least one value, got {text!r}")
+    return values
+
+
+def check_grid(grid: Mapping[str, Any]) -> dict[str, list[Any]]:
+    """Validate ``{"lr": [...], "hidden": [...], "seq_len": [...]}``; return it as lists."""
+    if not isinstance(grid, Mapping):
+        raise ValueError(
+            f"grid must be a mapping of {GRID_KEYS} to lists, got {type(grid).__name__}"
+        )
+    unknown = sorted(set(grid) - set(GRID_KEYS))
+    missing = [k for k in GRID_KEYS if k not in grid]
+    if unknown or missing:
+        raise ValueError(
+            f"grid must have exactly the keys {GRID_KEYS}; unknown {unknown}, missing {missing}"
+        )
+    out: dict[str, list[Any]] = {}
+    for k in GRID_KEYS:
+        values = grid[k]
+        if isinstance(values, (str, bytes)) or not isinstance(values, Sequence) or not values:
+            raise ValueError(f"grid[{k!r}] must be a non-empty list, got {values!r}")
+        if k == "lr":
+            ok = all(
+                isinstance(v, (int, float)) and not isinstance(v, bool) and v > 0 for v in values
+            )
+        else:
+            ok = all(isinstance(v, int) and not isinstance(v, bool) and v >= 1 for v in values)
+        if not ok:
+            kind = "numbers > 0" if k == "lr" else "ints >= 1"
+            raise ValueError(f"grid[{k!r}] must hold {kind}, got {list(values)!r}")
+        if len(set(values)) != len(values):
+            raise ValueError(f"grid[{k!r}] has repeated values: {list(values)!r}")
+        out[k] = [float(v) for v in values] if k == "lr" else [int(v) for v in values]
+    return out
+
+
+def load_grid(path: str | Path) -> dict[str, list[Any]]:
+    """Read a grid from a JSON file ``{"lr": [...], "hidden": [...], "seq_len": [...]}``."""
+    path = Path(path)
+    if not path.is_file():
+        raise FileNotFoundError(f"no grid file at {path}")
+    try:
+        grid = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path} is not valid JSON: {exc}") from None
+    return check_grid(grid)
+
+
+def trial_key(lr: float, hidden: int, seq_len: int) -> str:
+    """The thesis's notation "lr/hidden/seq_len" made a safe directory name."""
+    return f"lr{lr:g}_h{hidden}_L{seq_len}"
+
+
+def rank(trials: Sequence[Mapping[str, Any]]) -> list[Mapping[str, Any]]:
+    """Best first: highest validation accuracy, then lowest validation loss, then the key."""
+    return sorted(trials, key=lambda t: (-t["val_accuracy"], t["val_loss"], t["key"]))
+
+
+# --------------------------------------------------------------------------- one trial
+def run_trial(spec: Mapping[str, Any]) -> dict[str, Any]:
+    """Train one configuration (resuming its run directory if it was interrupted); its score.
+
+    A module-level function of plain data, so that it pickles to worker processes and Ray.
+    """
+    train = TrainConfig.from_dict(spec["train"])
+    result = train_bc(
+        spec["dataset"],
+        spec["policy"],
+        spec["run_dir"],
+        train,
+        hidden=spec["hidden"],
+        seq_len=spec["seq_len"],
+        policy_args=spec["policy_args"],
+        val_fraction=spec["val_fraction"],
+        split_seed=spec["split_seed"],
+        resume=True,
+        progress=False,
+    )
+    return {
+        "key": spec["key"],
+        "lr": train.lr,
+        "hidden": spec["hidden"],
+        "seq_len": spec["seq_len"],
+        "val_accuracy": result.best["val_accuracy"],
+        "val_loss": result.best["val_loss"],
+        "val_ece": result.best["val_ece"],
+        "best_epoch": result.best_epoch,
+        "epochs_run": result.epochs_run,
+        "wall_s": result.wall_s,
+        "run_dir": spec["run_dir"],
+    }
+
+
+def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]]) -> None:
+    """Build every configuration's policy once, so that bad input fails before any training."""
+    if not specs:
+        return
+    from kalmanbc.data import load_dataset
+
+    ds = load_dataset(dataset)
+    for spec in specs:
+        kwargs = policy_kwargs(policy, spec["hidden"], spec["seq_len"], spec["policy_args"])
+        try:
+            build_policy(policy, ds, kwargs)
+        except ValueError as exc:
+            raise ValueError(f"configuration {spec['key']}: {exc}") from None
+
+
+def _init_worker() -> None:
+    import torch
+
+    # Parallelism comes from the processes; one thread each keeps them from fighting over cores.
+    torch.set_num_threads(1)
+
+
+# --------------------------------------------------------------------------- the search
+def tune(
+    dataset: str | Path,
+    policy: str,
+    out_dir: str | Path,
+    grid: Mapping[str, Sequence[Any]] | None = None,
+    train: TrainConfig | None = None,
+    policy_args: Mapping[str, Any] | None = None,
+    val_fraction: float = 0.2,
+    split_seed: int | None = None,
+    workers: int = 1,
+    backend: str = "process",
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Score every configuration of ``grid`` (default :data:`DEFAULT_GRID`) for ``policy``.
+
+    ``train`` holds the shared settings (epochs: a few, as in the thesis; its ``lr`` is replaced
+    by the grid's). Returns the content of ``out_dir/tune.json``: ``search`` (what defines the
+    search), ``trials`` (key -> score), ``ranking`` (keys, best first) and ``best``.
+    """
+    if policy not in POLICY_NAMES:
+        raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
+    if backend not in ("process", "ray"):
+        raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
+    if not isinstance(workers, int) or workers < 1:
+        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    grid = check_grid(DEFAULT_GRID if grid is None else grid)
+    train = TrainConfig(epochs=5, patience=None) if train is None else train
+    dataset = Path(dataset).resolve()
+    if not dataset.is_file():
+        raise FileNotFoundError(f"no dataset file at {dataset}")
+    if backend == "ray":
+        _import_ray()  # fail before any work
+    out_dir = Path(out_dir).resolve()
+    results_path = out_dir / "tune.json"
+    search = {
+        "dataset": str(dataset),
+        "dataset_sha256": file_sha256(dataset),
+        "policy": policy,
+        "train": {k: v for k, v in asdict(train).items() if k != "lr"},
+        "policy_args": dict(policy_args or {}),
+        "val_fraction": val_fraction,
+        "split_seed": train.seed if split_seed is None else split_seed,
+    }
+    state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}}
+    if results_path.is_file():
+        previous = json.loads(results_path.read_text())
+        if json.loads(json.dumps(previous.get("search"))) != json.loads(json.dumps(search)):
+            raise ValueError(
+                f"{results_path} holds a different search (dataset, policy or "
+                "settings differ); choose another --out directory"
+            )
+        state["trials"] = dict(previous.get("trials") or {})
+
+    specs = []
+    for lr in grid["lr"]:
+        for hidden in grid["hidden"]:
+            for seq_len in grid["seq_len"]:
+                key = trial_key(lr, hidden, seq_len)
+                if key in state["trials"]:
+                    continue  # scored in an earlier run of this search
+                specs.append(
+                    {
+                        "key": key,
+                        "dataset": str(dataset),
+                        "policy": policy,
+                        "run_dir": str(out_dir / "trials" / key),
+                        "hidden": hidden,
+                        "seq_len": seq_len,
+                        "train": asdict(replace(train, lr=lr)),
+                        "policy_args": dict(policy_args or {}),
+                        "val_fraction": val_fraction,
+                        "split_seed": search["split_seed"],
+                    }
+                )
+
+    def record(result: Mapping[str, Any]) -> None:
+        state["trials"][result["key"]] = {k: result[k] for k in RESULT_KEYS}
+        ranked = rank(list(state["trials"].values()))
+        state["ranking"] = [t["key"] for t in ranked]
+        state["best"] = ranked[0]
+        atomic_write_json(results_path, state)
+
+    _check_specs(dataset, policy, specs)
+    failures: list[str] = []
+    out_dir.mkdir(parents=True, exist_ok=True)
+    bar = tqdm(
+        total=len(specs),
+        desc=f"tune {policy}",
+        unit="config",
+        disable=not (progress and sys.stderr.isatty()),
+    )
+    if specs and backend == "process":
+        # spawn, not fork: a forked child of a process that already runs torch threads can hang.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(
+            min(workers, len(specs)), mp_context=ctx, initializer=_init_worker
+        ) as pool:
+            futures = {pool.submit(run_trial, s): s["key"] for s in specs}
+            for fut in as_completed(futures):
+                try:
+                    record(fut.result())
+                except Exception as exc:  # keep the others' scores; report every failure
+                    failures.append(f"{futures[fut]}: {type(exc).__name__}: {exc}")
+                bar.update(1)
+    elif specs:
+        for result in _run_ray(specs, workers):
+            record(result)
+            bar.update(1)
+    bar.close()
+    if failures:
+        raise RuntimeError(
+            f"{len(failures)} of {len(specs)} configurations failed (the others' scores are in "
+            f"{results_path}):\n" + "\n".join(failures)
+        )
+    if not state["trials"]:
+        raise ValueError("the grid is empty")
+    if "ranking" not in state:  # everything was already scored: rewrite nothing, just rank
+        ranked = rank(list(state["trials"].values()))
+        state["ranking"], state["best"] = [t["key"] for t in ranked], ranked[0]
+    return state
+
+
+# --------------------------------------------------------------------------- Ray Tune
+def _import_ray() -> Any:
+    try:
+        from ray import tune as ray_tune
+    except ImportError as exc:
+        raise MissingExtraError(
+            "--backend ray needs Ray Tune, the optional extra 'ray': pip install 'kalmanbc[ray]' "
+            f"(ray[tune]>=2.9); it is not installed ({exc})"
+        ) from None
+    return ray_tune
+
+
+def _ray_trainable(config: Mapping[str, Any]) -> dict[str, Any]:
+    _init_worker()
+    return run_trial(config["spec"])
+
+
+def _run_ray(specs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
+    """The same trials as Ray Tune trials (one CPU each, at most ``workers`` at a time).
+
+    Not exercised by the test suite unless ray is installed (it is an optional extra).
+    """
+    ray_tune = _import_ray()
+    tuner = ray_tune.Tuner(
+        ray_tune.with_resources(_ray_trainable, {"cpu": 1}),
+        param_space={"spec": ray_tune.grid_search(specs)},
+        tune_config=ray_tune.TuneConfig(max_concurrent_trials=workers),
+    )
+    grid = tuner.fit()
+    results = []
+    for r in grid:
+        if r.error is not None:
+            raise RuntimeError(f"Ray Tune trial {r.config['spec']['key']} failed: {r.error}")
+        results.append({k: r.metrics[k] for k in RESULT_KEYS})
+    return results
