@@ -153,7 +153,10 @@ def _gain(P: Tensor, H: Tensor, R: Tensor, eye: Tensor) -> _Gain:
     HP = H @ P
     S = _addmm(R, HP, H.mT) if R.dim() >= HP.dim() else HP @ H.mT + R
     L, info = torch.linalg.cholesky_ex(S)
-    K = torch.cholesky_solve(HP, L).mT  # K = P Hᵀ S⁻¹ = (S⁻¹ H P)ᵀ
+    # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (cholesky_solve would also
+    # synchronise to check for errors, which cholesky_ex has already reported).
+    W = torch.linalg.solve_triangular(L, HP, upper=False)
+    K = torch.linalg.solve_triangular(L.mT, W, upper=True).mT
     I_KH = _addmm(eye.expand(K.shape[:-2] + eye.shape), K, H, alpha=-1.0)
     KR = K @ R
     P_post = (
