@@ -454,9 +454,19 @@ def run_validation(
 
 def _dkf_row(n_cases: int, seed: int) -> dict[str, Any]:
     """The DKF with its vector field zeroed against the reference filter and filterpy."""
-    from kalmanbc.policies.dkf import dkf_regression_check
+    from kalmanbc.policies._regression import dkf_regression_check
 
-    return dkf_regression_check(n_cases=n_cases, seed=seed)
+    r = dkf_regression_check(n_cases=n_cases, seed=seed)
+    errs = {k.removeprefix("max_err_"): float(v) for k, v in r.items() if k.startswith("max_err_")}
+    return {
+        "what": "DKF (zeroed ODE field) vs reference and filterpy",
+        "cases": int(r["cases"]),
+        "tolerance": float(r["tolerance"]),
+        "max_error": errs,
+        "worst": max(errs.values()),
+        "worst_case": None,
+        "passed": bool(r["passed"]),
+    }
 
 
 def format_table(report: dict[str, Any]) -> str:
