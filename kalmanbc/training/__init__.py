@@ -2,10 +2,23 @@
 
 * :mod:`~kalmanbc.training.fit`: :func:`fit`, the behavioural-cloning loop with a resumable run
   directory; :class:`TrainConfig`; :func:`predict` (logits of a policy over windows).
+* :mod:`~kalmanbc.training.run`: :func:`train_bc` (dataset file -> split by episode -> policy
+  -> windows -> fit) and :func:`resume_bc` (continue a run from its directory alone).
 * :mod:`~kalmanbc.training.tune`: grid search over learning rate × hidden size × sequence length
   in parallel processes (or on Ray Tune), resumable.
 """
 
 from kalmanbc.training.fit import FitResult, TrainConfig, fit, load_checkpoint, predict
+from kalmanbc.training.run import resume_bc, train_bc
+from kalmanbc.training.tune import tune
 
-__all__ = ["FitResult", "TrainConfig", "fit", "load_checkpoint", "predict"]
+__all__ = [
+    "FitResult",
+    "TrainConfig",
+    "fit",
+    "load_checkpoint",
+    "predict",
+    "resume_bc",
+    "train_bc",
+    "tune",
+]
