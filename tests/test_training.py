@@ -624,7 +624,7 @@ def test_cli_tune_parallel_ranked_and_resumable(small_dataset, tmp_path, capsys)
     assert cfg["data"]["policy_args"]["window"] == 3 and cfg["train"]["patience"] is None
     # Running again with one more hidden size trains only the two new configurations.
     stamps = {k: (out / "trials" / k / "result.json").stat().st_mtime_ns for k in keys}
-    assert _cli(*common, "--hidden", "4,8,2") == 0
+    assert _cli(*common, "--hidden", "4,8,2", "--workers", "1") == 0
     again = json.loads(capsys.readouterr().out)
     assert set(again["trials"]) == keys | {"lr0.01_h2_L3", "lr0.03_h2_L3"}
     assert {k: again["trials"][k] for k in keys} == state["trials"]
