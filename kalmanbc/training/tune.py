@@ -324,9 +324,21 @@ def _import_ray() -> Any:
     return ray_tune
 
 
-def _ray_trainable(config: Mapping[str, Any]) -> dict[str, Any]:
+def _ray_trainable(config: Mapping[str, Any]) -> None:
+    import ray
+
     _init_worker()
-    return run_trial(config["spec"])
+    result = run_trial(config["spec"])
+    # Ray >= 2.41 reports from Tune functions with ray.tune.report; 2.9-2.40 with ray.train.report.
+    major, minor = (int(x) for x in ray.__version__.split(".")[:2])
+    if (major, minor) >= (2, 41):
+        from ray import tune as ray_tune
+
+        ray_tune.report(result)
+    else:
+        from ray import train as ray_train
+
+        ray_train.report(result)
 
 
 def _run_ray(specs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
