@@ -214,3 +214,20 @@ def test_rts_smoother_matches_filterpy_on_its_test_scenario():
     np.testing.assert_allclose(ours.P, Ps, rtol=1e-12, atol=1e-12)
     tor = torchkf.rts_smoother(torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0)), _t(F)[0])
     np.testing.assert_allclose(tor.x.numpy(), ours.x, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_smoother_with_singular_prior_covariance(module):
+    """Rank-deficient Q and P0 with a missing first observation: P⁻ is singular at step 1."""
+    F = np.eye(2)
+    Q = np.diag([1.0, 0.0])
+    P0 = np.diag([1.0, 0.0])
+    H, R = np.array([[1.0, 0.0]]), np.eye(1)
+    zs = np.array([[np.nan], [1.0], [0.5], [0.2]])
+    conv = _t if module is torchkf else (lambda *a: a)
+    r = module.kalman_filter(*conv(zs, F, H, Q, R, np.zeros(2), P0))
+    sm = module.rts_smoother(r, *conv(F))
+    x, P = np.asarray(sm.x), np.asarray(sm.P)
+    assert np.isfinite(x).all() and np.isfinite(P).all()
+    np.testing.assert_allclose(x[:, 1], 0.0)  # the unobservable, noiseless component stays at 0
+    np.testing.assert_allclose(x[-1], np.asarray(r.x)[-1])

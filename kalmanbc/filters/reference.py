@@ -327,12 +327,24 @@ def kalman_filter(
     )
 
 
+def _solve_psd(A: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """A⁻¹ b for symmetric PSD A; where A is singular, the minimum-norm solution A⁺ b.
+
+    A singular P⁻ (a rank-deficient Q and P0, say) leaves the smoother gain undetermined along
+    its null space; the pseudo-inverse gain is the standard choice there.
+    """
+    try:
+        return np.linalg.solve(A, b)
+    except np.linalg.LinAlgError:
+        return np.linalg.pinv(A, hermitian=True) @ b
+
+
 def rts_smoother(result: FilterResult, F: np.ndarray) -> SmootherResult:
     """Rauch-Tung-Striebel smoother over a :func:`kalman_filter` result.
 
     For k = T-1 down to 1, with F_{k+1} the transition into step k+1::
 
-        G_k  = P_k F_{k+1}ᵀ (P⁻_{k+1})⁻¹        (solved, never inverted)
+        G_k  = P_k F_{k+1}ᵀ (P⁻_{k+1})⁻¹        (solved; the pseudo-inverse where P⁻ is singular)
         xs_k = x_k + G_k (xs_{k+1} - x⁻_{k+1})
         Ps_k = P_k + G_k (Ps_{k+1} - P⁻_{k+1}) G_kᵀ   (symmetrised)
 
@@ -351,7 +363,7 @@ def rts_smoother(result: FilterResult, F: np.ndarray) -> SmootherResult:
         P = result.P[..., k, :, :]
         Pp = result.P_prior[..., k + 1, :, :]
         # P⁻ is symmetric, so Gᵀ = (P⁻)⁻¹ F P solves one linear system.
-        G = _mT(np.linalg.solve(Pp, Fk @ P))
+        G = _mT(_solve_psd(Pp, Fk @ P))
         xs[k] = result.x[..., k, :] + _mv(G, xs[k + 1] - result.x_prior[..., k + 1, :])
         Ps[k] = _sym(P + G @ (Ps[k + 1] - Pp) @ _mT(G))
         Gs[k] = G

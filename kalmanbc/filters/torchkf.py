@@ -366,6 +366,14 @@ def kalman_filter(
     )
 
 
+def _solve_psd(A: Tensor, b: Tensor) -> Tensor:
+    """A⁻¹ b for symmetric PSD A; where A is singular, the minimum-norm solution A⁺ b."""
+    X, info = torch.linalg.solve_ex(A, b)
+    if bool((info != 0).any()):
+        X = torch.where((info != 0)[..., None, None], torch.linalg.pinv(A, hermitian=True) @ b, X)
+    return X
+
+
 def rts_smoother(result: FilterResult, F: Tensor) -> SmootherResult:
     """Rauch-Tung-Striebel smoother; equations in ``reference.rts_smoother``."""
     T, n = result.x.shape[-2:]
@@ -378,7 +386,7 @@ def rts_smoother(result: FilterResult, F: Tensor) -> SmootherResult:
         Fk = _at(F, k + 1)
         P = result.P[..., k, :, :]
         Pp = result.P_prior[..., k + 1, :, :]
-        G = torch.linalg.solve(Pp, Fk @ P).mT  # P⁻ symmetric: Gᵀ = (P⁻)⁻¹ F P
+        G = _solve_psd(Pp, Fk @ P).mT  # P⁻ symmetric: Gᵀ = (P⁻)⁻¹ F P
         xs[k] = result.x[..., k, :] + _mv(G, xs[k + 1] - result.x_prior[..., k + 1, :])
         Ps[k] = _sym(P + G @ (Ps[k + 1] - Pp) @ G.mT)
         Gs[k] = G
