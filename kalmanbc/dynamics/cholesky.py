@@ -40,13 +40,14 @@ def _gather_index(r: int, diagonal: bool, device: torch.device) -> Tensor:
     idx = _INDEX_CACHE.get(key)
     if idx is None:
         p = num_params(r, diagonal)
-        zero = p  # position of the appended zero
-        idx = torch.full((r, r), zero, dtype=torch.long)
-        idx[range(r), range(r)] = torch.arange(r)
-        if not diagonal:
-            rows, cols = torch.tril_indices(r, r, offset=-1)
-            idx[rows, cols] = r + torch.arange(rows.numel())
-        idx = idx.reshape(-1).to(device)
+        # A normal tensor even when first built under inference_mode: it is reused with autograd.
+        with torch.inference_mode(False):
+            idx = torch.full((r, r), p, dtype=torch.long)  # p: the appended zero
+            idx[range(r), range(r)] = torch.arange(r)
+            if not diagonal:
+                rows, cols = torch.tril_indices(r, r, offset=-1)
+                idx[rows, cols] = r + torch.arange(rows.numel())
+            idx = idx.reshape(-1).to(device)
         _INDEX_CACHE[key] = idx
     return idx
 

@@ -226,7 +226,7 @@ class Policy(nn.Module):
             "config": self.config,
             "state_dict": {k: v.detach().cpu() for k, v in self.state_dict().items()},
             "kalmanbc_version": kalmanbc.__version__,
-            "torch_version": torch.__version__,
+            "torch_version": str(torch.__version__),
             "metadata": dict(metadata if metadata is not None else self.metadata),
         }
         atomic_save(path, lambda f: torch.save(blob, f))

@@ -7,11 +7,11 @@ z = o ∈ R^d::
     z_k = H x_k + v_k,               v_k ~ N(0, R(t_k))
     (x_0, P_0) the prior before the first real step;  t_k = k·dt, k = 0, 1, … over real steps
 
-F (initialised near the identity), H, B, x_0 and P_0 (Cholesky-parameterised, SPD) are learned;
-Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.CovarianceODE` (autonomous, or
-driven by the previous step's normalised innovation). A window of L observations is filtered by
-the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at every real
-step), and the last filtered state goes through a linear head::
+F (initialised near the identity, stable), H, B, x_0 and P_0 (Cholesky-parameterised, SPD) are
+learned; Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.CovarianceODE`
+(autonomous, or driven by the previous step's normalised innovation). A window of L observations
+is filtered by the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at
+every real step), and the last filtered state goes through a linear head::
 
     logits = W [x_L | log diag P_L | F x_L] + b        (the parts named in ``head_inputs``)
 
@@ -85,7 +85,7 @@ class DKFPolicy(Policy):
         p0_init: P_0 = p0_init·I at initialisation.
         control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
         head_inputs: which of ``("mean", "logvar", "prediction")`` feed the head.
-        f_init_scale: F = I + f_init_scale·N(0, 1) at initialisation.
+        f_init_scale: s in F = (1 - s) I + s G / √n, G ~ N(0, 1)ⁿˣⁿ, at initialisation.
         seed: seed of the initialisation.
     """
 
@@ -162,7 +162,10 @@ class DKFPolicy(Policy):
         self.ode = CovarianceODE(n, obs_dim, seed=seed + 1, **ode_args)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            self.F = nn.Parameter(torch.eye(n) + f_init_scale * torch.randn(n, n))
+            # Eigenvalues in the disc of centre 1 - s, radius ≈ s: near the identity and
+            # |λ| ≲ 1, so unobservable latent directions do not blow up P over long episodes.
+            self.F = nn.Parameter((1.0 - f_init_scale) * torch.eye(n)
+                                  + f_init_scale * torch.randn(n, n) / n**0.5)
             self.H = nn.Parameter(torch.randn(obs_dim, n) / n**0.5)
             self.x0 = nn.Parameter(torch.zeros(n))
             self.p0_theta = nn.Parameter(isotropic_params(n, float(p0_init), False,
