@@ -1,0 +1,157 @@
+"""The DKF policy: the exact filter it runs, its ODE time, gradients, streaming cache, stability."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kalmanbc.dynamics import CovarianceODE
+from kalmanbc.filters import reference
+from kalmanbc.policies import DKFPolicy, make_policy
+from kalmanbc.policies._regression import dkf_regression_check
+
+
+def test_zeroed_field_dkf_equals_reference_and_filterpy() -> None:
+    report = dkf_regression_check(n_cases=12, seed=1, max_length=40)
+    assert report["passed"], report
+    for key, value in report.items():
+        if key.startswith("max_err_"):
+            assert value <= 1e-10, (key, value)
+
+
+def test_regression_check_detects_a_non_zero_field(monkeypatch) -> None:
+    # Negative control: if the field is not zeroed, Q(t) ≠ Q(0) and the check must fail.
+    monkeypatch.setattr(CovarianceODE, "zero_vector_field_", lambda self: self)
+    report = dkf_regression_check(n_cases=12, seed=1, max_length=40)
+    assert not report["passed"]
+    assert report["max_err_P_reference"] > 1e-6
+
+
+def _random_window(B: int, L: int, m: int, seed: int):
+    g = torch.Generator().manual_seed(seed)
+    pads = torch.randint(0, L, (B,), generator=g)
+    pads[0] = 0
+    mask = torch.arange(L)[None] >= pads[:, None]
+    obs = torch.where(mask[..., None], torch.randn(B, L, m, generator=g, dtype=torch.float64), 0)
+    return obs, mask, pads
+
+
+def test_autonomous_window_uses_q_r_at_the_real_step_times() -> None:
+    """A live (random) field: step j of the real steps uses Q(j·dt), R(j·dt), whatever the
+    padding; checked against the numpy reference filter with time-varying Q, R."""
+    policy = make_policy("dkf", 3, 2, dt=0.2, latent_dim=4, zero_init=False, seed=2).double()
+    with torch.no_grad():
+        policy.ode.net[-1].weight.mul_(30.0)  # make Q(t) move visibly over the window
+        obs, mask, pads = _random_window(4, 9, 3, seed=3)
+        out = policy.filter_window(obs, mask)
+        Q, R = (a.numpy() for a in policy.ode.covariances(policy.ode.trajectory(9, 0.2)))
+        args = [a.detach().numpy() for a in (policy.F, policy.H, policy.x0, policy.P0())]
+    assert np.abs(Q[-1] - Q[0]).max() > 1e-3  # the field is live
+    for b in range(4):
+        T = 9 - int(pads[b])
+        ref = reference.kalman_filter(obs[b, int(pads[b]):].numpy(), args[0], args[1], Q[:T],
+                                      R[:T], args[2], args[3])
+        np.testing.assert_allclose(out.x[b, int(pads[b]):].numpy(), ref.x, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(out.P[b, int(pads[b]):].numpy(), ref.P, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(out.log_likelihoods[b, int(pads[b]):].numpy(),
+                                   ref.log_likelihoods, rtol=0, atol=1e-10)
+
+
+def test_innovation_window_is_driven_by_the_previous_normalised_innovation() -> None:
+    """The innovation mode against a numpy loop: reference predict/update, with θ advanced by
+    the ODE from c = L_S⁻¹ y of the previous update (c is only used from the second step)."""
+    policy = make_policy("dkf", 3, 2, dt=0.2, latent_dim=4, mode="innovation", zero_init=False,
+                         seed=4).double()
+    with torch.no_grad():
+        policy.ode.net[-1].weight.mul_(30.0)
+        obs, mask, pads = _random_window(3, 7, 3, seed=5)
+        out = policy.filter_window(obs, mask)
+        F, H, x0, P0 = (a.detach().numpy() for a in (policy.F, policy.H, policy.x0, policy.P0()))
+        for b in range(3):
+            x, P = x0, P0
+            theta = policy.ode.theta0.detach()
+            c = None
+            for k, i in enumerate(range(int(pads[b]), 7)):
+                if k > 0:
+                    theta = policy.ode.advance(theta, 0.2, c=c, t=(k - 1) * 0.2)
+                Q, R = (a.numpy() for a in policy.ode.covariances(theta))
+                x, P = reference.predict(x, P, F, Q)
+                up = reference.update(x, P, obs[b, i].numpy(), H, R)
+                x, P = up.x, up.P
+                Lc = np.linalg.cholesky(up.S)
+                c = torch.from_numpy(np.linalg.solve(Lc, up.y))
+                np.testing.assert_allclose(out.x[b, i].numpy(), x, rtol=0, atol=1e-11)
+                np.testing.assert_allclose(out.P[b, i].numpy(), P, rtol=0, atol=1e-11)
+                np.testing.assert_allclose(float(out.log_likelihoods[b, i]), up.log_likelihood,
+                                           rtol=0, atol=1e-10)
+
+
+@pytest.mark.parametrize("mode", ["autonomous", "innovation"])
+def test_gradients_reach_every_parameter(mode: str) -> None:
+    policy = make_policy("dkf", 4, 3, dt=0.02, latent_dim=5, mode=mode, zero_init=False,
+                         control=True, head_inputs=["mean", "logvar", "prediction"], seed=6)
+    g = torch.Generator().manual_seed(7)
+    obs = torch.randn(8, 6, 4, generator=g)
+    mask = torch.ones(8, 6, dtype=torch.bool)
+    mask[:3, :2] = False
+    prev = torch.randint(-1, 3, (8, 6), generator=g)
+    loss = torch.nn.functional.cross_entropy(policy(obs, mask, prev),
+                                             torch.randint(0, 3, (8,), generator=g))
+    loss.backward()
+    for name, p in policy.named_parameters():
+        assert p.grad is not None and torch.isfinite(p.grad).all(), name
+        assert float(p.grad.abs().max()) > 0, name
+
+
+def test_default_zero_init_still_trains_the_ode() -> None:
+    policy = make_policy("dkf", 4, 2, dt=0.02, latent_dim=4, seed=8)
+    obs = torch.randn(8, 5, 4)
+    loss = policy(obs, torch.ones(8, 5, dtype=torch.bool)).logsumexp(-1).sum()
+    loss.backward()
+    assert float(policy.ode.net[-1].weight.grad.abs().max()) > 0  # the way out of zero
+    assert float(policy.ode.theta0.grad.abs().max()) > 0
+
+
+def test_covariance_cache_follows_weight_updates() -> None:
+    """Without autograd the Q(t), R(t) grid is cached; an in-place weight update (an optimiser
+    step) must invalidate it."""
+    policy = make_policy("dkf", 4, 2, dt=0.02, latent_dim=4, zero_init=False, seed=9)
+    obs = torch.randn(3, 6, 4)
+    mask = torch.ones(3, 6, dtype=torch.bool)
+    with torch.no_grad():
+        before = policy(obs, mask)
+        policy.ode.theta0.add_(0.5)
+        policy.ode.net[-1].bias.add_(0.5)
+        after = policy(obs, mask)
+        clone = make_policy("dkf", 4, 2, dt=0.02, latent_dim=4, zero_init=False, seed=0)
+        clone.load_state_dict(policy.state_dict())
+        expected = clone(obs, mask)
+    assert float((after - before).abs().max()) > 1e-3
+    torch.testing.assert_close(after, expected, rtol=0, atol=0)
+    with torch.enable_grad():  # with autograd the grid is recomputed, equal to the cached one
+        torch.testing.assert_close(policy(obs, mask).detach(), expected, rtol=0, atol=1e-6)
+
+
+def test_long_streaming_stays_finite_in_float32() -> None:
+    """A 500-step episode (CartPole-v1's longest) at n=32: default initialisation is stable."""
+    policy = make_policy("dkf", 4, 2, dt=0.02, latent_dim=32, seed=10)
+    g = torch.Generator().manual_seed(10)
+    with torch.inference_mode():
+        policy.reset(8)
+        for _ in range(500):
+            logits = policy.step(torch.randn(8, 4, generator=g))
+        P = policy._state["P"]
+    assert torch.isfinite(logits).all()
+    assert float(torch.linalg.eigvalsh(P[0].double()).min()) > 0
+
+
+def test_dkf_specific_bad_arguments() -> None:
+    with pytest.raises(ValueError, match="head_inputs: expected distinct names"):
+        make_policy("dkf", 4, 2, dt=0.02, head_inputs=["mean", "mean"])
+    with pytest.raises(ValueError, match="latent_dim: expected a positive int"):
+        make_policy("dkf", 4, 2, dt=0.02, latent_dim=0)
+    with pytest.raises(ValueError, match="mode: expected one of"):
+        make_policy("dkf", 4, 2, dt=0.02, mode="adaptive")
+    with pytest.raises(ValueError, match="dt: expected the environment's time step"):
+        DKFPolicy(4, 2, dt=-0.1)
