@@ -1,0 +1,135 @@
+"""Speed of the FF, LSTM and DKF policies: training pass and streaming step.
+
+For CartPole's dimensions (obs 4, 2 actions), windows of L=16 and a batch of 256, at hidden /
+latent size n = 16 and 64, measured in one run:
+
+- ``fwd_bwd_ms``: one forward + backward pass (cross-entropy on random actions) of a full window
+  batch, median over repeats;
+- ``stream_step_ms``: one ``policy.step`` for 1,000 environments under ``torch.inference_mode``,
+  median over a 200-step episode (so the DKF's covariance cache and the LSTM state are warm);
+- ``dkf_over_lstm``: the DKF's figures over the LSTM's at the same n.
+
+The DKF runs with its defaults (autonomous ODE, rk4, one step per dt = 0.02 s, full covariances)
+and, separately, in the innovation-driven mode. Targets at n = 16: DKF fwd+bwd ≤ 5× LSTM's; a
+streaming DKF step < 1 ms for 1,000 environments.
+
+    python benchmarks/policy_speed.py --json [--threads 1] [--repeats 30]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+import kalmanbc
+from kalmanbc.policies import make_policy
+
+OBS_DIM, N_ACTIONS, WINDOW, BATCH, ENVS = 4, 2, 16, 256, 1000
+
+
+def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 3) -> float:
+    for _ in range(warmup):
+        fn()
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def _policies(n: int) -> dict[str, Any]:
+    return {
+        "ff": make_policy("ff", OBS_DIM, N_ACTIONS, seed=0),
+        "lstm": make_policy("lstm", OBS_DIM, N_ACTIONS, hidden=n, window=WINDOW, seed=0),
+        "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n, window=WINDOW,
+                           seed=0),
+        "dkf_innovation": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n,
+                                      window=WINDOW, mode="innovation", seed=0),
+    }
+
+
+def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(BATCH, WINDOW, OBS_DIM, generator=g)
+    mask = torch.ones(BATCH, WINDOW, dtype=torch.bool)
+    action = torch.randint(0, N_ACTIONS, (BATCH,), generator=g)
+    stream_obs = torch.randn(200, ENVS, OBS_DIM, generator=g)
+    out: dict[str, dict[str, float]] = {}
+    for name, policy in _policies(n).items():
+
+        def train_pass(policy=policy) -> None:
+            policy.zero_grad(set_to_none=True)
+            loss = torch.nn.functional.cross_entropy(policy(obs, mask), action)
+            loss.backward()
+
+        fwd_bwd = _median_ms(train_pass, repeats)
+        step_times = []
+        with torch.inference_mode():
+            policy.reset(ENVS)
+            for k in range(stream_obs.shape[0]):
+                t0 = time.perf_counter()
+                policy.step(stream_obs[k])
+                step_times.append(time.perf_counter() - t0)
+        out[name] = {
+            "fwd_bwd_ms": fwd_bwd,
+            # The first steps fill caches; the median is the steady state.
+            "stream_step_ms": 1e3 * statistics.median(step_times[5:]),
+        }
+    for key in ("dkf", "dkf_innovation"):
+        out[key]["fwd_bwd_over_lstm"] = out[key]["fwd_bwd_ms"] / out["lstm"]["fwd_bwd_ms"]
+        out[key]["stream_step_over_lstm"] = (out[key]["stream_step_ms"]
+                                             / out["lstm"]["stream_step_ms"])
+    return out
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--json", action="store_true", help="print one JSON object")
+    parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1)")
+    parser.add_argument("--repeats", type=int, default=30, help="timed fwd+bwd passes (30)")
+    parser.add_argument("--sizes", type=int, nargs="+", default=[16, 64], help="n (16 64)")
+    args = parser.parse_args()
+    torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    results = {str(n): measure(n, args.repeats) for n in args.sizes}
+    at16 = results.get("16")
+    report = {
+        "benchmark": "policy_speed",
+        "kalmanbc_version": kalmanbc.__version__,
+        "torch_version": str(torch.__version__),
+        "python": platform.python_version(),
+        "machine": platform.machine(),
+        "threads": args.threads,
+        "obs_dim": OBS_DIM, "n_actions": N_ACTIONS, "window": WINDOW, "batch": BATCH,
+        "stream_envs": ENVS,
+        "results": results,
+        "targets": None if at16 is None else {
+            "dkf_fwd_bwd_over_lstm_at_16": {"value": at16["dkf"]["fwd_bwd_over_lstm"],
+                                            "target": 5.0,
+                                            "met": at16["dkf"]["fwd_bwd_over_lstm"] <= 5.0},
+            "dkf_stream_step_ms_at_16": {"value": at16["dkf"]["stream_step_ms"], "target": 1.0,
+                                         "met": at16["dkf"]["stream_step_ms"] < 1.0},
+        },
+    }
+    if args.json:
+        print(json.dumps(report, indent=2))
+        return
+    for n, res in results.items():
+        for name, r in res.items():
+            extra = "".join(f"  {k}={v:.2f}" for k, v in r.items() if k.endswith("over_lstm"))
+            print(f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms   stream step "
+                  f"{r['stream_step_ms']:7.3f} ms{extra}")
+    if report["targets"]:
+        print(json.dumps(report["targets"]))
+
+
+if __name__ == "__main__":
+    main()
