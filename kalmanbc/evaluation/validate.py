@@ -195,7 +195,7 @@ def _at(a: np.ndarray, t: int, time_varying: bool) -> np.ndarray:
     return a[t] if time_varying else a
 
 
-def run_filterpy(s: System) -> dict[str, np.ndarray]:
+def run_filterpy(s: System, smoother: bool = True) -> dict[str, np.ndarray]:
     """filterpy's KalmanFilter: the predict/update loop, batch_filter and rts_smoother."""
     from filterpy.kalman import KalmanFilter
 
@@ -235,6 +235,8 @@ def run_filterpy(s: System) -> dict[str, np.ndarray]:
         kw |= {"Bs": seq(s.B), "us": [u[:, None] for u in s.us]}
     means, covs, _, _ = kf2.batch_filter(zl, **kw)
     res["batch_x"], res["batch_P"] = means[..., 0], covs
+    if not smoother:  # filterpy inverts P⁻, which fails where it is singular
+        return res
     if s.B is None:
         xs, Ps, _, _ = kf2.rts_smoother(means, covs, Fs=seq(s.F), Qs=seq(s.Q))
         res["smoothed_x"], res["smoothed_P"] = xs[..., 0], Ps
@@ -408,8 +410,8 @@ def run_validation(
         for tag in s.tags:
             tags[tag] = tags.get(tag, 0) + 1
         ours = _run_ours(s)
-        fp = run_filterpy(s)
         cond_S, cond_Pp = max_cond_S(s, ours), float(np.linalg.cond(ours["P_prior"]).max())
+        fp = run_filterpy(s, smoother=cond_Pp < ILL_SMOOTHER_LIMIT)
         worst_cond = max(worst_cond, cond_S)
         well_S, well_Pp = cond_S < WELL_CONDITIONED, cond_Pp < WELL_CONDITIONED
         errs = {k: _rel(ours[k], fp[k]) for k in _FILTER_KEYS}
