@@ -6,8 +6,15 @@ latent size n = 16 and 64, measured in one run:
 - ``fwd_bwd_ms``: one forward + backward pass (cross-entropy on random actions) of a full window
   batch, median over repeats;
 - ``stream_step_ms``: one ``policy.step`` for 1,000 environments under ``torch.inference_mode``,
-  median over a 200-step episode (so the DKF's covariance cache and the LSTM state are warm);
-- ``dkf_over_lstm``: the DKF's figures over the LSTM's at the same n.
+  median over steps 5-99 of a 200-step stream, every environment at the same step (as when
+  1,000 episodes start together); ``stream_step_desync_ms``: the median over steps 101-199,
+  after every other environment was restarted at step 100 (``reset_where``), so episodes are
+  at different steps;
+- ``*_over_lstm``: the DKF's figures over the LSTM's at the same n.
+
+Each figure is given as wall-clock time (``*_ms``) and as CPU time of the measuring thread
+(``*_cpu_ms``, ``time.thread_time``); on a shared machine the CPU time is the steadier of the two
+(waiting for a core is not counted). The targets are judged on wall-clock time.
 
 The DKF runs with its defaults (autonomous ODE, rk4, one step per dt = 0.02 s, full covariances)
 and, separately, in the innovation-driven mode. Targets at n = 16: DKF fwd+bwd ≤ 5× LSTM's; a
@@ -34,15 +41,17 @@ from kalmanbc.policies import make_policy
 OBS_DIM, N_ACTIONS, WINDOW, BATCH, ENVS = 4, 2, 16, 256, 1000
 
 
-def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 3) -> float:
+def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 3) -> tuple[float, float]:
+    """Median wall-clock and median CPU (this thread's) time of ``fn()``, in ms."""
     for _ in range(warmup):
         fn()
-    times = []
+    wall, cpu = [], []
     for _ in range(repeats):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.thread_time() - c0)
+    return 1e3 * statistics.median(wall), 1e3 * statistics.median(cpu)
 
 
 def _policies(n: int) -> dict[str, Any]:
@@ -70,23 +79,34 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
             loss = torch.nn.functional.cross_entropy(policy(obs, mask), action)
             loss.backward()
 
-        fwd_bwd = _median_ms(train_pass, repeats)
-        step_times = []
+        fwd_bwd, fwd_bwd_cpu = _median_ms(train_pass, repeats)
+        wall, cpu = [], []
+        half = torch.arange(ENVS) % 2 == 0
         with torch.inference_mode():
             policy.reset(ENVS)
             for k in range(stream_obs.shape[0]):
-                t0 = time.perf_counter()
+                if k == stream_obs.shape[0] // 2:
+                    # Restart every other environment: from here on the episodes are at
+                    # different steps (the DKF's covariances are then per environment).
+                    policy.reset_where(half)
+                t0, c0 = time.perf_counter(), time.thread_time()
                 policy.step(stream_obs[k])
-                step_times.append(time.perf_counter() - t0)
+                wall.append(time.perf_counter() - t0)
+                cpu.append(time.thread_time() - c0)
+        mid = stream_obs.shape[0] // 2
         out[name] = {
             "fwd_bwd_ms": fwd_bwd,
+            "fwd_bwd_cpu_ms": fwd_bwd_cpu,
             # The first steps fill caches; the median is the steady state.
-            "stream_step_ms": 1e3 * statistics.median(step_times[5:]),
+            "stream_step_ms": 1e3 * statistics.median(wall[5:mid]),
+            "stream_step_cpu_ms": 1e3 * statistics.median(cpu[5:mid]),
+            "stream_step_desync_ms": 1e3 * statistics.median(wall[mid + 1 :]),
         }
     for key in ("dkf", "dkf_innovation"):
-        out[key]["fwd_bwd_over_lstm"] = out[key]["fwd_bwd_ms"] / out["lstm"]["fwd_bwd_ms"]
-        out[key]["stream_step_over_lstm"] = (out[key]["stream_step_ms"]
-                                             / out["lstm"]["stream_step_ms"])
+        for fig in ("fwd_bwd_ms", "fwd_bwd_cpu_ms", "stream_step_ms", "stream_step_cpu_ms",
+                    "stream_step_desync_ms"):
+            ratio = fig.replace("_ms", "_over_lstm")
+            out[key][ratio] = out[key][fig] / out["lstm"][fig]
     return out
 
 
@@ -125,8 +145,10 @@ def main() -> None:
     for n, res in results.items():
         for name, r in res.items():
             extra = "".join(f"  {k}={v:.2f}" for k, v in r.items() if k.endswith("over_lstm"))
-            print(f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms   stream step "
-                  f"{r['stream_step_ms']:7.3f} ms{extra}")
+            print(f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms "
+                  f"(cpu {r['fwd_bwd_cpu_ms']:8.2f})  stream step {r['stream_step_ms']:7.3f} ms "
+                  f"(cpu {r['stream_step_cpu_ms']:7.3f}, desynced "
+                  f"{r['stream_step_desync_ms']:7.3f}){extra}")
     if report["targets"]:
         print(json.dumps(report["targets"]))
 

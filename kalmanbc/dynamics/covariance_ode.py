@@ -43,6 +43,7 @@ from __future__ import annotations
 from collections.abc import Callable
 
 import torch
+import torch.nn.functional as nnf
 from torch import Tensor, nn
 from torchdiffeq import odeint
 from torchdiffeq._impl.odeint import SOLVERS
@@ -55,6 +56,9 @@ ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "relu": nn.ReLU,
     "silu": nn.SiLU,
     "softplus": nn.Softplus,
+}
+_ACTIVATION_FNS: dict[str, Callable[[Tensor], Tensor]] = {
+    "tanh": torch.tanh, "relu": torch.relu, "silu": nnf.silu, "softplus": nnf.softplus,
 }
 # Methods whose step is fixed: "step_size" applies, tolerances do not.
 FIXED_STEP_METHODS = (
@@ -160,6 +164,7 @@ class CovarianceODE(nn.Module):
                     f"got step_size={step_size!r} with method={method!r}"
                 )
         self.mode = mode
+        self._activation = _ACTIVATION_FNS[activation]
         self.diagonal = bool(diagonal)
         self.time_input = bool(time_input)
         self.method = method
@@ -220,7 +225,12 @@ class CovarianceODE(nn.Module):
             tt = torch.as_tensor(t, dtype=theta.dtype, device=theta.device)
             parts.append(tt.reshape(*tt.shape, 1).expand(*theta.shape[:-1], 1))
         h = parts[0] if len(parts) == 1 else torch.cat(parts, dim=-1)
-        dtheta = self.net(h)
+        # The layers called functionally: this runs 4 times per solver step on tiny tensors, so
+        # the nn.Module call overhead is a visible share of the DKF's training step.
+        for layer in self.net:
+            h = nnf.linear(h, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else (
+                self._activation(h))
+        dtheta = h
         if self.relaxation:
             dtheta = dtheta - self.relaxation * (theta - self.theta0)
         return dtheta

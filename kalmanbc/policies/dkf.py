@@ -259,12 +259,13 @@ class DKFPolicy(Policy):
             lls.append(up.log_likelihood)
         return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
 
-    def _head(self, x: Tensor, P: Tensor) -> Tensor:
+    def _head(self, x: Tensor, P: Tensor | None) -> Tensor:
         parts = []
         for name in self.head_inputs:
             if name == "mean":
                 parts.append(x)
             elif name == "logvar":
+                assert P is not None
                 parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)))
             else:  # one-step prediction F x
                 parts.append(x @ self.F.mT)
@@ -278,7 +279,12 @@ class DKFPolicy(Policy):
         run = self._run(obs, mask, prev_action)
         rows = torch.arange(obs.shape[0], device=obs.device)
         last = run.lengths - 1
-        return self._head(run.x[rows, last], run.P[rows, last])
+        P_last = None
+        if "logvar" in self.head_inputs:
+            # A covariance shared by the batch (autonomous mode) is an expanded view: gather
+            # from its (T, n, n) base, so that the backward pass does not fill (B, T, n, n).
+            P_last = run.P[0][last] if run.P.stride(0) == 0 else run.P[rows, last]
+        return self._head(run.x[rows, last], P_last)
 
     def filter_window(
         self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
