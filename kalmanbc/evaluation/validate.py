@@ -12,10 +12,11 @@ the innovation covariance is well conditioned (cond(S) < 1e4) and 1e-6 where it 
 inverts S, we solve, so round-off differs in proportion to cond(S)); torch float64 vs reference
 1e-10 where cond(S) < 1e4 and 1e-6 where not (two LAPACK builds' Cholesky factors differ in
 round-off in proportion to cond(S), as filterpy's inverse does); torch float32 vs reference 1e-4
-(on well-conditioned cases: float32 cannot hold an R of condition 1e8). Smoother rows are split by
-cond(P⁻) instead, since the smoother solves with P⁻; above cond(P⁻) = 1e8 its gain is not
-determined in float64 and the case is counted as skipped. ``torch.autograd.gradcheck`` is run
-in float64 with respect to F, H, Q, R, x0, P0.
+(on well-conditioned cases: float32 cannot hold an R of condition 1e8), times max(1, D/100)
+for a system of dynamic range D = max|z|/sqrt(λmin(S)) (see :func:`dynamic_range`). Smoother
+rows are split by cond(P⁻) instead, since the smoother solves with P⁻; above cond(P⁻) = 1e8
+its gain is not determined in float64 and the case is counted as skipped.
+``torch.autograd.gradcheck`` is run in float64 with respect to F, H, Q, R, x0, P0.
 """
 
 from __future__ import annotations
@@ -89,7 +90,10 @@ def random_system(rng: np.random.Generator, max_length: int, index: int) -> Syst
     cond_R = 10 ** rng.uniform(4, 8) if ill else 10 ** rng.uniform(0, 2)
     singular = rng.random() < 0.2 and n > 1
     Qrank = int(rng.integers(1, n)) if singular else None
-    scale_q = 10 ** rng.uniform(-3, 0)
+    # An ill-conditioned R only makes S = H P Hᵀ + R ill-conditioned when H P Hᵀ is small beside
+    # it: in half of those systems the process noise and prior are tiny.
+    tiny = ill and rng.random() < 0.5
+    scale_q = 10 ** rng.uniform(-9, -6) if tiny else 10 ** rng.uniform(-3, 0)
     scale_r = 10 ** rng.uniform(-2, 1)
 
     def draw_FHQR() -> tuple[np.ndarray, ...]:
@@ -116,7 +120,7 @@ def random_system(rng: np.random.Generator, max_length: int, index: int) -> Syst
         B = rng.standard_normal((T, n, k)) if time_varying else rng.standard_normal((n, k))
         us = rng.standard_normal((T, k))
     x0 = rng.standard_normal(n)
-    P0 = _spd(rng, n, 10.0, Qrank if rng.random() < 0.5 else None)
+    P0 = _spd(rng, n, 10.0, Qrank if rng.random() < 0.5 else None) * (scale_q if tiny else 1.0)
     # Simulate observations from the model itself, so the filter is in its operating regime.
     xs = np.empty((T, n))
     x = x0 + np.linalg.cholesky(P0 + 1e-12 * np.eye(n)) @ rng.standard_normal(n)
@@ -288,6 +292,19 @@ def _run_torch(s: System, dtype: torch.dtype) -> dict[str, np.ndarray]:
     return {**out, "smoothed_x": sm.x.numpy(), "smoothed_P": sm.P.numpy()}
 
 
+def dynamic_range(s: System, ours: dict[str, np.ndarray]) -> float:
+    """D = max|z| / sqrt(min eigenvalue of S): how far float32 must resolve an innovation.
+
+    The innovation y = z - H x⁻ is a difference of numbers of size |z|; in float32 it carries an
+    error of about eps32·|z|, so the normalised innovation S^(-1/2) y, and with it the NIS and the
+    log-likelihood, carry one of about eps32·D. Up to D = 100 the float32 tolerance is 1e-4;
+    beyond, it grows in proportion to D.
+    """
+    S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
+    lam = float(np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2)))[..., 0].min())
+    return float(np.nanmax(np.abs(s.zs), initial=0.0)) / np.sqrt(max(lam, 1e-300))
+
+
 def max_cond_S(s: System, ours: dict[str, np.ndarray]) -> float:
     """The largest condition number of the innovation covariance S_k over the sequence."""
     S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
@@ -300,27 +317,37 @@ _TORCH_FILTER_KEYS = (*_FILTER_KEYS, "nis", "log_likelihood")
 
 
 class _Comparison:
+    """One row of the report: the largest errors over its cases, against a tolerance.
+
+    ``add(..., scale=s)`` gives a case the tolerance ``tol·s`` (used for float32, whose round-off
+    grows with a system's dynamic range); the verdict is on the largest error/scale.
+    """
+
     def __init__(self, tol: float, what: str) -> None:
         self.tol, self.what = tol, what
         self.cases = 0
         self.max_error: dict[str, float] = {}
         self.worst_case: str | None = None
         self._worst = -1.0
+        self._worst_scaled = 0.0
 
-    def add(self, case: str, errors: dict[str, float]) -> None:
+    def add(self, case: str, errors: dict[str, float], scale: float = 1.0) -> None:
         self.cases += 1
         for k, v in errors.items():
             self.max_error[k] = max(self.max_error.get(k, 0.0), v)
-        if max(errors.values()) > self._worst:
-            self._worst, self.worst_case = max(errors.values()), case
+        worst = max(errors.values())
+        self._worst_scaled = max(self._worst_scaled, worst / scale)
+        if worst > self._worst:
+            self._worst, self.worst_case = worst, case
 
     def report(self) -> dict[str, Any]:
         worst = max(self.max_error.values(), default=0.0)
         return {
             "what": self.what, "cases": self.cases, "tolerance": self.tol,
             "max_error": self.max_error, "worst": worst, "worst_case": self.worst_case,
+            "worst_over_case_tolerance": self._worst_scaled / self.tol,
             # A row with no cases (say, no ill-conditioned system drawn) has nothing to fail.
-            "passed": bool(worst <= self.tol),
+            "passed": bool(self._worst_scaled <= self.tol),
         }  # fmt: skip
 
 
@@ -398,7 +425,9 @@ def run_validation(
         "torch64_smoother_vs_reference": C(
             TOL_TORCH64, "smoother: torch float64 vs reference, cond(P⁻)<1e4"
         ),
-        "torch32_vs_reference": C(TOL_TORCH32, "filter: torch float32 vs reference, cond(S)<1e4"),
+        "torch32_vs_reference": C(
+            TOL_TORCH32, "filter: torch float32 vs reference, cond(S)<1e4, tol·max(1, D/100)"
+        ),
         "torch32_smoother_vs_reference": C(
             TOL_TORCH32, "smoother: torch float32 vs reference, cond(P⁻)<1e4"
         ),
@@ -434,7 +463,7 @@ def run_validation(
         if well_S:
             tor = _run_torch(s, torch.float32)
             errs = {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
-            rows["torch32_vs_reference"].add(s.name, errs)
+            rows["torch32_vs_reference"].add(s.name, errs, max(1.0, dynamic_range(s, ours) / 100))
             if well_Pp:
                 errs = {k: _rel(tor[k], ours[k]) for k in _SMOOTHER_KEYS}
                 rows["torch32_smoother_vs_reference"].add(s.name, errs)
@@ -478,18 +507,18 @@ def format_table(report: dict[str, Any]) -> str:
         f"{report['max_length']}; largest cond(S) {report['max_cond_S']:.3g})",
         "tags: " + ", ".join(f"{k} {v}" for k, v in sorted(report["tags"].items())),
         "",
-        f"{'comparison':<52} {'cases':>5} {'max error':>10} {'tolerance':>10}  result",
+        f"{'comparison':<70} {'cases':>5} {'max error':>10} {'tolerance':>10}  result",
     ]
     for c in report["comparisons"].values():
         worst = c.get("worst")
         err = "-" if worst is None else f"{worst:.2e}" if c["cases"] else "no cases"
         tol = "-" if c.get("tolerance") is None else f"{c['tolerance']:.0e}"
         lines.append(
-            f"{c['what'][:52]:<52} {c['cases']:>5} {err:>10} {tol:>10}  "
+            f"{c['what'][:70]:<70} {c['cases']:>5} {err:>10} {tol:>10}  "
             + ("pass" if c["passed"] else "FAIL")
         )
         for k, v in c.get("max_error", {}).items():
-            lines.append(f"    {k:<48} {'':>5} {v:>10.2e}")
+            lines.append(f"    {k:<66} {'':>5} {v:>10.2e}")
     lines.append("")
     lines.append("PASSED" if report["passed"] else "FAILED")
     return "\n".join(lines)

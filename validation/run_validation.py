@@ -1,0 +1,46 @@
+"""Run the full filterpy comparison and keep its report under validation/results/.
+
+    python validation/run_validation.py [--cases 500] [--max-length 1000] [--seed 0]
+
+Writes ``filterpy_validation.json`` (the report of ``kalmanbc validate --json``) and
+``filterpy_validation.txt`` (its table) atomically; exits non-zero if any comparison fails.
+The comparison itself lives in :mod:`kalmanbc.evaluation.validate`, so that ``kalmanbc validate``
+and this script are one piece of code.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import torch
+
+from kalmanbc._io import atomic_write_json, atomic_write_text
+from kalmanbc.evaluation.validate import format_table, run_validation
+
+HERE = Path(__file__).resolve().parent
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--cases", type=int, default=500)
+    p.add_argument("--max-length", type=int, default=1000)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=HERE / "results")
+    args = p.parse_args()
+    torch.set_num_threads(1)
+    t0 = time.perf_counter()
+    report = run_validation(args.cases, args.max_length, args.seed, progress=True)
+    report["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    atomic_write_json(args.out / "filterpy_validation.json", report)
+    table = format_table(report) + f"\n(wall time {report['wall_seconds']} s, 1 torch thread)\n"
+    atomic_write_text(args.out / "filterpy_validation.txt", table)
+    print(table)
+    return 0 if report["passed"] else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
