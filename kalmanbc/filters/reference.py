@@ -89,7 +89,7 @@ class SmootherResult(NamedTuple):
 
 
 def _mT(a: np.ndarray) -> np.ndarray:
-    return np.swapaxes(a, -1, -2)
+    return a.swapaxes(-1, -2)  # the method: np.swapaxes adds a dispatch layer per call
 
 
 def _sym(a: np.ndarray) -> np.ndarray:
