@@ -6,10 +6,12 @@ latent size n = 16 and 64, measured in one run:
 - ``fwd_bwd_ms``: one forward + backward pass (cross-entropy on random actions) of a full window
   batch, median over repeats;
 - ``stream_step_ms``: one ``policy.step`` for 1,000 environments under ``torch.inference_mode``,
-  median over steps 5-99 of a 200-step stream, every environment at the same step (as when
-  1,000 episodes start together); ``stream_step_desync_ms``: the median over steps 101-199,
-  after every other environment was restarted at step 100 (``reset_where``), so episodes are
-  at different steps;
+  median over steps 5-49 of a 100-step stream, every environment at the same step (as when
+  1,000 episodes start together); ``stream_step_desync_ms``: the median over steps 51-99,
+  after every other environment was restarted at step 50 (``reset_where``), so episodes are
+  at different steps; ``window_step_ms``: one step of the deployment default,
+  ``PolicyRunner(mode="window")`` (the forward pass on the sliding window of the last L=16
+  observations), for 1,000 environments, median over steps 3-23 (half restarted at step 12);
 - ``*_over_lstm``: the DKF's figures over the LSTM's at the same n.
 
 Each figure is given as wall-clock time (``*_ms``) and as CPU time of the measuring thread
@@ -36,7 +38,7 @@ from typing import Any
 import torch
 
 import kalmanbc
-from kalmanbc.policies import make_policy
+from kalmanbc.policies import PolicyRunner, make_policy
 
 OBS_DIM, N_ACTIONS, WINDOW, BATCH, ENVS = 4, 2, 16, 256, 1000
 
@@ -70,7 +72,7 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
     obs = torch.randn(BATCH, WINDOW, OBS_DIM, generator=g)
     mask = torch.ones(BATCH, WINDOW, dtype=torch.bool)
     action = torch.randint(0, N_ACTIONS, (BATCH,), generator=g)
-    stream_obs = torch.randn(200, ENVS, OBS_DIM, generator=g)
+    stream_obs = torch.randn(100, ENVS, OBS_DIM, generator=g)
     out: dict[str, dict[str, float]] = {}
     for name, policy in _policies(n).items():
 
@@ -79,7 +81,9 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
             loss = torch.nn.functional.cross_entropy(policy(obs, mask), action)
             loss.backward()
 
-        fwd_bwd, fwd_bwd_cpu = _median_ms(train_pass, repeats)
+        # The innovation mode is 10-300 times slower: fewer repeats keep the run short.
+        reps = max(3, repeats // 5) if name == "dkf_innovation" else repeats
+        fwd_bwd, fwd_bwd_cpu = _median_ms(train_pass, reps, warmup=1 if reps < repeats else 3)
         wall, cpu = [], []
         half = torch.arange(ENVS) % 2 == 0
         with torch.inference_mode():
@@ -94,6 +98,16 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
                 wall.append(time.perf_counter() - t0)
                 cpu.append(time.thread_time() - c0)
         mid = stream_obs.shape[0] // 2
+        # The deployment default: a sliding window of the last L observations (PolicyRunner).
+        runner = PolicyRunner(policy, mode="window", window=WINDOW)
+        runner.reset(ENVS)
+        win = []
+        for k in range(24):
+            if k == 12:
+                runner.reset_where(half)
+            t0 = time.perf_counter()
+            runner.logits(stream_obs[k])
+            win.append(time.perf_counter() - t0)
         out[name] = {
             "fwd_bwd_ms": fwd_bwd,
             "fwd_bwd_cpu_ms": fwd_bwd_cpu,
@@ -101,10 +115,11 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
             "stream_step_ms": 1e3 * statistics.median(wall[5:mid]),
             "stream_step_cpu_ms": 1e3 * statistics.median(cpu[5:mid]),
             "stream_step_desync_ms": 1e3 * statistics.median(wall[mid + 1 :]),
+            "window_step_ms": 1e3 * statistics.median(win[3:]),
         }
     for key in ("dkf", "dkf_innovation"):
         for fig in ("fwd_bwd_ms", "fwd_bwd_cpu_ms", "stream_step_ms", "stream_step_cpu_ms",
-                    "stream_step_desync_ms"):
+                    "stream_step_desync_ms", "window_step_ms"):
             ratio = fig.replace("_ms", "_over_lstm")
             out[key][ratio] = out[key][fig] / out["lstm"][fig]
     return out
@@ -148,7 +163,8 @@ def main() -> None:
             print(f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms "
                   f"(cpu {r['fwd_bwd_cpu_ms']:8.2f})  stream step {r['stream_step_ms']:7.3f} ms "
                   f"(cpu {r['stream_step_cpu_ms']:7.3f}, desynced "
-                  f"{r['stream_step_desync_ms']:7.3f}){extra}")
+                  f"{r['stream_step_desync_ms']:7.3f})  window step {r['window_step_ms']:7.3f} ms"
+                  f"{extra}")
     if report["targets"]:
         print(json.dumps(report["targets"]))
 
