@@ -13,7 +13,10 @@ learned; Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.Covari
 is filtered by the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at
 every real step), and the last filtered state goes through a linear head::
 
-    logits = W [x_L | log diag P_L | F x_L] + b        (the parts named in ``head_inputs``)
+    logits = W [x_L | log diag P_L | F x_L | z_L] + b        (the parts named in ``head_inputs``)
+
+where z_L is the window's last (current) observation: with ``"obs"`` the head sees the current
+measurement beside the filter's estimate of what it does not show.
 
 Padding. A padded step (mask False, at the front of a window) is neither predicted nor updated
 and does not advance ODE time: the filter starts from (x_0, P_0) at the window's first real step.
@@ -47,7 +50,7 @@ from kalmanbc.filters import torchkf
 from kalmanbc.policies.base import Policy, check_positive_int
 from kalmanbc.policies.lstm import shift_real_steps_first
 
-HEAD_INPUTS = ("mean", "logvar", "prediction")
+HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 
 
 class DKFWindow(NamedTuple):
@@ -84,7 +87,8 @@ class DKFPolicy(Policy):
             :class:`~kalmanbc.dynamics.CovarianceODE` (``ode_*`` are its hidden/depth/activation).
         p0_init: P_0 = p0_init·I at initialisation.
         control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
-        head_inputs: which of ``("mean", "logvar", "prediction")`` feed the head.
+        head_inputs: which of ``("mean", "logvar", "prediction", "obs")`` feed the head (x_L,
+            log diag P_L, F x_L, z_L).
         f_init_scale: s in F = (1 - s) I + s G / √n, G ~ N(0, 1)ⁿˣⁿ, at initialisation.
         seed: seed of the initialisation.
     """
@@ -171,7 +175,7 @@ class DKFPolicy(Policy):
             self.p0_theta = nn.Parameter(isotropic_params(n, float(p0_init), False,
                                                           self.min_eigenvalue))
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
-            features = n * len(self.head_inputs)
+            features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
             self.head = nn.Linear(features, n_actions)
         self._grid_cache: dict[str, Any] | None = None
 
@@ -259,7 +263,7 @@ class DKFPolicy(Policy):
             lls.append(up.log_likelihood)
         return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
 
-    def _head(self, x: Tensor, P: Tensor | None) -> Tensor:
+    def _head(self, x: Tensor, P: Tensor | None, z: Tensor) -> Tensor:
         parts = []
         for name in self.head_inputs:
             if name == "mean":
@@ -267,8 +271,10 @@ class DKFPolicy(Policy):
             elif name == "logvar":
                 assert P is not None
                 parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)))
-            else:  # one-step prediction F x
+            elif name == "prediction":  # one-step prediction F x
                 parts.append(x @ self.F.mT)
+            else:  # the current observation z_L
+                parts.append(z.to(x.dtype))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, -1))
 
     def forward(
@@ -284,7 +290,7 @@ class DKFPolicy(Policy):
             # A covariance shared by the batch (autonomous mode) is an expanded view: gather
             # from its (T, n, n) base, so that the backward pass does not fill (B, T, n, n).
             P_last = run.P[0][last] if run.P.stride(0) == 0 else run.P[rows, last]
-        return self._head(run.x[rows, last], P_last)
+        return self._head(run.x[rows, last], P_last, obs[:, -1])  # the last step is real
 
     def filter_window(
         self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
@@ -353,4 +359,4 @@ class DKFPolicy(Policy):
             s["theta"] = theta
             s["c"] = normalised_innovation(up.y, up.S)
         s["x"], s["P"], s["steps"] = x, P, k + 1
-        return self._head(x, P)
+        return self._head(x, P, obs)
