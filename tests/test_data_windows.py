@@ -8,7 +8,7 @@ import torch
 from torch.utils.data import DataLoader
 
 from kalmanbc.data.dataset import synthetic_dataset
-from kalmanbc.data.windows import SlidingWindow, WindowDataset, split_episodes, window_mask
+from kalmanbc.data.windows import WindowDataset, split_episodes, window_mask
 
 
 def test_window_mask_is_the_left_padding_rule() -> None:
@@ -43,28 +43,6 @@ def test_windows_end_at_every_step_and_never_cross_episodes() -> None:
     o, m, a = w[5]
     torch.testing.assert_close(o, obs[5])
     assert bool(torch.equal(m, mask[5])) and int(a) == int(action[5])
-
-
-def test_sliding_window_matches_the_offline_windows() -> None:
-    ds = synthetic_dataset([7, 2, 5])
-    L = 3
-    offline_obs, offline_mask, _ = WindowDataset(ds, L).get_batch(np.arange(ds.n_transitions))
-    # Two slots play the three episodes like a vector env: slot 0 runs episodes 0 then 2.
-    sw = SlidingWindow(n_envs=2, length=L, obs_dim=3)
-    starts, lengths = ds.episode_starts, ds.episode_lengths
-    got = {}
-    for slot, eps in ((0, [0, 2]), (1, [1])):
-        for e in eps:
-            sw.reset_env(slot)
-            for k in range(lengths[e]):
-                i = starts[e] + k
-                win, m = sw.push(ds.obs[i : i + 1], [slot])
-                got[i] = (win[0], m[0])
-    for i in range(ds.n_transitions):
-        np.testing.assert_array_equal(got[i][0], offline_obs[i].numpy())
-        np.testing.assert_array_equal(got[i][1], offline_mask[i].numpy())
-    with pytest.raises(ValueError, match="obs must have shape"):
-        sw.push(np.zeros((2, 4)), [0, 1])
 
 
 def test_split_is_by_episode_and_windows_respect_it() -> None:

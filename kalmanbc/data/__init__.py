@@ -7,7 +7,7 @@
   per-episode seeds; ``evaluate_policy``.
 * :mod:`~kalmanbc.data.collect`: ``collect`` an expert's dataset.
 * :mod:`~kalmanbc.data.dataset`: the ``.npz`` format, ``load_dataset`` / ``save_dataset``.
-* :mod:`~kalmanbc.data.windows`: ``WindowDataset``, ``split_episodes``, ``SlidingWindow`` and
+* :mod:`~kalmanbc.data.windows`: ``WindowDataset``, ``split_episodes`` and
   the padding rule ``window_mask``.
 """
 
@@ -29,7 +29,7 @@ from kalmanbc.data.envs import (
 )
 from kalmanbc.data.experts import Expert, QNetwork, load_expert, train_until_solved
 from kalmanbc.data.rollout import VecPolicy, episode_seeds, evaluate_policy, run_episodes
-from kalmanbc.data.windows import SlidingWindow, WindowDataset, split_episodes, window_mask
+from kalmanbc.data.windows import WindowDataset, split_episodes, window_mask
 
 __all__ = [
     "CARTPOLE_VELOCITIES",
@@ -37,7 +37,6 @@ __all__ = [
     "Dataset",
     "Expert",
     "QNetwork",
-    "SlidingWindow",
     "VecPolicy",
     "WindowDataset",
     "collect",

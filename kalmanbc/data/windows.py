@@ -4,9 +4,10 @@ The padding rule, in ONE place (:func:`window_mask`): the window of length ``L``
 ``t`` of an episode (``t = 0`` at its first step) holds the steps ``t - L + 1, ..., t``;
 positions before the episode's start (step index < 0) are zeros with mask False. So the first
 ``L - 1`` steps of every episode are left-padded, the last position is always real, and a window
-never crosses an episode boundary. :class:`WindowDataset` (offline) and :class:`SlidingWindow`
-(one window per environment while rolling out) both build their masks with it, so training
-sees exactly what deployment sees.
+never crosses an episode boundary. :class:`WindowDataset` builds its masks with it;
+deployment (:class:`kalmanbc.policies.PolicyRunner`, a layer below, which cannot import this one)
+keeps a rolling window with the same rule, and a test holds the two equal, so training sees
+exactly what deployment sees.
 """
 
 from __future__ import annotations
@@ -126,45 +127,3 @@ class WindowDataset(TorchDataset):
     def __getitems__(self, indices: list[int]) -> list[tuple[torch.Tensor, ...]]:
         # DataLoader's batched fetch: one vectorised gather instead of B calls.
         return list(zip(*self.get_batch(indices), strict=True))
-
-
-class SlidingWindow:
-    """The last ``L`` observations of each of ``n_envs`` environments while rolling out.
-
-    ``reset_env(i)`` when an episode starts in slot ``i``; ``push(obs (n, d), env_indices (n,))``
-    appends each slot's newest observation and returns ``(obs (n, L, d) float32, mask (n, L)
-    bool)`` for those slots, padded by :func:`window_mask` exactly like :class:`WindowDataset`.
-    """
-
-    def __init__(self, n_envs: int, length: int, obs_dim: int) -> None:
-        if n_envs < 1 or length < 1 or obs_dim < 1:
-            raise ValueError(
-                f"n_envs, length and obs_dim must be >= 1, got {n_envs}, {length}, {obs_dim}"
-            )
-        self.length, self.obs_dim = int(length), int(obs_dim)
-        self._buf = np.zeros((n_envs, length, obs_dim), dtype=np.float32)
-        self._count = np.zeros(n_envs, dtype=np.int64)  # steps seen since the slot's reset
-
-    def reset_env(self, env_index: int) -> None:
-        self._buf[env_index] = 0.0
-        self._count[env_index] = 0
-
-    def push(
-        self, obs: np.ndarray, env_indices: Sequence[int] | np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
-        idx = (
-            np.arange(self._buf.shape[0])
-            if env_indices is None
-            else np.asarray(env_indices, dtype=np.int64)
-        )
-        obs = np.asarray(obs, dtype=np.float32)
-        if obs.shape != (idx.size, self.obs_dim):
-            raise ValueError(f"obs must have shape ({idx.size}, {self.obs_dim}), got {obs.shape}")
-        buf = self._buf[idx]
-        buf[:, :-1] = buf[:, 1:]
-        buf[:, -1] = obs
-        self._buf[idx] = buf
-        t = self._count[idx]
-        self._count[idx] = t + 1
-        mask = window_mask(t, self.length)
-        return buf * mask[:, :, None], mask
