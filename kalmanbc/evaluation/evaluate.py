@@ -1,0 +1,234 @@
+"""Evaluate a trained policy offline (test dataset) and online (environment): ``kalmanbc evaluate``.
+
+Offline. The policy predicts the expert's action at every step of the test episodes, from windows
+of its training context length L cut and padded exactly as in training
+(:class:`kalmanbc.data.WindowDataset`; with the previous actions for a policy with a control
+input), through :func:`kalmanbc.training.predict`. The report (:func:`kalmanbc.evaluation.metrics.
+offline_report`) gives accuracy, ECE (15 equal-width bins ``(lo, hi]`` of the top-1 confidence),
+NLL, Brier score and the AUROC of the top-1 confidence, raw and after temperature scaling: one
+temperature ``T* = argmin_T NLL(z / T)`` fitted on the run's VALIDATION episodes (the training
+dataset's episodes that training held out), never on the test set.
+
+Online. :func:`kalmanbc.evaluation.online.evaluate_online` in the environment and wrappers of the
+training data (read from the dataset's metadata).
+
+A target is a run directory (``kalmanbc train``'s output: ``best.pt`` is evaluated, the validation
+episodes come from its ``config.json``) or a policy file (``best.pt``/``last.pt``; its run directory
+is found through the file's metadata when it still exists, otherwise pass ``val_dataset``, whose
+episodes all serve for the temperature).
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kalmanbc.data import Dataset, WindowDataset, load_dataset
+from kalmanbc.evaluation.metrics import (
+    fit_temperature,
+    negative_log_likelihood,
+    offline_report,
+    plot_reliability_diagram,
+)
+from kalmanbc.evaluation.online import (
+    DEFAULT_EPISODES,
+    DEFAULT_SEED,
+    environment_of,
+    evaluate_online,
+)
+from kalmanbc.policies import Policy, load_policy
+
+
+@dataclass
+class Target:
+    """What :func:`resolve_target` found: the policy file, its run directory and the training
+    dataset with the validation episode ids (``None`` where unknown)."""
+
+    policy_path: Path
+    run_dir: Path | None
+    train_dataset: Path | None
+    val_episodes: list[int] | None
+
+
+def resolve_target(target: str | Path) -> Target:
+    """A run directory (holding ``best.pt`` and ``config.json``) or a policy file."""
+    path = Path(target)
+    if path.is_dir():
+        policy_path = path / "best.pt"
+        if not policy_path.is_file():
+            raise FileNotFoundError(
+                f"target {path} is a directory without best.pt: not a kalmanbc training run"
+            )
+        run_dir: Path | None = path
+    elif path.is_file():
+        policy_path = path
+        from kalmanbc.policies import read_policy_file
+
+        meta = read_policy_file(path).get("metadata") or {}
+        rd = meta.get("run_dir")
+        run_dir = Path(rd) if rd and (Path(rd) / "config.json").is_file() else None
+        if run_dir is None and (path.parent / "config.json").is_file():
+            run_dir = path.parent
+    else:
+        raise FileNotFoundError(f"target {path}: no such run directory or policy file")
+    train_dataset, val_episodes = None, None
+    if run_dir is not None:
+        data = json.loads((run_dir / "config.json").read_text()).get("data") or {}
+        if data.get("dataset"):
+            train_dataset = Path(data["dataset"])
+            val_episodes = [int(e) for e in data.get("val_episode_ids") or []] or None
+    return Target(policy_path, run_dir, train_dataset, val_episodes)
+
+
+def window_logits(
+    policy: Policy, ds: Dataset, episodes: Sequence[int] | np.ndarray | None = None
+) -> tuple[np.ndarray, np.ndarray]:
+    """Logits ``(N, A)`` and expert actions ``(N,)`` at every step of ``episodes`` (default all)
+    of ``ds``, from windows of the policy's context length padded as in training."""
+    from kalmanbc.training import predict
+
+    if ds.obs_dim != policy.obs_dim:
+        raise ValueError(
+            f"dataset has obs_dim {ds.obs_dim}, the policy expects obs_dim {policy.obs_dim}"
+        )
+    windows = WindowDataset(
+        ds,
+        int(policy.context_length),
+        episodes=episodes,
+        prev_action=bool(policy.uses_prev_action),
+    )
+    logits, labels = predict(policy, windows)
+    return logits.double().numpy(), labels.numpy()
+
+
+def evaluate_offline(
+    policy: Policy,
+    test: Dataset,
+    val: Dataset,
+    val_episodes: Sequence[int] | np.ndarray | None = None,
+    reliability_png: str | Path | None = None,
+    title: str | None = None,
+) -> dict[str, Any]:
+    """Offline report of ``policy`` on every step of ``test``; temperature fitted on the
+    ``val_episodes`` of ``val`` (default: all of them). Writes the reliability diagram (raw and
+    temperature-scaled panels) to ``reliability_png`` if given."""
+    if test.n_actions != policy.n_actions:
+        raise ValueError(
+            f"test dataset has {test.n_actions} actions, the policy {policy.n_actions}"
+        )
+    val_z, val_y = window_logits(policy, val, val_episodes)
+    temperature = fit_temperature(val_z, val_y)
+    z, y = window_logits(policy, test)
+    report = offline_report(z, y, temperature=temperature)
+    report["validation"] = {
+        "n": len(val_y),
+        "episodes": int(val.n_episodes if val_episodes is None else len(val_episodes)),
+        "nll_raw": negative_log_likelihood(val_z, val_y),
+        "nll_scaled": negative_log_likelihood(val_z / temperature, val_y),
+    }
+    if reliability_png is not None:
+        plot_reliability_diagram(
+            reliability_png,
+            {
+                "raw": report["raw"]["reliability"],
+                f"T = {temperature:.3f}": report["scaled"]["reliability"],
+            },
+            title=title,
+        )
+        report["reliability_png"] = str(reliability_png)
+    return report
+
+
+def evaluate(
+    target: str | Path,
+    test_dataset: str | Path | None = None,
+    val_dataset: str | Path | None = None,
+    offline: bool = True,
+    online: bool = True,
+    n_episodes: int = DEFAULT_EPISODES,
+    seed: int = DEFAULT_SEED,
+    mode: str = "window",
+    n_envs: int = 100,
+    reliability_png: str | Path | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
+    """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    Offline needs ``test_dataset``; the validation data come from the run (or ``val_dataset``).
+    Online runs in the training data's environment and wrappers (the test dataset's if the
+    training dataset is unknown). Returns ``{"target", "policy", "offline", "online"}``.
+    """
+    if not (offline or online):
+        raise ValueError("offline and online are both off: nothing to evaluate")
+    if offline and test_dataset is None:
+        raise ValueError("test_dataset: offline evaluation needs a test dataset (--test FILE)")
+    tgt = resolve_target(target)
+    policy = load_policy(tgt.policy_path)
+    reachable = tgt.train_dataset is not None and tgt.train_dataset.is_file()
+    train_ds = load_dataset(tgt.train_dataset) if reachable else None
+    train_meta = train_ds.metadata if train_ds is not None else None
+    if val_dataset is not None:
+        val_ds, val_eps = load_dataset(val_dataset), None
+    else:
+        val_ds, val_eps = train_ds, tgt.val_episodes
+    test_ds = load_dataset(test_dataset) if test_dataset is not None else None
+    out: dict[str, Any] = {
+        "target": str(target),
+        "policy": {
+            "path": str(tgt.policy_path),
+            "kind": policy.kind,
+            "config": policy.config,
+            "context_length": int(policy.context_length),
+        },
+        "offline": None,
+        "online": None,
+        "warnings": [],
+    }
+    if offline:
+        assert test_ds is not None
+        if val_ds is None:
+            raise ValueError(
+                f"no validation data for the temperature: {target} has no reachable run "
+                "directory with its training dataset; pass val_dataset (--val FILE)"
+            )
+        if train_meta is not None:
+            env_train, env_test = environment_of(train_meta), environment_of(test_ds.metadata)
+            if env_train != env_test:
+                out["warnings"].append(
+                    f"the test data come from {env_test}, the training data from {env_train}"
+                )
+        out["offline"] = evaluate_offline(
+            policy,
+            test_ds,
+            val_ds,
+            val_eps,
+            reliability_png=reliability_png,
+            title=f"{policy.kind} on {test_dataset}",
+        )
+        out["offline"]["test_dataset"] = str(test_dataset)
+    if online:
+        meta = train_meta
+        if meta is None and test_ds is not None:
+            meta = test_ds.metadata
+        if meta is None:
+            raise ValueError(
+                f"online evaluation needs the environment: {target}'s training dataset is not "
+                "reachable; pass a test dataset (--test FILE) from the same environment"
+            )
+        env_id, wrappers = environment_of(meta)
+        out["online"] = evaluate_online(
+            policy,
+            env_id,
+            wrappers,
+            n_episodes=n_episodes,
+            seed=seed,
+            mode=mode,
+            n_envs=n_envs,
+            progress=progress,
+        )
+    return out
