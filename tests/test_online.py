@@ -1,0 +1,237 @@
+"""Tests of kalmanbc.evaluation.online / evaluate and `kalmanbc evaluate`: batched online
+rollouts through PolicyRunner and run_episodes, the training padding at an episode's start, the
+per-episode seeds, and the offline report of a tiny trained run."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from kalmanbc.cli import main
+from kalmanbc.data import (
+    Dataset,
+    WindowDataset,
+    collect,
+    episode_seeds,
+    run_episodes,
+)
+from kalmanbc.evaluation.evaluate import evaluate, resolve_target
+from kalmanbc.evaluation.online import (
+    RunnerPolicy,
+    environment_of,
+    evaluate_online,
+    standard_error,
+)
+from kalmanbc.policies import make_policy
+from kalmanbc.training import TrainConfig, train_bc
+
+MASKED = [{"kind": "mask", "indices": [1, 3]}]
+
+
+@pytest.fixture(scope="module")
+def tiny_run(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A masked CartPole-v1 train/test pair (6 and 3 expert episodes) and an FF trained on it
+    for one epoch."""
+    root = tmp_path_factory.mktemp("online")
+    train, test = root / "train.npz", root / "test.npz"
+    collect("CartPole-v1", 6, seed=0, wrappers=MASKED).save(train)
+    collect("CartPole-v1", 3, seed=1, wrappers=MASKED).save(test)
+    run = root / "run"
+    train_bc(train, "ff", run, TrainConfig(epochs=1, batch_size=256), progress=False)
+    return {"train": train, "test": test, "run": run}
+
+
+def test_standard_error_is_the_sample_std_over_root_n() -> None:
+    # values 1, 2, 3, 4: sample variance 5/3, s.e. sqrt(5/3) / 2
+    assert standard_error([1.0, 2.0, 3.0, 4.0]) == pytest.approx(math.sqrt(5 / 3) / 2)
+    assert standard_error([7.0]) == 0.0
+    with pytest.raises(ValueError, match="non-empty"):
+        standard_error([])
+
+
+def test_report_figures_follow_from_the_returns() -> None:
+    policy = make_policy("lstm", 4, 2, hidden=8, window=4, seed=3)
+    rep = evaluate_online(policy, "CartPole-v1", MASKED, n_episodes=7, seed=5, n_envs=3)
+    r = np.asarray(rep["returns"])
+    assert r.shape == (7,) and len(rep["lengths"]) == 7
+    assert rep["cumulative_reward"] == pytest.approx(r.sum())
+    assert rep["mean_return"] == pytest.approx(r.mean())
+    assert rep["stderr_return"] == pytest.approx(r.std(ddof=1) / math.sqrt(7))
+    assert rep["episode_seeds"] == episode_seeds(5, 7).tolist()
+    assert rep["runner"] == {"policy": "lstm", "mode": "window", "window": 4}
+    assert rep["wrappers"] == MASKED
+    # CartPole pays 1 per step: the return of an episode is its length.
+    assert rep["returns"] == [float(n) for n in rep["lengths"]]
+
+
+@pytest.mark.parametrize("mode", ["window", "stream"])
+def test_episodes_replay_from_their_seeds_whatever_n_envs(mode: str) -> None:
+    policy = make_policy("dkf", 4, 2, dt=0.02, latent_dim=4, window=3, control=True, seed=1)
+    short = evaluate_online(
+        policy, "CartPole-v1", MASKED, n_episodes=4, seed=9, mode=mode, n_envs=2
+    )
+    longer = evaluate_online(
+        policy, "CartPole-v1", MASKED, n_episodes=9, seed=9, mode=mode, n_envs=5
+    )
+    # Episode k is reset with episode_seeds(seed, n)[k] whatever slot runs it: a longer run
+    # with more environments extends the shorter one.
+    assert longer["returns"][:4] == short["returns"]
+    assert longer["episode_seeds"][:4] == short["episode_seeds"]
+
+
+def test_window_mode_equals_streaming_while_episodes_fit_the_window() -> None:
+    # With a window longer than any episode the sliding window holds the whole episode, so the
+    # left-padded forward() and the recurrent step() see the same steps: same actions.
+    policy = make_policy("lstm", 4, 2, hidden=8, window=500, seed=2)
+    runs = {
+        mode: evaluate_online(
+            policy, "CartPole-v1", MASKED, n_episodes=6, seed=4, mode=mode, n_envs=3
+        )
+        for mode in ("window", "stream")
+    }
+    assert runs["window"]["returns"] == runs["stream"]["returns"]
+    assert runs["stream"]["runner"]["window"] is None
+
+
+@pytest.mark.parametrize(
+    "name, kwargs",
+    [
+        ("ff", {"frame_stack": 3}),
+        ("dkf", {"dt": 0.02, "latent_dim": 4, "window": 5, "control": True}),
+        (
+            "dkf",
+            {"dt": 0.02, "latent_dim": 4, "window": 5, "head_inputs": ["mean", "obs"]},
+        ),
+    ],
+)
+def test_online_actions_are_the_policy_on_training_windows(name: str, kwargs: dict) -> None:
+    # Roll out, record what was seen, cut the recording into training windows (WindowDataset:
+    # left padding at an episode's start, previous actions for the control input): the policy's
+    # greedy actions on those windows are the actions it took online, step for step.
+    policy = make_policy(name, 4, 2, seed=0, **kwargs)
+    with torch.no_grad():  # no biases, large head: the actions depend on what is seen
+        for key, p in policy.named_parameters():
+            if key.endswith("bias"):
+                p.zero_()
+            elif key.startswith(("net", "head")):
+                p.mul_(20.0)
+    adapter = RunnerPolicy(policy, n_envs=3)
+    r = run_episodes("CartPole-v1", adapter, 5, seed=2, wrappers=MASKED, n_envs=3)
+    ds = Dataset(
+        obs=r.obs,
+        action=r.action,
+        reward=r.reward,
+        next_obs=r.next_obs,
+        terminated=r.terminated,
+        truncated=r.truncated,
+        episode=r.episode,
+        metadata={"n_actions": 2},
+    )
+    windows = WindowDataset(ds, policy.context_length, prev_action=policy.uses_prev_action)
+    batch = windows.get_batch(np.arange(len(windows)))
+    with torch.no_grad():
+        logits = policy(batch[0], batch[1], *batch[3:])
+    np.testing.assert_array_equal(logits.argmax(-1).numpy(), r.action)
+    assert set(r.action.tolist()) == {0, 1}  # not a constant policy: the test can fail
+    # the episodes' first steps really are padded windows
+    assert not bool(batch[1][0, 0])
+
+
+def test_bad_input_is_refused_before_any_rollout() -> None:
+    policy = make_policy("ff", 4, 2)
+    with pytest.raises(ValueError, match="mode"):
+        evaluate_online(policy, "CartPole-v1", n_episodes=2, mode="replay")
+    with pytest.raises(ValueError, match="n_episodes"):
+        evaluate_online(policy, "CartPole-v1", n_episodes=0)
+    with pytest.raises(ValueError, match="obs_dim 6"):
+        evaluate_online(policy, "Acrobot-v1", n_episodes=2)
+    with pytest.raises(ValueError, match="env_id"):
+        environment_of({"env_id": "Synthetic"})
+
+
+def test_evaluate_a_run_offline_and_online(tiny_run: dict[str, Path], tmp_path: Path) -> None:
+    png = tmp_path / "rel.png"
+    rep = evaluate(
+        tiny_run["run"], tiny_run["test"], n_episodes=5, seed=3, n_envs=5, reliability_png=png
+    )
+    off, on = rep["offline"], rep["online"]
+    assert off["n"] == 3 * 500  # every step of the three test episodes
+    assert 0.0 <= off["raw"]["accuracy"] <= 1.0
+    assert off["scaled"]["accuracy"] == off["raw"]["accuracy"]  # T leaves argmax unchanged
+    # the temperature is fitted on the run's validation episodes, not on the test set
+    cfg = json.loads((tiny_run["run"] / "config.json").read_text())
+    assert off["validation"]["episodes"] == len(cfg["data"]["val_episode_ids"])
+    assert off["validation"]["nll_scaled"] <= off["validation"]["nll_raw"] + 1e-12
+    assert png.is_file() and png.stat().st_size > 1000
+    # online in the training data's environment and wrappers
+    assert (on["env_id"], on["wrappers"], on["n_episodes"]) == ("CartPole-v1", MASKED, 5)
+    # a policy file finds its run (validation episodes) through its metadata
+    tgt = resolve_target(tiny_run["run"] / "best.pt")
+    assert tgt.run_dir == tiny_run["run"] and tgt.val_episodes == cfg["data"]["val_episode_ids"]
+
+
+def test_cli_evaluate(tiny_run: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
+    argv = [
+        "evaluate",
+        str(tiny_run["run"]),
+        "--test",
+        str(tiny_run["test"]),
+        "--episodes",
+        "4",
+        "--n-envs",
+        "2",
+        "--quiet",
+    ]
+    assert main([*argv, "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)
+    assert rep["online"]["n_episodes"] == 4 and len(rep["online"]["episode_seeds"]) == 4
+    assert rep["offline"]["n_bins"] == 15
+    assert main([*argv, "--mode", "stream"]) == 0
+    text = capsys.readouterr().out
+    assert "per episode" in text and "stream" in text and "scaled" in text
+    # missing test set for the offline part: a clear error, exit 2
+    assert main(["evaluate", str(tiny_run["run"])]) == 2
+    assert "--test" in capsys.readouterr().err
+    assert main(["evaluate", str(tiny_run["run"]) + "-nope", "--online-only"]) == 2
+
+
+def test_dkf_head_on_the_current_observation_streams_like_its_windows() -> None:
+    # head_inputs "obs": the head reads z_L, the window's last observation, beside the filter's
+    # mean; streaming the first k <= L steps equals forward() on the left-padded window.
+    torch.manual_seed(0)
+    policy = make_policy(
+        "dkf",
+        3,
+        2,
+        dt=0.1,
+        latent_dim=4,
+        window=6,
+        control=True,
+        head_inputs=["mean", "prediction", "obs"],
+        seed=4,
+    )
+    assert policy.head.in_features == 4 + 4 + 3
+    obs = torch.randn(2, 6, 3)
+    prev = torch.tensor([[-1, 0, 1, 1, 0, 1], [-1, 1, 1, 0, 0, 0]])
+    policy.reset(2)
+    with torch.no_grad():
+        for k in range(6):
+            streamed = policy.step(obs[:, k], prev[:, k])
+            mask = torch.zeros(2, 6, dtype=torch.bool)
+            mask[:, 5 - k :] = True
+            window = torch.zeros(2, 6, 3)
+            window[:, 5 - k :] = obs[:, : k + 1]
+            pw = torch.full((2, 6), -1)
+            pw[:, 5 - k :] = prev[:, : k + 1]
+            torch.testing.assert_close(streamed, policy(window, mask, pw))
+        # the head's z_L part is W_z z_L: with the filter's columns zeroed, the logits are
+        # an affine map of the last observation alone
+        policy.head.weight[:, :8] = 0.0
+        full = torch.ones(2, 6, dtype=torch.bool)
+        expected = obs[:, -1] @ policy.head.weight[:, 8:].T + policy.head.bias
+        torch.testing.assert_close(policy(obs, full, prev), expected)

@@ -1,0 +1,212 @@
+"""Tests of kalmanbc.evaluation.reproduce and `kalmanbc reproduce`: a tiny end-to-end run
+through the CLI, resumability, the aggregation across trials and the results.md tables."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from kalmanbc.cli import main
+from kalmanbc.evaluation.metrics import calibration_bins
+from kalmanbc.evaluation.reproduce import (
+    MODELS,
+    QUICK,
+    SETTINGS,
+    check_targets,
+    load_setting,
+    mean_se,
+    pool_bins,
+    render_markdown,
+    scale_from,
+)
+from kalmanbc.policies import make_policy
+
+TINY = [
+    "--settings", "cartpole-v0",
+    "--trials", "2",
+    "--train-episodes", "4",
+    "--test-episodes", "2",
+    "--online-episodes", "3",
+    "--epochs", "1",
+    "--quiet",
+]  # fmt: skip
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """`kalmanbc reproduce` at its smallest: CartPole-v0, 3 models x 2 trials, 1 epoch."""
+    out = tmp_path_factory.mktemp("reproduce") / "out"
+    assert main(["reproduce", "--out", str(out), "--workers", "1", *TINY]) == 0
+    return out
+
+
+def _mtimes(out: Path) -> dict[str, int]:
+    return {
+        str(p.relative_to(out)): p.stat().st_mtime_ns
+        for p in out.rglob("*")
+        if p.suffix in (".npz", ".pt") or p.name in ("eval.json", "result.json")
+    }
+
+
+def test_tiny_run_writes_every_output(tiny: Path) -> None:
+    res = json.loads((tiny / "results.json").read_text())
+    md = (tiny / "results.md").read_text()
+    assert res["scale"]["trials"] == 2 and res["scale"]["max_epochs"] == 1
+    models = res["settings"]["cartpole-v0"]["models"]
+    assert set(models) == set(MODELS)
+    for m in MODELS:
+        for k in range(2):
+            run = tiny / "runs" / "cartpole-v0" / m / f"trial{k}"
+            assert (run / "best.pt").is_file() and (run / "eval.json").is_file()
+            cfg = json.loads((run / "config.json").read_text())
+            assert cfg["train"]["seed"] == k and cfg["train"]["epochs"] == 1  # trial = seed
+    for kind in ("reliability", "learning_curves", "returns"):
+        assert res["plots"][kind]
+        for name in res["plots"][kind]:
+            assert (tiny / "plots" / name).stat().st_size > 1000
+            assert f"plots/{name}" in md
+    # the thesis's row beside ours, with the thesis's ± 00
+    assert "| CartPole-v0 | FF | 0.9516 ± 00 |" in md
+    assert "| CartPole-v0 | LSTM | 0.9392 ± 00 |" in md
+    assert "Acrobot-v1 DKF >= -100 per episode | n/a | -100 | not run |" in md
+
+
+def test_figures_are_mean_and_standard_error_across_trials(tiny: Path) -> None:
+    res = json.loads((tiny / "results.json").read_text())
+    dkf = res["settings"]["cartpole-v0"]["models"]["dkf"]
+    evals = [
+        json.loads((tiny / "runs" / "cartpole-v0" / "dkf" / f"trial{k}" / "eval.json").read_text())
+        for k in range(2)
+    ]
+    acc = [e["offline"]["raw"]["accuracy"] for e in evals]
+    assert dkf["offline"]["raw"]["accuracy"]["mean"] == pytest.approx(np.mean(acc))
+    assert dkf["offline"]["raw"]["accuracy"]["se"] == pytest.approx(np.std(acc, ddof=1) / 2**0.5)
+    per_ep = [e["online"]["window"]["mean_return"] for e in evals]
+    on = dkf["online"]["window"]
+    assert on["per_episode"]["values"] == pytest.approx(per_ep)
+    assert on["n_episodes_per_trial"] == 3
+    # the same online episodes for every trial and model (a paired comparison)
+    seeds = {tuple(e["online"]["window"]["episode_seeds"]) for e in evals}
+    assert len(seeds) == 1
+
+
+def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(tiny: Path) -> None:
+    before = _mtimes(tiny)
+    assert main(["reproduce", "--out", str(tiny), "--workers", "1", *TINY]) == 0
+    assert _mtimes(tiny) == before  # nothing saved was redone
+    timings = json.loads((tiny / "timings.json").read_text())
+    last = timings[-1]["stages"]
+    assert [last[s]["tasks_run"] for s in ("collect", "train", "evaluate")] == [0, 0, 0]
+    assert last["train"]["tasks_skipped"] == 6
+    # lose one evaluation and one finished training's summary (as if killed before writing
+    # them): the rerun, in a process pool this time, redoes exactly those
+    run = tiny / "runs" / "cartpole-v0" / "lstm" / "trial1"
+    (run / "eval.json").unlink()
+    (run / "result.json").unlink()
+    best = (run / "best.pt").stat().st_mtime_ns
+    assert main(["reproduce", "--out", str(tiny), "--workers", "2", *TINY]) == 0
+    last = json.loads((tiny / "timings.json").read_text())[-1]["stages"]
+    assert [last[s]["tasks_run"] for s in ("collect", "train", "evaluate")] == [0, 1, 1]
+    assert (run / "eval.json").is_file() and (run / "result.json").is_file()
+    assert (run / "best.pt").stat().st_mtime_ns == best  # resumed, not retrained
+
+
+def test_a_different_scale_in_the_same_directory_is_refused(
+    tiny: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    argv = [a if a != "4" else "5" for a in TINY]  # --train-episodes 5
+    assert main(["reproduce", "--out", str(tiny), "--workers", "1", *argv]) == 2
+    err = capsys.readouterr().err
+    assert "cartpole-v0_train.npz" in err and "another --out" in err
+
+
+def test_bad_arguments() -> None:
+    with pytest.raises(SystemExit):
+        main(["reproduce", "--settings", "pong"])
+    with pytest.raises(ValueError, match="trials"):
+        scale_from(False, trials=0)
+    assert scale_from(True) == QUICK and scale_from(True, trials=5).trials == 5
+
+
+def test_pooled_bins_equal_the_bins_of_the_pooled_predictions() -> None:
+    rng = np.random.default_rng(0)
+    c1, c2 = rng.uniform(0.5, 1.0, 200), rng.uniform(0.5, 1.0, 50)
+    ok1, ok2 = rng.random(200) < c1, rng.random(50) < c2
+    pooled = pool_bins([calibration_bins(c1, ok1).to_dict(), calibration_bins(c2, ok2).to_dict()])
+    direct = calibration_bins(np.r_[c1, c2], np.r_[ok1, ok2]).to_dict()
+    assert pooled["count"] == direct["count"]
+    for key in ("confidence", "accuracy"):
+        np.testing.assert_allclose(
+            [np.nan if v is None else v for v in pooled[key]],
+            [np.nan if v is None else v for v in direct[key]],
+        )
+
+
+def test_mean_se() -> None:
+    ms = mean_se([1.0, 2.0, 3.0, None])
+    assert ms["mean"] == 2.0 and ms["n"] == 3 and ms["se"] == pytest.approx(1 / 3**0.5)
+    assert mean_se([None])["mean"] is None
+
+
+def _fake_results(per_episode: dict[tuple[str, str], float], ece: float) -> dict:
+    def model(v: float) -> dict:
+        return {
+            "primary_mode": "window",
+            "online": {"window": {"per_episode": {"mean": v}}},
+            "offline": {"scaled": {"ece": {"mean": ece}}},
+        }
+
+    settings: dict = {}
+    for (s, m), v in per_episode.items():
+        settings.setdefault(s, {"models": {}})["models"][m] = model(v)
+    return {"settings": settings}
+
+
+def test_targets() -> None:
+    good = {("cartpole-v0", m): 200.0 for m in MODELS}
+    good |= {("acrobot-v1", "ff"): -90.0, ("acrobot-v1", "dkf"): -80.0}
+    good |= {("cartpole-v1-masked", "dkf"): 450.0}
+    good |= {("cartpole-v1-masked-noise", "ff"): 30.0, ("cartpole-v1-masked-noise", "dkf"): 91.0}
+    t = {x["target"]: x["met"] for x in check_targets(_fake_results(good, 0.01))}
+    # 5 return targets and one ECE target per model present
+    assert all(t.values()) and len(t) == 7 + len(good)
+    bad = dict(good)
+    bad[("cartpole-v0", "lstm")] = 198.9
+    bad[("cartpole-v1-masked-noise", "dkf")] = 89.0  # < 3 x 30
+    t = {x["target"]: x["met"] for x in check_targets(_fake_results(bad, 0.03))}
+    assert t["CartPole-v0 LSTM >= 199 per episode"] is False
+    assert t["CartPole-v0 FF >= 199 per episode"] is True
+    assert t["masked CartPole-v1, noise 0.005: DKF >= 3 x FF per episode"] is False
+    assert t["acrobot-v1 DKF ECE after temperature scaling < 0.02"] is False
+
+
+def test_markdown_rows_follow_the_results(tiny: Path) -> None:
+    res = json.loads((tiny / "results.json").read_text())
+    ff = res["settings"]["cartpole-v0"]["models"]["ff"]
+    ff["offline"]["raw"]["accuracy"] |= {"mean": 0.98765, "se": 0.00123}
+    ff["online"]["window"]["per_episode"] |= {"mean": 199.5, "se": 0.25}
+    ff["online"]["window"]["cumulative_reward"] |= {"mean": 199500.0, "se": 250.0}
+    md = render_markdown(res)
+    row = next(line for line in md.splitlines() if line.startswith("| CartPole-v0 | FF |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    assert cells[2:4] == ["0.9516 ± 00", "0.9877 ± 0.0012"]
+    assert cells[7:] == ["196460", "199500 ± 250", "196.46 ± 0.135", "199.50 ± 0.25"]
+    assert "CartPole-v0 FF: online 199.50 per episode against the thesis's 196.46 (+3.04)" in md
+
+
+@pytest.mark.parametrize("setting", SETTINGS)
+def test_packaged_configs_build_their_policies(setting: str) -> None:
+    cfg = load_setting(setting)
+    obs_dim, n_actions, dt = (6, 3, 0.2) if cfg["env_id"] == "Acrobot-v1" else (4, 2, 0.02)
+    for m in MODELS:
+        args = dict(cfg["models"][m]["policy_args"])
+        if m == "dkf":
+            args["dt"] = dt
+        make_policy(m, obs_dim, n_actions, **args)
+    assert set(cfg["seeds"]) == {"train", "test", "online"}
+    assert len({cfg["seeds"]["train"], cfg["seeds"]["test"], cfg["seeds"]["online"]}) == 3
+    assert os.path.basename(cfg["name"]) == setting
