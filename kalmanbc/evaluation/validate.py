@@ -345,7 +345,7 @@ class _Comparison:
         return {
             "what": self.what, "cases": self.cases, "tolerance": self.tol,
             "max_error": self.max_error, "worst": worst, "worst_case": self.worst_case,
-            "worst_over_case_tolerance": self._worst_scaled / self.tol,
+            "worst_over_case_tolerance": self._worst_scaled / self.tol if self.tol > 0 else None,
             # A row with no cases (say, no ill-conditioned system drawn) has nothing to fail.
             "passed": bool(self._worst_scaled <= self.tol),
         }  # fmt: skip
