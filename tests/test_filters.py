@@ -231,3 +231,33 @@ def test_smoother_with_singular_prior_covariance(module):
     assert np.isfinite(x).all() and np.isfinite(P).all()
     np.testing.assert_allclose(x[:, 1], 0.0)  # the unobservable, noiseless component stays at 0
     np.testing.assert_allclose(x[-1], np.asarray(r.x)[-1])
+
+
+def test_steady_state_reuse_gives_identical_results():
+    """Past the bitwise steady state the covariance pass reuses P, S, K; under autograd it runs
+    every step. Both must give the same numbers, bit for bit, and the reference must agree."""
+    dt = 0.1
+    F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
+    H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    Q, R = 0.01 * np.eye(4), 0.5 * np.eye(2)
+    zs = np.random.default_rng(0).standard_normal((3, 600, 2))
+    for dtype in (torch.float32, torch.float64):
+        args = _t(zs, F, H, Q, R, np.zeros(4), np.eye(4), dtype=dtype)
+        fast = torchkf.kalman_filter(*args)
+        args[1].requires_grad_(True)  # F under autograd: no reuse
+        full = torchkf.kalman_filter(*args)
+        for a, b in zip(fast, full, strict=True):
+            assert torch.equal(a, b.detach())
+        assert torch.equal(fast.P[0, -1], fast.P[0, -2])  # the steady state was reached
+    ref = reference.kalman_filter(zs, F, H, Q, R, np.zeros(4), np.eye(4))
+    np.testing.assert_allclose(ref.P, full.P.detach().numpy(), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(ref.x, full.x.detach().numpy(), rtol=1e-11, atol=1e-12)
+    # The stateful class (one predict/update per step, no reuse) agrees over the whole run.
+    kf = KalmanFilter(4, 2)
+    kf.F, kf.H, kf.Q, kf.R, kf.x, kf.P = F, H, Q, R, np.zeros(4), np.eye(4)
+    for k, z in enumerate(zs[0]):
+        kf.predict()
+        kf.update(z)
+        if k % 100 == 99:
+            np.testing.assert_allclose(kf.P, ref.P[0, k], rtol=1e-12, atol=1e-14)
+            np.testing.assert_allclose(kf.x, ref.x[0, k], rtol=1e-10, atol=1e-12)

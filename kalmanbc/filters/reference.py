@@ -27,7 +27,9 @@ Everything is batched over leading dimensions ``...`` that broadcast (see
 :mod:`kalmanbc.filters._checks` for the shapes). The whole-sequence filter runs in two passes.
 The covariances do not depend on the observed values, so the first pass computes P⁻, S, K and P
 at the batch shape of (F, H, Q, R, P0, mask) only: with shared matrices and nothing missing, once
-for the whole batch (the returned covariances are then read-only broadcast views). The second
+for the whole batch (the returned covariances are then read-only broadcast views); with
+constant matrices and nothing missing it stops once P reaches its steady state bit for bit, and
+the remaining steps reuse it (identical results). The second
 pass runs the means as the equivalent linear recursion x_k = (I - K_k H_k)(F_k x_{k-1} + B_k u_k)
 + K_k z_k, one matrix-vector product a step; priors, innovations, log-likelihoods and NIS then
 follow for all steps at once.
@@ -277,7 +279,16 @@ def kalman_filter(
     # missing (then P_k = P⁻_k).
     P = np.broadcast_to(P0, (*cov_batch, d.n, d.n))
     Pps, Ps, Ls, Ks = [], [], [], []
+    # Steady state: with constant matrices and nothing missing, once P_k equals P_{k-1} bit for
+    # bit every later step repeats it exactly, so it is reused (identical results).
+    steady = observed is None and all(a.ndim == 2 for a in (F, H, Q, R))
+    frozen = False
     for k in range(d.T):
+        if frozen:
+            for seq in (Pps, Ps, Ls, Ks):
+                seq.append(seq[-1])
+            continue
+        P_last = P
         Fk = _at(F, k)
         Pp = _sym(Fk @ P @ _mT(Fk) + _at(Q, k))
         obs_k = None if observed is None else observed[..., k]
@@ -289,6 +300,7 @@ def kalman_filter(
         Ps.append(P)
         Ls.append(L)
         Ks.append(K)
+        frozen = steady and np.array_equal(P, P_last)
     P_prior, P_post = np.stack(Pps, axis=-3), np.stack(Ps, axis=-3)
     L, K = np.stack(Ls, axis=-3), np.stack(Ks, axis=-3)
     # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is

@@ -12,7 +12,9 @@ observations). The batch is never looped over in Python; time is. Tensors keep t
 Speed. The covariance recursion does not depend on the observed values, so it runs at the batch
 shape of (F, H, Q, R, P0, mask) only: with shared matrices and no missing observations, P, S and K
 are computed once per step for the whole batch and only the means are batched. The returned
-covariances are then expanded views (no copy).
+covariances are then expanded views (no copy). With constant matrices and nothing missing, the
+recursion stops once P reaches its steady state bit for bit (outside autograd), and the rest of
+the steps reuse it: the results are identical.
 
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
@@ -312,7 +314,20 @@ def kalman_filter(
     # missing (then P_k = P⁻_k).
     P = P0.expand(*cov_batch, d.n, d.n)
     Pps, Ps, Ls, Ks, infos = [], [], [], [], []
+    # Steady state: with constant matrices and nothing missing, once P_k equals P_{k-1} bit for
+    # bit every later step repeats it exactly, so it is reused (identical results). Not under
+    # autograd, where reusing one step's tensors would change the graph, and checked every step
+    # only on the CPU, where the check's synchronisation is cheap.
+    steady = observed is None and all(a.dim() == 2 for a in (F, H, Q, R))
+    steady &= not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0)))
+    every = 1 if device.type == "cpu" else 16
+    frozen = False
     for k in range(d.T):
+        if frozen:
+            for seq in (Pps, Ps, Ls, Ks, infos):
+                seq.append(seq[-1])
+            continue
+        P_last = P
         Fk = _at(F, k)
         Qk = _at(Q, k)
         FP = Fk @ P
@@ -329,6 +344,7 @@ def kalman_filter(
         Ls.append(g.L)
         Ks.append(K)
         infos.append(info)
+        frozen = steady and k % every == 0 and torch.equal(P, P_last)
     _raise_if_not_pd(torch.stack(infos))
     P_prior, P_post = torch.stack(Pps, -3), torch.stack(Ps, -3)
     L, K = torch.stack(Ls, -3), torch.stack(Ks, -3)
