@@ -11,7 +11,8 @@ F (initialised near the identity, stable), H, B, x_0 and P_0 (Cholesky-parameter
 learned; Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.CovarianceODE`
 (autonomous, or driven by the previous step's normalised innovation). A window of L observations
 is filtered by the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at
-every real step), and the last filtered state goes through a linear head::
+every real step), and the last filtered state goes through a linear head (or, with
+``head_hidden``, a one-hidden-layer MLP)::
 
     logits = W [x_L | log diag P_L | F x_L | z_L] + b        (the parts named in ``head_inputs``)
 
@@ -89,6 +90,8 @@ class DKFPolicy(Policy):
         control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
         head_inputs: which of ``("mean", "logvar", "prediction", "obs")`` feed the head (x_L,
             log diag P_L, F x_L, z_L).
+        head_hidden: 0 for the linear head W [...] + b; h > 0 for one hidden layer of h ReLU
+            units, W₂ ReLU(W₁ [...] + b₁) + b₂ (a non-linear policy of the filtered state).
         f_init_scale: s in F = (1 - s) I + s G / √n, G ~ N(0, 1)ⁿˣⁿ, at initialisation.
         seed: seed of the initialisation.
     """
@@ -121,6 +124,7 @@ class DKFPolicy(Policy):
         zero_init: bool = True,
         control: bool = False,
         head_inputs: Sequence[str] = ("mean",),
+        head_hidden: int = 0,
         f_init_scale: float = 0.01,
         seed: int = 0,
     ) -> None:
@@ -135,6 +139,8 @@ class DKFPolicy(Policy):
         ):
             raise ValueError(f"head_inputs: expected distinct names from {HEAD_INPUTS}, "
                              f"got {head_inputs!r}")
+        if not isinstance(head_hidden, int) or isinstance(head_hidden, bool) or head_hidden < 0:
+            raise ValueError(f"head_hidden: expected an int >= 0, got {head_hidden!r}")
         if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
             raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
         ode_args: dict[str, Any] = dict(
@@ -147,7 +153,7 @@ class DKFPolicy(Policy):
             obs_dim, n_actions, dt=float(dt), latent_dim=latent_dim, window=window,
             ode_hidden=ode_hidden, ode_depth=ode_depth, ode_activation=ode_activation,
             p0_init=p0_init, control=control, head_inputs=head_inputs,
-            f_init_scale=f_init_scale, seed=seed,
+            head_hidden=head_hidden, f_init_scale=f_init_scale, seed=seed,
             **{k: v for k, v in ode_args.items() if k not in ("hidden", "depth", "activation")},
         )
         n = self.n = check_positive_int("latent_dim", latent_dim)
@@ -176,7 +182,10 @@ class DKFPolicy(Policy):
                                                           self.min_eigenvalue))
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
             features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
-            self.head = nn.Linear(features, n_actions)
+            self.head: nn.Module = (
+                nn.Linear(features, n_actions) if head_hidden == 0 else nn.Sequential(
+                    nn.Linear(features, head_hidden), nn.ReLU(), nn.Linear(head_hidden, n_actions))
+            )
         self._grid_cache: dict[str, Any] | None = None
 
     @property
