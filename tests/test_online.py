@@ -27,7 +27,7 @@ from kalmanbc.evaluation.online import (
     evaluate_online,
     standard_error,
 )
-from kalmanbc.policies import make_policy
+from kalmanbc.policies import load_policy, make_policy
 from kalmanbc.training import TrainConfig, train_bc
 
 MASKED = [{"kind": "mask", "indices": [1, 3]}]
@@ -235,3 +235,54 @@ def test_dkf_head_on_the_current_observation_streams_like_its_windows() -> None:
         full = torch.ones(2, 6, dtype=torch.bool)
         expected = obs[:, -1] @ policy.head.weight[:, 8:].T + policy.head.bias
         torch.testing.assert_close(policy(obs, full, prev), expected)
+
+
+def test_dkf_hidden_layer_head_streams_like_its_windows_and_round_trips(tmp_path: Path) -> None:
+    # head_hidden: logits = W2 ReLU(W1 [x_L | F x_L | z_L] + b1) + b2; the head is the only
+    # change, so streaming still equals the left-padded window, and the file keeps it.
+    policy = make_policy(
+        "dkf",
+        4,
+        2,
+        dt=0.02,
+        latent_dim=3,
+        window=4,
+        control=True,
+        head_inputs=["mean", "prediction", "obs"],
+        head_hidden=5,
+        seed=1,
+    )
+    assert [type(m).__name__ for m in policy.head] == ["Linear", "ReLU", "Linear"]
+    assert policy.head[0].in_features == 3 + 3 + 4 and policy.head[0].out_features == 5
+    with torch.no_grad():
+        for layer in (policy.head[0], policy.head[2]):  # the actions depend on the input
+            layer.bias.zero_()
+            layer.weight.mul_(20.0)
+    adapter = RunnerPolicy(policy, n_envs=2, mode="stream")
+    r = run_episodes("CartPole-v1", adapter, 3, seed=6, wrappers=MASKED, n_envs=2)
+    assert set(r.action.tolist()) == {0, 1}
+    ds = Dataset(
+        obs=r.obs,
+        action=r.action,
+        reward=r.reward,
+        next_obs=r.next_obs,
+        terminated=r.terminated,
+        truncated=r.truncated,
+        episode=r.episode,
+        metadata={"n_actions": 2},
+    )
+    # streaming sees the whole episode, the window only the last 4 steps: they agree on each
+    # episode's first 4 steps
+    first = ds.step_in_episode() < 4
+    windows = WindowDataset(ds, 4, prev_action=True)
+    batch = windows.get_batch(np.flatnonzero(first))
+    with torch.no_grad():
+        logits = policy(batch[0], batch[1], batch[3])
+    np.testing.assert_array_equal(logits.argmax(-1).numpy(), r.action[first])
+    policy.save(tmp_path / "dkf.pt")
+    again = load_policy(tmp_path / "dkf.pt")
+    assert again.config["head_hidden"] == 5
+    with torch.no_grad():
+        torch.testing.assert_close(again(batch[0], batch[1], batch[3]), logits)
+    with pytest.raises(ValueError, match="head_hidden"):
+        make_policy("dkf", 4, 2, dt=0.02, head_hidden=-1)
