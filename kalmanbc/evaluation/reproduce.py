@@ -83,11 +83,11 @@ class Scale:
 FULL = Scale()
 #: ``--quick``: the same pipeline, smaller everywhere (under 5 minutes on 2 cores).
 QUICK = Scale(
-    train_episodes=60,
-    test_episodes=30,
+    train_episodes=200,
+    test_episodes=50,
     trials=2,
     online_episodes=100,
-    max_epochs=2,
+    max_epochs=4,
     online_envs=100,
 )
 
@@ -436,9 +436,8 @@ def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
 _OFFLINE_KEYS = ("accuracy", "ece", "nll", "brier", "auroc", "mean_confidence")
 
 
-def _summarise_model(
-    out: Path, setting: str, model: str, scale: Scale, mcfg: Mapping[str, Any]
-) -> dict[str, Any]:
+def _summarise_model(out: Path, setting: str, model: str, scale: Scale) -> dict[str, Any]:
+    trained = json.loads((_paths(out, setting, model, 0) / "config.json").read_text())
     evals, fits = [], []
     for k in range(scale.trials):
         run_dir = _paths(out, setting, model, k)
@@ -470,8 +469,9 @@ def _summarise_model(
             "_returns": [r["returns"] for r in runs],  # for the plots; not in results.json
         }
     return {
-        "policy_args": mcfg.get("policy_args"),
-        "train": mcfg.get("train"),
+        # what was trained (trial 0's run directory), not what the package's config says now
+        "policy_args": {k: v for k, v in trained["data"]["policy_args"].items() if k != "seed"},
+        "train": {k: v for k, v in trained["train"].items() if k != "seed"},
         "offline": offline,
         "online": online,
         "primary_mode": next(iter(evals[0]["online"])),
@@ -550,7 +550,7 @@ def build_results(
             "expert": expert,
             "thesis": cfg.get("thesis"),
             "notes": cfg.get("notes"),
-            "models": {m: _summarise_model(out, s, m, scale, cfg["models"][m]) for m in models},
+            "models": {m: _summarise_model(out, s, m, scale) for m in models},
         }
     results: dict[str, Any] = {
         "kalmanbc_version": __version__,
@@ -902,20 +902,51 @@ def _comparison_text(results: Mapping[str, Any]) -> list[str]:
         "- **ECE.** Every ECE of the thesis's Table 4.4 (0.196-0.397) is larger than one minus "
         "its accuracy, which only a strongly *under*-confident model can produce; the values "
         "match a softmax applied twice (top-1 confidence capped at e/(e+1) = 0.731 for two "
-        "actions and e/(e+2) = 0.576 for three), see docs/metrics.md. Models trained with "
-        "cross-entropy and evaluated on a test set from the same expert are close to calibrated: "
-        "ours are, raw and more so after temperature scaling. So the thesis's ECE column says "
-        "little about calibration and its ranking by ECE mostly tracks accuracy.",
+        "actions and e/(e+2) = 0.576 for three), see docs/metrics.md. "
+        + _ece_range_text(st)
+        + " So the thesis's ECE column says little about calibration, and its ranking by ECE "
+        "mostly tracks accuracy.",
         "- **± 00.** The thesis evaluated one trained model ten times on the same test set, so its "
         "accuracy and ECE have no spread; ours are spread over independent training seeds.",
         "- **Online return.** CartPole-v0 caps an episode at 200 steps, so 200 per episode is the "
-        "maximum. Differences from the thesis's online figures come from the expert (ours: a DQN "
-        "meeting the reward threshold, trained by `kalmanbc expert train`), the model sizes and "
-        "training (kalmanbc/configs: early stopping on validation accuracy, larger batches), and "
-        "for the LSTM and the DKF from deployment: ours feed exactly the training windows "
-        "(left-padded at an episode's start) to the policy.",
+        "maximum, and Acrobot-v1 at 500 steps (-500). The thesis's code is not available, so the "
+        "causes of the differences in online return can only be listed, not measured: its "
+        "expert (ours, a DQN trained by `kalmanbc expert train` until it met the reward "
+        "threshold, scores "
+        + _expert_text(st)
+        + "), its model sizes and training (ours: kalmanbc/configs, early stopping on validation "
+        "accuracy), and its deployment of the sequence models (ours feed the policy exactly the "
+        "windows it was trained on, left-padded at an episode's start; a mismatch there costs the "
+        "LSTM and the DKF online return while leaving the test accuracy untouched).",
     ]
     return out
+
+
+def _expert_text(st: Mapping[str, Any]) -> str:
+    parts = [
+        f"{st[s]['expert']['test']['mean_return']:.2f} per episode on {st[s]['env_id']}'s test "
+        "episodes"
+        for s in ("cartpole-v0", "acrobot-v1")
+        if s in st
+    ]
+    return " and ".join(parts) if parts else "n/a"
+
+
+def _ece_range_text(st: Mapping[str, Any]) -> str:
+    """'Ours: raw ECE a-b, after temperature scaling c-d' over the Table 4.4 rows."""
+    raw, scaled = [], []
+    for s in ("cartpole-v0", "acrobot-v1"):
+        for mres in st.get(s, {}).get("models", {}).values():
+            raw.append(mres["offline"]["raw"]["ece"]["mean"])
+            scaled.append(mres["offline"]["scaled"]["ece"]["mean"])
+    if not raw:
+        return ""
+    return (
+        f"Our models, trained with the cross-entropy and tested on held-out episodes of the same "
+        f"expert, have a raw ECE of {min(raw):.4f}-{max(raw):.4f} on these rows and "
+        f"{min(scaled):.4f}-{max(scaled):.4f} after temperature scaling, against the thesis's "
+        "0.196-0.397."
+    )
 
 
 def results_summary(results: Mapping[str, Any]) -> str:
