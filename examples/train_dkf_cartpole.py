@@ -49,8 +49,10 @@ def main() -> None:
     collect("CartPole-v1", 100, seed=0, wrappers=MASK_VELOCITIES).save(out / "train.npz")
     collect("CartPole-v1", 20, seed=1, wrappers=MASK_VELOCITIES).save(out / "test.npz")
 
-    # 2. train: the DKF with the previous action as control input (B u) and a head on the
-    #    filtered mean and the one-step prediction; the DKF reads dt from the dataset.
+    # 2. train: the DKF with the previous action as control input (B u) and a linear head on
+    #    the filtered mean and the one-step prediction; the DKF reads dt from the dataset.
+    #    (`kalmanbc reproduce` adds head_inputs "obs" and head_hidden=64: better calibrated, but
+    #    a lower online return on this task; see validation/reproduce/README.md.)
     result = train_bc(
         out / "train.npz",
         "dkf",
@@ -91,7 +93,7 @@ def main() -> None:
         )
         print(
             f"online ({mode}): {on['mean_return']:.1f} ± {on['stderr_return']:.1f} per episode "
-            f"over {on['n_episodes']} episodes (max 500; a memoryless policy gets ~20-35)"
+            f"over {on['n_episodes']} episodes (max 500; the memoryless FF: about 19)"
         )
 
 
