@@ -122,6 +122,23 @@ def _paths(out: Path, setting: str, model: str | None = None, trial: int | None 
     return out / "runs" / setting / model / f"trial{trial}"
 
 
+def _pending_trials(
+    out: Path, configs: Mapping[str, Any], models: Sequence[str], trials: int, marker: str
+) -> tuple[list[tuple[str, Any, str, int, Path]], int]:
+    """The (setting, config, model, trial, run_dir) whose ``marker`` file is missing, and how many
+    are done already (a rerun skips them)."""
+    todo, skipped = [], 0
+    for s, cfg in configs.items():
+        for m in models:
+            for k in range(trials):
+                run_dir = _paths(out, s, m, k)
+                if (run_dir / marker).is_file():
+                    skipped += 1
+                else:
+                    todo.append((s, cfg, m, k, run_dir))
+    return todo, skipped
+
+
 # --------------------------------------------------------------------------- stage workers
 # Top-level functions: they run in spawned worker processes.
 def _init_worker() -> None:
@@ -319,26 +336,19 @@ def reproduce(
     )
 
     # 2. train
-    train_specs, skipped = [], 0
-    for s, cfg in configs.items():
-        for m in models:
-            mcfg = cfg["models"][m]
-            for k in range(scale.trials):
-                run_dir = _paths(out, s, m, k)
-                if (run_dir / "result.json").is_file():
-                    skipped += 1
-                    continue
-                train_specs.append(
-                    {
-                        "label": f"{s}/{m}/trial{k}",
-                        "dataset": str(_paths(out, s)["train"]),
-                        "model": m,
-                        "run_dir": str(run_dir),
-                        "train": _train_config(mcfg, k, scale),
-                        "policy_args": dict(mcfg.get("policy_args") or {}),
-                        "cost": float(cfg.get("cost", 1.0)) * float(mcfg.get("cost", 1.0)),
-                    }
-                )
+    todo, skipped = _pending_trials(out, configs, models, scale.trials, "result.json")
+    train_specs = [
+        {
+            "label": f"{s}/{m}/trial{k}",
+            "dataset": str(_paths(out, s)["train"]),
+            "model": m,
+            "run_dir": str(run_dir),
+            "train": _train_config(cfg["models"][m], k, scale),
+            "policy_args": dict(cfg["models"][m].get("policy_args") or {}),
+            "cost": float(cfg.get("cost", 1.0)) * float(cfg["models"][m].get("cost", 1.0)),
+        }
+        for s, cfg, m, k, run_dir in todo
+    ]
     timed(
         "train",
         len(train_specs),
@@ -347,30 +357,25 @@ def reproduce(
     )
 
     # 3. evaluate
-    eval_specs, skipped = [], 0
-    for s, cfg in configs.items():
-        for m in models:
-            mcfg = cfg["models"][m]
-            for k in range(scale.trials):
-                run_dir = _paths(out, s, m, k)
-                if (run_dir / "eval.json").is_file():
-                    skipped += 1
-                    continue
-                eval_specs.append(
-                    {
-                        "label": f"{s}/{m}/trial{k}",
-                        "run_dir": str(run_dir),
-                        "train_dataset": str(_paths(out, s)["train"]),
-                        "test_dataset": str(_paths(out, s)["test"]),
-                        "env_id": cfg["env_id"],
-                        "wrappers": cfg["wrappers"],
-                        "online_seed": int(cfg["seeds"]["online"]),
-                        "online_episodes": scale.online_episodes,
-                        "online_envs": scale.online_envs,
-                        "online_modes": list(mcfg.get("online_modes") or ["window"]),
-                        "cost": float(cfg.get("cost", 1.0)) * float(mcfg.get("eval_cost", 1.0)),
-                    }
-                )
+    todo, skipped = _pending_trials(out, configs, models, scale.trials, "eval.json")
+    eval_specs = []
+    for s, cfg, m, k, run_dir in todo:
+        mcfg = cfg["models"][m]
+        eval_specs.append(
+            {
+                "label": f"{s}/{m}/trial{k}",
+                "run_dir": str(run_dir),
+                "train_dataset": str(_paths(out, s)["train"]),
+                "test_dataset": str(_paths(out, s)["test"]),
+                "env_id": cfg["env_id"],
+                "wrappers": cfg["wrappers"],
+                "online_seed": int(cfg["seeds"]["online"]),
+                "online_episodes": scale.online_episodes,
+                "online_envs": scale.online_envs,
+                "online_modes": list(mcfg.get("online_modes") or ["window"]),
+                "cost": float(cfg.get("cost", 1.0)) * float(mcfg.get("eval_cost", 1.0)),
+            }
+        )
     timed(
         "evaluate",
         len(eval_specs),
