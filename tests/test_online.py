@@ -14,7 +14,6 @@ import torch
 
 from kalmanbc.cli import main
 from kalmanbc.data import (
-    Dataset,
     WindowDataset,
     collect,
     episode_seeds,
@@ -122,16 +121,7 @@ def test_online_actions_are_the_policy_on_training_windows(name: str, kwargs: di
                 p.mul_(20.0)
     adapter = RunnerPolicy(policy, n_envs=3)
     r = run_episodes("CartPole-v1", adapter, 5, seed=2, wrappers=MASKED, n_envs=3)
-    ds = Dataset(
-        obs=r.obs,
-        action=r.action,
-        reward=r.reward,
-        next_obs=r.next_obs,
-        terminated=r.terminated,
-        truncated=r.truncated,
-        episode=r.episode,
-        metadata={"n_actions": 2},
-    )
+    ds = r.to_dataset({"n_actions": 2})
     windows = WindowDataset(ds, policy.context_length, prev_action=policy.uses_prev_action)
     batch = windows.get_batch(np.arange(len(windows)))
     with torch.no_grad():
@@ -261,16 +251,7 @@ def test_dkf_hidden_layer_head_streams_like_its_windows_and_round_trips(tmp_path
     adapter = RunnerPolicy(policy, n_envs=2, mode="stream")
     r = run_episodes("CartPole-v1", adapter, 3, seed=6, wrappers=MASKED, n_envs=2)
     assert set(r.action.tolist()) == {0, 1}
-    ds = Dataset(
-        obs=r.obs,
-        action=r.action,
-        reward=r.reward,
-        next_obs=r.next_obs,
-        terminated=r.terminated,
-        truncated=r.truncated,
-        episode=r.episode,
-        metadata={"n_actions": 2},
-    )
+    ds = r.to_dataset({"n_actions": 2})
     # streaming sees the whole episode, the window only the last 4 steps: they agree on each
     # episode's first 4 steps
     first = ds.step_in_episode() < 4

@@ -82,19 +82,4 @@ def collect(
         "command": command,
         "versions": library_versions(),
     }
-    assert r.obs is not None and r.action is not None and r.reward is not None
-    assert r.next_obs is not None and r.terminated is not None and r.truncated is not None
-    assert r.episode is not None
-    return Dataset(
-        obs=r.obs,
-        action=r.action,
-        reward=r.reward,
-        next_obs=r.next_obs,
-        terminated=r.terminated,
-        truncated=r.truncated,
-        episode=r.episode,
-        metadata=metadata,
-        episode_seed=r.seeds,
-        state=r.state,
-        next_state=r.next_state,
-    )
+    return r.to_dataset(metadata)

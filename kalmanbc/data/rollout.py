@@ -19,6 +19,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_vec_env, validate_wrappers
 
 
@@ -77,6 +78,26 @@ class Rollout:
     episode: np.ndarray | None = None
     state: np.ndarray | None = None
     next_state: np.ndarray | None = None
+
+    def to_dataset(self, metadata: dict[str, Any]) -> Dataset:
+        """The recorded steps as a :class:`Dataset` (needs ``run_episodes(record=True)``)."""
+        steps = (self.obs, self.action, self.reward, self.next_obs, self.terminated,
+                 self.truncated, self.episode)  # fmt: skip
+        if any(a is None for a in steps):
+            raise ValueError("rollout: expected recorded steps (run_episodes(record=True))")
+        return Dataset(
+            obs=self.obs,
+            action=self.action,
+            reward=self.reward,
+            next_obs=self.next_obs,
+            terminated=self.terminated,
+            truncated=self.truncated,
+            episode=self.episode,
+            metadata=metadata,
+            episode_seed=self.seeds,
+            state=self.state,
+            next_state=self.next_state,
+        )
 
 
 def run_episodes(
