@@ -60,10 +60,17 @@ def _policies(n: int) -> dict[str, Any]:
     return {
         "ff": make_policy("ff", OBS_DIM, N_ACTIONS, seed=0),
         "lstm": make_policy("lstm", OBS_DIM, N_ACTIONS, hidden=n, window=WINDOW, seed=0),
-        "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n, window=WINDOW,
-                           seed=0),
-        "dkf_innovation": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n,
-                                      window=WINDOW, mode="innovation", seed=0),
+        "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n, window=WINDOW, seed=0),
+        "dkf_innovation": make_policy(
+            "dkf",
+            OBS_DIM,
+            N_ACTIONS,
+            dt=0.02,
+            latent_dim=n,
+            window=WINDOW,
+            mode="innovation",
+            seed=0,
+        ),
     }
 
 
@@ -118,8 +125,14 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
             "window_step_ms": 1e3 * statistics.median(win[3:]),
         }
     for key in ("dkf", "dkf_innovation"):
-        for fig in ("fwd_bwd_ms", "fwd_bwd_cpu_ms", "stream_step_ms", "stream_step_cpu_ms",
-                    "stream_step_desync_ms", "window_step_ms"):
+        for fig in (
+            "fwd_bwd_ms",
+            "fwd_bwd_cpu_ms",
+            "stream_step_ms",
+            "stream_step_cpu_ms",
+            "stream_step_desync_ms",
+            "window_step_ms",
+        ):
             ratio = fig.replace("_ms", "_over_lstm")
             out[key][ratio] = out[key][fig] / out["lstm"][fig]
     return out
@@ -143,15 +156,25 @@ def main() -> None:
         "python": platform.python_version(),
         "machine": platform.machine(),
         "threads": args.threads,
-        "obs_dim": OBS_DIM, "n_actions": N_ACTIONS, "window": WINDOW, "batch": BATCH,
+        "obs_dim": OBS_DIM,
+        "n_actions": N_ACTIONS,
+        "window": WINDOW,
+        "batch": BATCH,
         "stream_envs": ENVS,
         "results": results,
-        "targets": None if at16 is None else {
-            "dkf_fwd_bwd_over_lstm_at_16": {"value": at16["dkf"]["fwd_bwd_over_lstm"],
-                                            "target": 5.0,
-                                            "met": at16["dkf"]["fwd_bwd_over_lstm"] <= 5.0},
-            "dkf_stream_step_ms_at_16": {"value": at16["dkf"]["stream_step_ms"], "target": 1.0,
-                                         "met": at16["dkf"]["stream_step_ms"] < 1.0},
+        "targets": None
+        if at16 is None
+        else {
+            "dkf_fwd_bwd_over_lstm_at_16": {
+                "value": at16["dkf"]["fwd_bwd_over_lstm"],
+                "target": 5.0,
+                "met": at16["dkf"]["fwd_bwd_over_lstm"] <= 5.0,
+            },
+            "dkf_stream_step_ms_at_16": {
+                "value": at16["dkf"]["stream_step_ms"],
+                "target": 1.0,
+                "met": at16["dkf"]["stream_step_ms"] < 1.0,
+            },
         },
     }
     if args.json:
@@ -160,11 +183,13 @@ def main() -> None:
     for n, res in results.items():
         for name, r in res.items():
             extra = "".join(f"  {k}={v:.2f}" for k, v in r.items() if k.endswith("over_lstm"))
-            print(f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms "
-                  f"(cpu {r['fwd_bwd_cpu_ms']:8.2f})  stream step {r['stream_step_ms']:7.3f} ms "
-                  f"(cpu {r['stream_step_cpu_ms']:7.3f}, desynced "
-                  f"{r['stream_step_desync_ms']:7.3f})  window step {r['window_step_ms']:7.3f} ms"
-                  f"{extra}")
+            print(
+                f"n={n:>3} {name:<15} fwd+bwd {r['fwd_bwd_ms']:8.2f} ms "
+                f"(cpu {r['fwd_bwd_cpu_ms']:8.2f})  stream step {r['stream_step_ms']:7.3f} ms "
+                f"(cpu {r['stream_step_cpu_ms']:7.3f}, desynced "
+                f"{r['stream_step_desync_ms']:7.3f})  window step {r['window_step_ms']:7.3f} ms"
+                f"{extra}"
+            )
     if report["targets"]:
         print(json.dumps(report["targets"]))
 

@@ -736,24 +736,30 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     off = report["offline"]
     if off is not None:
-        print(f"offline on {off['test_dataset']} ({off['n']} steps); temperature "
-              f"T = {off['temperature']:.4f} fitted on {off['validation']['n']} validation steps")
+        print(
+            f"offline on {off['test_dataset']} ({off['n']} steps); temperature "
+            f"T = {off['temperature']:.4f} fitted on {off['validation']['n']} validation steps"
+        )
         print(f"  {'':<8} {'accuracy':>9} {'ECE':>8} {'NLL':>8} {'Brier':>8} {'AUROC':>8}")
         for part in ("raw", "scaled"):
             r = off[part]
             auroc = "n/a" if r["auroc"] is None else f"{r['auroc']:.4f}"
-            print(f"  {part:<8} {r['accuracy']:>9.4f} {r['ece']:>8.4f} {r['nll']:>8.4f} "
-                  f"{r['brier']:>8.4f} {auroc:>8}")
+            print(
+                f"  {part:<8} {r['accuracy']:>9.4f} {r['ece']:>8.4f} {r['nll']:>8.4f} "
+                f"{r['brier']:>8.4f} {auroc:>8}"
+            )
         if "reliability_png" in off:
             print(f"  reliability diagram: {off['reliability_png']}")
     on = report["online"]
     if on is not None:
         run = on["runner"]
         mode = run["mode"] + (f", L = {run['window']}" if run["window"] else "")
-        print(f"online {on['env_id']} {json.dumps(on['wrappers'])} ({mode}), {on['n_episodes']} "
-              f"episodes, seed {on['seed']}: cumulative reward {on['cumulative_reward']:.1f}; per "
-              f"episode {on['mean_return']:.2f} ± {on['stderr_return']:.2f} (s.e.), min "
-              f"{on['min_return']:.0f}, max {on['max_return']:.0f}; {on['seconds']:.1f} s")
+        print(
+            f"online {on['env_id']} {json.dumps(on['wrappers'])} ({mode}), {on['n_episodes']} "
+            f"episodes, seed {on['seed']}: cumulative reward {on['cumulative_reward']:.1f}; per "
+            f"episode {on['mean_return']:.2f} ± {on['stderr_return']:.2f} (s.e.), min "
+            f"{on['min_return']:.0f}, max {on['max_return']:.0f}; {on['seconds']:.1f} s"
+        )
     return 0
 
 
@@ -830,8 +836,10 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         "--online-episodes": args.online_episodes,
         "--epochs": args.epochs,
     }
-    command = "kalmanbc reproduce" + (" --quick" if args.quick else "") + "".join(
-        f" {k} {v}" for k, v in flags.items() if v is not None
+    command = (
+        "kalmanbc reproduce"
+        + (" --quick" if args.quick else "")
+        + "".join(f" {k} {v}" for k, v in flags.items() if v is not None)
     )
     results = reproduce(
         out,

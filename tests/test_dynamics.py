@@ -75,8 +75,9 @@ def test_cholesky_map_rejects_bad_shapes() -> None:
 # ------------------------------------------------------------------ the ODE model
 def test_zeroed_vector_field_keeps_q_r_exactly_constant() -> None:
     for mode in ("autonomous", "innovation"):
-        ode = CovarianceODE(4, 3, mode=mode, zero_init=False, seed=2, relaxation=0.3,
-                            time_input=True).double()
+        ode = CovarianceODE(
+            4, 3, mode=mode, zero_init=False, seed=2, relaxation=0.3, time_input=True
+        ).double()
         ode.zero_vector_field_()
         with torch.no_grad():
             ode.theta0.copy_(torch.randn(ode.p, dtype=torch.float64))
@@ -132,8 +133,12 @@ def test_innovation_mode_depends_on_the_innovation() -> None:
 
 
 @pytest.mark.parametrize(
-    "solver", [dict(method="euler"), dict(method="rk4", step_size=0.005),
-               dict(method="dopri5", rtol=1e-8, atol=1e-10)],
+    "solver",
+    [
+        dict(method="euler"),
+        dict(method="rk4", step_size=0.005),
+        dict(method="dopri5", rtol=1e-8, atol=1e-10),
+    ],
 )
 def test_solver_settings_agree_with_the_default(solver: dict) -> None:
     ref = CovarianceODE(3, 2, zero_init=False, seed=5, depth=2).double()
@@ -165,10 +170,15 @@ def test_same_seed_same_weights() -> None:
 
 @pytest.mark.parametrize(
     "kwargs, match",
-    [(dict(mode="bogus"), "mode: expected one of"), (dict(depth=0), "depth"),
-     (dict(method="nope"), "method"), (dict(method="dopri5", step_size=0.1), "step_size"),
-     (dict(q_init=1e-5), "q_init"), (dict(relaxation=-1.0), "relaxation"),
-     (dict(activation="gelu"), "activation")],
+    [
+        (dict(mode="bogus"), "mode: expected one of"),
+        (dict(depth=0), "depth"),
+        (dict(method="nope"), "method"),
+        (dict(method="dopri5", step_size=0.1), "step_size"),
+        (dict(q_init=1e-5), "q_init"),
+        (dict(relaxation=-1.0), "relaxation"),
+        (dict(activation="gelu"), "activation"),
+    ],
 )
 def test_bad_arguments_are_value_errors(kwargs: dict, match: str) -> None:
     with pytest.raises(ValueError, match=match):
@@ -180,10 +190,12 @@ def test_normalised_innovation_whitens() -> None:
     A = torch.randn(3, 3, generator=g, dtype=torch.float64)
     S = A @ A.mT + torch.eye(3, dtype=torch.float64)
     y = torch.distributions.MultivariateNormal(torch.zeros(3, dtype=torch.float64), S).sample(
-        (20000,))
+        (20000,)
+    )
     e = normalised_innovation(y, S)
-    torch.testing.assert_close(e.mT @ e / len(e), torch.eye(3, dtype=torch.float64), atol=0.05,
-                               rtol=0)
+    torch.testing.assert_close(
+        e.mT @ e / len(e), torch.eye(3, dtype=torch.float64), atol=0.05, rtol=0
+    )
     nis = (y[:5] * torch.linalg.solve(S, y[:5].mT).mT).sum(-1)
     torch.testing.assert_close((e[:5] ** 2).sum(-1), nis)
 

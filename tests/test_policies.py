@@ -28,10 +28,27 @@ CONFIGS = [
     ("lstm", {"hidden": 8}),
     ("lstm", {"hidden": 8, "num_layers": 2}),
     ("dkf", {"dt": 0.02, "latent_dim": 5}),
-    ("dkf", {"dt": 0.02, "latent_dim": 5, "zero_init": False, "diagonal": True,
-             "head_inputs": ["mean", "logvar"]}),
-    ("dkf", {"dt": 0.2, "latent_dim": 5, "mode": "innovation", "zero_init": False,
-             "time_input": True, "head_inputs": ["prediction"]}),
+    (
+        "dkf",
+        {
+            "dt": 0.02,
+            "latent_dim": 5,
+            "zero_init": False,
+            "diagonal": True,
+            "head_inputs": ["mean", "logvar"],
+        },
+    ),
+    (
+        "dkf",
+        {
+            "dt": 0.2,
+            "latent_dim": 5,
+            "mode": "innovation",
+            "zero_init": False,
+            "time_input": True,
+            "head_inputs": ["prediction"],
+        },
+    ),
     ("dkf", {"dt": 0.2, "latent_dim": 5, "control": True, "zero_init": False}),
 ]
 IDS = [f"{n}-{i}" for i, (n, _) in enumerate(CONFIGS)]
@@ -59,11 +76,11 @@ def _left_padded(obs: torch.Tensor, prev: torch.Tensor, k: int, L: int):
     start = max(0, k - L)
     real = k - start
     w = torch.zeros(1, L, OBS_DIM, dtype=obs.dtype)
-    w[0, L - real:] = obs[start:k]
+    w[0, L - real :] = obs[start:k]
     m = torch.zeros(1, L, dtype=torch.bool)
-    m[0, L - real:] = True
+    m[0, L - real :] = True
     p = torch.full((1, L), -1, dtype=torch.long)
-    p[0, L - real:] = prev[start:k]
+    p[0, L - real :] = prev[start:k]
     return w, m, p
 
 
@@ -126,11 +143,13 @@ def test_padded_values_are_ignored(name: str, hp: dict) -> None:
     noisy = torch.where(mask[..., None], obs, 100 * torch.randn_like(obs))
     noisy_prev = torch.where(mask, prev, torch.randint(0, 2, (5, 7), generator=g))
     with torch.no_grad():
-        torch.testing.assert_close(policy(obs, mask, prev), policy(noisy, mask, noisy_prev),
-                                   rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            policy(obs, mask, prev), policy(noisy, mask, noisy_prev), rtol=0, atol=1e-12
+        )
         # And a window's row does not depend on the other rows of the batch.
-        torch.testing.assert_close(policy(obs, mask, prev)[3:4],
-                                   policy(obs[3:4], mask[3:4], prev[3:4]), rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            policy(obs, mask, prev)[3:4], policy(obs[3:4], mask[3:4], prev[3:4]), rtol=0, atol=1e-12
+        )
 
 
 @pytest.mark.parametrize("name, hp", CONFIGS, ids=IDS)
@@ -290,8 +309,12 @@ def _toy_windows(n_episodes: int, T: int, L: int, seed: int):
     (so every policy can learn it), harder than chance for all."""
     g = torch.Generator().manual_seed(seed)
     angle = 0.3
-    rot = torch.tensor([[torch.cos(torch.tensor(angle)), -torch.sin(torch.tensor(angle))],
-                        [torch.sin(torch.tensor(angle)), torch.cos(torch.tensor(angle))]])
+    rot = torch.tensor(
+        [
+            [torch.cos(torch.tensor(angle)), -torch.sin(torch.tensor(angle))],
+            [torch.sin(torch.tensor(angle)), torch.cos(torch.tensor(angle))],
+        ]
+    )
     C = torch.randn(OBS_DIM, 2, generator=torch.Generator().manual_seed(1234))  # fixed sensor
     obs_w, mask_w, act_w = [], [], []
     for _ in range(n_episodes):
@@ -307,9 +330,9 @@ def _toy_windows(n_episodes: int, T: int, L: int, seed: int):
             start = max(0, k - L)
             real = k - start
             w = torch.zeros(L, OBS_DIM)
-            w[L - real:] = obs[start:k]
+            w[L - real :] = obs[start:k]
             m = torch.zeros(L, dtype=torch.bool)
-            m[L - real:] = True
+            m[L - real :] = True
             obs_w.append(w)
             mask_w.append(m)
             act_w.append(act[k - 1])
@@ -318,8 +341,11 @@ def _toy_windows(n_episodes: int, T: int, L: int, seed: int):
 
 @pytest.mark.parametrize(
     "name, hp, lr",
-    [("ff", {}, 1e-2), ("lstm", {"hidden": 16}, 1e-2),
-     ("dkf", {"dt": 0.02, "latent_dim": 4}, 3e-2)],
+    [
+        ("ff", {}, 1e-2),
+        ("lstm", {"hidden": 16}, 1e-2),
+        ("dkf", {"dt": 0.02, "latent_dim": 4}, 3e-2),
+    ],
 )
 def test_each_policy_learns_a_toy_task(name: str, hp: dict, lr: float) -> None:
     L = 6

@@ -50,19 +50,22 @@ def test_autonomous_window_uses_q_r_at_the_real_step_times() -> None:
     assert np.abs(Q[-1] - Q[0]).max() > 1e-3  # the field is live
     for b in range(4):
         T = 9 - int(pads[b])
-        ref = reference.kalman_filter(obs[b, int(pads[b]):].numpy(), args[0], args[1], Q[:T],
-                                      R[:T], args[2], args[3])
-        np.testing.assert_allclose(out.x[b, int(pads[b]):].numpy(), ref.x, rtol=0, atol=1e-11)
-        np.testing.assert_allclose(out.P[b, int(pads[b]):].numpy(), ref.P, rtol=0, atol=1e-11)
-        np.testing.assert_allclose(out.log_likelihoods[b, int(pads[b]):].numpy(),
-                                   ref.log_likelihoods, rtol=0, atol=1e-10)
+        ref = reference.kalman_filter(
+            obs[b, int(pads[b]) :].numpy(), args[0], args[1], Q[:T], R[:T], args[2], args[3]
+        )
+        np.testing.assert_allclose(out.x[b, int(pads[b]) :].numpy(), ref.x, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(out.P[b, int(pads[b]) :].numpy(), ref.P, rtol=0, atol=1e-11)
+        np.testing.assert_allclose(
+            out.log_likelihoods[b, int(pads[b]) :].numpy(), ref.log_likelihoods, rtol=0, atol=1e-10
+        )
 
 
 def test_innovation_window_is_driven_by_the_previous_normalised_innovation() -> None:
     """The innovation mode against a numpy loop: reference predict/update, with θ advanced by
     the ODE from c = L_S⁻¹ y of the previous update (c is only used from the second step)."""
-    policy = make_policy("dkf", 3, 2, dt=0.2, latent_dim=4, mode="innovation", zero_init=False,
-                         seed=4).double()
+    policy = make_policy(
+        "dkf", 3, 2, dt=0.2, latent_dim=4, mode="innovation", zero_init=False, seed=4
+    ).double()
     with torch.no_grad():
         policy.ode.net[-1].weight.mul_(30.0)
         obs, mask, pads = _random_window(3, 7, 3, seed=5)
@@ -83,21 +86,33 @@ def test_innovation_window_is_driven_by_the_previous_normalised_innovation() -> 
                 c = torch.from_numpy(np.linalg.solve(Lc, up.y))
                 np.testing.assert_allclose(out.x[b, i].numpy(), x, rtol=0, atol=1e-11)
                 np.testing.assert_allclose(out.P[b, i].numpy(), P, rtol=0, atol=1e-11)
-                np.testing.assert_allclose(float(out.log_likelihoods[b, i]), up.log_likelihood,
-                                           rtol=0, atol=1e-10)
+                np.testing.assert_allclose(
+                    float(out.log_likelihoods[b, i]), up.log_likelihood, rtol=0, atol=1e-10
+                )
 
 
 @pytest.mark.parametrize("mode", ["autonomous", "innovation"])
 def test_gradients_reach_every_parameter(mode: str) -> None:
-    policy = make_policy("dkf", 4, 3, dt=0.02, latent_dim=5, mode=mode, zero_init=False,
-                         control=True, head_inputs=["mean", "logvar", "prediction"], seed=6)
+    policy = make_policy(
+        "dkf",
+        4,
+        3,
+        dt=0.02,
+        latent_dim=5,
+        mode=mode,
+        zero_init=False,
+        control=True,
+        head_inputs=["mean", "logvar", "prediction"],
+        seed=6,
+    )
     g = torch.Generator().manual_seed(7)
     obs = torch.randn(8, 6, 4, generator=g)
     mask = torch.ones(8, 6, dtype=torch.bool)
     mask[:3, :2] = False
     prev = torch.randint(-1, 3, (8, 6), generator=g)
-    loss = torch.nn.functional.cross_entropy(policy(obs, mask, prev),
-                                             torch.randint(0, 3, (8,), generator=g))
+    loss = torch.nn.functional.cross_entropy(
+        policy(obs, mask, prev), torch.randint(0, 3, (8,), generator=g)
+    )
     loss.backward()
     for name, p in policy.named_parameters():
         assert p.grad is not None and torch.isfinite(p.grad).all(), name

@@ -58,7 +58,10 @@ ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "softplus": nn.Softplus,
 }
 _ACTIVATION_FNS: dict[str, Callable[[Tensor], Tensor]] = {
-    "tanh": torch.tanh, "relu": torch.relu, "silu": nnf.silu, "softplus": nnf.softplus,
+    "tanh": torch.tanh,
+    "relu": torch.relu,
+    "silu": nnf.silu,
+    "softplus": nnf.softplus,
 }
 # Methods whose step is fixed: "step_size" applies, tolerances do not.
 FIXED_STEP_METHODS = (
@@ -228,8 +231,11 @@ class CovarianceODE(nn.Module):
         # The layers called functionally: this runs 4 times per solver step on tiny tensors, so
         # the nn.Module call overhead is a visible share of the DKF's training step.
         for layer in self.net:
-            h = nnf.linear(h, layer.weight, layer.bias) if isinstance(layer, nn.Linear) else (
-                self._activation(h))
+            h = (
+                nnf.linear(h, layer.weight, layer.bias)
+                if isinstance(layer, nn.Linear)
+                else (self._activation(h))
+            )
         dtheta = h
         if self.relaxation:
             dtheta = dtheta - self.relaxation * (theta - self.theta0)

@@ -36,10 +36,16 @@ def _err(a: np.ndarray, b: np.ndarray) -> float:
 def _random_dkf(rng: np.random.Generator, seed: int) -> DKFPolicy:
     n, m, A = int(rng.integers(1, 7)), int(rng.integers(1, 6)), int(rng.integers(2, 5))
     policy = DKFPolicy(
-        m, A, dt=float(rng.choice([0.02, 0.2])), latent_dim=n,
-        mode=str(rng.choice(["autonomous", "innovation"])), diagonal=bool(rng.random() < 0.3),
-        control=bool(rng.random() < 0.5), time_input=bool(rng.random() < 0.3),
-        zero_init=False, seed=seed,
+        m,
+        A,
+        dt=float(rng.choice([0.02, 0.2])),
+        latent_dim=n,
+        mode=str(rng.choice(["autonomous", "innovation"])),
+        diagonal=bool(rng.random() < 0.3),
+        control=bool(rng.random() < 0.5),
+        time_input=bool(rng.random() < 0.3),
+        zero_init=False,
+        seed=seed,
     ).double()
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
@@ -48,10 +54,10 @@ def _random_dkf(rng: np.random.Generator, seed: int) -> DKFPolicy:
         policy.F.copy_(F)
         policy.H.copy_(torch.randn(m, n, generator=g, dtype=torch.float64))
         policy.x0.copy_(torch.randn(n, generator=g, dtype=torch.float64))
-        policy.p0_theta.copy_(0.5 * torch.randn(policy.p0_theta.shape, generator=g,
-                                                dtype=torch.float64))
-        policy.ode.theta0.copy_(0.5 * torch.randn(policy.ode.p, generator=g,
-                                                  dtype=torch.float64))
+        policy.p0_theta.copy_(
+            0.5 * torch.randn(policy.p0_theta.shape, generator=g, dtype=torch.float64)
+        )
+        policy.ode.theta0.copy_(0.5 * torch.randn(policy.ode.p, generator=g, dtype=torch.float64))
         if policy.B is not None:
             policy.B.copy_(0.5 * torch.randn(n, A, generator=g, dtype=torch.float64))
     # The hidden layers keep their random weights; only the last layer is zeroed.
@@ -84,21 +90,29 @@ def dkf_regression_check(
         prev = np.where(mask, rng.integers(0, A, size=(Bsz, L)), -1)
         prev[np.arange(Bsz), pads] = -1  # the first real step has no previous action
         with torch.no_grad():
-            out = policy.filter_window(torch.from_numpy(obs), torch.from_numpy(mask),
-                                       torch.from_numpy(prev) if policy.control else None)
+            out = policy.filter_window(
+                torch.from_numpy(obs),
+                torch.from_numpy(mask),
+                torch.from_numpy(prev) if policy.control else None,
+            )
             Q0, R0 = (a.numpy() for a in policy.ode.initial_covariances())
-            F, H, x0, P0 = (a.detach().numpy() for a in (policy.F, policy.H, policy.x0,
-                                                         policy.P0()))
+            F, H, x0, P0 = (
+                a.detach().numpy() for a in (policy.F, policy.H, policy.x0, policy.P0())
+            )
             Bmat = None if policy.B is None else policy.B.detach().numpy()
         xs, Ps, lls = out.x.numpy(), out.P.numpy(), out.log_likelihoods.numpy()
         for b in range(Bsz):
             real = mask[b]
             zs = obs[b, real]
             us = np.eye(A)[prev[b, real].clip(min=0)] * (prev[b, real] >= 0)[:, None]
-            ref = reference.kalman_filter(zs, F, H, Q0, R0, x0, P0,
-                                          B=Bmat, us=None if Bmat is None else us)
-            for q, got, want in (("x", xs[b, real], ref.x), ("P", Ps[b, real], ref.P),
-                                 ("loglik", lls[b, real], ref.log_likelihoods)):
+            ref = reference.kalman_filter(
+                zs, F, H, Q0, R0, x0, P0, B=Bmat, us=None if Bmat is None else us
+            )
+            for q, got, want in (
+                ("x", xs[b, real], ref.x),
+                ("P", Ps[b, real], ref.P),
+                ("loglik", lls[b, real], ref.log_likelihoods),
+            ):
                 key = f"max_err_{q}_reference"
                 errs[key] = max(errs[key], _err(got, want))
             kf = FilterpyKF(dim_x=n, dim_z=m, dim_u=A if Bmat is not None else 0)
@@ -112,16 +126,20 @@ def dkf_regression_check(
                 fx.append(kf.x.ravel().copy())
                 fP.append(kf.P.copy())
                 fll.append(float(kf.log_likelihood))
-            for q, got, want in (("x", xs[b, real], np.array(fx).reshape(-1, n)),
-                                 ("P", Ps[b, real], np.array(fP).reshape(-1, n, n)),
-                                 ("loglik", lls[b, real], np.array(fll))):
+            for q, got, want in (
+                ("x", xs[b, real], np.array(fx).reshape(-1, n)),
+                ("P", Ps[b, real], np.array(fP).reshape(-1, n, n)),
+                ("loglik", lls[b, real], np.array(fll)),
+            ):
                 key = f"max_err_{q}_filterpy"
                 errs[key] = max(errs[key], _err(got, want))
             pad = ~real
             errs["max_err_padding"] = max(
-                errs["max_err_padding"], _err(xs[b, pad], np.broadcast_to(x0, xs[b, pad].shape)),
+                errs["max_err_padding"],
+                _err(xs[b, pad], np.broadcast_to(x0, xs[b, pad].shape)),
                 _err(Ps[b, pad], np.broadcast_to(P0, Ps[b, pad].shape)),
-                _err(lls[b, pad], np.zeros(int(pad.sum()))))
+                _err(lls[b, pad], np.zeros(int(pad.sum()))),
+            )
     return {
         "check": "dkf_zeroed_vector_field",
         "cases": n_cases,

@@ -51,7 +51,8 @@ class PolicyRunner:
         self.policy = policy
         self.mode = mode
         self.window = check_positive_int(
-            "window", policy.context_length if window is None else window)
+            "window", policy.context_length if window is None else window
+        )
         self._obs: Tensor | None = None
         self._mask: Tensor | None = None
         self._prev: Tensor | None = None  # previous-action history (window) or last action
@@ -59,8 +60,11 @@ class PolicyRunner:
 
     def describe(self) -> dict[str, Any]:
         """{"policy": kind, "mode": "window"|"stream", "window": L or None}."""
-        return {"policy": self.policy.kind, "mode": self.mode,
-                "window": self.window if self.mode == "window" else None}
+        return {
+            "policy": self.policy.kind,
+            "mode": self.mode,
+            "window": self.window if self.mode == "window" else None,
+        }
 
     @property
     def batch_size(self) -> int:
@@ -87,8 +91,11 @@ class PolicyRunner:
         """Restart the episodes where ``done`` (B,) bool is True."""
         B = self.batch_size
         if not isinstance(done, Tensor) or done.shape != (B,) or done.dtype != torch.bool:
-            got = (f"{tuple(done.shape)} {done.dtype}" if isinstance(done, Tensor)
-                   else type(done).__name__)
+            got = (
+                f"{tuple(done.shape)} {done.dtype}"
+                if isinstance(done, Tensor)
+                else type(done).__name__
+            )
             raise ValueError(f"done: expected a bool tensor shaped ({B},), got {got}")
         assert self._last_action is not None
         self._last_action = torch.where(done, -1, self._last_action)
@@ -109,14 +116,16 @@ class PolicyRunner:
         assert self._obs is not None and self._mask is not None and self._prev is not None
         if not isinstance(obs, Tensor) or obs.shape != (B, self.policy.obs_dim):
             got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
-            raise ValueError(f"obs: expected a tensor shaped ({B}, {self.policy.obs_dim}), "
-                             f"got {got}")
+            raise ValueError(
+                f"obs: expected a tensor shaped ({B}, {self.policy.obs_dim}), got {got}"
+            )
         self._obs = torch.cat([self._obs[:, 1:], obs[:, None].to(self._obs.dtype)], 1)
         self._mask = torch.cat([self._mask[:, 1:], self._mask.new_ones(B, 1)], 1)
         prev = self._prev.new_full((B,), -1) if prev_action is None else prev_action
         self._prev = torch.cat([self._prev[:, 1:], prev[:, None]], 1)
-        return self.policy(self._obs, self._mask,
-                           self._prev if self.policy.uses_prev_action else None)
+        return self.policy(
+            self._obs, self._mask, self._prev if self.policy.uses_prev_action else None
+        )
 
     def act(self, obs: Tensor) -> Tensor:
         """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action."""

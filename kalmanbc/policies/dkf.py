@@ -129,31 +129,57 @@ class DKFPolicy(Policy):
         seed: int = 0,
     ) -> None:
         if dt is None or not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
-            raise ValueError("dt: expected the environment's time step in seconds (> 0; the "
-                             f"dataset's metadata['dt'], 0.02 for CartPole), got {dt!r}")
+            raise ValueError(
+                "dt: expected the environment's time step in seconds (> 0; the "
+                f"dataset's metadata['dt'], 0.02 for CartPole), got {dt!r}"
+            )
         if isinstance(head_inputs, str):
             head_inputs = (head_inputs,)
         head_inputs = list(head_inputs)
-        if not head_inputs or len(set(head_inputs)) != len(head_inputs) or any(
-            h not in HEAD_INPUTS for h in head_inputs
+        if (
+            not head_inputs
+            or len(set(head_inputs)) != len(head_inputs)
+            or any(h not in HEAD_INPUTS for h in head_inputs)
         ):
-            raise ValueError(f"head_inputs: expected distinct names from {HEAD_INPUTS}, "
-                             f"got {head_inputs!r}")
+            raise ValueError(
+                f"head_inputs: expected distinct names from {HEAD_INPUTS}, got {head_inputs!r}"
+            )
         if not isinstance(head_hidden, int) or isinstance(head_hidden, bool) or head_hidden < 0:
             raise ValueError(f"head_hidden: expected an int >= 0, got {head_hidden!r}")
         if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
             raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
         ode_args: dict[str, Any] = dict(
-            mode=mode, diagonal=diagonal, hidden=ode_hidden, depth=ode_depth,
-            activation=ode_activation, time_input=time_input, method=method,
-            step_size=step_size, rtol=rtol, atol=atol, min_eigenvalue=min_eigenvalue,
-            q_init=q_init, r_init=r_init, relaxation=relaxation, zero_init=zero_init,
+            mode=mode,
+            diagonal=diagonal,
+            hidden=ode_hidden,
+            depth=ode_depth,
+            activation=ode_activation,
+            time_input=time_input,
+            method=method,
+            step_size=step_size,
+            rtol=rtol,
+            atol=atol,
+            min_eigenvalue=min_eigenvalue,
+            q_init=q_init,
+            r_init=r_init,
+            relaxation=relaxation,
+            zero_init=zero_init,
         )
         super().__init__(
-            obs_dim, n_actions, dt=float(dt), latent_dim=latent_dim, window=window,
-            ode_hidden=ode_hidden, ode_depth=ode_depth, ode_activation=ode_activation,
-            p0_init=p0_init, control=control, head_inputs=head_inputs,
-            head_hidden=head_hidden, f_init_scale=f_init_scale, seed=seed,
+            obs_dim,
+            n_actions,
+            dt=float(dt),
+            latent_dim=latent_dim,
+            window=window,
+            ode_hidden=ode_hidden,
+            ode_depth=ode_depth,
+            ode_activation=ode_activation,
+            p0_init=p0_init,
+            control=control,
+            head_inputs=head_inputs,
+            head_hidden=head_hidden,
+            f_init_scale=f_init_scale,
+            seed=seed,
             **{k: v for k, v in ode_args.items() if k not in ("hidden", "depth", "activation")},
         )
         n = self.n = check_positive_int("latent_dim", latent_dim)
@@ -165,8 +191,9 @@ class DKFPolicy(Policy):
         self.head_inputs = tuple(head_inputs)
         self.min_eigenvalue = float(min_eigenvalue)
         if not (isinstance(p0_init, (int, float)) and p0_init > min_eigenvalue):
-            raise ValueError(f"p0_init: expected a number > min_eigenvalue={min_eigenvalue}, "
-                             f"got {p0_init!r}")
+            raise ValueError(
+                f"p0_init: expected a number > min_eigenvalue={min_eigenvalue}, got {p0_init!r}"
+            )
         # The ODE has its own seeded initialisation; derive its seed so that it differs from
         # ours but is fixed by ours.
         self.ode = CovarianceODE(n, obs_dim, seed=seed + 1, **ode_args)
@@ -174,17 +201,22 @@ class DKFPolicy(Policy):
             torch.manual_seed(seed)
             # Eigenvalues in the disc of centre 1 - s, radius ≈ s: near the identity and
             # |λ| ≲ 1, so unobservable latent directions do not blow up P over long episodes.
-            self.F = nn.Parameter((1.0 - f_init_scale) * torch.eye(n)
-                                  + f_init_scale * torch.randn(n, n) / n**0.5)
+            self.F = nn.Parameter(
+                (1.0 - f_init_scale) * torch.eye(n) + f_init_scale * torch.randn(n, n) / n**0.5
+            )
             self.H = nn.Parameter(torch.randn(obs_dim, n) / n**0.5)
             self.x0 = nn.Parameter(torch.zeros(n))
-            self.p0_theta = nn.Parameter(isotropic_params(n, float(p0_init), False,
-                                                          self.min_eigenvalue))
+            self.p0_theta = nn.Parameter(
+                isotropic_params(n, float(p0_init), False, self.min_eigenvalue)
+            )
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
             features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
             self.head: nn.Module = (
-                nn.Linear(features, n_actions) if head_hidden == 0 else nn.Sequential(
-                    nn.Linear(features, head_hidden), nn.ReLU(), nn.Linear(head_hidden, n_actions))
+                nn.Linear(features, n_actions)
+                if head_hidden == 0
+                else nn.Sequential(
+                    nn.Linear(features, head_hidden), nn.ReLU(), nn.Linear(head_hidden, n_actions)
+                )
             )
         self._grid_cache: dict[str, Any] | None = None
 
@@ -217,8 +249,13 @@ class DKFPolicy(Policy):
             theta = self.ode.trajectory(T, self.dt)
             return self.ode.covariances(theta)
         params = list(self.ode.parameters())
-        key = (tuple(p._version for p in params), tuple(id(p) for p in params),
-               params[0].dtype, params[0].device, torch.is_inference_mode_enabled())
+        key = (
+            tuple(p._version for p in params),
+            tuple(id(p) for p in params),
+            params[0].dtype,
+            params[0].device,
+            torch.is_inference_mode_enabled(),
+        )
         cache = self._grid_cache
         if cache is None or cache["key"] != key:
             theta = self.ode.trajectory(max(T, 64), self.dt)
@@ -227,8 +264,9 @@ class DKFPolicy(Policy):
         K = cache["theta"].shape[0]
         if K < T:
             K_new = max(T, 2 * K)
-            more = self.ode.trajectory(K_new - K + 1, self.dt, theta_start=cache["theta"][-1],
-                                       start_step=K - 1)[1:]
+            more = self.ode.trajectory(
+                K_new - K + 1, self.dt, theta_start=cache["theta"][-1], start_step=K - 1
+            )[1:]
             Q, R = self.ode.covariances(more)
             cache["theta"] = torch.cat([cache["theta"], more])
             cache["Q"] = torch.cat([cache["Q"], Q])
@@ -250,8 +288,9 @@ class DKFPolicy(Policy):
         if self.ode.mode == "autonomous":
             Q, R = self._covariance_grid(T)
             # Steps past a row's length are filtered padding: finite, and never read.
-            res = torchkf.kalman_filter(z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u,
-                                        validate=False)
+            res = torchkf.kalman_filter(
+                z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u, validate=False
+            )
             return _Run(res.x, res.P, res.log_likelihoods, lengths)
         # Innovation-driven: θ depends on the filter's innovations, so integrate step by step.
         x, P = x0.expand(B, self.n), P0
@@ -262,8 +301,9 @@ class DKFPolicy(Policy):
             if j > 0:
                 theta = self.ode.advance(theta, self.dt, c=c, t=(j - 1) * self.dt)
             Q, R = self.ode.covariances(theta)
-            x, P = torchkf.predict(x, P, F, Q, self.B, None if u is None else u[:, j],
-                                   validate=False)
+            x, P = torchkf.predict(
+                x, P, F, Q, self.B, None if u is None else u[:, j], validate=False
+            )
             up = torchkf.update(x, P, z[:, j], H, R, validate=False)
             x, P = up.x, up.P
             c = normalised_innovation(up.y, up.S)
@@ -286,9 +326,7 @@ class DKFPolicy(Policy):
                 parts.append(z.to(x.dtype))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, -1))
 
-    def forward(
-        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
-    ) -> Tensor:
+    def forward(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Logits (B, A) from obs (B, L, d), mask (B, L), prev_action (B, L) (with ``control``)."""
         obs, mask, prev_action = self.check_window(obs, mask, prev_action)
         run = self._run(obs, mask, prev_action)
@@ -315,7 +353,8 @@ class DKFPolicy(Policy):
         jj = j.clamp(0, T - 1)
         x = run.x.gather(1, jj.unsqueeze(-1).expand(B, L, self.n))
         P = torch.broadcast_to(run.P, (B, T, self.n, self.n)).gather(
-            1, jj[..., None, None].expand(B, L, self.n, self.n))
+            1, jj[..., None, None].expand(B, L, self.n, self.n)
+        )
         x = torch.where(real.unsqueeze(-1), x, self.x0)
         P = torch.where(real[..., None, None], P, self.P0())
         ll = torch.where(real, run.log_likelihoods.gather(1, jj), x.new_zeros(()))
@@ -327,8 +366,10 @@ class DKFPolicy(Policy):
             P0 = self.P0()
         # P starts as a broadcast view: while every episode is at the same step (no
         # reset_where), the covariance recursion is shared by the whole batch.
-        state = {"x": self.x0.detach().expand(batch_size, self.n),
-                 "P": P0.expand(batch_size, self.n, self.n)}
+        state = {
+            "x": self.x0.detach().expand(batch_size, self.n),
+            "P": P0.expand(batch_size, self.n, self.n),
+        }
         if self.ode.mode == "innovation":
             state["theta"] = self.ode.theta0.detach().expand(batch_size, self.ode.p)
             state["c"] = torch.zeros(batch_size, self.m, dtype=P0.dtype, device=P0.device)
@@ -353,13 +394,23 @@ class DKFPolicy(Policy):
                 Q, R, P = Qg[k0], Rg[k0], P[0]
             else:
                 Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
-            res = torchkf.kalman_filter(obs[:, None], self.F, self.H, Q, R, s["x"], P,
-                                        B=self.B, us=None if u is None else u[:, None],
-                                        validate=False)
+            res = torchkf.kalman_filter(
+                obs[:, None],
+                self.F,
+                self.H,
+                Q,
+                R,
+                s["x"],
+                P,
+                B=self.B,
+                us=None if u is None else u[:, None],
+                validate=False,
+            )
             x, P = res.x[:, 0], res.P[:, 0]
         else:
-            adv = self.ode.advance(s["theta"], self.dt, c=s["c"],
-                                   t=(k - 1).clamp(min=0).to(s["c"].dtype) * self.dt)
+            adv = self.ode.advance(
+                s["theta"], self.dt, c=s["c"], t=(k - 1).clamp(min=0).to(s["c"].dtype) * self.dt
+            )
             theta = torch.where((k > 0).unsqueeze(-1), adv, s["theta"])
             Q, R = self.ode.covariances(theta)
             x, P = torchkf.predict(s["x"], s["P"], self.F, Q, self.B, u, validate=False)

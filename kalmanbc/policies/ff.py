@@ -41,8 +41,14 @@ class FFPolicy(Policy):
         frame_stack: int = 1,
         seed: int = 0,
     ) -> None:
-        super().__init__(obs_dim, n_actions, hidden=hidden, hidden_layers=hidden_layers,
-                         frame_stack=frame_stack, seed=seed)
+        super().__init__(
+            obs_dim,
+            n_actions,
+            hidden=hidden,
+            hidden_layers=hidden_layers,
+            frame_stack=frame_stack,
+            seed=seed,
+        )
         check_positive_int("hidden", hidden)
         check_positive_int("hidden_layers", hidden_layers)
         self.frame_stack = check_positive_int("frame_stack", frame_stack)
@@ -60,9 +66,7 @@ class FFPolicy(Policy):
     def context_length(self) -> int:
         return self.frame_stack
 
-    def forward(
-        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
-    ) -> Tensor:
+    def forward(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Logits (B, A) from the last ``frame_stack`` steps of obs (B, L, d), mask (B, L)."""
         obs, mask, _ = self.check_window(obs, mask, prev_action)
         k = self.frame_stack
@@ -72,8 +76,15 @@ class FFPolicy(Policy):
         return self.net(frames.reshape(obs.shape[0], -1))
 
     def initial_state(self, batch_size: int) -> dict[str, Any]:
-        return {"frames": torch.zeros(batch_size, self.frame_stack, self.obs_dim,
-                                      dtype=self._dtype(), device=self._device())}
+        return {
+            "frames": torch.zeros(
+                batch_size,
+                self.frame_stack,
+                self.obs_dim,
+                dtype=self._dtype(),
+                device=self._device(),
+            )
+        }
 
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         obs = self.check_step(obs, prev_action)

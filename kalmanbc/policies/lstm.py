@@ -51,8 +51,9 @@ class LSTMPolicy(Policy):
         window: int = 16,
         seed: int = 0,
     ) -> None:
-        super().__init__(obs_dim, n_actions, hidden=hidden, num_layers=num_layers, window=window,
-                         seed=seed)
+        super().__init__(
+            obs_dim, n_actions, hidden=hidden, num_layers=num_layers, window=window, seed=seed
+        )
         self.hidden = check_positive_int("hidden", hidden)
         self.num_layers = check_positive_int("num_layers", num_layers)
         self.window = check_positive_int("window", window)
@@ -65,23 +66,26 @@ class LSTMPolicy(Policy):
     def context_length(self) -> int:
         return self.window
 
-    def forward(
-        self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
-    ) -> Tensor:
+    def forward(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Logits (B, A) from obs (B, L, d) and mask (B, L) (front padding)."""
         obs, mask, _ = self.check_window(obs, mask, prev_action)
         if bool(mask.all()):
             out, _ = self.encoder(obs)
             return self.head(out[:, -1])
         lengths = mask.sum(1)
-        packed = pack_padded_sequence(shift_real_steps_first(obs, lengths), lengths.cpu(),
-                                      batch_first=True, enforce_sorted=False)
+        packed = pack_padded_sequence(
+            shift_real_steps_first(obs, lengths),
+            lengths.cpu(),
+            batch_first=True,
+            enforce_sorted=False,
+        )
         _, (h_n, _) = self.encoder(packed)  # h_n is returned in the original batch order
         return self.head(h_n[-1])
 
     def initial_state(self, batch_size: int) -> dict[str, Tensor]:
-        z = torch.zeros(batch_size, self.num_layers, self.hidden, dtype=self._dtype(),
-                        device=self._device())
+        z = torch.zeros(
+            batch_size, self.num_layers, self.hidden, dtype=self._dtype(), device=self._device()
+        )
         return {"h": z, "c": z.clone()}
 
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:

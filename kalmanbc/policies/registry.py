@@ -26,8 +26,9 @@ def hyperparameters(name: str) -> dict[str, Any]:
     """The hyperparameters of policy ``name`` and their defaults (``inspect.Parameter.empty``
     for none)."""
     sig = inspect.signature(policy_class(name).__init__)
-    return {k: p.default for k, p in sig.parameters.items()
-            if k not in ("self", "obs_dim", "n_actions")}
+    return {
+        k: p.default for k, p in sig.parameters.items() if k not in ("self", "obs_dim", "n_actions")
+    }
 
 
 def make_policy(name: str, obs_dim: int, n_actions: int, **hparams: Any) -> Policy:
@@ -39,8 +40,9 @@ def make_policy(name: str, obs_dim: int, n_actions: int, **hparams: Any) -> Poli
     accepted = hyperparameters(name)
     unknown = sorted(set(hparams) - set(accepted))
     if unknown:
-        raise ValueError(f"hparams: {name!r} policy does not take {unknown}; it accepts "
-                         f"{sorted(accepted)}")
+        raise ValueError(
+            f"hparams: {name!r} policy does not take {unknown}; it accepts {sorted(accepted)}"
+        )
     return cls(obs_dim, n_actions, **hparams)
 
 
