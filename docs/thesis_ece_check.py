@@ -17,7 +17,7 @@ import math
 import numpy as np
 from scipy.special import softmax
 
-from kalmanbc.evaluation.metrics import accuracy, expected_calibration_error
+from kalmanbc.core.metrics import accuracy, expected_calibration_error
 
 # Table 4.4 of the thesis: (environment, model, K, accuracy, ECE).
 TABLE_4_4 = [
@@ -35,8 +35,10 @@ def main() -> None:
     for env, model, k, a, e in TABLE_4_4:
         lo, hi = a - e, min(a + e, 2 - a - e, 1.0)
         cap = math.e / (math.e + k - 1)
-        print(f"{env:9s} {model:5s} {k}  {a:.4f}  {e:.4f}  {1 - a:.4f}  [{lo:.3f}, {hi:.3f}]"
-              f"   {-math.log(hi):.3f}   {a - cap:+.3f}")
+        print(
+            f"{env:9s} {model:5s} {k}  {a:.4f}  {e:.4f}  {1 - a:.4f}  [{lo:.3f}, {hi:.3f}]"
+            f"   {-math.log(hi):.3f}   {a - cap:+.3f}"
+        )
     print()
     rng = np.random.default_rng(0)
     for k, scale in [(2, 4.0), (2, 6.0), (3, 4.0), (3, 6.0)]:
@@ -44,9 +46,11 @@ def main() -> None:
         p = softmax(z, axis=1)
         # Labels drawn from the model's own probabilities: calibrated by construction.
         y = np.minimum((rng.random(len(z))[:, None] > np.cumsum(p, axis=1)).sum(axis=1), k - 1)
-        print(f"calibrated, K={k}, logit scale {scale}: accuracy {accuracy(z, y):.4f}, "
-              f"ECE {expected_calibration_error(z, y):.4f}; "
-              f"softmax applied twice: ECE {expected_calibration_error(p, y):.4f}")
+        print(
+            f"calibrated, K={k}, logit scale {scale}: accuracy {accuracy(z, y):.4f}, "
+            f"ECE {expected_calibration_error(z, y):.4f}; "
+            f"softmax applied twice: ECE {expected_calibration_error(p, y):.4f}"
+        )
 
 
 if __name__ == "__main__":

@@ -1,13 +1,14 @@
 """kalmanbc: offline reinforcement learning with Kalman filters.
 
-Layers, imports pointing down only::
+Layers, bottom first, imports pointing down only (``tests/test_layers.py`` checks it)::
 
+    core        checks, the window rule, the rollout loop, metrics, the policy names
     filters     numpy reference and differentiable torch Kalman filter
-    dynamics    Neural-ODE covariance models on top of the torch filter
-    policies    FF, LSTM and DKF behavioural-cloning policies
-    data        environments, wrappers, experts, collection, datasets
+    dynamics    Cholesky-parameterised covariances and the Neural-ODE covariance model
+    policies    FF, LSTM and DKF behavioural-cloning policies, deployment   } siblings: neither
+    data        environments, wrappers, experts, collection, datasets        } imports the other
     training    fitting and hyperparameter search
-    evaluation  metrics, online rollouts, reports
+    evaluation  offline and online evaluation, validation, the reproduction
     cli         the ``kalmanbc`` command
 """
 

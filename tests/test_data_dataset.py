@@ -148,7 +148,8 @@ def test_summary_and_subset() -> None:
     assert (s["episodes"], s["transitions"]) == (3, 10)
     assert s["returns"] == {
         "mean_return": pytest.approx(13 / 3),
-        "std_return": pytest.approx(np.std([6, 5, 2])),
+        "std_return": pytest.approx(np.std([6, 5, 2], ddof=1)),
+        "stderr_return": pytest.approx(np.std([6, 5, 2], ddof=1) / np.sqrt(3)),
         "min_return": 2.0,
         "max_return": 6.0,
     }

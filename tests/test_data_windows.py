@@ -7,8 +7,9 @@ import pytest
 import torch
 from torch.utils.data import DataLoader
 
+from kalmanbc.core.windows import window_mask
 from kalmanbc.data.dataset import synthetic_dataset
-from kalmanbc.data.windows import WindowDataset, split_episodes, window_mask
+from kalmanbc.data.windows import WindowDataset, split_episodes
 
 
 def test_window_mask_is_the_left_padding_rule() -> None:
@@ -16,7 +17,7 @@ def test_window_mask_is_the_left_padding_rule() -> None:
     np.testing.assert_array_equal(
         m.astype(int), [[0, 0, 0, 1], [0, 0, 1, 1], [1, 1, 1, 1], [1, 1, 1, 1]]
     )
-    with pytest.raises(ValueError, match="L must be >= 1"):
+    with pytest.raises(ValueError, match="length: expected a positive int, got 0"):
         window_mask(np.array([0]), 0)
 
 

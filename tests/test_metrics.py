@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.special import softmax
 
-from kalmanbc.evaluation import metrics as m
+from kalmanbc.core import metrics as m
 
 
 def _logits_from_top1(conf: list[float], correct: list[bool]) -> tuple[np.ndarray, np.ndarray]:

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from kalmanbc.cli import main
+from kalmanbc.core.rollout import standard_error
 from kalmanbc.data import (
     WindowDataset,
     collect,
@@ -20,13 +21,8 @@ from kalmanbc.data import (
     run_episodes,
 )
 from kalmanbc.evaluation.evaluate import evaluate, resolve_target
-from kalmanbc.evaluation.online import (
-    RunnerPolicy,
-    environment_of,
-    evaluate_online,
-    standard_error,
-)
-from kalmanbc.policies import load_policy, make_policy
+from kalmanbc.evaluation.online import environment_of, evaluate_online
+from kalmanbc.policies import RunnerPolicy, load_policy, make_policy
 from kalmanbc.training import TrainConfig, train_bc
 
 MASKED = [{"kind": "mask", "indices": [1, 3]}]

@@ -11,18 +11,10 @@ import numpy as np
 import pytest
 
 from kalmanbc.cli import main
-from kalmanbc.evaluation.metrics import calibration_bins
-from kalmanbc.evaluation.reproduce import (
-    MODELS,
-    QUICK,
-    SETTINGS,
-    check_targets,
-    load_setting,
-    mean_se,
-    pool_bins,
-    render_markdown,
-    scale_from,
-)
+from kalmanbc.core.metrics import calibration_bins
+from kalmanbc.evaluation.reproduce import MODELS, QUICK, SETTINGS, load_setting, scale_from
+from kalmanbc.evaluation.reproduce.aggregation import check_targets, mean_se, pool_bins
+from kalmanbc.evaluation.reproduce.report import render_markdown
 from kalmanbc.policies import make_policy
 
 TINY = [

@@ -260,7 +260,7 @@ def test_resume_with_other_config_is_refused(reference_run) -> None:
     [
         ({"lr": 0.0}, "lr must be"),
         ({"batch_size": 0}, "batch_size"),
-        ({"select": "f1"}, "select must be one of"),
+        ({"select": "f1"}, "select: expected one of"),
         ({"patience": 0}, "patience"),
         ({"grad_clip": -1.0}, "grad_clip"),
         ({"seed": -1}, "seed"),

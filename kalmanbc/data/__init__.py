@@ -1,14 +1,17 @@
-"""Environments, wrappers, experts, collection and datasets (layer 4).
+"""Environments, wrappers, experts, collection and datasets.
+
+A layer above :mod:`kalmanbc.core`, beside :mod:`kalmanbc.policies` (neither imports the other).
+
 
 * :mod:`~kalmanbc.data.envs`: ``make_env`` / ``make_vec_env`` by gymnasium id with a
   serialisable wrapper spec (mask, noise, physics); the true state rides in ``info["state"]``.
 * :mod:`~kalmanbc.data.experts`: DQN experts (SB3 training, torch-only loading), epsilon-greedy.
-* :mod:`~kalmanbc.data.rollout`: ``run_episodes``, the one vectorised rollout loop, with
-  per-episode seeds; ``evaluate_policy``.
+* :mod:`~kalmanbc.data.rollout`: ``run_episodes`` (the rollout loop of
+  :mod:`kalmanbc.core.rollout` in environments built from an id and wrappers); ``evaluate_policy``.
 * :mod:`~kalmanbc.data.collect`: ``collect`` an expert's dataset.
 * :mod:`~kalmanbc.data.dataset`: the ``.npz`` format, ``load_dataset`` / ``save_dataset``.
-* :mod:`~kalmanbc.data.windows`: ``WindowDataset``, ``split_episodes`` and
-  the padding rule ``window_mask``.
+* :mod:`~kalmanbc.data.windows`: ``WindowDataset`` (its padding rule is
+  :func:`kalmanbc.core.windows.window_mask`) and ``split_episodes``.
 """
 
 from kalmanbc.data.collect import CARTPOLE_VELOCITIES, collect
@@ -29,7 +32,7 @@ from kalmanbc.data.envs import (
 )
 from kalmanbc.data.experts import Expert, QNetwork, load_expert, train_until_solved
 from kalmanbc.data.rollout import VecPolicy, episode_seeds, evaluate_policy, run_episodes
-from kalmanbc.data.windows import WindowDataset, split_episodes, window_mask
+from kalmanbc.data.windows import WindowDataset, split_episodes
 
 __all__ = [
     "CARTPOLE_VELOCITIES",
@@ -55,5 +58,4 @@ __all__ = [
     "synthetic_dataset",
     "train_until_solved",
     "validate_wrappers",
-    "window_mask",
 ]

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import _json_default, atomic_save
+from kalmanbc.core.rollout import episode_statistics
 
 FORMAT = "kalmanbc.dataset"
 SCHEMA_VERSION = 1
@@ -150,14 +151,12 @@ class Dataset:
 
     def summary(self) -> dict[str, Any]:
         """Episodes, transitions, returns (mean, std, min, max), lengths and the metadata."""
-        from kalmanbc.data.rollout import summarize_returns
-
         returns = self.episode_returns()
         return {
             "episodes": self.n_episodes,
             "transitions": self.n_transitions,
             "obs_dim": self.obs_dim,
-            "returns": summarize_returns(returns),
+            "returns": episode_statistics(returns),
             "length": {
                 "mean": float(self._lengths.mean()),
                 "min": int(self._lengths.min()),

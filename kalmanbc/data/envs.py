@@ -31,6 +31,8 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
+from kalmanbc.core.checks import check_positive_int
+
 WrapperSpec = list[dict[str, Any]]
 
 _KINDS = ("mask", "noise", "physics")
@@ -289,8 +291,7 @@ def make_vec_env(
     so an episode depends only on its own seed. Observations ``(n_envs, d)`` come through the
     wrappers; ``info["state"] (n_envs, d)`` holds the true states.
     """
-    if not isinstance(n_envs, numbers.Integral) or n_envs < 1:
-        raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+    n_envs = check_positive_int("n_envs", n_envs)
     spec = validate_wrappers(wrappers)
     mode = gym.vector.AutoresetMode(autoreset_mode)
     return gym.vector.SyncVectorEnv(

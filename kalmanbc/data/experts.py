@@ -26,6 +26,8 @@ import torch
 from torch import nn
 
 from kalmanbc._io import atomic_save, atomic_write_json
+from kalmanbc.data.envs import env_info
+from kalmanbc.data.rollout import evaluate_policy
 
 #: Where the shipped experts live (package data: ``experts/*.pt`` and ``experts/*.json``).
 EXPERTS_DIR = Path(__file__).resolve().parent.parent / "experts"
@@ -325,9 +327,6 @@ def train_until_solved(
     so far is written to ``out_dir`` after every attempt, with a
     manifest that says whether it met the threshold, so an interrupted search loses nothing.
     """
-    from kalmanbc.data.envs import env_info
-    from kalmanbc.data.rollout import evaluate_policy
-
     if not seeds:
         raise ValueError("seeds must not be empty")
     if budget_s <= 0:

@@ -18,6 +18,7 @@ import numpy as np
 
 from kalmanbc._io import _json_default
 from kalmanbc.data.dataset import Dataset
+from kalmanbc.data.envs import make_env
 
 _META_TAG = "kalmanbc-metadata:"
 
@@ -39,8 +40,6 @@ def export_minari(
     default ``~/.minari/datasets``); returns the ``MinariDataset``."""
     minari = _require_minari()
     from minari.data_collector import EpisodeBuffer
-
-    from kalmanbc.data.envs import make_env
 
     env_id = ds.metadata.get("env_id")
     if not isinstance(env_id, str):

@@ -1,13 +1,11 @@
-"""Vectorised episodes: any batched policy rolled out in wrapped environments with explicit seeds.
+"""Vectorised episodes in wrapped environments: :func:`run_episodes` and :func:`evaluate_policy`.
 
-:func:`run_episodes` is the one rollout loop of kalmanbc: collection records its transitions;
-the evaluation of experts (and of learned policies, by the layer above) only sums rewards.
-Episode ``k`` of a run with seed ``S`` resets with :func:`episode_seeds` ``(S, n)[k]`` whatever
-slot of the vector environment runs it, so the result is the same for any ``n_envs``.
-
-The vector environment runs with autoreset DISABLED: a finished slot is reset here, with the
-next episode's seed, so the reset step is never mistaken for a transition and ``next_obs`` of a
-final step is the true final observation.
+:func:`run_episodes` builds the vector environment of a gymnasium id and wrappers and runs the
+one rollout loop of kalmanbc, :func:`kalmanbc.core.rollout.rollout_loop`, in it (the protocol,
+the per-episode seeds and the statistics are there too): collection records its transitions; the
+evaluation of experts and of learned policies only sums rewards. Episode ``k`` of a run with seed
+``S`` resets with ``episode_seeds(S, n)[k]`` whatever slot runs it, so the result is the same for
+any ``n_envs``.
 """
 
 from __future__ import annotations
@@ -15,44 +13,21 @@ from __future__ import annotations
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any, Protocol
+from typing import Any
 
 import numpy as np
 
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.rollout import (
+    VecPolicy,
+    episode_seeds,
+    episode_statistics,
+    rollout_loop,
+)
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_vec_env, validate_wrappers
 
-
-class VecPolicy(Protocol):
-    """A policy for several environments at once.
-
-    ``uses_state``: True if :meth:`act` gets the true states (experts), False if it gets the
-    wrapped observations (learned policies). ``reset_env(i, seed)`` is called when a new episode
-    starts in slot ``i``; ``act(x (n, d), env_indices (n,)) -> actions (n,)`` for the active slots.
-    """
-
-    uses_state: bool
-
-    def reset_env(self, env_index: int, episode_seed: int) -> None: ...
-
-    def act(self, x: np.ndarray, env_indices: Sequence[int]) -> np.ndarray: ...
-
-
-def episode_seeds(seed: int, n_episodes: int) -> np.ndarray:
-    """Reset seeds ``(n_episodes,) int64`` of a run: episode ``k`` gets a 63-bit hash of
-    ``(seed, k)``, so runs with different seeds share no episode and a longer run extends a
-    shorter one."""
-    if not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed must be a non-negative int, got {seed!r}")
-    if n_episodes < 0:
-        raise ValueError(f"n_episodes must be >= 0, got {n_episodes}")
-    return np.array(
-        [
-            np.random.SeedSequence([int(seed), k]).generate_state(1, np.uint64)[0] >> np.uint64(1)
-            for k in range(n_episodes)
-        ],
-        dtype=np.int64,
-    )
+__all__ = ["Rollout", "VecPolicy", "episode_seeds", "evaluate_policy", "run_episodes"]
 
 
 @dataclass
@@ -111,124 +86,30 @@ def run_episodes(
     record_state: bool = False,
     progress: bool = False,
 ) -> Rollout:
-    """Roll ``policy`` out for ``n_episodes`` episodes in ``n_envs`` wrapped environments."""
-    if not isinstance(n_episodes, (int, np.integer)) or n_episodes < 1:
-        raise ValueError(f"n_episodes must be an int >= 1, got {n_episodes!r}")
-    if not isinstance(n_envs, (int, np.integer)) or n_envs < 1:
-        raise ValueError(f"n_envs must be an int >= 1, got {n_envs!r}")
+    """Roll ``policy`` out for ``n_episodes`` episodes in ``n_envs`` wrapped environments.
+
+    Builds the vector environment and runs :func:`kalmanbc.core.rollout.rollout_loop` in it.
+    """
+    n_episodes = check_positive_int("n_episodes", n_episodes)
+    n_envs = check_positive_int("n_envs", n_envs)
     spec = validate_wrappers(wrappers)
     seeds = episode_seeds(seed, n_episodes)
-    n_envs = int(min(n_envs, n_episodes))
+    n_envs = min(n_envs, n_episodes)
     t0 = time.perf_counter()
     vec = make_vec_env(env_id, spec, n_envs=n_envs)
-    returns = np.zeros(n_episodes, dtype=np.float64)
-    lengths = np.zeros(n_episodes, dtype=np.int64)
-    cols: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "obs",
-            "action",
-            "reward",
-            "next_obs",
-            "terminated",
-            "truncated",
-            "episode",
-            "state",
-            "next_state",
-        )
-    }
-
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_episodes, unit="ep", desc=f"{env_id}", leave=False)
     try:
-        obs, info = vec.reset(seed=[int(s) for s in seeds[:n_envs]])
-        state = info["state"]
-        slot_episode = np.arange(n_envs, dtype=np.int64)
-        active = np.ones(n_envs, dtype=bool)
-        for i in range(n_envs):
-            policy.reset_env(i, int(seeds[i]))
-        next_episode = n_envs
-        actions = np.zeros(n_envs, dtype=np.int64)
-        while active.any():
-            idx = np.flatnonzero(active)
-            x = state if policy.uses_state else obs
-            actions[:] = 0  # idle slots take action 0; their steps are discarded
-            actions[idx] = np.asarray(policy.act(x[idx], idx), dtype=np.int64)
-            next_obs, reward, terminated, truncated, info = vec.step(actions)
-            next_state = info["state"]
-            ep = slot_episode[idx]
-            np.add.at(returns, ep, reward[idx])
-            lengths[ep] += 1
-            if record:
-                cols["obs"].append(obs[idx])
-                cols["action"].append(actions[idx].copy())
-                cols["reward"].append(reward[idx].astype(np.float32))
-                cols["next_obs"].append(next_obs[idx])
-                cols["terminated"].append(terminated[idx])
-                cols["truncated"].append(truncated[idx])
-                cols["episode"].append(ep)
-                if record_state:
-                    cols["state"].append(state[idx])
-                    cols["next_state"].append(next_state[idx])
-            done = terminated | truncated
-            if done.any():
-                # Idle slots are reset too: DISABLED autoreset refuses to step a finished env.
-                reset_seeds: list[int | None] = [None] * n_envs
-                for i in np.flatnonzero(done):
-                    if active[i]:
-                        if bar is not None:
-                            bar.update(1)
-                        if next_episode < n_episodes:
-                            slot_episode[i] = next_episode
-                            reset_seeds[i] = int(seeds[next_episode])
-                            policy.reset_env(int(i), int(seeds[next_episode]))
-                            next_episode += 1
-                        else:
-                            active[i] = False
-                r_obs, r_info = vec.reset(seed=reset_seeds, options={"reset_mask": done.copy()})
-                next_obs = next_obs.copy()
-                next_state = next_state.copy()
-                next_obs[done] = r_obs[done]
-                next_state[done] = r_info["state"][done]
-            obs, state = next_obs, next_state
+        arrays = rollout_loop(
+            vec,
+            policy,
+            seeds,
+            record=record,
+            record_state=record_state,
+            progress=progress,
+            desc=env_id,
+        )
     finally:
         vec.close()
-        if bar is not None:
-            bar.close()
-    seconds = time.perf_counter() - t0
-    out = Rollout(returns=returns, lengths=lengths, seeds=seeds, seconds=seconds)
-    if record:
-        episode = np.concatenate(cols["episode"])
-        # Stable sort: episode-major, and time order within each episode is kept.
-        order = np.argsort(episode, kind="stable")
-        out.episode = episode[order]
-        out.obs = np.concatenate(cols["obs"]).astype(np.float32)[order]
-        out.action = np.concatenate(cols["action"])[order]
-        out.reward = np.concatenate(cols["reward"])[order]
-        out.next_obs = np.concatenate(cols["next_obs"]).astype(np.float32)[order]
-        out.terminated = np.concatenate(cols["terminated"]).astype(bool)[order]
-        out.truncated = np.concatenate(cols["truncated"]).astype(bool)[order]
-        if record_state:
-            out.state = np.concatenate(cols["state"]).astype(np.float32)[order]
-            out.next_state = np.concatenate(cols["next_state"]).astype(np.float32)[order]
-    return out
-
-
-def summarize_returns(returns: np.ndarray, lengths: np.ndarray | None = None) -> dict[str, float]:
-    """``{mean_return, std_return, min_return, max_return[, mean_length]}`` of ``returns (E,)``."""
-    r = np.asarray(returns, dtype=np.float64)
-    out = {
-        "mean_return": float(r.mean()),
-        "std_return": float(r.std()),
-        "min_return": float(r.min()),
-        "max_return": float(r.max()),
-    }
-    if lengths is not None:
-        out["mean_length"] = float(np.mean(lengths))
-    return out
+    return Rollout(seeds=seeds, seconds=time.perf_counter() - t0, **arrays)
 
 
 def evaluate_policy(
@@ -252,7 +133,7 @@ def evaluate_policy(
         progress=progress,
     )
     return {
-        **summarize_returns(r.returns, r.lengths),
+        **episode_statistics(r.returns, r.lengths),
         "episodes": n_episodes,
         "seconds": round(r.seconds, 2),
     }

@@ -1,13 +1,9 @@
 """Windows of observations for sequence policies, offline (training) and online (deployment).
 
-The padding rule, in ONE place (:func:`window_mask`): the window of length ``L`` ending at step
-``t`` of an episode (``t = 0`` at its first step) holds the steps ``t - L + 1, ..., t``;
-positions before the episode's start (step index < 0) are zeros with mask False. So the first
-``L - 1`` steps of every episode are left-padded, the last position is always real, and a window
-never crosses an episode boundary. :class:`WindowDataset` builds its masks with it;
-deployment (:class:`kalmanbc.policies.PolicyRunner`, a layer below, which cannot import this one)
-keeps a rolling window with the same rule, and a test holds the two equal, so training sees
-exactly what deployment sees.
+The padding rule lives in :func:`kalmanbc.core.windows.window_mask` (the window of length ``L``
+ending at step ``t`` holds steps ``t - L + 1, ..., t``; steps before the episode's start are zeros
+with mask False). :class:`WindowDataset` builds its masks with it, and so does deployment
+(:class:`kalmanbc.policies.PolicyRunner`), so training sees exactly what deployment sees.
 """
 
 from __future__ import annotations
@@ -18,21 +14,9 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset as TorchDataset
 
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.windows import window_mask
 from kalmanbc.data.dataset import Dataset
-
-
-def window_mask(t: np.ndarray, length: int) -> np.ndarray:
-    """Mask ``(n, L)`` of the windows ending at in-episode steps ``t (n,)``.
-
-    Position ``j`` (0 = oldest) holds step ``t - (L - 1) + j``; it is real (True) iff that step
-    index is ``>= 0``. The last position (``j = L - 1``) is real for every ``t >= 0``.
-    """
-    t = np.asarray(t, dtype=np.int64)
-    if length < 1:
-        raise ValueError(f"window length L must be >= 1, got {length}")
-    if t.ndim != 1 or (t.size and t.min() < 0):
-        raise ValueError(f"t must be a 1-d array of step indices >= 0, got shape {t.shape}")
-    return (t[:, None] - (length - 1) + np.arange(length)[None, :]) >= 0
 
 
 def split_episodes(
@@ -71,9 +55,7 @@ class WindowDataset(TorchDataset):
         episodes: Sequence[int] | np.ndarray | None = None,
         prev_action: bool = False,
     ) -> None:
-        if not isinstance(length, (int, np.integer)) or length < 1:
-            raise ValueError(f"window length L must be an int >= 1, got {length!r}")
-        self.length = int(length)
+        self.length = check_positive_int("length", length)
         if episodes is None:
             eps = np.arange(ds.n_episodes)
         else:

@@ -1,4 +1,4 @@
-"""Neural-ODE models of the Kalman filter's noise covariances (layer 2, on top of the filters).
+"""Neural-ODE models of the Kalman filter's noise covariances (above :mod:`kalmanbc.core`).
 
 - :mod:`kalmanbc.dynamics.cholesky`: covariances from unconstrained Cholesky parameters, SPD by
   construction.

@@ -23,11 +23,12 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor
 
+from kalmanbc.core.checks import check_positive_int
+
 
 def num_params(r: int, diagonal: bool = False) -> int:
     """Length p of θ for an r×r covariance: r (diagonal) or r (r + 1) / 2 (full)."""
-    if not isinstance(r, int) or r < 1:
-        raise ValueError(f"r: expected a positive int (matrix size), got {r!r}")
+    r = check_positive_int("r (matrix size)", r)
     return r if diagonal else r * (r + 1) // 2
 
 

@@ -48,6 +48,7 @@ from torch import Tensor, nn
 from torchdiffeq import odeint
 from torchdiffeq._impl.odeint import SOLVERS
 
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params, num_params
 
 MODES = ("autonomous", "innovation")
@@ -83,12 +84,6 @@ def normalised_innovation(y: Tensor, S: Tensor) -> Tensor:
     """
     L = torch.linalg.cholesky(S)
     return torch.linalg.solve_triangular(L, y.unsqueeze(-1), upper=False).squeeze(-1)
-
-
-def _positive_int(name: str, v: object) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ValueError(f"{name}: expected a positive int, got {v!r}")
-    return v
 
 
 def _positive_float(name: str, v: object, allow_zero: bool = False) -> float:
@@ -147,8 +142,8 @@ class CovarianceODE(nn.Module):
         seed: int = 0,
     ) -> None:
         super().__init__()
-        self.n = _positive_int("n", n)
-        self.m = _positive_int("m", m)
+        self.n = check_positive_int("n", n)
+        self.m = check_positive_int("m", m)
         if mode not in MODES:
             raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
         if activation not in ACTIVATIONS:
@@ -189,9 +184,9 @@ class CovarianceODE(nn.Module):
             torch.manual_seed(seed)
             layers: list[nn.Module] = []
             width = in_dim
-            for _ in range(_positive_int("depth", depth)):
+            for _ in range(check_positive_int("depth", depth)):
                 layers += [
-                    nn.Linear(width, _positive_int("hidden", hidden)),
+                    nn.Linear(width, check_positive_int("hidden", hidden)),
                     ACTIVATIONS[activation](),
                 ]
                 width = hidden
@@ -272,7 +267,7 @@ class CovarianceODE(nn.Module):
         """
         if self.mode != "autonomous":
             raise ValueError(f"trajectory: only for mode='autonomous', this model is {self.mode!r}")
-        _positive_int("num_steps", num_steps)
+        check_positive_int("num_steps", num_steps)
         dt = _positive_float("dt", dt)
         y0 = self.theta0 if theta_start is None else theta_start
         if y0.shape != (self.p,):

@@ -28,20 +28,21 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc.data import Dataset, WindowDataset, load_dataset
-from kalmanbc.evaluation.metrics import (
+from kalmanbc.core.metrics import (
     fit_temperature,
     negative_log_likelihood,
     offline_report,
     plot_reliability_diagram,
 )
+from kalmanbc.data import Dataset, WindowDataset, load_dataset
 from kalmanbc.evaluation.online import (
     DEFAULT_EPISODES,
     DEFAULT_SEED,
     environment_of,
     evaluate_online,
 )
-from kalmanbc.policies import Policy, load_policy
+from kalmanbc.policies import Policy, load_policy, read_policy_file
+from kalmanbc.training import predict
 
 
 @dataclass
@@ -67,8 +68,6 @@ def resolve_target(target: str | Path) -> Target:
         run_dir: Path | None = path
     elif path.is_file():
         policy_path = path
-        from kalmanbc.policies import read_policy_file
-
         meta = read_policy_file(path).get("metadata") or {}
         rd = meta.get("run_dir")
         run_dir = Path(rd) if rd and (Path(rd) / "config.json").is_file() else None
@@ -90,8 +89,6 @@ def window_logits(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Logits ``(N, A)`` and expert actions ``(N,)`` at every step of ``episodes`` (default all)
     of ``ds``, from windows of the policy's context length padded as in training."""
-    from kalmanbc.training import predict
-
     if ds.obs_dim != policy.obs_dim:
         raise ValueError(
             f"dataset has obs_dim {ds.obs_dim}, the policy expects obs_dim {policy.obs_dim}"

@@ -1,14 +1,17 @@
-"""Behavioural-cloning policies behind one interface (layer 3): FF, LSTM and DKF.
+"""Behavioural-cloning policies behind one interface: FF, LSTM and DKF.
+
+A layer above :mod:`kalmanbc.core`, the filters and the dynamics.
 
 ``make_policy(name, obs_dim, n_actions, **hparams)`` with name "ff", "lstm" or "dkf"; each policy
 is a ``torch.nn.Module`` with ``forward(obs (B, L, d), mask (B, L)) -> logits (B, A)``,
 streaming ``reset(batch_size)`` / ``step(obs (B, d))``, ``config``, ``save(path)`` and
 ``load(path)``; :func:`load_policy` loads any kind. :class:`PolicyRunner` deploys a policy with a
-sliding window (default) or streaming. See :mod:`kalmanbc.policies.base` for the contract.
+sliding window (default) or streaming, and :class:`RunnerPolicy` rolls it out in vectorised
+environments (:func:`kalmanbc.data.run_episodes`). :mod:`kalmanbc.policies.base` has the contract.
 """
 
 from kalmanbc.policies.base import Policy, read_policy_file
-from kalmanbc.policies.deployment import PolicyRunner
+from kalmanbc.policies.deployment import PolicyRunner, RunnerPolicy
 from kalmanbc.policies.dkf import DKFPolicy, DKFWindow
 from kalmanbc.policies.ff import FFPolicy
 from kalmanbc.policies.lstm import LSTMPolicy
@@ -28,6 +31,7 @@ __all__ = [
     "LSTMPolicy",
     "Policy",
     "PolicyRunner",
+    "RunnerPolicy",
     "hyperparameters",
     "load_policy",
     "make_policy",

@@ -21,6 +21,7 @@ import numpy as np
 import torch
 from filterpy.kalman import KalmanFilter as FilterpyKF
 
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.filters import reference
 from kalmanbc.policies.dkf import DKFPolicy
 
@@ -73,10 +74,8 @@ def dkf_regression_check(
     Keys: ``check``, ``cases``, ``seed``, ``tolerance``, ``max_err_<q>_<vs>`` for q in x, P,
     loglik and vs in reference, filterpy, plus ``max_err_padding`` and ``passed``.
     """
-    if not isinstance(n_cases, int) or n_cases < 1:
-        raise ValueError(f"n_cases: expected a positive int, got {n_cases!r}")
-    if not isinstance(max_length, int) or max_length < 1:
-        raise ValueError(f"max_length: expected a positive int, got {max_length!r}")
+    n_cases = check_positive_int("n_cases", n_cases)
+    max_length = check_positive_int("max_length", max_length)
     rng = np.random.default_rng(seed)
     errs = {f"max_err_{q}_{vs}": 0.0 for vs in ("reference", "filterpy") for q in QUANTITIES}
     errs["max_err_padding"] = 0.0

@@ -32,15 +32,10 @@ from torch import Tensor, nn
 
 import kalmanbc
 from kalmanbc._io import atomic_save
+from kalmanbc.core.checks import check_positive_int
 
 FILE_FORMAT = "kalmanbc.policy"
 FILE_FORMAT_VERSION = 1
-
-
-def check_positive_int(name: str, v: object) -> int:
-    if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-        raise ValueError(f"{name}: expected a positive int, got {v!r}")
-    return v
 
 
 class Policy(nn.Module):
@@ -48,6 +43,14 @@ class Policy(nn.Module):
 
     kind: ClassVar[str] = ""
     uses_prev_action: bool = False
+    #: every subclass with a ``kind``, filled as the classes are defined (so that
+    #: :meth:`load` dispatches on a file's kind without importing the registry above it)
+    _kinds: ClassVar[dict[str, type[Policy]]] = {}
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        if cls.kind:
+            Policy._kinds[cls.kind] = cls
 
     def __init__(self, obs_dim: int, n_actions: int, **config: Any) -> None:
         super().__init__()
@@ -239,9 +242,12 @@ class Policy(nn.Module):
             raise ValueError(
                 f"{path}: expected a policy file of kind {cls.kind!r}, got kind {blob['kind']!r}"
             )
-        from kalmanbc.policies.registry import policy_class
-
-        klass = policy_class(blob["kind"]) if not cls.kind else cls
+        klass = cls if cls.kind else Policy._kinds.get(blob["kind"])
+        if klass is None:
+            raise ValueError(
+                f"{path}: unknown policy kind {blob['kind']!r}; expected one of "
+                f"{tuple(Policy._kinds)}"
+            )
         try:
             policy = klass(**blob["config"])
         except (TypeError, ValueError) as exc:

@@ -13,16 +13,24 @@ Two modes, for a batch of B environments stepped together:
     training context did.
 
 :meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
+:class:`RunnerPolicy` puts a runner behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol,
+so :func:`kalmanbc.data.run_episodes` rolls a learned policy out exactly as it rolls an expert.
+The window's mask is :func:`kalmanbc.core.windows.window_mask` of each environment's step count,
+the rule the training windows use.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Any
 
+import numpy as np
 import torch
 from torch import Tensor
 
-from kalmanbc.policies.base import Policy, check_positive_int
+from kalmanbc.core.checks import check_choice, check_positive_int
+from kalmanbc.core.windows import window_mask
+from kalmanbc.policies.base import Policy
 
 MODES = ("window", "stream")
 
@@ -46,15 +54,14 @@ class PolicyRunner:
     def __init__(self, policy: Policy, mode: str = "window", window: int | None = None) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
-        if mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
+        check_choice("mode", mode, MODES)
         self.policy = policy
         self.mode = mode
         self.window = check_positive_int(
             "window", policy.context_length if window is None else window
         )
         self._obs: Tensor | None = None
-        self._mask: Tensor | None = None
+        self._t: Tensor | None = None  # (B,) steps seen since each episode began
         self._prev: Tensor | None = None  # previous-action history (window) or last action
         self._last_action: Tensor | None = None
 
@@ -84,7 +91,7 @@ class PolicyRunner:
             return
         L = self.window
         self._obs = torch.zeros(batch_size, L, p.obs_dim, dtype=dtype, device=device)
-        self._mask = torch.zeros(batch_size, L, dtype=torch.bool, device=device)
+        self._t = torch.zeros(batch_size, dtype=torch.long, device=device)
         self._prev = torch.full((batch_size, L), -1, dtype=torch.long, device=device)
 
     def reset_where(self, done: Tensor) -> None:
@@ -102,10 +109,9 @@ class PolicyRunner:
         if self.mode == "stream":
             self.policy.reset_where(done)
             return
-        assert self._obs is not None and self._mask is not None and self._prev is not None
-        self._obs = torch.where(done[:, None, None], 0.0, self._obs)
-        self._mask = self._mask & ~done[:, None]
-        self._prev = torch.where(done[:, None], -1, self._prev)
+        assert self._t is not None
+        # The window rule then masks (and the next step zeroes) everything before the restart.
+        self._t = torch.where(done, 0, self._t)
 
     @torch.inference_mode()
     def logits(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
@@ -113,22 +119,63 @@ class PolicyRunner:
         B = self.batch_size
         if self.mode == "stream":
             return self.policy.step(obs, prev_action if self.policy.uses_prev_action else None)
-        assert self._obs is not None and self._mask is not None and self._prev is not None
+        assert self._obs is not None and self._t is not None and self._prev is not None
         if not isinstance(obs, Tensor) or obs.shape != (B, self.policy.obs_dim):
             got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
             raise ValueError(
                 f"obs: expected a tensor shaped ({B}, {self.policy.obs_dim}), got {got}"
             )
-        self._obs = torch.cat([self._obs[:, 1:], obs[:, None].to(self._obs.dtype)], 1)
-        self._mask = torch.cat([self._mask[:, 1:], self._mask.new_ones(B, 1)], 1)
+        mask = window_mask(self._t, self.window)  # the window ending at this step
+        obs_w = torch.cat([self._obs[:, 1:], obs[:, None].to(self._obs.dtype)], 1)
+        self._obs = torch.where(mask[..., None], obs_w, 0.0)
         prev = self._prev.new_full((B,), -1) if prev_action is None else prev_action
-        self._prev = torch.cat([self._prev[:, 1:], prev[:, None]], 1)
-        return self.policy(
-            self._obs, self._mask, self._prev if self.policy.uses_prev_action else None
-        )
+        self._prev = torch.where(mask, torch.cat([self._prev[:, 1:], prev[:, None]], 1), -1)
+        # Steps past L - 1 all give the same (full) mask; clamping keeps the counter bounded.
+        self._t = torch.clamp(self._t + 1, max=self.window)
+        return self.policy(self._obs, mask, self._prev if self.policy.uses_prev_action else None)
 
     def act(self, obs: Tensor) -> Tensor:
         """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action."""
         action = self.logits(obs, self._last_action).argmax(-1)
         self._last_action = action
         return action
+
+
+class RunnerPolicy:
+    """A :class:`PolicyRunner` behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol of
+    :func:`kalmanbc.data.run_episodes`.
+
+    The runner keeps one window (or recurrent state) per slot of the vector environment, for all
+    ``n_envs`` slots at once, so every step is ONE batched call ``(n_envs, L, d) -> (n_envs, A)``.
+    ``reset_env(i, seed)`` marks slot ``i`` as starting an episode; the runner restarts the
+    marked slots (``reset_where``) just before the next action. ``act(x (n, d), env_indices
+    (n,))`` writes the active slots' observations, steps every slot and returns the active
+    slots' greedy actions ``(n,) int64``; slots that have finished for good keep stepping on
+    their last observation, and their actions are discarded by the rollout loop.
+    """
+
+    uses_state = False
+
+    def __init__(
+        self, policy: Policy, n_envs: int, mode: str = "window", window: int | None = None
+    ) -> None:
+        check_choice("mode", mode, MODES)
+        self.n_envs = check_positive_int("n_envs", n_envs)
+        policy.eval()
+        self.runner = PolicyRunner(policy, mode=mode, window=window)
+        self.runner.reset(self.n_envs)
+        dtype = next(policy.parameters()).dtype
+        self._obs = torch.zeros(self.n_envs, policy.obs_dim, dtype=dtype)
+        self._restart = np.zeros(self.n_envs, dtype=bool)
+
+    def reset_env(self, env_index: int, episode_seed: int) -> None:
+        self._restart[env_index] = True
+
+    def act(self, x: np.ndarray, env_indices: Sequence[int]) -> np.ndarray:
+        if self._restart.any():
+            self.runner.reset_where(torch.from_numpy(self._restart.copy()))
+            self._restart[:] = False
+        idx = torch.as_tensor(np.asarray(env_indices, dtype=np.int64))
+        self._obs[idx] = torch.as_tensor(np.asarray(x), dtype=self._obs.dtype)
+        actions = self.runner.act(self._obs)
+        return actions[idx].numpy()

@@ -45,11 +45,12 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor, nn
 
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.windows import shift_real_steps_first
 from kalmanbc.dynamics import CovarianceODE, normalised_innovation
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params
 from kalmanbc.filters import torchkf
-from kalmanbc.policies.base import Policy, check_positive_int
-from kalmanbc.policies.lstm import shift_real_steps_first
+from kalmanbc.policies.base import Policy
 
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 

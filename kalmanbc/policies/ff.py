@@ -15,7 +15,8 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
-from kalmanbc.policies.base import Policy, check_positive_int
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.policies.base import Policy
 
 
 class FFPolicy(Policy):

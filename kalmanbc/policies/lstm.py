@@ -13,18 +13,9 @@ import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
 
-from kalmanbc.policies.base import Policy, check_positive_int
-
-
-def shift_real_steps_first(x: Tensor, lengths: Tensor) -> Tensor:
-    """Move each row's real steps (the last ``lengths[b]`` of L) to the front: (B, L, ...).
-
-    Row b of the result is x[b, L-len:], then x[b, :L-len] (the padding, now at the back).
-    """
-    B, L = x.shape[:2]
-    pad = (L - lengths).view(B, 1)
-    idx = (torch.arange(L, device=x.device).view(1, L) + pad) % L
-    return x.gather(1, idx.view(B, L, *([1] * (x.dim() - 2))).expand_as(x))
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.windows import shift_real_steps_first
+from kalmanbc.policies.base import Policy
 
 
 class LSTMPolicy(Policy):

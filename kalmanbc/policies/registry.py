@@ -1,4 +1,7 @@
-"""The policy registry: ``make_policy(name, obs_dim, n_actions, **hparams)`` and ``load_policy``."""
+"""The policy registry: ``make_policy(name, obs_dim, n_actions, **hparams)`` and ``load_policy``.
+
+The names are :data:`kalmanbc.core.registry.POLICY_NAMES`; this module maps them to the classes.
+"""
 
 from __future__ import annotations
 
@@ -6,12 +9,18 @@ import inspect
 import os
 from typing import Any
 
+from kalmanbc.core.registry import POLICY_NAMES
 from kalmanbc.policies.base import Policy, read_policy_file
 from kalmanbc.policies.dkf import DKFPolicy
 from kalmanbc.policies.ff import FFPolicy
 from kalmanbc.policies.lstm import LSTMPolicy
 
-POLICIES: dict[str, type[Policy]] = {"ff": FFPolicy, "lstm": LSTMPolicy, "dkf": DKFPolicy}
+#: the registered names (:data:`kalmanbc.core.registry.POLICY_NAMES`) and their classes
+POLICIES: dict[str, type[Policy]] = {
+    cls.kind: cls for cls in (FFPolicy, LSTMPolicy, DKFPolicy) if cls.kind in POLICY_NAMES
+}
+if tuple(POLICIES) != POLICY_NAMES:  # a class was renamed or a name added without its class
+    raise ImportError(f"policy classes {tuple(POLICIES)} do not match the names {POLICY_NAMES}")
 
 
 def policy_class(name: str) -> type[Policy]:

@@ -57,8 +57,20 @@ from torch.utils.data import Dataset, default_collate
 from tqdm.auto import tqdm
 
 from kalmanbc import __version__
-from kalmanbc._io import atomic_save, atomic_write_json, atomic_write_text, seed_everything
-from kalmanbc.evaluation.metrics import offline_report
+from kalmanbc._io import (
+    _json_default,
+    atomic_save,
+    atomic_write_json,
+    atomic_write_text,
+    seed_everything,
+)
+from kalmanbc.core.checks import (
+    check_choice,
+    check_nonnegative_int,
+    check_optional_positive_int,
+    check_positive_int,
+)
+from kalmanbc.core.metrics import offline_report
 
 CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -93,21 +105,15 @@ class TrainConfig:
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
             raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
         for name in ("batch_size", "epochs", "eval_batch_size"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-                raise ValueError(f"{name} must be an int >= 1, got {v!r}")
-        if self.patience is not None and (not isinstance(self.patience, int) or self.patience < 1):
-            raise ValueError(f"patience must be None or an int >= 1, got {self.patience!r}")
-        if self.select not in SELECT_METRICS:
-            raise ValueError(f"select must be one of {SELECT_METRICS}, got {self.select!r}")
+            check_positive_int(name, getattr(self, name))
+        check_optional_positive_int("patience", self.patience)
+        check_choice("select", self.select, SELECT_METRICS)
         if self.grad_clip is not None and not (
             isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0
         ):
             raise ValueError(f"grad_clip must be None or a number > 0, got {self.grad_clip!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
-            raise ValueError(f"seed must be an int >= 0, got {self.seed!r}")
-        if not isinstance(self.checkpoint_every, int) or self.checkpoint_every < 0:
-            raise ValueError(f"checkpoint_every must be an int >= 0, got {self.checkpoint_every!r}")
+        check_nonnegative_int("seed", self.seed)
+        check_nonnegative_int("checkpoint_every", self.checkpoint_every)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
@@ -305,8 +311,6 @@ def _resolved_config(
 def _check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
     # Compare through JSON so that tuples/lists and numpy scalars compare as they were written.
     def norm(x: Any) -> Any:
-        from kalmanbc._io import _json_default
-
         return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
 
     diffs = []
@@ -322,8 +326,6 @@ def _check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_di
 
 
 def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    from kalmanbc._io import _json_default
-
     text = "".join(json.dumps(r, sort_keys=True, default=_json_default) + "\n" for r in history)
     atomic_write_text(run_dir / "metrics.jsonl", text)
 

@@ -16,13 +16,25 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from kalmanbc.training.fit import FitResult, TrainConfig, fit
+from kalmanbc.core.checks import check_choice
 
-POLICY_NAMES = ("ff", "lstm", "dkf")
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
 # "seq_len" (the window length L, the policy's context_length) for each policy.
-HIDDEN_ARG = {"ff": "hidden", "lstm": "hidden", "dkf": "latent_dim"}
-SEQ_LEN_ARG = {"ff": "frame_stack", "lstm": "window", "dkf": "window"}
+from kalmanbc.core.registry import HIDDEN_ARG, POLICY_NAMES, SEQ_LEN_ARG
+from kalmanbc.data import WindowDataset, load_dataset, split_episodes
+from kalmanbc.policies import make_policy
+from kalmanbc.training.fit import FitResult, TrainConfig, fit
+
+__all__ = [
+    "HIDDEN_ARG",
+    "POLICY_NAMES",
+    "SEQ_LEN_ARG",
+    "build_policy",
+    "file_sha256",
+    "policy_kwargs",
+    "resume_bc",
+    "train_bc",
+]
 
 
 def policy_kwargs(
@@ -36,8 +48,7 @@ def policy_kwargs(
     ``hidden`` and ``seq_len`` map to the policy's own names (:data:`HIDDEN_ARG`,
     :data:`SEQ_LEN_ARG`); giving both a common name and its own name is an error.
     """
-    if policy not in POLICY_NAMES:
-        raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
+    check_choice("policy", policy, POLICY_NAMES)
     kwargs = dict(policy_args or {})
     for common, value, own in (
         ("hidden", hidden, HIDDEN_ARG[policy]),
@@ -65,8 +76,6 @@ def file_sha256(path: str | Path) -> str:
 def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
     """``make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)``; fills the DKF's ``dt`` into
     ``kwargs`` from the dataset's metadata unless given. Bad arguments raise ValueError."""
-    from kalmanbc.policies import make_policy
-
     if policy == "dkf" and "dt" not in kwargs:
         if ds.metadata.get("dt") is None:
             raise ValueError(
@@ -101,8 +110,6 @@ def train_bc(
     are initialised from ``train.seed`` unless ``policy_args`` sets ``seed``. The DKF's time step
     ``dt`` comes from the dataset's metadata unless ``policy_args`` sets it.
     """
-    from kalmanbc.data import WindowDataset, load_dataset, split_episodes
-
     kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
     kwargs.setdefault("seed", train.seed)
     split_seed = train.seed if split_seed is None else split_seed

@@ -28,9 +28,12 @@ from typing import Any
 from tqdm.auto import tqdm
 
 from kalmanbc._io import atomic_write_json
+from kalmanbc.core.checks import check_choice, check_positive_int
+from kalmanbc.core.registry import POLICY_NAMES
+from kalmanbc.core.workers import init_worker
+from kalmanbc.data import load_dataset
 from kalmanbc.training.fit import TrainConfig
 from kalmanbc.training.run import (
-    POLICY_NAMES,
     build_policy,
     file_sha256,
     policy_kwargs,
@@ -38,6 +41,7 @@ from kalmanbc.training.run import (
 )
 
 GRID_KEYS = ("lr", "hidden", "seq_len")
+BACKENDS = ("process", "ray")
 # Values that appear in the thesis's Tables 4.2 and 4.3 (it does not list its whole grid).
 DEFAULT_GRID: dict[str, list[Any]] = {
     "lr": [1e-3, 1e-2],
@@ -171,8 +175,6 @@ def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]])
     """Build every configuration's policy once, so that bad input fails before any training."""
     if not specs:
         return
-    from kalmanbc.data import load_dataset
-
     ds = load_dataset(dataset)
     for spec in specs:
         kwargs = policy_kwargs(policy, spec["hidden"], spec["seq_len"], spec["policy_args"])
@@ -180,13 +182,6 @@ def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]])
             build_policy(policy, ds, kwargs)
         except ValueError as exc:
             raise ValueError(f"configuration {spec['key']}: {exc}") from None
-
-
-def _init_worker() -> None:
-    import torch
-
-    # Parallelism comes from the processes; one thread each keeps them from fighting over cores.
-    torch.set_num_threads(1)
 
 
 # --------------------------------------------------------------------------- the search
@@ -209,12 +204,9 @@ def tune(
     by the grid's). Returns the content of ``out_dir/tune.json``: ``search`` (what defines the
     search), ``trials`` (key -> score), ``ranking`` (keys, best first) and ``best``.
     """
-    if policy not in POLICY_NAMES:
-        raise ValueError(f"policy must be one of {POLICY_NAMES}, got {policy!r}")
-    if backend not in ("process", "ray"):
-        raise ValueError(f"backend must be 'process' or 'ray', got {backend!r}")
-    if not isinstance(workers, int) or workers < 1:
-        raise ValueError(f"workers must be an int >= 1, got {workers!r}")
+    check_choice("policy", policy, POLICY_NAMES)
+    check_choice("backend", backend, BACKENDS)
+    check_positive_int("workers", workers)
     grid = check_grid(DEFAULT_GRID if grid is None else grid)
     train = TrainConfig(epochs=5, patience=None) if train is None else train
     dataset = Path(dataset).resolve()
@@ -285,7 +277,7 @@ def tune(
         # spawn, not fork: a forked child of a process that already runs torch threads can hang.
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(
-            min(workers, len(specs)), mp_context=ctx, initializer=_init_worker
+            min(workers, len(specs)), mp_context=ctx, initializer=init_worker
         ) as pool:
             futures = {pool.submit(run_trial, s): s["key"] for s in specs}
             for fut in as_completed(futures):
@@ -327,7 +319,7 @@ def _import_ray() -> Any:
 def _ray_trainable(config: Mapping[str, Any]) -> None:
     import ray
 
-    _init_worker()
+    init_worker()
     result = run_trial(config["spec"])
     # Ray >= 2.41 reports from Tune functions with ray.tune.report; 2.9-2.40 with ray.train.report.
     major, minor = (int(x) for x in ray.__version__.split(".")[:2])

@@ -55,6 +55,7 @@ from scipy.special import log_softmax
 from scipy.stats import rankdata
 
 from kalmanbc._io import atomic_write_bytes
+from kalmanbc.core.checks import check_positive_int
 
 N_BINS = 15
 
@@ -118,8 +119,7 @@ def _check_temperature(temperature: float) -> float:
 
 
 def _check_n_bins(n_bins: int) -> None:
-    if not isinstance(n_bins, (int, np.integer)) or isinstance(n_bins, bool) or n_bins < 1:
-        raise ValueError(f"n_bins must be an int >= 1, got {n_bins!r}")
+    check_positive_int("n_bins", n_bins)
 
 
 def _top1(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

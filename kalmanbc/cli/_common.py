@@ -1,0 +1,88 @@
+"""Argument helpers the subcommands share: JSON output, wrapper options, list parsers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def print_json(obj: object) -> None:
+    from kalmanbc._io import _json_default
+
+    print(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
+
+
+def add_wrapper_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("observation and physics wrappers (recorded in the metadata)")
+    g.add_argument(
+        "--mask",
+        metavar="I,J",
+        help="observation entries set to 0, e.g. 1,3 "
+        "(CartPole's velocities: the standard partially observed CartPole)",
+    )
+    g.add_argument(
+        "--noise",
+        metavar="STD",
+        help="Gaussian observation noise std (one value or one per entry, comma-separated)",
+    )
+    g.add_argument(
+        "--physics",
+        metavar="NAME=VALUE",
+        action="append",
+        help="change a simulator "
+        "constant, e.g. length=1.0 masspole=0.2 (CartPole), LINK_MASS_1=1.5 (Acrobot);"
+        " repeatable",
+    )
+    g.add_argument(
+        "--wrappers",
+        metavar="JSON",
+        help='a full wrapper spec list instead, e.g. \'[{"kind": "mask", "indices": [1, 3]}]\'',
+    )
+
+
+def wrappers_from_args(args: argparse.Namespace) -> list[dict]:
+    from kalmanbc.data.envs import parse_wrapper_args, validate_wrappers
+
+    if args.wrappers is not None:
+        if args.mask is not None or args.noise is not None or args.physics:
+            raise ValueError("--wrappers cannot be combined with --mask/--noise/--physics")
+        try:
+            spec = json.loads(args.wrappers)
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--wrappers is not valid JSON: {exc}") from None
+        return validate_wrappers(spec)
+    return parse_wrapper_args(args.mask, args.noise, args.physics)
+
+
+def seed_list(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated ints, got {text!r}") from None
+    if not seeds or min(seeds) < 0:
+        raise argparse.ArgumentTypeError(f"expected non-negative seeds, got {text!r}")
+    return seeds
+
+
+def policy_arg(text: str) -> tuple[str, object]:
+    """``KEY=VALUE`` with VALUE parsed as JSON when it is JSON (3, 0.5, true, "x"), else a str."""
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise argparse.ArgumentTypeError(f"expected KEY=VALUE, got {text!r}")
+    try:
+        return key.strip(), json.loads(value)
+    except json.JSONDecodeError:
+        return key.strip(), value
+
+
+def name_list(choices: tuple[str, ...], what: str) -> object:
+    def parse(text: str) -> list[str]:
+        names = [t.strip() for t in text.split(",") if t.strip()]
+        bad = [n for n in names if n not in choices]
+        if not names or bad:
+            raise argparse.ArgumentTypeError(
+                f"{what}: expected a comma-separated list from {', '.join(choices)}, got {text!r}"
+            )
+        return names
+
+    return parse

@@ -1,0 +1,338 @@
+"""``kalmanbc expert``, ``kalmanbc collect`` and ``kalmanbc dataset``: the data subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from kalmanbc.cli._common import (
+    add_wrapper_args,
+    print_json,
+    seed_list,
+    wrappers_from_args,
+)
+
+
+def add_expert(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "expert",
+        help="train or evaluate the DQN experts",
+        description="Train (stable-baselines3 DQN, rl-baselines3-zoo "
+        "hyperparameters) or evaluate the experts that collect the datasets.",
+    )
+    esub = p.add_subparsers(dest="expert_command", required=True, metavar="ACTION")
+    t = esub.add_parser(
+        "train",
+        help="train until the reward threshold is met",
+        description="Train one DQN per seed; evaluate each greedily over --eval-episodes "
+        "episodes; stop at the first that meets the environment's reward threshold. A new seed "
+        "starts only while the time spent is below --budget. Writes dqn_<env>.pt (Q-network "
+        "weights) and dqn_<env>.json (manifest) to --out (default: the package's experts/). "
+        "Exits 1 if no seed met the threshold.",
+    )
+    t.add_argument(
+        "--env",
+        required=True,
+        help="gymnasium id, e.g. CartPole-v1, Acrobot-v1 "
+        "(CartPole-v0 trains the CartPole-v1 expert that serves both)",
+    )
+    t.add_argument(
+        "--seeds",
+        type=seed_list,
+        default=[0, 1, 2, 3, 4],
+        help="seeds to try in order (default 0,1,2,3,4)",
+    )
+    t.add_argument(
+        "--budget",
+        type=float,
+        default=3600.0,
+        help="seconds after which no new seed starts (default 3600)",
+    )
+    t.add_argument("--timesteps", type=int, help="override the zoo's n_timesteps")
+    t.add_argument(
+        "--hyperparams",
+        metavar="JSON",
+        help="DQN hyperparameters for an env the "
+        "zoo table lacks (keys as in the zoo: n_timesteps, learning_rate, ...)",
+    )
+    t.add_argument("--eval-episodes", type=int, default=100, help="default 100")
+    t.add_argument("--eval-seed", type=int, default=10_000, help="default 10000")
+    t.add_argument("--out", help="output folder (default: kalmanbc/experts/)")
+    t.add_argument("--json", action="store_true", help="print the result as JSON")
+    t.set_defaults(func=_run_expert_train)
+    e = esub.add_parser(
+        "eval",
+        help="evaluate an expert over episodes",
+        description="Roll the expert (greedy, or epsilon-greedy) out and print "
+        "the mean, std, min and max return.",
+    )
+    e.add_argument("--env", required=True, help="gymnasium id")
+    e.add_argument("--episodes", type=int, default=100, help="default 100")
+    e.add_argument("--seed", type=int, default=10_000, help="default 10000")
+    e.add_argument("--epsilon", type=float, default=0.0, help="random-action probability")
+    e.add_argument("--expert", help="a .pt file or folder (default: the shipped expert)")
+    e.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
+    add_wrapper_args(e)
+    e.add_argument("--json", action="store_true", help="print one JSON object")
+    e.set_defaults(func=_run_expert_eval)
+
+
+def _run_expert_train(args: argparse.Namespace) -> int:
+    import torch
+
+    from kalmanbc.data.experts import train_until_solved
+
+    torch.set_num_threads(1)  # small MLPs: threads cost more than they give
+    hp = json.loads(args.hyperparams) if args.hyperparams else None
+    cmd = (
+        f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
+        f"--budget {args.budget:g}"
+    )
+    if args.timesteps is not None:
+        cmd += f" --timesteps {args.timesteps}"
+    if args.hyperparams:
+        cmd += f" --hyperparams '{args.hyperparams}'"
+    if args.eval_episodes != 100 or args.eval_seed != 10_000:
+        cmd += f" --eval-episodes {args.eval_episodes} --eval-seed {args.eval_seed}"
+    res = train_until_solved(
+        args.env,
+        seeds=args.seeds,
+        budget_s=args.budget,
+        eval_episodes=args.eval_episodes,
+        eval_seed=args.eval_seed,
+        out_dir=args.out,
+        total_timesteps=args.timesteps,
+        hyperparams=hp,
+        command=cmd,
+        log=(lambda s: None) if args.json else print,
+    )
+    out = {
+        "solved": res.solved,
+        "best_seed": res.best_seed,
+        "best_eval": res.best_eval,
+        "attempts": res.attempts,
+        "weights": res.weights_path,
+        "manifest": res.manifest_path,
+    }
+    if args.json:
+        print_json(out)
+    else:
+        print(
+            f"{'SOLVED' if res.solved else 'NOT SOLVED'}: best seed {res.best_seed}, weights "
+            f"{res.weights_path}, manifest {res.manifest_path}"
+        )
+    return 0 if res.solved else 1
+
+
+def _run_expert_eval(args: argparse.Namespace) -> int:
+    import torch
+
+    from kalmanbc.data.experts import load_expert
+    from kalmanbc.data.rollout import evaluate_policy
+
+    torch.set_num_threads(1)
+    wrappers = wrappers_from_args(args)
+    expert = load_expert(args.env, epsilon=args.epsilon, path=args.expert)
+    ev = evaluate_policy(
+        expert,
+        args.env,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        wrappers=wrappers,
+        n_envs=args.n_envs,
+    )
+    if args.json:
+        print_json({"env_id": args.env, "epsilon": args.epsilon, "wrappers": wrappers, **ev})
+    else:
+        print(
+            f"{args.env} (epsilon {args.epsilon}): return {ev['mean_return']:.2f} ± "
+            f"{ev['std_return']:.2f} (min {ev['min_return']:.0f}, max {ev['max_return']:.0f}) "
+            f"over {args.episodes} episodes in {ev['seconds']:.1f} s"
+        )
+    return 0
+
+
+def add_collect(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "collect",
+        help="collect an offline dataset with an expert",
+        description="Roll the expert (acting on the true state) out in --n-envs vectorised "
+        "environments and store what the agent observes (after --mask/--noise) with actions, "
+        "rewards, next observations, flags and episode ids, as a .npz dataset. Defaults follow "
+        "the thesis: 800 training episodes; --test-out adds 400 test episodes with another seed.",
+    )
+    p.add_argument("--env", required=True, help="gymnasium id, e.g. CartPole-v1")
+    p.add_argument("--episodes", type=int, default=800, help="episodes (default 800)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
+    p.add_argument("--out", required=True, help="dataset file (.npz)")
+    p.add_argument("--test-out", help="also collect a test dataset to this file")
+    p.add_argument("--test-episodes", type=int, default=400, help="default 400")
+    p.add_argument("--test-seed", type=int, help="default --seed + 1 (no episode in common)")
+    p.add_argument(
+        "--epsilon",
+        type=float,
+        default=0.0,
+        help="epsilon-greedy expert: random action with this probability (default 0)",
+    )
+    p.add_argument("--expert", help="a .pt file or folder (default: the shipped expert)")
+    p.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
+    add_wrapper_args(p)
+    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_collect)
+
+
+def _run_collect(args: argparse.Namespace) -> int:
+    import time
+
+    import torch
+
+    from kalmanbc.data.collect import collect
+
+    torch.set_num_threads(1)
+    wrappers = wrappers_from_args(args)
+    if args.test_out is not None and args.test_out == args.out:
+        raise ValueError("--test-out must differ from --out")
+    test_seed = args.seed + 1 if args.test_seed is None else args.test_seed
+    if args.test_out is not None and test_seed == args.seed:
+        raise ValueError(f"--test-seed must differ from --seed ({args.seed})")
+    jobs = [(args.out, args.episodes, args.seed)]
+    if args.test_out is not None:
+        jobs.append((args.test_out, args.test_episodes, test_seed))
+    report = []
+    for path, n, seed in jobs:
+        cmd = (
+            f"kalmanbc collect --env {args.env} --episodes {n} --seed {seed} --out {path}"
+            f" --wrappers '{json.dumps(wrappers)}' --epsilon {args.epsilon:g}"
+        )
+        t0 = time.perf_counter()
+        ds = collect(
+            args.env,
+            n,
+            seed=seed,
+            wrappers=wrappers,
+            epsilon=args.epsilon,
+            expert=args.expert,
+            n_envs=args.n_envs,
+            command=cmd,
+            progress=not (args.quiet or args.json) and sys.stderr.isatty(),
+        )
+        seconds = time.perf_counter() - t0
+        ds.save(path)
+        s = ds.summary()
+        report.append(
+            {
+                "out": path,
+                "episodes": s["episodes"],
+                "transitions": s["transitions"],
+                "returns": s["returns"],
+                "seconds": round(seconds, 2),
+            }
+        )
+        if not args.json:
+            r = s["returns"]
+            print(
+                f"{path}: {s['episodes']} episodes, {s['transitions']} transitions, return "
+                f"{r['mean_return']:.2f} ± {r['std_return']:.2f} (min {r['min_return']:.0f}, "
+                f"max {r['max_return']:.0f}); {seconds:.1f} s"
+            )
+    if args.json:
+        print_json(report if len(report) > 1 else report[0])
+    return 0
+
+
+def add_dataset(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "dataset",
+        help="inspect datasets; Minari export/import",
+        description="Inspect kalmanbc datasets; export them to / import them "
+        "from Minari (needs the 'minari' extra).",
+    )
+    dsub = p.add_subparsers(dest="dataset_command", required=True, metavar="ACTION")
+    i = dsub.add_parser(
+        "info",
+        help="episodes, transitions, returns and metadata",
+        description="Print episodes, transitions, returns (mean, min, max) and "
+        "the metadata of a dataset file.",
+    )
+    i.add_argument("file", help="dataset .npz")
+    i.add_argument("--json", action="store_true", help="print one JSON object")
+    i.set_defaults(func=_run_dataset_info)
+    x = dsub.add_parser(
+        "export-minari",
+        help="write a dataset as a local Minari dataset",
+        description="Write FILE as the local Minari dataset --dataset-id (under "
+        "$MINARI_DATASETS_PATH, default ~/.minari/datasets).",
+    )
+    x.add_argument("file", help="dataset .npz")
+    x.add_argument("--dataset-id", required=True, help="e.g. kalmanbc/cartpole-expert-v0")
+    x.add_argument("--author", help="recorded in the Minari metadata")
+    x.set_defaults(func=_run_dataset_export_minari)
+    m = dsub.add_parser(
+        "import-minari",
+        help="read a local Minari dataset into a .npz",
+        description="Read the local Minari dataset DATASET_ID (discrete actions,"
+        " vector observations) and write it as a kalmanbc dataset.",
+    )
+    m.add_argument("dataset_id", help="a local Minari dataset id")
+    m.add_argument("--out", required=True, help="dataset .npz to write")
+    m.set_defaults(func=_run_dataset_import_minari)
+
+
+def _run_dataset_info(args: argparse.Namespace) -> int:
+    from kalmanbc.data.dataset import load_dataset
+
+    s = load_dataset(args.file).summary()
+    if args.json:
+        print_json(s)
+        return 0
+    r, meta = s["returns"], s["metadata"]
+    print(f"{args.file}")
+    print(f"  episodes     {s['episodes']}")
+    print(
+        f"  transitions  {s['transitions']}  (length mean {s['length']['mean']:.1f}, "
+        f"min {s['length']['min']}, max {s['length']['max']})"
+    )
+    print(
+        f"  returns      mean {r['mean_return']:.2f}  std {r['std_return']:.2f}  "
+        f"min {r['min_return']:.2f}  max {r['max_return']:.2f}"
+    )
+    print(f"  actions      {s['action_counts']}   true state stored: {s['has_state']}")
+    print("  metadata")
+    for key in sorted(meta):
+        print(f"    {key}: {json.dumps(meta[key], sort_keys=True)}")
+    return 0
+
+
+def _minari_missing(exc: ImportError, command: str) -> int:
+    print(f"kalmanbc dataset {command}: error: {exc}", file=sys.stderr)
+    return 2
+
+
+def _run_dataset_export_minari(args: argparse.Namespace) -> int:
+    from kalmanbc.data.dataset import load_dataset
+
+    try:
+        from kalmanbc.data.minari_io import export_minari
+
+        mds = export_minari(load_dataset(args.file), args.dataset_id, author=args.author)
+    except ImportError as exc:
+        return _minari_missing(exc, "export-minari")
+    print(
+        f"wrote Minari dataset {args.dataset_id}: {mds.total_episodes} episodes, "
+        f"{mds.total_steps} steps"
+    )
+    return 0
+
+
+def _run_dataset_import_minari(args: argparse.Namespace) -> int:
+    try:
+        from kalmanbc.data.minari_io import import_minari
+
+        ds = import_minari(args.dataset_id)
+    except ImportError as exc:
+        return _minari_missing(exc, "import-minari")
+    ds.save(args.out)
+    print(f"wrote {args.out}: {ds.n_episodes} episodes, {ds.n_transitions} transitions")
+    return 0

@@ -1,0 +1,212 @@
+"""``kalmanbc validate``, ``kalmanbc evaluate`` and ``kalmanbc reproduce``: the evaluation
+subcommands."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+from kalmanbc.cli._common import (
+    name_list,
+    print_json,
+)
+
+
+def add_validate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "validate",
+        help="compare the numpy and torch Kalman filters (and the DKF) with filterpy",
+        description="Compare the reference and torch Kalman filters with filterpy on random "
+        "linear-Gaussian systems; exit non-zero on any failure.",
+    )
+    p.add_argument("--cases", type=int, default=500, help="number of random systems (default 500)")
+    p.add_argument("--max-length", type=int, default=1000, help="longest sequence (default 1000)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the random systems")
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_validate)
+
+
+def _run_validate(args: argparse.Namespace) -> int:
+    from kalmanbc.evaluation.validate import format_table, run_validation
+
+    report = run_validation(
+        n_cases=args.cases, max_length=args.max_length, seed=args.seed, progress=not args.quiet
+    )
+    if args.json:
+        print_json(report)
+    else:
+        print(format_table(report))
+    return 0 if report["passed"] else 1
+
+
+def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "evaluate",
+        help="offline (test set) and online (environment) evaluation of a trained policy",
+        description="Evaluate a run directory (kalmanbc train's output; its best.pt) or a policy "
+        "file. Offline, on --test: accuracy, ECE (15 equal-width bins (lo, hi] of the top-1 "
+        "confidence), NLL, Brier score and AUROC of the top-1 confidence, raw and after "
+        "temperature scaling fitted on the run's validation episodes (or on --val), and a "
+        "reliability diagram (--plot). Online: greedy episodes in vectorised environments with "
+        "the training data's wrappers; cumulative reward, the per-episode mean and its standard "
+        "error, and each episode's reset seed (--json) so any episode can be replayed.",
+    )
+    p.add_argument("target", help="run directory or policy file (.pt)")
+    p.add_argument("--test", metavar="FILE", help="test dataset (.npz) for the offline metrics")
+    p.add_argument(
+        "--val",
+        metavar="FILE",
+        help="dataset to fit the temperature on (default: the run's validation episodes)",
+    )
+    which = p.add_mutually_exclusive_group()
+    which.add_argument("--offline-only", action="store_true", help="skip the online episodes")
+    which.add_argument("--online-only", action="store_true", help="skip the offline metrics")
+    p.add_argument("--episodes", type=int, default=1000, help="online episodes (1000)")
+    p.add_argument("--seed", type=int, default=20_000, help="seed of the online episodes (20000)")
+    p.add_argument(
+        "--mode",
+        choices=("window", "stream"),
+        default="window",
+        help="window: the last L observations through forward(), left-padded as in training "
+        "(default); stream: the recurrent state carried with step()",
+    )
+    p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
+    p.add_argument("--plot", metavar="PNG", help="write the reliability diagram here")
+    p.add_argument("--json", action="store_true", help="print the full report as JSON")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.set_defaults(func=_run_evaluate)
+
+
+def _run_evaluate(args: argparse.Namespace) -> int:
+    from kalmanbc.evaluation.evaluate import evaluate
+
+    offline = not args.online_only
+    if offline and args.test is None:
+        raise ValueError("--test FILE is needed for the offline metrics (or pass --online-only)")
+    report = evaluate(
+        args.target,
+        test_dataset=args.test,
+        val_dataset=args.val,
+        offline=offline,
+        online=not args.offline_only,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        mode=args.mode,
+        n_envs=args.n_envs,
+        reliability_png=args.plot,
+        progress=not args.quiet and sys.stderr.isatty(),
+    )
+    if args.json:
+        print_json(report)
+        return 0
+    pol = report["policy"]
+    print(f"{report['target']}: {pol['kind']} policy, context L = {pol['context_length']}")
+    for w in report["warnings"]:
+        print(f"warning: {w}")
+    off = report["offline"]
+    if off is not None:
+        print(
+            f"offline on {off['test_dataset']} ({off['n']} steps); temperature "
+            f"T = {off['temperature']:.4f} fitted on {off['validation']['n']} validation steps"
+        )
+        print(f"  {'':<8} {'accuracy':>9} {'ECE':>8} {'NLL':>8} {'Brier':>8} {'AUROC':>8}")
+        for part in ("raw", "scaled"):
+            r = off[part]
+            auroc = "n/a" if r["auroc"] is None else f"{r['auroc']:.4f}"
+            print(
+                f"  {part:<8} {r['accuracy']:>9.4f} {r['ece']:>8.4f} {r['nll']:>8.4f} "
+                f"{r['brier']:>8.4f} {auroc:>8}"
+            )
+        if "reliability_png" in off:
+            print(f"  reliability diagram: {off['reliability_png']}")
+    on = report["online"]
+    if on is not None:
+        run = on["runner"]
+        mode = run["mode"] + (f", L = {run['window']}" if run["window"] else "")
+        print(
+            f"online {on['env_id']} {json.dumps(on['wrappers'])} ({mode}), {on['n_episodes']} "
+            f"episodes, seed {on['seed']}: cumulative reward {on['cumulative_reward']:.1f}; per "
+            f"episode {on['mean_return']:.2f} ± {on['stderr_return']:.2f} (s.e.), min "
+            f"{on['min_return']:.0f}, max {on['max_return']:.0f}; {on['seconds']:.1f} s"
+        )
+    return 0
+
+
+def add_reproduce(sub: argparse._SubParsersAction) -> None:
+    from kalmanbc.evaluation.reproduce import FULL, MODELS, QUICK, SETTINGS
+
+    p = sub.add_parser(
+        "reproduce",
+        help="the thesis's pipeline end to end: Table 4.4 beside ours, masked CartPole",
+        description="Collect expert data, train FF/LSTM/DKF over independent trials, evaluate "
+        "offline and online, and write OUT/results.json, OUT/results.md (the thesis's Table 4.4 "
+        "beside ours) and OUT/plots/. Settings: " + ", ".join(SETTINGS) + "; hyperparameters "
+        "from kalmanbc/configs/<setting>.json. Resumable: run it again to continue; finished "
+        f"work is skipped. Full scale: {FULL.train_episodes}/{FULL.test_episodes} episodes, "
+        f"{FULL.trials} trials, {FULL.online_episodes} online episodes. --quick: "
+        f"{QUICK.train_episodes}/{QUICK.test_episodes} episodes, {QUICK.trials} trials, "
+        f"{QUICK.online_episodes} online episodes, at most {QUICK.max_epochs} epochs.",
+    )
+    p.add_argument("--quick", action="store_true", help="the small version (minutes)")
+    p.add_argument("--out", help="output directory (results/reproduce or results/quick)")
+    p.add_argument("--workers", type=int, default=2, help="worker processes (2)")
+    p.add_argument("--settings", type=name_list(SETTINGS, "--settings"), help="subset, a,b")
+    p.add_argument("--models", type=name_list(MODELS, "--models"), help="subset, e.g. ff,dkf")
+    g = p.add_argument_group("scale (defaults: full or --quick)")
+    g.add_argument("--trials", type=int, help="independent training seeds per model")
+    g.add_argument("--train-episodes", type=int, help="expert episodes for training")
+    g.add_argument("--test-episodes", type=int, help="expert episodes for the test set")
+    g.add_argument("--online-episodes", type=int, help="online episodes per trial")
+    g.add_argument("--epochs", type=int, help="cap on every model's epochs")
+    p.add_argument("--json", action="store_true", help="print results.json's content")
+    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    p.set_defaults(func=_run_reproduce)
+
+
+def _run_reproduce(args: argparse.Namespace) -> int:
+    from kalmanbc.evaluation.reproduce import MODELS, SETTINGS, scale_from
+    from kalmanbc.evaluation.reproduce.pipeline import reproduce
+    from kalmanbc.evaluation.reproduce.report import results_summary
+
+    scale = scale_from(
+        args.quick,
+        trials=args.trials,
+        train_episodes=args.train_episodes,
+        test_episodes=args.test_episodes,
+        online_episodes=args.online_episodes,
+        max_epochs=args.epochs,
+    )
+    out = args.out or ("results/quick" if args.quick else "results/reproduce")
+    flags = {
+        "--out": out,
+        "--workers": args.workers,
+        "--settings": ",".join(args.settings) if args.settings else None,
+        "--models": ",".join(args.models) if args.models else None,
+        "--trials": args.trials,
+        "--train-episodes": args.train_episodes,
+        "--test-episodes": args.test_episodes,
+        "--online-episodes": args.online_episodes,
+        "--epochs": args.epochs,
+    }
+    command = (
+        "kalmanbc reproduce"
+        + (" --quick" if args.quick else "")
+        + "".join(f" {k} {v}" for k, v in flags.items() if v is not None)
+    )
+    results = reproduce(
+        out,
+        scale=scale,
+        settings=args.settings or SETTINGS,
+        models=args.models or MODELS,
+        workers=args.workers,
+        progress=not args.quiet and sys.stderr.isatty(),
+        command=command,
+    )
+    if args.json:
+        print_json(results)
+    else:
+        print(results_summary(results))
+        print(f"wrote {out}/results.json, {out}/results.md and {out}/plots/")
+    return 0

@@ -1,0 +1,17 @@
+"""The shared layer under every other package of kalmanbc; it imports none of them.
+
+* :mod:`~kalmanbc.core.checks`: argument validators, one message style
+  (``"name: expected ..., got value"``).
+* :mod:`~kalmanbc.core.windows`: the window rule (:func:`window_mask`: which positions of a window
+  are real) and :func:`shift_real_steps_first`, used by training windows and deployment alike.
+* :mod:`~kalmanbc.core.rollout`: the vectorised-rollout protocol (:class:`VecPolicy`), the
+  per-episode seeds, the one rollout loop over a vector environment and the one set of episode
+  statistics (sample standard deviation, ddof = 1).
+* :mod:`~kalmanbc.core.metrics`: accuracy, ECE, NLL, Brier, AUROC, temperature scaling, reliability
+  diagrams.
+* :mod:`~kalmanbc.core.registry`: the policy names and their per-policy argument names.
+* :mod:`~kalmanbc.core.workers`: the initializer of worker processes.
+
+Import the submodules directly (``from kalmanbc.core.windows import window_mask``); this package
+file imports nothing, so using one rule never loads the others.
+"""

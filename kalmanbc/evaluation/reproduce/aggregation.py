@@ -1,0 +1,251 @@
+"""Aggregation across trials: every trial's eval.json and result.json into results.json.
+
+Every figure is the mean ± standard error ACROSS trials, ``x̄ ± s/√K`` over the K trial values
+(``s`` with ddof = 1, :func:`kalmanbc.core.rollout.standard_error`): for the online return, each
+trial's value is its per-episode mean over the N episodes. :func:`check_targets` states what the
+reproduction is expected to show, with the measured values.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+from collections.abc import Mapping, Sequence
+from dataclasses import asdict
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kalmanbc import __version__
+from kalmanbc.core.rollout import standard_error
+from kalmanbc.data import load_dataset
+from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, MODELS, Scale, run_paths
+
+
+def mean_se(values: Sequence[float | None]) -> dict[str, Any]:
+    """``{"mean", "se", "n", "values"}`` over the trials (None values are left out)."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    if not v:
+        return {"mean": None, "se": None, "n": 0, "values": []}
+    return {"mean": float(np.mean(v)), "se": standard_error(v), "n": len(v), "values": v}
+
+
+def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Reliability bins of several trials pooled into one set (count-weighted means per bin)."""
+    count = np.sum([np.asarray(b["count"], float) for b in bins], axis=0)
+
+    def wsum(key: str) -> np.ndarray:
+        return np.sum(
+            [
+                np.asarray([0.0 if x is None else x for x in b[key]]) * np.asarray(b["count"])
+                for b in bins
+            ],
+            axis=0,
+        )
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        conf, acc = wsum("confidence") / count, wsum("accuracy") / count
+    return {
+        "edges": list(bins[0]["edges"]),
+        "count": count.astype(int).tolist(),
+        "confidence": [None if c == 0 else float(x) for x, c in zip(conf, count, strict=True)],
+        "accuracy": [None if c == 0 else float(x) for x, c in zip(acc, count, strict=True)],
+    }
+
+
+_OFFLINE_KEYS = ("accuracy", "ece", "nll", "brier", "auroc", "mean_confidence")
+
+
+def _summarise_model(out: Path, setting: str, model: str, scale: Scale) -> dict[str, Any]:
+    trained = json.loads((run_paths(out, setting, model, 0) / "config.json").read_text())
+    evals, fits = [], []
+    for k in range(scale.trials):
+        run_dir = run_paths(out, setting, model, k)
+        evals.append(json.loads((run_dir / "eval.json").read_text()))
+        fits.append(json.loads((run_dir / "result.json").read_text()))
+    offline: dict[str, Any] = {}
+    for part in ("raw", "scaled"):
+        offline[part] = {
+            key: mean_se([e["offline"][part][key] for e in evals]) for key in _OFFLINE_KEYS
+        }
+        offline[part]["reliability_pooled"] = pool_bins(
+            [e["offline"][part]["reliability"] for e in evals]
+        )
+    offline["temperature"] = mean_se([e["offline"]["temperature"] for e in evals])
+    online: dict[str, Any] = {}
+    for mode in evals[0]["online"]:
+        runs = [e["online"][mode] for e in evals]
+        returns = np.concatenate([np.asarray(r["returns"]) for r in runs])
+        online[mode] = {
+            "per_episode": mean_se([r["mean_return"] for r in runs]),
+            "cumulative_reward": mean_se([r["cumulative_reward"] for r in runs]),
+            "within_trial_se": mean_se([r["stderr_return"] for r in runs]),
+            "min_return": float(returns.min()),
+            "max_return": float(returns.max()),
+            "n_episodes_per_trial": runs[0]["n_episodes"],
+            "seed": runs[0]["seed"],
+            "runner": runs[0]["runner"],
+            "return_histogram": _histogram(returns),
+            "_returns": [r["returns"] for r in runs],  # for the plots; not in results.json
+        }
+    return {
+        # what was trained (trial 0's run directory), not what the package's config says now
+        "policy_args": {k: v for k, v in trained["data"]["policy_args"].items() if k != "seed"},
+        "train": {k: v for k, v in trained["train"].items() if k != "seed"},
+        "offline": offline,
+        "online": online,
+        "primary_mode": next(iter(evals[0]["online"])),
+        "training": {
+            "best_epoch": mean_se([f["best_epoch"] for f in fits]),
+            "epochs_run": mean_se([f["epochs_run"] for f in fits]),
+            "wall_s": mean_se([f["wall_s"] for f in fits]),
+            "val_accuracy": mean_se([f["best"]["val_accuracy"] for f in fits]),
+            "curves": [_curve(run_paths(out, setting, model, k)) for k in range(scale.trials)],
+        },
+        "eval_wall_s": mean_se([e["seconds"] for e in evals]),
+    }
+
+
+def _histogram(returns: np.ndarray, bins: int = 40) -> dict[str, list[float]]:
+    lo, hi = float(returns.min()), float(returns.max())
+    if hi <= lo:
+        hi = lo + 1.0
+    counts, edges = np.histogram(returns, bins=bins, range=(lo, hi))
+    return {"edges": edges.tolist(), "counts": counts.tolist()}
+
+
+def _curve(run_dir: Path) -> dict[str, list[float]]:
+    rows = [json.loads(line) for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
+    return {
+        "epoch": [r["epoch"] for r in rows],
+        "train_loss": [r["train_loss"] for r in rows],
+        "val_loss": [r["val_loss"] for r in rows],
+        "val_accuracy": [r["val_accuracy"] for r in rows],
+    }
+
+
+def _stage_compute(
+    out: Path, configs: Mapping[str, Any], models: Sequence[str], scale: Scale
+) -> dict[str, float]:
+    """Seconds of work per stage summed over its tasks (whatever session did them)."""
+    collect = 0.0
+    for s in configs:
+        for p in run_paths(out, s).values():
+            side = p.with_suffix(".json")
+            if side.is_file():
+                collect += float(json.loads(side.read_text())["seconds"])
+    train = evaluate = 0.0
+    for s in configs:
+        for m in models:
+            for k in range(scale.trials):
+                rd = run_paths(out, s, m, k)
+                train += float(json.loads((rd / "result.json").read_text())["wall_s"])
+                evaluate += float(json.loads((rd / "eval.json").read_text())["seconds"])
+    return {"collect": round(collect, 1), "train": round(train, 1), "evaluate": round(evaluate, 1)}
+
+
+def build_results(
+    out: Path, configs: Mapping[str, Mapping[str, Any]], models: Sequence[str], scale: Scale
+) -> dict[str, Any]:
+    """Aggregate every trial's eval.json / result.json into results.json's content (without the
+    plots and the timings); each online entry keeps ``_returns`` for the plots until
+    :func:`drop_returns`."""
+    settings: dict[str, Any] = {}
+    for s, cfg in configs.items():
+        expert = {}
+        for split, p in run_paths(out, s).items():
+            ds = load_dataset(p)
+            r = ds.episode_returns()
+            expert[split] = {
+                "mean_return": float(r.mean()),
+                "episodes": ds.n_episodes,
+                "transitions": ds.n_transitions,
+            }
+        settings[s] = {
+            "title": cfg["title"],
+            "env_id": cfg["env_id"],
+            "wrappers": cfg["wrappers"],
+            "seeds": cfg["seeds"],
+            "expert": expert,
+            "thesis": cfg.get("thesis"),
+            "notes": cfg.get("notes"),
+            "models": {m: _summarise_model(out, s, m, scale) for m in models},
+        }
+    results: dict[str, Any] = {
+        "kalmanbc_version": __version__,
+        "scale": asdict(scale),
+        "settings": settings,
+        "stage_compute_s": _stage_compute(out, configs, models, scale),
+        "machine": {
+            "cpu_count": os.cpu_count(),
+            "python": platform.python_version(),
+            "platform": platform.platform(),
+        },
+    }
+    results["targets"] = check_targets(results)
+    return results
+
+
+def drop_returns(results: dict[str, Any]) -> None:
+    """Remove the per-episode returns kept for the plots (they are not part of results.json)."""
+    for sres in results["settings"].values():
+        for mres in sres["models"].values():
+            for on in mres["online"].values():
+                on.pop("_returns", None)
+
+
+def _per_episode(results: Mapping[str, Any], setting: str, model: str) -> float | None:
+    try:
+        m = results["settings"][setting]["models"][model]
+    except KeyError:
+        return None
+    return m["online"][m["primary_mode"]]["per_episode"]["mean"]
+
+
+def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
+    """The reproduction's targets, each with the measured value and whether it is met (None: not
+    run)."""
+    t: list[dict[str, Any]] = []
+
+    def add(name: str, value: float | None, bound: float | None, met: bool | None) -> None:
+        t.append({"target": name, "value": value, "bound": bound, "met": met})
+
+    for m in MODELS:
+        v = _per_episode(results, "cartpole-v0", m)
+        add(
+            f"CartPole-v0 {MODEL_NAMES[m]} >= 199 per episode",
+            v,
+            199.0,
+            None if v is None else v >= 199.0,
+        )
+    dkf, ff = _per_episode(results, "acrobot-v1", "dkf"), _per_episode(results, "acrobot-v1", "ff")
+    add("Acrobot-v1 DKF >= -100 per episode", dkf, -100.0, None if dkf is None else dkf >= -100)
+    add(
+        "Acrobot-v1 DKF >= FF per episode",
+        dkf,
+        ff,
+        None if dkf is None or ff is None else dkf >= ff,
+    )
+    for s, sres in results["settings"].items():
+        for m, mres in sres["models"].items():
+            e = mres["offline"]["scaled"]["ece"]["mean"]
+            add(
+                f"{s} {MODEL_NAMES[m]} ECE after temperature scaling < 0.02",
+                e,
+                0.02,
+                None if e is None else e < 0.02,
+            )
+    v = _per_episode(results, "cartpole-v1-masked", "dkf")
+    add("masked CartPole-v1 DKF >= 400 per episode", v, 400.0, None if v is None else v >= 400)
+    dkf = _per_episode(results, "cartpole-v1-masked-noise", "dkf")
+    ff = _per_episode(results, "cartpole-v1-masked-noise", "ff")
+    add(
+        "masked CartPole-v1, noise 0.005: DKF >= 3 x FF per episode",
+        dkf,
+        None if ff is None else 3 * ff,
+        None if dkf is None or ff is None else dkf >= 3 * ff,
+    )
+    return t

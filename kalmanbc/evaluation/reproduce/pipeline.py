@@ -1,0 +1,322 @@
+"""The reproduction's pipeline: collect, train, evaluate, then aggregate and report.
+
+For every setting and every model (FF, LSTM, DKF) it runs four stages into an output directory::
+
+    collect    the shipped expert's train and test datasets (800 / 400 episodes, different seeds)
+    train      one behavioural-cloning run per trial; trial k trains with seed k (weights, batch
+               order and validation split): the trials are INDEPENDENT training seeds
+    evaluate   each trial's best checkpoint offline on the test dataset (accuracy, ECE, NLL,
+               Brier, AUROC; raw and temperature-scaled on the validation split) and online
+               (N episodes, the same N episode seeds for every trial and model: paired)
+    report     results.json (:mod:`.aggregation`), results.md and plots/*.png (:mod:`.report`)
+
+Layout of the output directory (every file written atomically)::
+
+    data/<setting>_{train,test}.npz (+ .json: how long the collection took)
+    runs/<setting>/<model>/trial<k>/   a training run directory (kalmanbc train) + eval.json
+    timings.json, results.json, results.md, plots/
+
+Resumable: a dataset, a training run (``result.json``) or an evaluation (``eval.json``) already
+there is skipped; an interrupted training run continues from its checkpoint. Work runs in a pool
+of ``workers`` processes, each with one torch thread (:func:`kalmanbc.core.workers.init_worker`).
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing
+import time
+from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from pathlib import Path
+from typing import Any
+
+from kalmanbc._io import atomic_write_json, atomic_write_text
+from kalmanbc.core.checks import check_names, check_positive_int
+from kalmanbc.core.workers import init_worker
+from kalmanbc.data import collect, load_dataset, validate_wrappers
+from kalmanbc.evaluation.evaluate import evaluate_offline
+from kalmanbc.evaluation.online import evaluate_online
+from kalmanbc.evaluation.reproduce.aggregation import build_results, drop_returns
+from kalmanbc.evaluation.reproduce.report import render_markdown, write_plots
+from kalmanbc.evaluation.reproduce.settings import (
+    FULL,
+    MODELS,
+    SETTINGS,
+    Scale,
+    load_setting,
+    run_paths,
+)
+from kalmanbc.policies import load_policy
+from kalmanbc.training import TrainConfig, train_bc
+
+
+# --------------------------------------------------------------------------- configuration
+def _train_config(model_cfg: Mapping[str, Any], seed: int, scale: Scale) -> dict[str, Any]:
+    train = dict(model_cfg.get("train") or {})
+    if scale.max_epochs is not None:
+        train["epochs"] = min(int(train.get("epochs", 20)), scale.max_epochs)
+    train["seed"] = seed
+    return train
+
+
+def _pending_trials(
+    out: Path, configs: Mapping[str, Any], models: Sequence[str], trials: int, marker: str
+) -> tuple[list[tuple[str, Any, str, int, Path]], int]:
+    """The (setting, config, model, trial, run_dir) whose ``marker`` file is missing, and how many
+    are done already (a rerun skips them)."""
+    todo, skipped = [], 0
+    for s, cfg in configs.items():
+        for m in models:
+            for k in range(trials):
+                run_dir = run_paths(out, s, m, k)
+                if (run_dir / marker).is_file():
+                    skipped += 1
+                else:
+                    todo.append((s, cfg, m, k, run_dir))
+    return todo, skipped
+
+
+# --------------------------------------------------------------------------- stage workers
+# Top-level functions: they run in spawned worker processes.
+def _collect_task(spec: Mapping[str, Any]) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    ds = collect(
+        spec["env_id"],
+        spec["episodes"],
+        seed=spec["seed"],
+        wrappers=spec["wrappers"],
+        command=f"kalmanbc reproduce ({spec['setting']}, {spec['split']})",
+    )
+    ds.save(spec["path"])
+    info = {"seconds": time.perf_counter() - t0, "transitions": ds.n_transitions}
+    atomic_write_json(Path(spec["path"]).with_suffix(".json"), info)
+    return info
+
+
+def _train_task(spec: Mapping[str, Any]) -> dict[str, Any]:
+    res = train_bc(
+        spec["dataset"],
+        spec["model"],
+        spec["run_dir"],
+        TrainConfig.from_dict(spec["train"]),
+        policy_args=spec["policy_args"],
+        resume=True,  # continues an interrupted run; starts fresh in an empty directory
+        progress=False,
+    )
+    return res.to_dict()
+
+
+def _evaluate_task(spec: Mapping[str, Any]) -> dict[str, Any]:
+    t0 = time.perf_counter()
+    run_dir = Path(spec["run_dir"])
+    policy = load_policy(run_dir / "best.pt")
+    data = json.loads((run_dir / "config.json").read_text())["data"]
+    train_ds = load_dataset(spec["train_dataset"])
+    test_ds = load_dataset(spec["test_dataset"])
+    offline = evaluate_offline(policy, test_ds, train_ds, data["val_episode_ids"])
+    t_off = time.perf_counter() - t0
+    online = {}
+    for mode in spec["online_modes"]:
+        online[mode] = evaluate_online(
+            policy,
+            spec["env_id"],
+            spec["wrappers"],
+            n_episodes=spec["online_episodes"],
+            seed=spec["online_seed"],
+            mode=mode,
+            n_envs=spec["online_envs"],
+        )
+    out = {
+        "offline": offline,
+        "online": online,
+        "offline_seconds": t_off,
+        "seconds": time.perf_counter() - t0,
+    }
+    atomic_write_json(run_dir / "eval.json", out)
+    return {"seconds": out["seconds"]}
+
+
+def _run_stage(
+    fn: Callable[[Mapping[str, Any]], dict[str, Any]],
+    specs: Sequence[Mapping[str, Any]],
+    workers: int,
+    desc: str,
+    progress: bool,
+) -> None:
+    """Run ``fn`` on every spec (longest first) in ``workers`` processes; a failure is raised
+    after the other tasks have finished and saved their work."""
+    if not specs:
+        return
+    from tqdm.auto import tqdm
+
+    order = sorted(specs, key=lambda s: -float(s.get("cost", 1.0)))
+    bar = tqdm(total=len(order), desc=desc, unit="task", disable=not progress)
+    errors: list[str] = []
+    try:
+        if workers <= 1:
+            init_worker()
+            for spec in order:
+                fn(spec)
+                bar.update(1)
+        else:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker) as pool:
+                futures = {pool.submit(fn, spec): spec for spec in order}
+                for fut in as_completed(futures):
+                    exc = fut.exception()
+                    if exc is not None:
+                        errors.append(f"{futures[fut]['label']}: {type(exc).__name__}: {exc}")
+                    bar.update(1)
+    finally:
+        bar.close()
+    if errors:
+        raise RuntimeError(f"{len(errors)} {desc} task(s) failed: " + "; ".join(errors))
+
+
+# --------------------------------------------------------------------------- the pipeline
+def _check_dataset(
+    path: Path, env_id: str, wrappers: list[dict[str, Any]], episodes: int, seed: int
+) -> bool:
+    """True if ``path`` holds the dataset asked for; ValueError if it holds another one."""
+    if not path.is_file():
+        return False
+    meta = load_dataset(path).metadata
+    want = {"env_id": env_id, "wrappers": wrappers, "n_episodes": episodes, "seed": seed}
+    got = {k: meta.get(k) for k in want}
+    if got != want:
+        raise ValueError(
+            f"{path} holds a dataset with {got}, this run needs {want}: use another --out "
+            "(or delete the file)"
+        )
+    return True
+
+
+def reproduce(
+    out_dir: str | Path,
+    scale: Scale = FULL,
+    settings: Sequence[str] = SETTINGS,
+    models: Sequence[str] = MODELS,
+    workers: int = 2,
+    progress: bool = True,
+    command: str | None = None,
+) -> dict[str, Any]:
+    """Run (or resume) the pipeline into ``out_dir``; return the results (also results.json)."""
+    settings = check_names("settings", settings, SETTINGS)
+    models = check_names("models", models, MODELS)
+    check_positive_int("workers", workers)
+    out = Path(out_dir)
+    configs = {s: load_setting(s) for s in settings}
+    for cfg in configs.values():
+        cfg["wrappers"] = validate_wrappers(cfg["wrappers"])
+    out.mkdir(parents=True, exist_ok=True)
+    session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
+    t_all = time.perf_counter()
+
+    def timed(stage: str, n_todo: int, n_done: int, run: Callable[[], None]) -> None:
+        t0 = time.perf_counter()
+        run()
+        session["stages"][stage] = {
+            "wall_s": round(time.perf_counter() - t0, 2),
+            "tasks_run": n_todo,
+            "tasks_skipped": n_done,
+        }
+
+    # 1. collect
+    specs, skipped = [], 0
+    for s, cfg in configs.items():
+        for split, n in (("train", scale.train_episodes), ("test", scale.test_episodes)):
+            path = run_paths(out, s)[split]
+            seed = int(cfg["seeds"][split])
+            if _check_dataset(path, cfg["env_id"], cfg["wrappers"], n, seed):
+                skipped += 1
+                continue
+            specs.append(
+                {
+                    "label": f"{s}/{split}",
+                    "setting": s,
+                    "split": split,
+                    "env_id": cfg["env_id"],
+                    "wrappers": cfg["wrappers"],
+                    "episodes": n,
+                    "seed": seed,
+                    "path": str(path),
+                    "cost": n * float(cfg.get("cost", 1.0)),
+                }
+            )
+    timed(
+        "collect",
+        len(specs),
+        skipped,
+        lambda: _run_stage(_collect_task, specs, workers, "collect", progress),
+    )
+
+    # 2. train
+    todo, skipped = _pending_trials(out, configs, models, scale.trials, "result.json")
+    train_specs = [
+        {
+            "label": f"{s}/{m}/trial{k}",
+            "dataset": str(run_paths(out, s)["train"]),
+            "model": m,
+            "run_dir": str(run_dir),
+            "train": _train_config(cfg["models"][m], k, scale),
+            "policy_args": dict(cfg["models"][m].get("policy_args") or {}),
+            "cost": float(cfg.get("cost", 1.0)) * float(cfg["models"][m].get("cost", 1.0)),
+        }
+        for s, cfg, m, k, run_dir in todo
+    ]
+    timed(
+        "train",
+        len(train_specs),
+        skipped,
+        lambda: _run_stage(_train_task, train_specs, workers, "train", progress),
+    )
+
+    # 3. evaluate
+    todo, skipped = _pending_trials(out, configs, models, scale.trials, "eval.json")
+    eval_specs = []
+    for s, cfg, m, k, run_dir in todo:
+        mcfg = cfg["models"][m]
+        eval_specs.append(
+            {
+                "label": f"{s}/{m}/trial{k}",
+                "run_dir": str(run_dir),
+                "train_dataset": str(run_paths(out, s)["train"]),
+                "test_dataset": str(run_paths(out, s)["test"]),
+                "env_id": cfg["env_id"],
+                "wrappers": cfg["wrappers"],
+                "online_seed": int(cfg["seeds"]["online"]),
+                "online_episodes": scale.online_episodes,
+                "online_envs": scale.online_envs,
+                "online_modes": list(mcfg.get("online_modes") or ["window"]),
+                "cost": float(cfg.get("cost", 1.0)) * float(mcfg.get("eval_cost", 1.0)),
+            }
+        )
+    timed(
+        "evaluate",
+        len(eval_specs),
+        skipped,
+        lambda: _run_stage(_evaluate_task, eval_specs, workers, "evaluate", progress),
+    )
+
+    # 4. report
+    results: dict[str, Any] = {}
+
+    def report() -> None:
+        results.update(build_results(out, configs, models, scale))
+        results["plots"] = write_plots(out / "plots", results)
+        drop_returns(results)
+
+    timed("report", 1, 0, report)
+    session["wall_s"] = round(time.perf_counter() - t_all, 2)
+    session["workers"] = workers
+    session["command"] = command
+    timings_path = out / "timings.json"
+    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else []
+    timings.append(session)
+    atomic_write_json(timings_path, timings)
+    results["timings"] = {"this_session": session, "sessions": timings}
+    results["command"] = command
+    atomic_write_json(out / "results.json", results)
+    atomic_write_text(out / "results.md", render_markdown(results))
+    return results

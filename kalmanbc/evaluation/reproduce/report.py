@@ -1,0 +1,384 @@
+"""The reproduction's report: results.md rendered from a template and the data, and the plots.
+
+The words of results.md live in ``report.md`` beside this module, in named blocks with ``$name``
+fields (:class:`string.Template`); this module only formats numbers and tables into those fields,
+so no prose sits in code beside the figures it describes. The plots (matplotlib PNG, written
+atomically) are the reliability diagrams, learning curves and return distributions per setting.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+from collections.abc import Mapping
+from functools import cache
+from importlib import resources
+from pathlib import Path
+from string import Template
+from typing import Any
+
+import numpy as np
+
+from kalmanbc._io import atomic_write_bytes
+from kalmanbc.core.metrics import plot_reliability_diagram
+from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
+
+#: the settings whose rows make up the thesis's Table 4.4
+TABLE_44 = ("cartpole-v0", "acrobot-v1")
+
+
+# --------------------------------------------------------------------------- plots
+_COLORS = {"ff": "tab:blue", "lstm": "tab:orange", "dkf": "tab:green"}
+
+
+def _figure(ncols: int, width: float = 4.6, height: float = 3.8) -> tuple[Any, Any]:
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(width * ncols, height), layout="constrained")
+    FigureCanvasAgg(fig)
+    return fig, fig.subplots(1, ncols, squeeze=False)[0]
+
+
+def _save_png(fig: Any, path: Path) -> None:
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[str]]:
+    """Per setting: reliability diagrams (one per model, raw and scaled, pooled over trials),
+    learning curves and return distributions. Returns the file names by kind."""
+    names: dict[str, list[str]] = {"reliability": [], "learning_curves": [], "returns": []}
+    for s, sres in results["settings"].items():
+        models = sres["models"]
+        for m, mres in models.items():
+            t = mres["offline"]["temperature"]["mean"]
+            path = plot_dir / f"reliability_{s}_{m}.png"
+            plot_reliability_diagram(
+                path,
+                {
+                    "raw": mres["offline"]["raw"]["reliability_pooled"],
+                    f"scaled (mean T {t:.2f})": mres["offline"]["scaled"]["reliability_pooled"],
+                },
+                title=f"{sres['title']}: {MODEL_NAMES[m]}, test set, all trials pooled",
+            )
+            names["reliability"].append(path.name)
+        # learning curves: validation accuracy and loss per epoch, each trial thin, mean thick
+        fig, axes = _figure(2)
+        for m, mres in models.items():
+            curves = mres["training"]["curves"]
+            for key, ax in zip(("val_accuracy", "val_loss"), axes, strict=True):
+                for i, c in enumerate(curves):
+                    ax.plot(
+                        c["epoch"],
+                        c[key],
+                        color=_COLORS[m],
+                        alpha=0.25,
+                        linewidth=0.8,
+                        label=MODEL_NAMES[m] if i == 0 else None,
+                    )
+                n = min(len(c["epoch"]) for c in curves)
+                mean = np.mean([c[key][:n] for c in curves], axis=0)
+                ax.plot(range(n), mean, color=_COLORS[m], linewidth=2)
+        axes[0].set(xlabel="epoch", ylabel="validation accuracy", title=sres["title"])
+        axes[1].set(xlabel="epoch", ylabel="validation NLL", title="thin: trials, thick: mean")
+        axes[0].legend(fontsize=8)
+        path = plot_dir / f"learning_curves_{s}.png"
+        _save_png(fig, path)
+        names["learning_curves"].append(path.name)
+        # return distributions: per-episode returns of every trial pooled
+        fig, axes = _figure(len(models), width=3.6)
+        for ax, (m, mres) in zip(axes, models.items(), strict=True):
+            on = mres["online"][mres["primary_mode"]]
+            returns = np.concatenate([np.asarray(r) for r in on["_returns"]])
+            ax.hist(returns, bins=40, color=_COLORS[m], alpha=0.8)
+            pe = on["per_episode"]
+            ax.set(
+                xlabel="episode return",
+                ylabel="episodes (all trials)",
+                title=f"{MODEL_NAMES[m]}: {pe['mean']:.1f} ± {pe['se']:.2f}",
+            )
+        fig.suptitle(f"{sres['title']}: online returns ({mres['primary_mode']} mode)")
+        path = plot_dir / f"returns_{s}.png"
+        _save_png(fig, path)
+        names["returns"].append(path.name)
+    return names
+
+
+# --------------------------------------------------------------------------- results.md
+_BLOCK = re.compile(r"^<!-- block: (\w+) -->\n", re.MULTILINE)
+
+
+@cache
+def template_blocks() -> dict[str, Template]:
+    """The named blocks of ``report.md``: the text after each ``<!-- block: name -->`` line up
+    to the next one, without its final newline."""
+    text = resources.files("kalmanbc.evaluation.reproduce").joinpath("report.md").read_text()
+    parts = _BLOCK.split(text)
+    # parts = [preamble, name1, text1, name2, text2, ...]
+    return {
+        name: Template(body[:-1] if body.endswith("\n") else body)
+        for name, body in zip(parts[1::2], parts[2::2], strict=True)
+    }
+
+
+def _fill(block: str, **fields: Any) -> str:
+    return template_blocks()[block].substitute({k: str(v) for k, v in fields.items()})
+
+
+def _fmt(ms: Mapping[str, Any] | None, digits: int = 4) -> str:
+    if ms is None or ms.get("mean") is None:
+        return "n/a"
+    return f"{ms['mean']:.{digits}f} ± {ms['se']:.{digits}f}"
+
+
+def _fmt_reward(ms: Mapping[str, Any]) -> str:
+    return f"{ms['mean']:.0f} ± {ms['se']:.0f}"
+
+
+def _row(cells: list[str]) -> str:
+    return "| " + " | ".join(cells) + " |"
+
+
+def _table44_rows(st: Mapping[str, Any]) -> list[str]:
+    rows = []
+    for s in TABLE_44:
+        if s not in st:
+            continue
+        thesis = (st[s].get("thesis") or {}).get("rows", {})
+        for m, mres in st[s]["models"].items():
+            th = thesis.get(m)
+            on = mres["online"][mres["primary_mode"]]
+            off = mres["offline"]
+            rows.append(
+                _row(
+                    [
+                        st[s]["env_id"],
+                        MODEL_NAMES[m],
+                        f"{th['accuracy']:.4f} ± 00" if th else "n/a",
+                        _fmt(off["raw"]["accuracy"]),
+                        f"{th['ece']:.4f} ± 00" if th else "n/a",
+                        _fmt(off["raw"]["ece"]),
+                        _fmt(off["scaled"]["ece"]),
+                        f"{th['cumulative_reward']:.0f}" if th else "n/a",
+                        _fmt_reward(on["cumulative_reward"]),
+                        f"{th['per_episode']:.2f} ± {th['per_episode_se']}" if th else "n/a",
+                        _fmt(on["per_episode"], 2),
+                    ]
+                )
+            )
+    return rows
+
+
+def _comparison_rows(st: Mapping[str, Any]) -> list[str]:
+    rows = []
+    for s in TABLE_44:
+        if s not in st:
+            continue
+        thesis = (st[s].get("thesis") or {}).get("rows", {})
+        for m, mres in st[s]["models"].items():
+            th = thesis.get(m)
+            if not th:
+                continue
+            on = mres["online"][mres["primary_mode"]]["per_episode"]["mean"]
+            d_on = on - th["per_episode"]
+            rows.append(
+                _fill(
+                    "comparison_row",
+                    env_id=st[s]["env_id"],
+                    model=MODEL_NAMES[m],
+                    ours=f"{on:.2f}",
+                    thesis=f"{th['per_episode']:.2f}",
+                    delta=f"{'+' if d_on >= 0 else ''}{d_on:.2f}",
+                    acc=f"{mres['offline']['raw']['accuracy']['mean']:.4f}",
+                    thesis_acc=f"{th['accuracy']:.4f}",
+                    ece=f"{mres['offline']['raw']['ece']['mean']:.4f}",
+                    thesis_ece=f"{th['ece']:.4f}",
+                )
+            )
+    return rows
+
+
+def _ece_range(st: Mapping[str, Any]) -> str:
+    """Our raw and temperature-scaled ECE ranges over the Table 4.4 rows ('' if none ran)."""
+    raw, scaled = [], []
+    for s in TABLE_44:
+        for mres in st.get(s, {}).get("models", {}).values():
+            raw.append(mres["offline"]["raw"]["ece"]["mean"])
+            scaled.append(mres["offline"]["scaled"]["ece"]["mean"])
+    if not raw:
+        return ""
+    return _fill(
+        "ece_range",
+        raw_lo=f"{min(raw):.4f}",
+        raw_hi=f"{max(raw):.4f}",
+        scaled_lo=f"{min(scaled):.4f}",
+        scaled_hi=f"{max(scaled):.4f}",
+    )
+
+
+def _experts(st: Mapping[str, Any]) -> str:
+    parts = [
+        _fill(
+            "expert",
+            mean_return=f"{st[s]['expert']['test']['mean_return']:.2f}",
+            env_id=st[s]["env_id"],
+        )
+        for s in TABLE_44
+        if s in st
+    ]
+    return " and ".join(parts) if parts else "n/a"
+
+
+def _setting(sres: Mapping[str, Any]) -> str:
+    ex = sres["expert"]
+    rows = []
+    for m, mres in sres["models"].items():
+        off = mres["offline"]
+        for mode, on in mres["online"].items():
+            window = on["runner"]["window"]
+            rows.append(
+                _row(
+                    [
+                        MODEL_NAMES[m],
+                        _fmt(off["raw"]["accuracy"]),
+                        _fmt(off["raw"]["ece"]),
+                        _fmt(off["scaled"]["ece"]),
+                        _fmt(off["raw"]["nll"]),
+                        _fmt(off["scaled"]["nll"]),
+                        _fmt(off["raw"]["brier"]),
+                        _fmt(off["raw"]["auroc"]),
+                        _fmt(off["temperature"], 3),
+                        _fmt(on["per_episode"], 2),
+                        _fmt_reward(on["cumulative_reward"]),
+                        f"{on['min_return']:.0f}",
+                        mode + (f" (L={window})" if window else ""),
+                    ]
+                )
+            )
+    hparams = [
+        _fill(
+            "hyperparameters",
+            model=MODEL_NAMES[m],
+            policy_args=json.dumps(mres["policy_args"]),
+            train=json.dumps(mres["train"]),
+            best_epoch=_fmt(mres["training"]["best_epoch"], 1),
+            epochs_run=_fmt(mres["training"]["epochs_run"], 1),
+            train_s=_fmt(mres["training"]["wall_s"], 1),
+            eval_s=_fmt(mres["eval_wall_s"], 1),
+        )
+        for m, mres in sres["models"].items()
+    ]
+    return _fill(
+        "setting",
+        title=sres["title"],
+        env_id=sres["env_id"],
+        wrappers=json.dumps(sres["wrappers"]),
+        train_return=f"{ex['train']['mean_return']:.2f}",
+        train_episodes=ex["train"]["episodes"],
+        train_steps=ex["train"]["transitions"],
+        test_return=f"{ex['test']['mean_return']:.2f}",
+        seeds=json.dumps(sres["seeds"]),
+        rows="\n".join(rows),
+        hyperparameters="\n".join(hparams),
+        notes=f"\n\n{sres['notes']}" if sres.get("notes") else "",
+    )
+
+
+def _target_rows(targets: list[Mapping[str, Any]]) -> list[str]:
+    rows = []
+    for t in targets:
+        v = "n/a" if t["value"] is None else f"{t['value']:.4g}"
+        b = "n/a" if t["bound"] is None else f"{t['bound']:.4g}"
+        met = {True: "yes", False: "**no**", None: "not run"}[t["met"]]
+        rows.append(_row([t["target"], v, b, met]))
+    return rows
+
+
+def _sessions(sessions: list[Mapping[str, Any]]) -> str:
+    if not sessions:
+        return ""
+    rows = []
+    for ses in sessions:
+        cells = []
+        for stage in STAGES:
+            v = ses.get("stages", {}).get(stage)
+            cells.append(
+                "n/a"
+                if v is None
+                else f"{v['wall_s']:.1f} ({v['tasks_run']} / {v['tasks_skipped']})"
+            )
+        rows.append(
+            _row(
+                [
+                    str(ses.get("started")),
+                    str(ses.get("workers")),
+                    f"{ses.get('wall_s', 0):.0f}",
+                    *cells,
+                ]
+            )
+        )
+    columns = " | ".join(_fill("stage_column", stage=stage) for stage in STAGES)
+    return (
+        _fill(
+            "sessions",
+            stage_columns=columns,
+            stage_rule="---|" * len(STAGES),
+            session_rows="\n".join(rows),
+        )
+        + "\n"
+    )
+
+
+def render_markdown(results: Mapping[str, Any]) -> str:
+    """results.md: Table 4.4 beside ours, the full tables, the targets, timings and plots."""
+    sc = results["scale"]
+    st = results["settings"]
+    plots = [
+        _fill(
+            "plot_line",
+            kind=kind.replace("_", " "),
+            links=", ".join(f"[{f}](plots/{f})" for f in files),
+        )
+        for kind, files in results.get("plots", {}).items()
+    ]
+    comp = results.get("stage_compute_s", {})
+    text = _fill(
+        "document",
+        version=results["kalmanbc_version"],
+        command=results.get("command") or "n/a",
+        train_episodes=sc["train_episodes"],
+        test_episodes=sc["test_episodes"],
+        trials=sc["trials"],
+        online_episodes=sc["online_episodes"],
+        epochs_cap=_fill("epochs_cap", max_epochs=sc["max_epochs"]) if sc["max_epochs"] else "",
+        table44="\n".join(_table44_rows(st)),
+        comparison_rows="\n".join(_comparison_rows(st)),
+        ece_range=_ece_range(st),
+        experts=_experts(st),
+        settings="\n\n".join(_setting(sres) for sres in st.values()) + "\n",
+        targets="\n".join(_target_rows(results["targets"])),
+        sessions=_sessions(results.get("timings", {}).get("sessions", [])),
+        compute=", ".join(f"{k} {v:.0f} s" for k, v in comp.items()),
+        plots="\n".join(plots),
+    )
+    return text + "\n"
+
+
+def results_summary(results: Mapping[str, Any]) -> str:
+    """A few lines for the terminal: each model's headline figures and the targets."""
+    lines = []
+    for s, sres in results["settings"].items():
+        for m, mres in sres["models"].items():
+            on = mres["online"][mres["primary_mode"]]["per_episode"]
+            lines.append(
+                f"{s:<26} {MODEL_NAMES[m]:<5} acc {_fmt(mres['offline']['raw']['accuracy'])}  "
+                f"ECE {_fmt(mres['offline']['raw']['ece'])} -> "
+                f"{_fmt(mres['offline']['scaled']['ece'])}  online {_fmt(on, 2)}"
+            )
+    met = sum(1 for t in results["targets"] if t["met"])
+    run = sum(1 for t in results["targets"] if t["met"] is not None)
+    lines.append(f"targets met: {met} of {run} that apply to this run")
+    return "\n".join(lines)
