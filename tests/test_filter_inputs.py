@@ -107,3 +107,59 @@ def test_step_functions_check_shapes():
         torchkf.update(torch.zeros(n), torch.eye(n), torch.zeros(m), torch.eye(m), torch.eye(m))
     with pytest.raises(ValueError, match="Q: expected a symmetric matrix"):
         torchkf.predict(torch.zeros(n), torch.eye(n), torch.eye(n), torch.as_tensor(_asym(n)))
+
+
+def _rank_one_covariance() -> np.ndarray:
+    """A PSD rank-1 matrix v vᵀ whose Cholesky factorisation fails although its smallest
+    eigenvalue, as eigvalsh computes it, is positive (2.8e-19): round-off either way."""
+    rng = np.random.default_rng(0)
+    for _ in range(4):
+        v = rng.standard_normal((3, 1))
+    S = v @ v.T
+    return (S + S.T) / 2
+
+
+def test_singular_innovation_in_a_batch_is_a_value_error() -> None:
+    S = _rank_one_covariance()
+    assert np.linalg.eigvalsh(S)[0] > 0  # the case eigvalsh alone does not catch
+    P0 = np.stack([np.eye(3), S])  # batch element 1 gives S = P⁻ (H = I, R = 0, F = I, Q = 0)
+    zero3 = np.zeros((3, 3))
+    msg = r"not positive definite at step 0 \(batch index \(1,\)\)"
+    with pytest.raises(ValueError, match=msg):
+        reference.update(np.zeros((2, 3)), P0, np.zeros((2, 3)), np.eye(3), zero3)
+    with pytest.raises(ValueError, match=msg):
+        reference.kalman_filter(np.zeros((4, 3)), np.eye(3), np.eye(3), zero3, zero3,
+                                np.zeros((2, 3)), P0)  # fmt: skip
+    # a missing observation in the bad element: nothing to factorise there, so no error
+    zs = np.zeros((2, 4, 3))
+    zs[1, 0] = np.nan
+    res = reference.kalman_filter(zs, np.eye(3), np.eye(3), zero3, np.eye(3), np.zeros(3), P0)
+    assert np.isfinite(res.x).all()
+
+
+def test_torch_filter_refuses_numpy_arrays() -> None:
+    kw = {k: torch.as_tensor(v) for k, v in _good().items()}
+    kw["F"] = np.eye(n)
+    with pytest.raises(ValueError, match=r"F: expected a torch.Tensor, got numpy.ndarray"):
+        torchkf.kalman_filter(**kw)
+    with pytest.raises(ValueError, match=r"x: expected a torch.Tensor, got list"):
+        torchkf.predict([0.0] * n, kw["P0"], kw["Q"], kw["Q"])
+
+
+@pytest.mark.parametrize("dtype", [torch.float16, torch.bfloat16])
+def test_torch_filter_refuses_half_precision(dtype: torch.dtype) -> None:
+    kw = {k: torch.as_tensor(v) for k, v in _good().items()}
+    kw["zs"] = kw["zs"].to(dtype)
+    with pytest.raises(ValueError, match=rf"zs: expected float32 or float64, got {dtype}"):
+        torchkf.kalman_filter(**kw)
+
+
+def test_complex_input_is_refused_not_cast() -> None:
+    good = _good()
+    kw = {k: torch.as_tensor(v) for k, v in good.items()}
+    kw["zs"] = kw["zs"].to(torch.complex128)
+    with pytest.raises(ValueError, match=r"zs: expected real values, got torch.complex128"):
+        torchkf.kalman_filter(**kw)
+    good["R"] = good["R"] + 0j
+    with pytest.raises(ValueError, match=r"R: expected real values, got complex128"):
+        reference.kalman_filter(**good)

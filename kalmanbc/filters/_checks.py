@@ -28,6 +28,55 @@ from typing import Any
 import numpy as np
 
 
+def _type_name(a: Any) -> str:
+    t = type(a)
+    return t.__name__ if t.__module__ == "builtins" else f"{t.__module__}.{t.__name__}"
+
+
+def check_real(named: dict[str, Any]) -> None:
+    """Refuse complex arrays (numpy would drop the imaginary part when casting to float64)."""
+    for name, a in named.items():
+        if a is not None and np.iscomplexobj(a):
+            raise ValueError(f"{name}: expected real values, got {np.asarray(a).dtype}")
+
+
+def check_tensors(named: dict[str, Any]) -> None:
+    """The torch filter's arguments: real tensors, floating ones in float32 or float64.
+
+    Checked before torch sees them: a numpy array would fail inside ``torch.promote_types``, a
+    complex tensor would be cast to real silently, and half precision has no Cholesky kernel.
+    """
+    for name, a in named.items():
+        if a is None:
+            continue
+        dtype = getattr(a, "dtype", None)
+        if not hasattr(a, "detach") or not hasattr(dtype, "is_complex"):
+            raise ValueError(
+                f"{name}: expected a torch.Tensor, got {_type_name(a)} (convert with "
+                "torch.as_tensor, or filter numpy arrays with kalmanbc.filters.reference)"
+            )
+        if dtype.is_complex:
+            raise ValueError(f"{name}: expected real values, got {dtype}")
+        if dtype.is_floating_point and dtype.itemsize < 4:
+            raise ValueError(
+                f"{name}: expected float32 or float64, got {dtype} (half precision is too coarse "
+                "for the covariance recursion and has no Cholesky factorisation)"
+            )
+
+
+def failing_cholesky_index(S: np.ndarray) -> tuple[int, ...] | None:
+    """The first batch index of ``S (..., m, m)`` whose Cholesky factorisation fails (None for an
+    unbatched S, or if every element factorises on its own)."""
+    if S.ndim == 2:
+        return None
+    for idx in np.ndindex(*S.shape[:-2]):
+        try:
+            np.linalg.cholesky(S[idx])
+        except np.linalg.LinAlgError:
+            return tuple(int(i) for i in idx)
+    return None
+
+
 def to_numpy(a: Any) -> np.ndarray:
     """A float64 numpy copy of an array or tensor (for value checks only)."""
     if hasattr(a, "detach"):  # torch.Tensor, without importing torch here

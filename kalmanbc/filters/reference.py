@@ -50,7 +50,9 @@ from kalmanbc.filters._checks import (
     check_finite,
     check_last2,
     check_matrix_shape,
+    check_real,
     check_state_shape,
+    failing_cholesky_index,
     not_positive_definite,
 )
 
@@ -137,13 +139,14 @@ def _gain(P, H, R, observed, step: int):
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:
-        bad = np.linalg.eigvalsh(_sym(S))[..., 0] <= 0
+        # Only the observed steps need a factorisation; the failing element is then found by
+        # factorising one at a time (eigenvalues can be positive where Cholesky still fails).
         if observed is not None:
-            bad = bad & observed
-        if bad.any() or observed is None:
-            idx = tuple(int(i) for i in np.argwhere(bad)[0]) if bad.ndim else None
-            raise not_positive_definite(step, idx) from None
-        L = np.linalg.cholesky(np.where(observed[..., None, None], S, np.eye(S.shape[-1])))
+            S = np.where(observed[..., None, None], S, np.eye(S.shape[-1]))
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise not_positive_definite(step, failing_cholesky_index(S)) from None
     # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (numpy's batched solve).
     K = _mT(np.linalg.solve(_mT(L), np.linalg.solve(L, HP)))
     I_KH = np.eye(P.shape[-1]) - K @ H
@@ -174,6 +177,7 @@ def predict(
 
     Shapes: x (..., n), P (..., n, n), F and Q (..., n, n), B (..., n, k), u (..., k).
     """
+    check_real({"x": x, "P": P, "F": F, "Q": Q, "B": B, "u": u})
     x, P, F, Q = (np.asarray(a, dtype=np.float64) for a in (x, P, F, Q))
     n = _check_state(x, P)
     check_last2("F", F, n, n)
@@ -204,6 +208,7 @@ def update(
     with True where z is used. A z with any NaN entry counts as missing: x and P are returned
     unchanged, the log-likelihood is 0 and the NIS NaN.
     """
+    check_real({"x": x, "P": P, "z": z, "H": H, "R": R})
     x, P, z, H, R = (np.asarray(a, dtype=np.float64) for a in (x, P, z, H, R))
     n = _check_state(x, P)
     if z.ndim < 1:
@@ -255,6 +260,7 @@ def kalman_filter(
     (x0, P0) is the prior before the first observation. Raises ``ValueError`` on bad input before
     any work, and names the step where S is not positive definite.
     """
+    check_real({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     zs, F, H, Q, R, x0, P0 = (np.asarray(a, dtype=np.float64) for a in (zs, F, H, Q, R, x0, P0))
     if B is not None:
         B = np.asarray(B, dtype=np.float64)
@@ -362,6 +368,7 @@ def rts_smoother(result: FilterResult, F: np.ndarray) -> SmootherResult:
 
     F is (n, n) or (..., T, n, n), as given to the filter. Matches filterpy's ``rts_smoother``.
     """
+    check_real({"F": F})
     F = np.asarray(F, dtype=np.float64)
     T, n = result.x.shape[-2:]
     check_matrix_shape("F", F, n, n, T)

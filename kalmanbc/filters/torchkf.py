@@ -37,6 +37,7 @@ from kalmanbc.filters._checks import (
     check_last2,
     check_matrix_shape,
     check_state_shape,
+    check_tensors,
     not_positive_definite,
 )
 
@@ -209,6 +210,7 @@ def predict(
 
     Shapes: x (..., n), P (..., n, n), F and Q (..., n, n), B (..., n, k), u (..., k).
     """
+    check_tensors({"x": x, "P": P, "F": F, "Q": Q, "B": B, "u": u})
     n = check_state_shape(x, P)
     check_last2("F", F, n, n)
     check_last2("Q", Q, n, n)
@@ -241,6 +243,7 @@ def update(
     True where z is used. A z with a NaN entry is missing: x and P unchanged, log-likelihood 0,
     NIS NaN.
     """
+    check_tensors({"x": x, "P": P, "z": z, "H": H, "R": R})
     n = check_state_shape(x, P)
     if z.dim() < 1:
         raise ValueError(f"z: expected shape (..., m), got {tuple(z.shape)}")
@@ -290,6 +293,7 @@ def kalman_filter(
     B (n, k) or (..., T, n, k) with us (..., T, k); mask (..., T) bool.
     ``validate=False`` checks shapes only (for covariances that are SPD by construction).
     """
+    check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
     zs, F, H, Q, R, x0, P0, B, us = (_as(a, dtype, device) for a in (zs, F, H, Q, R, x0, P0, B, us))
     d = check_filter_inputs(
@@ -392,6 +396,7 @@ def _solve_psd(A: Tensor, b: Tensor) -> Tensor:
 
 def rts_smoother(result: FilterResult, F: Tensor) -> SmootherResult:
     """Rauch-Tung-Striebel smoother; equations in ``reference.rts_smoother``."""
+    check_tensors({"F": F})
     T, n = result.x.shape[-2:]
     check_matrix_shape("F", F, n, n, T)
     F = F.to(dtype=result.x.dtype, device=result.x.device)
