@@ -160,3 +160,70 @@ def test_summary_and_subset() -> None:
     assert sub.episode_seed.tolist() == [102, 100]
     with pytest.raises(ValueError, match="episodes"):
         ds.subset([3])
+
+
+def _with(ds: Dataset, **changes: object) -> Dataset:
+    fields = {
+        k: getattr(ds, k)
+        for k in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "episode")
+    }
+    fields.update(metadata=dict(ds.metadata), state=ds.state, next_state=ds.next_state)
+    fields.update(changes)
+    return Dataset(**fields)
+
+
+@pytest.mark.parametrize("with_n_actions", [True, False])
+def test_negative_actions_are_refused_naming_the_episode_and_step(with_n_actions: bool) -> None:
+    ds = synthetic_dataset([3, 4])
+    meta = ds.metadata if with_n_actions else {"env_id": "Synthetic"}
+    action = ds.action.copy()
+    action[5] = -1  # episode 1, its step 2
+    with pytest.raises(ValueError, match=r"got -1 at step 5 \(episode 1, step 2 of that episode\)"):
+        _with(ds, action=action, metadata=meta)
+
+
+def test_out_of_range_and_float_actions_are_refused(tmp_path: Path) -> None:
+    ds = synthetic_dataset([3, 4], n_actions=2)
+    action = ds.action.copy()
+    action[[4, 6]] = 7
+    with pytest.raises(
+        ValueError, match=r"integers in \[0, 2\), got 7 at step 4 \(episode 1, step 1"
+    ):
+        _with(ds, action=action)
+    # Without a stated n_actions any non-negative int is an action.
+    assert _with(ds, action=action, metadata={}).n_actions == 8
+    with pytest.raises(ValueError, match=r"expected integer actions .* got dtype float64"):
+        _with(ds, action=ds.action + 0.5)
+    # The same checks on a file: the error names it.
+    path = tmp_path / "bad.npz"
+    ds.save(path)
+    _rewrite(path, action=np.where(np.arange(7) == 3, 7, ds.action))
+    with pytest.raises(ValueError, match=r"bad\.npz: .*got 7 at step 3 \(episode 1, step 0"):
+        load_dataset(path)
+    _rewrite(path, action=ds.action.astype(np.float64) + 0.5)
+    with pytest.raises(ValueError, match=r"bad\.npz: .*integer actions"):
+        load_dataset(path)
+
+
+@pytest.mark.parametrize("name", ["obs", "next_obs", "reward", "state", "next_state"])
+def test_non_finite_values_are_refused_naming_the_step(name: str) -> None:
+    ds = synthetic_dataset([3, 4])
+    ds = _with(ds, state=ds.obs.copy(), next_state=ds.next_obs.copy())
+    value = getattr(ds, name).copy()
+    value[6] = np.inf if name == "reward" else value[6]
+    if name != "reward":
+        value[6, 1] = np.nan
+    with pytest.raises(ValueError, match=rf"{name}: expected finite values, got .* at step 6 "
+                       r"\(episode 1, step 3 of that episode\)"):  # fmt: skip
+        _with(ds, **{name: value})
+
+
+def test_pickled_objects_in_a_dataset_file_are_refused_without_unsafe_advice(
+    tmp_path: Path,
+) -> None:
+    path = tmp_path / "evil.npz"
+    synthetic_dataset([3]).save(path)
+    _rewrite(path, obs=np.array([print], dtype=object))
+    with pytest.raises(ValueError, match=r"evil\.npz.*refused") as info:
+        load_dataset(path)
+    assert "allow_pickle" not in str(info.value)

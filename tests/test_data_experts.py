@@ -66,7 +66,7 @@ def test_shipped_expert_files_are_small_state_dicts_with_manifests(env_id: str) 
     pt, manifest_path = EXPERTS_DIR / f"dqn_{env_id}.pt", EXPERTS_DIR / f"dqn_{env_id}.json"
     assert pt.stat().st_size < 1_000_000
     payload = torch.load(pt, weights_only=True)  # plain tensors: no SB3, no pickled classes
-    assert set(payload) == {"config", "state_dict"}
+    assert set(payload) == {"config", "state_dict", "payload_sha256"}
     manifest = json.loads(manifest_path.read_text())
     assert manifest["env_id"] == env_id and manifest["meets_threshold"] is True
     assert manifest["eval"]["episodes"] == 100
@@ -137,6 +137,19 @@ def test_seed_search_stops_at_the_first_seed_that_meets_the_threshold(
     manifest = json.loads((tmp_path / "dqn_CartPole-v1.json").read_text())
     assert manifest["seed"] == 1 and manifest["meets_threshold"] is True
     assert [a["seed"] for a in manifest["attempts"]] == [0, 1]
+
+
+def test_a_score_exactly_at_the_threshold_meets_it(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    scores = {0: 475.0, 1: 500.0}  # CartPole-v1's reward threshold is 475
+    trained = _fake_training(monkeypatch, scores)
+    res = train_until_solved(
+        "CartPole-v1", seeds=(0, 1), out_dir=tmp_path, evaluate=_score(scores), log=lambda s: None
+    )
+    assert res.solved and res.best_seed == 0 and trained == [0]
+    manifest = json.loads((tmp_path / "dqn_CartPole-v1.json").read_text())
+    assert manifest["reward_threshold"] == 475.0 and manifest["meets_threshold"] is True
 
 
 def test_seed_search_says_when_no_seed_meets_the_threshold(

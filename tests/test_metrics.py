@@ -219,3 +219,9 @@ def test_bad_temperature_and_bins() -> None:
         m.calibration_bins(np.array([1.5]), np.array([True]))
     with pytest.raises(ValueError, match="bounds"):
         m.fit_temperature(z, y, bounds=(2.0, 1.0))
+
+
+def test_auroc_is_none_when_every_prediction_is_wrong() -> None:
+    z, y = _logits_from_top1([0.7, 0.9, 0.6], [False, False, False])
+    assert m.confidence_auroc(z, y) is None
+    assert m.offline_report(z, y)["raw"]["auroc"] is None

@@ -279,6 +279,10 @@ def test_loading_another_kind_or_a_damaged_file_is_a_value_error(tmp_path: Path)
     tampered = tmp_path / "tampered.pt"
     blob = torch.load(path, weights_only=True)
     blob["config"]["hidden"] = 5
+    torch.save(blob, tampered)  # the stored digest no longer matches
+    with pytest.raises(ValueError, match=r"tampered\.pt: damaged kalmanbc policy file .*sha256"):
+        load_policy(tampered)
+    del blob["payload_sha256"]  # a file without a digest: the checks of its content remain
     torch.save(blob, tampered)
     with pytest.raises(ValueError, match="stored weights do not fit"):
         load_policy(tampered)

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default, atomic_save
+from kalmanbc._io import _json_default, atomic_save, safe_load_error
 from kalmanbc.core.rollout import episode_statistics
 
 FORMAT = "kalmanbc.dataset"
@@ -69,6 +69,13 @@ class Dataset:
     next_state: np.ndarray | None = None
 
     def __post_init__(self) -> None:
+        action = np.asarray(self.action)
+        if action.size and not np.issubdtype(action.dtype, np.integer):
+            # A cast would turn 0.5 into 0 and 1.5 into 1 without a word.
+            raise ValueError(
+                f"action: expected integer actions (int64), got dtype {action.dtype}; "
+                "non-integer actions are not cast"
+            )
         for name, dtype in {**_STEP_FIELDS, **_OPTIONAL_FIELDS}.items():
             value = getattr(self, name)
             if value is not None:
@@ -108,10 +115,40 @@ class Dataset:
         done = self.terminated | self.truncated
         if np.any(done & ~last):
             raise ValueError("terminated/truncated is set on a step that is not its episode's last")
-        if np.any(self.action < 0):
-            raise ValueError("action must be >= 0")
-        if not (np.all(np.isfinite(self.obs)) and np.all(np.isfinite(self.reward))):
-            raise ValueError("obs and reward must be finite")
+        n_actions = self.metadata.get("n_actions")
+        if n_actions is not None and (
+            not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1
+        ):
+            raise ValueError(f"metadata n_actions: expected a positive int, got {n_actions!r}")
+        bad = self.action < 0
+        if n_actions is not None:
+            bad |= self.action >= n_actions
+        if np.any(bad):
+            i = int(np.argmax(bad))
+            expected = f"[0, {n_actions})" if n_actions is not None else ">= 0"
+            raise ValueError(
+                f"action: expected integers in {expected}, got {int(self.action[i])} at "
+                f"{self._where(i)} ({int(bad.sum())} bad step(s) in all)"
+            )
+        for name in ("obs", "next_obs", "reward", "state", "next_state"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            finite = np.isfinite(value)
+            bad = ~finite if value.ndim == 1 else ~finite.all(axis=1)
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                raise ValueError(
+                    f"{name}: expected finite values, got {value[i].tolist()} at "
+                    f"{self._where(i)} ({int(bad.sum())} bad step(s) in all)"
+                )
+
+    def _where(self, i: int) -> str:
+        """``step i (episode e, step t of it)`` for error messages (before the boundaries)."""
+        ep = self.episode
+        e = int(ep[i])
+        t = i - int(np.searchsorted(ep, e, side="left"))
+        return f"step {i} (episode {e}, step {t} of that episode)"
 
     # ----------------------------------------------------------------------- shape and summary
     @property
@@ -245,11 +282,20 @@ def load_dataset(path: str | Path) -> Dataset:
     except ValueError as exc:
         if str(path) in str(exc):
             raise
-        raise ValueError(f"{path} is not a readable kalmanbc dataset: {exc}") from exc
-    except (zipfile.BadZipFile, OSError, EOFError, KeyError, json.JSONDecodeError) as exc:
+        # numpy's own words would advise allow_pickle=True, which runs what the file holds.
+        raise ValueError(
+            f"{path} is not a readable kalmanbc dataset: {safe_load_error(exc)}"
+        ) from None
+    except (zipfile.BadZipFile, EOFError, KeyError, json.JSONDecodeError) as exc:
         raise ValueError(
             f"{path} is not a readable kalmanbc dataset (truncated or corrupt?): {exc}"
-        ) from exc
+        ) from None
+    except OSError as exc:
+        if isinstance(exc, PermissionError):
+            raise
+        raise ValueError(
+            f"{path} is not a readable kalmanbc dataset (truncated or corrupt?): {exc}"
+        ) from None
     try:
         return Dataset(metadata=metadata, **fields)
     except ValueError as exc:

@@ -25,7 +25,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kalmanbc._io import atomic_save, atomic_write_json
+from kalmanbc._io import atomic_write_json, load_torch, save_torch
 from kalmanbc.data.envs import env_info
 from kalmanbc.data.rollout import evaluate_policy
 
@@ -187,21 +187,22 @@ class Expert:
 
 # --------------------------------------------------------------------------- saving and loading
 def save_qnetwork(qnet: QNetwork, path: str | Path) -> None:
-    """Write ``{"config", "state_dict"}`` atomically (tensors only: loads with weights_only)."""
-    payload = {"config": qnet.config, "state_dict": qnet.state_dict()}
-    atomic_save(path, lambda f: torch.save(payload, f))
+    """Write ``{"config", "state_dict"}`` atomically with the payload's sha256 (tensors and plain
+    values only: it loads with ``weights_only``; :func:`kalmanbc._io.save_torch`)."""
+    save_torch(path, {"config": qnet.config, "state_dict": qnet.state_dict()})
 
 
 def load_qnetwork(path: str | Path) -> QNetwork:
+    """Read a file of :func:`save_qnetwork`, verified (:func:`kalmanbc._io.load_torch`)."""
     path = Path(path)
     if not path.is_file():
         raise FileNotFoundError(f"no Q-network file at {path}")
+    payload = load_torch(path, "kalmanbc Q-network")
     try:
-        payload = torch.load(path, map_location="cpu", weights_only=True)
         qnet = QNetwork(**payload["config"])
         qnet.load_state_dict(payload["state_dict"])
-    except Exception as exc:  # a truncated or foreign file: say which file
-        raise ValueError(f"{path} is not a kalmanbc Q-network file ({exc})") from exc
+    except Exception as exc:  # a foreign file: say which file
+        raise ValueError(f"{path} is not a kalmanbc Q-network file ({exc})") from None
     return qnet
 
 

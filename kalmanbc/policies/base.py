@@ -15,11 +15,12 @@ restarts chosen environments. Streaming the first k ≤ L steps of an episode gi
 as ``forward`` on the left-padded window of those k steps: padded steps leave the recurrent
 state untouched.
 
-Files: ``save(path)`` writes, atomically (:func:`kalmanbc._io.atomic_save`), a torch file holding
+Files: ``save(path)`` writes, atomically (:func:`kalmanbc._io.save_torch`), a torch file holding
 ``{"format": "kalmanbc.policy", "format_version", "kind", "config", "state_dict",
-"kalmanbc_version", "torch_version", "metadata"}``; ``Policy.load(path)`` (on the right class) or
-:func:`kalmanbc.policies.load_policy` reads it back, and raises ``ValueError`` on a corrupted
-file or a file of another kind.
+"kalmanbc_version", "torch_version", "metadata", "payload_sha256"}``; ``Policy.load(path)`` (on the
+right class) or :func:`kalmanbc.policies.load_policy` reads it back, verified (the zip's CRC and
+the payload's sha256, :func:`kalmanbc._io.load_torch`), and raises ``ValueError`` naming the file
+on a damaged file or a file of another kind.
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import torch
 from torch import Tensor, nn
 
 import kalmanbc
-from kalmanbc._io import atomic_save
+from kalmanbc._io import load_torch, save_torch
 from kalmanbc.core.checks import check_positive_int
 
 FILE_FORMAT = "kalmanbc.policy"
@@ -232,7 +233,7 @@ class Policy(nn.Module):
             "torch_version": str(torch.__version__),
             "metadata": dict(metadata if metadata is not None else self.metadata),
         }
-        atomic_save(path, lambda f: torch.save(blob, f))
+        save_torch(path, blob)
 
     @classmethod
     def load(cls, path: str | os.PathLike[str]) -> Policy:
@@ -268,16 +269,8 @@ class Policy(nn.Module):
 
 def read_policy_file(path: str | os.PathLike[str]) -> dict[str, Any]:
     """The checked contents of a policy file (no module is built); ValueError if unreadable."""
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"{path}: no such policy file")
-    try:
-        blob = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:  # torch raises many types on a damaged file
-        raise ValueError(
-            f"{path}: not a readable kalmanbc policy file (corrupted or not a "
-            f"torch file): {type(exc).__name__}: {exc}"
-        ) from None
-    if not isinstance(blob, dict) or blob.get("format") != FILE_FORMAT:
+    blob = load_torch(path, "kalmanbc policy")
+    if blob.get("format") != FILE_FORMAT:
         raise ValueError(
             f"{path}: not a kalmanbc policy file (expected format {FILE_FORMAT!r}, "
             f"got {blob.get('format') if isinstance(blob, dict) else type(blob)!r})"

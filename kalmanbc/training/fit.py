@@ -59,9 +59,10 @@ from tqdm.auto import tqdm
 from kalmanbc import __version__
 from kalmanbc._io import (
     _json_default,
-    atomic_save,
     atomic_write_json,
     atomic_write_text,
+    load_torch,
+    save_torch,
     seed_everything,
 )
 from kalmanbc.core.checks import (
@@ -331,7 +332,7 @@ def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
 
 
 def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    atomic_save(path, lambda f: torch.save(state, f))
+    save_torch(path, state)
 
 
 def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
@@ -339,11 +340,8 @@ def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "checkpoint.pt"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: no checkpoint to resume from")
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception as exc:
-        raise ValueError(f"{path} is not a readable training checkpoint: {exc}") from exc
-    if not isinstance(state, dict) or state.get("format") != CHECKPOINT_FORMAT:
+    state = load_torch(path, "training checkpoint")
+    if state.get("format") != CHECKPOINT_FORMAT:
         raise ValueError(f"{path} is not a kalmanbc training checkpoint")
     if state.get("version") != CHECKPOINT_VERSION:
         raise ValueError(
