@@ -1,0 +1,110 @@
+"""Faults in what the user gives: out-of-range or non-finite data, locks held by others."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from faults_helpers import assert_one_line_error, env_one_thread
+
+from kalmanbc._io import LOCK_NAME, directory_lock
+
+
+def _rewrite(src: Path, dst: Path, **changes: object) -> Path:
+    with np.load(src) as z:
+        arrays = {k: z[k] for k in z.files}
+    arrays.update(changes)
+    np.savez(dst, **arrays)
+    return dst
+
+
+def _bad_datasets(train: Path, tmp_path: Path) -> dict[str, tuple[Path, str]]:
+    """name -> (file, what the error must say)."""
+    with np.load(train) as z:
+        action, next_obs, obs = z["action"], z["next_obs"], z["obs"]
+    out = {}
+    a = action.copy()
+    a[250] = 7  # CartPole has 2 actions; step 250 is episode 1's step 50 (200-step episodes)
+    out["action 7 of 2"] = (_rewrite(train, tmp_path / "a7.npz", action=a), "got 7 at step 250")
+    a = action.copy()
+    a[3] = -1
+    out["negative action"] = (_rewrite(train, tmp_path / "neg.npz", action=a), "got -1 at step 3")
+    out["float actions 0.5/1.5"] = (
+        _rewrite(train, tmp_path / "float.npz", action=action + 0.5),
+        "integer actions",
+    )
+    n = next_obs.copy()
+    n[401, 2] = np.nan
+    out["NaN in next_obs"] = (
+        _rewrite(train, tmp_path / "nan.npz", next_obs=n),
+        "next_obs: expected finite values",
+    )
+    o = obs.copy()
+    o[5, 0] = np.inf
+    out["inf in obs"] = (_rewrite(train, tmp_path / "inf.npz", obs=o), "obs: expected finite")
+    return out
+
+
+def test_out_of_range_data_is_refused_by_dataset_info_and_train(
+    cartpole, tmp_path, run_cli, fault
+) -> None:
+    for name, (path, says) in _bad_datasets(cartpole["train"], tmp_path).items():
+        with fault("data", f"{name}: dataset info"):
+            line = assert_one_line_error(run_cli("dataset", "info", path), path, says)
+            assert "episode" in line or "integer actions" in line
+        with fault("data", f"{name}: train"):
+            out = tmp_path / f"run-{path.stem}"
+            o = run_cli("train", path, "--policy", "ff", "--out", out, "--quiet")
+            assert_one_line_error(o, path, says)
+            assert not out.exists()  # no half-made run directory to refuse a rerun
+
+
+# --------------------------------------------------------------------------- locks
+_HOLD = (
+    "import sys, time\n"
+    "from kalmanbc._io import directory_lock\n"
+    "with directory_lock(sys.argv[1], 'a test'):\n"
+    "    print('locked', flush=True)\n"
+    "    time.sleep(120)\n"
+)
+
+
+def test_a_held_lock_names_its_holder_and_a_dead_holders_lock_is_taken_over(
+    tmp_path, fault
+) -> None:
+    d = tmp_path / "out"
+    holder = subprocess.Popen(
+        [sys.executable, "-c", _HOLD, str(d)],
+        stdout=subprocess.PIPE,
+        text=True,
+        env=env_one_thread(),
+    )
+    try:
+        assert holder.stdout.readline().strip() == "locked"
+        with (
+            fault("lock", "a second process is refused, naming the holder's pid"),
+            pytest.raises(ValueError, match=rf"in use by .*pid {holder.pid} on "),
+            directory_lock(d, "train"),
+        ):
+            pass
+        os.kill(holder.pid, signal.SIGKILL)
+        holder.wait(timeout=30)
+    finally:
+        if holder.poll() is None:
+            holder.kill()
+            holder.wait()
+    with fault("lock", "kill -9 of the holder: its lock is taken over, and said"):
+        assert (d / LOCK_NAME).is_file()  # the dead holder could not clean up
+        said: list[str] = []
+        with directory_lock(d, "train", log=said.append):
+            assert len(said) == 1 and f"pid {holder.pid}" in said[0]
+            assert "no longer running" in said[0]
+            with directory_lock(d, "nested"):  # re-entrant in one process
+                pass
+            assert (d / LOCK_NAME).is_file()
+        assert not (d / LOCK_NAME).exists()
