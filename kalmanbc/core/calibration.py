@@ -1,0 +1,725 @@
+"""Calibrators: per-decision temperatures fitted on the validation split by NLL.
+
+Every calibrator divides decision i's logits by a temperature T_i > 0 that may depend on the
+decision's features::
+
+    z̃_i = z_i / T_i,        p̃_i = softmax(z̃_i)                 logits z (N, A), T (N,)
+
+so it never changes the greedy action argmax_k z_ik, only the confidence. The temperatures:
+
+``raw`` (:class:`IdentityCalibrator`)
+    T_i = 1.
+``temperature`` (:class:`TemperatureCalibrator`)
+    T_i = T, one global temperature (Guo et al., 2017), fitted by
+    :func:`kalmanbc.core.metrics.fit_temperature`.
+``position`` (:class:`PositionCalibrator`)
+    T_i = T_{b(t_i)} with b(t) = min(t, L): one temperature per step-in-episode t < L (a window
+    of the policy's context length L that starts at t = 0 holds L - 1 - t padding steps) and one
+    for every t ≥ L (a full window). For a streaming policy L is a chosen number of buckets. The
+    NLL is a sum over buckets, so each bucket's temperature is the bucket's own
+    :func:`fit_temperature`; a bucket with fewer than ``min_count`` validation decisions takes the
+    global temperature instead (a temperature fitted on a handful of decisions would be noise).
+``uncertainty`` (:class:`UncertaintyCalibrator`)
+    T_i = exp(a + b u_i), with u_i = (g(f_i) - μ) / σ a per-decision feature of the filter's
+    uncertainty at the decision (``logdet_P`` or ``trace_P``: log det or trace of the filtered
+    covariance P the head acts on; ``logdet_S``: log det of the innovation covariance S; g = log
+    for a feature that is not already a logarithm), standardised with the validation split's
+    mean μ and standard deviation σ, and clipped to the validation split's range of u so that the
+    temperature never extrapolates. (a, b) minimise the validation NLL by L-BFGS-B from
+    (log T_global, 0), with the analytic gradient (deterministic: no random start).
+
+Features enter as a mapping of name to ``(N,)`` arrays: ``"t"`` (the step in the episode, an
+int ≥ 0) and the uncertainty names. :func:`select_calibrator` fits every calibrator the features
+allow and keeps the one with the lowest validation NLL. The richer calibrators nest the global
+temperature, so their in-sample NLL can only be lower; when the validation decisions carry episode
+ids the choice is therefore made on the NLL cross-validated over episodes (each fold's decisions
+scored by the calibrator fitted on the other folds), keeping the simplest calibrator within one
+standard error of the lowest, and every calibrator is refitted on all validation decisions.
+
+Every calibrator serialises to JSON (``to_dict`` with a ``kind`` field;
+:func:`calibrator_from_dict` reads it back); :func:`save_calibrator` and :func:`load_calibrator`
+write and read a run directory's ``calibrator.json`` (atomically).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+from scipy.optimize import minimize
+from scipy.special import log_softmax, softmax
+
+from kalmanbc._io import atomic_write_json
+from kalmanbc.core.metrics import _check, _to_numpy, fit_temperature, negative_log_likelihood
+
+FILE_FORMAT = "kalmanbc.calibrator"
+FILE_FORMAT_VERSION = 1
+CALIBRATOR_FILE = "calibrator.json"
+STEP_FEATURE = "t"
+UNCERTAINTY_FEATURES = ("logdet_S", "logdet_P", "trace_P")
+DEFAULT_MIN_COUNT = 50
+# Bounds of the fitted parameters: T within [1e-2, 1e2] as for the global temperature; the slope
+# b of log T in standard deviations of u, so |b| ≤ 5 already spans e^±10 over ±2 σ.
+LOG_T_BOUNDS = (math.log(1e-2), math.log(1e2))
+SLOPE_BOUNDS = (-5.0, 5.0)
+
+__all__ = [
+    "CALIBRATOR_FILE",
+    "Calibrator",
+    "CalibratorSelection",
+    "IdentityCalibrator",
+    "PositionCalibrator",
+    "TemperatureCalibrator",
+    "UncertaintyCalibrator",
+    "calibrator_from_dict",
+    "load_calibrator",
+    "save_calibrator",
+    "select_calibrator",
+]
+
+
+# --------------------------------------------------------------------------- feature checks
+def _feature(features: Mapping[str, Any] | None, name: str, n: int) -> np.ndarray:
+    """Feature ``name`` of ``features`` as a finite float64 array ``(n,)``."""
+    if features is None or name not in features:
+        have = sorted(features) if features is not None else []
+        raise ValueError(f"features: expected a feature {name!r} of shape ({n},), got {have}")
+    f = _to_numpy(features[name], f"features[{name!r}]")
+    if f.shape != (n,):
+        raise ValueError(f"features[{name!r}]: expected shape ({n},), got {f.shape}")
+    if not (np.issubdtype(f.dtype, np.floating) or np.issubdtype(f.dtype, np.integer)):
+        raise ValueError(f"features[{name!r}]: expected real numbers, got dtype {f.dtype}")
+    f = f.astype(np.float64)
+    if not np.isfinite(f).all():
+        raise ValueError(f"features[{name!r}]: expected finite values, got NaN or inf")
+    return f
+
+
+def _steps(features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+    t = _feature(features, STEP_FEATURE, n)
+    if (t < 0).any() or (t != np.round(t)).any():
+        raise ValueError(f"features['t']: expected integer steps >= 0, got min {t.min()}")
+    return t.astype(np.int64)
+
+
+def _n_rows(logits: Any) -> int:
+    z = _to_numpy(logits, "logits")
+    if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 2:
+        raise ValueError(f"logits: expected shape (N, A) with N >= 1 and A >= 2, got {z.shape}")
+    return int(z.shape[0])
+
+
+def _scaled_nll(z: np.ndarray, y: np.ndarray, log_t: np.ndarray) -> float:
+    """Mean NLL of ``z_i / exp(log_t_i)``."""
+    return negative_log_likelihood(z * np.exp(-log_t)[:, None], y)
+
+
+def _nll_terms(z: np.ndarray, y: np.ndarray, log_t: np.ndarray) -> np.ndarray:
+    """Per-decision NLL ``-log softmax(z_i / T_i)_{y_i}`` ``(N,)``."""
+    logp = log_softmax(z * np.exp(-log_t)[:, None], axis=1)
+    return -logp[np.arange(len(y)), y]
+
+
+def _check_positive_float(name: str, v: Any) -> float:
+    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+        raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+    f = float(v)
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
+    return f
+
+
+def _check_int(name: str, v: Any, minimum: int) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
+        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
+    return int(v)
+
+
+# --------------------------------------------------------------------------- calibrators
+class Calibrator:
+    """Base class: ``temperatures(features, n)`` gives T ``(N,)``; calling it scales logits."""
+
+    kind: ClassVar[str] = ""
+    #: names of the features :meth:`temperatures` reads.
+    required_features: tuple[str, ...] = ()
+
+    @property
+    def n_parameters(self) -> int:
+        """The number of fitted parameters."""
+        raise NotImplementedError
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        """log T_i ``(n,)`` float64."""
+        raise NotImplementedError
+
+    def temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        """T_i ``(n,)`` float64, > 0."""
+        return np.exp(self.log_temperatures(features, n))
+
+    def __call__(self, logits: Any, features: Mapping[str, Any] | None = None) -> Any:
+        """Calibrated logits ``z_i / T_i`` ``(N, A)``: a float64 array for numpy input, a tensor
+        of the input's dtype and device for torch input."""
+        n = _n_rows(logits)
+        T = self.temperatures(features, n)
+        if hasattr(logits, "detach") and hasattr(logits, "new_tensor"):  # torch, not imported
+            return logits / logits.new_tensor(T)[:, None]
+        z = np.asarray(logits, dtype=np.float64)
+        return z / T[:, None]
+
+    def nll(self, logits: Any, labels: Any, features: Mapping[str, Any] | None = None) -> float:
+        """Mean NLL of the calibrated logits against ``labels`` ``(N,)``."""
+        z, y = _check(logits, labels)
+        return _scaled_nll(z, y, self.log_temperatures(features, len(y)))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready parameters with a ``kind`` field; :func:`calibrator_from_dict` inverts it."""
+        raise NotImplementedError
+
+    def describe(self) -> str:
+        """A short label for tables and plots."""
+        return self.kind
+
+    def __repr__(self) -> str:
+        return f"{type(self).__name__}({self.to_dict()})"
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, Calibrator) and self.to_dict() == other.to_dict()
+
+    __hash__ = None  # type: ignore[assignment]
+
+
+class IdentityCalibrator(Calibrator):
+    """``raw``: T_i = 1, the policy's own confidence."""
+
+    kind = "raw"
+
+    @property
+    def n_parameters(self) -> int:
+        return 0
+
+    @classmethod
+    def fit(
+        cls, logits: Any, labels: Any, features: Mapping[str, Any] | None = None
+    ) -> IdentityCalibrator:
+        _check(logits, labels)
+        return cls()
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        return np.zeros(n)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> IdentityCalibrator:
+        return cls()
+
+
+class TemperatureCalibrator(Calibrator):
+    """``temperature``: one global T_i = T (module docstring)."""
+
+    kind = "temperature"
+
+    def __init__(self, temperature: float) -> None:
+        self.temperature = _check_positive_float("temperature", temperature)
+
+    @property
+    def n_parameters(self) -> int:
+        return 1
+
+    @classmethod
+    def fit(
+        cls, logits: Any, labels: Any, features: Mapping[str, Any] | None = None
+    ) -> TemperatureCalibrator:
+        return cls(fit_temperature(logits, labels))
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        return np.full(n, math.log(self.temperature))
+
+    def to_dict(self) -> dict[str, Any]:
+        return {"kind": self.kind, "temperature": self.temperature}
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TemperatureCalibrator:
+        return cls(d["temperature"])
+
+    def describe(self) -> str:
+        return f"T = {self.temperature:.3f}"
+
+
+class PositionCalibrator(Calibrator):
+    """``position``: T_i = T_{min(t_i, L)}, L + 1 temperatures (module docstring).
+
+    Args:
+        temperatures: ``(L + 1,)``, entry b for step b < L, the last for every step ≥ L.
+        counts: validation decisions per bucket ``(L + 1,)`` (for the record).
+        fallback: ``(L + 1,)`` bools, True where a bucket took the global temperature.
+        global_temperature: the global temperature the small buckets fell back to.
+        min_count: the smallest bucket that got its own temperature.
+    """
+
+    kind = "position"
+    required_features = (STEP_FEATURE,)
+
+    def __init__(
+        self,
+        temperatures: Sequence[float],
+        counts: Sequence[int],
+        fallback: Sequence[bool],
+        global_temperature: float,
+        min_count: int = DEFAULT_MIN_COUNT,
+    ) -> None:
+        T = [_check_positive_float("temperatures", t) for t in temperatures]
+        if len(T) < 2:
+            raise ValueError(
+                f"temperatures: expected L + 1 >= 2 entries (L >= 1 positions), got {len(T)}"
+            )
+        if len(counts) != len(T) or len(fallback) != len(T):
+            raise ValueError(
+                f"counts, fallback: expected {len(T)} entries each (one per bucket), got "
+                f"{len(counts)} and {len(fallback)}"
+            )
+        self.temperatures_ = T
+        self.counts = [_check_int("counts", c, 0) for c in counts]
+        self.fallback = [bool(f) for f in fallback]
+        self.global_temperature = _check_positive_float("global_temperature", global_temperature)
+        self.min_count = _check_int("min_count", min_count, 1)
+
+    @property
+    def n_positions(self) -> int:
+        """L: the buckets are t = 0, …, L - 1 and t ≥ L."""
+        return len(self.temperatures_) - 1
+
+    @property
+    def n_parameters(self) -> int:
+        return 1 + sum(not f for f in self.fallback)
+
+    @classmethod
+    def fit(
+        cls,
+        logits: Any,
+        labels: Any,
+        features: Mapping[str, Any] | None,
+        n_positions: int,
+        min_count: int = DEFAULT_MIN_COUNT,
+    ) -> PositionCalibrator:
+        """Fit on validation logits ``(N, A)``, labels ``(N,)`` and ``features["t"]`` ``(N,)``;
+        ``n_positions`` = L (the policy's context length, or a number of buckets)."""
+        z, y = _check(logits, labels)
+        L = _check_int("n_positions", n_positions, 1)
+        min_count = _check_int("min_count", min_count, 1)
+        b = np.minimum(_steps(features, len(y)), L)
+        t_global = fit_temperature(z, y)
+        counts = np.bincount(b, minlength=L + 1)
+        temps, fallback = [], []
+        for k in range(L + 1):
+            small = counts[k] < min_count
+            temps.append(t_global if small else fit_temperature(z[b == k], y[b == k]))
+            fallback.append(bool(small))
+        return cls(temps, counts.tolist(), fallback, t_global, min_count)
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        b = np.minimum(_steps(features, n), self.n_positions)
+        return np.log(np.asarray(self.temperatures_))[b]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "temperatures": list(self.temperatures_),
+            "counts": list(self.counts),
+            "fallback": list(self.fallback),
+            "global_temperature": self.global_temperature,
+            "min_count": self.min_count,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> PositionCalibrator:
+        return cls(
+            d["temperatures"], d["counts"], d["fallback"], d["global_temperature"], d["min_count"]
+        )
+
+    def describe(self) -> str:
+        return f"T per position (L = {self.n_positions})"
+
+
+class UncertaintyCalibrator(Calibrator):
+    """``uncertainty``: T_i = exp(a + b u_i), u the standardised, clipped feature.
+
+    Args:
+        feature: the feature's name (``logdet_S``, ``trace_P``, …).
+        transform: ``"identity"`` or ``"log"``: g in u = (g(f) - mean) / std.
+        mean, std: the validation split's mean and standard deviation of g(f).
+        u_min, u_max: the validation split's range of u (applied u is clipped to it).
+        a, b: the fitted intercept and slope of log T.
+    """
+
+    kind = "uncertainty"
+    TRANSFORMS = ("identity", "log")
+
+    def __init__(
+        self,
+        feature: str,
+        transform: str,
+        mean: float,
+        std: float,
+        u_min: float,
+        u_max: float,
+        a: float,
+        b: float,
+    ) -> None:
+        if not isinstance(feature, str) or not feature:
+            raise ValueError(f"feature: expected a feature name, got {feature!r}")
+        if transform not in self.TRANSFORMS:
+            raise ValueError(f"transform: expected one of {self.TRANSFORMS}, got {transform!r}")
+        vals = {"mean": mean, "u_min": u_min, "u_max": u_max, "a": a, "b": b}
+        for name, v in vals.items():
+            if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+            if not math.isfinite(float(v)):
+                raise ValueError(f"{name}: expected a finite number, got {v!r}")
+        if float(u_min) > float(u_max):
+            raise ValueError(f"u_min, u_max: expected u_min <= u_max, got {u_min} > {u_max}")
+        self.feature = feature
+        self.transform = transform
+        self.mean = float(mean)
+        self.std = _check_positive_float("std", std)
+        self.u_min, self.u_max = float(u_min), float(u_max)
+        self.a, self.b = float(a), float(b)
+        self.required_features = (feature,)
+
+    @property
+    def n_parameters(self) -> int:
+        return 2
+
+    @staticmethod
+    def default_transform(feature: str) -> str:
+        """``identity`` for a feature that is already a logarithm (``log…``), else ``log``."""
+        return "identity" if feature.startswith("log") else "log"
+
+    def _g(self, f: np.ndarray) -> np.ndarray:
+        if self.transform == "identity":
+            return f
+        if (f <= 0).any():
+            raise ValueError(
+                f"features[{self.feature!r}]: expected values > 0 for the log transform, got "
+                f"min {f.min()}"
+            )
+        return np.log(f)
+
+    def standardised(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        """u_i ``(n,)``, clipped to the validation range."""
+        g = self._g(_feature(features, self.feature, n))
+        return np.clip((g - self.mean) / self.std, self.u_min, self.u_max)
+
+    @classmethod
+    def fit(
+        cls,
+        logits: Any,
+        labels: Any,
+        features: Mapping[str, Any] | None,
+        feature: str,
+        transform: str | None = None,
+    ) -> UncertaintyCalibrator:
+        """Fit (a, b) by L-BFGS-B on validation logits ``(N, A)``, labels ``(N,)`` and
+        ``features[feature]`` ``(N,)``.
+
+        With β_i = 1/T_i = exp(-(a + b u_i)), NLL_i = logsumexp(β_i z_i) - β_i z_{i,y_i} and
+        ∂NLL_i/∂β_i = Σ_k p̃_ik z_ik - z_{i,y_i}, so ∂NLL_i/∂a = -β_i ∂NLL_i/∂β_i and
+        ∂NLL_i/∂b = -β_i u_i ∂NLL_i/∂β_i.
+        """
+        z, y = _check(logits, labels)
+        n = len(y)
+        if not isinstance(feature, str):
+            raise ValueError(f"feature: expected a feature name, got {feature!r}")
+        transform = cls.default_transform(feature) if transform is None else transform
+        probe = cls(feature, transform, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)  # checks, transform
+        g = probe._g(_feature(features, feature, n))
+        mean = float(g.mean())
+        std = float(g.std())
+        # A constant feature carries no information: b is then unidentifiable; keep b = 0.
+        constant = not std > 1e-12 * max(1.0, abs(mean))
+        std = 1.0 if constant else std
+        u = (g - mean) / std
+        # Subtracting each row's max changes no softmax and keeps exp() finite.
+        z = z - z.max(axis=1, keepdims=True)
+        zy = z[np.arange(n), y]
+        a0 = math.log(fit_temperature(z, y))
+
+        def f_and_grad(theta: np.ndarray) -> tuple[float, np.ndarray]:
+            beta = np.exp(-(theta[0] + theta[1] * u))
+            s = z * beta[:, None]
+            logp = log_softmax(s, axis=1)
+            nll = -(logp[np.arange(n), y]).mean()
+            dbeta = (softmax(s, axis=1) * z).sum(axis=1) - zy
+            g_a = -(beta * dbeta).mean()
+            g_b = -(beta * u * dbeta).mean()
+            return float(nll), np.array([g_a, 0.0 if constant else g_b])
+
+        res = minimize(
+            f_and_grad,
+            np.array([a0, 0.0]),
+            jac=True,
+            method="L-BFGS-B",
+            bounds=[LOG_T_BOUNDS, (0.0, 0.0) if constant else SLOPE_BOUNDS],
+            options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-9},
+        )
+        a, b = (float(v) for v in res.x)
+        return cls(feature, transform, mean, std, float(u.min()), float(u.max()), a, b)
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        return self.a + self.b * self.standardised(features, n)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "feature": self.feature,
+            "transform": self.transform,
+            "mean": self.mean,
+            "std": self.std,
+            "u_min": self.u_min,
+            "u_max": self.u_max,
+            "a": self.a,
+            "b": self.b,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> UncertaintyCalibrator:
+        return cls(
+            d["feature"],
+            d["transform"],
+            d["mean"],
+            d["std"],
+            d["u_min"],
+            d["u_max"],
+            d["a"],
+            d["b"],
+        )
+
+    def describe(self) -> str:
+        return f"T(u), u = {self.feature}"
+
+
+_KINDS: dict[str, type[Calibrator]] = {
+    c.kind: c
+    for c in (IdentityCalibrator, TemperatureCalibrator, PositionCalibrator, UncertaintyCalibrator)
+}
+
+
+def calibrator_from_dict(d: Mapping[str, Any]) -> Calibrator:
+    """The calibrator of a ``to_dict()`` mapping (dispatch on its ``kind``)."""
+    if not isinstance(d, Mapping) or d.get("kind") not in _KINDS:
+        got = d.get("kind") if isinstance(d, Mapping) else type(d).__name__
+        raise ValueError(f"calibrator: expected a dict with kind in {tuple(_KINDS)}, got {got!r}")
+    try:
+        return _KINDS[d["kind"]].from_dict(d)  # type: ignore[attr-defined]
+    except KeyError as exc:
+        raise ValueError(f"calibrator of kind {d['kind']!r}: missing field {exc}") from exc
+
+
+# --------------------------------------------------------------------------- selection
+@dataclass
+class CalibratorSelection:
+    """Result of :func:`select_calibrator`.
+
+    ``calibrators`` maps each candidate's name (``raw``, ``temperature``, ``position``,
+    ``uncertainty:<feature>``) to the calibrator fitted on all validation decisions;
+    ``figures[name]`` holds its in-sample validation ``nll`` and, when cross-validated, its
+    out-of-fold ``cv_nll`` and ``cv_se``, the standard error of its per-decision out-of-fold NLL
+    minus that of the candidate with the lowest ``cv_nll``. ``best``: with ``criterion`` ``nll``,
+    the lowest in-sample NLL; with ``cv_nll``, the first-listed (simplest) candidate whose
+    ``cv_nll`` is within its ``cv_se`` of the lowest (the one-standard-error rule).
+    """
+
+    best: str
+    criterion: str
+    calibrators: dict[str, Calibrator]
+    figures: dict[str, dict[str, float | None]]
+    n_folds: int | None = None
+    n: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def calibrator(self) -> Calibrator:
+        """The chosen calibrator."""
+        return self.calibrators[self.best]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "best": self.best,
+            "criterion": self.criterion,
+            "n_folds": self.n_folds,
+            "n": self.n,
+            "notes": list(self.notes),
+            "candidates": {
+                name: {**self.figures[name], "calibrator": cal.to_dict()}
+                for name, cal in self.calibrators.items()
+            },
+        }
+
+
+def _fitters(
+    features: Mapping[str, Any] | None, n_positions: int | None, min_count: int
+) -> dict[str, Any]:
+    """The candidate calibrators the features allow, simplest first: name -> fit(z, y, f)."""
+    out: dict[str, Any] = {
+        "raw": IdentityCalibrator.fit,
+        "temperature": TemperatureCalibrator.fit,
+    }
+    have = set(features or {})
+    if n_positions is not None and STEP_FEATURE in have:
+        out["position"] = lambda z, y, f: PositionCalibrator.fit(z, y, f, n_positions, min_count)
+    for name in sorted(have - {STEP_FEATURE}, key=lambda s: (s not in UNCERTAINTY_FEATURES, s)):
+        out[f"uncertainty:{name}"] = lambda z, y, f, name=name: UncertaintyCalibrator.fit(
+            z, y, f, name
+        )
+    return out
+
+
+def _subset(features: Mapping[str, Any] | None, idx: np.ndarray) -> dict[str, np.ndarray]:
+    return {k: _to_numpy(v, f"features[{k!r}]")[idx] for k, v in (features or {}).items()}
+
+
+def select_calibrator(
+    logits: Any,
+    labels: Any,
+    features: Mapping[str, Any] | None = None,
+    *,
+    n_positions: int | None = None,
+    episodes: Any = None,
+    n_folds: int = 5,
+    seed: int = 0,
+    min_count: int = DEFAULT_MIN_COUNT,
+) -> CalibratorSelection:
+    """Fit every applicable calibrator on validation logits ``(N, A)`` and labels ``(N,)``;
+    keep the one with the lowest validation NLL.
+
+    ``features`` maps names to ``(N,)`` arrays: ``"t"`` (step in episode) enables the position
+    calibrator (with ``n_positions`` = L), every other entry an uncertainty calibrator on it.
+    With ``episodes`` ``(N,)`` (the decisions' episode ids) and at least two distinct episodes,
+    the NLL is cross-validated over ``min(n_folds, #episodes)`` folds of whole episodes, assigned
+    by a permutation seeded with ``seed``, and the simplest candidate within one standard error
+    of the lowest out-of-fold NLL is kept (so that a calibrator with more parameters must earn
+    them); otherwise the lowest in-sample NLL decides. Candidates, simplest first: ``raw``,
+    ``temperature``, ``position``, ``uncertainty:<feature>`` (``logdet_P``, ``logdet_S``,
+    ``trace_P``, then the others, by name).
+    """
+    z, y = _check(logits, labels)
+    n = len(y)
+    if n_positions is not None:
+        n_positions = _check_int("n_positions", n_positions, 1)
+    n_folds = _check_int("n_folds", n_folds, 2)
+    seed = _check_int("seed", seed, 0)
+    min_count = _check_int("min_count", min_count, 1)
+    if features is not None:
+        if not isinstance(features, Mapping):
+            raise ValueError(
+                f"features: expected a mapping of name to (N,) array, got {type(features).__name__}"
+            )
+        for k in features:
+            if k == STEP_FEATURE:
+                _steps(features, n)
+            else:
+                _feature(features, k, n)
+    notes: list[str] = []
+    if n_positions is not None and STEP_FEATURE not in (features or {}):
+        notes.append("no step feature 't': the position calibrator was not fitted")
+    fitters = _fitters(features, n_positions, min_count)
+    folds = None
+    if episodes is not None:
+        ep = _to_numpy(episodes, "episodes")
+        if ep.shape != (n,):
+            raise ValueError(f"episodes: expected shape ({n},) to match logits, got {ep.shape}")
+        uniq, inv = np.unique(ep, return_inverse=True)
+        if len(uniq) >= 2:
+            k = min(n_folds, len(uniq))
+            perm = np.random.default_rng(seed).permutation(len(uniq))
+            folds = (np.argsort(perm) % k)[inv]  # episode j -> fold (rank of j in perm) mod k
+        else:
+            notes.append("one validation episode: selected by in-sample NLL")
+    calibrators: dict[str, Calibrator] = {}
+    figures: dict[str, dict[str, float | None]] = {}
+    oof: dict[str, np.ndarray] = {}  # out-of-fold NLL per decision
+    for name, fit in fitters.items():
+        c = fit(z, y, features)
+        calibrators[name] = c
+        figures[name] = {"nll": c.nll(z, y, features), "cv_nll": None, "cv_se": None}
+        if folds is not None:
+            terms = np.empty(n)
+            for f in range(int(folds.max()) + 1):
+                test = folds == f
+                sub = fit(z[~test], y[~test], _subset(features, ~test))
+                terms[test] = _nll_terms(
+                    z[test], y[test], sub.log_temperatures(_subset(features, test), int(test.sum()))
+                )
+            oof[name] = terms
+            figures[name]["cv_nll"] = float(terms.mean())
+    if folds is None:
+        criterion = "nll"
+        best = min(fitters, key=lambda k: figures[k]["nll"])  # first minimum: the simplest
+    else:
+        criterion = "cv_nll"
+        lowest = min(fitters, key=lambda k: figures[k]["cv_nll"])
+        # One-standard-error rule: the simplest candidate whose out-of-fold NLL is within one
+        # standard error (of its paired per-decision difference) of the lowest.
+        best = lowest
+        for name in fitters:
+            diff = oof[name] - oof[lowest]
+            se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+            figures[name]["cv_se"] = se
+        for name in fitters:
+            if figures[name]["cv_nll"] - figures[lowest]["cv_nll"] <= figures[name]["cv_se"]:
+                best = name
+                break
+    return CalibratorSelection(
+        best=best,
+        criterion=criterion,
+        calibrators=calibrators,
+        figures=figures,
+        n_folds=None if folds is None else int(folds.max()) + 1,
+        n=n,
+        notes=notes,
+    )
+
+
+# --------------------------------------------------------------------------- files
+def save_calibrator(
+    path: str | os.PathLike[str],
+    calibrator: Calibrator,
+    selection: CalibratorSelection | None = None,
+) -> Path:
+    """Write ``{"format", "format_version", "calibrator", "selection"}`` to ``path``
+    (a run directory's ``calibrator.json``), atomically."""
+    if not isinstance(calibrator, Calibrator):
+        raise ValueError(f"calibrator: expected a Calibrator, got {type(calibrator).__name__}")
+    path = Path(path)
+    atomic_write_json(
+        path,
+        {
+            "format": FILE_FORMAT,
+            "format_version": FILE_FORMAT_VERSION,
+            "calibrator": calibrator.to_dict(),
+            "selection": None if selection is None else selection.to_dict(),
+        },
+    )
+    return path
+
+
+def load_calibrator(path: str | os.PathLike[str]) -> Calibrator:
+    """The calibrator of a file written by :func:`save_calibrator`."""
+    path = Path(path)
+    try:
+        d = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a JSON calibrator file ({exc})") from exc
+    if not isinstance(d, dict) or d.get("format") != FILE_FORMAT:
+        raise ValueError(f"{path}: expected a {FILE_FORMAT} file, got format {d.get('format')!r}")
+    if d.get("format_version") != FILE_FORMAT_VERSION:
+        got = d.get("format_version")
+        raise ValueError(f"{path}: expected format_version {FILE_FORMAT_VERSION}, got {got!r}")
+    return calibrator_from_dict(d.get("calibrator"))

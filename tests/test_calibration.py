@@ -1,0 +1,257 @@
+"""Tests of kalmanbc.core.calibration against closed-form optima and brute-force grids.
+
+The closed form: binary logits (0, d) for every decision, of which a share q is right (label 1).
+The NLL-optimal calibrated probability of class 1 is then q, so sigmoid(d / T) = q and
+T* = d / log(q / (1 - q)).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+from scipy.special import log_softmax, softmax
+
+from kalmanbc.core import calibration as cal
+from kalmanbc.core.metrics import negative_log_likelihood
+
+
+def _group(d: float, right: int, wrong: int) -> tuple[np.ndarray, np.ndarray]:
+    """``right + wrong`` binary decisions with logits (0, d), label 1 for the right ones."""
+    z = np.tile([0.0, d], (right + wrong, 1))
+    y = np.array([1] * right + [0] * wrong)
+    return z, y
+
+
+def _t_star(d: float, q: float) -> float:
+    return d / math.log(q / (1 - q))
+
+
+def _random_case(seed: int, n: int, k: int = 3) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Logits, labels drawn with temperature exp(0.3 + 0.5 u), and u ~ N(0, 1) (N,)."""
+    rng = np.random.default_rng(seed)
+    z = rng.normal(size=(n, k)) * 2.0
+    u = rng.normal(size=n)
+    p = softmax(z / np.exp(0.3 + 0.5 * u)[:, None], axis=1)
+    y = (rng.random(n)[:, None] > np.cumsum(p, axis=1)).sum(axis=1)
+    return z, np.minimum(y, k - 1), u
+
+
+# --------------------------------------------------------------------------- each calibrator
+def test_identity_changes_nothing() -> None:
+    z, y = _group(2.0, 3, 1)
+    c = cal.IdentityCalibrator.fit(z, y)
+    np.testing.assert_array_equal(c(z), z)
+    assert c.nll(z, y) == pytest.approx(negative_log_likelihood(z, y), abs=1e-15)
+
+
+def test_global_temperature_closed_form() -> None:
+    z, y = _group(2.0, 3, 1)
+    c = cal.TemperatureCalibrator.fit(z, y)
+    assert c.temperature == pytest.approx(2 / math.log(3), rel=1e-5)  # 1.8205
+    np.testing.assert_allclose(softmax(c(z), axis=1)[:, 1], 0.75, rtol=1e-6)
+
+
+def test_position_temperatures_closed_form_and_small_bucket_fallback() -> None:
+    # L = 2: bucket t = 0 (4 decisions, q = 3/4), bucket t = 1 (2 decisions, below min_count 4:
+    # the global temperature), bucket t >= 2 (t = 2 and 5; 10 decisions, q = 9/10).
+    z0, y0 = _group(2.0, 3, 1)
+    z1, y1 = _group(2.0, 1, 1)
+    z2, y2 = _group(2.0, 9, 1)
+    z, y = np.concatenate([z0, z1, z2]), np.concatenate([y0, y1, y2])
+    t = np.array([0] * 4 + [1] * 2 + [2] * 5 + [5] * 5)
+    c = cal.PositionCalibrator.fit(z, y, {"t": t}, n_positions=2, min_count=4)
+    t_global = _t_star(2.0, 13 / 16)  # every decision pooled: 13 of 16 right
+    np.testing.assert_allclose(
+        c.temperatures_, [_t_star(2.0, 0.75), t_global, _t_star(2.0, 0.9)], rtol=1e-5
+    )
+    assert c.fallback == [False, True, False]
+    assert c.counts == [4, 2, 10]
+    assert c.global_temperature == pytest.approx(t_global, rel=1e-5)
+    assert c.n_parameters == 3
+    # Steps past the fitted range fall in the last bucket.
+    T = c.temperatures({"t": np.array([0, 1, 2, 100])}, 4)
+    np.testing.assert_allclose(T, np.array(c.temperatures_)[[0, 1, 2, 2]])
+
+
+def test_uncertainty_two_levels_equals_one_temperature_per_level() -> None:
+    # u takes two values with equal counts: standardised to -1 and +1, so exp(a -+ b) can match
+    # each level's closed-form temperature exactly.
+    za, ya = _group(2.0, 6, 2)  # q = 3/4 at f = 3
+    zb, yb = _group(2.0, 7, 1)  # q = 7/8 at f = 7
+    z, y = np.concatenate([za, zb]), np.concatenate([ya, yb])
+    f = np.array([3.0] * 8 + [7.0] * 8)
+    ta, tb = _t_star(2.0, 0.75), _t_star(2.0, 7 / 8)
+    for name, values in (("logdet_S", f), ("trace_P", np.exp(f))):
+        c = cal.UncertaintyCalibrator.fit(z, y, {name: values}, name)
+        assert c.transform == ("identity" if name == "logdet_S" else "log")
+        assert (c.mean, c.std) == pytest.approx((5.0, 2.0))
+        assert c.a == pytest.approx((math.log(ta) + math.log(tb)) / 2, abs=1e-5)
+        assert c.b == pytest.approx((math.log(tb) - math.log(ta)) / 2, abs=1e-5)  # -0.286
+        np.testing.assert_allclose(c.temperatures({name: values}, 16)[[0, 8]], [ta, tb], rtol=1e-4)
+
+
+def test_uncertainty_matches_a_brute_force_grid() -> None:
+    z, y, u = _random_case(0, 400)
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": u}, "logdet_S")
+    us = (u - u.mean()) / u.std()
+    grid_a = np.arange(-0.2, 0.8 + 1e-9, 0.01)  # around the generating (0.3, 0.5)
+    grid = np.arange(0.0, 1.0 + 1e-9, 0.01)
+    rows = np.arange(len(y))
+
+    def nll_over_b(a: float) -> np.ndarray:  # NLL at (a, b) for every b of the grid
+        logp = log_softmax(z / np.exp(a + grid[:, None] * us)[..., None], axis=-1)
+        return -logp[:, rows, y].mean(axis=1)
+
+    nll = np.array([nll_over_b(a) for a in grid_a])
+    ia, ib = np.unravel_index(np.argmin(nll), nll.shape)
+    assert 0 < ia < len(grid_a) - 1 and 0 < ib < len(grid) - 1  # inside the grid
+    assert abs(c.a - grid_a[ia]) <= 0.011 and abs(c.b - grid[ib]) <= 0.011
+    assert c.nll(z, y, {"logdet_S": u}) <= nll.min() + 1e-12
+    # The data were drawn with a temperature that grows with u: the fitted slope is positive.
+    assert c.b > 0.2
+
+
+def test_uncertainty_constant_feature_is_the_global_temperature() -> None:
+    z, y = _group(2.0, 3, 1)
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": np.full(4, 1.5)}, "logdet_S")
+    assert c.b == 0.0
+    assert math.exp(c.a) == pytest.approx(2 / math.log(3), rel=1e-5)
+
+
+def test_uncertainty_clips_to_the_validation_range() -> None:
+    z, y, u = _random_case(1, 200)
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": u}, "logdet_S")
+    T = c.temperatures({"logdet_S": np.array([u.max(), u.max() + 100.0, u.min() - 100.0])}, 3)
+    assert T[0] == pytest.approx(T[1], rel=1e-12)
+    assert T[2] == pytest.approx(math.exp(c.a + c.b * c.u_min), rel=1e-12)
+
+
+def test_calibration_keeps_the_argmax_and_torch_in_torch_out() -> None:
+    z, y, u = _random_case(2, 50)
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": u}, "logdet_S")
+    out = c(torch.tensor(z, dtype=torch.float32), {"logdet_S": torch.tensor(u)})
+    assert isinstance(out, torch.Tensor) and out.dtype == torch.float32
+    np.testing.assert_allclose(out.numpy(), c(z, {"logdet_S": u}), rtol=1e-6)
+    np.testing.assert_array_equal(out.argmax(1).numpy(), z.argmax(1))
+
+
+# --------------------------------------------------------------------------- selection
+def _episodes_case(seed: int, structured: bool) -> tuple[np.ndarray, ...]:
+    """60 episodes of 30 steps; the temperature grows with the step when ``structured``."""
+    rng = np.random.default_rng(seed)
+    n_ep, T = 60, 30
+    t = np.tile(np.arange(T), n_ep)
+    ep = np.repeat(np.arange(n_ep), T)
+    z = rng.normal(size=(n_ep * T, 2)) * 3.0
+    temp = np.where(t < 4, 4.0, 1.0) if structured else np.full(len(t), 2.0)
+    p = softmax(z / temp[:, None], axis=1)
+    y = (rng.random(len(t)) > p[:, 0]).astype(np.int64)
+    return z, y, t, ep
+
+
+def test_select_picks_the_position_calibrator_where_position_matters() -> None:
+    z, y, t, ep = _episodes_case(0, structured=True)
+    sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
+    assert sel.criterion == "cv_nll" and sel.n_folds == 5
+    assert list(sel.figures) == ["raw", "temperature", "position"]
+    assert sel.best == "position"
+    cv = {k: v["cv_nll"] for k, v in sel.figures.items()}
+    assert cv["position"] < cv["temperature"] < cv["raw"]
+    assert sel.calibrator is sel.calibrators["position"]
+    json.dumps(sel.to_dict())  # JSON-ready
+
+
+def test_select_by_cross_validation_prefers_the_simpler_calibrator_without_structure() -> None:
+    picks = []
+    for seed in range(6):
+        z, y, t, ep = _episodes_case(seed, structured=False)
+        rng = np.random.default_rng(5)
+        feats = {"t": t, "logdet_S": rng.normal(size=len(t))}  # an uninformative feature
+        sel = cal.select_calibrator(z, y, feats, n_positions=8, episodes=ep, min_count=20)
+        # In-sample, the richer calibrators nest the global temperature and can only be better...
+        nll = {k: v["nll"] for k, v in sel.figures.items()}
+        assert nll["position"] <= nll["temperature"] + 1e-12
+        assert nll["uncertainty:logdet_S"] <= nll["temperature"] + 1e-12
+        picks.append(sel.best)
+    # ...but out of fold, with the one-standard-error rule, the extra parameters rarely pay (a
+    # feature of pure noise still correlates with the labels by chance in some samples).
+    assert picks.count("temperature") >= 5, picks
+
+
+def test_select_without_episodes_uses_in_sample_nll() -> None:
+    z, y = _group(2.0, 3, 1)
+    sel = cal.select_calibrator(z, y)
+    assert sel.criterion == "nll" and list(sel.figures) == ["raw", "temperature"]
+    assert sel.best == "temperature"
+    assert sel.figures["temperature"]["cv_nll"] is None
+
+
+# --------------------------------------------------------------------------- JSON and files
+def _all_fitted() -> list[cal.Calibrator]:
+    z, y, t, _ep = _episodes_case(0, structured=True)
+    u = np.random.default_rng(0).normal(size=len(t))
+    return [
+        cal.IdentityCalibrator(),
+        cal.TemperatureCalibrator.fit(z, y),
+        cal.PositionCalibrator.fit(z, y, {"t": t}, 8, min_count=20),
+        cal.UncertaintyCalibrator.fit(z, y, {"trace_P": np.exp(u)}, "trace_P"),
+    ]
+
+
+@pytest.mark.parametrize("index", range(4))
+def test_json_round_trip(index: int, tmp_path) -> None:
+    c = _all_fitted()[index]
+    back = cal.calibrator_from_dict(json.loads(json.dumps(c.to_dict())))
+    assert type(back) is type(c) and back == c and back.to_dict()["kind"] == c.kind
+    z, _y, t, _ep = _episodes_case(3, structured=True)
+    feats = {"t": t, "trace_P": np.exp(np.random.default_rng(1).normal(size=len(t)))}
+    np.testing.assert_array_equal(back(z, feats), c(z, feats))
+    path = cal.save_calibrator(tmp_path / "calibrator.json", c)
+    assert cal.load_calibrator(path) == c
+
+
+# --------------------------------------------------------------------------- errors
+def test_argument_errors() -> None:
+    z, y = _group(2.0, 3, 1)
+    with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):
+        cal.TemperatureCalibrator.fit(z[:, :1], y)
+    with pytest.raises(ValueError, match=r"labels must have shape \(4,\)"):
+        cal.TemperatureCalibrator.fit(z, y[:3])
+    with pytest.raises(ValueError, match=r"features: expected a feature 't' of shape \(4,\)"):
+        cal.PositionCalibrator.fit(z, y, {}, 2)
+    with pytest.raises(ValueError, match=r"features\['t'\]: expected shape \(4,\), got \(3,\)"):
+        cal.PositionCalibrator.fit(z, y, {"t": np.arange(3)}, 2)
+    with pytest.raises(ValueError, match=r"features\['t'\]: expected integer steps >= 0"):
+        cal.PositionCalibrator.fit(z, y, {"t": np.array([0, 1, -1, 2])}, 2)
+    with pytest.raises(ValueError, match="n_positions: expected an int >= 1, got 0"):
+        cal.PositionCalibrator.fit(z, y, {"t": np.arange(4)}, 0)
+    with pytest.raises(ValueError, match=r"features\['logdet_S'\]: expected finite values"):
+        cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": np.array([0, 1, np.nan, 2])}, "logdet_S")
+    with pytest.raises(ValueError, match=r"features\['trace_P'\]: expected values > 0"):
+        cal.UncertaintyCalibrator.fit(z, y, {"trace_P": np.array([0.0, 1, 2, 3])}, "trace_P")
+    with pytest.raises(ValueError, match="transform: expected one of"):
+        cal.UncertaintyCalibrator.fit(z, y, {"u": np.arange(4.0)}, "u", transform="sqrt")
+    with pytest.raises(ValueError, match="temperature: expected a finite number > 0, got -1"):
+        cal.TemperatureCalibrator(-1.0)
+    with pytest.raises(ValueError, match="calibrator: expected a dict with kind in"):
+        cal.calibrator_from_dict({"kind": "isotonic"})
+    with pytest.raises(ValueError, match="missing field 'temperature'"):
+        cal.calibrator_from_dict({"kind": "temperature"})
+    with pytest.raises(ValueError, match=r"episodes: expected shape \(4,\)"):
+        cal.select_calibrator(z, y, episodes=np.arange(3))
+    with pytest.raises(ValueError, match=r"logits: expected shape \(N, A\)"):
+        cal.TemperatureCalibrator(1.0)(np.zeros(3))
+
+
+def test_load_refuses_other_files(tmp_path) -> None:
+    p = tmp_path / "calibrator.json"
+    p.write_text('{"format": "something else"}')
+    with pytest.raises(ValueError, match=r"expected a kalmanbc\.calibrator file"):
+        cal.load_calibrator(p)
+    p.write_text("{not json")
+    with pytest.raises(ValueError, match="not a JSON calibrator file"):
+        cal.load_calibrator(p)
