@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 from types import SimpleNamespace
 
 import numpy as np
@@ -73,7 +74,7 @@ def test_report_fits_selects_and_scores(tmp_path) -> None:
     saved = json.loads((tmp_path / "calibrator.json").read_text())
     assert saved["selection"]["best"] == sel.best
     for k in ("reliability", "risk_coverage"):
-        assert open(paths[k], "rb").read(4) == b"\x89PNG"
+        assert Path(paths[k]).read_bytes()[:4] == b"\x89PNG"
 
 
 def test_no_probe_without_latent_and_a_bad_argument() -> None:

@@ -87,6 +87,8 @@ def test_to_dict_and_plot(tmp_path) -> None:
     assert d["coverage"] == pytest.approx([0.1 * j for j in range(1, 11)])
     assert d["risk"][-1] == pytest.approx(1 - correct.mean())
     assert d["accuracy_at"]["1"] == pytest.approx(correct.mean())
+    assert d["oracle_risk"][-1] == pytest.approx(d["risk"][-1])
+    assert d["oracle_risk"][0] == 0.0  # at 10% coverage the oracle keeps only right decisions
     png = sel.plot_risk_coverage(
         tmp_path / "rc.png", {"raw": rc, "calibrated": d}, title="t", dashed=["raw"]
     )

@@ -73,13 +73,17 @@ class RiskCoverage:
         """E-AURC = AURC - AURC*, ≥ 0."""
         return self.aurc - self.oracle_aurc
 
-    def risk_at(self, coverage: float) -> float:
-        """The risk at the smallest k with k / N ≥ ``coverage`` (in (0, 1])."""
+    def _index(self, coverage: float) -> int:
+        """k - 1 for the smallest k with k / N ≥ ``coverage`` (in (0, 1])."""
         c = float(coverage)
         if not (0.0 < c <= 1.0):
             raise ValueError(f"coverage: expected a number in (0, 1], got {coverage!r}")
-        k = min(self.n, max(1, math.ceil(c * self.n - 1e-9)))
-        return float(self.risk[k - 1])
+        # The tolerance keeps c = j / N (a float a hair above it) at k = j.
+        return min(self.n, max(1, math.ceil(c * self.n - 1e-9))) - 1
+
+    def risk_at(self, coverage: float) -> float:
+        """The risk at the smallest k with k / N ≥ ``coverage`` (in (0, 1])."""
+        return float(self.risk[self._index(coverage)])
 
     def accuracy_at(self, coverage: float) -> float:
         """The accuracy of the most confident ``coverage`` share of decisions."""
@@ -87,7 +91,8 @@ class RiskCoverage:
 
     def to_dict(self, points: int = CURVE_POINTS) -> dict[str, Any]:
         """JSON-ready: ``aurc``, ``oracle_aurc``, ``excess_aurc``, ``n``, ``accuracy_at`` at
-        :data:`COVERAGES`, and the curve at ``points`` coverages j / points (j = 1..points)."""
+        :data:`COVERAGES`, and the curve and the oracle's at ``points`` coverages j / points
+        (j = 1..points)."""
         grid = np.arange(1, points + 1) / points
         return {
             "aurc": self.aurc,
@@ -97,6 +102,7 @@ class RiskCoverage:
             "accuracy_at": {f"{c:g}": self.accuracy_at(c) for c in COVERAGES},
             "coverage": [float(c) for c in grid],
             "risk": [self.risk_at(c) for c in grid],
+            "oracle_risk": [float(self.oracle_risk[self._index(c)]) for c in grid],
         }
 
 
@@ -158,7 +164,8 @@ def plot_risk_coverage(
 ) -> Path:
     """Write a PNG with one risk-coverage curve per entry of ``curves`` (a
     :class:`RiskCoverage` or its ``to_dict()``), atomically; the legend gives each AURC.
-    Curves named in ``dashed`` are drawn dashed (for example the raw confidences)."""
+    Curves named in ``dashed`` are drawn dashed (for example the raw confidences); the first
+    curve's oracle (every right decision kept before every wrong one) is drawn dotted."""
     if not curves:
         raise ValueError("curves: expected at least one curve, got none")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -167,12 +174,16 @@ def plot_risk_coverage(
     fig = Figure(figsize=(5.6, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()
+    oracle = None
     for name, rc in curves.items():
         if isinstance(rc, RiskCoverage):
             cov, risk, aurc = rc.coverage, rc.risk, rc.aurc
+            oracle = (cov, rc.oracle_risk, rc.oracle_aurc) if oracle is None else oracle
         else:
             try:
                 cov, risk, aurc = rc["coverage"], rc["risk"], rc["aurc"]
+                if oracle is None and "oracle_risk" in rc:
+                    oracle = (cov, rc["oracle_risk"], rc["oracle_aurc"])
             except (KeyError, TypeError) as exc:
                 raise ValueError(
                     f"curves[{name!r}]: expected a RiskCoverage or a dict with coverage, risk "
@@ -184,6 +195,15 @@ def plot_risk_coverage(
             linestyle="--" if name in dashed else "-",
             linewidth=1.2,
             label=f"{name} (AURC {aurc:.4f})",
+        )
+    if oracle is not None:
+        ax.plot(
+            oracle[0],
+            oracle[1],
+            ":",
+            color="gray",
+            linewidth=1,
+            label=f"oracle (AURC {oracle[2]:.4f})",
         )
     ax.set(xlim=(0, 1), ylim=(0, None), xlabel="coverage", ylabel="risk (error rate of the kept)")
     ax.grid(alpha=0.3)
