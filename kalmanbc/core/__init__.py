@@ -9,6 +9,9 @@
   statistics (sample standard deviation, ddof = 1).
 * :mod:`~kalmanbc.core.metrics`: accuracy, ECE, NLL, Brier, AUROC, temperature scaling, reliability
   diagrams.
+* :mod:`~kalmanbc.core.calibration`: calibrators (global, per-position and uncertainty
+  temperatures) fitted by validation NLL, their selection and JSON files; applied in deployment.
+* :mod:`~kalmanbc.core.selective`: the risk-coverage curve and its area (AURC).
 * :mod:`~kalmanbc.core.registry`: the policy names and their per-policy argument names.
 * :mod:`~kalmanbc.core.workers`: the initializer of worker processes.
 

@@ -80,6 +80,15 @@ def standard_error(values: Sequence[float] | np.ndarray) -> float:
     return float(v.std(ddof=1) / math.sqrt(v.size))
 
 
+def mean_se(values: Sequence[float | None]) -> dict[str, Any]:
+    """``{"mean", "se", "n", "values"}`` over trials: the mean and :func:`standard_error` of the
+    finite values (``None`` and non-finite values are left out; all ``None`` when none is left)."""
+    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
+    if not v:
+        return {"mean": None, "se": None, "n": 0, "values": []}
+    return {"mean": float(np.mean(v)), "se": standard_error(v), "n": len(v), "values": v}
+
+
 def episode_statistics(
     returns: Sequence[float] | np.ndarray, lengths: Sequence[int] | np.ndarray | None = None
 ) -> dict[str, float]:

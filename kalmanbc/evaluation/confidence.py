@@ -40,6 +40,7 @@ from kalmanbc.core.calibration import (
     select_calibrator,
 )
 from kalmanbc.core.metrics import N_BINS, offline_report, plot_reliability_diagram
+from kalmanbc.core.rollout import mean_se
 from kalmanbc.core.selective import plot_risk_coverage, risk_coverage_of_logits
 from kalmanbc.evaluation.probes import fit_linear_probe
 
@@ -173,8 +174,6 @@ def summarise_confidence(reports: Sequence[Mapping[str, Any] | None]) -> dict[st
     Brier and its validation NLL; how often each was chosen; the AURC of the raw and of the
     chosen calibrator's confidence; the probe's R² per state component. ``None`` if no trial
     has a report."""
-    from kalmanbc.evaluation.reproduce import mean_se
-
     reps = [r for r in reports if r]
     if not reps:
         return None

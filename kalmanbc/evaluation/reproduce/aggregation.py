@@ -9,7 +9,6 @@ reproduction is expected to show, with the measured values.
 from __future__ import annotations
 
 import json
-import math
 import os
 import platform
 from collections.abc import Mapping, Sequence
@@ -20,17 +19,9 @@ from typing import Any
 import numpy as np
 
 from kalmanbc import __version__
-from kalmanbc.core.rollout import standard_error
+from kalmanbc.core.rollout import mean_se
 from kalmanbc.data import load_dataset
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, MODELS, Scale, run_paths
-
-
-def mean_se(values: Sequence[float | None]) -> dict[str, Any]:
-    """``{"mean", "se", "n", "values"}`` over the trials (None values are left out)."""
-    v = [float(x) for x in values if x is not None and math.isfinite(float(x))]
-    if not v:
-        return {"mean": None, "se": None, "n": 0, "values": []}
-    return {"mean": float(np.mean(v)), "se": standard_error(v), "n": len(v), "values": v}
 
 
 def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
