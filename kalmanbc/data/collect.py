@@ -2,8 +2,12 @@
 
 The expert picks ``a_t = argmax_a Q(s_t, a)`` (or epsilon-greedy) from the TRUE state ``s_t``;
 the dataset stores the observation ``o_t`` that the wrappers (mask, noise) produce, so a policy
-cloned from it must infer what the wrappers hide. Default sizes follow the thesis: 800 training
-and 400 test episodes, collected with different seeds (which share no episode).
+cloned from it must infer what the wrappers hide. Any policy can be the expert instead of a
+Q-network: a function ``f(s (n, d)) -> actions (n,)``, an object with the
+:class:`~kalmanbc.data.rollout.VecPolicy` protocol, or ``"module:attr"`` naming one
+(:func:`kalmanbc.data.experts.resolve_expert`); the metadata's ``expert`` records which. Default
+sizes follow the thesis: 800 training and 400 test episodes, collected with different seeds
+(which share no episode).
 """
 
 from __future__ import annotations
@@ -14,7 +18,7 @@ from typing import Any
 
 from kalmanbc.data.dataset import SCHEMA_VERSION, Dataset
 from kalmanbc.data.envs import env_info, validate_wrappers
-from kalmanbc.data.experts import Expert, library_versions, load_expert
+from kalmanbc.data.experts import Expert, library_versions, resolve_expert
 from kalmanbc.data.rollout import run_episodes
 
 DEFAULT_TRAIN_EPISODES = 800
@@ -30,7 +34,7 @@ def collect(
     seed: int = 0,
     wrappers: Sequence[dict[str, Any]] | None = None,
     epsilon: float = 0.0,
-    expert: Expert | str | Path | None = None,
+    expert: Expert | str | Path | Any | None = None,
     n_envs: int = 16,
     record_state: bool | None = None,
     command: str | None = None,
@@ -38,26 +42,17 @@ def collect(
 ) -> Dataset:
     """Roll out the expert for ``n_episodes`` episodes and return the :class:`Dataset`.
 
-    ``expert``: an :class:`Expert`, a path to a Q-network ``.pt`` or folder, or ``None`` for the
-    shipped expert of ``env_id``. ``record_state`` (default: whenever a mask or noise wrapper
-    changes the observation) also stores the true states ``state, next_state``.
+    ``expert``: an :class:`Expert`, a path to a Q-network ``.pt`` or folder, ``None`` for the
+    shipped expert of ``env_id``, or any policy: a callable ``obs (n, d) -> actions (n,)``, an
+    object with the ``VecPolicy`` protocol, or ``"module:attr"`` naming one
+    (:func:`~kalmanbc.data.experts.resolve_expert`). ``record_state`` (default: whenever a mask
+    or noise wrapper changes the observation) also stores the true states ``state, next_state``.
     """
     spec = validate_wrappers(wrappers)
     info = env_info(env_id, spec)  # also checks the env id and the wrappers against obs_dim
     if not 0.0 <= epsilon <= 1.0:
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
-    if isinstance(expert, Expert):
-        policy = Expert(expert.qnet, env_id=env_id, epsilon=epsilon, manifest=expert.manifest)
-    else:
-        policy = load_expert(env_id, epsilon=epsilon, path=expert)
-    if policy.qnet.config["obs_dim"] != info["obs_dim"] or (
-        policy.qnet.config["n_actions"] != info["n_actions"]
-    ):
-        raise ValueError(
-            f"expert: Q-network maps {policy.qnet.config['obs_dim']} -> "
-            f"{policy.qnet.config['n_actions']}, but {env_id} has obs_dim {info['obs_dim']} and "
-            f"{info['n_actions']} actions"
-        )
+    policy = resolve_expert(expert, env_id, info["obs_dim"], info["n_actions"], epsilon=epsilon)
     if record_state is None:
         record_state = any(w["kind"] in ("mask", "noise") for w in spec)
     r = run_episodes(

@@ -18,12 +18,23 @@ A wrapper spec is a list of dicts, applied in order, that :func:`make_env` and
 The expert always acts on the true state: every environment built here carries the (physics-
 changed) state ``s_t`` in ``info["state"]``, taken BEFORE the observation wrappers; the
 observation ``o_t`` it returns is what the agent would see.
+
+Environments of your own. An id ``"module:Id"`` (gymnasium's form) imports ``module`` first, which
+registers ``Id``; :func:`import_modules` imports modules whose import registers plain ids (the
+CLI's ``--import MODULE``). Both look in the current directory too, as ``python -m`` does, and a
+module that fails to import is one :class:`ValueError` line. :func:`env_info` records such an id
+as ``"module:Id"`` (:func:`qualified_env_id`), so a dataset names what rebuilds its environment in
+another process.
 """
 
 from __future__ import annotations
 
 import copy
+import importlib
 import numbers
+import os
+import sys
+import traceback
 import warnings
 from collections.abc import Sequence
 from typing import Any
@@ -36,6 +47,8 @@ from kalmanbc.core.checks import check_positive_int
 WrapperSpec = list[dict[str, Any]]
 
 _KINDS = ("mask", "noise", "physics")
+# env id -> the module whose import (through import_modules) registered it.
+_REGISTERED_BY: dict[str, str] = {}
 # CartPole caches quantities derived from its constants in __init__; recompute them.
 _CARTPOLE_DERIVED = {
     "total_mass": lambda e: e.masspole + e.masscart,
@@ -249,20 +262,98 @@ def _check_spaces(env_id: str, env: gym.Env) -> None:
         )
 
 
-def make_env(
-    env_id: str, wrappers: Sequence[dict[str, Any]] | None = None, **make_kwargs: Any
-) -> gym.Env:
-    """``gym.make(env_id)`` with the physics change, :class:`TrueStateInfo`, then the
-    observation wrappers of ``wrappers`` in their order."""
+def import_modules(modules: Sequence[str], what: str = "--import") -> None:
+    """Import ``modules`` (dotted names) for what their import does, e.g. registering
+    environment ids with ``gymnasium.register``.
+
+    The current directory is searched after ``sys.path`` (as ``python -m`` and gymnasium's
+    ``"module:Id"`` do from a script in it), so a module beside the data needs no install. Any
+    failure (not found, a syntax error, an exception while it runs) is one ``ValueError`` naming
+    ``what``, the module and where it failed.
+    """
+    if isinstance(modules, str):
+        modules = [modules]
+    for name in modules:
+        if not isinstance(name, str) or not all(p.isidentifier() for p in name.split(".")):
+            raise ValueError(f"{what}: expected a dotted module name, got {name!r}")
+        cwd = os.getcwd()
+        if cwd not in sys.path and "" not in sys.path:
+            sys.path.append(cwd)
+        before = set(gym.registry)
+        try:
+            importlib.import_module(name)
+        except Exception as exc:
+            raise ValueError(f"{what}: cannot import module {name!r}: {_one_line(exc)}") from None
+        for env_id in set(gym.registry) - before:
+            _REGISTERED_BY.setdefault(env_id, name)
+
+
+def _one_line(exc: BaseException) -> str:
+    """``Type: message (file:line)`` of the innermost frame, for errors in a user's module."""
+    where = ""
+    frames = traceback.extract_tb(exc.__traceback__)
+    if isinstance(exc, SyntaxError) and exc.filename:
+        where = f" ({os.path.basename(exc.filename)}:{exc.lineno})"
+    elif frames and not isinstance(exc, ModuleNotFoundError):
+        last = frames[-1]
+        where = f" ({os.path.basename(last.filename)}:{last.lineno})"
+    msg = str(exc.msg if isinstance(exc, SyntaxError) else exc).splitlines()
+    return f"{type(exc).__name__}: {msg[0] if msg else ''}{where}"
+
+
+def gym_make(env_id: str, **make_kwargs: Any) -> gym.Env:
+    """``gymnasium.make(env_id)`` with one-line errors: an unknown id or a ``"module:Id"`` whose
+    module does not import is a ``ValueError`` naming ``env_id``."""
+    if not isinstance(env_id, str) or not env_id:
+        raise ValueError(f"env_id: expected a gymnasium id, got {env_id!r}")
+    module, sep, _ = env_id.rpartition(":")
+    if sep:
+        import_modules([module], what=f"env_id {env_id!r}")
     try:
         with warnings.catch_warnings():
             # CartPole-v0 is the thesis's environment on purpose; gymnasium calls it outdated.
             warnings.filterwarnings(
                 "ignore", message=".*is out of date", category=DeprecationWarning
             )
-            env = gym.make(env_id, **make_kwargs)
+            return gym.make(env_id, **make_kwargs)
     except gym.error.Error as exc:
-        raise ValueError(f"env_id: gymnasium cannot make {env_id!r} ({exc})") from exc
+        hint = (
+            ""
+            if sep
+            else "; for an id a module registers, import it first (--import MODULE) "
+            "or write MODULE:ID"
+        )
+        raise ValueError(f"env_id: gymnasium cannot make {env_id!r} ({exc}){hint}") from None
+
+
+def qualified_env_id(env_id: str) -> str:
+    """``env_id`` as ``"module:Id"`` when a module outside gymnasium registered it, so that
+    ``gymnasium.make`` in a fresh process imports that module first; unchanged otherwise.
+
+    The module is the one whose import through :func:`import_modules` registered the id, else the
+    registered entry point's; none when that is ``__main__`` (a script's), which another process
+    could not import.
+    """
+    if ":" in env_id:
+        return env_id
+    if env_id in _REGISTERED_BY:
+        return f"{_REGISTERED_BY[env_id]}:{env_id}"
+    spec = gym.registry.get(env_id)
+    if spec is None:
+        return env_id
+    entry = spec.entry_point
+    module = entry.partition(":")[0] if isinstance(entry, str) else getattr(entry, "__module__", "")
+    if not module or module == "__main__" or module.split(".")[0] == "gymnasium":
+        return env_id
+    return f"{module}:{env_id}"
+
+
+def make_env(
+    env_id: str, wrappers: Sequence[dict[str, Any]] | None = None, **make_kwargs: Any
+) -> gym.Env:
+    """``gym.make(env_id)`` with the physics change, :class:`TrueStateInfo`, then the
+    observation wrappers of ``wrappers`` in their order."""
+    env = gym_make(env_id, **make_kwargs)
     _check_spaces(env_id, env)
     spec = validate_wrappers(wrappers, obs_dim=env.observation_space.shape[0])
     for w in spec:
@@ -311,12 +402,13 @@ def env_dt(env: gym.Env) -> float | None:
 
 
 def env_info(env_id: str, wrappers: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
-    """``{env_id, obs_dim, n_actions, max_episode_steps, reward_threshold, dt}`` of ``env_id``."""
+    """``{env_id, obs_dim, n_actions, max_episode_steps, reward_threshold, dt}`` of ``env_id``;
+    ``env_id`` as :func:`qualified_env_id` gives it."""
     env = make_env(env_id, wrappers)
     try:
         spec = env.spec
         return {
-            "env_id": env_id,
+            "env_id": qualified_env_id(env_id),
             "obs_dim": int(env.observation_space.shape[0]),
             "n_actions": int(env.action_space.n),
             "max_episode_steps": None if spec is None else spec.max_episode_steps,

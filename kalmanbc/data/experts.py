@@ -9,14 +9,22 @@ MLP) and a manifest JSON, so loading an expert needs neither stable-baselines3 n
 The epsilon-greedy version ``a_t = argmax_a Q(s_t, a)`` with probability ``1 - epsilon`` and a
 uniformly random action otherwise gives medium-quality data (the thesis's Acrobot data was
 sub-optimal: -172.88 per episode).
+
+Any other policy can be the expert too (:class:`PolicyExpert`, built by :func:`resolve_expert`):
+a function ``f(s (n, d)) -> actions (n,)`` of the true states, or an object with the
+:class:`kalmanbc.data.rollout.VecPolicy` protocol, given as itself or as ``"module:attr"``.
 """
 
 from __future__ import annotations
 
+import ast
 import json
+import numbers
 import platform
+import re
+import sys
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -87,6 +95,95 @@ def zoo_hyperparams(env_id: str) -> dict[str, Any]:
     return hp
 
 
+# Zoo keys that configure what kalmanbc fixes itself (one environment, no wrappers, no
+# normalisation), and DQN arguments that train_dqn sets.
+_ZOO_UNSUPPORTED = ("env_wrapper", "normalize", "normalize_kwargs", "frame_stack", "callback",
+                    "vec_env_wrapper", "env_kwargs")  # fmt: skip
+_SET_BY_KALMANBC = ("env", "seed", "verbose", "device", "tensorboard_log", "_init_setup_model")
+
+
+def dqn_hyperparams(hyperparams: Mapping[str, Any]) -> dict[str, Any]:
+    """An rl-baselines3-zoo DQN entry, as ``hyperparams/dqn.yml`` writes it, in kalmanbc's form
+    ``{"n_timesteps": int, "net_arch": [...], <other DQN arguments>}``.
+
+    Accepted as the zoo writes them: ``policy: MlpPolicy`` (the only policy a Q-network file can
+    hold), ``policy_kwargs`` as a dict or as the zoo's string ``"dict(net_arch=[256, 256])"``,
+    ``n_timesteps: 5e4`` (a float), ``n_envs: 1``. Anything kalmanbc cannot honour (another
+    policy, wrappers, normalisation, ``policy_kwargs`` other than ``net_arch``, schedule strings
+    such as ``lin_1e-3``) is a ``ValueError`` naming the key, before any training.
+    """
+    if not isinstance(hyperparams, Mapping):
+        raise ValueError(
+            f"hyperparams must be a mapping of DQN arguments, got {type(hyperparams).__name__}"
+        )
+    hp = dict(hyperparams)
+    policy = hp.pop("policy", "MlpPolicy")
+    if policy != "MlpPolicy":
+        raise ValueError(f"hyperparams['policy']: kalmanbc trains 'MlpPolicy', got {policy!r}")
+    kwargs = hp.pop("policy_kwargs", None)
+    if isinstance(kwargs, str):
+        kwargs = _parse_zoo_dict(kwargs)
+    if kwargs is not None:
+        if not isinstance(kwargs, Mapping):
+            raise ValueError(
+                f"hyperparams['policy_kwargs'] must be a dict, got {type(kwargs).__name__}"
+            )
+        other = sorted(set(kwargs) - {"net_arch"})
+        if other:
+            raise ValueError(
+                f"hyperparams['policy_kwargs']: only net_arch is supported (the Q-network is a "
+                f"ReLU MLP), got {other}"
+            )
+        if "net_arch" in kwargs:
+            if "net_arch" in hp and list(hp["net_arch"]) != list(kwargs["net_arch"]):
+                raise ValueError(
+                    f"hyperparams: net_arch {hp['net_arch']} and policy_kwargs net_arch "
+                    f"{kwargs['net_arch']} differ"
+                )
+            hp["net_arch"] = kwargs["net_arch"]
+    n_envs = hp.pop("n_envs", 1)
+    if n_envs != 1:
+        raise ValueError(f"hyperparams['n_envs']: kalmanbc trains on 1 environment, got {n_envs}")
+    bad = [k for k in (*_ZOO_UNSUPPORTED, *_SET_BY_KALMANBC) if k in hp]
+    if bad:
+        raise ValueError(f"hyperparams: keys {bad} are not supported (kalmanbc sets or lacks them)")
+    if "n_timesteps" in hp:
+        n = hp["n_timesteps"]
+        if not isinstance(n, numbers.Real) or isinstance(n, bool) or n < 1 or n != int(n):
+            raise ValueError(f"hyperparams['n_timesteps'] must be a whole number >= 1, got {n!r}")
+        hp["n_timesteps"] = int(n)
+    arch = hp.get("net_arch", [256, 256])
+    if not isinstance(arch, (list, tuple)) or not all(
+        isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in arch
+    ):
+        raise ValueError(f"hyperparams['net_arch'] must be a list of ints >= 1, got {arch!r}")
+    hp["net_arch"] = [int(h) for h in arch]
+    for k, v in hp.items():
+        if isinstance(v, str):
+            raise ValueError(
+                f"hyperparams[{k!r}] = {v!r}: strings (zoo schedules such as lin_1e-3) are not "
+                "supported; give a number"
+            )
+    return hp
+
+
+def _parse_zoo_dict(text: str) -> dict[str, Any]:
+    """``"dict(net_arch=[256, 256])"`` (the zoo's policy_kwargs) -> ``{"net_arch": [256, 256]}``,
+    literals only (no code is run)."""
+    try:
+        node = ast.parse(text.strip(), mode="eval").body
+        if not (isinstance(node, ast.Call) and isinstance(node.func, ast.Name)):
+            raise ValueError
+        if node.func.id != "dict" or node.args:
+            raise ValueError
+        return {kw.arg: ast.literal_eval(kw.value) for kw in node.keywords if kw.arg}
+    except (SyntaxError, ValueError):
+        raise ValueError(
+            f"hyperparams['policy_kwargs']: expected a dict or the zoo's 'dict(net_arch=[...])' "
+            f"with literal values, got {text!r}"
+        ) from None
+
+
 class QNetwork(nn.Module):
     """MLP ``Q(s, ·): R^d -> R^A`` with ReLU hidden layers (the layout of SB3's DQN ``q_net``).
 
@@ -117,8 +214,43 @@ class QNetwork(nn.Module):
         return self.net(obs)
 
 
+class _EpsilonGreedy:
+    """Epsilon-greedy exploration with one generator per vectorised slot.
+
+    Each slot's generator is re-seeded at every episode start by :meth:`reset_env`, so an
+    episode's actions depend only on its seed (not on which slot ran it).
+    """
+
+    epsilon: float
+    n_actions: int
+
+    def _check_epsilon(self) -> None:
+        if not 0.0 <= self.epsilon <= 1.0:
+            raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon!r}")
+        self._rngs: dict[int, np.random.Generator] = {}
+
+    def reset_env(self, env_index: int, episode_seed: int) -> None:
+        """A new episode with seed ``episode_seed`` starts in slot ``env_index``."""
+        # A separate stream from the environment's own (which uses the same episode seed).
+        self._rngs[env_index] = np.random.default_rng([int(episode_seed), 0x65707331])
+
+    def _explore(self, action: np.ndarray, env_indices: Sequence[int] | None) -> np.ndarray:
+        """``action (n,)`` with each entry replaced, with probability epsilon, by a uniformly
+        random action from its slot's generator."""
+        if self.epsilon > 0.0:
+            idx = range(len(action)) if env_indices is None else env_indices
+            for row, i in enumerate(idx):
+                rng = self._rngs.setdefault(int(i), np.random.default_rng([0, int(i)]))
+                # Both draws are made every step so the stream stays aligned with the step count.
+                explore = rng.random() < self.epsilon
+                random_action = int(rng.integers(self.n_actions))
+                if explore:
+                    action[row] = random_action
+        return action
+
+
 @dataclass
-class Expert:
+class Expert(_EpsilonGreedy):
     """A greedy or epsilon-greedy policy over a :class:`QNetwork`, batched over environments.
 
     ``act(state (n, d)) -> actions (n,) int64``. With ``epsilon > 0`` each environment draws its
@@ -135,19 +267,12 @@ class Expert:
     uses_state: ClassVar[bool] = True
 
     def __post_init__(self) -> None:
-        if not 0.0 <= self.epsilon <= 1.0:
-            raise ValueError(f"epsilon must be in [0, 1], got {self.epsilon!r}")
+        self._check_epsilon()
         self.qnet.eval()
-        self._rngs: dict[int, np.random.Generator] = {}
 
     @property
-    def n_actions(self) -> int:
+    def n_actions(self) -> int:  # type: ignore[override]
         return int(self.qnet.config["n_actions"])
-
-    def reset_env(self, env_index: int, episode_seed: int) -> None:
-        """A new episode with seed ``episode_seed`` starts in slot ``env_index``."""
-        # A separate stream from the environment's own (which uses the same episode seed).
-        self._rngs[env_index] = np.random.default_rng([int(episode_seed), 0x65707331])
 
     @torch.no_grad()
     def q_values(self, state: np.ndarray) -> np.ndarray:
@@ -158,20 +283,12 @@ class Expert:
     def act(self, state: np.ndarray, env_indices: Sequence[int] | None = None) -> np.ndarray:
         """Actions ``(n,)`` int64 for slots ``env_indices`` (default all) from ``state (n, d)``."""
         action = self.q_values(state).argmax(axis=-1).astype(np.int64)
-        if self.epsilon > 0.0:
-            idx = range(len(action)) if env_indices is None else env_indices
-            for row, i in enumerate(idx):
-                rng = self._rngs.setdefault(int(i), np.random.default_rng([0, int(i)]))
-                # Both draws are made every step so the stream stays aligned with the step count.
-                explore = rng.random() < self.epsilon
-                random_action = int(rng.integers(self.n_actions))
-                if explore:
-                    action[row] = random_action
-        return action
+        return self._explore(action, env_indices)
 
     def describe(self) -> dict[str, Any]:
         """What the dataset's metadata records about this expert."""
         out: dict[str, Any] = {
+            "kind": "dqn",
             "env_id": self.env_id,
             "epsilon": self.epsilon,
             "qnet": dict(self.qnet.config),
@@ -183,6 +300,163 @@ class Expert:
                 if k in self.manifest
             }
         return out
+
+
+class PolicyExpert(_EpsilonGreedy):
+    """Any policy as the expert: a callable ``f(x (n, d)) -> actions (n,)`` or an object with
+    the :class:`kalmanbc.data.rollout.VecPolicy` protocol (``act(x, env_indices)``, optionally
+    ``reset_env(i, seed)`` and ``uses_state``), made epsilon-greedy like :class:`Expert`.
+
+    ``x`` is the true state (a callable, or an object without ``uses_state``) or the wrapped
+    observation (``uses_state = False``). The actions are checked: shape ``(n,)``, whole numbers
+    in ``[0, n_actions)``; anything else is a ``ValueError`` naming the expert.
+    ``name`` (e.g. ``"mymod:heuristic"``) is recorded in the dataset's metadata.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env_id: str,
+        n_actions: int,
+        epsilon: float = 0.0,
+        name: str | None = None,
+    ) -> None:
+        if callable(getattr(policy, "act", None)):
+            self._act = policy.act
+            self._takes_indices = True
+            self.uses_state = bool(getattr(policy, "uses_state", True))
+        elif callable(policy):
+            self._act = policy
+            self._takes_indices = False
+            self.uses_state = True
+        else:
+            raise ValueError(
+                "expert: expected a callable obs (n, d) -> actions (n,) or an object with "
+                f"act(x, env_indices), got {type(policy).__name__}"
+            )
+        if not isinstance(n_actions, numbers.Integral) or n_actions < 1:
+            raise ValueError(f"n_actions must be an int >= 1, got {n_actions!r}")
+        self.policy = policy
+        self.env_id = env_id
+        self.n_actions = int(n_actions)
+        self.epsilon = float(epsilon)
+        self.name = name or _qualname(policy)
+        self._check_epsilon()
+
+    def reset_env(self, env_index: int, episode_seed: int) -> None:
+        super().reset_env(env_index, episode_seed)
+        reset = getattr(self.policy, "reset_env", None)
+        if callable(reset):
+            reset(env_index, episode_seed)
+
+    def act(self, x: np.ndarray, env_indices: Sequence[int] | None = None) -> np.ndarray:
+        """Actions ``(n,)`` int64 of the wrapped policy for ``x (n, d)``, then exploration."""
+        n = len(x)
+        if self._takes_indices:
+            idx = np.arange(n) if env_indices is None else env_indices
+            raw = self._act(x, idx)
+        else:
+            raw = self._act(x)
+        a = np.asarray(raw)
+        if a.shape != (n,) or not (
+            np.issubdtype(a.dtype, np.integer)
+            or a.dtype == np.bool_
+            or (np.issubdtype(a.dtype, np.floating) and np.all(a == np.round(a)))
+        ):
+            raise ValueError(
+                f"expert {self.name}: expected actions of shape ({n},) holding whole numbers for "
+                f"states of shape {tuple(np.shape(x))}, got shape {a.shape}, dtype {a.dtype}"
+            )
+        action = a.astype(np.int64)
+        bad = (action < 0) | (action >= self.n_actions)
+        if bad.any():
+            raise ValueError(
+                f"expert {self.name}: actions must lie in [0, {self.n_actions}) for "
+                f"{self.env_id}, got {sorted(set(action[bad].tolist()))}"
+            )
+        return self._explore(action, env_indices)
+
+    def describe(self) -> dict[str, Any]:
+        """What the dataset's metadata records about this expert."""
+        return {
+            "kind": "policy",
+            "name": self.name,
+            "type": _qualname(type(self.policy)),
+            "env_id": self.env_id,
+            "epsilon": self.epsilon,
+            "uses_state": self.uses_state,
+        }
+
+
+def _qualname(obj: Any) -> str:
+    module = getattr(obj, "__module__", None) or type(obj).__module__
+    name = getattr(obj, "__qualname__", None) or type(obj).__qualname__
+    return f"{module}:{name}"
+
+
+_SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
+
+
+def import_object(spec: str, what: str = "expert") -> Any:
+    """The object ``attr`` of ``"module:attr"`` (``attr`` may be dotted), importing ``module``
+    as :func:`kalmanbc.data.envs.import_modules` does; a ``ValueError`` naming ``what`` if the
+    module does not import or lacks the attribute."""
+    from kalmanbc.data.envs import import_modules
+
+    if not isinstance(spec, str) or not _SPEC.match(spec):
+        raise ValueError(f"{what}: expected MODULE:ATTR, got {spec!r}")
+    module, _, attr = spec.partition(":")
+    import_modules([module], what=what)
+    obj: Any = sys.modules[module]
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            raise ValueError(f"{what}: module {module!r} has no attribute {attr!r}")
+        obj = getattr(obj, part)
+    return obj
+
+
+def resolve_expert(
+    expert: Any,
+    env_id: str,
+    obs_dim: int,
+    n_actions: int,
+    epsilon: float = 0.0,
+) -> Expert | PolicyExpert:
+    """The expert that ``collect`` and ``expert eval`` roll out for ``env_id``.
+
+    ``expert``: ``None`` (the shipped expert), an :class:`Expert`, a path to a Q-network ``.pt``
+    or a folder, ``"module:attr"`` naming a callable, a :class:`VecPolicy` object or a class of
+    one (instantiated without arguments), or such a callable or object itself. A Q-network must
+    map ``obs_dim -> n_actions``.
+    """
+    if isinstance(expert, Expert):
+        policy: Expert | PolicyExpert = Expert(
+            expert.qnet, env_id=env_id, epsilon=epsilon, manifest=expert.manifest
+        )
+    elif expert is None or isinstance(expert, Path):
+        policy = load_expert(env_id, epsilon=epsilon, path=expert)
+    elif isinstance(expert, str):
+        if Path(expert).exists() or not _SPEC.match(expert):
+            policy = load_expert(env_id, epsilon=epsilon, path=expert)
+        else:
+            obj = import_object(expert)
+            if isinstance(obj, type):
+                try:
+                    obj = obj()
+                except TypeError as exc:
+                    raise ValueError(
+                        f"expert {expert}: a class is instantiated without arguments ({exc})"
+                    ) from None
+            return PolicyExpert(obj, env_id, n_actions, epsilon=epsilon, name=expert)
+    else:
+        return PolicyExpert(expert, env_id, n_actions, epsilon=epsilon)
+    q = policy.qnet.config
+    if (q["obs_dim"], q["n_actions"]) != (obs_dim, n_actions):
+        raise ValueError(
+            f"expert: Q-network maps {q['obs_dim']} -> {q['n_actions']}, but {env_id} has "
+            f"obs_dim {obs_dim} and {n_actions} actions"
+        )
+    return policy
 
 
 # --------------------------------------------------------------------------- saving and loading
@@ -209,8 +483,15 @@ def load_qnetwork(path: str | Path) -> QNetwork:
 def expert_paths(env_id: str, directory: str | Path | None = None) -> tuple[Path, Path]:
     """``(weights .pt, manifest .json)`` of the expert serving ``env_id``."""
     d = Path(directory) if directory is not None else EXPERTS_DIR
-    stem = f"dqn_{expert_env_id(env_id)}"
+    stem = f"dqn_{expert_file_stem(expert_env_id(env_id))}"
     return d / f"{stem}.pt", d / f"{stem}.json"
+
+
+def expert_file_stem(env_id: str) -> str:
+    """``env_id`` as a portable file name: ``"mymod:Point-v0"`` -> ``"mymod_Point-v0"`` (the
+    colon of ``module:Id``, a namespace's ``/`` and anything else outside ``[A-Za-z0-9._-]``
+    become ``_``)."""
+    return re.sub(r"[^A-Za-z0-9._-]", "_", env_id)
 
 
 def load_expert(env_id: str, epsilon: float = 0.0, path: str | Path | None = None) -> Expert:
@@ -265,27 +546,34 @@ def train_dqn(
     ``hyperparams`` default to :func:`zoo_hyperparams`; ``total_timesteps`` overrides their
     ``n_timesteps``. The same seed gives the same network on CPU.
     """
-    import gymnasium as gym
     from stable_baselines3 import DQN
 
-    hp = zoo_hyperparams(env_id) if hyperparams is None else dict(hyperparams)
+    from kalmanbc.data.envs import gym_make
+
+    hp = dqn_hyperparams(zoo_hyperparams(env_id) if hyperparams is None else hyperparams)
+    if total_timesteps is None and "n_timesteps" not in hp:
+        raise ValueError("hyperparams must contain 'n_timesteps' unless total_timesteps is given")
     steps = int(hp.pop("n_timesteps") if total_timesteps is None else total_timesteps)
     hp.pop("n_timesteps", None)
-    net_arch = list(hp.pop("net_arch", [256, 256]))
+    net_arch = list(hp.pop("net_arch"))
     if steps < 1:
         raise ValueError(f"total_timesteps must be >= 1, got {steps}")
-    env = gym.make(env_id)
+    env = gym_make(env_id)
     obs_dim = int(np.prod(env.observation_space.shape))
     n_actions = int(env.action_space.n)
-    model = DQN(
-        "MlpPolicy",
-        env,
-        seed=seed,
-        verbose=0,
-        device="cpu",
-        policy_kwargs={"net_arch": net_arch},
-        **hp,
-    )
+    try:
+        model = DQN(
+            "MlpPolicy",
+            env,
+            seed=seed,
+            verbose=0,
+            device="cpu",
+            policy_kwargs={"net_arch": net_arch},
+            **hp,
+        )
+    except TypeError as exc:  # an argument DQN does not take
+        env.close()
+        raise ValueError(f"hyperparams: stable_baselines3.DQN rejects them ({exc})") from None
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps)
     seconds = time.perf_counter() - t0
@@ -319,12 +607,16 @@ def train_until_solved(
     hyperparams: dict[str, Any] | None = None,
     evaluate: Callable[[QNetwork], dict[str, float]] | None = None,
     log: Callable[[str], None] = print,
+    threshold: float | None = None,
 ) -> TrainResult:
     """Train one DQN per seed until the greedy policy's mean return over ``eval_episodes``
-    reaches the environment's reward threshold, or the seeds or ``budget_s`` run out.
+    reaches ``threshold`` (default: the environment's ``reward_threshold``), or the seeds or
+    ``budget_s`` run out.
 
     A new seed starts only while the elapsed time is below ``budget_s`` (a started run is
-    finished). ``hyperparams`` default to the zoo's (:func:`zoo_hyperparams`). The best network
+    finished). ``hyperparams`` default to the zoo's (:func:`zoo_hyperparams`) and may be a zoo
+    entry as the zoo writes it (:func:`dqn_hyperparams`). An environment without a
+    ``reward_threshold`` needs ``threshold``, else no seed can count as solved. The best network
     so far is written to ``out_dir`` after every attempt, with a
     manifest that says whether it met the threshold, so an interrupted search loses nothing.
     """
@@ -332,11 +624,16 @@ def train_until_solved(
         raise ValueError("seeds must not be empty")
     if budget_s <= 0:
         raise ValueError(f"budget_s must be > 0, got {budget_s}")
+    if threshold is not None and (
+        not isinstance(threshold, numbers.Real) or not np.isfinite(threshold)
+    ):
+        raise ValueError(f"threshold must be a finite number, got {threshold!r}")
     train_env = expert_env_id(env_id)
     info = env_info(train_env)
-    threshold = info["reward_threshold"]
+    threshold_source = "argument" if threshold is not None else "env"
+    threshold = info["reward_threshold"] if threshold is None else float(threshold)
     weights_path, manifest_path = expert_paths(train_env, out_dir)
-    hp = zoo_hyperparams(train_env) if hyperparams is None else dict(hyperparams)
+    hp = dqn_hyperparams(zoo_hyperparams(train_env) if hyperparams is None else hyperparams)
     if "n_timesteps" not in hp and total_timesteps is None:
         raise ValueError("hyperparams must contain 'n_timesteps' unless total_timesteps is given")
     if total_timesteps is not None:
@@ -382,6 +679,7 @@ def train_until_solved(
                 "train_seconds": round(seconds, 1),
                 "eval": {"episodes": eval_episodes, "seed": eval_seed, **ev},
                 "reward_threshold": threshold,
+                "threshold_source": threshold_source,
                 "meets_threshold": bool(ok),
                 "attempts": attempts,
                 "command": command,
@@ -400,8 +698,9 @@ def train_until_solved(
     assert best is not None
     solved = threshold is not None and best[0] >= threshold
     if not solved:
+        hint = "" if threshold is not None else f" ({train_env} has none: pass a threshold)"
         log(
-            f"NO seed met the threshold {threshold} for {train_env} (best {best[0]:.2f}, seed "
-            f"{best[1]}); the best network is saved but does not meet the threshold"
+            f"NO seed met the threshold {threshold}{hint} for {train_env} (best {best[0]:.2f}, "
+            f"seed {best[1]}); the best network is saved but does not meet the threshold"
         )
     return TrainResult(solved, best[1], best[3], attempts, weights_path, manifest_path)
