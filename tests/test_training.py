@@ -634,9 +634,12 @@ def test_cli_tune_parallel_ranked_and_resumable(small_dataset, tmp_path, capsys)
     assert "different search" in capsys.readouterr().err
 
 
-def test_cli_tune_errors(small_dataset, tmp_path, capsys) -> None:
+def test_cli_tune_errors(small_dataset, tmp_path, capsys, monkeypatch) -> None:
     base = ("tune", str(small_dataset), "--out", str(tmp_path / "s"), "--quiet")
-    assert _cli(*base, "--backend", "ray", "--hidden", "4", "--lr", "1e-3", "--seq-len", "2") == 2
+    with monkeypatch.context() as m:
+        m.setitem(sys.modules, "ray", None)  # as where the extra is not installed
+        ray_args = ("--backend", "ray", "--hidden", "4", "--lr", "1e-3", "--seq-len", "2")
+        assert _cli(*base, *ray_args) == 2
     err = capsys.readouterr().err
     assert "kalmanbc[ray]" in err and "not installed" in err
     assert _cli(*base, "--lr", "fast") == 2

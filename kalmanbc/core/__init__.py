@@ -14,6 +14,9 @@
 * :mod:`~kalmanbc.core.selective`: the risk-coverage curve and its area (AURC).
 * :mod:`~kalmanbc.core.registry`: the policy names and their per-policy argument names.
 * :mod:`~kalmanbc.core.workers`: the initializer of worker processes.
+* :mod:`~kalmanbc.core.parallel`: independent tasks on a process pool or a Ray cluster, each
+  outcome as it ends (:func:`run_tasks`).
+* :mod:`~kalmanbc.core.progress`: a tqdm bar on a terminal, periodic plain lines elsewhere.
 
 Import the submodules directly (``from kalmanbc.core.windows import window_mask``); this package
 file imports nothing, so using one rule never loads the others.

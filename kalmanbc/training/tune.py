@@ -3,34 +3,32 @@
 Every configuration of the grid trains for a few epochs (:func:`kalmanbc.training.run.train_bc`,
 same seed and same split for all) and is scored on the validation split; configurations are
 ranked by validation accuracy, then by lowest validation loss (NLL), as the thesis selects
-(Tables 4.2 and 4.3). Configurations run in parallel processes on one machine
-(``concurrent.futures.ProcessPoolExecutor``, each worker with one torch thread), or on Ray Tune
-with ``backend="ray"`` (the optional extra ``kalmanbc[ray]``).
+(Tables 4.2 and 4.3). Configurations run in parallel processes on one machine (each worker with
+one torch thread), or as Ray tasks on a local or remote Ray cluster with ``backend="ray"`` (the
+optional extra ``kalmanbc[ray]``; :mod:`kalmanbc.core.parallel`), with the same semantics.
 
 The search directory ``out_dir`` holds ``tune.json`` (every configuration's score, the ranking
-and the best; rewritten atomically after each configuration finishes) and ``trials/<key>/``, one
-training run directory per configuration. Running the same search again skips the
-configurations already scored and resumes the interrupted ones from their checkpoints; a grid
-may be extended between runs.
+and the best, and ``failed``: key -> error of the configurations whose training raised; rewritten
+atomically as each configuration ends) and ``trials/<key>/``, one training run directory per
+configuration. A failed configuration does not stop the others; the search raises at the end,
+naming every failure. Running the same search again skips the configurations already scored,
+retries the failed ones and resumes the interrupted ones from their checkpoints; a grid may be
+extended between runs.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
-import sys
 from collections.abc import Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from tqdm.auto import tqdm
-
 from kalmanbc._io import atomic_write_json
-from kalmanbc.core.checks import check_choice, check_positive_int
+from kalmanbc.core.checks import check_choice
+from kalmanbc.core.parallel import MissingExtraError, check_backend, run_tasks
+from kalmanbc.core.progress import progress_bar
 from kalmanbc.core.registry import POLICY_NAMES
-from kalmanbc.core.workers import init_worker
 from kalmanbc.data import load_dataset
 from kalmanbc.training.fit import TrainConfig
 from kalmanbc.training.run import (
@@ -41,7 +39,6 @@ from kalmanbc.training.run import (
 )
 
 GRID_KEYS = ("lr", "hidden", "seq_len")
-BACKENDS = ("process", "ray")
 # Values that appear in the thesis's Tables 4.2 and 4.3 (it does not list its whole grid).
 DEFAULT_GRID: dict[str, list[Any]] = {
     "lr": [1e-3, 1e-2],
@@ -63,8 +60,7 @@ RESULT_KEYS = (
 )
 
 
-class MissingExtraError(ImportError):
-    """An optional dependency (a setup.cfg extra) is not installed."""
+__all__ = ["MissingExtraError", "tune"]  # MissingExtraError: the CLI catches it
 
 
 # --------------------------------------------------------------------------- the grid
@@ -197,23 +193,23 @@ def tune(
     workers: int = 1,
     backend: str = "process",
     progress: bool = True,
+    address: str | None = None,
 ) -> dict[str, Any]:
     """Score every configuration of ``grid`` (default :data:`DEFAULT_GRID`) for ``policy``.
 
     ``train`` holds the shared settings (epochs: a few, as in the thesis; its ``lr`` is replaced
-    by the grid's). Returns the content of ``out_dir/tune.json``: ``search`` (what defines the
-    search), ``trials`` (key -> score), ``ranking`` (keys, best first) and ``best``.
+    by the grid's). ``backend``, ``workers`` and ``address`` (a Ray cluster) as in
+    :func:`kalmanbc.core.parallel.run_tasks`. Returns the content of ``out_dir/tune.json``:
+    ``search`` (what defines the search), ``trials`` (key -> score), ``failed`` (key -> error),
+    ``ranking`` (keys, best first) and ``best``.
     """
     check_choice("policy", policy, POLICY_NAMES)
-    check_choice("backend", backend, BACKENDS)
-    check_positive_int("workers", workers)
+    check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     grid = check_grid(DEFAULT_GRID if grid is None else grid)
     train = TrainConfig(epochs=5, patience=None) if train is None else train
     dataset = Path(dataset).resolve()
     if not dataset.is_file():
         raise FileNotFoundError(f"no dataset file at {dataset}")
-    if backend == "ray":
-        _import_ray()  # fail before any work
     out_dir = Path(out_dir).resolve()
     results_path = out_dir / "tune.json"
     search = {
@@ -225,7 +221,7 @@ def tune(
         "val_fraction": val_fraction,
         "split_seed": train.seed if split_seed is None else split_seed,
     }
-    state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}}
+    state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}, "failed": {}}
     if results_path.is_file():
         previous = json.loads(results_path.read_text())
         if json.loads(json.dumps(previous.get("search"))) != json.loads(json.dumps(search)):
@@ -234,6 +230,7 @@ def tune(
                 "settings differ); choose another --out directory"
             )
         state["trials"] = dict(previous.get("trials") or {})
+        state["failed"] = dict(previous.get("failed") or {})  # retried below
 
     specs = []
     for lr in grid["lr"]:
@@ -257,44 +254,37 @@ def tune(
                     }
                 )
 
-    def record(result: Mapping[str, Any]) -> None:
-        state["trials"][result["key"]] = {k: result[k] for k in RESULT_KEYS}
-        ranked = rank(list(state["trials"].values()))
-        state["ranking"] = [t["key"] for t in ranked]
-        state["best"] = ranked[0]
+    def write() -> None:
+        if state["trials"]:
+            ranked = rank(list(state["trials"].values()))
+            state["ranking"] = [t["key"] for t in ranked]
+            state["best"] = ranked[0]
         atomic_write_json(results_path, state)
 
     _check_specs(dataset, policy, specs)
     failures: list[str] = []
     out_dir.mkdir(parents=True, exist_ok=True)
-    bar = tqdm(
-        total=len(specs),
-        desc=f"tune {policy}",
-        unit="config",
-        disable=not (progress and sys.stderr.isatty()),
-    )
-    if specs and backend == "process":
-        # spawn, not fork: a forked child of a process that already runs torch threads can hang.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(
-            min(workers, len(specs)), mp_context=ctx, initializer=init_worker
-        ) as pool:
-            futures = {pool.submit(run_trial, s): s["key"] for s in specs}
-            for fut in as_completed(futures):
-                try:
-                    record(fut.result())
-                except Exception as exc:  # keep the others' scores; report every failure
-                    failures.append(f"{futures[fut]}: {type(exc).__name__}: {exc}")
-                bar.update(1)
-    elif specs:
-        for result in _run_ray(specs, workers):
-            record(result)
+    bar = progress_bar(len(specs), f"tune {policy}", unit="config", enabled=progress)
+    # Longest first: the sequence length and the hidden size drive a configuration's cost.
+    order = sorted(specs, key=lambda s: -s["seq_len"] * s["hidden"])
+    try:
+        for spec, result, error in run_tasks(run_trial, order, workers, backend, address):
+            key = spec["key"]
+            if error is None:
+                state["trials"][key] = {k: result[k] for k in RESULT_KEYS}
+                state["failed"].pop(key, None)
+            else:  # recorded at once; the other configurations go on
+                message = f"{type(error).__name__}: {error}"
+                state["failed"][key] = message
+                failures.append(f"{key}: {message}")
+            write()
             bar.update(1)
-    bar.close()
+    finally:
+        bar.close()
     if failures:
         raise RuntimeError(
             f"{len(failures)} of {len(specs)} configurations failed (the others' scores are in "
-            f"{results_path}):\n" + "\n".join(failures)
+            f"{results_path}; run the search again to retry):\n" + "\n".join(failures)
         )
     if not state["trials"]:
         raise ValueError("the grid is empty")
@@ -302,52 +292,3 @@ def tune(
         ranked = rank(list(state["trials"].values()))
         state["ranking"], state["best"] = [t["key"] for t in ranked], ranked[0]
     return state
-
-
-# --------------------------------------------------------------------------- Ray Tune
-def _import_ray() -> Any:
-    try:
-        from ray import tune as ray_tune
-    except ImportError as exc:
-        raise MissingExtraError(
-            "--backend ray needs Ray Tune, the optional extra 'ray': pip install 'kalmanbc[ray]' "
-            f"(ray[tune]>=2.9); it is not installed ({exc})"
-        ) from None
-    return ray_tune
-
-
-def _ray_trainable(config: Mapping[str, Any]) -> None:
-    import ray
-
-    init_worker()
-    result = run_trial(config["spec"])
-    # Ray >= 2.41 reports from Tune functions with ray.tune.report; 2.9-2.40 with ray.train.report.
-    major, minor = (int(x) for x in ray.__version__.split(".")[:2])
-    if (major, minor) >= (2, 41):
-        from ray import tune as ray_tune
-
-        ray_tune.report(result)
-    else:
-        from ray import train as ray_train
-
-        ray_train.report(result)
-
-
-def _run_ray(specs: list[dict[str, Any]], workers: int) -> list[dict[str, Any]]:
-    """The same trials as Ray Tune trials (one CPU each, at most ``workers`` at a time).
-
-    Not exercised by the test suite unless ray is installed (it is an optional extra).
-    """
-    ray_tune = _import_ray()
-    tuner = ray_tune.Tuner(
-        ray_tune.with_resources(_ray_trainable, {"cpu": 1}),
-        param_space={"spec": ray_tune.grid_search(specs)},
-        tune_config=ray_tune.TuneConfig(max_concurrent_trials=workers),
-    )
-    grid = tuner.fit()
-    results = []
-    for r in grid:
-        if r.error is not None:
-            raise RuntimeError(f"Ray Tune trial {r.config['spec']['key']} failed: {r.error}")
-        results.append({k: r.metrics[k] for k in RESULT_KEYS})
-    return results
