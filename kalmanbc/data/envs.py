@@ -171,6 +171,43 @@ def parse_wrapper_args(
     return validate_wrappers(spec)
 
 
+def shift_wrappers(
+    wrappers: Sequence[dict[str, Any]] | None,
+    physics: dict[str, float] | None = None,
+    noise: float | Sequence[float] | None = None,
+    mask: Sequence[int] | None = None,
+) -> WrapperSpec:
+    """``wrappers`` with a distribution shift applied: the kinds given are replaced, the others
+    kept in their order.
+
+    ``physics`` updates the parameters of the physics entry (one is added first if there is
+    none); ``noise`` sets the std of the noise entry (added before any mask, so masked entries
+    stay 0; ``0`` removes it); ``mask`` sets the masked indices (``[]`` removes the mask). For
+    example the masked CartPole ``[mask [1, 3]]`` with ``physics={"length": 1.0}`` becomes
+    ``[physics {length: 1.0}, mask [1, 3]]``.
+    """
+    spec = validate_wrappers(wrappers)
+    if physics:
+        params = validate_wrappers([{"kind": "physics", "params": dict(physics)}])[0]["params"]
+        for w in spec:
+            if w["kind"] == "physics":
+                w["params"].update(params)
+                break
+        else:
+            spec.insert(0, {"kind": "physics", "params": params})
+    if noise is not None:
+        std = validate_wrappers([{"kind": "noise", "std": noise}])[0]["std"]
+        spec = [w for w in spec if w["kind"] != "noise"]
+        if np.any(np.asarray(std) > 0):
+            at = next((i for i, w in enumerate(spec) if w["kind"] == "mask"), len(spec))
+            spec.insert(at, {"kind": "noise", "std": std})
+    if mask is not None:
+        spec = [w for w in spec if w["kind"] != "mask"]
+        if len(mask):
+            spec += validate_wrappers([{"kind": "mask", "indices": list(mask)}])
+    return spec
+
+
 class TrueStateInfo(gym.Wrapper):
     """Puts a copy of the true state ``s_t`` (d,) float32 in ``info["state"]`` at reset and step."""
 

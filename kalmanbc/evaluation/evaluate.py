@@ -10,7 +10,10 @@ temperature ``T* = argmin_T NLL(z / T)`` fitted on the run's VALIDATION episodes
 dataset's episodes that training held out), never on the test set.
 
 Online. :func:`kalmanbc.evaluation.online.evaluate_online` in the environment and wrappers of the
-training data (read from the dataset's metadata).
+training data (read from the dataset's metadata), or under a distribution shift: ``env_id``
+replaces the environment, ``wrappers`` the whole wrapper spec, and ``physics``, ``noise`` and
+``mask`` replace only their kind in it (:func:`kalmanbc.data.envs.shift_wrappers`), e.g. the
+masked CartPole's policy on a pole twice as long with ``physics={"length": 1.0}``.
 
 A target is a run directory (``kalmanbc train``'s output: ``best.pt`` is evaluated, the validation
 episodes come from its ``config.json``) or a policy file (``best.pt``/``last.pt``; its run directory
@@ -153,13 +156,24 @@ def evaluate(
     n_envs: int = 100,
     reliability_png: str | Path | None = None,
     progress: bool = False,
+    env_id: str | None = None,
+    wrappers: Sequence[dict[str, Any]] | None = None,
+    physics: dict[str, float] | None = None,
+    noise: float | Sequence[float] | None = None,
+    mask: Sequence[int] | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
 
     Offline needs ``test_dataset``; the validation data come from the run (or ``val_dataset``).
     Online runs in the training data's environment and wrappers (the test dataset's if the
-    training dataset is unknown). Returns ``{"target", "policy", "offline", "online"}``.
+    training dataset is unknown), shifted by ``env_id``, ``wrappers``, ``physics``, ``noise`` and
+    ``mask`` (module docstring); the online report's ``trained_on`` gives the unshifted
+    environment. Returns ``{"target", "policy", "offline", "online", "warnings"}``.
     """
+    from kalmanbc.data.envs import shift_wrappers, validate_wrappers
+
+    if wrappers is not None:
+        wrappers = validate_wrappers(wrappers)  # bad input fails before any work
     if not (offline or online):
         raise ValueError("offline and online are both off: nothing to evaluate")
     if offline and test_dataset is None:
@@ -212,20 +226,33 @@ def evaluate(
         meta = train_meta
         if meta is None and test_ds is not None:
             meta = test_ds.metadata
-        if meta is None:
+        if meta is None and (env_id is None or wrappers is None):
             raise ValueError(
                 f"online evaluation needs the environment: {target}'s training dataset is not "
-                "reachable; pass a test dataset (--test FILE) from the same environment"
+                "reachable; pass a test dataset (--test FILE) from the same environment, or "
+                "the environment itself (--env and --wrappers)"
             )
-        env_id, wrappers = environment_of(meta)
+        trained_on = environment_of(meta) if meta is not None else None
+        base_env, base_wrappers = trained_on if trained_on is not None else (None, None)
+        online_env = env_id if env_id is not None else base_env
+        online_wrappers = shift_wrappers(
+            wrappers if wrappers is not None else base_wrappers, physics, noise, mask
+        )
         out["online"] = evaluate_online(
             policy,
-            env_id,
-            wrappers,
+            online_env,
+            online_wrappers,
             n_episodes=n_episodes,
             seed=seed,
             mode=mode,
             n_envs=n_envs,
             progress=progress,
+        )
+        out["online"]["trained_on"] = (
+            None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}
+        )
+        out["online"]["shifted"] = trained_on is None or (online_env, online_wrappers) != (
+            base_env,
+            base_wrappers,
         )
     return out
