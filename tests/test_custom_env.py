@@ -274,3 +274,120 @@ def test_threshold_for_an_env_without_one(
     manifest = json.loads(res.manifest_path.read_text())
     assert manifest["reward_threshold"] == -10.0 and manifest["threshold_source"] == "argument"
     assert manifest["hyperparams"]["net_arch"] == [4] and "policy" not in manifest["hyperparams"]
+
+
+# --------------------------------------------------------------------------- end to end, CLI
+def test_custom_env_and_scripted_expert_to_a_dkf_evaluated_under_shift(
+    pointmass: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """docs/custom_env.md's commands: collect with a scripted expert from an environment of a
+    module of one's own (velocity masked), train a DKF, evaluate it online under a heavier mass,
+    and sweep mass and noise for the DKF and an FF."""
+    from kalmanbc.cli import main
+
+    env = f"{pointmass}:PointMass1D-v0"
+    assert main(["collect", "--env", env, "--expert", f"{pointmass}:heuristic", "--mask", "1",
+                 "--episodes", "24", "--out", "train.npz", "--test-out", "test.npz",
+                 "--test-episodes", "8", "--n-envs", "8", "--quiet"]) == 0  # fmt: skip
+    meta = load_dataset(tmp_path / "train.npz").metadata
+    assert meta["env_id"] == env and meta["expert"]["name"] == f"{pointmass}:heuristic"
+    assert meta["wrappers"] == [{"kind": "mask", "indices": [1]}] and meta["dt"] == 0.1
+    for policy, hidden in (("dkf", "2"), ("ff", "8")):
+        assert main(["train", "train.npz", "--policy", policy, "--seq-len", "4", "--hidden",
+                     hidden, "--epochs", "1", "--batch-size", "64", "--out", policy,
+                     "--quiet"]) == 0  # fmt: skip
+    capsys.readouterr()
+    assert main(["evaluate", "dkf", "--test", "test.npz", "--episodes", "6", "--n-envs", "6",
+                 "--physics", "mass=2.0", "--json", "--quiet"]) == 0  # fmt: skip
+    report = json.loads(capsys.readouterr().out)
+    on = report["online"]
+    assert on["wrappers"] == [
+        {"kind": "physics", "params": {"mass": 2.0}},
+        {"kind": "mask", "indices": [1]},
+    ]
+    assert on["shifted"] and on["trained_on"] == {"env_id": env, "wrappers": meta["wrappers"]}
+    assert on["n_episodes"] == 6 and report["offline"]["n"] == 8 * 40
+    assert main(["shift", "DKF=dkf", "FF=ff", "--vary", "mass=0.5,1,2", "--vary", "noise=0,0.2",
+                 "--episodes", "4", "--n-envs", "4", "--out", "shift", "--quiet"]) == 0  # fmt: skip
+    out = capsys.readouterr().out
+    assert "## mass (physics; training value 1)" in out and "| 1 (training) |" in out
+    shift = json.loads((tmp_path / "shift" / "shift.json").read_text())
+    mass = shift["axes"][0]
+    assert [r["value"] for r in mass["results"]["DKF"]] == [0.5, 1.0, 2.0]
+    assert mass["results"]["FF"][2]["wrappers"][0] == {"kind": "physics", "params": {"mass": 2.0}}
+    noise = shift["axes"][1]
+    assert noise["nominal"] == 0.0 and noise["results"]["DKF"][1]["wrappers"] == [
+        {"kind": "noise", "std": 0.2},
+        {"kind": "mask", "indices": [1]},
+    ]
+    # common random numbers: at the training value the sweep replays evaluate's episodes
+    assert main(["evaluate", "dkf", "--online-only", "--episodes", "4", "--n-envs", "4",
+                 "--seed", "30000", "--json", "--quiet"]) == 0  # fmt: skip
+    nominal = json.loads(capsys.readouterr().out)["online"]
+    assert nominal["shifted"] is False
+    assert mass["results"]["DKF"][1]["mean_return"] == pytest.approx(nominal["mean_return"])
+    assert (tmp_path / "shift" / "shift.png").stat().st_size > 10_000
+    assert (tmp_path / "shift" / "shift.md").read_text().count("|") > 20
+
+
+def test_cli_import_flag_and_expert_train_options(
+    pointmass: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from kalmanbc.cli import main
+
+    # --import registers the plain id; the dataset records it as module:Id
+    assert main(["--threads", "1", "collect", "--import", pointmass, "--env", "PointMass1D-v0",
+                 "--expert", f"{pointmass}:Heuristic", "--episodes", "2", "--out", "a.npz",
+                 "--quiet"]) == 0  # fmt: skip
+    assert load_dataset(tmp_path / "a.npz").metadata["env_id"] == f"{pointmass}:PointMass1D-v0"
+    capsys.readouterr()
+    assert (
+        main(["collect", "--import", "kbc_missing_module", "--env", "X-v0", "--out", "b.npz"]) == 2
+    )
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "cannot import module 'kbc_missing_module'" in err
+    assert main(["expert", "eval", "--env", f"{pointmass}:PointMass1D-v0", "--expert",
+                 f"{pointmass}:heuristic", "--episodes", "4", "--json"]) == 0  # fmt: skip
+    ev = json.loads(capsys.readouterr().out)
+    assert ev["episodes"] == 4 and ev["mean_return"] > -40.0
+    # expert train: a zoo entry from a file as the zoo writes it, a threshold for an env lacking one
+    (tmp_path / "zoo.json").write_text(json.dumps({"PointMass1D-v0": {
+        "n_timesteps": 2e2, "policy": "MlpPolicy", "policy_kwargs": "dict(net_arch=[8])",
+        "learning_starts": 0}}))  # fmt: skip
+    args = ["expert", "train", "--import", pointmass, "--env", "PointMass1D-v0", "--seeds", "0",
+            "--hyperparams", "zoo.json", "--eval-episodes", "2", "--out", "experts",
+            "--json"]  # fmt: skip
+    assert main([*args, "--threshold=-1e9"]) == 0  # a negative value needs the = form
+    res = json.loads(capsys.readouterr().out)
+    assert res["solved"] and Path(res["weights"]).name == "dqn_PointMass1D-v0.pt"
+    manifest = json.loads(Path(res["manifest"]).read_text())
+    assert manifest["hyperparams"] == {"n_timesteps": 200, "net_arch": [8], "learning_starts": 0}
+    assert manifest["reward_threshold"] == -1e9
+    assert main(args) == 1  # no threshold anywhere: not solved
+
+
+def test_progress_lines_when_stderr_is_not_a_terminal(
+    pointmass: str,
+    tmp_path: Path,
+    capsys: pytest.CaptureFixture[str],
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    from kalmanbc.cli import main
+
+    monkeypatch.setenv("KALMANBC_PROGRESS_INTERVAL", "0.01")
+    env = f"{pointmass}:PointMass1D-v0"
+    assert main(["collect", "--env", env, "--expert", f"{pointmass}:heuristic", "--episodes",
+                 "16", "--n-envs", "2", "--out", "d.npz"]) == 0  # fmt: skip
+    assert main(["train", "d.npz", "--policy", "ff", "--hidden", "4", "--seq-len", "2",
+                 "--epochs", "2", "--batch-size", "8", "--out", "run"]) == 0  # fmt: skip
+    err = capsys.readouterr().err
+    lines = [s for s in err.splitlines() if s.startswith("kalmanbc: ")]
+    assert "kalmanbc: train run: 0/2 epochs, elapsed 0:00:00, ETA ?" in lines
+    assert any(
+        s.startswith("kalmanbc: train run: 2/2 epochs") and s.endswith(", done") for s in lines
+    )
+    assert any(" | epoch " in s and " batches, elapsed " in s for s in lines)  # nested bars
+    assert "\r" not in err and "\x1b" not in err  # no terminal control in a log file
+    assert main(["train", "d.npz", "--policy", "ff", "--hidden", "4", "--seq-len", "2",
+                 "--epochs", "1", "--out", "run2", "--quiet"]) == 0  # fmt: skip
+    assert "kalmanbc: " not in capsys.readouterr().err

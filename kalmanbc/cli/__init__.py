@@ -1,10 +1,10 @@
 """The ``kalmanbc`` command.
 
 One module per group of subcommands (:mod:`.data`: expert, collect, dataset; :mod:`.training`:
-train, tune; :mod:`.evaluation`: validate, evaluate, reproduce), each with an ``add_<name>(sub)``
-function that declares a subcommand's arguments and sets ``func``; the library does the work,
-these modules only parse and print. Imports of the heavy layers
-happen inside the handlers so that ``kalmanbc --help`` is instant.
+train, tune; :mod:`.evaluation`: validate, evaluate, shift, reproduce), each with an
+``add_<name>(sub)`` function that declares a subcommand's arguments and sets ``func``; the
+library does the work, these modules only parse and print. Imports of the heavy layers happen
+inside the handlers so that ``kalmanbc --help`` is instant.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from collections.abc import Sequence
 
 from kalmanbc import __version__
 from kalmanbc.cli.data import add_collect, add_dataset, add_expert
-from kalmanbc.cli.evaluation import add_evaluate, add_reproduce, add_validate
+from kalmanbc.cli.evaluation import add_evaluate, add_reproduce, add_shift, add_validate
 from kalmanbc.cli.training import add_train, add_tune
 
 __all__ = ["build_parser", "main"]
@@ -30,6 +30,7 @@ _COMMANDS = (
     add_train,
     add_tune,
     add_evaluate,
+    add_shift,
     add_reproduce,
 )
 
@@ -62,6 +63,10 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     torch.set_num_threads(args.threads)
     try:
+        if getattr(args, "imports", None):
+            from kalmanbc.data.envs import import_modules
+
+            import_modules(args.imports)
         return int(args.func(args) or 0)
     except (ValueError, FileNotFoundError) as exc:
         # Bad input from the user: say what is wrong, without a traceback.

@@ -12,6 +12,59 @@ def print_json(obj: object) -> None:
     print(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
 
 
+#: ``--env``'s help: gymnasium ids, the module:Id form, --import.
+ENV_HELP = (
+    "gymnasium id, e.g. CartPole-v1; MODULE:ID imports MODULE first (from the working directory "
+    "too), which registers ID; for an ID that a module's import registers, --import MODULE"
+)
+
+
+def add_import_arg(p: argparse.ArgumentParser) -> None:
+    """``--import MODULE`` (repeatable): modules imported before the command runs."""
+    p.add_argument(
+        "--import",
+        dest="imports",
+        metavar="MODULE",
+        action="append",
+        default=[],
+        help="import MODULE first (repeatable), e.g. one whose import registers your "
+        "environment ids with gymnasium.register; the working directory is searched too",
+    )
+
+
+def add_backend_args(p: argparse.ArgumentParser, workers: int, what: str) -> None:
+    """``--workers``, ``--backend process|ray`` and ``--address`` (kalmanbc.core.parallel)."""
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=workers,
+        help=f"{what} run at once: processes, or Ray tasks in flight ({workers})",
+    )
+    p.add_argument(
+        "--backend",
+        choices=("process", "ray"),
+        default="process",
+        help="process: a process pool on this machine (default); ray: Ray tasks of one CPU "
+        "each, on a local Ray instance of --workers CPUs or on the cluster at --address "
+        "(optional extra kalmanbc[ray])",
+    )
+    p.add_argument(
+        "--address",
+        help="with --backend ray: a running Ray cluster, 'auto' for the one `ray start --head` "
+        "started on this machine or ray://HOST:10001 (default: $RAY_ADDRESS, else a local "
+        "instance for this run); its nodes need kalmanbc and the same file paths",
+    )
+
+
+def add_quiet_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--quiet",
+        action="store_true",
+        help="no progress (default: a bar on a terminal, else a plain line every 30 s on "
+        "stderr; KALMANBC_PROGRESS_INTERVAL sets the seconds)",
+    )
+
+
 def add_wrapper_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("observation and physics wrappers (recorded in the metadata)")
     g.add_argument(

@@ -7,10 +7,19 @@ import json
 import sys
 
 from kalmanbc.cli._common import (
+    ENV_HELP,
+    add_import_arg,
+    add_quiet_arg,
     add_wrapper_args,
     print_json,
     seed_list,
     wrappers_from_args,
+)
+
+EXPERT_HELP = (
+    "the expert: a Q-network .pt file or a folder of them (default: the shipped expert), or "
+    "MODULE:ATTR naming a function obs (n, d) -> actions (n,) of the true states, an object with "
+    "act(x, env_indices) (the VecPolicy protocol), or a class of one (made without arguments)"
 )
 
 
@@ -26,16 +35,22 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
         "train",
         help="train until the reward threshold is met",
         description="Train one DQN per seed; evaluate each greedily over --eval-episodes "
-        "episodes; stop at the first that meets the environment's reward threshold. A new seed "
-        "starts only while the time spent is below --budget. Writes dqn_<env>.pt (Q-network "
-        "weights) and dqn_<env>.json (manifest) to --out (default: the package's experts/). "
-        "Exits 1 if no seed met the threshold.",
+        "episodes; stop at the first that meets the reward threshold (--threshold, default the "
+        "environment's). A new seed starts only while the time spent is below --budget. Writes "
+        "dqn_<env>.pt (Q-network weights) and dqn_<env>.json (manifest) to --out (default: the "
+        "package's experts/), <env> with the ':' of MODULE:ID as '_'. Exits 1 if no seed met "
+        "the threshold.",
     )
     t.add_argument(
         "--env",
         required=True,
-        help="gymnasium id, e.g. CartPole-v1, Acrobot-v1 "
-        "(CartPole-v0 trains the CartPole-v1 expert that serves both)",
+        help=ENV_HELP + " (CartPole-v0 trains the CartPole-v1 expert that serves both)",
+    )
+    t.add_argument(
+        "--threshold",
+        type=float,
+        help="mean return that counts as solved (default: the environment's reward_threshold; "
+        "needed for an environment without one)",
     )
     t.add_argument(
         "--seeds",
@@ -52,14 +67,17 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
     t.add_argument("--timesteps", type=int, help="override the zoo's n_timesteps")
     t.add_argument(
         "--hyperparams",
-        metavar="JSON",
-        help="DQN hyperparameters for an env the "
-        "zoo table lacks (keys as in the zoo: n_timesteps, learning_rate, ...)",
+        metavar="JSON|FILE",
+        help="DQN hyperparameters for an env the zoo table lacks: a JSON object or a .json/.yml "
+        "file holding an rl-baselines3-zoo dqn.yml entry as the zoo writes it (n_timesteps, "
+        "policy: MlpPolicy, policy_kwargs: 'dict(net_arch=[256, 256])', learning_rate, ...); "
+        "a file may hold the whole {env: entry} mapping",
     )
     t.add_argument("--eval-episodes", type=int, default=100, help="default 100")
     t.add_argument("--eval-seed", type=int, default=10_000, help="default 10000")
     t.add_argument("--out", help="output folder (default: kalmanbc/experts/)")
     t.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_import_arg(t)
     t.set_defaults(func=_run_expert_train)
     e = esub.add_parser(
         "eval",
@@ -67,14 +85,16 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
         description="Roll the expert (greedy, or epsilon-greedy) out and print "
         "the mean, std, min and max return.",
     )
-    e.add_argument("--env", required=True, help="gymnasium id")
+    e.add_argument("--env", required=True, help=ENV_HELP)
     e.add_argument("--episodes", type=int, default=100, help="default 100")
     e.add_argument("--seed", type=int, default=10_000, help="default 10000")
     e.add_argument("--epsilon", type=float, default=0.0, help="random-action probability")
-    e.add_argument("--expert", help="a .pt file or folder (default: the shipped expert)")
+    e.add_argument("--expert", help=EXPERT_HELP)
     e.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
     add_wrapper_args(e)
     e.add_argument("--json", action="store_true", help="print one JSON object")
+    add_import_arg(e)
+    add_quiet_arg(e)
     e.set_defaults(func=_run_expert_eval)
 
 
@@ -84,11 +104,14 @@ def _run_expert_train(args: argparse.Namespace) -> int:
     from kalmanbc.data.experts import train_until_solved
 
     torch.set_num_threads(1)  # small MLPs: threads cost more than they give
-    hp = json.loads(args.hyperparams) if args.hyperparams else None
+    hp = _load_hyperparams(args.hyperparams, args.env) if args.hyperparams else None
     cmd = (
         f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
         f"--budget {args.budget:g}"
     )
+    cmd += "".join(f" --import {m}" for m in args.imports)
+    if args.threshold is not None:
+        cmd += f" --threshold {args.threshold:g}"
     if args.timesteps is not None:
         cmd += f" --timesteps {args.timesteps}"
     if args.hyperparams:
@@ -106,6 +129,7 @@ def _run_expert_train(args: argparse.Namespace) -> int:
         hyperparams=hp,
         command=cmd,
         log=(lambda s: None) if args.json else print,
+        threshold=args.threshold,
     )
     out = {
         "solved": res.solved,
@@ -125,15 +149,59 @@ def _run_expert_train(args: argparse.Namespace) -> int:
     return 0 if res.solved else 1
 
 
+def _load_hyperparams(text: str, env_id: str) -> dict:
+    """``--hyperparams``: JSON text, or a .json/.yml/.yaml file; an ``{env: entry}`` mapping (the
+    zoo's whole file) gives ``env_id``'s entry."""
+    from pathlib import Path
+
+    path = Path(text)
+    if path.suffix in (".json", ".yml", ".yaml") and not text.lstrip().startswith("{"):
+        if not path.is_file():
+            raise FileNotFoundError(f"--hyperparams: no file at {path}")
+        raw = path.read_text()
+        if path.suffix == ".json":
+            hp = _json_object(raw, f"--hyperparams {path}")
+        else:
+            try:
+                import yaml
+            except ImportError:
+                raise ValueError(
+                    f"--hyperparams {path}: reading YAML needs PyYAML (pip install pyyaml), or "
+                    "give the entry as JSON"
+                ) from None
+            try:
+                hp = yaml.safe_load(raw)
+            except yaml.YAMLError as exc:
+                raise ValueError(f"--hyperparams {path} is not valid YAML: {exc}") from None
+    else:
+        hp = _json_object(text, "--hyperparams")
+    if not isinstance(hp, dict):
+        raise ValueError(f"--hyperparams: expected a mapping, got {type(hp).__name__}")
+    if env_id in hp and isinstance(hp[env_id], dict):
+        hp = hp[env_id]
+    return hp
+
+
+def _json_object(text: str, what: str) -> object:
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{what} is not valid JSON: {exc}") from None
+
+
 def _run_expert_eval(args: argparse.Namespace) -> int:
     import torch
 
-    from kalmanbc.data.experts import load_expert
+    from kalmanbc.data.envs import env_info
+    from kalmanbc.data.experts import resolve_expert
     from kalmanbc.data.rollout import evaluate_policy
 
     torch.set_num_threads(1)
     wrappers = wrappers_from_args(args)
-    expert = load_expert(args.env, epsilon=args.epsilon, path=args.expert)
+    info = env_info(args.env, wrappers)
+    expert = resolve_expert(
+        args.expert, args.env, info["obs_dim"], info["n_actions"], epsilon=args.epsilon
+    )
     ev = evaluate_policy(
         expert,
         args.env,
@@ -141,6 +209,7 @@ def _run_expert_eval(args: argparse.Namespace) -> int:
         seed=args.seed,
         wrappers=wrappers,
         n_envs=args.n_envs,
+        progress=not (args.quiet or args.json),
     )
     if args.json:
         print_json({"env_id": args.env, "epsilon": args.epsilon, "wrappers": wrappers, **ev})
@@ -162,7 +231,7 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
         "rewards, next observations, flags and episode ids, as a .npz dataset. Defaults follow "
         "the thesis: 800 training episodes; --test-out adds 400 test episodes with another seed.",
     )
-    p.add_argument("--env", required=True, help="gymnasium id, e.g. CartPole-v1")
+    p.add_argument("--env", required=True, help=ENV_HELP)
     p.add_argument("--episodes", type=int, default=800, help="episodes (default 800)")
     p.add_argument("--seed", type=int, default=0, help="seed of the episodes (default 0)")
     p.add_argument("--out", required=True, help="dataset file (.npz)")
@@ -175,11 +244,12 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
         default=0.0,
         help="epsilon-greedy expert: random action with this probability (default 0)",
     )
-    p.add_argument("--expert", help="a .pt file or folder (default: the shipped expert)")
+    p.add_argument("--expert", help=EXPERT_HELP)
     p.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
     add_wrapper_args(p)
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_import_arg(p)
+    add_quiet_arg(p)
     p.set_defaults(func=_run_collect)
 
 
@@ -205,6 +275,8 @@ def _run_collect(args: argparse.Namespace) -> int:
         cmd = (
             f"kalmanbc collect --env {args.env} --episodes {n} --seed {seed} --out {path}"
             f" --wrappers '{json.dumps(wrappers)}' --epsilon {args.epsilon:g}"
+            + "".join(f" --import {m}" for m in args.imports)
+            + (f" --expert {args.expert}" if args.expert else "")
         )
         t0 = time.perf_counter()
         ds = collect(
@@ -216,7 +288,7 @@ def _run_collect(args: argparse.Namespace) -> int:
             expert=args.expert,
             n_envs=args.n_envs,
             command=cmd,
-            progress=not (args.quiet or args.json) and sys.stderr.isatty(),
+            progress=not (args.quiet or args.json),
         )
         seconds = time.perf_counter() - t0
         ds.save(path)

@@ -5,9 +5,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 
 from kalmanbc.cli._common import (
+    ENV_HELP,
+    add_backend_args,
+    add_import_arg,
+    add_quiet_arg,
     name_list,
     print_json,
 )
@@ -50,8 +53,9 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "confidence), NLL, Brier score and AUROC of the top-1 confidence, raw and after "
         "temperature scaling fitted on the run's validation episodes (or on --val), and a "
         "reliability diagram (--plot). Online: greedy episodes in vectorised environments with "
-        "the training data's wrappers; cumulative reward, the per-episode mean and its standard "
-        "error, and each episode's reset seed (--json) so any episode can be replayed.",
+        "the training data's wrappers, or under a shift (--env, --wrappers, --mask, --noise, "
+        "--physics); cumulative reward, the per-episode mean and its standard error, and each "
+        "episode's reset seed (--json) so any episode can be replayed.",
     )
     p.add_argument("target", help="run directory or policy file (.pt)")
     p.add_argument("--test", metavar="FILE", help="test dataset (.npz) for the offline metrics")
@@ -75,8 +79,62 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
     p.add_argument("--plot", metavar="PNG", help="write the reliability diagram here")
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_shift_args(p)
+    add_import_arg(p)
+    add_quiet_arg(p)
     p.set_defaults(func=_run_evaluate)
+
+
+def _add_shift_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group(
+        "online evaluation under shift (default: the training data's environment and wrappers)"
+    )
+    g.add_argument("--env", help="another environment: " + ENV_HELP)
+    g.add_argument(
+        "--wrappers",
+        metavar="JSON",
+        help="a whole wrapper spec instead of the training data's, e.g. "
+        '\'[{"kind": "physics", "params": {"length": 1.0}}, {"kind": "mask", "indices": [1, 3]}]\'',
+    )
+    g.add_argument(
+        "--physics",
+        metavar="NAME=VALUE",
+        action="append",
+        help="change a simulator constant, the other wrappers kept, e.g. length=1.0 (CartPole's "
+        "half pole length, 0.5 in training); repeatable",
+    )
+    g.add_argument(
+        "--noise",
+        metavar="STD",
+        help="observation noise std instead of the training data's (0: none), the mask kept",
+    )
+    g.add_argument(
+        "--mask",
+        metavar="I,J",
+        help="masked observation entries instead of the training data's ('none': no mask)",
+    )
+
+
+def _shift_from_args(args: argparse.Namespace) -> dict:
+    """``evaluate``'s keyword arguments env_id, wrappers, physics, noise and mask."""
+    from kalmanbc.data.envs import parse_wrapper_args, validate_wrappers
+
+    wrappers = None
+    if args.wrappers is not None:
+        try:
+            wrappers = validate_wrappers(json.loads(args.wrappers))
+        except json.JSONDecodeError as exc:
+            raise ValueError(f"--wrappers is not valid JSON: {exc}") from None
+    physics = noise = mask = None
+    if args.physics:
+        physics = parse_wrapper_args(physics=args.physics)[0]["params"]
+    if args.noise is not None:
+        noise = parse_wrapper_args(noise=args.noise)[0]["std"]
+    if args.mask is not None:
+        none = args.mask.strip().lower() == "none"
+        mask = [] if none else parse_wrapper_args(mask=args.mask)[0]["indices"]
+    return {"env_id": args.env, "wrappers": wrappers, "physics": physics, "noise": noise,
+            "mask": mask}  # fmt: skip
 
 
 def _run_evaluate(args: argparse.Namespace) -> int:
@@ -96,7 +154,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         mode=args.mode,
         n_envs=args.n_envs,
         reliability_png=args.plot,
-        progress=not args.quiet and sys.stderr.isatty(),
+        progress=not args.quiet,
+        **_shift_from_args(args),
     )
     if args.json:
         print_json(report)
@@ -125,12 +184,83 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     if on is not None:
         run = on["runner"]
         mode = run["mode"] + (f", L = {run['window']}" if run["window"] else "")
+        if on["shifted"] and on["trained_on"] is not None:
+            t = on["trained_on"]
+            print(f"shifted from the training setting {t['env_id']} {json.dumps(t['wrappers'])}")
         print(
             f"online {on['env_id']} {json.dumps(on['wrappers'])} ({mode}), {on['n_episodes']} "
             f"episodes, seed {on['seed']}: cumulative reward {on['cumulative_reward']:.1f}; per "
             f"episode {on['mean_return']:.2f} ± {on['stderr_return']:.2f} (s.e.), min "
             f"{on['min_return']:.0f}, max {on['max_return']:.0f}; {on['seconds']:.1f} s"
         )
+    return 0
+
+
+def add_shift(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "shift",
+        help="return against distribution shift for several trained policies",
+        description="Play each trained policy (run directories or policy files, LABEL=PATH to "
+        "name them) online over a grid of shifts of its training environment, one axis at a "
+        "time: a simulator constant (--vary length=0.25,0.5,1.0; masspole=...; any numeric "
+        "attribute of the unwrapped environment) or the observation noise std (--vary "
+        "noise=0,0.01,0.05); the training data's other wrappers (a mask) are kept. Every policy "
+        "and value plays the same episode seeds. Writes OUT/shift.json, OUT/shift.md (a table "
+        "per axis: mean return per episode ± standard error) and OUT/shift.png (return against "
+        "shift).",
+    )
+    p.add_argument("targets", nargs="+", metavar="[LABEL=]RUN", help="run directories or .pt")
+    p.add_argument(
+        "--vary",
+        action="append",
+        required=True,
+        metavar="NAME=V1,V2,...",
+        help="one axis of the grid (repeatable); NAME 'noise' is the observation noise std",
+    )
+    p.add_argument("--out", default="results/shift", help="output directory (results/shift)")
+    p.add_argument("--episodes", type=int, default=200, help="episodes per point (200)")
+    p.add_argument("--seed", type=int, default=30_000, help="seed of the episodes (30000)")
+    p.add_argument(
+        "--mode", choices=("window", "stream"), default="window", help="as in evaluate (window)"
+    )
+    p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
+    p.add_argument("--json", action="store_true", help="print shift.json's content")
+    add_import_arg(p)
+    add_quiet_arg(p)
+    p.set_defaults(func=_run_shift)
+
+
+def _run_shift(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from kalmanbc.evaluation.shift import parse_axis, shift_sweep, write_shift_report
+
+    axes = [parse_axis(text) for text in args.vary]
+    targets: dict[str, str] = {}
+    for text in args.targets:
+        label, sep, path = text.partition("=")
+        if not sep:
+            label, path = Path(text).name if Path(text).is_dir() else Path(text).stem, text
+        if label in targets:
+            raise ValueError(f"targets: label {label!r} given twice; name them LABEL=PATH")
+        targets[label] = path
+    results = shift_sweep(
+        targets,
+        axes,
+        n_episodes=args.episodes,
+        seed=args.seed,
+        mode=args.mode,
+        n_envs=args.n_envs,
+        progress=not args.quiet,
+    )
+    paths = write_shift_report(args.out, results)
+    if args.json:
+        print_json(results)
+        return 0
+    from kalmanbc.evaluation.shift import render_shift_markdown
+
+    print(render_shift_markdown(results))
+    print(f"wrote {paths['json']}, {paths['markdown']} and {paths['png']}")
     return 0
 
 
@@ -147,11 +277,13 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
         f"work is skipped. Full scale: {FULL.train_episodes}/{FULL.test_episodes} episodes, "
         f"{FULL.trials} trials, {FULL.online_episodes} online episodes. --quick: "
         f"{QUICK.train_episodes}/{QUICK.test_episodes} episodes, {QUICK.trials} trials, "
-        f"{QUICK.online_episodes} online episodes, at most {QUICK.max_epochs} epochs.",
+        f"{QUICK.online_episodes} online episodes, at most {QUICK.max_epochs} epochs. "
+        "--backend ray distributes the tasks over a Ray cluster (`ray start --head` on one "
+        "machine, `ray start --address HEAD:6379` on the others, then --address auto).",
     )
     p.add_argument("--quick", action="store_true", help="the small version (minutes)")
     p.add_argument("--out", help="output directory (results/reproduce or results/quick)")
-    p.add_argument("--workers", type=int, default=2, help="worker processes (2)")
+    add_backend_args(p, 2, "collections, trainings and evaluations")
     p.add_argument("--settings", type=name_list(SETTINGS, "--settings"), help="subset, a,b")
     p.add_argument("--models", type=name_list(MODELS, "--models"), help="subset, e.g. ff,dkf")
     g = p.add_argument_group("scale (defaults: full or --quick)")
@@ -161,7 +293,7 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
     g.add_argument("--online-episodes", type=int, help="online episodes per trial")
     g.add_argument("--epochs", type=int, help="cap on every model's epochs")
     p.add_argument("--json", action="store_true", help="print results.json's content")
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet_arg(p)
     p.set_defaults(func=_run_reproduce)
 
 
@@ -182,6 +314,8 @@ def _run_reproduce(args: argparse.Namespace) -> int:
     flags = {
         "--out": out,
         "--workers": args.workers,
+        "--backend": None if args.backend == "process" else args.backend,
+        "--address": args.address,
         "--settings": ",".join(args.settings) if args.settings else None,
         "--models": ",".join(args.models) if args.models else None,
         "--trials": args.trials,
@@ -201,8 +335,10 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         settings=args.settings or SETTINGS,
         models=args.models or MODELS,
         workers=args.workers,
-        progress=not args.quiet and sys.stderr.isatty(),
+        progress=not args.quiet,
         command=command,
+        backend=args.backend,
+        address=args.address,
     )
     if args.json:
         print_json(results)

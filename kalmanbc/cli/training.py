@@ -6,6 +6,8 @@ import argparse
 import sys
 
 from kalmanbc.cli._common import (
+    add_backend_args,
+    add_quiet_arg,
     policy_arg,
     print_json,
 )
@@ -40,7 +42,7 @@ def _add_training_args(p: argparse.ArgumentParser, tune: bool) -> None:
         help="extra policy constructor argument, repeatable, "
         "e.g. ode_depth=3 (see kalmanbc.policies)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bars")
+    add_quiet_arg(p)
     p.add_argument("--json", action="store_true", help="print the result as JSON")
 
 
@@ -154,9 +156,11 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
         description="The thesis's hyperparameter search (Algorithm 14): every combination of "
         "learning rate, hidden size and sequence length trains for a few epochs; configurations "
         "are ranked by validation accuracy, then lowest validation loss. Runs configurations in "
-        "parallel processes (--workers) or on Ray Tune (--backend ray, extra kalmanbc[ray]). "
-        "Writes OUT/tune.json and OUT/trials/<config>/; running it again skips the "
-        "configurations already scored and resumes interrupted ones.",
+        "parallel processes (--workers) or on a Ray cluster (--backend ray, extra "
+        "kalmanbc[ray]). Writes OUT/tune.json as each configuration ends (its score, or its "
+        "error: a failed configuration does not stop the others) and OUT/trials/<config>/; "
+        "running it again skips the configurations already scored, retries the failed ones and "
+        "resumes interrupted ones.",
     )
     p.add_argument("dataset", help="dataset file (.npz) written by kalmanbc collect")
     p.add_argument(
@@ -172,13 +176,7 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
         help='JSON grid {"lr": [...], "hidden": [...], '
         '"seq_len": [...]} instead of --lr/--hidden/--seq-len',
     )
-    p.add_argument("--workers", type=int, default=1, help="parallel processes (1)")
-    p.add_argument(
-        "--backend",
-        choices=("process", "ray"),
-        default="process",
-        help="process: a process pool on this machine; ray: Ray Tune (optional extra)",
-    )
+    add_backend_args(p, 1, "configurations")
     p.add_argument("--top", type=int, default=10, help="rows of the ranking to print (10)")
     _add_training_args(p, tune=True)
     p.set_defaults(func=_run_tune)
@@ -218,6 +216,7 @@ def _run_tune(args: argparse.Namespace) -> int:
             split_seed=args.split_seed,
             workers=args.workers,
             backend=args.backend,
+            address=args.address,
             progress=not args.quiet,
         )
     except MissingExtraError as exc:

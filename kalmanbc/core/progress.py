@@ -42,6 +42,9 @@ def format_seconds(seconds: float) -> str:
     return f"{s // 3600}:{s % 3600 // 60:02d}:{s % 60:02d}"
 
 
+_PLURALS = {"batch": "batches"}
+
+
 class _Ticker:
     """The one thread that writes the periodic line while any plain bar is open."""
 
@@ -107,7 +110,7 @@ class PlainProgress:
 
     def status(self) -> str:
         elapsed = time.perf_counter() - self.t0
-        units = self.unit if self.unit.endswith("s") else f"{self.unit}s"
+        units = _PLURALS.get(self.unit, f"{self.unit}s")
         count = f"{self.n}/{self.total}" if self.total is not None else f"{self.n}"
         text = f"{self.desc}: {count} {units}, elapsed {format_seconds(elapsed)}"
         done = self.n - self.initial

@@ -25,6 +25,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from kalmanbc.core.checks import check_nonnegative_int, check_positive_int
+from kalmanbc.core.progress import progress_bar
 
 #: the per-step arrays a recorded rollout holds, in this order
 STEP_FIELDS = (
@@ -132,11 +133,9 @@ def rollout_loop(
     returns = np.zeros(n_episodes, dtype=np.float64)
     lengths = np.zeros(n_episodes, dtype=np.int64)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELDS}
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=n_episodes, unit="ep", desc=desc, leave=False)
+    bar = progress_bar(
+        n_episodes, desc or "episodes", unit="episode", enabled=progress, leave=False
+    )
     try:
         obs, info = vec.reset(seed=[int(s) for s in seeds[:n_envs]])
         state = info["state"]
@@ -173,8 +172,7 @@ def rollout_loop(
                 reset_seeds: list[int | None] = [None] * n_envs
                 for i in np.flatnonzero(done):
                     if active[i]:
-                        if bar is not None:
-                            bar.update(1)
+                        bar.update(1)
                         if next_episode < n_episodes:
                             slot_episode[i] = next_episode
                             reset_seeds[i] = int(seeds[next_episode])
@@ -189,8 +187,7 @@ def rollout_loop(
                 next_state[done] = r_info["state"][done]
             obs, state = next_obs, next_state
     finally:
-        if bar is not None:
-            bar.close()
+        bar.close()
     out: dict[str, np.ndarray] = {"returns": returns, "lengths": lengths}
     if record:
         episode = np.concatenate(cols["episode"])

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from kalmanbc._io import atomic_write_bytes, atomic_write_json, atomic_write_text
-from kalmanbc._progress import progress_bar
+from kalmanbc.core.progress import progress_bar
 
 #: The axis name that varies the observation noise std instead of a simulator constant.
 NOISE_AXIS = "noise"

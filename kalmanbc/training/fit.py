@@ -42,7 +42,6 @@ import dataclasses
 import json
 import math
 import random
-import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -54,7 +53,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset, default_collate
-from tqdm.auto import tqdm
 
 from kalmanbc import __version__
 from kalmanbc._io import (
@@ -72,6 +70,7 @@ from kalmanbc.core.checks import (
     check_positive_int,
 )
 from kalmanbc.core.metrics import offline_report
+from kalmanbc.core.progress import progress_bar
 
 CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
 CHECKPOINT_VERSION = 1
@@ -429,13 +428,13 @@ def fit(
         )
         _save_checkpoint(ckpt_path, state)
 
-    show = progress and sys.stderr.isatty()
-    epochs_bar = tqdm(
-        total=cfg.epochs,
-        initial=state["epoch"],
-        desc="epochs",
+    # A bar on a terminal; elsewhere a plain line every so often (kalmanbc.core.progress).
+    epochs_bar = progress_bar(
+        cfg.epochs,
+        f"train {run_dir.name}",
         unit="epoch",
-        disable=not show or state["finished"],
+        enabled=progress and not state["finished"],
+        initial=state["epoch"],
     )
     policy.train()
     epoch = state["epoch"]
@@ -443,13 +442,13 @@ def fit(
         order = _epoch_order(cfg.seed, epoch, n)
         run = state["running"] or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
         t_epoch = time.perf_counter()
-        batches_bar = tqdm(
-            total=n_batches,
-            initial=state["batch"],
-            desc=f"epoch {epoch}",
+        batches_bar = progress_bar(
+            n_batches,
+            f"epoch {epoch}",
             unit="batch",
+            enabled=progress,
+            initial=state["batch"],
             leave=False,
-            disable=not show,
         )
         for b in range(state["batch"], n_batches):
             idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]

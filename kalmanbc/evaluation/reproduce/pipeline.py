@@ -18,22 +18,25 @@ Layout of the output directory (every file written atomically)::
 
 Resumable: a dataset, a training run (``result.json``) or an evaluation (``eval.json``) already
 there is skipped; an interrupted training run continues from its checkpoint. Work runs in a pool
-of ``workers`` processes, each with one torch thread (:func:`kalmanbc.core.workers.init_worker`).
+of ``workers`` processes, each with one torch thread (:func:`kalmanbc.core.workers.init_worker`),
+or as Ray tasks on a local or remote Ray cluster (``backend="ray"``, ``address``;
+:func:`kalmanbc.core.parallel.run_tasks`), whose workers write into the same directory (the paths
+are made absolute; on a cluster every node must see them, e.g. on a shared file system). Each
+task's files are written as it ends, so resuming is the same for both backends.
 """
 
 from __future__ import annotations
 
 import json
-import multiprocessing
 import time
 from collections.abc import Callable, Mapping, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from pathlib import Path
 from typing import Any
 
 from kalmanbc._io import atomic_write_json, atomic_write_text
-from kalmanbc.core.checks import check_names, check_positive_int
-from kalmanbc.core.workers import init_worker
+from kalmanbc.core.checks import check_names
+from kalmanbc.core.parallel import check_backend, run_tasks
+from kalmanbc.core.progress import progress_bar
 from kalmanbc.data import collect, load_dataset, validate_wrappers
 from kalmanbc.evaluation.evaluate import evaluate_offline
 from kalmanbc.evaluation.online import evaluate_online
@@ -143,33 +146,20 @@ def _run_stage(
     workers: int,
     desc: str,
     progress: bool,
+    backend: str = "process",
+    address: str | None = None,
 ) -> None:
-    """Run ``fn`` on every spec (longest first) in ``workers`` processes; a failure is raised
-    after the other tasks have finished and saved their work."""
+    """Run ``fn`` on every spec (longest first) on ``workers`` processes or Ray tasks; a failure
+    is raised after the other tasks have finished and saved their work."""
     if not specs:
         return
-    from tqdm.auto import tqdm
-
     order = sorted(specs, key=lambda s: -float(s.get("cost", 1.0)))
-    bar = tqdm(total=len(order), desc=desc, unit="task", disable=not progress)
     errors: list[str] = []
-    try:
-        if workers <= 1:
-            init_worker()
-            for spec in order:
-                fn(spec)
-                bar.update(1)
-        else:
-            ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(workers, mp_context=ctx, initializer=init_worker) as pool:
-                futures = {pool.submit(fn, spec): spec for spec in order}
-                for fut in as_completed(futures):
-                    exc = fut.exception()
-                    if exc is not None:
-                        errors.append(f"{futures[fut]['label']}: {type(exc).__name__}: {exc}")
-                    bar.update(1)
-    finally:
-        bar.close()
+    with progress_bar(len(order), desc, unit="task", enabled=progress) as bar:
+        for spec, _, exc in run_tasks(fn, order, workers, backend, address):
+            if exc is not None:
+                errors.append(f"{spec['label']}: {type(exc).__name__}: {exc}")
+            bar.update(1)
     if errors:
         raise RuntimeError(f"{len(errors)} {desc} task(s) failed: " + "; ".join(errors))
 
@@ -200,18 +190,30 @@ def reproduce(
     workers: int = 2,
     progress: bool = True,
     command: str | None = None,
+    backend: str = "process",
+    address: str | None = None,
 ) -> dict[str, Any]:
-    """Run (or resume) the pipeline into ``out_dir``; return the results (also results.json)."""
+    """Run (or resume) the pipeline into ``out_dir``; return the results (also results.json).
+
+    ``workers``, ``backend`` (``"process"`` or ``"ray"``) and ``address`` (a Ray cluster) as in
+    :func:`kalmanbc.core.parallel.run_tasks`.
+    """
     settings = check_names("settings", settings, SETTINGS)
     models = check_names("models", models, MODELS)
-    check_positive_int("workers", workers)
-    out = Path(out_dir)
+    check_backend(backend, workers, address)  # a missing Ray fails here, before any work
+    # Ray workers may start elsewhere than this process's working directory.
+    out = Path(out_dir).resolve() if backend == "ray" else Path(out_dir)
     configs = {s: load_setting(s) for s in settings}
     for cfg in configs.values():
         cfg["wrappers"] = validate_wrappers(cfg["wrappers"])
     out.mkdir(parents=True, exist_ok=True)
     session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
     t_all = time.perf_counter()
+
+    def run_stage(
+        fn: Callable[[Mapping[str, Any]], dict[str, Any]], specs: list, desc: str
+    ) -> None:
+        _run_stage(fn, specs, workers, desc, progress, backend, address)
 
     def timed(stage: str, n_todo: int, n_done: int, run: Callable[[], None]) -> None:
         t0 = time.perf_counter()
@@ -248,7 +250,7 @@ def reproduce(
         "collect",
         len(specs),
         skipped,
-        lambda: _run_stage(_collect_task, specs, workers, "collect", progress),
+        lambda: run_stage(_collect_task, specs, "collect"),
     )
 
     # 2. train
@@ -269,7 +271,7 @@ def reproduce(
         "train",
         len(train_specs),
         skipped,
-        lambda: _run_stage(_train_task, train_specs, workers, "train", progress),
+        lambda: run_stage(_train_task, train_specs, "train"),
     )
 
     # 3. evaluate
@@ -296,7 +298,7 @@ def reproduce(
         "evaluate",
         len(eval_specs),
         skipped,
-        lambda: _run_stage(_evaluate_task, eval_specs, workers, "evaluate", progress),
+        lambda: run_stage(_evaluate_task, eval_specs, "evaluate"),
     )
 
     # 4. report
@@ -310,6 +312,7 @@ def reproduce(
     timed("report", 1, 0, report)
     session["wall_s"] = round(time.perf_counter() - t_all, 2)
     session["workers"] = workers
+    session["backend"] = backend
     session["command"] = command
     timings_path = out / "timings.json"
     timings = json.loads(timings_path.read_text()) if timings_path.is_file() else []
