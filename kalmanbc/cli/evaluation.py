@@ -72,9 +72,9 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--mode",
         choices=("window", "stream"),
-        default="window",
-        help="window: the last L observations through forward(), left-padded as in training "
-        "(default); stream: the recurrent state carried with step()",
+        default=None,
+        help="window: the last L observations through forward(), left-padded as in training; "
+        "stream: the recurrent state carried with step() (default: as the policy was trained)",
     )
     p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
     p.add_argument("--plot", metavar="PNG", help="write the reliability diagram here")

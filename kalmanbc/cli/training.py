@@ -31,6 +31,13 @@ def _add_training_args(p: argparse.ArgumentParser, tune: bool) -> None:
     g.add_argument("--grad-clip", type=float, help="max gradient L2 norm, 0 = off (1.0)")
     g.add_argument("--seed", type=int, help="seed of the weights, the batches and the split (0)")
     g.add_argument("--checkpoint-every", type=int, help="also checkpoint every K batches (200)")
+    g.add_argument(
+        "--unit",
+        choices=("window", "episode"),
+        help="training item: windows of the policy's context length, or whole episodes "
+        "(a loss at every step; the policy is then deployed streaming) (window)",
+    )
+    g.add_argument("--tbptt", type=int, help="with --unit episode: backpropagation chunk (None)")
     g.add_argument("--val-fraction", type=float, help="share of episodes for validation (0.2)")
     g.add_argument("--split-seed", type=int, help="seed of the validation split (--seed)")
     g.add_argument(
@@ -57,6 +64,8 @@ def _train_config(args: argparse.Namespace, **overrides: object) -> object:
         "checkpoint_every": args.checkpoint_every,
         "patience": args.patience,
         "grad_clip": args.grad_clip,
+        "unit": getattr(args, "unit", None),
+        "tbptt": getattr(args, "tbptt", None),
         **overrides,
     }
     cfg = {k: v for k, v in given.items() if v is not None}  # absent: TrainConfig's default

@@ -10,6 +10,7 @@ A layer above :mod:`kalmanbc.core`, beside :mod:`kalmanbc.policies` (neither imp
   :mod:`kalmanbc.core.rollout` in environments built from an id and wrappers); ``evaluate_policy``.
 * :mod:`~kalmanbc.data.collect`: ``collect`` an expert's dataset.
 * :mod:`~kalmanbc.data.dataset`: the ``.npz`` format, ``load_dataset`` / ``save_dataset``.
+* :mod:`~kalmanbc.data.sequences`: ``EpisodeDataset``, whole episodes for recursive policies.
 * :mod:`~kalmanbc.data.windows`: ``WindowDataset`` (its padding rule is
   :func:`kalmanbc.core.windows.window_mask`) and ``split_episodes``.
 """
@@ -32,12 +33,14 @@ from kalmanbc.data.envs import (
 )
 from kalmanbc.data.experts import Expert, QNetwork, load_expert, train_until_solved
 from kalmanbc.data.rollout import VecPolicy, episode_seeds, evaluate_policy, run_episodes
+from kalmanbc.data.sequences import EpisodeDataset
 from kalmanbc.data.windows import WindowDataset, split_episodes
 
 __all__ = [
     "CARTPOLE_VELOCITIES",
     "SCHEMA_VERSION",
     "Dataset",
+    "EpisodeDataset",
     "Expert",
     "QNetwork",
     "VecPolicy",

@@ -37,7 +37,8 @@ from kalmanbc.core.metrics import (
     offline_report,
     plot_reliability_diagram,
 )
-from kalmanbc.data import Dataset, WindowDataset, load_dataset
+from kalmanbc.data import Dataset, load_dataset
+from kalmanbc.evaluation.decisions import policy_decisions
 from kalmanbc.evaluation.online import (
     DEFAULT_EPISODES,
     DEFAULT_SEED,
@@ -45,7 +46,6 @@ from kalmanbc.evaluation.online import (
     evaluate_online,
 )
 from kalmanbc.policies import Policy, load_policy, read_policy_file
-from kalmanbc.training import predict
 
 
 @dataclass
@@ -88,22 +88,16 @@ def resolve_target(target: str | Path) -> Target:
 
 
 def window_logits(
-    policy: Policy, ds: Dataset, episodes: Sequence[int] | np.ndarray | None = None
+    policy: Policy,
+    ds: Dataset,
+    episodes: Sequence[int] | np.ndarray | None = None,
+    mode: str | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Logits ``(N, A)`` and expert actions ``(N,)`` at every step of ``episodes`` (default all)
-    of ``ds``, from windows of the policy's context length padded as in training."""
-    if ds.obs_dim != policy.obs_dim:
-        raise ValueError(
-            f"dataset has obs_dim {ds.obs_dim}, the policy expects obs_dim {policy.obs_dim}"
-        )
-    windows = WindowDataset(
-        ds,
-        int(policy.context_length),
-        episodes=episodes,
-        prev_action=bool(policy.uses_prev_action),
-    )
-    logits, labels = predict(policy, windows)
-    return logits.double().numpy(), labels.numpy()
+    of ``ds``, the policy deployed as trained (or in ``mode``): from windows of its context
+    length padded as in training, or streamed from each episode's first step."""
+    d = policy_decisions(policy, ds, episodes, mode=mode)
+    return d.logits.astype(np.float64), d.labels
 
 
 def evaluate_offline(
@@ -113,17 +107,19 @@ def evaluate_offline(
     val_episodes: Sequence[int] | np.ndarray | None = None,
     reliability_png: str | Path | None = None,
     title: str | None = None,
+    mode: str | None = None,
 ) -> dict[str, Any]:
     """Offline report of ``policy`` on every step of ``test``; temperature fitted on the
-    ``val_episodes`` of ``val`` (default: all of them). Writes the reliability diagram (raw and
-    temperature-scaled panels) to ``reliability_png`` if given."""
+    ``val_episodes`` of ``val`` (default: all of them). The policy acts as deployed (``mode``,
+    default: as trained; :func:`~kalmanbc.evaluation.decisions.policy_decisions`). Writes the
+    reliability diagram (raw and temperature-scaled panels) to ``reliability_png`` if given."""
     if test.n_actions != policy.n_actions:
         raise ValueError(
             f"test dataset has {test.n_actions} actions, the policy {policy.n_actions}"
         )
-    val_z, val_y = window_logits(policy, val, val_episodes)
+    val_z, val_y = window_logits(policy, val, val_episodes, mode=mode)
     temperature = fit_temperature(val_z, val_y)
-    z, y = window_logits(policy, test)
+    z, y = window_logits(policy, test, mode=mode)
     report = offline_report(z, y, temperature=temperature)
     report["validation"] = {
         "n": len(val_y),
@@ -152,7 +148,7 @@ def evaluate(
     online: bool = True,
     n_episodes: int = DEFAULT_EPISODES,
     seed: int = DEFAULT_SEED,
-    mode: str = "window",
+    mode: str | None = None,
     n_envs: int = 100,
     reliability_png: str | Path | None = None,
     progress: bool = False,
@@ -220,6 +216,7 @@ def evaluate(
             val_eps,
             reliability_png=reliability_png,
             title=f"{policy.kind} on {test_dataset}",
+            mode=mode,
         )
         out["offline"]["test_dataset"] = str(test_dataset)
     if online:

@@ -58,7 +58,7 @@ def evaluate_online(
     wrappers: Sequence[dict[str, Any]] | None = None,
     n_episodes: int = DEFAULT_EPISODES,
     seed: int = DEFAULT_SEED,
-    mode: str = "window",
+    mode: str | None = None,
     n_envs: int = 100,
     window: int | None = None,
     progress: bool = False,
@@ -72,7 +72,8 @@ def evaluate_online(
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
-    check_choice("mode", mode, MODES)
+    if mode is not None:  # None: as the policy was trained
+        check_choice("mode", mode, MODES)
     n_episodes = check_positive_int("n_episodes", n_episodes)
     n_envs = check_positive_int("n_envs", n_envs)
     spec = validate_wrappers(wrappers)

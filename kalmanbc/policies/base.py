@@ -216,6 +216,45 @@ class Policy(nn.Module):
         """Logits (B, A) for the next observation of each episode; O(1) per step."""
         raise NotImplementedError
 
+    def forward_sequence(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Stream T steps at once: ``(logits (B, T, A), state after step T)``, differentiable.
+
+        ``obs (B, T, d)``, ``prev_action (B, T)`` (with a control input), ``state`` a streaming
+        state (default: B fresh episodes). Equal to ``T`` calls of :meth:`step` from ``state``;
+        the trainer detaches the returned state between chunks (truncated backpropagation through
+        time). This default runs :meth:`step` in a loop; recurrent policies override it with one
+        call over the sequence. It leaves the policy's own streaming state untouched.
+        """
+        B, T = self._check_sequence(obs, prev_action)
+        saved = self._state
+        try:
+            if state is None:
+                self.reset(B)
+            else:
+                self._state = dict(state)
+            out = [
+                self.step(obs[:, j], None if prev_action is None else prev_action[:, j])
+                for j in range(T)
+            ]
+            new_state = dict(self._state)  # type: ignore[arg-type]
+        finally:
+            self._state = saved
+        return torch.stack(out, 1), new_state
+
+    def _check_sequence(self, obs: Tensor, prev_action: Tensor | None) -> tuple[int, int]:
+        """Check a sequence batch (the window contract with every step real); return (B, T)."""
+        if not isinstance(obs, Tensor) or obs.dim() != 3:
+            got = tuple(obs.shape) if isinstance(obs, Tensor) else type(obs).__name__
+            raise ValueError(f"obs: expected a tensor shaped (B, T, {self.obs_dim}), got {got}")
+        B, T = obs.shape[:2]
+        self.check_window(obs, torch.ones(B, T, dtype=torch.bool, device=obs.device), prev_action)
+        return B, T
+
     # ------------------------------------------------------------------ files
     def save(self, path: str | os.PathLike[str], metadata: dict[str, Any] | None = None) -> None:
         """Write the policy (kind, hyperparameters, weights, library version) atomically.

@@ -35,6 +35,13 @@ from kalmanbc.policies.base import Policy
 MODES = ("window", "stream")
 
 
+def default_mode(policy: Policy) -> str:
+    """The mode a policy was trained for: ``"stream"`` after training on whole episodes
+    (``policy.metadata["deployment"]``), else ``"window"``."""
+    mode = policy.metadata.get("deployment", "window")
+    return mode if mode in MODES else "window"
+
+
 class PolicyRunner:
     """Feed observations one environment step at a time; get logits or greedy actions.
 
@@ -51,9 +58,11 @@ class PolicyRunner:
     :meth:`logits` pass it themselves. Everything runs under ``torch.inference_mode``.
     """
 
-    def __init__(self, policy: Policy, mode: str = "window", window: int | None = None) -> None:
+    def __init__(self, policy: Policy, mode: str | None = None, window: int | None = None) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
+        if mode is None:  # deploy as trained (training records it in the policy's metadata)
+            mode = default_mode(policy)
         check_choice("mode", mode, MODES)
         self.policy = policy
         self.mode = mode
@@ -157,9 +166,10 @@ class RunnerPolicy:
     uses_state = False
 
     def __init__(
-        self, policy: Policy, n_envs: int, mode: str = "window", window: int | None = None
+        self, policy: Policy, n_envs: int, mode: str | None = None, window: int | None = None
     ) -> None:
-        check_choice("mode", mode, MODES)
+        if mode is not None:
+            check_choice("mode", mode, MODES)
         self.n_envs = check_positive_int("n_envs", n_envs)
         policy.eval()
         self.runner = PolicyRunner(policy, mode=mode, window=window)

@@ -320,7 +320,8 @@ class DKFPolicy(Policy):
                 parts.append(x)
             elif name == "logvar":
                 assert P is not None
-                parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)))
+                # A covariance shared by the batch broadcasts against the batched means.
+                parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)).expand(x.shape))
             elif name == "prediction":  # one-step prediction F x
                 parts.append(x @ self.F.mT)
             else:  # the current observation z_L
@@ -360,6 +361,78 @@ class DKFPolicy(Policy):
         P = torch.where(real[..., None, None], P, self.P0())
         ll = torch.where(real, run.log_likelihoods.gather(1, jj), x.new_zeros(()))
         return DKFWindow(x, P, ll, x[:, -1], P[:, -1])
+
+    def forward_sequence(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """Filter T steps of B episodes at once: ``(logits (B, T, A), state after step T)``.
+
+        The same predict/update per step as :meth:`step`, from ``state`` (default: the prior
+        (x_0, P_0) of B fresh episodes), as one call of the torch filter. In the autonomous mode,
+        with every episode at the same step k₀ (always so when training on whole episodes),
+        Q(t_k), R(t_k) for k = k₀..k₀+T-1 and the covariance recursion are shared by the batch,
+        so only the means are batched. The ODE trajectory is integrated from t = 0 each call, so
+        the gradient reaches the ODE through every step even when the filter state is detached
+        between chunks. Otherwise (innovation-driven mode, or desynchronised episodes) this is
+        :meth:`step` in a loop.
+        """
+        B, T = self._check_sequence(obs, prev_action)
+        if state is None:
+            x, P, k0 = self.x0.expand(B, self.n), self.P0(), 0
+        else:
+            k = state["steps"]
+            shared = state["P"].stride(0) == 0 and bool((k == k[0]).all())
+            if not shared or self.ode.mode != "autonomous":
+                return super().forward_sequence(obs, prev_action, state)
+            x, P, k0 = state["x"], state["P"][0], int(k[0])
+        if self.ode.mode != "autonomous":
+            return super().forward_sequence(obs, prev_action, state)
+        z = obs.to(self._dtype())
+        res = self._filter_from(z, prev_action, x, P, k0)
+        P_all = res.P if "logvar" in self.head_inputs else None
+        logits = self._head(res.x, P_all, z)
+        P_last = torch.broadcast_to(res.P, (B, T, self.n, self.n))[0, -1]
+        new_state = {
+            "x": res.x[:, -1],
+            "P": P_last.expand(B, self.n, self.n),
+            "steps": torch.full((B,), k0 + T, dtype=torch.long, device=z.device),
+        }
+        return logits, new_state
+
+    def filter_sequence(self, obs: Tensor, prev_action: Tensor | None = None) -> DKFWindow:
+        """The filtered means ``x (B, T, n)``, covariances ``P (B, T, n, n)`` (a broadcast view:
+        shared by the batch in the autonomous mode) and log-likelihoods ``(B, T)`` of B whole
+        episodes from their first step (the states :meth:`forward_sequence` acts on)."""
+        B, T = self._check_sequence(obs, prev_action)
+        if self.ode.mode != "autonomous":
+            raise ValueError(
+                f"filter_sequence: implemented for mode='autonomous', got {self.ode.mode!r}"
+            )
+        res = self._filter_from(obs.to(self._dtype()), prev_action, self.x0, self.P0(), 0)
+        P = torch.broadcast_to(res.P, (B, T, self.n, self.n))
+        return DKFWindow(res.x, P, res.log_likelihoods, res.x[:, -1], P[:, -1])
+
+    def _filter_from(
+        self, z: Tensor, prev_action: Tensor | None, x: Tensor, P: Tensor, k0: int
+    ) -> Any:
+        """Autonomous mode: filter z (B, T, m) from (x, P) shared at in-episode step k0."""
+        T = z.shape[1]
+        Q, R = self._covariance_grid(k0 + T)
+        return torchkf.kalman_filter(
+            z,
+            self.F,
+            self.H,
+            Q[k0 : k0 + T],
+            R[k0 : k0 + T],
+            x,
+            P,
+            B=self.B,
+            us=self._controls(prev_action),
+            validate=False,
+        )
 
     # ------------------------------------------------------------------ streaming
     def initial_state(self, batch_size: int) -> dict[str, Tensor]:

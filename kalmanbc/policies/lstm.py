@@ -59,10 +59,14 @@ class LSTMPolicy(Policy):
 
     def forward(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Logits (B, A) from obs (B, L, d) and mask (B, L) (front padding)."""
+        return self.head(self.encode(obs, mask, prev_action))
+
+    def encode(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """The last hidden state h_L (B, hidden) of each window, which the head reads."""
         obs, mask, _ = self.check_window(obs, mask, prev_action)
         if bool(mask.all()):
             out, _ = self.encoder(obs)
-            return self.head(out[:, -1])
+            return out[:, -1]
         lengths = mask.sum(1)
         packed = pack_padded_sequence(
             shift_real_steps_first(obs, lengths),
@@ -71,13 +75,40 @@ class LSTMPolicy(Policy):
             enforce_sorted=False,
         )
         _, (h_n, _) = self.encoder(packed)  # h_n is returned in the original batch order
-        return self.head(h_n[-1])
+        return h_n[-1]
 
     def initial_state(self, batch_size: int) -> dict[str, Tensor]:
         z = torch.zeros(
             batch_size, self.num_layers, self.hidden, dtype=self._dtype(), device=self._device()
         )
         return {"h": z, "c": z.clone()}
+
+    def forward_sequence(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """T streaming steps in one LSTM call: ``(logits (B, T, A), state after step T)``."""
+        out, new_state = self.encode_sequence(obs, prev_action, state)
+        return self.head(out), new_state
+
+    def encode_sequence(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor]]:
+        """The hidden states ``h_1..h_T (B, T, hidden)`` from ``state`` (default: zeros), and
+        the state after step T."""
+        B, T = self._check_sequence(obs, prev_action)
+        if state is None:
+            state = self.initial_state(B)
+            state["steps"] = torch.zeros(B, dtype=torch.long, device=obs.device)
+        h0 = state["h"].transpose(0, 1).contiguous()
+        c0 = state["c"].transpose(0, 1).contiguous()
+        out, (h, c) = self.encoder(obs.to(self._dtype()), (h0, c0))
+        return out, {"h": h.transpose(0, 1), "c": c.transpose(0, 1), "steps": state["steps"] + T}
 
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         obs = self.check_step(obs, prev_action)

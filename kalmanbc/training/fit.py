@@ -75,6 +75,7 @@ from kalmanbc.core.progress import progress_bar
 CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
 CHECKPOINT_VERSION = 1
 SELECT_METRICS = ("accuracy", "loss")
+UNITS = ("window", "episode")
 
 # The validation figures logged each epoch (from offline_report's "raw" part).
 _VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
@@ -89,6 +90,13 @@ class TrainConfig:
     thesis's rule) or ``"loss"`` (the validation NLL; ties broken by higher accuracy).
     ``grad_clip``: the largest ℓ2 norm of the whole gradient (``None``: no clipping).
     ``checkpoint_every``: also checkpoint after every this many batches (0: at epoch ends only).
+    ``unit``: what a training item is: ``"window"`` (the last L steps before each decision,
+    filtered from the prior: :class:`~kalmanbc.data.WindowDataset`) or ``"episode"`` (whole
+    episodes from their first step, a loss at every step, for policies deployed as recursive
+    filters: :class:`~kalmanbc.data.EpisodeDataset`); ``batch_size`` counts items.
+    ``tbptt``: with episodes, the chunk length of truncated backpropagation through time (one
+    optimizer step per chunk, the recurrent state carried, detached, into the next chunk);
+    ``None``: one step per batch through whole episodes.
     """
 
     lr: float = 1e-3
@@ -100,6 +108,8 @@ class TrainConfig:
     seed: int = 0
     checkpoint_every: int = 200
     eval_batch_size: int = 4096
+    unit: str = "window"
+    tbptt: int | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -114,6 +124,8 @@ class TrainConfig:
             raise ValueError(f"grad_clip must be None or a number > 0, got {self.grad_clip!r}")
         check_nonnegative_int("seed", self.seed)
         check_nonnegative_int("checkpoint_every", self.checkpoint_every)
+        check_choice("unit", self.unit, UNITS)
+        check_optional_positive_int("tbptt", self.tbptt)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
@@ -215,11 +227,13 @@ def _check_windows(
             f"{name}: mask must be bool of shape {tuple(obs.shape[1:2])}, got "
             f"{tuple(mask.shape[1:])} {mask.dtype}"
         )
-    if action.shape != (1,) or action.dtype != torch.int64:
+    if action.shape not in ((1,), tuple(mask.shape)) or action.dtype != torch.int64:
         raise ValueError(
-            f"{name}: action must be an int64 scalar per window, got "
-            f"{tuple(action.shape[1:])} {action.dtype}"
+            f"{name}: action must be an int64 scalar per window (or one per step of an "
+            f"episode), got {tuple(action.shape[1:])} {action.dtype}"
         )
+    if action.dim() == 2:  # whole episodes: lengths differ, only the feature size must agree
+        return (-1, int(obs.shape[-1]))
     if obs_shape is not None and tuple(obs.shape[1:]) != obs_shape:
         raise ValueError(
             f"{name}: windows of shape {tuple(obs.shape[1:])} do not match the "
@@ -240,14 +254,33 @@ def predict(
     policy.eval()
     try:
         logits, labels = [], []
-        for start in range(0, len(windows), batch_size):
-            idx = torch.arange(start, min(start + batch_size, len(windows)))
+        episodes = _is_episodes(windows)
+        # An item of an episode dataset holds up to hundreds of decisions.
+        step = max(1, batch_size // 64) if episodes else batch_size
+        for start in range(0, len(windows), step):
+            idx = torch.arange(start, min(start + step, len(windows)))
             obs, mask, action, prev_action = _fetch(windows, idx)
-            logits.append(_logits(policy, obs, mask, prev_action).float())
-            labels.append(action)
+            if episodes:
+                z, _ = policy.forward_sequence(obs, prev_action)
+                logits.append(z[mask].float())
+                labels.append(action[mask])
+            else:
+                logits.append(_logits(policy, obs, mask, prev_action).float())
+                labels.append(action)
     finally:
         policy.train(was_training)
     return torch.cat(logits), torch.cat(labels)
+
+
+def _is_episodes(items: Dataset) -> bool:
+    """Whether ``items`` yields whole episodes (a label per step) rather than windows."""
+    return _fetch(items, torch.tensor([0]))[2].dim() == 2
+
+
+def _chunks(T: int, tbptt: int | None) -> list[slice]:
+    """The truncated-backpropagation chunks of T steps (one chunk when ``tbptt`` is None)."""
+    K = T if tbptt is None else tbptt
+    return [slice(s, min(s + K, T)) for s in range(0, T, K)]
 
 
 def _epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
@@ -411,6 +444,7 @@ def fit(
             "wall_s": 0.0,
         }
 
+    episodes = _is_episodes(train_windows)
     n = len(train_windows)
     n_batches = math.ceil(n / cfg.batch_size)
     t_session = time.perf_counter()
@@ -453,23 +487,37 @@ def fit(
         for b in range(state["batch"], n_batches):
             idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
             obs, mask, action, prev_action = _fetch(train_windows, idx)
-            logits = _logits(policy, obs, mask, prev_action)
-            loss = F.cross_entropy(logits, action)
-            if not torch.isfinite(loss):
-                raise RuntimeError(
-                    f"training diverged: loss {loss.item()} at epoch {epoch}, batch {b}; try a "
-                    f"lower lr than {cfg.lr} (the last checkpoint is in {run_dir})"
-                )
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
-            grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
-            optimizer.step()
-            bsz = len(action)
-            run["loss_sum"] += loss.item() * bsz
-            run["correct"] += int((logits.argmax(1) == action).sum())
-            run["count"] += bsz
-            run["grad_norm_sum"] += float(grad_norm)
+            # A window batch is one optimizer step; an episode batch one per TBPTT chunk, the
+            # recurrent state carried (detached) from chunk to chunk.
+            seq_state = None
+            for piece in _chunks(obs.shape[1], cfg.tbptt) if episodes else [None]:
+                if piece is None:
+                    logits, labels = _logits(policy, obs, mask, prev_action), action
+                else:
+                    real = mask[:, piece]
+                    if not bool(real.any()):
+                        break  # every episode of the batch has ended
+                    pa = None if prev_action is None else prev_action[:, piece]
+                    z, seq_state = policy.forward_sequence(obs[:, piece], pa, seq_state)
+                    seq_state = {k: v.detach() for k, v in seq_state.items()}
+                    logits, labels = z[real], action[:, piece][real]
+                loss = F.cross_entropy(logits, labels)
+                if not torch.isfinite(loss):
+                    raise RuntimeError(
+                        f"training diverged: loss {loss.item()} at epoch {epoch}, batch {b}; try "
+                        f"a lower lr than {cfg.lr} (the last checkpoint is in {run_dir})"
+                    )
+                optimizer.zero_grad(set_to_none=True)
+                loss.backward()
+                max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
+                grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+                optimizer.step()
+                bsz = len(labels)
+                run["loss_sum"] += loss.item() * bsz
+                run["correct"] += int((logits.argmax(1) == labels).sum())
+                run["count"] += bsz
+                run["grad_norm_sum"] += float(grad_norm)
+                run["updates"] = run.get("updates", 0) + 1
             batches_bar.update(1)
             batches_bar.set_postfix(loss=f"{run['loss_sum'] / run['count']:.4f}", refresh=False)
             if cfg.checkpoint_every and (b + 1) % cfg.checkpoint_every == 0 and b + 1 < n_batches:
@@ -482,7 +530,7 @@ def fit(
             "epoch": epoch,
             "train_loss": run["loss_sum"] / run["count"],
             "train_accuracy": run["correct"] / run["count"],
-            "grad_norm_mean": run["grad_norm_sum"] / n_batches,
+            "grad_norm_mean": run["grad_norm_sum"] / max(1, run.get("updates", n_batches)),
             "val_loss": val["nll"],
             "val_accuracy": val["accuracy"],
             **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},

@@ -21,7 +21,7 @@ from kalmanbc.core.checks import check_choice
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
 # "seq_len" (the window length L, the policy's context_length) for each policy.
 from kalmanbc.core.registry import HIDDEN_ARG, POLICY_NAMES, SEQ_LEN_ARG
-from kalmanbc.data import WindowDataset, load_dataset, split_episodes
+from kalmanbc.data import EpisodeDataset, WindowDataset, load_dataset, split_episodes
 from kalmanbc.policies import make_policy
 from kalmanbc.training.fit import FitResult, TrainConfig, fit
 
@@ -120,8 +120,12 @@ def train_bc(
     train_eps, val_eps = split_episodes(ds, val_fraction, split_seed)
     # Policies with a control input (the DKF with control=True) also see the previous actions.
     control = bool(getattr(model, "uses_prev_action", False))
-    train_windows = WindowDataset(ds, length, episodes=train_eps, prev_action=control)
-    val_windows = WindowDataset(ds, length, episodes=val_eps, prev_action=control)
+    if train.unit == "episode":
+        train_windows: Any = EpisodeDataset(ds, train_eps, prev_action=control)
+        val_windows: Any = EpisodeDataset(ds, val_eps, prev_action=control)
+    else:
+        train_windows = WindowDataset(ds, length, episodes=train_eps, prev_action=control)
+        val_windows = WindowDataset(ds, length, episodes=val_eps, prev_action=control)
     metadata = {
         "dataset": str(path),
         "dataset_sha256": file_sha256(path),
@@ -142,6 +146,8 @@ def train_bc(
         "dataset": str(path),
         "dataset_sha256": metadata["dataset_sha256"],
         "env_id": metadata["env_id"],
+        # Deploy as trained: a policy trained on whole episodes runs as a recursive filter.
+        "deployment": "stream" if train.unit == "episode" else "window",
     }
     return fit(
         model,

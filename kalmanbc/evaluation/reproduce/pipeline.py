@@ -117,7 +117,10 @@ def _evaluate_task(spec: Mapping[str, Any]) -> dict[str, Any]:
     data = json.loads((run_dir / "config.json").read_text())["data"]
     train_ds = load_dataset(spec["train_dataset"])
     test_ds = load_dataset(spec["test_dataset"])
-    offline = evaluate_offline(policy, test_ds, train_ds, data["val_episode_ids"])
+    # Offline as deployed: in the first online mode.
+    offline = evaluate_offline(
+        policy, test_ds, train_ds, data["val_episode_ids"], mode=spec["online_modes"][0]
+    )
     t_off = time.perf_counter() - t0
     online = {}
     for mode in spec["online_modes"]:
