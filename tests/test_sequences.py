@@ -237,3 +237,38 @@ def test_policy_decisions_lstm_latent_is_its_hidden_state() -> None:
         head = policy.head(torch.from_numpy(d.latent)).detach().numpy()
         np.testing.assert_allclose(head, d.logits, rtol=1e-5, atol=1e-6)
         assert d.uncertainty == {}
+
+
+def test_dkf_identification_term_is_its_negative_log_likelihood() -> None:
+    kwargs = {"latent_dim": 3, "window": 4, "dt": 0.02, "control": True, "nll_weight": 0.5}
+    policy = make_policy("dkf", 3, 2, **kwargs).double()
+    g = torch.Generator().manual_seed(2)
+    obs = torch.randn(2, 7, 3, generator=g, dtype=torch.float64)
+    prev = torch.randint(-1, 2, (2, 7), generator=g)
+    logits, _, aux = policy.forward_sequence_aux(obs, prev)
+    w = policy.filter_sequence(obs, prev)
+    assert aux is not None
+    torch.testing.assert_close(aux, -0.5 / 3 * w.log_likelihoods)
+    torch.testing.assert_close(logits, policy.forward_sequence(obs, prev)[0])
+    # Without the weight there is no term, and the other policies have none.
+    assert make_policy("dkf", 3, 2, dt=0.02).forward_sequence_aux(obs.float())[2] is None
+    assert make_policy("lstm", 3, 2).forward_sequence_aux(obs.float())[2] is None
+    with pytest.raises(ValueError, match="nll_weight"):
+        make_policy("dkf", 3, 2, dt=0.02, nll_weight=-1.0)
+    with pytest.raises(ValueError, match="nll_weight: needs mode='autonomous'"):
+        make_policy("dkf", 3, 2, dt=0.02, nll_weight=1.0, mode="innovation")
+
+
+def test_identification_term_changes_training_and_improves_the_likelihood(tmp_path: Path) -> None:
+    ds = _dataset(16)
+    tr, va = EpisodeDataset(ds, range(12)), EpisodeDataset(ds, range(12, 16))
+    cfg = TrainConfig(lr=3e-2, batch_size=4, epochs=2, patience=None, unit="episode")
+    lls = {}
+    for weight in (0.0, 1.0):
+        policy = make_policy("dkf", 3, 2, **DKF_ARGS, nll_weight=weight)
+        fit(policy, tr, va, cfg, tmp_path / str(weight), progress=False)
+        obs = va.get_batch(np.arange(len(va)))[0]
+        mask = va.get_batch(np.arange(len(va)))[1]
+        with torch.no_grad():
+            lls[weight] = float(policy.filter_sequence(obs).log_likelihoods[mask].mean())
+    assert lls[1.0] > lls[0.0]

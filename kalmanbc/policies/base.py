@@ -246,6 +246,16 @@ class Policy(nn.Module):
             self._state = saved
         return torch.stack(out, 1), new_state
 
+    def forward_sequence_aux(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
+        """:meth:`forward_sequence` and a per-step auxiliary training loss ``(B, T)`` that the
+        trainer adds to the cross-entropy at real steps (None: none, this default)."""
+        return (*self.forward_sequence(obs, prev_action, state), None)
+
     def _check_sequence(self, obs: Tensor, prev_action: Tensor | None) -> tuple[int, int]:
         """Check a sequence batch (the window contract with every step real); return (B, T)."""
         if not isinstance(obs, Tensor) or obs.dim() != 3:

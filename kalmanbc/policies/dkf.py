@@ -94,6 +94,10 @@ class DKFPolicy(Policy):
         head_hidden: 0 for the linear head W [...] + b; h > 0 for one hidden layer of h ReLU
             units, W₂ ReLU(W₁ [...] + b₁) + b₂ (a non-linear policy of the filtered state).
         f_init_scale: s in F = (1 - s) I + s G / √n, G ~ N(0, 1)ⁿˣⁿ, at initialisation.
+        nll_weight: λ ≥ 0. Training on whole episodes adds λ · (−log N(z_k; H x⁻_k, S_k)) / m
+            at every step to the behavioural-cloning loss: the filter's own negative
+            log-likelihood of the observations, which ties the latent to the observed dynamics
+            (system identification) instead of leaving it any linear recurrent feature.
         seed: seed of the initialisation.
     """
 
@@ -127,6 +131,7 @@ class DKFPolicy(Policy):
         head_inputs: Sequence[str] = ("mean",),
         head_hidden: int = 0,
         f_init_scale: float = 0.01,
+        nll_weight: float = 0.0,
         seed: int = 0,
     ) -> None:
         if dt is None or not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
@@ -149,6 +154,10 @@ class DKFPolicy(Policy):
             raise ValueError(f"head_hidden: expected an int >= 0, got {head_hidden!r}")
         if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
             raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
+        if not isinstance(nll_weight, (int, float)) or not 0 <= nll_weight < float("inf"):
+            raise ValueError(f"nll_weight: expected a finite number >= 0, got {nll_weight!r}")
+        if nll_weight > 0 and mode != "autonomous":
+            raise ValueError(f"nll_weight: needs mode='autonomous', got mode={mode!r}")
         ode_args: dict[str, Any] = dict(
             mode=mode,
             diagonal=diagonal,
@@ -180,6 +189,7 @@ class DKFPolicy(Policy):
             head_inputs=head_inputs,
             head_hidden=head_hidden,
             f_init_scale=f_init_scale,
+            nll_weight=float(nll_weight),
             seed=seed,
             **{k: v for k, v in ode_args.items() if k not in ("hidden", "depth", "activation")},
         )
@@ -191,6 +201,7 @@ class DKFPolicy(Policy):
         self.uses_prev_action = self.control
         self.head_inputs = tuple(head_inputs)
         self.min_eigenvalue = float(min_eigenvalue)
+        self.nll_weight = float(nll_weight)
         if not (isinstance(p0_init, (int, float)) and p0_init > min_eigenvalue):
             raise ValueError(
                 f"p0_init: expected a number > min_eigenvalue={min_eigenvalue}, got {p0_init!r}"
@@ -379,6 +390,18 @@ class DKFPolicy(Policy):
         between chunks. Otherwise (innovation-driven mode, or desynchronised episodes) this is
         :meth:`step` in a loop.
         """
+        logits, new_state, _ = self.forward_sequence_aux(obs, prev_action, state)
+        return logits, new_state
+
+    def forward_sequence_aux(
+        self,
+        obs: Tensor,
+        prev_action: Tensor | None = None,
+        state: dict[str, Tensor] | None = None,
+    ) -> tuple[Tensor, dict[str, Tensor], Tensor | None]:
+        """:meth:`forward_sequence` and the identification term of training (B, T):
+        ``nll_weight · (−log N(z_k; H x⁻_k, S_k)) / m``, the filter's own negative
+        log-likelihood of each observation per dimension (None when ``nll_weight`` is 0)."""
         B, T = self._check_sequence(obs, prev_action)
         if state is None:
             x, P, k0 = self.x0.expand(B, self.n), self.P0(), 0
@@ -386,10 +409,10 @@ class DKFPolicy(Policy):
             k = state["steps"]
             shared = state["P"].stride(0) == 0 and bool((k == k[0]).all())
             if not shared or self.ode.mode != "autonomous":
-                return super().forward_sequence(obs, prev_action, state)
+                return (*super().forward_sequence(obs, prev_action, state), None)
             x, P, k0 = state["x"], state["P"][0], int(k[0])
         if self.ode.mode != "autonomous":
-            return super().forward_sequence(obs, prev_action, state)
+            return (*super().forward_sequence(obs, prev_action, state), None)
         z = obs.to(self._dtype())
         res = self._filter_from(z, prev_action, x, P, k0)
         P_all = res.P if "logvar" in self.head_inputs else None
@@ -400,7 +423,10 @@ class DKFPolicy(Policy):
             "P": P_last.expand(B, self.n, self.n),
             "steps": torch.full((B,), k0 + T, dtype=torch.long, device=z.device),
         }
-        return logits, new_state
+        aux = None
+        if self.nll_weight > 0:
+            aux = -self.nll_weight / self.m * res.log_likelihoods
+        return logits, new_state, aux
 
     def filter_sequence(self, obs: Tensor, prev_action: Tensor | None = None) -> DKFWindow:
         """The filtered means ``x (B, T, n)``, covariances ``P (B, T, n, n)`` (a broadcast view:

@@ -498,10 +498,15 @@ def fit(
                     if not bool(real.any()):
                         break  # every episode of the batch has ended
                     pa = None if prev_action is None else prev_action[:, piece]
-                    z, seq_state = policy.forward_sequence(obs[:, piece], pa, seq_state)
+                    z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
                     seq_state = {k: v.detach() for k, v in seq_state.items()}
                     logits, labels = z[real], action[:, piece][real]
-                loss = F.cross_entropy(logits, labels)
+                ce = F.cross_entropy(logits, labels)
+                loss = ce
+                if piece is not None and aux is not None:
+                    # The policy's own per-step term (the DKF's observation likelihood); the
+                    # logged train_loss stays the cross-entropy.
+                    loss = ce + aux[real].mean()
                 if not torch.isfinite(loss):
                     raise RuntimeError(
                         f"training diverged: loss {loss.item()} at epoch {epoch}, batch {b}; try "
@@ -513,7 +518,7 @@ def fit(
                 grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
                 optimizer.step()
                 bsz = len(labels)
-                run["loss_sum"] += loss.item() * bsz
+                run["loss_sum"] += ce.item() * bsz
                 run["correct"] += int((logits.argmax(1) == labels).sum())
                 run["count"] += bsz
                 run["grad_norm_sum"] += float(grad_norm)
