@@ -368,27 +368,32 @@ def plot_reliability_diagram(
     for ax, (name, b) in zip(axes, bins.items(), strict=True):
         width = np.diff(b.edges)
         full = b.count > 0
+        left, acc, conf = b.edges[:-1][full], b.accuracy[full], b.confidence[full]
+        # Three stacked parts that never overlap, so every colour on the plot is in the legend:
+        # accuracy up to min(acc, conf), then the gap to the confidence above it (over-confident
+        # bins) or the rest of the accuracy above the confidence (under-confident bins).
+        low = np.minimum(acc, conf)
+        bars = {"edgecolor": "black", "linewidth": 0.5, "align": "edge"}
+        ax.bar(left, low, width=width[full], color="tab:blue", label="accuracy", **bars)
         ax.bar(
-            b.edges[:-1][full],
-            b.accuracy[full],
+            left,
+            np.maximum(acc - conf, 0.0),
+            bottom=low,
             width=width[full],
-            align="edge",
-            color="tab:blue",
-            edgecolor="black",
-            linewidth=0.5,
-            label="accuracy",
+            color="tab:green",
+            label="accuracy above confidence",
+            **bars,
         )
-        gap = b.confidence[full] - b.accuracy[full]
         ax.bar(
-            b.edges[:-1][full],
-            gap,
-            bottom=b.accuracy[full],
+            left,
+            np.maximum(conf - acc, 0.0),
+            bottom=low,
             width=width[full],
-            align="edge",
             color="tab:red",
-            alpha=0.35,
-            edgecolor="tab:red",
-            label="gap to confidence",
+            alpha=0.45,
+            hatch="//",
+            label="confidence above accuracy",
+            **bars,
         )
         ax.plot([0, 1], [0, 1], "k--", linewidth=1, label="perfect calibration")
         share = b.count / b.count.sum()
@@ -407,7 +412,7 @@ def plot_reliability_diagram(
             ylabel="accuracy",
             title=f"{name}: ECE {b.ece:.4f} (n = {int(b.count.sum())})",
         )
-        ax.legend(loc="upper left", fontsize=7)
+        ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
     if title:
         fig.suptitle(title)
     buf = io.BytesIO()

@@ -50,6 +50,8 @@ def _save_png(fig: Any, path: Path) -> None:
 def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[str]]:
     """Per setting: reliability diagrams (one per model, raw and scaled, pooled over trials),
     learning curves and return distributions. Returns the file names by kind."""
+    from matplotlib.ticker import MaxNLocator
+
     names: dict[str, list[str]] = {"reliability": [], "learning_curves": [], "returns": []}
     for s, sres in results["settings"].items():
         models = sres["models"]
@@ -70,36 +72,50 @@ def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[st
         for m, mres in models.items():
             curves = mres["training"]["curves"]
             for key, ax in zip(("val_accuracy", "val_loss"), axes, strict=True):
-                for i, c in enumerate(curves):
-                    ax.plot(
-                        c["epoch"],
-                        c[key],
-                        color=_COLORS[m],
-                        alpha=0.25,
-                        linewidth=0.8,
-                        label=MODEL_NAMES[m] if i == 0 else None,
-                    )
+                for c in curves:
+                    ax.plot(c["epoch"], c[key], color=_COLORS[m], alpha=0.25, linewidth=0.8)
                 n = min(len(c["epoch"]) for c in curves)
                 mean = np.mean([c[key][:n] for c in curves], axis=0)
-                ax.plot(range(n), mean, color=_COLORS[m], linewidth=2)
+                # The legend shows the thick mean line, not a hairline of one trial; markers
+                # keep a one-epoch curve visible.
+                ax.plot(range(n), mean, color=_COLORS[m], linewidth=2, marker="o",
+                        markersize=3, label=MODEL_NAMES[m])  # fmt: skip
+        n_epochs = max(
+            len(c["epoch"]) for mres in models.values() for c in mres["training"]["curves"]
+        )
         axes[0].set(xlabel="epoch", ylabel="validation accuracy", title=sres["title"])
         axes[1].set(xlabel="epoch", ylabel="validation NLL", title="thin: trials, thick: mean")
-        axes[0].legend(fontsize=8)
+        for ax in axes:
+            # epochs are whole numbers: integer ticks only
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+            ax.set_xlim(-0.5, max(n_epochs - 0.5, 0.5))
+            ax.legend(fontsize=9, framealpha=0.9)
         path = plot_dir / f"learning_curves_{s}.png"
         _save_png(fig, path)
         names["learning_curves"].append(path.name)
-        # return distributions: per-episode returns of every trial pooled
+        # return distributions: per-episode returns of every trial pooled; the same bins and
+        # axes for every model, so the panels compare at a glance
         fig, axes = _figure(len(models), width=3.6)
+        pooled = {
+            m: np.concatenate(
+                [np.asarray(r) for r in mres["online"][mres["primary_mode"]]["_returns"]]
+            )
+            for m, mres in models.items()
+        }
+        edges = np.histogram_bin_edges(np.concatenate(list(pooled.values())), bins=40)
         for ax, (m, mres) in zip(axes, models.items(), strict=True):
             on = mres["online"][mres["primary_mode"]]
-            returns = np.concatenate([np.asarray(r) for r in on["_returns"]])
-            ax.hist(returns, bins=40, color=_COLORS[m], alpha=0.8)
+            ax.hist(pooled[m], bins=edges, color=_COLORS[m], alpha=0.8)
             pe = on["per_episode"]
             ax.set(
                 xlabel="episode return",
                 ylabel="episodes (all trials)",
                 title=f"{MODEL_NAMES[m]}: {pe['mean']:.1f} ± {pe['se']:.2f}",
+                xlim=(edges[0], edges[-1]),
             )
+        top = max(ax.get_ylim()[1] for ax in axes)
+        for ax in axes:
+            ax.set_ylim(0, top)
         fig.suptitle(f"{sres['title']}: online returns ({mres['primary_mode']} mode)")
         path = plot_dir / f"returns_{s}.png"
         _save_png(fig, path)
