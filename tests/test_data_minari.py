@@ -1,14 +1,14 @@
-"""Minari export and import (only when the optional 'minari' extra is installed)."""
+"""Minari export and import (the optional 'minari' extra; part of the [test] extra)."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+# minari[hdf5] is in the [test] extra: where it is missing these tests fail rather than skip.
+import h5py  # noqa: F401
+import minari  # noqa: F401
 import numpy as np
 import pytest
-
-pytest.importorskip("minari")
-pytest.importorskip("h5py")
 
 from kalmanbc.cli import main
 from kalmanbc.data.collect import collect

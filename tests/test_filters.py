@@ -191,11 +191,10 @@ def test_torch_compile_traces_the_filter():
     torch.testing.assert_close(compiled(*args), ll(*args))
 
 
-@pytest.mark.skipif(not torch.cuda.is_available(), reason="no CUDA device")
-def test_cuda_matches_cpu():
+def test_cuda_matches_cpu(cuda):
     F, H, Q, R, x0, P0, zs = _system()
     cpu = torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0))
-    gpu = torchkf.kalman_filter(*[a.cuda() for a in _t(zs, F, H, Q, R, x0, P0)])
+    gpu = torchkf.kalman_filter(*[a.to(cuda) for a in _t(zs, F, H, Q, R, x0, P0)])
     torch.testing.assert_close(gpu.x.cpu(), cpu.x, rtol=1e-10, atol=1e-10)
 
 

@@ -25,7 +25,8 @@ def _square(spec: dict[str, Any]) -> int:
 @pytest.fixture(scope="module")
 def ray_instance() -> Iterator[Any]:
     """One local Ray instance (2 CPUs, no dashboard) for the module's tests."""
-    ray = pytest.importorskip("ray")
+    import ray  # in the [test] extra: where it is missing these tests fail rather than skip
+
     # The workers import this module's task function by name: put tests/ on their path.
     here = str(Path(__file__).resolve().parent)
     ray.init(
@@ -120,3 +121,28 @@ def test_a_failed_configuration_is_recorded_the_rest_go_on_and_a_rerun_retries_i
     assert set(state["trials"]) == {"lr0.01_h2_L2", "lr0.01_h4_L2"} and state["failed"] == {}
     # the configuration scored before was not trained again
     assert (out / "trials" / "lr0.01_h4_L2" / "result.json").stat().st_mtime_ns == stamp
+
+
+def test_reproduce_on_ray_matches_the_process_backend_and_resumes(
+    ray_instance: Any, tmp_path: Path
+) -> None:
+    tiny = ["--settings", "cartpole-v0", "--models", "ff,lstm", "--trials", "2",
+            "--train-episodes", "4", "--test-episodes", "2", "--online-episodes", "3",
+            "--epochs", "1", "--quiet"]  # fmt: skip
+    assert main(["reproduce", "--out", str(tmp_path / "p"), "--workers", "1", *tiny]) == 0
+    out = tmp_path / "r"
+    assert main(["reproduce", "--out", str(out), "--backend", "ray", "--workers", "2", *tiny]) == 0
+    runs = sorted((tmp_path / "p" / "runs").rglob("eval.json"))
+    assert len(runs) == 4
+    for p_eval in runs:
+        rel = p_eval.relative_to(tmp_path / "p")
+        a, b = json.loads(p_eval.read_text()), json.loads((out / rel).read_text())
+        assert a["offline"]["raw"] == b["offline"]["raw"], rel  # the same trainings
+        assert a["online"]["window"]["returns"] == b["online"]["window"]["returns"], rel
+    timings = json.loads((out / "timings.json").read_text())
+    assert timings[-1]["backend"] == "ray"
+    # resumable like the process backend: only the missing evaluation runs again
+    (out / "runs" / "cartpole-v0" / "lstm" / "trial1" / "eval.json").unlink()
+    assert main(["reproduce", "--out", str(out), "--backend", "ray", "--workers", "2", *tiny]) == 0
+    last = json.loads((out / "timings.json").read_text())[-1]["stages"]
+    assert [last[s]["tasks_run"] for s in ("collect", "train", "evaluate")] == [0, 0, 1]
