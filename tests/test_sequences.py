@@ -272,3 +272,24 @@ def test_identification_term_changes_training_and_improves_the_likelihood(tmp_pa
         with torch.no_grad():
             lls[weight] = float(policy.filter_sequence(obs).log_likelihoods[mask].mean())
     assert lls[1.0] > lls[0.0]
+
+
+def test_dkf_defaults_are_derived_from_the_dataset(tmp_path: Path) -> None:
+    from kalmanbc.training.run import build_policy, dataset_defaults
+
+    ds = _dataset(12)  # obs_dim 3, episodes of 5-30 steps, dt 0.02
+    rule = dataset_defaults("dkf", ds)
+    median = int(np.median(ds.episode_lengths))
+    assert rule["dt"] == 0.02 and rule["latent_dim"] == 12 and rule["control"] is True
+    assert rule["window"] == min(16, max(2, median // 4))
+    assert dataset_defaults("lstm", ds) == {} and dataset_defaults("ff", ds) == {}
+    policy = build_policy("dkf", ds, {})
+    assert (policy.n, policy.window, policy.uses_prev_action) == (12, rule["window"], True)
+    assert policy.config["head_inputs"] == ["mean", "prediction", "obs"]
+    # What the user gives wins.
+    given = build_policy("dkf", ds, {"latent_dim": 5, "control": False})
+    assert given.n == 5 and not given.uses_prev_action
+    no_dt = _dataset(12)
+    no_dt.metadata = {"env_id": "Synthetic-v0"}
+    with pytest.raises(ValueError, match="no time step dt"):
+        dataset_defaults("dkf", no_dt)

@@ -515,13 +515,17 @@ def test_cli_train_dkf_with_control_input(small_dataset, tmp_path, capsys) -> No
     )
     assert _cli(*argv) == 0
     data = json.loads((run / "config.json").read_text())["data"]
-    # dt from the dataset's metadata; the control input gets prev_action windows.
+    # dt and the other unset arguments from the dataset (training.run.dataset_defaults); the
+    # control input gets prev_action windows.
     assert data["policy_args"] == {
         "latent_dim": 2,
         "window": 3,
         "control": True,
         "seed": 0,
         "dt": 0.02,
+        "head_inputs": ["mean", "prediction", "obs"],
+        "head_hidden": 0,
+        "method": "euler",
     }
     assert "best epoch 0 of 1" in capsys.readouterr().out
 

@@ -16,6 +16,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from kalmanbc.core.checks import check_choice
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
@@ -73,16 +75,53 @@ def file_sha256(path: str | Path) -> str:
     return h.hexdigest()
 
 
+def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
+    """The DKF's hyperparameters derived from a dataset, for environments without a tuned
+    configuration (every other policy: ``{}``). The rule, for observations of dimension d, the
+    dataset's time step dt and median episode length T̃:
+
+    * ``dt`` = ``metadata["dt"]`` (the ODE's physical time grid);
+    * ``latent_dim`` n = clip(4·d, 8, 32): room for positions, velocities and the features a
+      linear model of a non-linear system needs (16 for CartPole, 24 for Acrobot);
+    * ``window`` L = clip(T̃ // 4, 2, 16): the 16 steps of the tuned configurations, shorter
+      only where episodes are short;
+    * ``control=True``: the previous action enters the latent dynamics as B u_k;
+    * a linear head on [x_L, F x_L, z_L] (the filtered state, its one-step prediction and the
+      current observation): a linear feedback of the estimated state, the most robust policy
+      online in the measured settings; calibration is left to the filter-based calibrators;
+    * Euler steps for the Neural ODE (its field starts at zero; higher orders cost more and
+      changed nothing measurable).
+    """
+    if policy != "dkf":
+        return {}
+    if ds.metadata.get("dt") is None:
+        raise ValueError(
+            "the dataset's metadata has no time step dt, which the DKF needs; "
+            "pass it as a policy argument (dt=...)"
+        )
+    median_length = int(np.median(ds.episode_lengths))
+    return {
+        "dt": float(ds.metadata["dt"]),
+        "latent_dim": int(np.clip(4 * ds.obs_dim, 8, 32)),
+        "window": int(np.clip(median_length // 4, 2, 16)),
+        "control": True,
+        "head_inputs": ["mean", "prediction", "obs"],
+        "head_hidden": 0,
+        "method": "euler",
+    }
+
+
 def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
-    """``make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)``; fills the DKF's ``dt`` into
-    ``kwargs`` from the dataset's metadata unless given. Bad arguments raise ValueError."""
-    if policy == "dkf" and "dt" not in kwargs:
-        if ds.metadata.get("dt") is None:
-            raise ValueError(
-                "the dataset's metadata has no time step dt, which the DKF needs; "
-                "pass it as a policy argument (dt=...)"
-            )
-        kwargs["dt"] = float(ds.metadata["dt"])
+    """``make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)``; the arguments not given are
+    filled in ``kwargs`` from the dataset (:func:`dataset_defaults`: the DKF's ``dt``, latent
+    size, window...). Bad arguments raise ValueError."""
+    if policy == "dkf" and "dt" not in kwargs and ds.metadata.get("dt") is None:
+        raise ValueError(
+            "the dataset's metadata has no time step dt, which the DKF needs; "
+            "pass it as a policy argument (dt=...)"
+        )
+    for key, value in dataset_defaults(policy, ds).items():
+        kwargs.setdefault(key, value)
     try:
         return make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)
     except TypeError as exc:  # an unknown keyword: bad input, not a bug
