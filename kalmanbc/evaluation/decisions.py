@@ -48,11 +48,13 @@ class Decisions:
         return int(self.labels.shape[0])
 
 
-def _uncertainty(P: torch.Tensor) -> dict[str, torch.Tensor]:
-    # P (..., n, n) SPD: log det through the Cholesky factor (no determinant of a product).
-    L = torch.linalg.cholesky(P)
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-    return {"logdet_P": logdet, "trace_P": torch.diagonal(P, dim1=-2, dim2=-1).sum(-1)}
+def _uncertainty(P: torch.Tensor, floor: float) -> dict[str, torch.Tensor]:
+    """``log det P`` and ``tr P`` of covariances ``P (..., n, n)``, in float64. The eigenvalues
+    are floored at the model's smallest covariance eigenvalue ε: a float32 filter's P can round to
+    a tiny negative eigenvalue, where a Cholesky factorisation would fail."""
+    P = P.double()
+    lam = torch.linalg.eigvalsh(0.5 * (P + P.mT)).clamp(min=floor)
+    return {"logdet_P": torch.log(lam).sum(-1), "trace_P": torch.diagonal(P, 0, -2, -1).sum(-1)}
 
 
 @torch.no_grad()
@@ -110,7 +112,7 @@ def policy_decisions(
             if h is not None:
                 latent.append(h[real].float())
             if P is not None:
-                for k, v in _uncertainty(P).items():
+                for k, v in _uncertainty(P, float(getattr(policy, "min_eigenvalue", 0.0))).items():
                     unc.setdefault(k, []).append(v[real].double())
     finally:
         policy.train(was_training)
