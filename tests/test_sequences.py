@@ -145,7 +145,13 @@ class CrashAfterBatches:
         return self.inner.get_batch(idx)
 
 
-DKF_ARGS = {"latent_dim": 2, "window": 4, "dt": 0.02, "head_inputs": ["mean", "obs"]}
+DKF_ARGS = {
+    "latent_dim": 2,
+    "window": 4,
+    "dt": 0.02,
+    "head_inputs": ["mean", "obs"],
+    "control": False,
+}
 
 
 def test_fit_on_episodes_learns_and_resumes_exactly(tmp_path: Path) -> None:
