@@ -157,7 +157,7 @@ def test_select_picks_the_position_calibrator_where_position_matters() -> None:
     z, y, t, ep = _episodes_case(0, structured=True)
     sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
     assert sel.criterion == "cv_nll" and sel.n_folds == 5
-    assert list(sel.figures) == ["raw", "temperature", "position"]
+    assert list(sel.figures) == ["raw", "temperature", "position", "isotonic"]
     assert sel.best == "position"
     cv = {k: v["cv_nll"] for k, v in sel.figures.items()}
     assert cv["position"] < cv["temperature"] < cv["raw"]
@@ -238,7 +238,7 @@ def test_argument_errors() -> None:
     with pytest.raises(ValueError, match="temperature: expected a finite number > 0, got -1"):
         cal.TemperatureCalibrator(-1.0)
     with pytest.raises(ValueError, match="calibrator: expected a dict with kind in"):
-        cal.calibrator_from_dict({"kind": "isotonic"})
+        cal.calibrator_from_dict({"kind": "histogram"})
     with pytest.raises(ValueError, match="missing field 'temperature'"):
         cal.calibrator_from_dict({"kind": "temperature"})
     with pytest.raises(ValueError, match=r"episodes: expected shape \(4,\)"):

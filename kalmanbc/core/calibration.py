@@ -5,7 +5,8 @@ decision's features::
 
     z̃_i = z_i / T_i,        p̃_i = softmax(z̃_i)                 logits z (N, A), T (N,)
 
-so it never changes the greedy action argmax_k z_ik, only the confidence. The temperatures:
+so it never changes the greedy action argmax_k z_ik, only the confidence (and so does the one
+calibrator that is not a temperature, ``isotonic``). The temperatures:
 
 ``raw`` (:class:`IdentityCalibrator`)
     T_i = 1.
@@ -27,6 +28,12 @@ so it never changes the greedy action argmax_k z_ik, only the confidence. The te
     mean μ and standard deviation σ, and clipped to the validation split's range of u so that the
     temperature never extrapolates. (a, b) minimise the validation NLL by L-BFGS-B from
     (log T_global, 0), with the analytic gradient (deterministic: no random start).
+
+``isotonic`` (:class:`IsotonicCalibrator`)
+    Not a temperature: the top-1 confidence through a non-decreasing map fitted on validation
+    (isotonic regression of correctness on confidence), the greedy action unchanged. The most
+    flexible candidate, listed last, so the one-standard-error rule below keeps a temperature
+    wherever one suffices.
 
 Features enter as a mapping of name to ``(N,)`` arrays: ``"t"`` (the step in the episode, an
 int ≥ 0) and the uncertainty names. :func:`select_calibrator` fits every calibrator the features
@@ -74,6 +81,7 @@ __all__ = [
     "Calibrator",
     "CalibratorSelection",
     "IdentityCalibrator",
+    "IsotonicCalibrator",
     "PositionCalibrator",
     "TemperatureCalibrator",
     "UncertaintyCalibrator",
@@ -176,6 +184,12 @@ class Calibrator:
         """Mean NLL of the calibrated logits against ``labels`` ``(N,)``."""
         z, y = _check(logits, labels)
         return _scaled_nll(z, y, self.log_temperatures(features, len(y)))
+
+    def nll_terms(
+        self, logits: np.ndarray, labels: np.ndarray, features: Mapping[str, Any] | None = None
+    ) -> np.ndarray:
+        """Per-decision NLL ``(N,)`` of the calibrated logits (for cross-validation)."""
+        return _nll_terms(logits, labels, self.log_temperatures(features, len(labels)))
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready parameters with a ``kind`` field; :func:`calibrator_from_dict` inverts it."""
@@ -505,9 +519,118 @@ class UncertaintyCalibrator(Calibrator):
         return f"T(u), u = {self.feature}"
 
 
+class IsotonicCalibrator(Calibrator):
+    """``isotonic``: the top-1 confidence through a non-decreasing map g fitted on validation.
+
+    With c_i = max_k softmax(z_i)_k and k_i = argmax_k z_ik::
+
+        p̃_i,k_i = clip(g(c_i), 1/A + ε, 1 - ε),   p̃_i,k = (1 - p̃_i,k_i) / (A - 1)  (k ≠ k_i)
+
+    g is the isotonic (pool-adjacent-violators) regression of the validation decisions'
+    correctness on their confidence, stored as the breakpoints of its piecewise-constant blocks
+    and interpolated linearly between them. It is not a temperature: it reshapes the
+    confidence where one scale cannot, e.g. a linear head's logit that grows with the distance
+    from the decision boundary while the expert's action is certain beyond a short distance.
+    The greedy action is unchanged (p̃ of k_i stays the largest).
+
+    Args:
+        x, y: the breakpoints (non-decreasing ``x`` in [0, 1], non-decreasing ``y``).
+        n_actions: A.
+    """
+
+    kind = "isotonic"
+    EPS = 1e-6
+
+    def __init__(self, x: Sequence[float], y: Sequence[float], n_actions: int) -> None:
+        xs, ys = np.asarray(x, dtype=np.float64), np.asarray(y, dtype=np.float64)
+        if xs.ndim != 1 or xs.shape != ys.shape or xs.size < 1:
+            raise ValueError(
+                f"x, y: expected two 1-d arrays of the same length >= 1, got {xs.shape}, {ys.shape}"
+            )
+        if not (np.isfinite(xs).all() and np.isfinite(ys).all()):
+            raise ValueError("x, y: expected finite breakpoints")
+        if (np.diff(xs) < 0).any() or (np.diff(ys) < -1e-12).any():
+            raise ValueError("x, y: expected non-decreasing breakpoints")
+        self.x, self.y = xs, ys
+        self.n_actions = _check_int("n_actions", n_actions, 2)
+
+    @property
+    def n_parameters(self) -> int:
+        return int(2 * self.x.size)
+
+    @classmethod
+    def fit(
+        cls, logits: Any, labels: Any, features: Mapping[str, Any] | None = None
+    ) -> IsotonicCalibrator:
+        from scipy.optimize import isotonic_regression
+
+        z, y = _check(logits, labels)
+        conf = softmax(z, axis=1).max(1)
+        correct = (z.argmax(1) == y).astype(np.float64)
+        order = np.argsort(conf, kind="stable")
+        c, g = conf[order], isotonic_regression(correct[order]).x
+        # Keep each constant block's first and last point: the map, without one knot per row.
+        change = np.flatnonzero(np.diff(g) != 0)
+        keep = np.unique(np.concatenate([[0, len(g) - 1], change, change + 1]))
+        return cls(c[keep], g[keep], z.shape[1])
+
+    def log_probabilities(self, logits: np.ndarray) -> np.ndarray:
+        """``log p̃ (N, A)``, float64."""
+        z = np.asarray(logits, dtype=np.float64)
+        if z.ndim != 2 or z.shape[1] != self.n_actions:
+            raise ValueError(f"logits: expected shape (N, {self.n_actions}), got {z.shape}")
+        A = self.n_actions
+        p_top = np.clip(
+            np.interp(softmax(z, axis=1).max(1), self.x, self.y), 1 / A + self.EPS, 1 - self.EPS
+        )
+        p = np.repeat(((1 - p_top) / (A - 1))[:, None], A, axis=1)
+        p[np.arange(len(z)), z.argmax(1)] = p_top
+        return np.log(p)
+
+    def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
+        raise ValueError("isotonic: not a temperature calibrator; call it on the logits")
+
+    def __call__(self, logits: Any, features: Mapping[str, Any] | None = None) -> Any:
+        """Calibrated logits: ``log p̃ (N, A)`` (numpy float64, or a tensor like the input)."""
+        _n_rows(logits)
+        if hasattr(logits, "detach") and hasattr(logits, "new_tensor"):  # torch, not imported
+            return logits.new_tensor(self.log_probabilities(logits.detach().cpu().numpy()))
+        return self.log_probabilities(np.asarray(logits, dtype=np.float64))
+
+    def nll(self, logits: Any, labels: Any, features: Mapping[str, Any] | None = None) -> float:
+        z, y = _check(logits, labels)
+        return float(self.nll_terms(z, y).mean())
+
+    def nll_terms(
+        self, logits: np.ndarray, labels: np.ndarray, features: Mapping[str, Any] | None = None
+    ) -> np.ndarray:
+        return -self.log_probabilities(logits)[np.arange(len(labels)), labels]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "kind": self.kind,
+            "x": self.x.tolist(),
+            "y": self.y.tolist(),
+            "n_actions": self.n_actions,
+        }
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> IsotonicCalibrator:
+        return cls(d["x"], d["y"], d["n_actions"])
+
+    def describe(self) -> str:
+        return f"isotonic ({self.x.size} knots)"
+
+
 _KINDS: dict[str, type[Calibrator]] = {
     c.kind: c
-    for c in (IdentityCalibrator, TemperatureCalibrator, PositionCalibrator, UncertaintyCalibrator)
+    for c in (
+        IdentityCalibrator,
+        TemperatureCalibrator,
+        PositionCalibrator,
+        UncertaintyCalibrator,
+        IsotonicCalibrator,
+    )
 }
 
 
@@ -578,6 +701,7 @@ def _fitters(
         out[f"uncertainty:{name}"] = lambda z, y, f, name=name: UncertaintyCalibrator.fit(
             z, y, f, name
         )
+    out["isotonic"] = IsotonicCalibrator.fit  # the most flexible: listed last
     return out
 
 
@@ -642,6 +766,10 @@ def select_calibrator(
             folds = (np.argsort(perm) % k)[inv]  # episode j -> fold (rank of j in perm) mod k
         else:
             notes.append("one validation episode: selected by in-sample NLL")
+    if folds is None:
+        # In-sample, the most flexible map always has the lowest NLL: no choice to make.
+        fitters.pop("isotonic")
+        notes.append("no cross-validation: the isotonic calibrator was not a candidate")
     calibrators: dict[str, Calibrator] = {}
     figures: dict[str, dict[str, float | None]] = {}
     oof: dict[str, np.ndarray] = {}  # out-of-fold NLL per decision
@@ -654,9 +782,7 @@ def select_calibrator(
             for f in range(int(folds.max()) + 1):
                 test = folds == f
                 sub = fit(z[~test], y[~test], _subset(features, ~test))
-                terms[test] = _nll_terms(
-                    z[test], y[test], sub.log_temperatures(_subset(features, test), int(test.sum()))
-                )
+                terms[test] = sub.nll_terms(z[test], y[test], _subset(features, test))
             oof[name] = terms
             figures[name]["cv_nll"] = float(terms.mean())
     if folds is None:

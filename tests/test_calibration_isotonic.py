@@ -1,0 +1,78 @@
+"""The isotonic calibrator: a hand-computed map, the greedy action kept, JSON, selection."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from kalmanbc.core.calibration import (
+    IsotonicCalibrator,
+    calibrator_from_dict,
+    select_calibrator,
+)
+
+
+def _logits_of_confidence(c: np.ndarray, top: np.ndarray) -> np.ndarray:
+    """Two-action logits whose softmax gives confidence c to action ``top``."""
+    m = np.log(c / (1 - c))
+    z = np.zeros((len(c), 2))
+    z[np.arange(len(c)), top] = m
+    return z
+
+
+def test_isotonic_map_by_hand() -> None:
+    # Confidences 0.6, 0.7, 0.8, 0.9 with correctness 1, 0, 1, 1: pool-adjacent-violators pools
+    # the first two to 0.5, so g = 0.5, 0.5, 1, 1 at the four confidences.
+    c = np.array([0.6, 0.7, 0.8, 0.9])
+    top = np.array([0, 1, 1, 0])
+    z = _logits_of_confidence(c, top)
+    y = np.array([0, 0, 1, 0])  # right, wrong, right, right
+    cal = IsotonicCalibrator.fit(z, y)
+    np.testing.assert_allclose(cal.x, c)
+    np.testing.assert_allclose(cal.y, [0.5, 0.5, 1.0, 1.0])
+    q = _logits_of_confidence(np.array([0.65, 0.75, 0.95, 0.55]), np.array([1, 0, 1, 0]))
+    p = np.exp(cal(q))
+    eps = IsotonicCalibrator.EPS
+    np.testing.assert_allclose(p[:, :].sum(1), 1.0)
+    # 0.65 -> 0.5 (clipped just above 1/A), 0.75 -> halfway between the blocks, 0.95 -> 1 - ε,
+    # 0.55 (below the first knot) -> the first block's 0.5.
+    np.testing.assert_allclose(p[[0, 1, 2, 3], [1, 0, 1, 0]], [0.5 + eps, 0.75, 1 - eps, 0.5 + eps])
+    assert (p.argmax(1) == q.argmax(1)).all()
+    # NLL by hand for the fitted decisions.
+    expected = -np.mean(np.log([0.5 + eps, 1 - (0.5 + eps), 1 - eps, 1 - eps]))
+    assert cal.nll(z, y) == pytest.approx(expected)
+    # torch in, torch out; JSON round trip.
+    out = cal(torch.from_numpy(q).float())
+    assert isinstance(out, torch.Tensor) and out.dtype == torch.float32
+    assert calibrator_from_dict(cal.to_dict()) == cal
+
+
+def test_isotonic_fixes_a_miscalibration_one_temperature_cannot() -> None:
+    # The true probability of the top action saturates at 1 beyond a small logit, while the
+    # policy's confidence keeps growing slowly: no single temperature matches both ends.
+    rng = np.random.default_rng(0)
+    n = 20_000
+    m = rng.exponential(1.0, n)  # the policy's margin
+    p_true = np.where(m > 0.5, 0.99, 0.5 + 0.98 * m)
+    top = rng.integers(0, 2, n)
+    z = np.zeros((n, 2))
+    z[np.arange(n), top] = m
+    right = rng.random(n) < p_true
+    y = np.where(right, top, 1 - top)
+    episodes = np.arange(n) // 100
+    sel = select_calibrator(z, y, episodes=episodes)
+    assert "isotonic" in sel.calibrators and sel.best == "isotonic"
+    assert sel.figures["isotonic"]["cv_nll"] < sel.figures["temperature"]["cv_nll"] - 0.01
+
+
+def test_isotonic_checks_its_arguments() -> None:
+    with pytest.raises(ValueError, match="non-decreasing"):
+        IsotonicCalibrator([0.6, 0.5], [0.5, 0.6], 2)
+    with pytest.raises(ValueError, match="same length"):
+        IsotonicCalibrator([0.6], [0.5, 0.6], 2)
+    cal = IsotonicCalibrator([0.5, 1.0], [0.5, 1.0], 3)
+    with pytest.raises(ValueError, match=r"logits: expected shape \(N, 3\)"):
+        cal(np.zeros((4, 2)))
+    with pytest.raises(ValueError, match="not a temperature"):
+        cal.temperatures(None, 4)
