@@ -53,6 +53,7 @@ def test_report_fits_selects_and_scores(tmp_path) -> None:
         "temperature",
         "position",
         "uncertainty:logdet_P",
+        "isotonic",
     ]
     assert report["calibrator"] == sel.best and sel.best in ("position", "uncertainty:logdet_P")
     test_nll = {k: c["test"]["nll"] for k, c in report["calibrators"].items()}
