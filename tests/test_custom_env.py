@@ -327,6 +327,12 @@ def test_custom_env_and_scripted_expert_to_a_dkf_evaluated_under_shift(
     assert nominal["shifted"] is False
     assert mass["results"]["DKF"][1]["mean_return"] == pytest.approx(nominal["mean_return"])
     assert (tmp_path / "shift" / "shift.png").stat().st_size > 10_000
+    # a constant the simulator lacks is an error before any work
+    assert main(["evaluate", "dkf", "--test", "test.npz", "--physics", "nosuch=1"]) == 2
+    assert main(["shift", "dkf", "--vary", "nosuch=1,2", "--out", "s2", "--quiet"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("'nosuch' is not a numeric attribute of PointMass1D") == 2
+    assert not (tmp_path / "s2").exists()
     assert (tmp_path / "shift" / "shift.md").read_text().count("|") > 20
 
 

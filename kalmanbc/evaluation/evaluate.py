@@ -166,7 +166,7 @@ def evaluate(
     ``mask`` (module docstring); the online report's ``trained_on`` gives the unshifted
     environment. Returns ``{"target", "policy", "offline", "online", "warnings"}``.
     """
-    from kalmanbc.data.envs import shift_wrappers, validate_wrappers
+    from kalmanbc.data.envs import env_info, shift_wrappers, validate_wrappers
 
     if wrappers is not None:
         wrappers = validate_wrappers(wrappers)  # bad input fails before any work
@@ -196,6 +196,25 @@ def evaluate(
         "online": None,
         "warnings": [],
     }
+    if online:
+        # The online environment first: a bad shift (an unknown constant, a wrong id) fails
+        # here, before the offline metrics are computed.
+        meta = train_meta
+        if meta is None and test_ds is not None:
+            meta = test_ds.metadata
+        if meta is None and (env_id is None or wrappers is None):
+            raise ValueError(
+                f"online evaluation needs the environment: {target}'s training dataset is not "
+                "reachable; pass a test dataset (--test FILE) from the same environment, or "
+                "the environment itself (--env and --wrappers)"
+            )
+        trained_on = environment_of(meta) if meta is not None else None
+        base_env, base_wrappers = trained_on if trained_on is not None else (None, None)
+        online_env = env_id if env_id is not None else base_env
+        online_wrappers = shift_wrappers(
+            wrappers if wrappers is not None else base_wrappers, physics, noise, mask
+        )
+        env_info(online_env, online_wrappers)
     if offline:
         assert test_ds is not None
         if val_ds is None:
@@ -220,21 +239,6 @@ def evaluate(
         )
         out["offline"]["test_dataset"] = str(test_dataset)
     if online:
-        meta = train_meta
-        if meta is None and test_ds is not None:
-            meta = test_ds.metadata
-        if meta is None and (env_id is None or wrappers is None):
-            raise ValueError(
-                f"online evaluation needs the environment: {target}'s training dataset is not "
-                "reachable; pass a test dataset (--test FILE) from the same environment, or "
-                "the environment itself (--env and --wrappers)"
-            )
-        trained_on = environment_of(meta) if meta is not None else None
-        base_env, base_wrappers = trained_on if trained_on is not None else (None, None)
-        online_env = env_id if env_id is not None else base_env
-        online_wrappers = shift_wrappers(
-            wrappers if wrappers is not None else base_wrappers, physics, noise, mask
-        )
         out["online"] = evaluate_online(
             policy,
             online_env,

@@ -106,7 +106,7 @@ def shift_sweep(
     mean_return, stderr_return, min_return, max_return, wrappers}]}}]}``.
     """
     from kalmanbc.data import load_dataset
-    from kalmanbc.data.envs import shift_wrappers
+    from kalmanbc.data.envs import env_info, shift_wrappers
     from kalmanbc.evaluation.evaluate import resolve_target
     from kalmanbc.evaluation.online import environment_of, evaluate_online
     from kalmanbc.policies import load_policy
@@ -139,6 +139,8 @@ def shift_sweep(
         for v in axis.values
         for label, (_, _, w) in loaded.items()
     ]
+    for _, _, _, spec in plan:
+        env_info(env_id, spec)  # an unknown constant fails here, before any episode
     first_wrappers = next(iter(loaded.values()))[2]
     results: dict[str, Any] = {
         "env_id": env_id,
