@@ -365,7 +365,11 @@ def test_cli_import_flag_and_expert_train_options(
             "--json"]  # fmt: skip
     assert main([*args, "--threshold=-1e9"]) == 0  # a negative value needs the = form
     res = json.loads(capsys.readouterr().out)
-    assert res["solved"] and Path(res["weights"]).name == "dqn_PointMass1D-v0.pt"
+    assert res["solved"] and Path(res["weights"]).name == f"dqn_{pointmass}_PointMass1D-v0.pt"
+    # the same expert serves the module:Id spelling of the environment
+    assert main(["collect", "--env", f"{pointmass}:PointMass1D-v0", "--expert", "experts",
+                 "--episodes", "2", "--out", "c.npz", "--quiet", "--json"]) == 0  # fmt: skip
+    assert load_dataset(tmp_path / "c.npz").metadata["expert"]["kind"] == "dqn"
     manifest = json.loads(Path(res["manifest"]).read_text())
     assert manifest["hyperparams"] == {"n_timesteps": 200, "net_arch": [8], "learning_starts": 0}
     assert manifest["reward_threshold"] == -1e9

@@ -482,8 +482,11 @@ def load_qnetwork(path: str | Path) -> QNetwork:
 
 def expert_paths(env_id: str, directory: str | Path | None = None) -> tuple[Path, Path]:
     """``(weights .pt, manifest .json)`` of the expert serving ``env_id``."""
+    from kalmanbc.data.envs import qualified_env_id
+
     d = Path(directory) if directory is not None else EXPERTS_DIR
-    stem = f"dqn_{expert_file_stem(expert_env_id(env_id))}"
+    # Qualified, so an id registered by `--import mod` and the same id as `mod:Id` share a file.
+    stem = f"dqn_{expert_file_stem(qualified_env_id(expert_env_id(env_id)))}"
     return d / f"{stem}.pt", d / f"{stem}.json"
 
 
