@@ -148,7 +148,7 @@ def _fake_results(per_episode: dict[tuple[str, str], float], ece: float) -> dict
     def model(v: float) -> dict:
         return {
             "primary_mode": "window",
-            "online": {"window": {"per_episode": {"mean": v}}},
+            "online": {"window": {"per_episode": {"mean": v, "se": 0.0, "values": [v]}}},
             "offline": {"scaled": {"ece": {"mean": ece}}},
         }
 
@@ -164,8 +164,13 @@ def test_targets() -> None:
     good |= {("cartpole-v1-masked", "dkf"): 450.0}
     good |= {("cartpole-v1-masked-noise", "ff"): 30.0, ("cartpole-v1-masked-noise", "dkf"): 91.0}
     t = {x["target"]: x["met"] for x in check_targets(_fake_results(good, 0.01))}
-    # 5 return targets and one ECE target per model present
-    assert all(t.values()) and len(t) == 7 + len(good)
+    # the thesis's 5 return targets, one ECE target per model present, Acrobot's DKF against the
+    # FF within their SE, and four targets of the masked DKF (490, SE, worst seed; no LSTM here)
+    assert t.pop("masked CartPole-v1: DKF >= 490 per episode") is False
+    assert t.pop("masked CartPole-v1, noise 0.005: DKF >= 490 per episode") is False
+    assert t.pop("masked CartPole-v1: DKF worst seed >= 450") is True
+    assert t.pop("masked CartPole-v1, noise 0.005: DKF worst seed >= 450") is False
+    assert all(t.values()) and len(t) == 8 + 2 + len(good)
     bad = dict(good)
     bad[("cartpole-v0", "lstm")] = 198.9
     bad[("cartpole-v1-masked-noise", "dkf")] = 89.0  # < 3 x 30
@@ -174,6 +179,39 @@ def test_targets() -> None:
     assert t["CartPole-v0 FF >= 199 per episode"] is True
     assert t["masked CartPole-v1, noise 0.005: DKF >= 3 x FF per episode"] is False
     assert t["acrobot-v1 DKF ECE after temperature scaling < 0.02"] is False
+
+
+def test_targets_of_the_masked_dkf_and_its_deployments() -> None:
+    res = _fake_results(
+        {
+            ("cartpole-v1-masked", "dkf"): 495.0,
+            ("cartpole-v1-masked", "lstm"): 499.0,
+            ("acrobot-v1", "ff"): -80.0,
+            ("acrobot-v1", "dkf"): -81.0,
+        },
+        0.01,
+    )
+    masked = res["settings"]["cartpole-v1-masked"]["models"]
+    masked["dkf"]["online"]["window"]["per_episode"] |= {"se": 3.0, "values": [460.0, 500.0]}
+    masked["lstm"]["online"]["window"]["per_episode"]["se"] = 0.5
+    masked["dkf"]["online"]["stream"] = {"per_episode": {"mean": 492.5, "se": 2.0}}
+    acro = res["settings"]["acrobot-v1"]["models"]
+    acro["ff"]["online"]["window"]["per_episode"]["se"] = 0.4
+    acro["dkf"]["online"]["window"]["per_episode"]["se"] = 0.5
+    t = {x["target"]: x for x in check_targets(res)}
+    assert t["masked CartPole-v1: DKF >= 490 per episode"]["met"] is True
+    assert t["masked CartPole-v1: DKF standard error <= 5"]["met"] is True
+    assert t["masked CartPole-v1: DKF worst seed >= 450"]["value"] == 460.0
+    # 495 against 499 - (0.5 + 3): not within the combined SE
+    lstm = t["masked CartPole-v1: DKF no worse than the LSTM (beyond their combined SE)"]
+    assert lstm["bound"] == pytest.approx(495.5) and lstm["met"] is False
+    # -81 against -80 - (0.4 + 0.5) = -80.9: beyond
+    assert t["Acrobot-v1 DKF no worse than the FF (beyond their combined SE)"]["met"] is False
+    stream = t["cartpole-v1-masked DKF streamed within one SE of (or above) its window mode"]
+    assert stream["met"] is False and stream["bound"] == pytest.approx(493.0)
+    masked["dkf"]["online"]["stream"]["per_episode"]["mean"] = 493.5
+    t = {x["target"]: x for x in check_targets(res)}
+    assert t["cartpole-v1-masked DKF streamed within one SE of (or above) its window mode"]["met"]
 
 
 def test_markdown_rows_follow_the_results(tiny: Path) -> None:

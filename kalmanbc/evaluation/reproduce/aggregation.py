@@ -188,12 +188,18 @@ def drop_returns(results: dict[str, Any]) -> None:
                 on.pop("_returns", None)
 
 
-def _per_episode(results: Mapping[str, Any], setting: str, model: str) -> float | None:
+def _online(results: Mapping[str, Any], setting: str, model: str) -> dict[str, Any] | None:
+    """The per-episode mean ± SE over trials (with the trials' values) in the primary mode."""
     try:
         m = results["settings"][setting]["models"][model]
     except KeyError:
         return None
-    return m["online"][m["primary_mode"]]["per_episode"]["mean"]
+    return dict(m["online"][m["primary_mode"]]["per_episode"])
+
+
+def _per_episode(results: Mapping[str, Any], setting: str, model: str) -> float | None:
+    on = _online(results, setting, model)
+    return None if on is None else on["mean"]
 
 
 def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
@@ -231,6 +237,44 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
             )
     v = _per_episode(results, "cartpole-v1-masked", "dkf")
     add("masked CartPole-v1 DKF >= 400 per episode", v, 400.0, None if v is None else v >= 400)
+    for s, label in (
+        ("cartpole-v1-masked", "masked CartPole-v1"),
+        ("cartpole-v1-masked-noise", "masked CartPole-v1, noise 0.005"),
+    ):
+        dkf, lstm = _online(results, s, "dkf"), _online(results, s, "lstm")
+        if dkf is None or dkf["mean"] is None:
+            continue
+        add(f"{label}: DKF >= 490 per episode", dkf["mean"], 490.0, dkf["mean"] >= 490.0)
+        add(f"{label}: DKF standard error <= 5", dkf["se"], 5.0, dkf["se"] <= 5.0)
+        worst = min(dkf["values"])
+        add(f"{label}: DKF worst seed >= 450", worst, 450.0, worst >= 450.0)
+        if lstm is not None and lstm["mean"] is not None:
+            bound = lstm["mean"] - (lstm["se"] + dkf["se"])
+            add(
+                f"{label}: DKF no worse than the LSTM (beyond their combined SE)",
+                dkf["mean"],
+                bound,
+                dkf["mean"] >= bound,
+            )
+    dkf, ff = _online(results, "acrobot-v1", "dkf"), _online(results, "acrobot-v1", "ff")
+    if dkf is not None and ff is not None and None not in (dkf["mean"], ff["mean"]):
+        bound = ff["mean"] - (ff["se"] + dkf["se"])
+        add(
+            "Acrobot-v1 DKF no worse than the FF (beyond their combined SE)",
+            dkf["mean"],
+            bound,
+            dkf["mean"] >= bound,
+        )
+    for s, sres in results["settings"].items():
+        online = (sres["models"].get("dkf") or {}).get("online") or {}
+        if "window" in online and "stream" in online:
+            w, st = online["window"]["per_episode"], online["stream"]["per_episode"]
+            add(
+                f"{s} DKF streamed within one SE of (or above) its window mode",
+                st["mean"],
+                w["mean"] - st["se"],
+                st["mean"] >= w["mean"] - st["se"],
+            )
     dkf = _per_episode(results, "cartpole-v1-masked-noise", "dkf")
     ff = _per_episode(results, "cartpole-v1-masked-noise", "ff")
     add(
