@@ -60,3 +60,50 @@ def test_bad_arguments_exit_2_with_a_message(capsys):
     assert cli.main(["validate", "--cases", "2", "--quiet"]) == 2
     assert "n_cases: expected at least 4" in capsys.readouterr().err
     assert cli.main(["--threads", "0", "validate"]) == 2
+
+
+def _options(parser, *path: str) -> dict[str, object]:
+    """{dest: action} of the subcommand at ``path``."""
+    import argparse
+
+    for name in path:
+        sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
+        parser = sub.choices[name]
+    return {a.dest: a for a in parser._actions}
+
+
+def test_train_tune_and_reproduce_options_come_from_the_dataclasses():
+    import dataclasses
+
+    from kalmanbc.cli.evaluation import SCALE_OPTIONS
+    from kalmanbc.cli.training import TRAIN_OPTIONS
+    from kalmanbc.core.registry import POLICY_NAMES
+    from kalmanbc.evaluation.reproduce import FULL, QUICK, Scale
+    from kalmanbc.training import TrainConfig
+    from kalmanbc.training.tune import TUNE_TRAIN_DEFAULTS
+
+    parser = cli.build_parser()
+    train, tune, rep = (_options(parser, c) for c in ("train", "tune", "reproduce"))
+    fields = {f.name: f for f in dataclasses.fields(TrainConfig)}
+    for name in TRAIN_OPTIONS:
+        f = fields[name]
+        for opts in (train, tune):
+            assert opts[name].default is None  # absent: the dataclass's default applies
+            assert opts[name].help.startswith(f.metadata["help"])
+        default = TrainConfig().__getattribute__(name)
+        shown = cli._common.shown_value(f.metadata.get("cli_none") if default is None else default)
+        assert train[name].help.endswith(f"({shown})"), name
+    assert tune["epochs"].help.endswith(f"({TUNE_TRAIN_DEFAULTS['epochs']})")
+    assert tune["patience"].help.endswith("(0)")  # None on the command line is 0
+    assert train["select"].choices == tuple(fields["select"].metadata["choices"])
+    assert tuple(train["policy"].choices) == POLICY_NAMES == tuple(tune["policy"].choices)
+    scale_fields = {f.name: f for f in dataclasses.fields(Scale)}
+    for name in SCALE_OPTIONS:
+        assert rep[name].help.startswith(scale_fields[name].metadata["help"])
+        assert f"quick {cli._common.shown_value(getattr(QUICK, name))}" in rep[name].help
+        assert f"full {cli._common.shown_value(getattr(FULL, name))}" in rep[name].help
+    # --patience 0 / --grad-clip 0 mean None (off); absent options keep TrainConfig's defaults
+    from kalmanbc.cli.training import _train_config
+
+    args = parser.parse_args(["train", "d.npz", "--policy", "ff", "--patience", "0", "--lr", "0.1"])
+    assert _train_config(args, lr=args.lr) == TrainConfig(patience=None, lr=0.1)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import pytest
 import torch
 
@@ -241,3 +243,47 @@ def test_relaxation_bounds_theta_so_float32_stays_spd() -> None:
     for C in (Q, R):
         asym, _, fails = _spd_report(C)
         assert asym == 0.0 and fails == 0
+
+
+def test_every_listed_method_runs_in_torchdiffeq() -> None:
+    # METHODS is our copy of torchdiffeq's list (its own lives in a private module).
+    from torchdiffeq import odeint
+
+    from kalmanbc.dynamics.covariance_ode import FIXED_STEP_METHODS, METHODS
+
+    y0 = torch.ones(1, dtype=torch.float64)
+    t = torch.tensor([0.0, 0.1], dtype=torch.float64)
+    for method in METHODS:
+        options = {"step_size": 0.005} if method in FIXED_STEP_METHODS else None
+        y = odeint(lambda _t, y: -y, y0, t, method=method, options=options)
+        assert abs(float(y[-1, 0]) - math.exp(-0.1)) < 1e-3, method
+    with pytest.raises(ValueError):
+        odeint(lambda _t, y: -y, y0, t, method="not-a-method")
+
+
+def test_one_ode_config_for_the_ode_and_the_dkf() -> None:
+    from dataclasses import asdict, fields
+
+    from kalmanbc.dynamics import ODEConfig
+    from kalmanbc.policies import DKFPolicy, hyperparameters
+
+    assert CovarianceODE(3, 2).config == ODEConfig()
+    cfg = ODEConfig(depth=2, activation="relu", mode="innovation")
+    assert CovarianceODE(3, 2, cfg).config == cfg
+    assert CovarianceODE(3, 2, cfg, depth=3).config == ODEConfig(
+        depth=3, activation="relu", mode="innovation"
+    )
+    # the DKF's ODE arguments are ODEConfig's fields with ODEConfig's defaults
+    hp = hyperparameters("dkf")
+    prefixed = {"hidden": "ode_hidden", "depth": "ode_depth", "activation": "ode_activation"}
+    for f in fields(ODEConfig):
+        assert hp[prefixed.get(f.name, f.name)] == f.default, f.name
+    dkf = DKFPolicy(4, 2, dt=0.02, ode_depth=2, q_init=0.05)
+    assert dkf.ode.config == ODEConfig(depth=2, q_init=0.05)
+    assert {prefixed.get(k, k): v for k, v in asdict(dkf.ode.config).items()}.items() <= (
+        dkf.config.items()
+    )
+    with pytest.raises(TypeError, match="unexpected keyword arguments"):
+        DKFPolicy(4, 2, dt=0.02, hidden=3)
+    with pytest.raises(ValueError, match="ODE settings: unknown"):
+        CovarianceODE(3, 2, ode_hidden=3)

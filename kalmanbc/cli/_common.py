@@ -1,9 +1,15 @@
-"""Argument helpers the subcommands share: JSON output, wrapper options, list parsers."""
+"""Argument helpers the subcommands share: JSON output, wrapper options, list parsers, and
+options generated from a config dataclass (:func:`add_dataclass_options`)."""
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
+import types
+import typing
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 
 def print_json(obj: object) -> None:
@@ -139,3 +145,72 @@ def name_list(choices: tuple[str, ...], what: str) -> object:
         return names
 
     return parse
+
+
+def _option_type(annotation: Any) -> Any:
+    """``int`` for ``int`` and ``int | None``; likewise float and str."""
+    args = [a for a in typing.get_args(annotation) if a is not type(None)]
+    if typing.get_origin(annotation) in (typing.Union, types.UnionType) and len(args) == 1:
+        return args[0]
+    return annotation
+
+
+def shown_value(value: Any) -> str:
+    """A default as the help text shows it: 0.001, 20, accuracy, none."""
+    if value is None:
+        return "none"
+    return f"{value:g}" if isinstance(value, float) else str(value)
+
+
+def add_dataclass_options(
+    group: argparse._ActionsContainer,
+    cls: type,
+    names: Sequence[str],
+    *,
+    defaults: Mapping[str, Any] | None = None,
+    flags: Mapping[str, str] | None = None,
+    shown: Mapping[str, str] | None = None,
+) -> None:
+    """One ``--name`` option per field ``names`` of the dataclass ``cls``: its type and help text
+    from the field (``metadata["help"]``, ``metadata["choices"]``), the default in the help taken
+    from the field (or ``defaults``, or the text ``shown``). The parsed value is None when the
+    option is absent, so the dataclass's own default applies; :func:`dataclass_values` reads them.
+    """
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for name in names:
+        f = fields[name]
+        default = (defaults or {}).get(name, f.default)
+        if default is None and "cli_none" in f.metadata:
+            default = f.metadata["cli_none"]
+        text = (shown or {}).get(name, shown_value(default))
+        flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
+        kwargs: dict[str, Any] = {
+            "dest": name,
+            "default": None,
+            "metavar": flag.lstrip("-").replace("-", "_").upper(),
+            "help": f"{f.metadata['help']} ({text})",
+        }
+        if "choices" in f.metadata:
+            kwargs["choices"] = tuple(f.metadata["choices"])
+        else:
+            kwargs["type"] = _option_type(hints[name])
+        group.add_argument(flag, **kwargs)
+
+
+def dataclass_values(
+    args: argparse.Namespace, cls: type, names: Sequence[str], **overrides: Any
+) -> dict[str, Any]:
+    """The fields ``names`` given on the command line (and ``overrides``; None = not given), with
+    each field's ``metadata["cli_none"]`` number turned back into None."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    given = {name: getattr(args, name) for name in names}
+    given.update(overrides)
+    out = {}
+    for name, value in given.items():
+        if value is None:
+            continue
+        if "cli_none" in fields[name].metadata and value == fields[name].metadata["cli_none"]:
+            value = None
+        out[name] = value
+    return out

@@ -9,10 +9,13 @@ import json
 from kalmanbc.cli._common import (
     ENV_HELP,
     add_backend_args,
+    add_dataclass_options,
     add_import_arg,
     add_quiet_arg,
+    dataclass_values,
     name_list,
     print_json,
+    shown_value,
 )
 
 
@@ -45,6 +48,8 @@ def _run_validate(args: argparse.Namespace) -> int:
 
 
 def add_evaluate(sub: argparse._SubParsersAction) -> None:
+    from kalmanbc.policies.deployment import MODES
+
     p = sub.add_parser(
         "evaluate",
         help="offline (test set) and online (environment) evaluation of a trained policy",
@@ -71,7 +76,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seed", type=int, default=20_000, help="seed of the online episodes (20000)")
     p.add_argument(
         "--mode",
-        choices=("window", "stream"),
+        choices=MODES,
         default=None,
         help="window: the last L observations through forward(), left-padded as in training; "
         "stream: the recurrent state carried with step() (default: as the policy was trained)",
@@ -220,9 +225,9 @@ def add_shift(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--out", default="results/shift", help="output directory (results/shift)")
     p.add_argument("--episodes", type=int, default=200, help="episodes per point (200)")
     p.add_argument("--seed", type=int, default=30_000, help="seed of the episodes (30000)")
-    p.add_argument(
-        "--mode", choices=("window", "stream"), default="window", help="as in evaluate (window)"
-    )
+    from kalmanbc.policies.deployment import MODES
+
+    p.add_argument("--mode", choices=MODES, default=MODES[0], help="as in evaluate (window)")
     p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
     p.add_argument("--json", action="store_true", help="print shift.json's content")
     add_import_arg(p)
@@ -264,8 +269,12 @@ def _run_shift(args: argparse.Namespace) -> int:
     return 0
 
 
+#: the Scale fields the command line sets
+SCALE_OPTIONS = ("trials", "train_episodes", "test_episodes", "online_episodes", "max_epochs")
+
+
 def add_reproduce(sub: argparse._SubParsersAction) -> None:
-    from kalmanbc.evaluation.reproduce import FULL, MODELS, QUICK, SETTINGS
+    from kalmanbc.evaluation.reproduce import FULL, MODELS, QUICK, SETTINGS, Scale
 
     p = sub.add_parser(
         "reproduce",
@@ -286,30 +295,30 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
     add_backend_args(p, 2, "collections, trainings and evaluations")
     p.add_argument("--settings", type=name_list(SETTINGS, "--settings"), help="subset, a,b")
     p.add_argument("--models", type=name_list(MODELS, "--models"), help="subset, e.g. ff,dkf")
-    g = p.add_argument_group("scale (defaults: full or --quick)")
-    g.add_argument("--trials", type=int, help="independent training seeds per model")
-    g.add_argument("--train-episodes", type=int, help="expert episodes for training")
-    g.add_argument("--test-episodes", type=int, help="expert episodes for the test set")
-    g.add_argument("--online-episodes", type=int, help="online episodes per trial")
-    g.add_argument("--epochs", type=int, help="cap on every model's epochs")
+    g = p.add_argument_group(
+        "scale (kalmanbc.evaluation.reproduce.Scale; defaults: full or --quick)"
+    )
+    add_dataclass_options(
+        g,
+        Scale,
+        SCALE_OPTIONS,
+        flags={"max_epochs": "--epochs"},
+        shown={
+            n: f"full {shown_value(getattr(FULL, n))}, quick {shown_value(getattr(QUICK, n))}"
+            for n in SCALE_OPTIONS
+        },
+    )
     p.add_argument("--json", action="store_true", help="print results.json's content")
     add_quiet_arg(p)
     p.set_defaults(func=_run_reproduce)
 
 
 def _run_reproduce(args: argparse.Namespace) -> int:
-    from kalmanbc.evaluation.reproduce import MODELS, SETTINGS, scale_from
+    from kalmanbc.evaluation.reproduce import MODELS, SETTINGS, Scale, scale_from
     from kalmanbc.evaluation.reproduce.pipeline import reproduce
     from kalmanbc.evaluation.reproduce.report import results_summary
 
-    scale = scale_from(
-        args.quick,
-        trials=args.trials,
-        train_episodes=args.train_episodes,
-        test_episodes=args.test_episodes,
-        online_episodes=args.online_episodes,
-        max_epochs=args.epochs,
-    )
+    scale = scale_from(args.quick, **dataclass_values(args, Scale, SCALE_OPTIONS))
     out = args.out or ("results/quick" if args.quick else "results/reproduce")
     flags = {
         "--out": out,
@@ -322,7 +331,7 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         "--train-episodes": args.train_episodes,
         "--test-episodes": args.test_episodes,
         "--online-episodes": args.online_episodes,
-        "--epochs": args.epochs,
+        "--epochs": args.max_epochs,
     }
     command = (
         "kalmanbc reproduce"

@@ -3,42 +3,49 @@
 from __future__ import annotations
 
 import argparse
+import inspect
 import sys
 
 from kalmanbc.cli._common import (
     add_backend_args,
+    add_dataclass_options,
     add_quiet_arg,
+    dataclass_values,
     policy_arg,
     print_json,
+    shown_value,
+)
+from kalmanbc.core.registry import POLICY_NAMES
+
+#: the TrainConfig fields the command line sets (eval_batch_size is an internal knob)
+TRAIN_OPTIONS = (
+    "epochs",
+    "batch_size",
+    "patience",
+    "select",
+    "grad_clip",
+    "seed",
+    "checkpoint_every",
+    "unit",
+    "tbptt",
 )
 
 
-def _add_training_args(p: argparse.ArgumentParser, tune: bool) -> None:
-    """The options `train` and `tune` share; their defaults are None = TrainConfig's."""
-    g = p.add_argument_group("training (defaults: kalmanbc.training.TrainConfig)")
-    g.add_argument("--epochs", type=int, help=f"epochs ({'5' if tune else '20'})")
-    g.add_argument("--batch-size", type=int, help="mini-batch size (32)")
+def _add_training_args(p: argparse.ArgumentParser, defaults: dict[str, object] | None) -> None:
+    """The options `train` and `tune` share, from TrainConfig's fields; absent = its default
+    (or ``defaults``)."""
+    from kalmanbc.training import TrainConfig, train_bc
+
+    g = p.add_argument_group("training (kalmanbc.training.TrainConfig)")
+    if defaults is None:  # train: one learning rate; tune: a grid of them
+        add_dataclass_options(g, TrainConfig, ("lr",))
+    add_dataclass_options(g, TrainConfig, TRAIN_OPTIONS, defaults=defaults)
+    split = inspect.signature(train_bc).parameters
     g.add_argument(
-        "--patience",
-        type=int,
-        help=f"early-stopping patience in epochs, 0 = off ({'0' if tune else '5'})",
+        "--val-fraction",
+        type=float,
+        help=f"share of episodes for validation ({split['val_fraction'].default})",
     )
-    g.add_argument(
-        "--select",
-        choices=("accuracy", "loss"),
-        help="validation metric for the best checkpoint (accuracy)",
-    )
-    g.add_argument("--grad-clip", type=float, help="max gradient L2 norm, 0 = off (1.0)")
-    g.add_argument("--seed", type=int, help="seed of the weights, the batches and the split (0)")
-    g.add_argument("--checkpoint-every", type=int, help="also checkpoint every K batches (200)")
-    g.add_argument(
-        "--unit",
-        choices=("window", "episode"),
-        help="training item: windows of the policy's context length, or whole episodes "
-        "(a loss at every step; the policy is then deployed streaming) (window)",
-    )
-    g.add_argument("--tbptt", type=int, help="with --unit episode: backpropagation chunk (None)")
-    g.add_argument("--val-fraction", type=float, help="share of episodes for validation (0.2)")
     g.add_argument("--split-seed", type=int, help="seed of the validation split (--seed)")
     g.add_argument(
         "--policy-arg",
@@ -56,23 +63,14 @@ def _add_training_args(p: argparse.ArgumentParser, tune: bool) -> None:
 def _train_config(args: argparse.Namespace, **overrides: object) -> object:
     from kalmanbc.training import TrainConfig
 
-    given = {
-        "epochs": args.epochs,
-        "batch_size": args.batch_size,
-        "select": args.select,
-        "seed": args.seed,
-        "checkpoint_every": args.checkpoint_every,
-        "patience": args.patience,
-        "grad_clip": args.grad_clip,
-        "unit": getattr(args, "unit", None),
-        "tbptt": getattr(args, "tbptt", None),
-        **overrides,
-    }
-    cfg = {k: v for k, v in given.items() if v is not None}  # absent: TrainConfig's default
-    for k in ("patience", "grad_clip"):
-        if cfg.get(k) == 0:  # 0 turns early stopping / gradient clipping off
-            cfg[k] = None
-    return TrainConfig(**cfg)
+    return TrainConfig(**dataclass_values(args, TrainConfig, TRAIN_OPTIONS, **overrides))
+
+
+def _split_options(args: argparse.Namespace) -> dict[str, object]:
+    out: dict[str, object] = {"split_seed": args.split_seed}
+    if args.val_fraction is not None:
+        out["val_fraction"] = args.val_fraction
+    return out
 
 
 def add_train(sub: argparse._SubParsersAction) -> None:
@@ -86,13 +84,12 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         "checkpoint (mid-epoch included) and ends with the same weights as an uninterrupted run.",
     )
     p.add_argument("dataset", nargs="?", help="dataset file (.npz) written by kalmanbc collect")
-    p.add_argument("--policy", choices=("ff", "lstm", "dkf"), help="policy to train")
+    p.add_argument("--policy", choices=POLICY_NAMES, help="policy to train")
     p.add_argument("--out", help="run directory to create (default runs/<policy>-seed<seed>)")
     p.add_argument("--resume", metavar="RUN", help="continue the run in RUN (no other options)")
-    p.add_argument("--lr", type=float, help="Adam learning rate (1e-3)")
     p.add_argument("--hidden", type=int, help="hidden size: FF/LSTM width, DKF latent dimension")
     p.add_argument("--seq-len", type=int, help="window length L (FF frame stack, LSTM/DKF window)")
-    _add_training_args(p, tune=False)
+    _add_training_args(p, defaults=None)
     p.set_defaults(func=_run_train)
 
 
@@ -114,23 +111,8 @@ def _run_train(args: argparse.Namespace) -> int:
     from kalmanbc.training.run import resume_bc, train_bc
 
     if args.resume:
-        names = (
-            "dataset",
-            "policy",
-            "out",
-            "lr",
-            "hidden",
-            "seq_len",
-            "epochs",
-            "batch_size",
-            "patience",
-            "select",
-            "grad_clip",
-            "seed",
-            "checkpoint_every",
-            "val_fraction",
-            "split_seed",
-        )
+        names = ("dataset", "policy", "out", "lr", "hidden", "seq_len", *TRAIN_OPTIONS)
+        names += ("val_fraction", "split_seed")
         given = [n for n in names if getattr(args, n) is not None] + (
             ["policy_arg"] if args.policy_arg else []
         )
@@ -139,7 +121,9 @@ def _run_train(args: argparse.Namespace) -> int:
         result = resume_bc(args.resume, progress=not args.quiet)
     else:
         if args.dataset is None or args.policy is None:
-            raise ValueError("give a DATASET and --policy ff|lstm|dkf (or --resume RUN)")
+            raise ValueError(
+                f"give a DATASET and --policy {'|'.join(POLICY_NAMES)} (or --resume RUN)"
+            )
         train = _train_config(args, lr=args.lr)
         out = args.out or f"runs/{args.policy}-seed{train.seed}"
         result = train_bc(
@@ -150,9 +134,8 @@ def _run_train(args: argparse.Namespace) -> int:
             hidden=args.hidden,
             seq_len=args.seq_len,
             policy_args=dict(args.policy_arg),
-            val_fraction=0.2 if args.val_fraction is None else args.val_fraction,
-            split_seed=args.split_seed,
             progress=not args.quiet,
+            **_split_options(args),
         )
     _print_fit(result, args.json)
     return 0
@@ -172,13 +155,19 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
         "resumes interrupted ones.",
     )
     p.add_argument("dataset", help="dataset file (.npz) written by kalmanbc collect")
-    p.add_argument(
-        "--policy", choices=("ff", "lstm", "dkf"), default="lstm", help="policy to tune (lstm)"
-    )
+    p.add_argument("--policy", choices=POLICY_NAMES, default="lstm", help="policy to tune (lstm)")
     p.add_argument("--out", help="search directory (default runs/tune-<policy>)")
-    p.add_argument("--lr", help="learning rates, comma-separated (1e-3,1e-2)")
-    p.add_argument("--hidden", help="hidden sizes, comma-separated (16,64,256)")
-    p.add_argument("--seq-len", help="sequence lengths, comma-separated (4,16,32)")
+    from kalmanbc.training.tune import DEFAULT_GRID, TUNE_TRAIN_DEFAULTS
+
+    for key, what in (
+        ("lr", "learning rates"),
+        ("hidden", "hidden sizes"),
+        ("seq_len", "sequence lengths"),
+    ):
+        flag = "--" + key.replace("_", "-")
+        p.add_argument(
+            flag, help=f"{what}, comma-separated ({','.join(map(shown_value, DEFAULT_GRID[key]))})"
+        )
     p.add_argument(
         "--grid",
         metavar="FILE",
@@ -187,13 +176,15 @@ def add_tune(sub: argparse._SubParsersAction) -> None:
     )
     add_backend_args(p, 1, "configurations")
     p.add_argument("--top", type=int, default=10, help="rows of the ranking to print (10)")
-    _add_training_args(p, tune=True)
+    _add_training_args(p, defaults=dict(TUNE_TRAIN_DEFAULTS))
     p.set_defaults(func=_run_tune)
 
 
 def _run_tune(args: argparse.Namespace) -> int:
+    from kalmanbc.training import TrainConfig
     from kalmanbc.training.tune import (
         DEFAULT_GRID,
+        TUNE_TRAIN_DEFAULTS,
         MissingExtraError,
         load_grid,
         parse_values,
@@ -208,11 +199,8 @@ def _run_tune(args: argparse.Namespace) -> int:
     else:
         grid = {k: DEFAULT_GRID[k] if v is None else parse_values(v, k) for k, v in lists.items()}
     # A search is a few epochs per configuration without early stopping, as in the thesis.
-    train = _train_config(
-        args,
-        epochs=5 if args.epochs is None else args.epochs,
-        patience=0 if args.patience is None else args.patience,
-    )
+    given = dataclass_values(args, TrainConfig, TRAIN_OPTIONS)
+    train = TrainConfig(**{**TUNE_TRAIN_DEFAULTS, **given})
     try:
         state = tune(
             args.dataset,
@@ -221,12 +209,11 @@ def _run_tune(args: argparse.Namespace) -> int:
             grid=grid,
             train=train,
             policy_args=dict(args.policy_arg),
-            val_fraction=0.2 if args.val_fraction is None else args.val_fraction,
-            split_seed=args.split_seed,
             workers=args.workers,
             backend=args.backend,
             address=args.address,
             progress=not args.quiet,
+            **_split_options(args),
         )
     except MissingExtraError as exc:
         print(f"kalmanbc tune: error: {exc}", file=sys.stderr)

@@ -3,7 +3,7 @@
 - :mod:`kalmanbc.dynamics.cholesky`: covariances from unconstrained Cholesky parameters, SPD by
   construction.
 - :mod:`kalmanbc.dynamics.covariance_ode`: :class:`CovarianceODE`, Q(t) and R(t) from
-  ``torchdiffeq.odeint`` (autonomous or innovation-driven).
+  ``torchdiffeq.odeint`` (autonomous or innovation-driven), configured by :class:`ODEConfig`.
 """
 
 from kalmanbc.dynamics.cholesky import (
@@ -13,11 +13,17 @@ from kalmanbc.dynamics.cholesky import (
     num_params,
     params_from_covariance,
 )
-from kalmanbc.dynamics.covariance_ode import MODES, CovarianceODE, normalised_innovation
+from kalmanbc.dynamics.covariance_ode import (
+    MODES,
+    CovarianceODE,
+    ODEConfig,
+    normalised_innovation,
+)
 
 __all__ = [
     "MODES",
     "CovarianceODE",
+    "ODEConfig",
     "cholesky_factor",
     "covariance",
     "isotropic_params",

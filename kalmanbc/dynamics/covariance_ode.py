@@ -41,14 +41,15 @@ cost, the same arithmetic whether integrated over the whole grid or step by step
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
 
 import torch
 import torch.nn.functional as nnf
 from torch import Tensor, nn
 from torchdiffeq import odeint
-from torchdiffeq._impl.odeint import SOLVERS
 
-from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params, num_params
 
 MODES = ("autonomous", "innovation")
@@ -75,6 +76,8 @@ FIXED_STEP_METHODS = (
     "implicit_adams",
     "fixed_adams",
 )
+#: every ``torchdiffeq.odeint`` method (its documented list; a test runs each one)
+METHODS = ("dopri8", "dopri5", "bosh3", "fehlberg2", "adaptive_heun", *FIXED_STEP_METHODS)
 
 
 def normalised_innovation(y: Tensor, S: Tensor) -> Tensor:
@@ -99,23 +102,90 @@ def _positive_float(name: str, v: object, allow_zero: bool = False) -> float:
     return float(v)
 
 
+@dataclass(frozen=True)
+class ODEConfig:
+    """The settings of the Neural ODE, declared once for :class:`CovarianceODE` and
+    :class:`kalmanbc.policies.DKFPolicy` (which names ``hidden``, ``depth`` and ``activation``
+    ``ode_hidden``, ``ode_depth`` and ``ode_activation``). Bad values are a ValueError."""
+
+    mode: str = field(
+        default="autonomous", metadata={"help": f"how θ evolves, one of {MODES} (module doc)"}
+    )
+    diagonal: bool = field(
+        default=False, metadata={"help": "diagonal Q and R (θ has n + m entries)"}
+    )
+    hidden: int = field(default=32, metadata={"help": "width of f_φ's hidden layers"})
+    depth: int = field(default=1, metadata={"help": "hidden layers of f_φ (>= 1)"})
+    activation: str = field(
+        default="tanh", metadata={"help": f"f_φ's activation, one of {tuple(ACTIVATIONS)}"}
+    )
+    time_input: bool = field(
+        default=False, metadata={"help": "feed t (seconds since the first real step) to f_φ"}
+    )
+    method: str = field(default="rk4", metadata={"help": "the torchdiffeq.odeint method"})
+    step_size: float | None = field(
+        default=None, metadata={"help": "a fixed step smaller than dt (fixed-step methods)"}
+    )
+    rtol: float = field(default=1e-5, metadata={"help": "relative tolerance (adaptive methods)"})
+    atol: float = field(default=1e-7, metadata={"help": "absolute tolerance (adaptive methods)"})
+    min_eigenvalue: float = field(
+        default=1e-4, metadata={"help": "ε, the floor on every eigenvalue of Q and R"}
+    )
+    q_init: float = field(default=0.01, metadata={"help": "Q(0) = q_init·I at initialisation"})
+    r_init: float = field(default=0.1, metadata={"help": "R(0) = r_init·I at initialisation"})
+    relaxation: float = field(
+        default=0.0, metadata={"help": "κ >= 0, the rate (1/s) pulling θ back to θ₀"}
+    )
+    zero_init: bool = field(
+        default=True, metadata={"help": "zero f_φ's last layer: Q, R constant until trained"}
+    )
+
+    def __post_init__(self) -> None:
+        check_choice("mode", self.mode, MODES)
+        check_choice("activation", self.activation, tuple(ACTIVATIONS))
+        check_positive_int("hidden", self.hidden)
+        check_positive_int("depth", self.depth)
+        if self.method not in METHODS:
+            raise ValueError(
+                f"method: expected a torchdiffeq method {METHODS}, got {self.method!r}"
+            )
+        if self.step_size is not None:
+            _positive_float("step_size", self.step_size)
+            if self.method not in FIXED_STEP_METHODS:
+                raise ValueError(
+                    f"step_size: only for fixed-step methods {FIXED_STEP_METHODS}, "
+                    f"got step_size={self.step_size!r} with method={self.method!r}"
+                )
+        _positive_float("rtol", self.rtol)
+        _positive_float("atol", self.atol)
+        _positive_float("min_eigenvalue", self.min_eigenvalue)
+        _positive_float("relaxation", self.relaxation, allow_zero=True)
+        for name in ("q_init", "r_init"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and v > self.min_eigenvalue):
+                raise ValueError(
+                    f"{name}: expected a number > min_eigenvalue={self.min_eigenvalue}, got {v!r}"
+                )
+
+    @classmethod
+    def from_kwargs(cls, base: ODEConfig | None = None, **kwargs: Any) -> ODEConfig:
+        """``base`` (default: the defaults) with the given fields replaced; an unknown name is a
+        ValueError listing the known ones."""
+        known = [f.name for f in fields(cls)]
+        unknown = sorted(set(kwargs) - set(known))
+        if unknown:
+            raise ValueError(f"ODE settings: unknown {unknown}; expected names from {known}")
+        return replace(base or cls(), **kwargs)
+
+
 class CovarianceODE(nn.Module):
     """Q(t) (n×n) and R(t) (m×m) from a Neural ODE on their Cholesky parameters.
 
     Args:
         n: state dimension (Q is n×n).
         m: observation dimension (R is m×m).
-        mode: ``"autonomous"`` or ``"innovation"`` (module docstring).
-        diagonal: diagonal-only Q and R (θ has n + m entries instead of n(n+1)/2 + m(m+1)/2).
-        hidden: width of f_φ's hidden layers.
-        depth: number of hidden layers of f_φ (≥ 1; the thesis used up to 3 for Acrobot).
-        activation: ``tanh`` (default, bounded), ``relu``, ``silu`` or ``softplus``.
-        time_input: feed t (seconds since the first real step) to f_φ.
-        method, step_size, rtol, atol: ``torchdiffeq.odeint`` solver settings.
-        min_eigenvalue: ε, the floor on every eigenvalue of Q and R.
-        q_init, r_init: Q(0) = q_init·I and R(0) = r_init·I at initialisation.
-        relaxation: κ ≥ 0, rate (1/s) pulling θ back to θ₀.
-        zero_init: zero f_φ's last layer (Q, R constant until trained).
+        config: the ODE's settings (:class:`ODEConfig`); keyword arguments named after its
+            fields (``mode=...``, ``hidden=...``) replace single settings.
         seed: seed of the weight initialisation (the global RNG is not touched).
     """
 
@@ -123,70 +193,41 @@ class CovarianceODE(nn.Module):
         self,
         n: int,
         m: int,
+        config: ODEConfig | None = None,
         *,
-        mode: str = "autonomous",
-        diagonal: bool = False,
-        hidden: int = 32,
-        depth: int = 1,
-        activation: str = "tanh",
-        time_input: bool = False,
-        method: str = "rk4",
-        step_size: float | None = None,
-        rtol: float = 1e-5,
-        atol: float = 1e-7,
-        min_eigenvalue: float = 1e-4,
-        q_init: float = 0.01,
-        r_init: float = 0.1,
-        relaxation: float = 0.0,
-        zero_init: bool = True,
         seed: int = 0,
+        **settings: Any,
     ) -> None:
         super().__init__()
         self.n = check_positive_int("n", n)
         self.m = check_positive_int("m", m)
-        if mode not in MODES:
-            raise ValueError(f"mode: expected one of {MODES}, got {mode!r}")
-        if activation not in ACTIVATIONS:
-            raise ValueError(
-                f"activation: expected one of {tuple(ACTIVATIONS)}, got {activation!r}"
-            )
-        if method not in SOLVERS:
-            raise ValueError(
-                f"method: expected a torchdiffeq method {tuple(SOLVERS)}, got {method!r}"
-            )
-        if step_size is not None:
-            _positive_float("step_size", step_size)
-            if method not in FIXED_STEP_METHODS:
-                raise ValueError(
-                    f"step_size: only for fixed-step methods {FIXED_STEP_METHODS}, "
-                    f"got step_size={step_size!r} with method={method!r}"
-                )
-        self.mode = mode
-        self._activation = _ACTIVATION_FNS[activation]
-        self.diagonal = bool(diagonal)
-        self.time_input = bool(time_input)
-        self.method = method
-        self.step_size = None if step_size is None else float(step_size)
-        self.rtol = _positive_float("rtol", rtol)
-        self.atol = _positive_float("atol", atol)
-        self.min_eigenvalue = _positive_float("min_eigenvalue", min_eigenvalue)
-        self.relaxation = _positive_float("relaxation", relaxation, allow_zero=True)
-        for name, v in (("q_init", q_init), ("r_init", r_init)):
-            if not (isinstance(v, (int, float)) and v > self.min_eigenvalue):
-                raise ValueError(
-                    f"{name}: expected a number > min_eigenvalue={self.min_eigenvalue}, got {v!r}"
-                )
+        cfg = ODEConfig.from_kwargs(config, **settings)
+        self.config = cfg
+        self.mode = cfg.mode
+        self._activation = _ACTIVATION_FNS[cfg.activation]
+        self.diagonal = bool(cfg.diagonal)
+        self.time_input = bool(cfg.time_input)
+        self.method = cfg.method
+        self.step_size = None if cfg.step_size is None else float(cfg.step_size)
+        self.rtol = float(cfg.rtol)
+        self.atol = float(cfg.atol)
+        self.min_eigenvalue = float(cfg.min_eigenvalue)
+        self.relaxation = float(cfg.relaxation)
+        hidden, depth, activation = cfg.hidden, cfg.depth, cfg.activation
+        q_init, r_init, zero_init = cfg.q_init, cfg.r_init, cfg.zero_init
         self.p_q = num_params(self.n, self.diagonal)
         self.p_r = num_params(self.m, self.diagonal)
         self.p = self.p_q + self.p_r
-        in_dim = self.p + (self.m if mode == "innovation" else 0) + (1 if self.time_input else 0)
+        in_dim = (
+            self.p + (self.m if self.mode == "innovation" else 0) + (1 if self.time_input else 0)
+        )
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             layers: list[nn.Module] = []
             width = in_dim
-            for _ in range(check_positive_int("depth", depth)):
+            for _ in range(depth):
                 layers += [
-                    nn.Linear(width, check_positive_int("hidden", hidden)),
+                    nn.Linear(width, hidden),
                     ACTIVATIONS[activation](),
                 ]
                 width = hidden

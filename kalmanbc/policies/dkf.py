@@ -38,7 +38,9 @@ this module implements the filter it describes in words.
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Sequence
+from dataclasses import asdict, fields
 from typing import Any, NamedTuple
 
 import torch
@@ -47,12 +49,23 @@ from torch import Tensor, nn
 
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
-from kalmanbc.dynamics import CovarianceODE, normalised_innovation
+from kalmanbc.dynamics import CovarianceODE, ODEConfig, normalised_innovation
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params
 from kalmanbc.filters import torchkf
 from kalmanbc.policies.base import Policy
 
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
+#: the policy's names of the ODEConfig fields whose bare names would be ambiguous in a policy
+_ODE_PREFIXED = {"hidden": "ode_hidden", "depth": "ode_depth", "activation": "ode_activation"}
+
+
+def _ode_arg(name: str) -> str:
+    """The DKFPolicy argument of the ODEConfig field ``name``."""
+    return _ODE_PREFIXED.get(name, name)
+
+
+#: DKFPolicy argument -> ODEConfig field
+_ODE_FIELD = {_ode_arg(f.name): f.name for f in fields(ODEConfig)}
 
 
 class DKFWindow(NamedTuple):
@@ -85,8 +98,10 @@ class DKFPolicy(Policy):
             0.2 Acrobot). Required.
         latent_dim: n. window: the training context L (for deployment's sliding window).
         mode, diagonal, ode_hidden, ode_depth, ode_activation, time_input, method, step_size,
-            rtol, atol, min_eigenvalue, q_init, r_init, relaxation, zero_init: the
-            :class:`~kalmanbc.dynamics.CovarianceODE` (``ode_*`` are its hidden/depth/activation).
+            rtol, atol, min_eigenvalue, q_init, r_init, relaxation, zero_init: the fields of
+            :class:`~kalmanbc.dynamics.ODEConfig`, defaults included (``ode_*`` are its
+            ``hidden``, ``depth`` and ``activation``), for the
+            :class:`~kalmanbc.dynamics.CovarianceODE`.
         p0_init: P_0 = p0_init·I at initialisation.
         control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
         head_inputs: which of ``("mean", "logvar", "prediction", "obs")`` feed the head (x_L,
@@ -111,28 +126,14 @@ class DKFPolicy(Policy):
         dt: float | None = None,
         latent_dim: int = 16,
         window: int = 16,
-        mode: str = "autonomous",
-        diagonal: bool = False,
-        ode_hidden: int = 32,
-        ode_depth: int = 1,
-        ode_activation: str = "tanh",
-        time_input: bool = False,
-        method: str = "rk4",
-        step_size: float | None = None,
-        rtol: float = 1e-5,
-        atol: float = 1e-7,
-        min_eigenvalue: float = 1e-4,
-        q_init: float = 0.01,
-        r_init: float = 0.1,
         p0_init: float = 1.0,
-        relaxation: float = 0.0,
-        zero_init: bool = True,
         control: bool = False,
         head_inputs: Sequence[str] = ("mean",),
         head_hidden: int = 0,
         f_init_scale: float = 0.01,
         nll_weight: float = 0.0,
         seed: int = 0,
+        **ode_settings: Any,
     ) -> None:
         if dt is None or not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
             raise ValueError(
@@ -154,36 +155,21 @@ class DKFPolicy(Policy):
             raise ValueError(f"head_hidden: expected an int >= 0, got {head_hidden!r}")
         if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
             raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
+        unknown = sorted(set(ode_settings) - set(_ODE_FIELD))
+        if unknown:
+            raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
+        ode_cfg = ODEConfig.from_kwargs(**{_ODE_FIELD[k]: v for k, v in ode_settings.items()})
+        min_eigenvalue = ode_cfg.min_eigenvalue
         if not isinstance(nll_weight, (int, float)) or not 0 <= nll_weight < float("inf"):
             raise ValueError(f"nll_weight: expected a finite number >= 0, got {nll_weight!r}")
-        if nll_weight > 0 and mode != "autonomous":
-            raise ValueError(f"nll_weight: needs mode='autonomous', got mode={mode!r}")
-        ode_args: dict[str, Any] = dict(
-            mode=mode,
-            diagonal=diagonal,
-            hidden=ode_hidden,
-            depth=ode_depth,
-            activation=ode_activation,
-            time_input=time_input,
-            method=method,
-            step_size=step_size,
-            rtol=rtol,
-            atol=atol,
-            min_eigenvalue=min_eigenvalue,
-            q_init=q_init,
-            r_init=r_init,
-            relaxation=relaxation,
-            zero_init=zero_init,
-        )
+        if nll_weight > 0 and ode_cfg.mode != "autonomous":
+            raise ValueError(f"nll_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         super().__init__(
             obs_dim,
             n_actions,
             dt=float(dt),
             latent_dim=latent_dim,
             window=window,
-            ode_hidden=ode_hidden,
-            ode_depth=ode_depth,
-            ode_activation=ode_activation,
             p0_init=p0_init,
             control=control,
             head_inputs=head_inputs,
@@ -191,7 +177,7 @@ class DKFPolicy(Policy):
             f_init_scale=f_init_scale,
             nll_weight=float(nll_weight),
             seed=seed,
-            **{k: v for k, v in ode_args.items() if k not in ("hidden", "depth", "activation")},
+            **{_ode_arg(k): v for k, v in asdict(ode_cfg).items()},
         )
         n = self.n = check_positive_int("latent_dim", latent_dim)
         self.m = obs_dim
@@ -208,7 +194,7 @@ class DKFPolicy(Policy):
             )
         # The ODE has its own seeded initialisation; derive its seed so that it differs from
         # ours but is fixed by ours.
-        self.ode = CovarianceODE(n, obs_dim, seed=seed + 1, **ode_args)
+        self.ode = CovarianceODE(n, obs_dim, ode_cfg, seed=seed + 1)
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             # Eigenvalues in the disc of centre 1 - s, radius ≈ s: near the identity and
@@ -520,3 +506,18 @@ class DKFPolicy(Policy):
             s["c"] = normalised_innovation(up.y, up.S)
         s["x"], s["P"], s["steps"] = x, P, k + 1
         return self._head(x, P, obs)
+
+
+def _dkf_signature() -> inspect.Signature:
+    """DKFPolicy's constructor signature with the ODEConfig fields spelled out (defaults from
+    ODEConfig), so that :func:`kalmanbc.policies.hyperparameters` and ``help()`` list them."""
+    sig = inspect.signature(DKFPolicy.__init__)
+    params = [p for p in sig.parameters.values() if p.kind is not p.VAR_KEYWORD]
+    params += [
+        inspect.Parameter(_ode_arg(f.name), inspect.Parameter.KEYWORD_ONLY, default=f.default)
+        for f in fields(ODEConfig)
+    ]
+    return sig.replace(parameters=params)
+
+
+DKFPolicy.__init__.__signature__ = _dkf_signature()  # type: ignore[attr-defined]

@@ -99,17 +99,39 @@ class TrainConfig:
     ``None``: one step per batch through whole episodes.
     """
 
-    lr: float = 1e-3
-    batch_size: int = 32
-    epochs: int = 20
-    patience: int | None = 5
-    select: str = "accuracy"
-    grad_clip: float | None = 1.0
-    seed: int = 0
-    checkpoint_every: int = 200
-    eval_batch_size: int = 4096
-    unit: str = "window"
-    tbptt: int | None = None
+    # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
+    # for None on the command line (kalmanbc train/tune build their options from these fields).
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    batch_size: int = field(default=32, metadata={"help": "mini-batch size"})
+    epochs: int = field(default=20, metadata={"help": "epochs"})
+    patience: int | None = field(
+        default=5, metadata={"help": "early-stopping patience in epochs, 0 = off", "cli_none": 0}
+    )
+    select: str = field(
+        default="accuracy",
+        metadata={"help": "validation metric for the best checkpoint", "choices": SELECT_METRICS},
+    )
+    grad_clip: float | None = field(
+        default=1.0, metadata={"help": "max gradient L2 norm, 0 = off", "cli_none": 0}
+    )
+    seed: int = field(
+        default=0, metadata={"help": "seed of the weights, the batches and the split"}
+    )
+    checkpoint_every: int = field(
+        default=200, metadata={"help": "also checkpoint every K batches, 0 = at epoch ends only"}
+    )
+    eval_batch_size: int = field(default=4096, metadata={"help": "batch size of evaluation"})
+    unit: str = field(
+        default="window",
+        metadata={
+            "help": "training item: windows of the policy's context length, or whole episodes "
+            "(a loss at every step; the policy is then deployed streaming)",
+            "choices": UNITS,
+        },
+    )
+    tbptt: int | None = field(
+        default=None, metadata={"help": "with --unit episode: backpropagation chunk in steps"}
+    )
 
     def __post_init__(self) -> None:
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):

@@ -39,6 +39,8 @@ from kalmanbc.training.run import (
 )
 
 GRID_KEYS = ("lr", "hidden", "seq_len")
+#: a search trains a few epochs per configuration without early stopping, as in the thesis
+TUNE_TRAIN_DEFAULTS: dict[str, Any] = {"epochs": 5, "patience": None}
 # Values that appear in the thesis's Tables 4.2 and 4.3 (it does not list its whole grid).
 DEFAULT_GRID: dict[str, list[Any]] = {
     "lr": [1e-3, 1e-2],
@@ -206,7 +208,7 @@ def tune(
     check_choice("policy", policy, POLICY_NAMES)
     check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     grid = check_grid(DEFAULT_GRID if grid is None else grid)
-    train = TrainConfig(epochs=5, patience=None) if train is None else train
+    train = TrainConfig(**TUNE_TRAIN_DEFAULTS) if train is None else train
     dataset = Path(dataset).resolve()
     if not dataset.is_file():
         raise FileNotFoundError(f"no dataset file at {dataset}")

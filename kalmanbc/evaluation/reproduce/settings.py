@@ -8,7 +8,7 @@ A setting is a gymnasium environment with its wrappers and the models' hyperpara
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from importlib import resources
 from pathlib import Path
 from typing import Any
@@ -26,12 +26,13 @@ STAGES = ("collect", "train", "evaluate", "report")
 class Scale:
     """How big a run is. ``max_epochs`` caps every model's configured epochs (None: no cap)."""
 
-    train_episodes: int = 800
-    test_episodes: int = 400
-    trials: int = 10
-    online_episodes: int = 1000
-    max_epochs: int | None = None
-    online_envs: int = 250
+    # "help" is the command line's help text (kalmanbc reproduce builds its options from these).
+    train_episodes: int = field(default=800, metadata={"help": "expert episodes for training"})
+    test_episodes: int = field(default=400, metadata={"help": "expert episodes for the test set"})
+    trials: int = field(default=10, metadata={"help": "independent training seeds per model"})
+    online_episodes: int = field(default=1000, metadata={"help": "online episodes per trial"})
+    max_epochs: int | None = field(default=None, metadata={"help": "cap on every model's epochs"})
+    online_envs: int = field(default=250, metadata={"help": "environments stepped at once online"})
 
     def __post_init__(self) -> None:
         for name in ("train_episodes", "test_episodes", "trials", "online_episodes", "online_envs"):
