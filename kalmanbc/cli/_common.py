@@ -188,13 +188,13 @@ def add_dataclass_options(
         kwargs: dict[str, Any] = {
             "dest": name,
             "default": None,
-            "metavar": flag.lstrip("-").replace("-", "_").upper(),
             "help": f"{f.metadata['help']} ({text})",
         }
         if "choices" in f.metadata:
             kwargs["choices"] = tuple(f.metadata["choices"])
         else:
             kwargs["type"] = _option_type(hints[name])
+            kwargs["metavar"] = flag.lstrip("-").replace("-", "_").upper()
         group.add_argument(flag, **kwargs)
 
 
