@@ -189,3 +189,34 @@ def test_seed_search_respects_the_budget(tmp_path: Path, monkeypatch: pytest.Mon
 def test_unknown_env_needs_hyperparams() -> None:
     with pytest.raises(ValueError, match="hyperparameters"):
         ex.zoo_hyperparams("MountainCar-v0")
+
+
+def test_expert_training_writes_to_a_user_folder_not_the_package(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    from kalmanbc.cli import build_parser
+
+    shipped = {p.name: p.stat().st_mtime_ns for p in EXPERTS_DIR.iterdir()}
+    monkeypatch.chdir(tmp_path)
+    scores = {0: 500.0}
+    _fake_training(monkeypatch, scores)
+    res = train_until_solved("CartPole-v1", seeds=(0,), evaluate=_score(scores), log=lambda s: None)
+    assert Path(res.weights_path).resolve() == tmp_path / "experts" / "dqn_CartPole-v1.pt"
+    assert {p.name: p.stat().st_mtime_ns for p in EXPERTS_DIR.iterdir()} == shipped
+    args = build_parser().parse_args(["expert", "train", "--env", "CartPole-v1"])
+    assert args.out == "experts"
+
+
+def test_expert_training_without_stable_baselines3_names_the_extra() -> None:
+    code = (
+        "import sys; sys.modules['stable_baselines3'] = None\n"
+        "from kalmanbc.data.experts import train_until_solved\n"
+        "try:\n"
+        "    train_until_solved('CartPole-v1', seeds=(0,), out_dir='unused', log=print)\n"
+        "except ValueError as exc:\n"
+        "    print('ValueError:', exc)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert "ValueError: training an expert needs stable-baselines3" in out.stdout, out.stderr
+    assert "pip install 'kalmanbc[experts]'" in out.stdout
+    assert not Path("unused").exists()

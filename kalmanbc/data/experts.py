@@ -39,6 +39,23 @@ from kalmanbc.data.rollout import evaluate_policy
 
 #: Where the shipped experts live (package data: ``experts/*.pt`` and ``experts/*.json``).
 EXPERTS_DIR = Path(__file__).resolve().parent.parent / "experts"
+#: where :func:`train_until_solved` writes by default: ``experts/`` in the current directory,
+#: never the shipped experts inside the package
+USER_EXPERTS_DIR = Path("experts")
+EXTRA_MESSAGE = (
+    "training an expert needs stable-baselines3, the optional extra 'experts': "
+    "pip install 'kalmanbc[experts]' (loading and collecting with the shipped experts do not)"
+)
+
+
+def require_stable_baselines3() -> Any:
+    """The ``stable_baselines3`` module, or a ValueError naming the extra that installs it."""
+    try:
+        import stable_baselines3
+    except ImportError:
+        raise ValueError(EXTRA_MESSAGE) from None
+    return stable_baselines3
+
 
 #: rl-baselines3-zoo ``hyperparams/dqn.yml`` (DLR-RM/rl-baselines3-zoo), entries for DQN.
 ZOO_DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
@@ -549,7 +566,7 @@ def train_dqn(
     ``hyperparams`` default to :func:`zoo_hyperparams`; ``total_timesteps`` overrides their
     ``n_timesteps``. The same seed gives the same network on CPU.
     """
-    from stable_baselines3 import DQN
+    DQN = require_stable_baselines3().DQN
 
     from kalmanbc.data.envs import gym_make
 
@@ -620,8 +637,10 @@ def train_until_solved(
     finished). ``hyperparams`` default to the zoo's (:func:`zoo_hyperparams`) and may be a zoo
     entry as the zoo writes it (:func:`dqn_hyperparams`). An environment without a
     ``reward_threshold`` needs ``threshold``, else no seed can count as solved. The best network
-    so far is written to ``out_dir`` after every attempt, with a
-    manifest that says whether it met the threshold, so an interrupted search loses nothing.
+    so far is written to ``out_dir`` (default :data:`USER_EXPERTS_DIR`, ``./experts``) after
+    every attempt, with a manifest that says whether it met the threshold, so an interrupted
+    search loses nothing. Without stable-baselines3 (the extra ``experts``), a ValueError that
+    says so, before any work.
     """
     if not seeds:
         raise ValueError("seeds must not be empty")
@@ -635,7 +654,10 @@ def train_until_solved(
     info = env_info(train_env)
     threshold_source = "argument" if threshold is not None else "env"
     threshold = info["reward_threshold"] if threshold is None else float(threshold)
-    weights_path, manifest_path = expert_paths(train_env, out_dir)
+    require_stable_baselines3()
+    weights_path, manifest_path = expert_paths(
+        train_env, USER_EXPERTS_DIR if out_dir is None else out_dir
+    )
     hp = dqn_hyperparams(zoo_hyperparams(train_env) if hyperparams is None else hyperparams)
     if "n_timesteps" not in hp and total_timesteps is None:
         raise ValueError("hyperparams must contain 'n_timesteps' unless total_timesteps is given")
