@@ -107,3 +107,36 @@ def test_train_tune_and_reproduce_options_come_from_the_dataclasses():
 
     args = parser.parse_args(["train", "d.npz", "--policy", "ff", "--patience", "0", "--lr", "0.1"])
     assert _train_config(args, lr=args.lr) == TrainConfig(patience=None, lr=0.1)
+
+
+def test_threads_is_honoured_by_collect_and_expert(monkeypatch, tmp_path):
+    import importlib
+
+    import torch
+
+    from kalmanbc.data import synthetic_dataset
+
+    # the modules (kalmanbc.data's names `collect` and `experts` are a function and a module)
+    collect_module = importlib.import_module("kalmanbc.data.collect")
+    experts_module = importlib.import_module("kalmanbc.data.experts")
+
+    seen = []
+
+    def fake_collect(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        return synthetic_dataset([3, 2])
+
+    def fake_train(*args, **kwargs):
+        seen.append(torch.get_num_threads())
+        raise ValueError("stop here")
+
+    monkeypatch.setattr(collect_module, "collect", fake_collect)
+    monkeypatch.setattr(experts_module, "train_until_solved", fake_train)
+    before = torch.get_num_threads()
+    try:
+        out = str(tmp_path / "d.npz")
+        assert cli.main(["--threads", "2", "collect", "--env", "CartPole-v1", "--out", out]) == 0
+        assert cli.main(["--threads", "2", "expert", "train", "--env", "CartPole-v1"]) == 2
+    finally:
+        torch.set_num_threads(before)
+    assert seen == [2, 2]

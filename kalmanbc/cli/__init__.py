@@ -45,8 +45,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--threads",
         type=int,
         default=1,
-        help="torch intra-op threads (default 1: the filters' per-step ops are tiny, and extra "
-        "threads on a busy machine cost more than they give)",
+        help="torch intra-op threads for every subcommand (default 1: the filters' per-step ops "
+        "are tiny, and extra threads on a busy machine cost more than they give; the worker "
+        "processes of tune and reproduce run one thread each)",
     )
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for add in _COMMANDS:

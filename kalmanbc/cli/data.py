@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from pathlib import Path
 
 from kalmanbc.cli._common import (
     ENV_HELP,
@@ -24,6 +25,8 @@ EXPERT_HELP = (
 
 
 def add_expert(sub: argparse._SubParsersAction) -> None:
+    from kalmanbc.data.experts import USER_EXPERTS_DIR
+
     p = sub.add_parser(
         "expert",
         help="train or evaluate the DQN experts",
@@ -37,9 +40,9 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
         description="Train one DQN per seed; evaluate each greedily over --eval-episodes "
         "episodes; stop at the first that meets the reward threshold (--threshold, default the "
         "environment's). A new seed starts only while the time spent is below --budget. Writes "
-        "dqn_<env>.pt (Q-network weights) and dqn_<env>.json (manifest) to --out (default: the "
-        "package's experts/), <env> with the ':' of MODULE:ID as '_'. Exits 1 if no seed met "
-        "the threshold.",
+        "dqn_<env>.pt (Q-network weights) and dqn_<env>.json (manifest) to --out (default "
+        f"./{USER_EXPERTS_DIR}/; use them with --expert {USER_EXPERTS_DIR}), <env> with the ':' "
+        "of MODULE:ID as '_'. Exits 1 if no seed met the threshold.",
     )
     t.add_argument(
         "--env",
@@ -75,7 +78,12 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--eval-episodes", type=int, default=100, help="default 100")
     t.add_argument("--eval-seed", type=int, default=10_000, help="default 10000")
-    t.add_argument("--out", help="output folder (default: kalmanbc/experts/)")
+    t.add_argument(
+        "--out",
+        default=str(USER_EXPERTS_DIR),
+        help=f"output folder (default {USER_EXPERTS_DIR}/ in the current directory; the "
+        "experts shipped in the package are never overwritten unless this names their folder)",
+    )
     t.add_argument("--json", action="store_true", help="print the result as JSON")
     add_import_arg(t)
     t.set_defaults(func=_run_expert_train)
@@ -99,11 +107,9 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
 
 
 def _run_expert_train(args: argparse.Namespace) -> int:
-    import torch
 
     from kalmanbc.data.experts import train_until_solved
 
-    torch.set_num_threads(1)  # small MLPs: threads cost more than they give
     hp = _load_hyperparams(args.hyperparams, args.env) if args.hyperparams else None
     cmd = (
         f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
@@ -190,13 +196,11 @@ def _json_object(text: str, what: str) -> object:
 
 
 def _run_expert_eval(args: argparse.Namespace) -> int:
-    import torch
 
     from kalmanbc.data.envs import env_info
     from kalmanbc.data.experts import resolve_expert
     from kalmanbc.data.rollout import evaluate_policy
 
-    torch.set_num_threads(1)
     wrappers = wrappers_from_args(args)
     info = env_info(args.env, wrappers)
     expert = resolve_expert(
@@ -256,11 +260,8 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
 def _run_collect(args: argparse.Namespace) -> int:
     import time
 
-    import torch
-
     from kalmanbc.data.collect import collect
 
-    torch.set_num_threads(1)
     wrappers = wrappers_from_args(args)
     if args.test_out is not None and args.test_out == args.out:
         raise ValueError("--test-out must differ from --out")
@@ -273,7 +274,9 @@ def _run_collect(args: argparse.Namespace) -> int:
     report = []
     for path, n, seed in jobs:
         cmd = (
-            f"kalmanbc collect --env {args.env} --episodes {n} --seed {seed} --out {path}"
+            # stored in the dataset: it names its own file, not the machine's path to it
+            f"kalmanbc collect --env {args.env} --episodes {n} --seed {seed} "
+            f"--out {Path(path).name}"
             f" --wrappers '{json.dumps(wrappers)}' --epsilon {args.epsilon:g}"
             + "".join(f" --import {m}" for m in args.imports)
             + (f" --expert {args.expert}" if args.expert else "")
