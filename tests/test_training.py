@@ -669,3 +669,34 @@ def test_cli_tune_errors(small_dataset, tmp_path, capsys, monkeypatch) -> None:
     )
     assert "configuration lr0.001_h2_L2" in capsys.readouterr().err
     assert not (tmp_path / "s").exists()  # nothing was started
+
+
+def test_run_files_hold_paths_relative_to_the_run_directory(small_dataset, tmp_path) -> None:
+    import shutil
+
+    from kalmanbc.evaluation.evaluate import resolve_target
+    from kalmanbc.policies import read_policy_file
+    from kalmanbc.training import resume_bc, train_bc
+
+    work = tmp_path / "a"
+    (work / "data").mkdir(parents=True)
+    shutil.copy(small_dataset, work / "data" / "d.npz")
+    cfg = TrainConfig(lr=1e-2, batch_size=64, epochs=1, patience=None)
+    train_bc(work / "data" / "d.npz", "ff", work / "runs" / "r", cfg, progress=False)
+    run = work / "runs" / "r"
+    config = json.loads((run / "config.json").read_text())
+    assert config["data"]["dataset"] == "../../data/d.npz"
+    assert json.loads((run / "result.json").read_text())["run_dir"] == "."
+    meta = read_policy_file(run / "best.pt")["metadata"]
+    assert meta["run_dir"] == "." and meta["dataset"] == "../../data/d.npz"
+    for path in run.iterdir():  # no file of the run names the machine's folders
+        if path.suffix in (".json", ".jsonl"):
+            assert str(tmp_path) not in path.read_text(), path.name
+    # the run and its data moved together still find each other
+    shutil.move(work, tmp_path / "b")
+    moved = tmp_path / "b" / "runs" / "r"
+    tgt = resolve_target(moved / "best.pt")
+    assert tgt.run_dir == moved and tgt.train_dataset.resolve() == (
+        tmp_path / "b" / "data" / "d.npz"
+    )
+    assert resume_bc(moved, progress=False).epochs_run == 1  # finished: reloads, trains nothing

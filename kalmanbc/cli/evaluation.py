@@ -321,7 +321,8 @@ def _run_reproduce(args: argparse.Namespace) -> int:
     scale = scale_from(args.quick, **dataclass_values(args, Scale, SCALE_OPTIONS))
     out = args.out or ("results/quick" if args.quick else "results/reproduce")
     flags = {
-        "--out": out,
+        # the command is stored in OUT's results: OUT names itself "." (no machine path)
+        "--out": ".",
         "--workers": args.workers,
         "--backend": None if args.backend == "process" else args.backend,
         "--address": args.address,

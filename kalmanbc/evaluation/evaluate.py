@@ -72,8 +72,9 @@ def resolve_target(target: str | Path) -> Target:
     elif path.is_file():
         policy_path = path
         meta = read_policy_file(path).get("metadata") or {}
-        rd = meta.get("run_dir")
-        run_dir = Path(rd) if rd and (Path(rd) / "config.json").is_file() else None
+        rd = meta.get("run_dir")  # relative to the policy file's folder (absolute in old files)
+        rd_path = path.parent / rd if rd else None
+        run_dir = rd_path if rd_path and (rd_path / "config.json").is_file() else None
         if run_dir is None and (path.parent / "config.json").is_file():
             run_dir = path.parent
     else:
@@ -82,7 +83,7 @@ def resolve_target(target: str | Path) -> Target:
     if run_dir is not None:
         data = json.loads((run_dir / "config.json").read_text()).get("data") or {}
         if data.get("dataset"):
-            train_dataset = Path(data["dataset"])
+            train_dataset = run_dir / data["dataset"]  # relative to the run directory
             val_episodes = [int(e) for e in data.get("val_episode_ids") or []] or None
     return Target(policy_path, run_dir, train_dataset, val_episodes)
 

@@ -601,5 +601,6 @@ def fit(
         stopped_early=bool(state["stopped_early"]),
         wall_s=float(state["wall_s"]),
     )
-    atomic_write_json(run_dir / "result.json", result.to_dict())
+    # result.json sits in the run directory: it names it "." (no machine path in the file)
+    atomic_write_json(run_dir / "result.json", {**result.to_dict(), "run_dir": "."})
     return result

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -165,8 +166,11 @@ def train_bc(
     else:
         train_windows = WindowDataset(ds, length, episodes=train_eps, prev_action=control)
         val_windows = WindowDataset(ds, length, episodes=val_eps, prev_action=control)
+    # Paths in the run's files are relative to the run directory (the run stays readable when
+    # the directory and its data move together, and no machine path is written).
+    dataset_rel = os.path.relpath(path, Path(run_dir).resolve())
     metadata = {
-        "dataset": str(path),
+        "dataset": dataset_rel,
         "dataset_sha256": file_sha256(path),
         "env_id": ds.metadata.get("env_id"),
         "policy": policy,
@@ -181,8 +185,8 @@ def train_bc(
     }
     # Provenance inside the policy files (best.pt, last.pt) too.
     model.metadata = {
-        "run_dir": str(Path(run_dir).resolve()),
-        "dataset": str(path),
+        "run_dir": ".",  # the policy files are written in the run directory
+        "dataset": dataset_rel,
         "dataset_sha256": metadata["dataset_sha256"],
         "env_id": metadata["env_id"],
         # Deploy as trained: a policy trained on whole episodes runs as a recursive filter.
@@ -210,13 +214,13 @@ def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
     data = config.get("data") or {}
     if "dataset" not in data or "policy" not in data:
         raise ValueError(f"{config_path} was not written by kalmanbc train (no dataset/policy)")
-    if Path(data["dataset"]).is_file() and file_sha256(data["dataset"]) != data["dataset_sha256"]:
+    dataset = run_dir / data["dataset"]  # relative to the run directory (absolute in old runs)
+    if dataset.is_file() and file_sha256(dataset) != data["dataset_sha256"]:
         raise ValueError(
-            f"cannot resume {run_dir}: {data['dataset']} changed since the run began "
-            "(its sha256 differs)"
+            f"cannot resume {run_dir}: {dataset} changed since the run began (its sha256 differs)"
         )
     return train_bc(
-        data["dataset"],
+        dataset,
         data["policy"],
         run_dir,
         TrainConfig.from_dict(config["train"]),

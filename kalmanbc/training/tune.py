@@ -19,6 +19,7 @@ extended between runs.
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Mapping, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
@@ -165,7 +166,7 @@ def run_trial(spec: Mapping[str, Any]) -> dict[str, Any]:
         "best_epoch": result.best_epoch,
         "epochs_run": result.epochs_run,
         "wall_s": result.wall_s,
-        "run_dir": spec["run_dir"],
+        "run_dir": f"trials/{spec['key']}",  # relative to the search directory
     }
 
 
@@ -215,7 +216,7 @@ def tune(
     out_dir = Path(out_dir).resolve()
     results_path = out_dir / "tune.json"
     search = {
-        "dataset": str(dataset),
+        "dataset": os.path.relpath(dataset, out_dir),  # relative to the search directory
         "dataset_sha256": file_sha256(dataset),
         "policy": policy,
         "train": {k: v for k, v in asdict(train).items() if k != "lr"},
