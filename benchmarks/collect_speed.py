@@ -1,6 +1,6 @@
 """Speed of dataset collection: the thesis's 800 + 400 CartPole-v1 episodes with the shipped expert.
 
-Target (issue 4): 1,200 CartPole-v1 episodes in under 60 s on 2 cores. Prints one JSON object
+Target: 1,200 CartPole-v1 episodes in under 60 s on 2 cores. Prints one JSON object
 (``--json`` is accepted for uniformity with the other benchmarks; the output is always JSON).
 
     python benchmarks/collect_speed.py [--env CartPole-v1] [--episodes 1200] [--n-envs 16]
