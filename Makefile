@@ -1,8 +1,9 @@
 # Shortcuts for developers; the README's two commands need nothing but Python.
+# `make ci` is what CI runs (.ci/run); lint, numbers, smoke and lowest are its steps (.ci/steps).
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: venv test lint validate bench reproduce quick
+.PHONY: venv test lint numbers smoke lowest ci validate bench reproduce quick
 
 venv:
 	python3 -m venv $(VENV) && $(VENV)/bin/pip install -q -c constraints.txt -e ".[test,bench]"
@@ -10,9 +11,11 @@ venv:
 test:
 	$(PY) -m pytest -q
 
-lint:
-	$(VENV)/bin/ruff check kalmanbc tests benchmarks examples validation
-	$(VENV)/bin/ruff format --check kalmanbc tests benchmarks examples validation
+lint numbers smoke lowest:
+	VENV=$(VENV) .ci/steps $@
+
+ci:
+	.ci/run
 
 validate:
 	$(VENV)/bin/kalmanbc validate

@@ -72,12 +72,16 @@ def main() -> None:
     p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--filterpy-sequences", type=int, default=16)
+    p.add_argument("--tiny", action="store_true", help="a smoke run (CI): tiny sizes, 1 repeat")
     args = p.parse_args()
+    sizes = ((1, 50), (8, 20)) if args.tiny else SIZES
+    if args.tiny:
+        args.repeats, args.filterpy_sequences = 1, 2
     torch.set_num_threads(args.threads)
     rng = np.random.default_rng(0)
     sys_ = _system(rng)
     results = []
-    for B, T in SIZES:
+    for B, T in sizes:
         zs = rng.standard_normal((B, T, M))
         steps = B * T
         row: dict[str, float | int | None] = {"B": B, "T": T}

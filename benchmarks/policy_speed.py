@@ -144,7 +144,12 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch intra-op threads (1)")
     parser.add_argument("--repeats", type=int, default=30, help="timed fwd+bwd passes (30)")
     parser.add_argument("--sizes", type=int, nargs="+", default=[16, 64], help="n (16 64)")
+    parser.add_argument("--tiny", action="store_true", help="a smoke run (CI): n=4, small batches")
     args = parser.parse_args()
+    if args.tiny:
+        global BATCH, ENVS
+        BATCH, ENVS = 8, 16
+        args.sizes, args.repeats = [4], 1
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     results = {str(n): measure(n, args.repeats) for n in args.sizes}

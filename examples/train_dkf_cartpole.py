@@ -40,14 +40,17 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--out", default="runs/example-dkf", help="working directory (replaced)")
     p.add_argument("--episodes", type=int, default=100, help="online episodes (100)")
+    p.add_argument("--quick", action="store_true", help="a smoke run (CI): tiny data, 1 epoch")
     args = p.parse_args()
+    # episodes: training, test, online; epochs
+    n_train, n_test, n_online, epochs = (6, 2, 2, 1) if args.quick else (100, 20, args.episodes, 4)
     torch.set_num_threads(1)  # small batched filters: extra threads cost more than they give
     out = Path(args.out)
     shutil.rmtree(out, ignore_errors=True)
 
     # 1. data: different seeds, so the test episodes are not training episodes
-    collect("CartPole-v1", 100, seed=0, wrappers=MASK_VELOCITIES).save(out / "train.npz")
-    collect("CartPole-v1", 20, seed=1, wrappers=MASK_VELOCITIES).save(out / "test.npz")
+    collect("CartPole-v1", n_train, seed=0, wrappers=MASK_VELOCITIES).save(out / "train.npz")
+    collect("CartPole-v1", n_test, seed=1, wrappers=MASK_VELOCITIES).save(out / "test.npz")
 
     # 2. train: the DKF with the previous action as control input (B u) and a linear head on
     #    the filtered mean and the one-step prediction; the DKF reads dt from the dataset.
@@ -57,7 +60,7 @@ def main() -> None:
         out / "train.npz",
         "dkf",
         out / "run",
-        TrainConfig(lr=1e-2, batch_size=512, epochs=4, patience=2, seed=0),
+        TrainConfig(lr=1e-2, batch_size=512, epochs=epochs, patience=2, seed=0),
         policy_args={
             "latent_dim": 16,
             "window": 16,
@@ -88,9 +91,7 @@ def main() -> None:
 
     # 4. online: the same wrappers as the data; every episode's seed is in the report
     for mode in ("window", "stream"):
-        on = evaluate_online(
-            policy, "CartPole-v1", MASK_VELOCITIES, n_episodes=args.episodes, mode=mode
-        )
+        on = evaluate_online(policy, "CartPole-v1", MASK_VELOCITIES, n_episodes=n_online, mode=mode)
         print(
             f"online ({mode}): {on['mean_return']:.1f} ± {on['stderr_return']:.1f} per episode "
             f"over {on['n_episodes']} episodes (max 500; the memoryless FF: about 19)"
