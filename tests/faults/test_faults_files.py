@@ -28,8 +28,10 @@ EXPERT = EXPERTS_DIR / "dqn_CartPole-v1.pt"
 
 
 def _copy_run(cartpole: dict[str, Path], tmp_path: Path) -> Path:
+    # A run names its dataset relative to the run directory: they are copied together.
     run = tmp_path / "run"
     shutil.copytree(cartpole["run"], run)
+    shutil.copy(cartpole["train"], tmp_path / cartpole["train"].name)
     return run
 
 
