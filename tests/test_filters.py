@@ -260,3 +260,143 @@ def test_steady_state_reuse_gives_identical_results():
         if k % 100 == 99:
             np.testing.assert_allclose(kf.P, ref.P[0, k], rtol=1e-12, atol=1e-14)
             np.testing.assert_allclose(kf.x, ref.x[0, k], rtol=1e-10, atol=1e-12)
+
+
+def _select_rows_filter(zs, F, H, Q, R, x0, P0):
+    """The textbook partial update, one step at a time: the observed rows of z, H and R."""
+    n = x0.shape[0]
+    x, P = x0, P0
+    xs, Ps, lls = [], [], []
+    for z in zs:
+        x, P = F @ x, F @ P @ F.T + Q
+        o = ~np.isnan(z)
+        ll = 0.0
+        if o.any():
+            Ho, Ro = H[o], R[np.ix_(o, o)]
+            y, S = z[o] - Ho @ x, Ho @ P @ Ho.T + Ro
+            K = np.linalg.solve(S, Ho @ P).T
+            x = x + K @ y
+            I_KH = np.eye(n) - K @ Ho
+            P = I_KH @ P @ I_KH.T + K @ Ro @ K.T
+            ll = -0.5 * (o.sum() * np.log(2 * np.pi) + np.linalg.slogdet(S)[1])
+            ll -= 0.5 * y @ np.linalg.solve(S, y)
+        xs.append(x)
+        Ps.append(P)
+        lls.append(ll)
+    return np.array(xs), np.array(Ps), np.array(lls)
+
+
+def _partial_zs(T: int = 40, m: int = 3, seed: int = 3):
+    F, H, Q, R, x0, P0, zs = _system(seed=seed, m=m, T=T)
+    G = np.random.default_rng(seed).standard_normal((m, m))
+    R = G @ G.T + 0.5 * np.eye(m)  # correlated noise: the selected block R_oo matters
+    zs = zs.copy()
+    zs[np.random.default_rng(seed + 1).random(zs.shape) < 0.3] = np.nan
+    zs[4] = np.nan  # a whole step missing
+    return F, H, Q, R, x0, P0, zs
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_partially_missing_observation_updates_with_observed_rows(module):
+    F, H, Q, R, x0, P0, zs = _partial_zs()
+    partial = np.isnan(zs).any(1) & ~np.isnan(zs).all(1)
+    assert partial.sum() >= 10
+    conv = _t if module is torchkf else (lambda *a: a)
+    r = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0))
+    xs, Ps, lls = _select_rows_filter(zs, F, H, Q, R, x0, P0)
+    np.testing.assert_allclose(np.asarray(r.x), xs, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.P), Ps, rtol=1e-11, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(r.log_likelihoods), lls, rtol=1e-11, atol=1e-12)
+    nis = np.asarray(r.nis)
+    gone = np.isnan(zs).all(1)
+    assert gone[4] and np.isnan(nis[gone]).all() and np.isfinite(nis[~gone]).all()
+    # The whole-NaN step and a mask False on a partial step are predicted only, as before.
+    np.testing.assert_allclose(np.asarray(r.P)[4], np.asarray(r.P_prior)[4])
+    k = int(np.flatnonzero(partial)[0])
+    mask = np.ones(zs.shape[0], bool)
+    mask[k] = False
+    rm = module.kalman_filter(
+        *conv(zs, F, H, Q, R, x0, P0), mask=torch.as_tensor(mask) if module is torchkf else mask
+    )
+    np.testing.assert_allclose(np.asarray(rm.x)[k], np.asarray(rm.x_prior)[k])
+    assert float(np.asarray(rm.log_likelihoods)[k]) == 0.0
+    # The one-step update is the same partial update.
+    xp, Pp = (np.asarray(a) for a in (r.x_prior[k], r.P_prior[k]))
+    u = module.update(*conv(xp, Pp, zs[k], H, R))
+    np.testing.assert_allclose(np.asarray(u.x), np.asarray(r.x)[k], rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(float(u.log_likelihood), lls[k], rtol=1e-12)
+    assert np.asarray(u.y)[np.isnan(zs[k])].tolist() == [0.0] * int(np.isnan(zs[k]).sum())
+
+
+def test_partially_missing_matches_statsmodels_and_torch_matches_reference():
+    pytest.importorskip("statsmodels")
+    from kalmanbc.evaluation.validate import System, run_statsmodels
+
+    F, H, Q, R, x0, P0, zs = _partial_zs(T=60)
+    sm = run_statsmodels(System("partial", F, H, Q, R, x0, P0, zs))
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    tor = torchkf.kalman_filter(*_t(zs, F, H, Q, R, x0, P0))
+    for key in ("x", "P", "x_prior", "P_prior", "log_likelihoods"):
+        np.testing.assert_allclose(getattr(ref, key), sm[key], rtol=1e-10, atol=1e-11)
+        np.testing.assert_allclose(getattr(tor, key).numpy(), getattr(ref, key), rtol=1e-12)
+
+
+def test_shared_missing_pattern_keeps_the_shared_covariance_path():
+    """NaNs at the same entries in every sequence: one covariance pass for the batch, equal to
+    the per-sequence pass (forced by a batched P0)."""
+    F, H, Q, R, x0, P0, z1 = _partial_zs(T=30)
+    zs = np.random.default_rng(7).standard_normal((6, *z1.shape))
+    zs[:, np.isnan(z1)] = np.nan
+    for module, conv in ((reference, lambda *a: a), (torchkf, _t)):
+        shared = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0))
+        general = module.kalman_filter(*conv(zs, F, H, Q, R, x0, np.broadcast_to(P0, (6, 4, 4))))
+        P = shared.P
+        assert (P.stride(0) if module is torchkf else P.strides[0]) == 0  # one pass, broadcast
+        for a, b in zip(shared, general, strict=True):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-12, atol=1e-13)
+
+
+def test_periodic_missing_steps_reuse_the_covariance_orbit(monkeypatch):
+    """A sensor that reports one entry every third step: the covariances reach a periodic orbit
+    bit for bit, which is reused; the results equal the full recursion (under autograd)."""
+    from kalmanbc.filters import _reuse
+
+    made = []
+
+    class Spy(_reuse.StepReuse):
+        def __init__(self, *a):
+            super().__init__(*a)
+            made.append(self)
+
+    monkeypatch.setattr(reference, "StepReuse", Spy)
+    monkeypatch.setattr(torchkf, "StepReuse", Spy)
+    F, H, Q, R, x0, P0, _ = _system(T=600)
+    zs = np.random.default_rng(1).standard_normal((2, 600, 2))
+    zs[:, 1::3, 1] = np.nan  # entry 1 every third step only
+    zs[:, 2::3, 1] = np.nan
+    zs[:, 7::10] = np.nan  # and every tenth step nothing
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    assert made[-1].hits > 400
+    args = _t(zs, F, H, Q, R, x0, P0)
+    fast = torchkf.kalman_filter(*args)
+    assert made[-1].hits > 400
+    args[1].requires_grad_(True)  # F under autograd: every step computed
+    full = torchkf.kalman_filter(*args)
+    assert made[-1].hits == 0
+    for a, b in zip(fast, full, strict=True):  # bit for bit (NIS is NaN at the missing steps)
+        torch.testing.assert_close(a, b.detach(), rtol=0, atol=0, equal_nan=True)
+    np.testing.assert_allclose(fast.P.numpy(), ref.P, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(fast.x.numpy(), ref.x, rtol=1e-10, atol=1e-11)
+
+
+def test_gradcheck_through_a_partial_update():
+    F, H, Q, R, x0, P0, zs = _partial_zs(T=6, m=2)
+    zs[2, 0], zs[3, 1] = np.nan, np.nan
+    args = [a.requires_grad_(True) for a in _t(F, H, Q, R)]
+    z = _t(zs)[0]
+
+    def f(F, H, Q, R):
+        r = torchkf.kalman_filter(z, F, H, torchkf._sym(Q), torchkf._sym(R), *_t(x0, P0))
+        return r.log_likelihood, r.x[-1], r.P[-1]
+
+    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-5, rtol=1e-4)

@@ -17,6 +17,13 @@ for a system of dynamic range D = max|z|/sqrt(λmin(S)) (see :func:`dynamic_rang
 rows are split by cond(P⁻) instead, since the smoother solves with P⁻; above cond(P⁻) = 1e8
 its gain is not determined in float64 and the case is counted as skipped.
 ``torch.autograd.gradcheck`` is run in float64 with respect to F, H, Q, R, x0, P0.
+
+Partially missing observations: each system with m ≥ 2 is filtered a second time with 20% of its
+observation entries set to NaN independently (drawn from ``seed + 1``), so that most steps are
+updated with some of their entries only. statsmodels' state-space Kalman filter, which selects the
+observed rows of z, H and R, is the reference there (same tolerances as filterpy's, split by
+cond(S) of the full S, which bounds that of every selected block); the torch float64 filter is
+held to the reference as above. Without statsmodels installed that row reports no cases.
 """
 
 from __future__ import annotations
@@ -276,6 +283,59 @@ def _filterpy_smoother_with_control(s: System) -> tuple[np.ndarray, np.ndarray]:
     return xs[..., 0] + cs, Ps
 
 
+def partial_system(s: System, rng: np.random.Generator, fraction: float = 0.2) -> System | None:
+    """A copy of ``s`` with each observation entry NaN with probability ``fraction`` (m ≥ 2)."""
+    m = s.zs.shape[1]
+    if m < 2:
+        return None
+    zs = s.zs.copy()
+    zs[rng.random(zs.shape) < fraction] = np.nan
+    return System(f"{s.name} partial", s.F, s.H, s.Q, s.R, s.x0, s.P0, zs, s.B, s.us, s.tags)
+
+
+def run_statsmodels(s: System) -> dict[str, np.ndarray] | None:
+    """statsmodels' Kalman filter on ``s`` (None when statsmodels is not installed).
+
+    Its timing differs from ours: a_{t+1} = T_t a_{t|t} + c_t, with a_0 the first predicted
+    state. So T_t = F_{t+1}, c_t = B_{t+1} u_{t+1}, its state noise at t is Q_{t+1}, and it starts
+    from x⁻_1 = F_1 x0 + B_1 u_1, P⁻_1 = F_1 P0 F_1ᵀ + Q_1. Its steady-state shortcut is off.
+    """
+    try:
+        from statsmodels.tsa.statespace.kalman_filter import KalmanFilter as SMKalmanFilter
+    except ImportError:
+        return None
+    n, m, T = s.x0.shape[0], s.zs.shape[1], s.T
+    tv = s.F.ndim == 3
+
+    def seq(a: np.ndarray, shift: int) -> np.ndarray:
+        """(..., T) statsmodels layout of a constant or time-varying matrix, shifted by one."""
+        if not tv:
+            return a
+        idx = np.minimum(np.arange(T) + shift, T - 1)
+        return np.ascontiguousarray(np.moveaxis(a[idx], 0, -1))
+
+    kf = SMKalmanFilter(k_endog=m, k_states=n, k_posdef=n)
+    kf.bind(np.asfortranarray(s.zs.T))
+    kf.design, kf.obs_cov = seq(s.H, 0), seq(s.R, 0)
+    kf.transition, kf.state_cov, kf.selection = seq(s.F, 1), seq(s.Q, 1), np.eye(n)
+    F1, Q1 = _at(s.F, 0, tv), _at(s.Q, 0, tv)
+    a0 = F1 @ s.x0
+    if s.B is not None:
+        Bu = np.einsum("tnk,tk->tn", np.broadcast_to(s.B, (T, n, s.B.shape[-1])), s.us)
+        a0 = a0 + Bu[0]
+        kf.state_intercept = np.ascontiguousarray(np.concatenate([Bu[1:], Bu[-1:]]).T)
+    kf.initialize_known(a0, F1 @ s.P0 @ F1.T + Q1)
+    kf.tolerance = 0.0
+    r = kf.filter()
+    return {
+        "x": r.filtered_state.T,
+        "P": np.moveaxis(r.filtered_state_cov, -1, 0),
+        "x_prior": r.predicted_state[:, :T].T,
+        "P_prior": np.moveaxis(r.predicted_state_cov[..., :T], -1, 0),
+        "log_likelihoods": r.llf_obs,
+    }
+
+
 def _run_ours(s: System) -> dict[str, np.ndarray]:
     r = reference.kalman_filter(s.zs, s.F, s.H, s.Q, s.R, s.x0, s.P0, s.B, s.us)
     sm = reference.rts_smoother(r, s.F)
@@ -431,7 +491,17 @@ def run_validation(
         "torch32_smoother_vs_reference": C(
             TOL_TORCH32, "smoother: torch float32 vs reference, cond(P⁻)<1e4"
         ),
+        "partial_vs_statsmodels": C(
+            TOL_FILTERPY_WELL, "partially missing z: reference vs statsmodels, cond(S)<1e4"
+        ),
+        "partial_vs_statsmodels_ill": C(
+            TOL_FILTERPY_ILL, "partially missing z: reference vs statsmodels, cond(S)>=1e4"
+        ),
+        "torch64_partial_vs_reference": C(
+            TOL_TORCH64, "partially missing z: torch float64 vs reference, cond(S)<1e4"
+        ),
     }
+    partial_rng = np.random.default_rng(seed + 1)
     tags: dict[str, int] = {}
     worst_cond = 0.0
     skipped_smoother = 0
@@ -467,6 +537,20 @@ def run_validation(
             if well_Pp:
                 errs = {k: _rel(tor[k], ours[k]) for k in _SMOOTHER_KEYS}
                 rows["torch32_smoother_vs_reference"].add(s.name, errs)
+        sp = partial_system(s, partial_rng)
+        if sp is not None:
+            ours = _run_ours(sp)
+            well_S = max_cond_S(sp, ours) < WELL_CONDITIONED
+            sm = run_statsmodels(sp)
+            if sm is not None:
+                rows["partial_vs_statsmodels" if well_S else "partial_vs_statsmodels_ill"].add(
+                    sp.name, {k: _rel(ours[k], sm[k]) for k in _FILTER_KEYS}
+                )
+            if well_S:
+                tor = _run_torch(sp, torch.float64)
+                rows["torch64_partial_vs_reference"].add(
+                    sp.name, {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
+                )
     comparisons = {name: c.report() for name, c in rows.items()}
     comparisons["gradcheck"] = gradcheck_filter(gradcheck_cases, seed)
     if dkf_cases > 0:

@@ -20,16 +20,27 @@ Update (S is Cholesky-factorised, S = L Lᵀ, and solved; never inverted)::
     P = (I - K H) P⁻ (I - K H)ᵀ + K R Kᵀ    Joseph form, then symmetrised
     log p(z | past) = -½ (m log 2π + log det S + yᵀ S⁻¹ y),   NIS = yᵀ S⁻¹ y
 
-A step whose observation is missing (NaN in any entry of z, or ``mask`` False) is predicted but not
-updated; it adds nothing to the log-likelihood and its NIS is NaN.
+Missing observations. A step whose observation is missing (NaN in every entry of z, or ``mask``
+False) is predicted but not updated; it adds nothing to the log-likelihood and its NIS is NaN. A
+step where only some entries of z are NaN is updated with the observed entries o ⊆ {1..m}: z_o,
+the rows H_o of H and the block R_oo of R, so y_o = z_o - H_o x⁻, S_o = H_o P⁻ H_oᵀ + R_oo,
+K_o = P⁻ H_oᵀ S_o⁻¹, and the log-likelihood and NIS are over |o| dimensions. It is computed at full
+size with the selection D = diag(o) (the same numbers, and batchable)::
+
+    H̃ = D H,   R̃ = D R D + (I - D),   ỹ = D y
+    S̃ = D S D + (I - D)  (S_o, and 1 on the diagonal of the unobserved rows),   K̃ = [K_o | 0]
+
+so that x, P, log det S̃ = log det S_o and ỹᵀ S̃⁻¹ ỹ = y_oᵀ S_o⁻¹ y_o are those of the selected rows.
 
 Everything is batched over leading dimensions ``...`` that broadcast (see
 :mod:`kalmanbc.filters._checks` for the shapes). The whole-sequence filter runs in two passes.
 The covariances do not depend on the observed values, so the first pass computes P⁻, S, K and P
-at the batch shape of (F, H, Q, R, P0, mask) only: with shared matrices and nothing missing, once
-for the whole batch (the returned covariances are then read-only broadcast views); with
-constant matrices and nothing missing it stops once P reaches its steady state bit for bit, and
-the remaining steps reuse it (identical results). The second
+at the batch shape of (F, H, Q, R, P0) and of the pattern of missing entries only: with shared
+matrices and a missing pattern that is the same in every sequence (or nothing missing), once for
+the whole batch (the returned covariances are then read-only broadcast views). With constant
+matrices, a step whose P_{k-1} and pattern equal, bit for bit, those of an earlier step repeats
+that step's P⁻, S, K and P, so they are reused (identical results): past the steady state, with
+or without missing steps, the covariance pass costs one hash a step. The second
 pass runs the means as the equivalent linear recursion x_k = (I - K_k H_k)(F_k x_{k-1} + B_k u_k)
 + K_k z_k, one matrix-vector product a step; priors, innovations, log-likelihoods and NIS then
 follow for all steps at once.
@@ -55,6 +66,7 @@ from kalmanbc.filters._checks import (
     failing_cholesky_index,
     not_positive_definite,
 )
+from kalmanbc.filters._reuse import StepReuse
 
 _LOG_2PI = float(np.log(2.0 * np.pi))
 _EPS64 = float(np.finfo(np.float64).eps)
@@ -153,12 +165,61 @@ def _gain(P, H, R, observed, step: int):
     return S, L, K, _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
 
 
-def _innovation_stats(y, L, observed):
-    """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included)."""
+def _select(H, R, seen):
+    """H̃ = D H and R̃ = D R D + (I - D) for D = diag(seen) (module docstring); seen (..., m) bool.
+
+    ``seen`` None means every entry is observed: H and R are returned as they are.
+    """
+    if seen is None:
+        return H, R
+    H = np.where(seen[..., :, None], H, 0.0)
+    R = np.where(seen[..., :, None] & seen[..., None, :], R, np.eye(R.shape[-1]))
+    return H, R
+
+
+def _missing_pattern(zs, mask):
+    """(zs with NaN at 0, observed steps (..., T) or None, observed entries (..., T, m) or None).
+
+    A step is observed unless every entry of z_k is NaN or mask_k is False; the entries are
+    returned only when some observed step has a NaN entry (a partial update). Each pattern is
+    reduced to one sequence (shape (T,) or (T, m)) when every sequence of the batch shares it,
+    so that the covariance pass stays shared.
+    """
+    nan = np.isnan(zs)
+    if mask is None and not nan.any():
+        return zs, None, None
+    observed = ~nan.all(-1)
+    if mask is not None:
+        observed = observed & mask
+    seen = None
+    if (nan.any(-1) & observed).any():
+        seen = ~nan & observed[..., None]
+        seen = _shared(seen, 2)
+    return np.where(nan, 0.0, zs), _shared(observed, 1), seen
+
+
+def _shared(a, core: int):
+    """``a`` reduced to its last ``core`` axes when it is the same in every batch element."""
+    if a.ndim == core:
+        return a
+    flat = a.reshape(-1, *a.shape[-core:])
+    return flat[0] if (flat == flat[:1]).all() else a
+
+
+def _innovation_stats(y, L, observed, seen=None):
+    """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included).
+
+    With ``seen`` (..., m), y's unobserved entries are zeroed and the dimension is |seen|: with
+    the factor L of S̃ (module docstring), these are the statistics of the observed entries.
+    """
+    dim = y.shape[-1]
+    if seen is not None:
+        y = np.where(seen, y, 0.0)
+        dim = seen.sum(-1)
     w = _mv(L, y, np.linalg.solve)  # L w = y, so |w|² = yᵀ S⁻¹ y
     nis = np.sum(w * w, axis=-1)
     logdet = 2.0 * np.sum(np.log(np.diagonal(L, axis1=-2, axis2=-1)), axis=-1)
-    ll = -0.5 * (y.shape[-1] * _LOG_2PI + logdet + nis)
+    ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
     if observed is not None:
         ll = np.where(observed, ll, 0.0)
         nis = np.where(observed, nis, np.nan)
@@ -205,8 +266,10 @@ def update(
     """Update with one observation (equations in the module docstring).
 
     Shapes: x (..., n), P (..., n, n), z (..., m), H (..., m, n), R (..., m, m), mask (...) bool
-    with True where z is used. A z with any NaN entry counts as missing: x and P are returned
-    unchanged, the log-likelihood is 0 and the NIS NaN.
+    with True where z is used. A z whose entries are all NaN (or mask False) is missing: x and P
+    are returned unchanged, the log-likelihood is 0 and the NIS NaN. A z with some NaN entries
+    is used through its observed entries (module docstring); its y is 0 in the others, and S and
+    K are the full-size S̃ and K̃.
     """
     check_real({"x": x, "P": P, "z": z, "H": H, "R": R})
     x, P, z, H, R = (np.asarray(a, dtype=np.float64) for a in (x, P, z, H, R))
@@ -219,16 +282,23 @@ def update(
     check_finite("z", z, allow_nan=True)
     check_finite("H", H)
     check_covariance("R", R, _EPS64)
-    observed = ~np.isnan(z).any(axis=-1)
-    if mask is not None:
-        observed = observed & np.asarray(mask, dtype=bool)
+    # One step is a sequence of length 1: the same pattern rules as the whole-sequence filter.
+    z, observed, seen = _missing_pattern(
+        z[..., None, :], None if mask is None else np.asarray(mask, dtype=bool)[..., None]
+    )
+    z = z[..., 0, :]
+    observed = np.ones((), bool) if observed is None else observed[..., 0]
+    seen = None if seen is None else seen[..., 0, :]
+    H, R = _select(H, R, seen)
     batch = np.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
     P = np.broadcast_to(P, (*batch, n, n))
     S, L, K, P_post = _gain(P, H, R, observed, step=0)
-    y = np.where(np.isnan(z), 0.0, z) - _mv(H, x)
+    y = z - _mv(H, x)
     x_post = np.where(observed[..., None], x + _mv(K, y), x)
     P_post = np.where(observed[..., None, None], P_post, P)
-    ll, nis = _innovation_stats(y, L, observed)
+    ll, nis = _innovation_stats(y, L, observed, seen)
+    if seen is not None:
+        y = np.where(seen, y, 0.0)
     return Update(x_post, P_post, y, _sym(S), K, ll, nis)
 
 
@@ -269,36 +339,33 @@ def kalman_filter(
     if mask is not None:
         mask = np.asarray(mask, dtype=bool)
     d = check_filter_inputs(zs, F, H, Q, R, x0, P0, B, us, mask, values=validate)
-    nan = np.isnan(zs).any(axis=-1)
-    observed = None
-    if nan.any() or mask is not None:
-        observed = ~nan if mask is None else (~nan & mask)
-        zs = np.where(np.isnan(zs), 0.0, zs)
-    # The covariance recursion depends on F, H, Q, R, P0 and which steps are observed, never on
-    # the observed values: run it at the batch shape of those arguments only.
+    zs, observed, seen = _missing_pattern(zs, mask)
+    # The covariance recursion depends on F, H, Q, R, P0 and which entries are observed, never
+    # on the observed values: run it at the batch shape of those arguments only.
     cov_batch = np.broadcast_shapes(
         *(a.shape[:-3] for a in (F, H, Q, R) if a.ndim > 2),
         P0.shape[:-2],
         () if observed is None else observed.shape[:-1],
+        () if seen is None else seen.shape[:-2],
     )
     # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
     # missing (then P_k = P⁻_k).
     P = np.broadcast_to(P0, (*cov_batch, d.n, d.n))
     Pps, Ps, Ls, Ks = [], [], [], []
-    # Steady state: with constant matrices and nothing missing, once P_k equals P_{k-1} bit for
-    # bit every later step repeats it exactly, so it is reused (identical results).
-    steady = observed is None and all(a.ndim == 2 for a in (F, H, Q, R))
-    frozen = False
+    reuse = StepReuse(all(a.ndim == 2 for a in (F, H, Q, R)), observed is None and seen is None)
     for k in range(d.T):
-        if frozen:
+        obs_k = None if observed is None else observed[..., k]
+        seen_k = None if seen is None else seen[..., k, :]
+        j = reuse.lookup(k, P, obs_k, seen_k)
+        if j is not None:
             for seq in (Pps, Ps, Ls, Ks):
-                seq.append(seq[-1])
+                seq.append(seq[j])
+            P = Ps[j]
             continue
-        P_last = P
         Fk = _at(F, k)
         Pp = _sym(Fk @ P @ _mT(Fk) + _at(Q, k))
-        obs_k = None if observed is None else observed[..., k]
-        _, L, K, P = _gain(Pp, _at(H, k), _at(R, k), obs_k, step=k)
+        Hk, Rk = _select(_at(H, k), _at(R, k), seen_k)
+        _, L, K, P = _gain(Pp, Hk, Rk, obs_k, step=k)
         if obs_k is not None:
             K = np.where(obs_k[..., None, None], K, 0.0)
             P = np.where(obs_k[..., None, None], P, Pp)
@@ -306,12 +373,12 @@ def kalman_filter(
         Ps.append(P)
         Ls.append(L)
         Ks.append(K)
-        frozen = steady and np.array_equal(P, P_last)
     P_prior, P_post = np.stack(Pps, axis=-3), np.stack(Ps, axis=-3)
     L, K = np.stack(Ls, axis=-3), np.stack(Ks, axis=-3)
     # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
     # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
-    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step.
+    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step. (In a partial
+    # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
     I_KH = np.eye(d.n) - K @ H
     A = I_KH @ F
     c = _mv(K, zs)
@@ -332,7 +399,7 @@ def kalman_filter(
     )
     x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
     y = zs - _mv(H, x_prior)
-    ll, nis = _innovation_stats(y, L, observed)
+    ll, nis = _innovation_stats(y, L, observed, seen)
     ll = np.broadcast_to(ll, (*d.batch, d.T))
     return FilterResult(
         x_prior=np.broadcast_to(x_prior, (*d.batch, d.T, d.n)),

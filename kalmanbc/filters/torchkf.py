@@ -3,18 +3,22 @@
 The equations, shapes and conventions are those of :mod:`kalmanbc.filters.reference` (read its
 module docstring): each step predicts, then updates; (x0, P0) is the state before the first
 observation; the update uses the Joseph form, symmetrised, and a Cholesky factor of S that is
-solved against, never inverted; a NaN observation (or ``mask`` False) is predicted but not updated.
+solved against, never inverted; an observation whose entries are all NaN (or ``mask`` False) is
+predicted but not updated, and one with some NaN entries updates with its observed entries (the
+selection D = diag(o) of the reference's docstring).
 
 Every output is differentiable with respect to every input (F, H, Q, R, B, us, x0, P0 and the
 observations). The batch is never looped over in Python; time is. Tensors keep their dtype
 (float32 or float64, promoted to a common one) and device (CPU or CUDA).
 
 Speed. The covariance recursion does not depend on the observed values, so it runs at the batch
-shape of (F, H, Q, R, P0, mask) only: with shared matrices and no missing observations, P, S and K
-are computed once per step for the whole batch and only the means are batched. The returned
-covariances are then expanded views (no copy). With constant matrices and nothing missing, the
-recursion stops once P reaches its steady state bit for bit (outside autograd), and the rest of
-the steps reuse it: the results are identical.
+shape of (F, H, Q, R, P0) and of the missing pattern only: with shared matrices and a missing
+pattern that every sequence shares (or nothing missing), P, S and K are computed once per step
+for the whole batch and only the means are batched. The returned covariances are then expanded
+views (no copy). With constant matrices, a step whose P_{k-1} and pattern repeat an earlier
+step's bit for bit reuses its results (outside autograd, on the CPU;
+:class:`kalmanbc.filters._reuse.StepReuse`): past the steady state the covariance pass costs a
+hash a step, and the results are identical.
 
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
@@ -40,6 +44,7 @@ from kalmanbc.filters._checks import (
     check_tensors,
     not_positive_definite,
 )
+from kalmanbc.filters._reuse import StepReuse
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
@@ -170,17 +175,62 @@ def _gain(P: Tensor, H: Tensor, R: Tensor, eye: Tensor) -> _Gain:
     return _Gain(S, L, K, _sym(P_post), info)
 
 
-def _innovation_stats(y: Tensor, L: Tensor, observed: Tensor | None) -> tuple[Tensor, Tensor]:
+def _select(H: Tensor, R: Tensor, seen: Tensor | None) -> tuple[Tensor, Tensor]:
+    """H̃ = D H and R̃ = D R D + (I - D) for D = diag(seen), seen (..., m) bool (or None: all)."""
+    if seen is None:
+        return H, R
+    H = torch.where(seen[..., :, None], H, torch.zeros((), dtype=H.dtype, device=H.device))
+    eye = torch.eye(R.shape[-1], dtype=R.dtype, device=R.device)
+    return H, torch.where(seen[..., :, None] & seen[..., None, :], R, eye)
+
+
+def _shared(a: Tensor, core: int) -> Tensor:
+    """``a`` reduced to its last ``core`` axes when it is the same in every batch element."""
+    if a.dim() == core:
+        return a
+    flat = a.reshape(-1, *a.shape[-core:])
+    return flat[0] if bool((flat == flat[:1]).all()) else a
+
+
+def _missing_pattern(
+    zs: Tensor, mask: Tensor | None
+) -> tuple[Tensor, Tensor | None, Tensor | None]:
+    """(zs with NaN at 0, observed steps (..., T) or None, observed entries (..., T, m) or None).
+
+    As ``reference._missing_pattern``: a step is observed unless all of z_k is NaN or mask_k is
+    False; entries are returned when an observed step has a NaN entry; each pattern is reduced
+    to one sequence when the whole batch shares it (one host synchronisation each).
+    """
+    nan = torch.isnan(zs)
+    if mask is None and not bool(nan.any()):
+        return zs, None, None
+    observed = ~nan.all(-1)
+    if mask is not None:
+        observed = observed & mask.to(device=zs.device, dtype=torch.bool)
+    seen = None
+    if bool((nan.any(-1) & observed).any()):
+        seen = _shared(~nan & observed.unsqueeze(-1), 2)
+    return torch.where(nan, torch.zeros_like(zs), zs), _shared(observed, 1), seen
+
+
+def _innovation_stats(
+    y: Tensor, L: Tensor, observed: Tensor | None, seen: Tensor | None = None
+) -> tuple[Tensor, Tensor]:
     """Log-likelihood log N(y; 0, L Lᵀ) and NIS yᵀ (L Lᵀ)⁻¹ y over any batch (time included).
 
     y is (..., m) and L (..., m, m) with batch dimensions that broadcast. When L has fewer batch
     dimensions than y (shared covariances), y's extra ones become right-hand-side columns, so
-    that there is one triangular solve per L rather than one per observation.
+    that there is one triangular solve per L rather than one per observation. With ``seen``
+    (..., m), y's unobserved entries are zeroed and the dimension is |seen| (partial updates).
     """
+    dim: float | Tensor = y.shape[-1]
+    if seen is not None:
+        y = torch.where(seen, y, torch.zeros_like(y))
+        dim = seen.sum(-1).to(y.dtype)
     w = _mv(L, y, _solve_lower)
     nis = (w * w).sum(-1)
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
-    ll = -0.5 * (y.shape[-1] * _LOG_2PI + logdet + nis)
+    ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
     if observed is not None:
         ll = torch.where(observed, ll, torch.zeros_like(ll))
         nis = torch.where(observed, nis, torch.full_like(nis, float("nan")))
@@ -240,8 +290,9 @@ def update(
     """Update with one observation (equations in :mod:`kalmanbc.filters.reference`).
 
     Shapes: x (..., n), P (..., n, n), z (..., m), H (..., m, n), R (..., m, m), mask (...) bool,
-    True where z is used. A z with a NaN entry is missing: x and P unchanged, log-likelihood 0,
-    NIS NaN.
+    True where z is used. A z that is all NaN is missing: x and P unchanged, log-likelihood 0,
+    NIS NaN; one with some NaN entries updates with the others (y is 0 there, S and K are the
+    full-size S̃ and K̃).
     """
     check_tensors({"x": x, "P": P, "z": z, "H": H, "R": R})
     n = check_state_shape(x, P)
@@ -258,18 +309,22 @@ def update(
         check_finite("H", H)
         check_covariance("P", P, _eps(dtype))
         check_covariance("R", R, _eps(dtype))
-    nan = torch.isnan(z)
-    observed = ~nan.any(-1)
-    if mask is not None:
-        observed = observed & mask.to(device=device, dtype=torch.bool)
+    # One step is a sequence of length 1: the pattern rules of the whole-sequence filter.
+    z, observed, seen = _missing_pattern(z.unsqueeze(-2), None if mask is None else mask[..., None])
+    z = z[..., 0, :]
+    observed = (
+        torch.ones((), dtype=torch.bool, device=device) if observed is None else observed[..., 0]
+    )
+    seen = None if seen is None else seen[..., 0, :]
+    H, R = _select(H, R, seen)
     batch = torch.broadcast_shapes(observed.shape, P.shape[:-2], x.shape[:-1])
     P = P.expand(*batch, n, n)
     g = _gain(P, H, R, torch.eye(n, dtype=dtype, device=device))
     _raise_if_not_pd(torch.where(observed, g.info, torch.zeros_like(g.info)).unsqueeze(0))
-    y = torch.where(nan, torch.zeros_like(z), z) - _mv(H, x)
+    y = z - _mv(H, x)
     x_post = torch.where(observed.unsqueeze(-1), x + _mv(g.K, y), x)
     P_post = torch.where(observed[..., None, None], g.P, P)
-    ll, nis = _innovation_stats(y, g.L, observed)
+    ll, nis = _innovation_stats(y, g.L, observed, seen)
     return Update(x_post, P_post, y, _sym(g.S), g.K, ll, nis)
 
 
@@ -299,44 +354,60 @@ def kalman_filter(
     d = check_filter_inputs(
         zs, F, H, Q, R, x0, P0, B, us, mask, dtype_eps=_eps(dtype), values=validate
     )
-    nan = torch.isnan(zs)
-    observed = None
-    if mask is not None or bool(nan.any()):
-        observed = ~nan.any(-1)
-        if mask is not None:
-            observed = observed & mask.to(device=device, dtype=torch.bool)
-        zs = torch.where(nan, torch.zeros_like(zs), zs)
+    zs, observed, seen = _missing_pattern(zs, mask)
     # As in the reference: the covariance recursion runs at the batch shape of the arguments it
-    # depends on, which is () for shared matrices with nothing missing.
+    # depends on, which is () for shared matrices with nothing missing (or a shared pattern).
     cov_batch = torch.broadcast_shapes(
         *(a.shape[:-3] for a in (F, H, Q, R) if a.dim() > 2),
         P0.shape[:-2],
         () if observed is None else observed.shape[:-1],
+        () if seen is None else seen.shape[:-2],
     )
     eye = torch.eye(d.n, dtype=dtype, device=device)
     # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
     # missing (then P_k = P⁻_k).
     P = P0.expand(*cov_batch, d.n, d.n)
     Pps, Ps, Ls, Ks, infos = [], [], [], [], []
-    # Steady state: with constant matrices and nothing missing, once P_k equals P_{k-1} bit for
-    # bit every later step repeats it exactly, so it is reused (identical results). Not under
-    # autograd, where reusing one step's tensors would change the graph, and checked every step
-    # only on the CPU, where the check's synchronisation is cheap.
-    steady = observed is None and all(a.dim() == 2 for a in (F, H, Q, R))
-    steady &= not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0)))
-    every = 1 if device.type == "cpu" else 16
+    # Steps that repeat an earlier one bit for bit reuse it (identical results). Not under
+    # autograd, where reusing one step's tensors would change the graph, and only on the CPU,
+    # where looking at P's bytes is cheap.
+    reuse = StepReuse(
+        device.type == "cpu"
+        and all(a.dim() == 2 for a in (F, H, Q, R))
+        and not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))),
+        observed is None and seen is None,
+    )
+    # On a GPU, only the bitwise steady state with nothing missing, checked every 16 steps (each
+    # check synchronises).
+    steady_gpu = (
+        device.type != "cpu"
+        and observed is None
+        and seen is None
+        and all(a.dim() == 2 for a in (F, H, Q, R))
+        and not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0)))
+    )
     frozen = False
+    np_observed = None if observed is None else observed.numpy(force=True)
+    np_seen = None if seen is None else seen.numpy(force=True)
     for k in range(d.T):
-        if frozen:
+        j = reuse.lookup(
+            k,
+            P.numpy() if reuse.enabled else None,
+            None if np_observed is None else np_observed[..., k],
+            None if np_seen is None else np_seen[..., k, :],
+        )
+        if j is not None or frozen:
             for seq in (Pps, Ps, Ls, Ks, infos):
-                seq.append(seq[-1])
+                seq.append(seq[-1 if j is None else j])
+            P = Ps[-1]
             continue
         P_last = P
         Fk = _at(F, k)
         Qk = _at(Q, k)
         FP = Fk @ P
         Pp = _sym(_addmm(Qk, FP, Fk.mT) if Qk.dim() >= FP.dim() else FP @ Fk.mT + Qk)
-        g = _gain(Pp, _at(H, k), _at(R, k), eye)
+        Hk, Rk = _select(_at(H, k), _at(R, k), None if seen is None else seen[..., k, :])
+        g = _gain(Pp, Hk, Rk, eye)
         K, P, info = g.K, g.P, g.info
         if observed is not None:
             o = observed[..., k]
@@ -348,13 +419,14 @@ def kalman_filter(
         Ls.append(g.L)
         Ks.append(K)
         infos.append(info)
-        frozen = steady and k % every == 0 and torch.equal(P, P_last)
+        frozen = steady_gpu and k % 16 == 0 and torch.equal(P, P_last)
     _raise_if_not_pd(torch.stack(infos))
     P_prior, P_post = torch.stack(Pps, -3), torch.stack(Ps, -3)
     L, K = torch.stack(Ls, -3), torch.stack(Ks, -3)
     # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
     # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
-    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step.
+    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step. (In a partial
+    # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
     I_KH = eye - K @ H
     A = I_KH @ F
     c = _mv(K, zs)
@@ -373,7 +445,7 @@ def kalman_filter(
     x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
     x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
     y = zs - _mv(H, x_prior)
-    ll, nis = _innovation_stats(y, L, observed)
+    ll, nis = _innovation_stats(y, L, observed, seen)
     ll = ll.expand(*d.batch, d.T)
     return FilterResult(
         x_prior=x_prior.expand(*d.batch, d.T, d.n),
