@@ -1,28 +1,43 @@
 """Kalman filter throughput: steps per second (B·T / seconds), all measured in one run.
 
-    python benchmarks/filter_speed.py --json [--threads 1] [--repeats 3]
+    python benchmarks/filter_speed.py --json [--threads 1] [--repeats 3] [--tiny]
 
-Rows, at (B=1, T=1000), (B=256, T=200) and (B=1024, T=200) with n=4, m=2:
+Sizes (B, T) = (1, 1000), (256, 200), (1024, 200) with n=4, m=2 (``--tiny``: two small sizes,
+one repeat, for CI). Cases, each for our filters and for every peer that can run it:
 
-- filterpy: one ``KalmanFilter`` per sequence, predict/update in a loop (its normal use). Timed on
-  at most ``--filterpy-sequences`` sequences; its cost is linear in B.
-- reference / torch (float64, float32): our filters with shared F, H, Q, R, P0 and no missing
-  data, where the covariance recursion runs once for the whole batch ("shared").
-- the same with a per-sequence P0, so that every covariance is batched ("general": the cost when
-  sequences have their own priors or their own missing steps).
-- torch float32 forward+backward of the log-likelihood (training cost).
-- torch-kf and simdkalman, when installed, on the same data.
+- ``shared``: F, H, Q, R, P0 shared by the batch, nothing missing (one covariance pass).
+- ``general``: a per-sequence P0, so that every covariance is batched.
+- ``missing_shared``: 20% of the steps missing, the same steps in every sequence (synchronised
+  sensor dropouts; the covariance pass stays shared).
+- ``missing_per_sequence``: 20% of the steps missing, drawn per sequence (batched covariances).
+- ``forward_backward``: forward plus the gradient of the summed log-likelihood with respect to F
+  (the training cost), shared matrices.
 
-Every figure is the best of ``--repeats`` runs; each row has its ratio to filterpy.
+Peers, when installed (the ``bench`` extra): filterpy (one ``KalmanFilter`` per sequence,
+predict/update in a loop; timed on at most ``--filterpy-sequences`` sequences, its cost is linear
+in B), torch-kf (float32; it has no missing-data path), simdkalman, and dynamax (JAX, float32,
+``jit(vmap(lgssm_filter))``; a missing step is an emission with H = 0 at that step, the usual
+way to feed it gaps: the same states, its log-likelihood then counts log N(z; 0, R) there).
+JAX runs with one intra-op thread, as torch does (``--threads``); by default the whole process
+is pinned to one core (``--no-pin`` to leave it).
+
+Every figure is the best of ``--repeats`` runs after a warm-up (JIT compilation excluded). Each
+row has the ratio of every figure to filterpy's, and of ours to each peer's in the same case.
+
+``long``: B=1, T=100,000, n=2, m=1 (``--tiny``: T=2,000): reference and torch float64 with none,
+20% random and every-fifth-step missing observations (time, and the ratio to none missing).
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
 import platform
 import time
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,9 +46,12 @@ from kalmanbc.filters import reference, torchkf
 
 N, M = 4, 2
 SIZES = ((1, 1000), (256, 200), (1024, 200))
+TINY_SIZES = ((1, 50), (16, 20))
+MISSING = 0.2
+CASES = ("shared", "general", "missing_shared", "missing_per_sequence", "forward_backward")
 
 
-def _system(rng: np.random.Generator) -> dict[str, np.ndarray]:
+def _system() -> dict[str, np.ndarray]:
     dt = 0.1
     F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
     H = np.array([[1.0, 0.0, 0.0, 0.0], [0.0, 0.0, 1.0, 0.0]])
@@ -43,7 +61,7 @@ def _system(rng: np.random.Generator) -> dict[str, np.ndarray]:
 
 
 def _best(fn: Callable[[], object], repeats: int) -> float:
-    fn()  # warm up (allocations, lazy imports)
+    fn()  # warm up (allocations, lazy imports, JIT compilation)
     times = []
     for _ in range(repeats):
         t0 = time.perf_counter()
@@ -64,115 +82,274 @@ def _filterpy(sys_: dict[str, np.ndarray], zs: np.ndarray) -> None:
             kf.update(z[:, None])
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-    p.add_argument("--threads", type=int, default=1, help="torch intra-op threads (default 1)")
-    p.add_argument("--repeats", type=int, default=3)
-    p.add_argument("--filterpy-sequences", type=int, default=16)
-    p.add_argument("--tiny", action="store_true", help="a smoke run (CI): tiny sizes, 1 repeat")
-    args = p.parse_args()
-    sizes = ((1, 50), (8, 20)) if args.tiny else SIZES
-    if args.tiny:
-        args.repeats, args.filterpy_sequences = 1, 2
-    torch.set_num_threads(args.threads)
-    rng = np.random.default_rng(0)
-    sys_ = _system(rng)
-    results = []
-    for B, T in sizes:
-        zs = rng.standard_normal((B, T, M))
-        steps = B * T
-        row: dict[str, float | int | None] = {"B": B, "T": T}
-        nfp = min(B, args.filterpy_sequences)
-        row["filterpy"] = nfp * T / _best(lambda zs=zs, nfp=nfp: _filterpy(sys_, zs[:nfp]), 1)
-        P0b = np.broadcast_to(sys_["P0"], (B, N, N)).copy()
-        row["reference_shared"] = steps / _best(
-            lambda zs=zs: reference.kalman_filter(zs, **sys_), args.repeats
-        )
-        row["reference_general"] = steps / _best(
-            lambda zs=zs, P0b=P0b: reference.kalman_filter(zs, **(sys_ | {"P0": P0b})), args.repeats
-        )
-        for dtype, tag in ((torch.float64, "64"), (torch.float32, "32")):
-            t = {k: torch.as_tensor(v, dtype=dtype) for k, v in sys_.items()}
-            zt = torch.as_tensor(zs, dtype=dtype)
-            P0t = torch.as_tensor(P0b, dtype=dtype)
-            row[f"torch{tag}_shared"] = steps / _best(
-                lambda zt=zt, t=t: torchkf.kalman_filter(zt, **t, validate=False), args.repeats
-            )
-            row[f"torch{tag}_general"] = steps / _best(
-                lambda zt=zt, t=t, P0t=P0t: torchkf.kalman_filter(
-                    zt, **(t | {"P0": P0t}), validate=False
-                ),
-                args.repeats,
-            )
-            if tag == "32":
-                tg = {k: v.clone().requires_grad_(True) for k, v in t.items()}
+def _data(rng: np.random.Generator, B: int, T: int) -> dict[str, np.ndarray]:
+    zs = rng.standard_normal((B, T, M))
+    shared = rng.random(T) >= MISSING  # True where observed, every sequence
+    per_seq = rng.random((B, T)) >= MISSING
+    return {"zs": zs, "mask_shared": shared, "mask_per_sequence": per_seq}
 
-                def fwd_bwd(zt=zt, tg=tg):
-                    torchkf.kalman_filter(zt, **tg, validate=False).log_likelihood.sum().backward()
 
-                row["torch32_shared_forward_backward"] = steps / _best(fwd_bwd, args.repeats)
-        row["torch_kf32"] = _torch_kf(sys_, zs, args.repeats)
-        row["simdkalman"] = _simdkalman(sys_, zs, args.repeats)
-        fp = row["filterpy"]
-        row |= {
-            f"{k}_vs_filterpy": (v / fp if v else None)
-            for k, v in list(row.items())
-            if k not in ("B", "T", "filterpy")
-        }
-        results.append(row)
-    out = {
-        "benchmark": "filter_speed",
-        "unit": "steps per second (B*T / seconds), best of repeats",
-        "n": N,
-        "m": M,
-        "torch_threads": args.threads,
-        "torch": torch.__version__,
-        "numpy": np.__version__,
-        "machine": platform.machine(),
-        "results": results,
+def _ours(
+    sys_: dict[str, np.ndarray], data: dict[str, np.ndarray], repeats: int
+) -> dict[str, float]:
+    B, T, _ = data["zs"].shape
+    steps = B * T
+    P0b = np.broadcast_to(sys_["P0"], (B, N, N)).copy()
+    zs = data["zs"]
+    out = {}
+    nan_shared = np.where(data["mask_shared"][:, None], zs, np.nan)
+    nan_per_seq = np.where(data["mask_per_sequence"][..., None], zs, np.nan)
+    ref_cases = {
+        "shared": lambda: reference.kalman_filter(zs, **sys_),
+        "general": lambda: reference.kalman_filter(zs, **(sys_ | {"P0": P0b})),
+        "missing_shared": lambda: reference.kalman_filter(nan_shared, **sys_),
+        "missing_per_sequence": lambda: reference.kalman_filter(nan_per_seq, **sys_),
     }
-    if args.json:
-        print(json.dumps(out, indent=2))
-    else:
-        for r in results:
-            print(f"B={r['B']:>5} T={r['T']:>5}")
-            for k, v in r.items():
-                if k not in ("B", "T") and not k.endswith("_vs_filterpy"):
-                    ratio = r.get(f"{k}_vs_filterpy")
-                    extra = f"  ({ratio:.1f}x filterpy)" if ratio else ""
-                    print(f"  {k:<34} {v:>14,.0f}{extra}" if v else f"  {k:<34} {'n/a':>14}")
+    for case, fn in ref_cases.items():
+        out[f"reference_{case}"] = steps / _best(fn, repeats)
+    for dtype, tag in ((torch.float64, "64"), (torch.float32, "32")):
+        t = {k: torch.as_tensor(v, dtype=dtype) for k, v in sys_.items()}
+        zt = torch.as_tensor(zs, dtype=dtype)
+        P0t = torch.as_tensor(P0b, dtype=dtype)
+        zsh = torch.as_tensor(nan_shared, dtype=dtype)
+        zps = torch.as_tensor(nan_per_seq, dtype=dtype)
+        cases = {
+            "shared": lambda zt=zt, t=t: torchkf.kalman_filter(zt, **t, validate=False),
+            "general": lambda zt=zt, t=t, P0t=P0t: torchkf.kalman_filter(
+                zt, **(t | {"P0": P0t}), validate=False
+            ),
+            "missing_shared": lambda z=zsh, t=t: torchkf.kalman_filter(z, **t, validate=False),
+            "missing_per_sequence": lambda z=zps, t=t: torchkf.kalman_filter(
+                z, **t, validate=False
+            ),
+        }
+        if tag == "32":
+            Fg = t["F"].clone().requires_grad_(True)
+
+            def fwd_bwd(zt=zt, t=t, Fg=Fg):
+                r = torchkf.kalman_filter(zt, **(t | {"F": Fg}), validate=False)
+                r.log_likelihood.sum().backward()
+
+            cases["forward_backward"] = fwd_bwd
+        for case, fn in cases.items():
+            out[f"torch{tag}_{case}"] = steps / _best(fn, repeats)
+    return out
 
 
-def _torch_kf(sys_: dict[str, np.ndarray], zs: np.ndarray, repeats: int) -> float | None:
+def _torch_kf(sys_: dict[str, np.ndarray], zs: np.ndarray, repeats: int) -> dict[str, float]:
     try:
         import torch_kf
     except ImportError:
-        return None
+        return {}
     t = {k: torch.as_tensor(v, dtype=torch.float32) for k, v in sys_.items()}
     kf = torch_kf.KalmanFilter(t["F"], t["H"], t["Q"], t["R"], joseph_update=True)
     B, T, _ = zs.shape
     state = torch_kf.GaussianState(t["x0"].expand(B, N)[..., None], t["P0"])
     meas = torch.as_tensor(zs, dtype=torch.float32).transpose(0, 1)[..., None].contiguous()
-    return (
+    rate = (
         B * T / _best(lambda: kf.filter(state, meas, update_first=False, return_all=True), repeats)
     )
+    # torch-kf always carries one covariance per sequence: its shared and general cases coincide.
+    return {"torch_kf32_shared": rate, "torch_kf32_general": rate}
 
 
-def _simdkalman(sys_: dict[str, np.ndarray], zs: np.ndarray, repeats: int) -> float | None:
+def _simdkalman(sys_: dict[str, np.ndarray], zs: np.ndarray, repeats: int) -> dict[str, float]:
     try:
         import simdkalman
     except ImportError:
-        return None
+        return {}
     kf = simdkalman.KalmanFilter(sys_["F"], sys_["Q"], sys_["H"], sys_["R"])
     B, T, _ = zs.shape
 
     def run() -> None:
         kf.compute(zs, 0, sys_["x0"], sys_["P0"], smoothed=False, filtered=True)
 
-    return B * T / _best(run, repeats)
+    return {"simdkalman_general": B * T / _best(run, repeats)}
+
+
+def _dynamax(
+    sys_: dict[str, np.ndarray], data: dict[str, np.ndarray], repeats: int
+) -> dict[str, float]:
+    try:
+        import jax
+        import jax.numpy as jnp
+        from dynamax.linear_gaussian_ssm.inference import (
+            ParamsLGSSM,
+            ParamsLGSSMDynamics,
+            ParamsLGSSMEmissions,
+            ParamsLGSSMInitial,
+            lgssm_filter,
+        )
+    except ImportError:
+        return {}
+    f32 = jnp.float32
+    zs = jnp.asarray(data["zs"], dtype=f32)
+    B, T, _ = zs.shape
+    F, H, Q, R = (jnp.asarray(sys_[k], dtype=f32) for k in ("F", "H", "Q", "R"))
+    # dynamax's initial distribution is the prior of the first observation: x⁻_1, P⁻_1.
+    m1 = F @ jnp.asarray(sys_["x0"], dtype=f32)
+    P1 = F @ jnp.asarray(sys_["P0"], dtype=f32) @ F.T + Q
+
+    def params(F, H, P1):
+        return ParamsLGSSM(
+            initial=ParamsLGSSMInitial(mean=m1, cov=P1),
+            dynamics=ParamsLGSSMDynamics(
+                weights=F, bias=jnp.zeros(N, f32), input_weights=jnp.zeros((N, 0), f32), cov=Q
+            ),
+            emissions=ParamsLGSSMEmissions(
+                weights=H, bias=jnp.zeros(M, f32), input_weights=jnp.zeros((M, 0), f32), cov=R
+            ),
+        )
+
+    def ll(F, H, P1, z):
+        return lgssm_filter(params(F, H, P1), z).marginal_loglik
+
+    def filt(F, H, P1, z):
+        post = lgssm_filter(params(F, H, P1), z)
+        return post.marginal_loglik, post.filtered_means, post.filtered_covariances
+
+    def timed(fn, *args) -> float:
+        return B * T / _best(lambda: jax.block_until_ready(fn(*args)), repeats)
+
+    out = {}
+    shared = jax.jit(jax.vmap(filt, in_axes=(None, None, None, 0)))
+    out["dynamax32_shared"] = timed(shared, F, H, P1, zs)
+    general = jax.jit(jax.vmap(filt, in_axes=(None, None, 0, 0)))
+    out["dynamax32_general"] = timed(general, F, H, jnp.broadcast_to(P1, (B, N, N)), zs)
+    # Missing steps: H_t = 0 where z_t is missing (time-varying emission weights).
+    H_sh = jnp.where(jnp.asarray(data["mask_shared"])[:, None, None], H, 0.0)
+    out["dynamax32_missing_shared"] = timed(shared, F, H_sh, P1, zs)
+    H_ps = jnp.where(jnp.asarray(data["mask_per_sequence"])[..., None, None], H, 0.0)
+    per_seq = jax.jit(jax.vmap(filt, in_axes=(None, 0, None, 0)))
+    out["dynamax32_missing_per_sequence"] = timed(per_seq, F, H_ps, P1, zs)
+    grad = jax.jit(
+        jax.grad(lambda F, z: jax.vmap(ll, in_axes=(None, None, None, 0))(F, H, P1, z).sum())
+    )
+    out["dynamax32_forward_backward"] = timed(grad, F, zs)
+    return out
+
+
+def _long(tiny: bool, repeats: int) -> dict[str, Any]:
+    """B=1, n=2, m=1 over a long sequence: the cost of missing steps."""
+    T = 2000 if tiny else 100_000
+    rng = np.random.default_rng(1)
+    sys_ = {
+        "F": np.array([[1.0, 0.1], [0.0, 1.0]]),
+        "H": np.array([[1.0, 0.0]]),
+        "Q": 0.01 * np.eye(2),
+        "R": 0.5 * np.eye(1),
+        "x0": np.zeros(2),
+        "P0": np.eye(2),
+    }
+    z = rng.standard_normal((T, 1))
+    zs = {"none": z, "random_20pct": z.copy(), "every_5th": z.copy()}
+    zs["random_20pct"][rng.random(T) < MISSING] = np.nan
+    zs["every_5th"][::5] = np.nan
+    out: dict[str, Any] = {"B": 1, "T": T, "n": 2, "m": 1}
+    for name, module, conv in (
+        ("reference", reference, lambda a: a),
+        ("torch64", torchkf, lambda a: torch.as_tensor(a, dtype=torch.float64)),
+    ):
+        kw = {k: conv(v) for k, v in sys_.items()}
+        if module is torchkf:
+            kw["validate"] = False
+        for case, zc in zs.items():
+            zc = conv(zc)
+            run = lambda z=zc, f=module.kalman_filter, kw=kw: f(z, **kw)  # noqa: E731
+            out[f"{name}_{case}_s"] = _best(run, max(1, repeats - 2))
+        for case in ("random_20pct", "every_5th"):
+            out[f"{name}_{case}_over_none"] = out[f"{name}_{case}_s"] / out[f"{name}_none_s"]
+    return out
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--threads", type=int, default=1, help="torch/JAX intra-op threads (default 1)")
+    p.add_argument("--repeats", type=int, default=3)
+    p.add_argument("--filterpy-sequences", type=int, default=16)
+    p.add_argument("--tiny", action="store_true", help="small sizes, one repeat (seconds; CI)")
+    p.add_argument("--no-pin", action="store_true", help="do not pin the process to one core")
+    p.add_argument("--no-long", action="store_true", help="skip the long-sequence rows")
+    args = p.parse_args()
+    if args.threads == 1:
+        os.environ.setdefault(
+            "XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false intra_op_parallelism_threads=1"
+        )
+    if not args.no_pin and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    torch.set_num_threads(args.threads)
+    sizes = TINY_SIZES if args.tiny else SIZES
+    repeats = 1 if args.tiny else args.repeats
+    rng = np.random.default_rng(0)
+    sys_ = _system()
+    results = []
+    for B, T in sizes:
+        data = _data(rng, B, T)
+        row: dict[str, Any] = {"B": B, "T": T}
+        nfp = min(B, args.filterpy_sequences)
+        row["filterpy"] = nfp * T / _best(lambda d=data, n=nfp: _filterpy(sys_, d["zs"][:n]), 1)
+        row |= _ours(sys_, data, repeats)
+        row |= _torch_kf(sys_, data["zs"], repeats)
+        row |= _simdkalman(sys_, data["zs"], repeats)
+        row |= _dynamax(sys_, data, repeats)
+        fp = row["filterpy"]
+        rates = {k: v for k, v in row.items() if k not in ("B", "T", "filterpy")}
+        row |= {f"{k}_vs_filterpy": v / fp for k, v in rates.items()}
+        for case in CASES:
+            ours = row.get(f"torch32_{case}")
+            for peer in ("dynamax32", "torch_kf32"):
+                if ours and row.get(f"{peer}_{case}"):
+                    row[f"torch32_{case}_vs_{peer}"] = ours / row[f"{peer}_{case}"]
+        results.append(row)
+        if not args.json:
+            print(f"B={B} T={T} done", flush=True)
+    out = {
+        "benchmark": "filter_speed",
+        "unit": "steps per second (B*T / seconds), best of repeats",
+        "n": N,
+        "m": M,
+        "missing_fraction": MISSING,
+        "torch_threads": args.threads,
+        "pinned_to_one_core": not args.no_pin,
+        "load_average_at_start": list(os.getloadavg()) if hasattr(os, "getloadavg") else None,
+        "torch": torch.__version__,
+        "numpy": np.__version__,
+        "peers": _versions(),
+        "machine": platform.machine(),
+        "results": results,
+    }
+    if not args.no_long:
+        out["long"] = _long(args.tiny, args.repeats)
+    out["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        for r in results:
+            print(f"B={r['B']:>5} T={r['T']:>5}")
+            for k, v in r.items():
+                if k in ("B", "T") or "_vs_" in k:
+                    continue
+                ratio = r.get(f"{k}_vs_filterpy")
+                extra = f"  ({ratio:.1f}x filterpy)" if ratio else ""
+                print(f"  {k:<34} {v:>14,.0f}{extra}")
+            for k, v in r.items():
+                if "_vs_" in k and not k.endswith("_vs_filterpy"):
+                    print(f"  {k:<50} {v:6.2f}")
+        if "long" in out:
+            print(json.dumps(out["long"], indent=2))
+
+
+def _versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("filterpy", "torch-kf", "simdkalman", "dynamax", "jax"):
+        with contextlib.suppress(PackageNotFoundError):
+            out[name] = version(name)
+    return out
 
 
 if __name__ == "__main__":
