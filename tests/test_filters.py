@@ -400,3 +400,36 @@ def test_gradcheck_through_a_partial_update():
         return r.log_likelihood, r.x[-1], r.P[-1]
 
     assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+def test_checkpointed_recursions_equal_the_plain_graph():
+    """checkpoint=c recomputes the per-step graphs in the backward pass: the same values (bit
+    for bit) and gradients (to accumulation order) as keeping them, for every input."""
+    F, H, Q, R, x0, P0, zs = _partial_zs(T=40, m=2)
+    zs[10] = np.nan
+    B, us = np.random.default_rng(2).standard_normal((4, 1)), np.ones((40, 1))
+
+    def run(checkpoint):
+        args = [a.requires_grad_(True) for a in _t(zs, F, H, Q, R, x0, P0, B, us)]
+        args[0] = args[0].detach()  # NaN observations: no gradient to ask for
+        r = torchkf.kalman_filter(*args, validate=False, checkpoint=checkpoint)
+        loss = r.log_likelihood + r.x.square().sum() + r.P.sum()
+        grads = torch.autograd.grad(loss, args[1:])
+        return r, grads
+
+    plain, g0 = run(0)
+    chunked, g1 = run(7)
+    for a, b in zip(plain, chunked, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+    for a, b in zip(g0, g1, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    F_, Q_ = (a.requires_grad_(True) for a in _t(F, Q))
+    z = _t(np.nan_to_num(zs[:8]))[0]
+
+    def f(F, Q):
+        r = torchkf.kalman_filter(
+            z, F, _t(H)[0], torchkf._sym(Q), *_t(R, x0, P0), validate=False, checkpoint=3
+        )
+        return r.log_likelihood, r.x[-1]
+
+    assert torch.autograd.gradcheck(f, (F_, Q_), eps=1e-6, atol=1e-5, rtol=1e-4)

@@ -340,6 +340,7 @@ def kalman_filter(
     us: Tensor | None = None,
     mask: Tensor | None = None,
     validate: bool = True,
+    checkpoint: int | None = None,
 ) -> FilterResult:
     """Filter a whole sequence, as :func:`kalmanbc.filters.reference.kalman_filter` does.
 
@@ -347,6 +348,14 @@ def kalman_filter(
     H (m, n) or (..., T, m, n); Q (n, n) or (..., T, n, n); R (m, m) or (..., T, m, m);
     B (n, k) or (..., T, n, k) with us (..., T, k); mask (..., T) bool.
     ``validate=False`` checks shapes only (for covariances that are SPD by construction).
+
+    ``checkpoint``: under autograd, the recursions run in chunks of this many steps whose
+    graphs are not kept but recomputed in the backward pass (:class:`_Recompute`: the same
+    operations, so the same values and gradients), so memory holds the outputs and one chunk's
+    graph instead of every step's (about 40 KB a step at n=2; first-order gradients only). The
+    default checkpoints sequences longer than ``CHECKPOINT_LENGTH`` in chunks of
+    ``CHECKPOINT_CHUNK``; 0 never does. The price is one more forward pass, run during the
+    backward.
     """
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
@@ -367,32 +376,160 @@ def kalman_filter(
     # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
     # missing (then P_k = P⁻_k).
     P = P0.expand(*cov_batch, d.n, d.n)
-    Pps, Ps, Ls, Ks, infos = [], [], [], [], []
-    # Steps that repeat an earlier one bit for bit reuse it (identical results). Not under
-    # autograd, where reusing one step's tensors would change the graph, and only on the CPU,
-    # where looking at P's bytes is cheap.
-    reuse = StepReuse(
-        device.type == "cpu"
-        and all(a.dim() == 2 for a in (F, H, Q, R))
-        and not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))),
-        observed is None and seen is None,
+    grad = torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))
+    chunk = _checkpoint_chunk(checkpoint, d.T, grad)
+    if chunk:
+        # Under autograd over a long sequence: chunks of steps whose graphs are recomputed in
+        # the backward pass (the same operations, so the same numbers), so that only one
+        # chunk's graph is held at a time.
+        parts = []
+        for k0 in range(0, d.T, chunk):
+            k1 = min(k0 + chunk, d.T)
+            out = _Recompute.apply(_covariance_steps, 5, P, F, H, Q, R, observed, seen, eye, k0, k1)
+            parts.append(out)
+            P = out[1][..., -1, :, :]
+        P_prior, P_post, L, K, info = (torch.cat(a, dim) for a, dim in zip(
+            zip(*parts, strict=True), (-3, -3, -3, -3, 0), strict=True
+        ))  # fmt: skip
+    else:
+        P_prior, P_post, L, K, info = _covariance_steps(
+            P, F, H, Q, R, observed, seen, eye, 0, d.T, reuse=not grad
+        )
+    _raise_if_not_pd(info)
+    # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
+    # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
+    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step. (In a partial
+    # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
+    I_KH = eye - K @ H
+    A = I_KH @ F
+    c = _mv(K, zs)
+    Bu = None
+    if B is not None:
+        Bu = _mv(B, us)
+        c = c + _mv(I_KH, Bu)
+    c = c.expand(*d.batch, d.T, d.n)
+    x = x0.expand(*d.batch, d.n)
+    grad = grad or (torch.is_grad_enabled() and any(
+        a is not None and a.requires_grad for a in (zs, x0, B, us)
+    ))  # fmt: skip
+    chunk = _checkpoint_chunk(checkpoint, d.T, grad)
+    if chunk:
+        parts = []
+        for k0 in range(0, d.T, chunk):
+            k1 = min(k0 + chunk, d.T)
+            (part,) = _Recompute.apply(_mean_steps, 3, x, A[..., k0:k1, :, :], c[..., k0:k1, :])
+            parts.append(part)
+            x = part[..., -1, :]
+        x_post = torch.cat(parts, -2)
+    else:
+        (x_post,) = _mean_steps(x, A, c)
+    # The priors and innovations follow without recursion.
+    x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
+    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
+    y = zs - _mv(H, x_prior)
+    ll, nis = _innovation_stats(y, L, observed, seen)
+    ll = ll.expand(*d.batch, d.T)
+    return FilterResult(
+        x_prior=x_prior.expand(*d.batch, d.T, d.n),
+        P_prior=P_prior.expand(*d.batch, d.T, d.n, d.n),
+        x=x_post,
+        P=P_post.expand(*d.batch, d.T, d.n, d.n),
+        log_likelihoods=ll,
+        nis=nis.expand(*d.batch, d.T),
+        log_likelihood=ll.sum(-1),
     )
-    # On a GPU, only the bitwise steady state with nothing missing, checked every 16 steps (each
-    # check synchronises).
-    steady_gpu = (
-        device.type != "cpu"
-        and observed is None
-        and seen is None
-        and all(a.dim() == 2 for a in (F, H, Q, R))
-        and not (torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0)))
-    )
+
+
+class _Recompute(torch.autograd.Function):
+    """``fn(*args)`` run without a graph; the backward pass runs it again under autograd.
+
+    The recomputation repeats the same operations on the same inputs, so values and gradients
+    are those of the plain graph; the forward keeps no per-step graph (its nodes, not its tiny
+    tensors, are what fills memory over long sequences). First-order gradients only.
+    """
+
+    @staticmethod
+    def forward(ctx, fn, n_tensors, *args):  # type: ignore[override]
+        ctx.fn = fn
+        ctx.n_tensors = n_tensors
+        ctx.save_for_backward(*args[:n_tensors])
+        ctx.rest = args[n_tensors:]
+        with torch.no_grad():
+            out = fn(*args)
+        ctx.mark_non_differentiable(*(o for o in out if not o.is_floating_point()))
+        return out
+
+    @staticmethod
+    def backward(ctx, *grads):  # type: ignore[override]
+        inputs = [a.detach().requires_grad_(a.requires_grad) for a in ctx.saved_tensors]
+        with torch.enable_grad():
+            out = ctx.fn(*inputs, *ctx.rest)
+        pairs = [
+            (o, g) for o, g in zip(out, grads, strict=True) if g is not None and o.requires_grad
+        ]
+        wrt = [a for a in inputs if a.requires_grad]
+        got = iter(
+            torch.autograd.grad(
+                [o for o, _ in pairs], wrt, [g for _, g in pairs], allow_unused=True
+            )
+            if pairs and wrt
+            else [None] * len(wrt)
+        )
+        return (
+            None,
+            None,
+            *(next(got) if a.requires_grad else None for a in inputs),
+            *([None] * len(ctx.rest)),
+        )
+
+
+CHECKPOINT_LENGTH = 4096  # sequences longer than this are checkpointed under autograd
+CHECKPOINT_CHUNK = 512
+
+
+def _checkpoint_chunk(checkpoint: int | None, T: int, grad: bool) -> int:
+    """The chunk length of checkpointed recursions, 0 for none (see :func:`kalman_filter`)."""
+    if not grad:
+        return 0
+    if checkpoint is None:
+        return CHECKPOINT_CHUNK if T > CHECKPOINT_LENGTH else 0
+    return checkpoint if 0 < checkpoint < T else 0
+
+
+def _covariance_steps(
+    P: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+    eye: Tensor,
+    k0: int,
+    k1: int,
+    reuse: bool = False,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Steps k0..k1-1 of the covariance pass from P = P_{k0-1}: (P⁻, P, L, K) (..., k, ., .)
+    and the Cholesky infos (k, ...).
+
+    ``reuse``: steps that repeat an earlier one bit for bit reuse it (identical results); not
+    under autograd, where reusing one step's tensors would change the graph, and only on the
+    CPU, where looking at P's bytes is cheap (on a GPU, only the bitwise steady state with
+    nothing missing, checked every 16 steps: each check synchronises).
+    """
+    constant = all(a.dim() == 2 for a in (F, H, Q, R))
+    cpu = P.device.type == "cpu"
+    nothing_missing = observed is None and seen is None
+    memo = StepReuse(reuse and cpu and constant, nothing_missing)
+    steady_gpu = reuse and not cpu and constant and nothing_missing
     frozen = False
-    np_observed = None if observed is None else observed.numpy(force=True)
-    np_seen = None if seen is None else seen.numpy(force=True)
-    for k in range(d.T):
-        j = reuse.lookup(
-            k,
-            P.numpy() if reuse.enabled else None,
+    np_observed = None if observed is None or not memo.enabled else observed.numpy(force=True)
+    np_seen = None if seen is None or not memo.enabled else seen.numpy(force=True)
+    Pps, Ps, Ls, Ks, infos = [], [], [], [], []
+    for k in range(k0, k1):
+        j = memo.lookup(
+            k - k0,
+            P.numpy() if memo.enabled else None,
             None if np_observed is None else np_observed[..., k],
             None if np_seen is None else np_seen[..., k, :],
         )
@@ -420,42 +557,17 @@ def kalman_filter(
         Ks.append(K)
         infos.append(info)
         frozen = steady_gpu and k % 16 == 0 and torch.equal(P, P_last)
-    _raise_if_not_pd(torch.stack(infos))
-    P_prior, P_post = torch.stack(Pps, -3), torch.stack(Ps, -3)
-    L, K = torch.stack(Ls, -3), torch.stack(Ks, -3)
-    # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
-    # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
-    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step. (In a partial
-    # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
-    I_KH = eye - K @ H
-    A = I_KH @ F
-    c = _mv(K, zs)
-    Bu = None
-    if B is not None:
-        Bu = _mv(B, us)
-        c = c + _mv(I_KH, Bu)
-    c = c.expand(*d.batch, d.T, d.n)
-    x = x0.expand(*d.batch, d.n)
+    stack = torch.stack
+    return stack(Pps, -3), stack(Ps, -3), stack(Ls, -3), stack(Ks, -3), stack(infos)
+
+
+def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
+    """x_k = A_k x_{k-1} + c_k over the steps of A (..., k, n, n) and c (..., k, n), from x."""
     xs = []
-    for k in range(d.T):
+    for k in range(A.shape[-3]):
         x = _mv(A[..., k, :, :], x) + c[..., k, :]
         xs.append(x)
-    x_post = torch.stack(xs, -2)
-    # The priors and innovations follow without recursion.
-    x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
-    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
-    y = zs - _mv(H, x_prior)
-    ll, nis = _innovation_stats(y, L, observed, seen)
-    ll = ll.expand(*d.batch, d.T)
-    return FilterResult(
-        x_prior=x_prior.expand(*d.batch, d.T, d.n),
-        P_prior=P_prior.expand(*d.batch, d.T, d.n, d.n),
-        x=x_post,
-        P=P_post.expand(*d.batch, d.T, d.n, d.n),
-        log_likelihoods=ll,
-        nis=nis.expand(*d.batch, d.T),
-        log_likelihood=ll.sum(-1),
-    )
+    return (torch.stack(xs, -2),)
 
 
 def _solve_psd(A: Tensor, b: Tensor) -> Tensor:
