@@ -287,3 +287,26 @@ def test_one_ode_config_for_the_ode_and_the_dkf() -> None:
         DKFPolicy(4, 2, dt=0.02, hidden=3)
     with pytest.raises(ValueError, match="ODE settings: unknown"):
         CovarianceODE(3, 2, ode_hidden=3)
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_direct_fixed_step_equals_odeint(method: str, dtype: torch.dtype) -> None:
+    """advance() steps euler/rk4 itself: the same numbers as torchdiffeq's odeint, bit for bit,
+    values and gradients (innovation mode, with a time input, so that every stage's t matters)."""
+    ode = CovarianceODE(
+        5, 3, mode="innovation", zero_init=False, seed=2, method=method, time_input=True
+    ).to(dtype)
+    theta = (ode.theta0 + 0.1 * torch.randn(4, ode.p, dtype=dtype)).detach().requires_grad_(True)
+    c = torch.randn(4, 3, dtype=dtype)
+    t = torch.tensor([0.0, 0.1, 0.7, 2.0], dtype=dtype)
+    out = []
+    for direct in (True, False):
+        ode.fixed_step = direct
+        y = ode.advance(theta, 0.05, c=c, t=t)
+        grads = torch.autograd.grad(y.square().sum(), (theta, *ode.parameters()), allow_unused=True)
+        out.append((y, grads))
+    (y1, g1), (y2, g2) = out
+    assert torch.equal(y1, y2)
+    for a, b in zip(g1, g2, strict=True):
+        assert (a is None and b is None) or torch.equal(a, b)

@@ -36,6 +36,10 @@ from there and learns the deviations (the last layer still gets gradients).
 Solver: any ``torchdiffeq.odeint`` method; ``rk4`` with one step per dt is the default (fixed
 cost, the same arithmetic whether integrated over the whole grid or step by step).
 ``step_size`` sets a smaller fixed step; ``rtol``/``atol`` are for adaptive methods (dopri5...).
+:meth:`CovarianceODE.advance` with ``euler`` or ``rk4`` and one step per dt (no ``step_size``)
+takes that step directly (:func:`fixed_step`: torchdiffeq's arithmetic, operation for operation,
+so the same numbers, without the per-call setup of ``odeint``); ``fixed_step=False`` on the
+module forces ``odeint`` (the reference path, which adaptive methods always take).
 """
 
 from __future__ import annotations
@@ -53,6 +57,7 @@ from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params, num_params
 
 MODES = ("autonomous", "innovation")
+DIRECT_METHODS = ("euler", "rk4")  # advance() steps these itself (see fixed_step)
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {
     "tanh": nn.Tanh,
     "relu": nn.ReLU,
@@ -78,6 +83,28 @@ FIXED_STEP_METHODS = (
 )
 #: every ``torchdiffeq.odeint`` method (its documented list; a test runs each one)
 METHODS = ("dopri8", "dopri5", "bosh3", "fehlberg2", "adaptive_heun", *FIXED_STEP_METHODS)
+
+
+def fixed_step(
+    func: Callable[[Tensor, Tensor], Tensor], method: str, y0: Tensor, dt: Tensor
+) -> Tensor:
+    """One step y(dt) from y(0) = y0 of dy/ds = func(s, y): ``euler`` or ``rk4``.
+
+    The arithmetic of torchdiffeq's fixed-grid solvers on the grid [0, dt], operation for
+    operation (its ``rk4`` is Kutta's 3/8 rule, ``rk4_alt_step_func``), so the result equals
+    ``odeint(func, y0, [0, dt], method=method)[-1]``; ``dt`` is a 0-d tensor of y0's dtype.
+    """
+    t0 = torch.zeros((), dtype=dt.dtype, device=dt.device)
+    k1 = func(t0, y0)
+    if method == "euler":
+        return y0 + dt * k1
+    if method != "rk4":
+        raise ValueError(f"method: expected one of {DIRECT_METHODS}, got {method!r}")
+    third = 1.0 / 3.0
+    k2 = func(t0 + dt * third, y0 + dt * k1 * third)
+    k3 = func(t0 + dt * (2.0 / 3.0), y0 + dt * (k2 - k1 * third))
+    k4 = func(dt, y0 + dt * (k1 - k2 + k3))
+    return y0 + (k1 + 3 * (k2 + k3) + k4) * dt * 0.125
 
 
 def normalised_innovation(y: Tensor, S: Tensor) -> Tensor:
@@ -208,6 +235,7 @@ class CovarianceODE(nn.Module):
         self.diagonal = bool(cfg.diagonal)
         self.time_input = bool(cfg.time_input)
         self.method = cfg.method
+        self.fixed_step = True  # advance() steps euler/rk4 itself; False: always odeint
         self.step_size = None if cfg.step_size is None else float(cfg.step_size)
         self.rtol = float(cfg.rtol)
         self.atol = float(cfg.atol)
@@ -337,5 +365,7 @@ class CovarianceODE(nn.Module):
             raise ValueError("c: expected None in autonomous mode (the vector field has no input)")
         t0 = torch.as_tensor(t, dtype=theta.dtype, device=theta.device)
         grid = torch.tensor([0.0, dt], dtype=theta.dtype, device=theta.device)
-        out = self._odeint(lambda s, y: self.vector_field(t0 + s, y, c), theta, grid)
-        return out[-1]
+        field = lambda s, y: self.vector_field(t0 + s, y, c)  # noqa: E731
+        if self.fixed_step and self.step_size is None and self.method in DIRECT_METHODS:
+            return fixed_step(field, self.method, theta, grid[1] - grid[0])
+        return self._odeint(field, theta, grid)[-1]
