@@ -170,3 +170,45 @@ def test_dkf_specific_bad_arguments() -> None:
         make_policy("dkf", 4, 2, dt=0.02, mode="adaptive")
     with pytest.raises(ValueError, match="dt: expected the environment's time step"):
         DKFPolicy(4, 2, dt=-0.1)
+
+
+def test_desynchronised_streams_read_the_gain_of_their_step_count() -> None:
+    """After reset_where, autonomous streams at different steps take their covariance and gain
+    from one cached pass by step count (extended past its first 64 steps): the logits equal
+    each episode streamed alone, and the cache follows a change of the weights."""
+    policy = make_policy(
+        "dkf", 3, 2, dt=0.05, latent_dim=4, zero_init=False, control=True, seed=1,
+        head_inputs=("mean", "logvar"),
+    ).double()  # fmt: skip
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(4, 90, 3, generator=g, dtype=torch.float64)
+    prev = torch.randint(-1, 2, (4, 90), generator=g)
+    starts = [0, 10, 25, 40]  # env i restarts (a new episode from its data) at starts[i]
+    with torch.no_grad():
+        policy.reset(4)
+        outs = []
+        for t in range(90):
+            done = torch.tensor([t == s and s > 0 for s in starts])
+            if done.any():
+                policy.reset_where(done)
+            outs.append(policy.step(obs[:, t], prev[:, t]))
+        assert policy._gain_cache is not None and policy._gain_cache["P"].shape[0] >= 80
+        for i, s in enumerate(starts):
+            policy.reset(1)
+            for t in range(s, 90):
+                ref = policy.step(obs[i : i + 1, t], prev[i : i + 1, t])
+                torch.testing.assert_close(outs[t][i : i + 1], ref, rtol=1e-10, atol=1e-10)
+        policy.reset(2)
+        policy.step(obs[:2, 0], prev[:2, 0])
+        policy.reset_where(torch.tensor([True, False]))
+        before = policy.step(obs[:2, 1], prev[:2, 1])
+        policy.H.add_(0.1)  # a weight changes: the cached pass must not be reused
+        policy.reset(2)
+        policy.step(obs[:2, 0], prev[:2, 0])
+        policy.reset_where(torch.tensor([True, False]))
+        after = policy.step(obs[:2, 1], prev[:2, 1])
+        policy.reset(1)
+        policy.step(obs[1:2, 0], prev[1:2, 0])
+        ref = policy.step(obs[1:2, 1], prev[1:2, 1])
+    assert not torch.allclose(before, after)
+    torch.testing.assert_close(after[1:2], ref, rtol=1e-10, atol=1e-10)

@@ -217,6 +217,7 @@ class DKFPolicy(Policy):
                 )
             )
         self._grid_cache: dict[str, Any] | None = None
+        self._gain_cache: dict[str, Any] | None = None
 
     @property
     def context_length(self) -> int:
@@ -270,6 +271,49 @@ class DKFPolicy(Policy):
             cache["Q"] = torch.cat([cache["Q"], Q])
             cache["R"] = torch.cat([cache["R"], R])
         return cache["Q"], cache["R"]
+
+    def _gain_grid(self, T: int) -> tuple[Tensor, Tensor]:
+        """Autonomous mode, outside autograd: (P (≥T, n, n), K (≥T, n, m)) after real step j.
+
+        The covariances of an episode depend on its step count only (every episode starts
+        from P_0 and sees Q(t_j), R(t_j) at its j-th step), so streams that are at different
+        steps (after ``reset_where``) read them from one covariance pass instead of each
+        carrying its own. Cached like :meth:`_covariance_grid` (extended by continuing the same
+        recursion, so the extended grid equals the one-shot one) and recomputed when a weight
+        changes.
+        """
+        Qg, Rg = self._covariance_grid(T)
+        params = (self.F, self.H, self.p0_theta, *self.ode.parameters())
+        key = (tuple(p._version for p in params), tuple(id(p) for p in params), Qg.shape[0])
+        cache = self._gain_cache
+        if cache is None or cache["key"][:2] != key[:2] or cache["P"].shape[0] < T:
+            start = 0 if cache is None or cache["key"][:2] != key[:2] else cache["P"].shape[0]
+            stop = max(T, 2 * start, 64)
+            Qg, Rg = self._covariance_grid(stop)
+            P = self.P0() if start == 0 else cache["P"][-1]
+            eye = torch.eye(self.n, dtype=P.dtype, device=P.device)
+            _, Ps, _, Ks, _ = torchkf._covariance_steps(
+                P, self.F, self.H, Qg, Rg, None, None, eye, start, stop
+            )
+            if start:
+                Ps, Ks = torch.cat([cache["P"], Ps]), torch.cat([cache["K"], Ks])
+            cache = self._gain_cache = {"key": key, "P": Ps, "K": Ks}
+        return cache["P"], cache["K"]
+
+    def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> tuple[Tensor, Tensor]:
+        """One autonomous step for streams at steps k (B,): x_k = A_k x + c_k with the gain of
+        step count k from :meth:`_gain_grid` (the filter's mean recursion, batched gains)."""
+        s = self._state
+        assert s is not None
+        P_grid, K_grid = self._gain_grid(int(k.max()) + 1)
+        K = K_grid[k]  # (B, n, m)
+        eye = torch.eye(self.n, dtype=K.dtype, device=K.device)
+        I_KH = eye - K @ self.H
+        xp = s["x"] @ self.F.mT
+        if u is not None:
+            xp = xp + u @ self.B.mT
+        x = (I_KH @ xp.unsqueeze(-1) + K @ obs.to(K.dtype).unsqueeze(-1)).squeeze(-1)
+        return x, P_grid[k]
 
     # ------------------------------------------------------------------ window filtering
     def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
@@ -464,6 +508,7 @@ class DKFPolicy(Policy):
     def reset(self, batch_size: int) -> None:
         super().reset(batch_size)
         self._grid_cache = None
+        self._gain_cache = None
 
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """One filter step per episode from the kept (x, P, t[, θ, c]); O(1) per step."""
@@ -475,7 +520,12 @@ class DKFPolicy(Policy):
         if self.ode.mode == "autonomous":
             Qg, Rg = self._covariance_grid(int(k.max()) + 1)
             P = s["P"]
-            if P.stride(0) == 0 and bool((k == k[0]).all()):
+            synchronised = P.stride(0) == 0 and bool((k == k[0]).all())
+            if not synchronised and not torch.is_grad_enabled() and not bool(obs.isnan().any()):
+                x, P = self._step_by_count(obs, u, k)
+                s["x"], s["P"], s["steps"] = x, P, k + 1
+                return self._head(x, P, obs)
+            if synchronised:
                 k0 = int(k[0])  # in step: one shared covariance recursion
                 Q, R, P = Qg[k0], Rg[k0], P[0]
             else:
