@@ -273,6 +273,7 @@ def main() -> None:
     p.add_argument("--tiny", action="store_true", help="small sizes, one repeat (seconds; CI)")
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one core")
     p.add_argument("--no-long", action="store_true", help="skip the long-sequence rows")
+    p.add_argument("--no-peers", action="store_true", help="kalmanbc and filterpy only")
     args = p.parse_args()
     if args.threads == 1:
         os.environ.setdefault(
@@ -292,9 +293,10 @@ def main() -> None:
         nfp = min(B, args.filterpy_sequences)
         row["filterpy"] = nfp * T / _best(lambda d=data, n=nfp: _filterpy(sys_, d["zs"][:n]), 1)
         row |= _ours(sys_, data, repeats)
-        row |= _torch_kf(sys_, data["zs"], repeats)
-        row |= _simdkalman(sys_, data["zs"], repeats)
-        row |= _dynamax(sys_, data, repeats)
+        if not args.no_peers:
+            row |= _torch_kf(sys_, data["zs"], repeats)
+            row |= _simdkalman(sys_, data["zs"], repeats)
+            row |= _dynamax(sys_, data, repeats)
         fp = row["filterpy"]
         rates = {k: v for k, v in row.items() if k not in ("B", "T", "filterpy")}
         row |= {f"{k}_vs_filterpy": v / fp for k, v in rates.items()}
