@@ -423,6 +423,19 @@ def test_checkpointed_recursions_equal_the_plain_graph():
         torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
     for a, b in zip(g0, g1, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    # Past the bitwise steady state the graph-free forward reuses P, S, K: still the same.
+    F = np.kron(np.eye(2), np.array([[1.0, 0.1], [0.0, 1.0]]))
+    H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    zs = np.random.default_rng(0).standard_normal((600, 2))
+    args = _t(zs, F, H, 0.01 * np.eye(4), 0.5 * np.eye(2), np.zeros(4), np.eye(4))
+    Fg = args[1].clone().requires_grad_(True)
+    fast = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=128)
+    full = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=0)
+    assert torch.equal(fast.P[-1], fast.P[-2])  # the steady state was reached
+    for a, b in zip(fast, full, strict=True):
+        assert torch.equal(a, b)
+    ga, gb = (torch.autograd.grad(r.log_likelihood, Fg)[0] for r in (fast, full))
+    torch.testing.assert_close(ga, gb, rtol=1e-12, atol=1e-12)
     F_, Q_ = (a.requires_grad_(True) for a in _t(F, Q))
     z = _t(np.nan_to_num(zs[:8]))[0]
 

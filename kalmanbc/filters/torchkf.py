@@ -385,7 +385,9 @@ def kalman_filter(
         parts = []
         for k0 in range(0, d.T, chunk):
             k1 = min(k0 + chunk, d.T)
-            out = _Recompute.apply(_covariance_steps, 5, P, F, H, Q, R, observed, seen, eye, k0, k1)
+            out = _Recompute.apply(
+                _covariance_steps, 5, P, F, H, Q, R, observed, seen, eye, k0, k1, True
+            )
             parts.append(out)
             P = out[1][..., -1, :, :]
         P_prior, P_post, L, K, info = (torch.cat(a, dim) for a, dim in zip(
@@ -444,12 +446,16 @@ class _Recompute(torch.autograd.Function):
     """``fn(*args)`` run without a graph; the backward pass runs it again under autograd.
 
     The recomputation repeats the same operations on the same inputs, so values and gradients
-    are those of the plain graph; the forward keeps no per-step graph (its nodes, not its tiny
-    tensors, are what fills memory over long sequences). First-order gradients only.
+    are those of the plain graph (the forward may reuse covariance steps that repeat bit for
+    bit: the steady-state reuse under autograd); the forward keeps no per-step graph (its
+    nodes, not its tiny tensors, are what fills memory over long sequences). First-order
+    gradients only.
     """
 
     @staticmethod
     def forward(ctx, fn, n_tensors, *args):  # type: ignore[override]
+        # (For the covariance steps the last argument is ``reuse``: on in this graph-free pass,
+        # where reusing a bitwise-repeated step changes nothing, off in the recomputation.)
         ctx.fn = fn
         ctx.n_tensors = n_tensors
         ctx.save_for_backward(*args[:n_tensors])
@@ -462,8 +468,9 @@ class _Recompute(torch.autograd.Function):
     @staticmethod
     def backward(ctx, *grads):  # type: ignore[override]
         inputs = [a.detach().requires_grad_(a.requires_grad) for a in ctx.saved_tensors]
+        rest = (*ctx.rest[:-1], False) if ctx.fn is _covariance_steps else ctx.rest
         with torch.enable_grad():
-            out = ctx.fn(*inputs, *ctx.rest)
+            out = ctx.fn(*inputs, *rest)
         pairs = [
             (o, g) for o, g in zip(out, grads, strict=True) if g is not None and o.requires_grad
         ]
@@ -529,7 +536,7 @@ def _covariance_steps(
     for k in range(k0, k1):
         j = memo.lookup(
             k - k0,
-            P.numpy() if memo.enabled else None,
+            P.detach().numpy() if memo.enabled else None,
             None if np_observed is None else np_observed[..., k],
             None if np_seen is None else np_seen[..., k, :],
         )
