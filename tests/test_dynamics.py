@@ -310,3 +310,28 @@ def test_direct_fixed_step_equals_odeint(method: str, dtype: torch.dtype) -> Non
     assert torch.equal(y1, y2)
     for a, b in zip(g1, g2, strict=True):
         assert (a is None and b is None) or torch.equal(a, b)
+
+
+@pytest.mark.parametrize("method", ["euler", "rk4"])
+def test_direct_trajectory_equals_odeint_and_extends_exactly(method: str) -> None:
+    """The autonomous grid integrated step by step in one graph equals odeint over the grid (bit
+    for bit; gradients to accumulation order), with a time input, and [0, K] then [K, K']
+    equals [0, K']."""
+    ode = CovarianceODE(4, 2, zero_init=False, seed=3, method=method, time_input=True).double()
+    out = []
+    for direct in (True, False):
+        ode.fixed_step = direct
+        theta = ode.trajectory(20, 0.05)
+        grads = torch.autograd.grad(theta.square().sum(), list(ode.parameters()), allow_unused=True)
+        out.append((theta, grads))
+    assert torch.equal(out[0][0], out[1][0])
+    for a, b in zip(out[0][1], out[1][1], strict=True):
+        assert (a is None) == (b is None)
+        if a is not None:
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+    ode.fixed_step = True
+    with torch.no_grad():
+        whole = ode.trajectory(20, 0.05)
+        head = ode.trajectory(8, 0.05)
+        tail = ode.trajectory(13, 0.05, theta_start=head[-1], start_step=7)
+    assert torch.equal(torch.cat([head, tail[1:]]), whole)

@@ -36,10 +36,11 @@ from there and learns the deviations (the last layer still gets gradients).
 Solver: any ``torchdiffeq.odeint`` method; ``rk4`` with one step per dt is the default (fixed
 cost, the same arithmetic whether integrated over the whole grid or step by step).
 ``step_size`` sets a smaller fixed step; ``rtol``/``atol`` are for adaptive methods (dopri5...).
-:meth:`CovarianceODE.advance` with ``euler`` or ``rk4`` and one step per dt (no ``step_size``)
-takes that step directly (:func:`fixed_step`: torchdiffeq's arithmetic, operation for operation,
-so the same numbers, without the per-call setup of ``odeint``); ``fixed_step=False`` on the
-module forces ``odeint`` (the reference path, which adaptive methods always take).
+:meth:`CovarianceODE.advance` and :meth:`CovarianceODE.trajectory` with ``euler`` or ``rk4`` and
+one step per dt (no ``step_size``) take those steps directly, in one graph (:func:`fixed_step`:
+torchdiffeq's arithmetic, operation for operation, so the same numbers, without odeint's per-call
+and per-step overhead); ``fixed_step = False`` on the module forces ``odeint`` (the reference
+path, which adaptive methods always take).
 """
 
 from __future__ import annotations
@@ -86,15 +87,16 @@ METHODS = ("dopri8", "dopri5", "bosh3", "fehlberg2", "adaptive_heun", *FIXED_STE
 
 
 def fixed_step(
-    func: Callable[[Tensor, Tensor], Tensor], method: str, y0: Tensor, dt: Tensor
+    func: Callable[[Tensor, Tensor], Tensor], method: str, y0: Tensor, t0: Tensor, t1: Tensor
 ) -> Tensor:
-    """One step y(dt) from y(0) = y0 of dy/ds = func(s, y): ``euler`` or ``rk4``.
+    """One step y(t1) from y(t0) = y0 of dy/dt = func(t, y): ``euler`` or ``rk4``.
 
-    The arithmetic of torchdiffeq's fixed-grid solvers on the grid [0, dt], operation for
-    operation (its ``rk4`` is Kutta's 3/8 rule, ``rk4_alt_step_func``), so the result equals
-    ``odeint(func, y0, [0, dt], method=method)[-1]``; ``dt`` is a 0-d tensor of y0's dtype.
+    The arithmetic of torchdiffeq's fixed-grid solvers over one grid interval [t0, t1],
+    operation for operation (its ``rk4`` is Kutta's 3/8 rule, ``rk4_alt_step_func``), so the
+    result equals ``odeint(func, y0, [t0, t1], method=method)[-1]``; t0, t1 are 0-d tensors of
+    y0's dtype.
     """
-    t0 = torch.zeros((), dtype=dt.dtype, device=dt.device)
+    dt = t1 - t0
     k1 = func(t0, y0)
     if method == "euler":
         return y0 + dt * k1
@@ -103,7 +105,7 @@ def fixed_step(
     third = 1.0 / 3.0
     k2 = func(t0 + dt * third, y0 + dt * k1 * third)
     k3 = func(t0 + dt * (2.0 / 3.0), y0 + dt * (k2 - k1 * third))
-    k4 = func(dt, y0 + dt * (k1 - k2 + k3))
+    k4 = func(t1, y0 + dt * (k1 - k2 + k3))
     return y0 + (k1 + 3 * (k2 + k3) + k4) * dt * 0.125
 
 
@@ -319,6 +321,10 @@ class CovarianceODE(nn.Module):
         return self.covariances(self.theta0)
 
     # ------------------------------------------------------------------ integration
+    def _direct(self) -> bool:
+        """Whether fixed steps are taken here rather than by odeint (module docstring)."""
+        return self.fixed_step and self.step_size is None and self.method in DIRECT_METHODS
+
     def _odeint(self, func: Callable[[Tensor, Tensor], Tensor], y0: Tensor, t: Tensor) -> Tensor:
         options = None if self.step_size is None else {"step_size": self.step_size}
         return odeint(
@@ -344,6 +350,13 @@ class CovarianceODE(nn.Module):
         if num_steps == 1:
             return y0.unsqueeze(0)
         grid = (torch.arange(num_steps, dtype=y0.dtype, device=y0.device) + start_step) * dt
+        if self._direct():
+            # One graph of fixed steps over the grid, as odeint takes them.
+            ys, y = [y0], y0
+            for k in range(num_steps - 1):
+                y = fixed_step(self.vector_field, self.method, y, grid[k], grid[k + 1])
+                ys.append(y)
+            return torch.stack(ys)
         return self._odeint(lambda t, y: self.vector_field(t, y), y0, grid)
 
     def advance(
@@ -366,6 +379,6 @@ class CovarianceODE(nn.Module):
         t0 = torch.as_tensor(t, dtype=theta.dtype, device=theta.device)
         grid = torch.tensor([0.0, dt], dtype=theta.dtype, device=theta.device)
         field = lambda s, y: self.vector_field(t0 + s, y, c)  # noqa: E731
-        if self.fixed_step and self.step_size is None and self.method in DIRECT_METHODS:
-            return fixed_step(field, self.method, theta, grid[1] - grid[0])
+        if self._direct():
+            return fixed_step(field, self.method, theta, grid[0], grid[1])
         return self._odeint(field, theta, grid)[-1]
