@@ -255,3 +255,12 @@ def test_load_refuses_other_files(tmp_path) -> None:
     p.write_text("{not json")
     with pytest.raises(ValueError, match="not a JSON calibrator file"):
         cal.load_calibrator(p)
+
+
+def test_covariance_features() -> None:
+    A = torch.tensor([[2.0, 0.5], [0.5, 1.0]], dtype=torch.float64)
+    f = cal.covariance_features(torch.stack([A, 3 * A]))
+    np.testing.assert_allclose(f["logdet_P"].numpy(), np.log([1.75, 9 * 1.75]), rtol=1e-12)
+    np.testing.assert_allclose(f["trace_P"].numpy(), [3.0, 9.0], rtol=1e-12)
+    with pytest.raises(ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\)"):
+        cal.covariance_features(torch.zeros(2, 3))

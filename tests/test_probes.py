@@ -142,3 +142,24 @@ def test_trace_plot_and_errors(tmp_path) -> None:
         dkf_filter_trace(object(), obs)
     with pytest.raises(ValueError, match="names: expected 3 names"):
         plot_filter_diagnostics(tmp_path / "g.png", tr, names=["x"])
+
+
+def test_dataset_traces_follow_each_episode_from_its_start(tmp_path) -> None:
+    from kalmanbc.data.dataset import synthetic_dataset
+    from kalmanbc.evaluation.filter_diagnostics import dataset_filter_traces, pooled_summary
+
+    ds = synthetic_dataset([7, 5, 9], obs_dim=3, seed=0)
+    policy = _dkf(control=True)
+    traces = dataset_filter_traces(policy, ds, episodes=[2, 0], max_episodes=5)
+    assert [t.T for t in traces] == [9, 7]
+    rows = slice(int(ds.episode_starts[2]), int(ds.episode_starts[2]) + 9)
+    prev = np.r_[-1, ds.action[rows][:-1]]
+    np.testing.assert_array_equal(traces[0].y, dkf_filter_trace(policy, ds.obs[rows], prev).y)
+    s = pooled_summary(traces)
+    assert (s["episodes"], s["steps"]) == (2, 16)
+    nis = np.concatenate([t.nis for t in traces])
+    assert s["mean_nis_per_dim"] == pytest.approx(nis.mean() / 3)
+    png = plot_filter_diagnostics(tmp_path / "f.png", traces)
+    assert png.stat().st_size > 1000
+    with pytest.raises(ValueError, match=r"episodes: expected ids in \[0, 3\), got 3"):
+        dataset_filter_traces(policy, ds, episodes=[3])

@@ -86,6 +86,7 @@ __all__ = [
     "TemperatureCalibrator",
     "UncertaintyCalibrator",
     "calibrator_from_dict",
+    "covariance_features",
     "load_calibrator",
     "save_calibrator",
     "select_calibrator",
@@ -147,6 +148,23 @@ def _check_int(name: str, v: Any, minimum: int) -> int:
     if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
         raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
     return int(v)
+
+
+def covariance_features(P: Any) -> dict[str, Any]:
+    """The uncertainty features of filtered covariances P ``(..., n, n)`` (SPD), as tensors
+    ``(...)``: ``logdet_P = 2 Σ_j log L_jj`` with L the Cholesky factor of P (no determinant
+    of a product is formed), and ``trace_P = Σ_j P_jj``. Offline evaluation and deployment both
+    compute a DKF's features here, so a calibrator sees the same numbers in both."""
+    import torch
+
+    if not isinstance(P, torch.Tensor) or P.ndim < 2 or P.shape[-1] != P.shape[-2]:
+        got = tuple(P.shape) if isinstance(P, torch.Tensor) else type(P).__name__
+        raise ValueError(f"P: expected a tensor shaped (..., n, n), got {got}")
+    L = torch.linalg.cholesky(P)
+    return {
+        "logdet_P": 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1),
+        "trace_P": torch.diagonal(P, dim1=-2, dim2=-1).sum(-1),
+    }
 
 
 # --------------------------------------------------------------------------- calibrators

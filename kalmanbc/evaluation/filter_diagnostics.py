@@ -28,7 +28,13 @@ import numpy as np
 
 from kalmanbc._io import atomic_write_bytes
 
-__all__ = ["FilterTrace", "dkf_filter_trace", "plot_filter_diagnostics"]
+__all__ = [
+    "FilterTrace",
+    "dataset_filter_traces",
+    "dkf_filter_trace",
+    "plot_filter_diagnostics",
+    "pooled_summary",
+]
 
 
 @dataclass(frozen=True)
@@ -142,19 +148,59 @@ def dkf_filter_trace(policy: Any, obs: Any, prev_action: Any = None) -> FilterTr
     return out
 
 
+def dataset_filter_traces(
+    policy: Any, ds: Any, episodes: Sequence[int] | None = None, max_episodes: int = 20
+) -> list[FilterTrace]:
+    """:func:`dkf_filter_trace` of the first ``max_episodes`` of ``episodes`` (default: all
+    episodes, in order) of a dataset ``ds``, each filtered from its first step, with the
+    episode's own previous actions as control input (-1 at its first step)."""
+    if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
+        raise ValueError(f"max_episodes: expected a positive int, got {max_episodes!r}")
+    eps = list(range(ds.n_episodes)) if episodes is None else [int(e) for e in episodes]
+    starts, lengths = ds.episode_starts, ds.episode_lengths
+    traces = []
+    for e in eps[:max_episodes]:
+        if not 0 <= e < ds.n_episodes:
+            raise ValueError(f"episodes: expected ids in [0, {ds.n_episodes}), got {e}")
+        rows = slice(int(starts[e]), int(starts[e] + lengths[e]))
+        prev = np.r_[-1, ds.action[rows][:-1]].astype(np.int64)
+        traces.append(dkf_filter_trace(policy, ds.obs[rows], prev))
+    return traces
+
+
+def pooled_summary(traces: Sequence[FilterTrace]) -> dict[str, Any]:
+    """:meth:`FilterTrace.summary`'s ratios over every step of several traces: mean NIS / m and
+    per observation component mean(y²) / mean(S_jj), with the number of episodes and steps."""
+    if not traces or not all(isinstance(t, FilterTrace) for t in traces):
+        raise ValueError("traces: expected a non-empty list of FilterTrace")
+    y = np.concatenate([t.y for t in traces])
+    S_diag = np.concatenate([np.diagonal(t.S, axis1=-2, axis2=-1) for t in traces])
+    nis = np.concatenate([t.nis for t in traces])
+    return {
+        "episodes": len(traces),
+        "steps": int(y.shape[0]),
+        "mean_nis_per_dim": float(nis.mean() / y.shape[1]),
+        "innovation_ratio": [float(v) for v in (y**2).mean(0) / np.maximum(S_diag.mean(0), 1e-300)],
+    }
+
+
 def plot_filter_diagnostics(
     path: str | os.PathLike[str],
-    trace: FilterTrace,
+    traces: FilterTrace | Sequence[FilterTrace],
     names: Sequence[str] | None = None,
     title: str | None = None,
     n_bins: int = 10,
 ) -> Path:
-    """Write a PNG of one :class:`FilterTrace`, atomically: (1) tr Q(t_k) / n and diag R(t_k)
-    along the episode; (2) per observation component, the predicted variance S_k,jj against
-    the squared innovation y_kj²; (3) mean y² against mean S_jj over ``n_bins`` quantile bins of
-    S_jj (on the diagonal when the filter's variance is right)."""
-    if not isinstance(trace, FilterTrace):
-        raise ValueError(f"trace: expected a FilterTrace, got {type(trace).__name__}")
+    """Write a PNG of :class:`FilterTrace` s, atomically: (1) tr Q(t_k) / n and diag R(t_k)
+    along the first trace's episode; (2) per observation component, its predicted variance
+    S_k,jj against the squared innovation y_kj²; (3) over every step of every trace, mean y²
+    against mean S_jj in ``n_bins`` quantile bins of S_jj (on the diagonal when the filter's
+    variance is right)."""
+    if isinstance(traces, FilterTrace):
+        traces = [traces]
+    if not traces or not all(isinstance(t, FilterTrace) for t in traces):
+        raise ValueError(f"traces: expected FilterTrace(s), got {type(traces).__name__}")
+    trace = traces[0]
     m = trace.y.shape[1]
     names = [f"z{j}" for j in range(m)] if names is None else [str(v) for v in names]
     if len(names) != m:
@@ -183,12 +229,15 @@ def plot_filter_diagnostics(
         title="predictive variance S_jj (lines), squared innovation (dots)",
     )
     ax2.legend(fontsize=7)
+    nis_m = pooled_summary(traces)["mean_nis_per_dim"]
+    S_all = np.concatenate([np.diagonal(t.S, axis1=-2, axis2=-1) for t in traces])
+    y2_all = np.concatenate([t.y**2 for t in traces])
     lo, hi = np.inf, 0.0
     for j in range(m):
-        order = np.argsort(S_diag[:, j], kind="stable")
-        groups = [g for g in np.array_split(order, min(n_bins, trace.T)) if len(g)]
-        s_mean = np.array([S_diag[g, j].mean() for g in groups])
-        y2_mean = np.array([(trace.y[g, j] ** 2).mean() for g in groups])
+        order = np.argsort(S_all[:, j], kind="stable")
+        groups = [g for g in np.array_split(order, min(n_bins, len(order))) if len(g)]
+        s_mean = np.array([S_all[g, j].mean() for g in groups])
+        y2_mean = np.array([y2_all[g, j].mean() for g in groups])
         ax3.plot(s_mean, y2_mean + 1e-12, "o-", markersize=3, label=names[j])
         lo = min(lo, s_mean.min(), y2_mean[y2_mean > 0].min(initial=np.inf))
         hi = max(hi, s_mean.max(), y2_mean.max())
@@ -199,7 +248,7 @@ def plot_filter_diagnostics(
         yscale="log",
         xlabel="predicted variance S_jj (bin mean)",
         ylabel="squared innovation (bin mean)",
-        title=f"NIS / m = {trace.nis.mean() / m:.2f} (1 if calibrated)",
+        title=f"{len(traces)} episode(s): NIS / m = {nis_m:.2f} (1 if calibrated)",
     )
     ax3.legend(fontsize=7)
     if title:
