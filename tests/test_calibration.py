@@ -156,7 +156,7 @@ def _episodes_case(seed: int, structured: bool) -> tuple[np.ndarray, ...]:
 def test_select_picks_the_position_calibrator_where_position_matters() -> None:
     z, y, t, ep = _episodes_case(0, structured=True)
     sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
-    assert sel.criterion == "cv_nll" and sel.n_folds == 5
+    assert sel.criterion == "cv_nll" and sel.n_folds == 3
     assert list(sel.figures) == ["raw", "temperature", "position", "isotonic"]
     assert sel.best == "position"
     cv = {k: v["cv_nll"] for k, v in sel.figures.items()}
@@ -264,3 +264,12 @@ def test_covariance_features() -> None:
     np.testing.assert_allclose(f["trace_P"].numpy(), [3.0, 9.0], rtol=1e-12)
     with pytest.raises(ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\)"):
         cal.covariance_features(torch.zeros(2, 3))
+
+
+def test_zero_probabilities_are_finite_where_the_label_has_mass() -> None:
+    # A logit of -inf (a probability of exactly 0) on a class that is never the label.
+    z = np.array([[0.0, 2.0, -np.inf]] * 4)
+    y = np.array([1, 1, 1, 0])
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": np.array([1.0, 2, 3, 4])}, "logdet_S")
+    assert np.isfinite([c.a, c.b]).all()
+    assert np.isfinite(c.nll(z, y, {"logdet_S": np.array([1.0, 2, 3, 4])}))

@@ -481,14 +481,17 @@ class UncertaintyCalibrator(Calibrator):
         # Subtracting each row's max changes no softmax and keeps exp() finite.
         z = z - z.max(axis=1, keepdims=True)
         zy = z[np.arange(n), y]
+        # exp(β·(-inf))·(-inf) is 0 in the limit (numpy says NaN): zero those entries once.
+        z_grad = np.where(np.isneginf(z), 0.0, z)
         a0 = math.log(fit_temperature(z, y))
 
         def f_and_grad(theta: np.ndarray) -> tuple[float, np.ndarray]:
             beta = np.exp(-(theta[0] + theta[1] * u))
-            s = z * beta[:, None]
-            logp = log_softmax(s, axis=1)
-            nll = -(logp[np.arange(n), y]).mean()
-            dbeta = (softmax(s, axis=1) * z).sum(axis=1) - zy
+            # Each row of β z has max 0 (z is max-shifted), so Σ_k exp(β z_ik) ∈ [1, A].
+            e = np.exp(z * beta[:, None])
+            total = e.sum(axis=1)
+            nll = np.mean(np.log(total) - beta * zy)
+            dbeta = (e * z_grad).sum(axis=1) / total - zy
             g_a = -(beta * dbeta).mean()
             g_b = -(beta * u * dbeta).mean()
             return float(nll), np.array([g_a, 0.0 if constant else g_b])
@@ -734,7 +737,7 @@ def select_calibrator(
     *,
     n_positions: int | None = None,
     episodes: Any = None,
-    n_folds: int = 5,
+    n_folds: int = 3,
     seed: int = 0,
     min_count: int = DEFAULT_MIN_COUNT,
 ) -> CalibratorSelection:

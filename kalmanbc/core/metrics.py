@@ -275,13 +275,15 @@ def fit_temperature(
     lo, hi = (float(b) for b in bounds)
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ValueError(f"bounds must satisfy 0 < lo < hi < inf, got {bounds!r}")
-    rows = np.arange(len(y))
-    # Subtracting each row's max does not change softmax(z / T) and keeps exp() finite.
+    # Subtracting each row's max does not change softmax(z / T) and keeps exp() finite: every
+    # row of β z then has max 0, so Σ_k exp(β z_ik) lies in [1, K] and its log needs no further
+    # shift (one pass over z per evaluation instead of log_softmax's three).
     z = z - z.max(axis=1, keepdims=True)
+    zy = z[np.arange(len(y)), y]
 
     def nll(u: float) -> float:
-        logp = log_softmax(z * math.exp(-u), axis=1)
-        return float(-np.mean(logp[rows, y]))
+        beta = math.exp(-u)
+        return float(np.mean(np.log(np.exp(z * beta).sum(axis=1))) - beta * np.mean(zy))
 
     res = minimize_scalar(
         nll, bounds=(math.log(lo), math.log(hi)), method="bounded", options={"xatol": xatol}
