@@ -12,8 +12,9 @@ from scipy.special import softmax
 
 from kalmanbc.core.calibration import load_calibrator
 from kalmanbc.evaluation.confidence import (
+    calibrator_rows,
     confidence_report,
-    render_confidence_markdown,
+    probe_rows,
     state_names,
     summarise_confidence,
     write_confidence_artifacts,
@@ -95,6 +96,8 @@ def test_summary_and_markdown_over_trials() -> None:
     assert s["calibrators"]["temperature"]["ece"]["mean"] == pytest.approx(np.mean(ece))
     assert s["aurc_raw"]["n"] == 3
     assert set(s["probe_r2"]) == {"s0", "s1", "s2", "s3"}
-    md = render_confidence_markdown({"toy": {"dkf": s, "ff": None}}, model_names={"dkf": "DKF"})
-    assert "| toy | DKF | position |" in md and "R² per true-state component" in md
+    rows = calibrator_rows({"toy": {"dkf": s, "ff": None}}, model_names={"dkf": "DKF"})
+    assert len(rows) == 4 and rows[2].startswith("| toy | DKF | position |")
+    (probe,) = probe_rows({"toy": {"dkf": s, "ff": None}}, titles={"toy": "Toy"})
+    assert probe.startswith("| Toy | dkf | s0 ") and probe.count(";") == 3
     assert summarise_confidence([None]) is None

@@ -52,9 +52,12 @@ STATE_NAMES: dict[str, list[str]] = {
 
 __all__ = [
     "STATE_NAMES",
+    "calibrator_rows",
     "confidence_report",
     "decision_features",
+    "probe_rows",
     "state_names",
+    "summarise_confidence",
     "write_confidence_artifacts",
 ]
 
@@ -212,55 +215,42 @@ def _ms(x: Mapping[str, Any] | None, digits: int = 4) -> str:
     return f"{x['mean']:.{digits}f}" + ("" if se is None else f" ± {se:.{digits}f}")
 
 
-def render_confidence_markdown(
+def calibrator_rows(
     summaries: Mapping[str, Mapping[str, Mapping[str, Any] | None]],
     titles: Mapping[str, str] | None = None,
     model_names: Mapping[str, str] | None = None,
-) -> str:
-    """Markdown tables of :func:`summarise_confidence` results, ``summaries[setting][model]``:
-    each calibrator's test ECE and NLL with the number of trials that chose it, the AURC raw and
-    calibrated, and the probe's R² per true-state component."""
-    titles = titles or {}
-    model_names = model_names or {}
-    lines = [
-        "Calibrators fitted on each trial's validation split (test ECE / NLL, mean ± SE over "
-        "trials; 'chosen' counts the trials whose selection, by the validation NLL "
-        "cross-validated over episodes with the one-standard-error rule, picked it). AURC: area "
-        "under the risk-coverage curve of the top-1 confidence (lower is better), raw and after "
-        "the chosen calibrator.",
-        "",
-        "| setting | model | calibrator | ECE | NLL | chosen | AURC |",
-        "|---|---|---|---|---|---|---|",
-    ]
+) -> list[str]:
+    """Markdown table rows ``| setting | model | calibrator | ECE | NLL | validation NLL (CV) |
+    chosen | AURC |`` of :func:`summarise_confidence` results ``summaries[setting][model]``."""
+    titles, model_names = titles or {}, model_names or {}
+    rows = []
     for setting, models in summaries.items():
         for model, s in models.items():
             if not s:
                 continue
             for name, c in s["calibrators"].items():
-                lines.append(
+                rows.append(
                     f"| {titles.get(setting, setting)} | {model_names.get(model, model)} | "
-                    f"{name} | {_ms(c['ece'])} | {_ms(c['nll'])} | "
+                    f"{name} | {_ms(c['ece'])} | {_ms(c['nll'])} | {_ms(c['val_cv_nll'])} | "
                     f"{s['chosen'].get(name, 0)}/{s['trials']} | {_ms(c['aurc'])} |"
                 )
-    probe_rows = [
-        (setting, model, s["probe_r2"])
-        for setting, models in summaries.items()
-        for model, s in models.items()
-        if s and s.get("probe_r2")
-    ]
-    if probe_rows:
-        lines += [
-            "",
-            "Linear probe from the policy's latent (DKF: filtered mean; LSTM: hidden state) to the "
-            "true state, fitted on half of the test episodes and scored on the other half: R² per "
-            "component (mean ± SE over trials).",
-            "",
-            "| setting | model | R² per true-state component |",
-            "|---|---|---|",
-        ]
-        for setting, model, r2 in probe_rows:
-            cells = "; ".join(f"{c} {_ms(v, 3)}" for c, v in r2.items())
-            lines.append(
-                f"| {titles.get(setting, setting)} | {model_names.get(model, model)} | {cells} |"
-            )
-    return "\n".join(lines) + "\n"
+    return rows
+
+
+def probe_rows(
+    summaries: Mapping[str, Mapping[str, Mapping[str, Any] | None]],
+    titles: Mapping[str, str] | None = None,
+    model_names: Mapping[str, str] | None = None,
+) -> list[str]:
+    """Markdown table rows ``| setting | model | R² per true-state component |``."""
+    titles, model_names = titles or {}, model_names or {}
+    rows = []
+    for setting, models in summaries.items():
+        for model, s in models.items():
+            if s and s.get("probe_r2"):
+                cells = "; ".join(f"{c} {_ms(v, 3)}" for c, v in s["probe_r2"].items())
+                rows.append(
+                    f"| {titles.get(setting, setting)} | {model_names.get(model, model)} | "
+                    f"{cells} |"
+                )
+    return rows

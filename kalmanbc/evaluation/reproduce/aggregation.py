@@ -21,6 +21,7 @@ import numpy as np
 from kalmanbc import __version__
 from kalmanbc.core.rollout import mean_se
 from kalmanbc.data import load_dataset
+from kalmanbc.evaluation.confidence import summarise_confidence
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, MODELS, Scale, run_paths
 
 
@@ -66,6 +67,8 @@ def _summarise_model(out: Path, setting: str, model: str, scale: Scale) -> dict[
             [e["offline"][part]["reliability"] for e in evals]
         )
     offline["temperature"] = mean_se([e["offline"]["temperature"] for e in evals])
+    # Every calibrator, the chosen one, AURC and the probe (None for evaluations without them).
+    offline["confidence"] = summarise_confidence([e["offline"].get("confidence") for e in evals])
     online: dict[str, Any] = {}
     for mode in evals[0]["online"]:
         runs = [e["online"][mode] for e in evals]

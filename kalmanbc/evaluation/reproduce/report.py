@@ -22,6 +22,7 @@ import numpy as np
 
 from kalmanbc._io import atomic_write_bytes
 from kalmanbc.core.metrics import plot_reliability_diagram
+from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
 
 #: the settings whose rows make up the thesis's Table 4.4
@@ -348,6 +349,21 @@ def _sessions(sessions: list[Mapping[str, Any]]) -> str:
     )
 
 
+def _calibration(st: Mapping[str, Any]) -> str:
+    """The calibration section (empty when no trial's evaluation reports calibrators)."""
+    summaries = {
+        s: {m: mres["offline"].get("confidence") for m, mres in sres["models"].items()}
+        for s, sres in st.items()
+    }
+    titles = {s: sres["title"] for s, sres in st.items()}
+    rows = calibrator_rows(summaries, titles, MODEL_NAMES)
+    if not rows:
+        return ""
+    probes = probe_rows(summaries, titles, MODEL_NAMES) or ["| - | - | - |"]
+    text = _fill("calibration", calibrator_rows="\n".join(rows), probe_rows="\n".join(probes))
+    return text + "\n"
+
+
 def render_markdown(results: Mapping[str, Any]) -> str:
     """results.md: Table 4.4 beside ours, the full tables, the targets, timings and plots."""
     sc = results["scale"]
@@ -375,6 +391,7 @@ def render_markdown(results: Mapping[str, Any]) -> str:
         ece_range=_ece_range(st),
         experts=_experts(st),
         settings="\n\n".join(_setting(sres) for sres in st.values()) + "\n",
+        calibration=_calibration(st),
         targets="\n".join(_target_rows(results["targets"])),
         sessions=_sessions(results.get("timings", {}).get("sessions", [])),
         compute=", ".join(f"{k} {v:.0f} s" for k, v in comp.items()),
