@@ -273,3 +273,9 @@ def test_zero_probabilities_are_finite_where_the_label_has_mass() -> None:
     c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": np.array([1.0, 2, 3, 4])}, "logdet_S")
     assert np.isfinite([c.a, c.b]).all()
     assert np.isfinite(c.nll(z, y, {"logdet_S": np.array([1.0, 2, 3, 4])}))
+
+
+def test_covariance_features_floor_a_rounded_negative_eigenvalue() -> None:
+    P = torch.tensor([[1.0, 1.0], [1.0, 1.0 - 1e-9]], dtype=torch.float64)  # λ ≈ -5e-10, 2
+    f = cal.covariance_features(P, floor=1e-4)
+    assert f["logdet_P"].item() == pytest.approx(np.log(1e-4) + np.log(2.0), abs=1e-6)

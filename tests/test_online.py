@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import math
+import shutil
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 import torch
 
 from kalmanbc.cli import main
+from kalmanbc.core.calibration import load_calibrator
 from kalmanbc.core.rollout import standard_error
 from kalmanbc.data import (
     WindowDataset,
@@ -154,11 +156,45 @@ def test_evaluate_a_run_offline_and_online(tiny_run: dict[str, Path], tmp_path: 
     assert off["validation"]["episodes"] == len(cfg["data"]["val_episode_ids"])
     assert off["validation"]["nll_scaled"] <= off["validation"]["nll_raw"] + 1e-12
     assert png.is_file() and png.stat().st_size > 1000
+    # every calibrator fitted on the validation episodes; the chosen one saved in the run
+    conf = off["confidence"]
+    assert {"raw", "temperature", "position"} <= set(conf["calibrators"])
+    assert conf["calibrators"]["temperature"]["params"]["temperature"] == off["temperature"]
+    assert conf["calibrator"] in conf["calibrators"]
+    saved = load_calibrator(tiny_run["run"] / "calibrator.json")
+    assert saved.to_dict() == conf["calibrators"][conf["calibrator"]]["params"]
+    assert off["calibrator_json"] == str(tiny_run["run"] / "calibrator.json")
+    raw_rc = conf["selective"]["raw"]
+    assert raw_rc["n"] == off["n"] and 0.0 <= raw_rc["aurc"] <= 1.0
+    assert raw_rc["accuracy_at"]["1"] == pytest.approx(off["raw"]["accuracy"])
     # online in the training data's environment and wrappers
     assert (on["env_id"], on["wrappers"], on["n_episodes"]) == ("CartPole-v1", MASKED, 5)
     # a policy file finds its run (validation episodes) through its metadata
     tgt = resolve_target(tiny_run["run"] / "best.pt")
     assert tgt.run_dir == tiny_run["run"] and tgt.val_episodes == cfg["data"]["val_episode_ids"]
+
+
+def test_evaluate_without_validation_data_applies_the_stored_calibrator(
+    tiny_run: dict[str, Path], tmp_path: Path
+) -> None:
+    evaluate(tiny_run["run"], tiny_run["test"], online=False)  # fits and saves calibrator.json
+    run = tmp_path / "run"
+    shutil.copytree(tiny_run["run"], run)
+    cfg = json.loads((run / "config.json").read_text())
+    cfg["data"]["dataset"] = str(tmp_path / "gone.npz")  # the training data are not reachable
+    (run / "config.json").write_text(json.dumps(cfg))
+    rc_png = tmp_path / "rc.png"
+    off = evaluate(run, tiny_run["test"], online=False, risk_coverage_png=rc_png)["offline"]
+    stored = load_calibrator(run / "calibrator.json")
+    conf = off["confidence"]
+    assert conf["calibrator"] == "stored" and conf["calibrators"]["stored"]["params"] == (
+        stored.to_dict()
+    )
+    assert off["temperature"] is None and off["validation"] is None
+    assert rc_png.is_file() and off["risk_coverage_png"] == str(rc_png)
+    (run / "calibrator.json").unlink()
+    with pytest.raises(ValueError, match="no validation data for the calibrators"):
+        evaluate(run, tiny_run["test"], online=False)
 
 
 def test_cli_evaluate(tiny_run: dict[str, Path], capsys: pytest.CaptureFixture[str]) -> None:
@@ -179,11 +215,52 @@ def test_cli_evaluate(tiny_run: dict[str, Path], capsys: pytest.CaptureFixture[s
     assert rep["offline"]["n_bins"] == 15
     assert main([*argv, "--mode", "stream"]) == 0
     text = capsys.readouterr().out
-    assert "per episode" in text and "stream" in text and "scaled" in text
+    assert "per episode" in text and "stream" in text and "temperature" in text
+    assert "AURC" in text and "calibrator: " in text
     # missing test set for the offline part: a clear error, exit 2
     assert main(["evaluate", str(tiny_run["run"])]) == 2
     assert "--test" in capsys.readouterr().err
     assert main(["evaluate", str(tiny_run["run"]) + "-nope", "--online-only"]) == 2
+
+
+def test_cli_evaluate_a_dkf_with_probe_and_plots(
+    tiny_run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    run = tmp_path / "dkf"
+    args = {"latent_dim": 4, "window": 4, "control": True}
+    train_bc(
+        tiny_run["train"],
+        "dkf",
+        run,
+        TrainConfig(epochs=1, batch_size=256),
+        policy_args=args,
+        progress=False,
+    )
+    rc, fp = tmp_path / "rc.png", tmp_path / "filter.png"
+    argv = ["evaluate", str(run), "--test", str(tiny_run["test"]), "--offline-only", "--quiet"]
+    assert main([*argv, "--risk-plot", str(rc), "--filter-plot", str(fp)]) == 0
+    text = capsys.readouterr().out
+    assert "uncertainty:logdet_P" in text and "uncertainty:trace_P" in text
+    assert "linear probe latent -> true state" in text and "cart velocity" in text
+    assert "filter on 3 test episodes: mean NIS / m" in text
+    assert rc.stat().st_size > 1000 and fp.stat().st_size > 1000
+    assert (run / "calibrator.json").is_file()
+    # the filter diagnostics of an FF: a one-line error, exit 2
+    assert (
+        main(
+            [
+                "evaluate",
+                str(tiny_run["run"]),
+                "--test",
+                str(tiny_run["test"]),
+                "--offline-only",
+                "--filter-plot",
+                str(fp),
+            ]
+        )
+        == 2
+    )
+    assert "filter_png: the filter diagnostics need a DKF policy" in capsys.readouterr().err
 
 
 def test_dkf_head_on_the_current_observation_streams_like_its_windows() -> None:

@@ -82,7 +82,18 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "stream: the recurrent state carried with step() (default: as the policy was trained)",
     )
     p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
-    p.add_argument("--plot", metavar="PNG", help="write the reliability diagram here")
+    p.add_argument(
+        "--plot", metavar="PNG", help="write the reliability diagram (one panel per calibrator)"
+    )
+    p.add_argument(
+        "--risk-plot", metavar="PNG", help="write the risk-coverage curves (one per calibrator)"
+    )
+    p.add_argument(
+        "--filter-plot",
+        metavar="PNG",
+        help="DKF: write its learned Q(t), R(t) and predictive variance against the squared "
+        "innovations on the first test episodes",
+    )
     p.add_argument("--json", action="store_true", help="print the full report as JSON")
     _add_shift_args(p)
     add_import_arg(p)
@@ -159,6 +170,8 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         mode=args.mode,
         n_envs=args.n_envs,
         reliability_png=args.plot,
+        risk_coverage_png=args.risk_plot,
+        filter_png=args.filter_plot,
         progress=not args.quiet,
         **_shift_from_args(args),
     )
@@ -171,20 +184,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         print(f"warning: {w}")
     off = report["offline"]
     if off is not None:
-        print(
-            f"offline on {off['test_dataset']} ({off['n']} steps); temperature "
-            f"T = {off['temperature']:.4f} fitted on {off['validation']['n']} validation steps"
-        )
-        print(f"  {'':<8} {'accuracy':>9} {'ECE':>8} {'NLL':>8} {'Brier':>8} {'AUROC':>8}")
-        for part in ("raw", "scaled"):
-            r = off[part]
-            auroc = "n/a" if r["auroc"] is None else f"{r['auroc']:.4f}"
-            print(
-                f"  {part:<8} {r['accuracy']:>9.4f} {r['ece']:>8.4f} {r['nll']:>8.4f} "
-                f"{r['brier']:>8.4f} {auroc:>8}"
-            )
-        if "reliability_png" in off:
-            print(f"  reliability diagram: {off['reliability_png']}")
+        _print_offline(off)
     on = report["online"]
     if on is not None:
         run = on["runner"]
@@ -267,6 +267,47 @@ def _run_shift(args: argparse.Namespace) -> int:
     print(render_shift_markdown(results))
     print(f"wrote {paths['json']}, {paths['markdown']} and {paths['png']}")
     return 0
+
+
+def _print_offline(off: dict) -> None:
+    conf = off["confidence"]
+    if off["validation"] is not None:
+        fitted = f"calibrators fitted on {off['validation']['n']} validation steps"
+    else:
+        fitted = "the run's stored calibrator"
+    print(f"offline on {off['test_dataset']} ({off['n']} steps, {off['mode']} mode); {fitted}")
+    head = f"  {'calibrator':<22} {'accuracy':>9} {'ECE':>8} {'NLL':>8} {'Brier':>8} {'AUROC':>8}"
+    print(head + f" {'AURC':>8} {'val NLL':>8}")
+    for name, c in conf["calibrators"].items():
+        r, v = c["test"], c["validation"]
+        auroc = "n/a" if r["auroc"] is None else f"{r['auroc']:.4f}"
+        val = "" if v is None else f"{v['nll' if v['cv_nll'] is None else 'cv_nll']:.4f}"
+        mark = "*" if name == conf["calibrator"] else " "
+        print(
+            f" {mark}{name:<22} {r['accuracy']:>9.4f} {r['ece']:>8.4f} {r['nll']:>8.4f} "
+            f"{r['brier']:>8.4f} {auroc:>8} {conf['selective'][name]['aurc']:>8.4f} {val:>8}"
+        )
+    crit = {"cv_nll": "validation NLL cross-validated over episodes", "nll": "validation NLL"}
+    if conf["criterion"] is not None:
+        print(f"  * chosen by {crit[conf['criterion']]} (simplest within one standard error)")
+    if conf["probe"] is not None:
+        r2 = ", ".join(f"{k} {v:.3f}" for k, v in conf["probe"]["r2"].items() if v is not None)
+        print(f"  linear probe latent -> true state, R² on held-out episodes: {r2}")
+    if off.get("filter") is not None:
+        f = off["filter"]
+        ratios = ", ".join(f"{v:.3g}" for v in f["innovation_ratio"])
+        print(
+            f"  filter on {f['episodes']} test episodes: mean NIS / m {f['mean_nis_per_dim']:.3g} "
+            f"(1 if its variance is right); mean y² / mean S per observation: {ratios}"
+        )
+    for key, label in (
+        ("calibrator_json", "calibrator"),
+        ("reliability_png", "reliability diagram"),
+        ("risk_coverage_png", "risk-coverage curves"),
+        ("filter_png", "filter diagnostics"),
+    ):
+        if key in off:
+            print(f"  {label}: {off[key]}")
 
 
 #: the Scale fields the command line sets

@@ -150,19 +150,21 @@ def _check_int(name: str, v: Any, minimum: int) -> int:
     return int(v)
 
 
-def covariance_features(P: Any) -> dict[str, Any]:
-    """The uncertainty features of filtered covariances P ``(..., n, n)`` (SPD), as tensors
-    ``(...)``: ``logdet_P = 2 Σ_j log L_jj`` with L the Cholesky factor of P (no determinant
-    of a product is formed), and ``trace_P = Σ_j P_jj``. Offline evaluation and deployment both
-    compute a DKF's features here, so a calibrator sees the same numbers in both."""
+def covariance_features(P: Any, floor: float = 0.0) -> dict[str, Any]:
+    """The uncertainty features of filtered covariances P ``(..., n, n)`` (SPD), as float64
+    tensors ``(...)``: ``logdet_P = Σ_j log max(λ_j, floor)`` over the eigenvalues λ_j of P, and
+    ``trace_P = Σ_j P_jj``. The floor (a DKF's smallest covariance eigenvalue ε) keeps a float32
+    filter's P, which can round to a tiny negative eigenvalue, from failing. Offline evaluation
+    and deployment both compute a DKF's features here, so a calibrator sees the same numbers."""
     import torch
 
     if not isinstance(P, torch.Tensor) or P.ndim < 2 or P.shape[-1] != P.shape[-2]:
         got = tuple(P.shape) if isinstance(P, torch.Tensor) else type(P).__name__
         raise ValueError(f"P: expected a tensor shaped (..., n, n), got {got}")
-    L = torch.linalg.cholesky(P)
+    P = P.double()
+    lam = torch.linalg.eigvalsh(0.5 * (P + P.mT)).clamp(min=float(floor))
     return {
-        "logdet_P": 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1),
+        "logdet_P": torch.log(lam).sum(-1),
         "trace_P": torch.diagonal(P, dim1=-2, dim2=-1).sum(-1),
     }
 

@@ -35,7 +35,9 @@ import numpy as np
 from kalmanbc.core.calibration import (
     CALIBRATOR_FILE,
     STEP_FEATURE,
+    Calibrator,
     CalibratorSelection,
+    IdentityCalibrator,
     save_calibrator,
     select_calibrator,
 )
@@ -57,6 +59,7 @@ __all__ = [
     "decision_features",
     "probe_rows",
     "state_names",
+    "stored_calibrator_report",
     "summarise_confidence",
     "write_confidence_artifacts",
 ]
@@ -139,9 +142,40 @@ def confidence_report(
     return report, sel
 
 
+def stored_calibrator_report(
+    calibrator: Calibrator, test: Any, n_bins: int = N_BINS
+) -> dict[str, Any]:
+    """:func:`confidence_report`'s shape for a calibrator read from a file (no validation data
+    at hand): ``raw`` and ``stored`` on the test decisions; no selection, no probe."""
+    if not isinstance(calibrator, Calibrator):
+        raise ValueError(f"calibrator: expected a Calibrator, got {type(calibrator).__name__}")
+    z, y = np.asarray(test.logits, dtype=np.float64), np.asarray(test.labels)
+    f_test = decision_features(test)
+    cals = {"raw": IdentityCalibrator(), "stored": calibrator}
+    out: dict[str, Any] = {
+        "calibrator": "stored",
+        "criterion": None,
+        "n_folds": None,
+        "notes": ["calibrator read from the run directory's calibrator.json, not refitted"],
+        "calibrators": {},
+        "selective": {},
+        "probe": None,
+    }
+    for name, cal in cals.items():
+        zc = cal(z, f_test)
+        out["calibrators"][name] = {
+            "label": cal.describe(),
+            "params": cal.to_dict(),
+            "validation": None,
+            "test": offline_report(zc, y, n_bins=n_bins)["raw"],
+        }
+        out["selective"][name] = risk_coverage_of_logits(zc, y).to_dict()
+    return out
+
+
 def write_confidence_artifacts(
     report: Mapping[str, Any],
-    selection: CalibratorSelection,
+    selection: CalibratorSelection | None,
     *,
     run_dir: str | Path | None = None,
     reliability_png: str | Path | None = None,
@@ -150,9 +184,10 @@ def write_confidence_artifacts(
 ) -> dict[str, str]:
     """Write what :func:`confidence_report` produced: ``calibrator.json`` into ``run_dir``, the
     reliability diagram (one panel per calibrator) and the risk-coverage plot (one curve per
-    calibrator, the raw one dashed). Returns the written paths by kind."""
+    calibrator, the raw one dashed). Without a ``selection`` (a stored calibrator) nothing is
+    saved. Returns the written paths by kind."""
     out: dict[str, str] = {}
-    if run_dir is not None:
+    if run_dir is not None and selection is not None:
         out["calibrator"] = str(
             save_calibrator(Path(run_dir) / CALIBRATOR_FILE, selection.calibrator, selection)
         )

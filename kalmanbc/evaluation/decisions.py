@@ -26,6 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
+from kalmanbc.core.calibration import covariance_features
 from kalmanbc.data import Dataset, EpisodeDataset, WindowDataset
 from kalmanbc.policies import DKFPolicy, LSTMPolicy, Policy
 from kalmanbc.policies.deployment import MODES, default_mode
@@ -46,15 +47,6 @@ class Decisions:
 
     def __len__(self) -> int:
         return int(self.labels.shape[0])
-
-
-def _uncertainty(P: torch.Tensor, floor: float) -> dict[str, torch.Tensor]:
-    """``log det P`` and ``tr P`` of covariances ``P (..., n, n)``, in float64. The eigenvalues
-    are floored at the model's smallest covariance eigenvalue ε: a float32 filter's P can round to
-    a tiny negative eigenvalue, where a Cholesky factorisation would fail."""
-    P = P.double()
-    lam = torch.linalg.eigvalsh(0.5 * (P + P.mT)).clamp(min=floor)
-    return {"logdet_P": torch.log(lam).sum(-1), "trace_P": torch.diagonal(P, 0, -2, -1).sum(-1)}
 
 
 @torch.no_grad()
@@ -112,7 +104,8 @@ def policy_decisions(
             if h is not None:
                 latent.append(h[real].float())
             if P is not None:
-                for k, v in _uncertainty(P, float(getattr(policy, "min_eigenvalue", 0.0))).items():
+                floor = float(getattr(policy, "min_eigenvalue", 0.0))
+                for k, v in covariance_features(P, floor).items():
                     unc.setdefault(k, []).append(v[real].double())
     finally:
         policy.train(was_training)

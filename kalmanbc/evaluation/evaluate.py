@@ -31,21 +31,31 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc.core.calibration import CALIBRATOR_FILE, Calibrator, load_calibrator
 from kalmanbc.core.metrics import (
-    fit_temperature,
     negative_log_likelihood,
     offline_report,
-    plot_reliability_diagram,
 )
 from kalmanbc.data import Dataset, load_dataset
+from kalmanbc.evaluation.confidence import (
+    confidence_report,
+    state_names,
+    stored_calibrator_report,
+    write_confidence_artifacts,
+)
 from kalmanbc.evaluation.decisions import policy_decisions
+from kalmanbc.evaluation.filter_diagnostics import (
+    dataset_filter_traces,
+    plot_filter_diagnostics,
+    pooled_summary,
+)
 from kalmanbc.evaluation.online import (
     DEFAULT_EPISODES,
     DEFAULT_SEED,
     environment_of,
     evaluate_online,
 )
-from kalmanbc.policies import Policy, load_policy, read_policy_file
+from kalmanbc.policies import DKFPolicy, Policy, load_policy, read_policy_file
 
 
 @dataclass
@@ -104,40 +114,92 @@ def window_logits(
 def evaluate_offline(
     policy: Policy,
     test: Dataset,
-    val: Dataset,
+    val: Dataset | None,
     val_episodes: Sequence[int] | np.ndarray | None = None,
     reliability_png: str | Path | None = None,
     title: str | None = None,
     mode: str | None = None,
+    run_dir: str | Path | None = None,
+    risk_coverage_png: str | Path | None = None,
+    filter_png: str | Path | None = None,
+    filter_episodes: int = 5,
+    calibrator: Calibrator | None = None,
 ) -> dict[str, Any]:
-    """Offline report of ``policy`` on every step of ``test``; temperature fitted on the
+    """Offline report of ``policy`` on every step of ``test``, calibrated on the
     ``val_episodes`` of ``val`` (default: all of them). The policy acts as deployed (``mode``,
-    default: as trained; :func:`~kalmanbc.evaluation.decisions.policy_decisions`). Writes the
-    reliability diagram (raw and temperature-scaled panels) to ``reliability_png`` if given."""
+    default: as trained; :func:`~kalmanbc.evaluation.decisions.policy_decisions`).
+
+    ``raw``/``scaled``/``temperature``: the metrics raw and after the global temperature;
+    ``confidence``: every calibrator fitted on the validation decisions, the chosen one, the
+    risk-coverage curves and, for a latent policy on data with the true state, the linear probe
+    (:func:`kalmanbc.evaluation.confidence.confidence_report`). Writes the chosen calibrator to
+    ``run_dir/calibrator.json`` if ``run_dir`` is given, the reliability diagram (one panel per
+    calibrator) to ``reliability_png``, the risk-coverage plot to ``risk_coverage_png`` and, for a
+    DKF, the filter diagnostics of the first ``filter_episodes`` test episodes to ``filter_png``
+    (:mod:`kalmanbc.evaluation.filter_diagnostics`). With ``val`` None, ``calibrator`` (read from
+    a run directory's calibrator.json) is applied instead of fitting: ``temperature`` and
+    ``scaled`` are then None and ``confidence`` holds ``raw`` and ``stored``."""
     if test.n_actions != policy.n_actions:
         raise ValueError(
             f"test dataset has {test.n_actions} actions, the policy {policy.n_actions}"
         )
-    val_z, val_y = window_logits(policy, val, val_episodes, mode=mode)
-    temperature = fit_temperature(val_z, val_y)
-    z, y = window_logits(policy, test, mode=mode)
-    report = offline_report(z, y, temperature=temperature)
+    if filter_png is not None and not isinstance(policy, DKFPolicy):
+        raise ValueError(
+            f"filter_png: the filter diagnostics need a DKF policy, got a {policy.kind} policy"
+        )
+    if val is None and calibrator is None:
+        raise ValueError("val: expected validation data or a stored calibrator, got neither")
+    test_d = policy_decisions(policy, test, mode=mode)
+    if val is None:
+        assert calibrator is not None
+        report = offline_report(test_d.logits.astype(np.float64), test_d.labels)
+        report["mode"] = test_d.mode
+        report["validation"] = None
+        report["confidence"] = stored_calibrator_report(calibrator, test_d)
+        written = write_confidence_artifacts(
+            report["confidence"],
+            None,
+            reliability_png=reliability_png,
+            risk_coverage_png=risk_coverage_png,
+            title=title,
+        )
+        report.update({f"{k}_png": v for k, v in written.items()})
+        return report
+    val_d = policy_decisions(policy, val, val_episodes, mode=mode)
+    env_id = test.metadata.get("env_id") if isinstance(test.metadata, dict) else None
+    names = None if test_d.state is None else state_names(env_id, test_d.state.shape[1])
+    conf, selection = confidence_report(
+        val_d, test_d, n_positions=int(policy.context_length), state_names=names
+    )
+    # The global temperature is the temperature calibrator's (one fit_temperature, not two).
+    temperature = selection.calibrators["temperature"].temperature  # type: ignore[attr-defined]
+    val_z, val_y = val_d.logits.astype(np.float64), val_d.labels
+    report = offline_report(test_d.logits.astype(np.float64), test_d.labels, temperature)
+    report["mode"] = val_d.mode
     report["validation"] = {
         "n": len(val_y),
         "episodes": int(val.n_episodes if val_episodes is None else len(val_episodes)),
         "nll_raw": negative_log_likelihood(val_z, val_y),
         "nll_scaled": negative_log_likelihood(val_z / temperature, val_y),
     }
-    if reliability_png is not None:
-        plot_reliability_diagram(
-            reliability_png,
-            {
-                "raw": report["raw"]["reliability"],
-                f"T = {temperature:.3f}": report["scaled"]["reliability"],
-            },
-            title=title,
-        )
-        report["reliability_png"] = str(reliability_png)
+    report["confidence"] = conf
+    written = write_confidence_artifacts(
+        conf,
+        selection,
+        run_dir=run_dir,
+        reliability_png=reliability_png,
+        risk_coverage_png=risk_coverage_png,
+        title=title,
+    )
+    if "calibrator" in written:
+        report["calibrator_json"] = written.pop("calibrator")
+    report.update({f"{k}_png": v for k, v in written.items()})
+    if filter_png is not None:
+        traces = dataset_filter_traces(policy, test, max_episodes=filter_episodes)
+        report["filter"] = pooled_summary(traces)
+        obs_names = [f"z{j}" for j in range(policy.obs_dim)]
+        plot_filter_diagnostics(filter_png, traces, obs_names, title=title)
+        report["filter_png"] = str(filter_png)
     return report
 
 
@@ -158,8 +220,14 @@ def evaluate(
     physics: dict[str, float] | None = None,
     noise: float | Sequence[float] | None = None,
     mask: Sequence[int] | None = None,
+    risk_coverage_png: str | Path | None = None,
+    filter_png: str | Path | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    Offline, the calibrators are fitted on the validation data and the chosen one is written to
+    the run directory's ``calibrator.json`` (when the run directory is known); without
+    validation data, a ``calibrator.json`` of the run (or beside the policy file) is applied.
 
     Offline needs ``test_dataset``; the validation data come from the run (or ``val_dataset``).
     Online runs in the training data's environment and wrappers (the test dataset's if the
@@ -218,11 +286,17 @@ def evaluate(
         env_info(online_env, online_wrappers)
     if offline:
         assert test_ds is not None
+        stored = None
         if val_ds is None:
-            raise ValueError(
-                f"no validation data for the temperature: {target} has no reachable run "
-                "directory with its training dataset; pass val_dataset (--val FILE)"
-            )
+            where = [d / CALIBRATOR_FILE for d in (tgt.run_dir, tgt.policy_path.parent) if d]
+            found = next((p for p in where if p.is_file()), None)
+            if found is None:
+                raise ValueError(
+                    f"no validation data for the calibrators: {target} has no reachable run "
+                    f"directory with its training dataset and no {CALIBRATOR_FILE}; pass "
+                    "val_dataset (--val FILE)"
+                )
+            stored = load_calibrator(found)
         if train_meta is not None:
             env_train, env_test = environment_of(train_meta), environment_of(test_ds.metadata)
             if env_train != env_test:
@@ -237,6 +311,10 @@ def evaluate(
             reliability_png=reliability_png,
             title=f"{policy.kind} on {test_dataset}",
             mode=mode,
+            run_dir=tgt.run_dir,
+            risk_coverage_png=risk_coverage_png,
+            filter_png=filter_png,
+            calibrator=stored,
         )
         out["offline"]["test_dataset"] = str(test_dataset)
     if online:

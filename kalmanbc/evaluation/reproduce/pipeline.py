@@ -118,8 +118,14 @@ def _evaluate_task(spec: Mapping[str, Any]) -> dict[str, Any]:
     train_ds = load_dataset(spec["train_dataset"])
     test_ds = load_dataset(spec["test_dataset"])
     # Offline as deployed: in the first online mode.
+    # The chosen calibrator goes into the run directory (calibrator.json), as with evaluate.
     offline = evaluate_offline(
-        policy, test_ds, train_ds, data["val_episode_ids"], mode=spec["online_modes"][0]
+        policy,
+        test_ds,
+        train_ds,
+        data["val_episode_ids"],
+        mode=spec["online_modes"][0],
+        run_dir=run_dir,
     )
     t_off = time.perf_counter() - t0
     online = {}
