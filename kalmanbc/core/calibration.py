@@ -70,6 +70,8 @@ FILE_FORMAT_VERSION = 1
 CALIBRATOR_FILE = "calibrator.json"
 STEP_FEATURE = "t"
 UNCERTAINTY_FEATURES = ("logdet_S", "logdet_P", "trace_P")
+#: The features :func:`covariance_features` computes from a filtered covariance P.
+FEATURES_OF_P = ("logdet_P", "trace_P")
 DEFAULT_MIN_COUNT = 50
 # Bounds of the fitted parameters: T within [1e-2, 1e2] as for the global temperature; the slope
 # b of log T in standard deviations of u, so |b| ≤ 5 already spans e^±10 over ±2 σ.

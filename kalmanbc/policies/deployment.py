@@ -13,6 +13,11 @@ Two modes, for a batch of B environments stepped together:
     training context did.
 
 :meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
+With a calibrator (``PolicyRunner(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
+:mod:`kalmanbc.core.calibration`), :meth:`PolicyRunner.probabilities` and
+:meth:`PolicyRunner.act_with_confidence` give the calibrated action probabilities: the step in
+the episode and, for a DKF, the uncertainty of the filtered covariance its head acted on are the
+features the calibrator was fitted on offline. The greedy action is the same either way.
 :class:`RunnerPolicy` puts a runner behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol,
 so :func:`kalmanbc.data.run_episodes` rolls a learned policy out exactly as it rolls an expert.
 The window's mask is :func:`kalmanbc.core.windows.window_mask` of each environment's step count,
@@ -28,9 +33,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from kalmanbc.core.calibration import (
+    FEATURES_OF_P,
+    STEP_FEATURE,
+    Calibrator,
+    covariance_features,
+)
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.windows import window_mask
 from kalmanbc.policies.base import Policy
+from kalmanbc.policies.dkf import DKFPolicy
 
 MODES = ("window", "stream")
 
@@ -58,9 +70,27 @@ class PolicyRunner:
     :meth:`logits` pass it themselves. Everything runs under ``torch.inference_mode``.
     """
 
-    def __init__(self, policy: Policy, mode: str | None = None, window: int | None = None) -> None:
+    def __init__(
+        self,
+        policy: Policy,
+        mode: str | None = None,
+        window: int | None = None,
+        calibrator: Calibrator | None = None,
+    ) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
+        if calibrator is not None:
+            if not isinstance(calibrator, Calibrator):
+                got = type(calibrator).__name__
+                raise ValueError(f"calibrator: expected a kalmanbc Calibrator or None, got {got}")
+            # A DKF provides the covariance features; every policy provides the step t.
+            have = {STEP_FEATURE} | (set(FEATURES_OF_P) if isinstance(policy, DKFPolicy) else set())
+            missing = set(calibrator.required_features) - have
+            if missing:
+                raise ValueError(
+                    f"calibrator: needs the features {sorted(missing)}, which a {policy.kind} "
+                    f"policy does not provide (it provides {sorted(have)})"
+                )
         if mode is None:  # deploy as trained (training records it in the policy's metadata)
             mode = default_mode(policy)
         check_choice("mode", mode, MODES)
@@ -73,6 +103,10 @@ class PolicyRunner:
         self._t: Tensor | None = None  # (B,) steps seen since each episode began
         self._prev: Tensor | None = None  # previous-action history (window) or last action
         self._last_action: Tensor | None = None
+        self.calibrator = calibrator
+        self._steps: Tensor | None = None  # (B,) decisions since each episode began, unclamped
+        self._decision_t: Tensor | None = None  # t of the last decision
+        self._last_window: tuple[Tensor, Tensor, Tensor | None] | None = None
 
     def describe(self) -> dict[str, Any]:
         """{"policy": kind, "mode": "window"|"stream", "window": L or None}."""
@@ -95,6 +129,7 @@ class PolicyRunner:
         dtype = next(p.parameters()).dtype
         device = next(p.parameters()).device
         self._last_action = torch.full((batch_size,), -1, dtype=torch.long, device=device)
+        self._steps = torch.zeros(batch_size, dtype=torch.long, device=device)
         if self.mode == "stream":
             p.reset(batch_size)
             return
@@ -115,6 +150,8 @@ class PolicyRunner:
             raise ValueError(f"done: expected a bool tensor shaped ({B},), got {got}")
         assert self._last_action is not None
         self._last_action = torch.where(done, -1, self._last_action)
+        assert self._steps is not None
+        self._steps = torch.where(done, 0, self._steps)
         if self.mode == "stream":
             self.policy.reset_where(done)
             return
@@ -126,6 +163,9 @@ class PolicyRunner:
     def logits(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Logits (B, A) after observing obs (B, d); ``prev_action`` (B,) int64, -1 for none."""
         B = self.batch_size
+        assert self._steps is not None
+        self._decision_t = self._steps
+        self._steps = self._steps + 1
         if self.mode == "stream":
             return self.policy.step(obs, prev_action if self.policy.uses_prev_action else None)
         assert self._obs is not None and self._t is not None and self._prev is not None
@@ -141,7 +181,46 @@ class PolicyRunner:
         self._prev = torch.where(mask, torch.cat([self._prev[:, 1:], prev[:, None]], 1), -1)
         # Steps past L - 1 all give the same (full) mask; clamping keeps the counter bounded.
         self._t = torch.clamp(self._t + 1, max=self.window)
-        return self.policy(self._obs, mask, self._prev if self.policy.uses_prev_action else None)
+        prev_w = self._prev if self.policy.uses_prev_action else None
+        self._last_window = (self._obs, mask, prev_w)
+        return self.policy(self._obs, mask, prev_w)
+
+    def features(self) -> dict[str, Tensor]:
+        """The calibrator's features of the last decision: ``"t"`` (B,) (its step in the
+        episode) and, for a DKF, ``logdet_P`` and ``trace_P`` (B,) of the filtered covariance
+        its head acted on (:func:`kalmanbc.core.calibration.covariance_features`)."""
+        if self._decision_t is None:
+            raise ValueError("features: no decision yet; call logits, probabilities or act first")
+        out = {STEP_FEATURE: self._decision_t}
+        p = self.policy
+        if isinstance(p, DKFPolicy):
+            with torch.inference_mode():
+                if self.mode == "stream":
+                    assert p._state is not None
+                    P = p._state["P"]
+                else:
+                    assert self._last_window is not None
+                    P = p.filter_window(*self._last_window).P_last
+            B = self._decision_t.shape[0]
+            P = P.expand(B, p.n, p.n)
+            out.update(covariance_features(P, p.min_eigenvalue))
+        return out
+
+    def probabilities(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
+        """Action probabilities (B, A) after observing obs (B, d): ``softmax`` of the logits
+        divided by the calibrator's temperatures (the raw softmax without a calibrator)."""
+        z = self.logits(obs, prev_action)
+        if self.calibrator is not None:
+            z = self.calibrator(z, self.features())
+        return torch.softmax(z, dim=-1)
+
+    def act_with_confidence(self, obs: Tensor) -> tuple[Tensor, Tensor]:
+        """Greedy actions (B,) int64 and their calibrated probabilities (B,), the confidence a
+        selective policy thresholds to abstain (the calibrator never changes the argmax)."""
+        probs = self.probabilities(obs, self._last_action)
+        conf, action = probs.max(-1)
+        self._last_action = action
+        return action, conf
 
     def act(self, obs: Tensor) -> Tensor:
         """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action."""
