@@ -97,7 +97,7 @@ def test_summary_and_markdown_over_trials() -> None:
     assert s["aurc_raw"]["n"] == 3
     assert set(s["probe_r2"]) == {"s0", "s1", "s2", "s3"}
     rows = calibrator_rows({"toy": {"dkf": s, "ff": None}}, model_names={"dkf": "DKF"})
-    assert len(rows) == 4 and rows[2].startswith("| toy | DKF | position |")
+    assert len(rows) == 5 and rows[2].startswith("| toy | DKF | position |")  # 5 calibrators
     (probe,) = probe_rows({"toy": {"dkf": s, "ff": None}}, titles={"toy": "Toy"})
     assert probe.startswith("| Toy | dkf | s0 ") and probe.count(";") == 3
     assert summarise_confidence([None]) is None
