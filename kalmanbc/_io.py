@@ -295,9 +295,14 @@ def directory_lock(
     start time, purpose, command). Raises ``ValueError`` naming the holder's pid when another
     process holds it. A lock file whose holder died (the kernel released its lock) is taken over
     and ``log`` (default: a line on stderr) says so. Re-entrant within one process. The lock file
-    is removed on exit.
+    is removed on exit, and so are the folders the lock created if they are still empty.
     """
     directory = Path(directory)
+    created = []  # the folders this lock creates, leaf first: removed again if left empty
+    p = directory
+    while not p.exists() and p.parent != p:
+        created.append(p)
+        p = p.parent
     directory.mkdir(parents=True, exist_ok=True)
     key = os.path.realpath(directory)
     if key in _HELD:
@@ -362,6 +367,12 @@ def directory_lock(
             del _HELD[key]
             with contextlib.suppress(FileNotFoundError):
                 os.unlink(path)
+            # A run refused before it wrote anything leaves no empty folder behind.
+            for d in created:
+                try:
+                    d.rmdir()
+                except OSError:
+                    break
     finally:
         os.close(fd)  # closing releases the flock
 

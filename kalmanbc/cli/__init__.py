@@ -5,11 +5,19 @@ train, tune; :mod:`.evaluation`: validate, evaluate, shift, reproduce), each wit
 ``add_<name>(sub)`` function that declares a subcommand's arguments and sets ``func``; the
 library does the work, these modules only parse and print. Imports of the heavy layers happen
 inside the handlers so that ``kalmanbc --help`` is instant.
+
+Errors: every expected fault (bad input or data, a damaged file, a full, read-only or missing
+destination, a directory another run holds: ``ValueError`` and ``OSError``) ends the command with
+ONE line on stderr, ``kalmanbc COMMAND: error: ...``, naming the path and the cause, and exit
+status 2; ``--debug`` or ``KALMANBC_DEBUG=1`` shows the traceback instead. A closed stdout
+(``kalmanbc dataset info FILE | head``) ends the command quietly. Anything else is a bug and keeps
+its traceback.
 """
 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -42,6 +50,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--version", action="version", version=f"kalmanbc {__version__}")
     parser.add_argument(
+        "--debug",
+        action="store_true",
+        help="show the traceback of an error (also KALMANBC_DEBUG=1)",
+    )
+    parser.add_argument(
         "--threads",
         type=int,
         default=1,
@@ -53,6 +66,31 @@ def build_parser() -> argparse.ArgumentParser:
     for add in _COMMANDS:
         add(sub)
     return parser
+
+
+def error_line(exc: BaseException) -> str:
+    """One line naming the path and the cause of an expected fault."""
+    if isinstance(exc, OSError) and exc.strerror:
+        where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+        text = f"{where}: {exc.strerror}" if where else exc.strerror
+    else:
+        text = str(exc) or type(exc).__name__
+    return " ".join(text.split())  # one line, whatever the message held
+
+
+def _debug(args: argparse.Namespace | None = None) -> bool:
+    return bool(getattr(args, "debug", False)) or os.environ.get("KALMANBC_DEBUG", "") not in (
+        "",
+        "0",
+    )
+
+
+def _stdout_closed() -> int:
+    # The reader went away (`| head`): say nothing more, and keep the interpreter's final flush
+    # from raising again on the dead pipe.
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    os.dup2(devnull, sys.stdout.fileno())
+    return 141  # 128 + SIGPIPE, what a shell reports for a command killed by it
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -68,10 +106,15 @@ def main(argv: Sequence[str] | None = None) -> int:
             from kalmanbc.data.envs import import_modules
 
             import_modules(args.imports)
-        return int(args.func(args) or 0)
-    except (ValueError, FileNotFoundError) as exc:
-        # Bad input from the user: say what is wrong, without a traceback.
-        print(f"kalmanbc {args.command}: error: {exc}", file=sys.stderr)
+        rc = int(args.func(args) or 0)
+        sys.stdout.flush()  # a closed pipe shows here, not at exit
+        return rc
+    except BrokenPipeError:
+        return _stdout_closed()
+    except (ValueError, OSError) as exc:  # json.JSONDecodeError is a ValueError
+        if _debug(args):
+            raise
+        print(f"kalmanbc {args.command}: error: {error_line(exc)}", file=sys.stderr)
         return 2
 
 

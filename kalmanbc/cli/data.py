@@ -111,6 +111,10 @@ def _run_expert_train(args: argparse.Namespace) -> int:
     from kalmanbc.data.experts import train_until_solved
 
     hp = _load_hyperparams(args.hyperparams, args.env) if args.hyperparams else None
+    if args.out is not None:
+        from kalmanbc._io import check_writable
+
+        check_writable(args.out, "--out", directory=True)
     cmd = (
         f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
         f"--budget {args.budget:g}"
@@ -268,6 +272,12 @@ def _run_collect(args: argparse.Namespace) -> int:
     test_seed = args.seed + 1 if args.test_seed is None else args.test_seed
     if args.test_out is not None and test_seed == args.seed:
         raise ValueError(f"--test-seed must differ from --seed ({args.seed})")
+    from kalmanbc._io import check_writable
+
+    # Before any episode is run: a destination that cannot be written fails now, not after.
+    check_writable(args.out, "--out")
+    if args.test_out is not None:
+        check_writable(args.test_out, "--test-out")
     jobs = [(args.out, args.episodes, args.seed)]
     if args.test_out is not None:
         jobs.append((args.test_out, args.test_episodes, test_seed))
@@ -402,6 +412,9 @@ def _run_dataset_export_minari(args: argparse.Namespace) -> int:
 
 
 def _run_dataset_import_minari(args: argparse.Namespace) -> int:
+    from kalmanbc._io import check_writable
+
+    check_writable(args.out, "--out")
     try:
         from kalmanbc.data.minari_io import import_minari
 

@@ -159,6 +159,10 @@ def _run_evaluate(args: argparse.Namespace) -> int:
     offline = not args.online_only
     if offline and args.test is None:
         raise ValueError("--test FILE is needed for the offline metrics (or pass --online-only)")
+    if args.plot is not None:
+        from kalmanbc._io import check_writable
+
+        check_writable(args.plot, "--plot")
     report = evaluate(
         args.target,
         test_dataset=args.test,

@@ -49,6 +49,13 @@ WrapperSpec = list[dict[str, Any]]
 _KINDS = ("mask", "noise", "physics")
 # env id -> the module whose import (through import_modules) registered it.
 _REGISTERED_BY: dict[str, str] = {}
+#: Simulator constants of CartPole and Acrobot that are physical quantities > 0: a zero or
+#: negative value is refused before any work (it would divide by zero or run backwards).
+POSITIVE_PHYSICS = frozenset(
+    {"gravity", "masscart", "masspole", "length", "force_mag", "tau", "dt", "LINK_LENGTH_1",
+     "LINK_LENGTH_2", "LINK_MASS_1", "LINK_MASS_2", "LINK_COM_POS_1", "LINK_COM_POS_2",
+     "LINK_MOI", "MAX_VEL_1", "MAX_VEL_2"}
+)  # fmt: skip
 # CartPole caches quantities derived from its constants in __init__; recompute them.
 _CARTPOLE_DERIVED = {
     "total_mass": lambda e: e.masspole + e.masscart,
@@ -130,6 +137,12 @@ def validate_wrappers(
                 raise ValueError(
                     f"wrappers[{i}] (physics) needs 'params': a non-empty dict of name -> finite "
                     f"number, got {w!r}"
+                )
+            bad = {k: v for k, v in params.items() if k in POSITIVE_PHYSICS and v <= 0}
+            if bad:
+                raise ValueError(
+                    f"wrappers[{i}] (physics): {', '.join(sorted(bad))} must be > 0 (a mass, "
+                    f"length, force, gravity or time step), got {bad}"
                 )
             out.append({"kind": "physics", "params": {k: float(v) for k, v in params.items()}})
     return out

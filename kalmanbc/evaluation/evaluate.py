@@ -23,7 +23,6 @@ episodes all serve for the temperature).
 
 from __future__ import annotations
 
-import json
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +55,7 @@ from kalmanbc.evaluation.online import (
     evaluate_online,
 )
 from kalmanbc.policies import DKFPolicy, Policy, load_policy, read_policy_file
+from kalmanbc.training.fit import read_run_config
 
 
 @dataclass
@@ -91,7 +91,7 @@ def resolve_target(target: str | Path) -> Target:
         raise FileNotFoundError(f"target {path}: no such run directory or policy file")
     train_dataset, val_episodes = None, None
     if run_dir is not None:
-        data = json.loads((run_dir / "config.json").read_text()).get("data") or {}
+        data = read_run_config(run_dir)["data"]
         if data.get("dataset"):
             train_dataset = run_dir / data["dataset"]  # relative to the run directory
             val_episodes = [int(e) for e in data.get("val_episode_ids") or []] or None

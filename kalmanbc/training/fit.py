@@ -42,6 +42,7 @@ import dataclasses
 import json
 import math
 import random
+import sys
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
@@ -56,9 +57,12 @@ from torch.utils.data import Dataset, default_collate
 
 from kalmanbc import __version__
 from kalmanbc._io import (
+    LOCK_NAME,
     _json_default,
     atomic_write_json,
     atomic_write_text,
+    check_writable,
+    directory_lock,
     load_torch,
     save_torch,
     seed_everything,
@@ -76,6 +80,10 @@ CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
 CHECKPOINT_VERSION = 1
 SELECT_METRICS = ("accuracy", "loss")
 UNITS = ("window", "episode")
+#: Observations larger than this in magnitude are refused before training (see
+#: :func:`kalmanbc.training.run.check_training_inputs`): float32 training on them overflows
+#: or learns nothing.
+MAX_ABS_INPUT = 1e6
 
 # The validation figures logged each epoch (from offline_report's "raw" part).
 _VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
@@ -405,6 +413,49 @@ def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
     return state
 
 
+class TrainingDiverged(ValueError):
+    """The loss became NaN or infinite: a fault of the inputs' scale or the learning rate."""
+
+
+def _divergence_message(
+    loss: torch.Tensor,
+    obs: torch.Tensor,
+    epoch: int,
+    batch: int,
+    cfg: TrainConfig,
+    ckpt_path: Path,
+    state: Mapping[str, Any],
+) -> str:
+    big = float(obs.abs().max()) if obs.numel() else 0.0
+    if big > MAX_ABS_INPUT:
+        cause = (
+            f"the inputs are extreme (|obs| up to {big:.3g} in this batch): standardise the "
+            "observations"
+        )
+    else:
+        cause = f"the learning rate {cfg.lr:g} is likely too high for this data: try a lower one"
+    if ckpt_path.is_file() and "model" in state:
+        where = (
+            f"the last checkpoint, {ckpt_path} (epoch {state['epoch']}, batch {state['batch']}), "
+            "holds the weights before the divergence"
+        )
+    else:
+        where = "no checkpoint was written before it"
+    return (
+        f"training diverged: loss {loss.item()} at epoch {epoch}, batch {batch}; {cause}; {where}"
+    )
+
+
+def _repair_policy_file(policy: nn.Module, path: Path) -> None:
+    from kalmanbc.policies.base import read_policy_file
+
+    try:
+        read_policy_file(path)
+    except (ValueError, FileNotFoundError) as exc:
+        print(f"kalmanbc: rewriting {path.name} from the checkpoint ({exc})", file=sys.stderr)
+        policy.save(path)
+
+
 # --------------------------------------------------------------------------- fit
 def fit(
     policy: nn.Module,
@@ -422,10 +473,83 @@ def fit(
     action int64)`` (for example :class:`kalmanbc.data.WindowDataset`). ``metadata`` (JSON-able:
     dataset path, split...) is stored in ``config.json`` under ``data`` and must match on resume.
 
-    A fresh run refuses a directory that already holds a checkpoint; ``resume=True`` continues
-    from it (or starts fresh if the run died before its first checkpoint) after checking that the
-    configuration is the same. On return the policy holds the best validation weights.
+    A fresh run refuses a directory that already holds a checkpoint, or that holds other files
+    and no run (:func:`check_run_dir`); ``resume=True`` continues from it (or starts fresh if the
+    run died before its first checkpoint) after checking that the configuration is the same. The
+    whole run holds the lock of ``run_dir`` (:func:`kalmanbc._io.directory_lock`): a second
+    process training into it gets a ``ValueError`` naming the first. On return the policy holds
+    the best validation weights.
     """
+    run_dir = check_run_dir(run_dir, resume)
+    with directory_lock(run_dir, "kalmanbc train"):
+        return _fit_locked(
+            policy, train_windows, val_windows, config, run_dir, resume, progress, metadata
+        )
+
+
+def check_run_dir(run_dir: str | Path, resume: bool) -> Path:
+    """Check, before any work, that a training run may write into ``run_dir``; return it.
+
+    It must be writable (:func:`kalmanbc._io.check_writable`); for a fresh run it must not hold a
+    checkpoint, and if it exists it must be empty or a run that died before its first checkpoint
+    (a ``config.json``), never a folder of other files. Raises ``ValueError`` naming it.
+    """
+    run_dir = check_writable(run_dir, "run_dir", directory=True)
+    if resume or not run_dir.is_dir():
+        return run_dir
+    if (run_dir / "checkpoint.pt").exists():
+        raise ValueError(
+            f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
+            f"resume=True (kalmanbc train --resume) or choose a new directory"
+        )
+    others = sorted(
+        p.name
+        for p in run_dir.iterdir()
+        if p.name != LOCK_NAME and not (p.name.startswith(".") and p.name.endswith(".tmp"))
+    )
+    if others and "config.json" not in others:
+        shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
+        raise ValueError(
+            f"run_dir {run_dir} is not empty and holds no kalmanbc run ({shown}); a run is "
+            "not written beside other files: choose a new or an empty directory"
+        )
+    return run_dir
+
+
+def read_run_config(run_dir: str | Path) -> dict[str, Any]:
+    """``run_dir/config.json`` checked: a JSON object with the sections ``train``, ``policy`` and
+    ``data``. Raises ``FileNotFoundError`` or ``ValueError`` naming the file and what is wrong."""
+    path = Path(run_dir) / "config.json"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a training run")
+    try:
+        config = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(config, dict):
+        raise ValueError(
+            f"{path}: expected a JSON object with train, policy and data, got "
+            f"{type(config).__name__}"
+        )
+    missing = [k for k in ("train", "policy", "data") if not isinstance(config.get(k), dict)]
+    if missing:
+        raise ValueError(
+            f"{path}: not a run configuration written by kalmanbc (no {', '.join(missing)} section)"
+        )
+    return config
+
+
+def _fit_locked(
+    policy: nn.Module,
+    train_windows: Dataset,
+    val_windows: Dataset,
+    config: TrainConfig | Mapping[str, Any],
+    run_dir: str | Path,
+    resume: bool = False,
+    progress: bool = True,
+    metadata: Mapping[str, Any] | None = None,
+) -> FitResult:
+    """:func:`fit`'s work, with ``run_dir`` checked and locked."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
     obs_shape = _check_windows(train_windows, "train_windows", policy)
@@ -442,7 +566,7 @@ def fit(
             f"resume=True (kalmanbc train --resume) or choose a new directory"
         )
     if resume and ckpt_path.exists():
-        stored = json.loads((run_dir / "config.json").read_text())
+        stored = read_run_config(run_dir)
         _check_same_config(stored, resolved, run_dir)
         state = load_checkpoint(run_dir)
         policy.load_state_dict(state["model"])
@@ -530,9 +654,8 @@ def fit(
                     # logged train_loss stays the cross-entropy.
                     loss = ce + aux[real].mean()
                 if not torch.isfinite(loss):
-                    raise RuntimeError(
-                        f"training diverged: loss {loss.item()} at epoch {epoch}, batch {b}; try "
-                        f"a lower lr than {cfg.lr} (the last checkpoint is in {run_dir})"
+                    raise TrainingDiverged(
+                        _divergence_message(loss, obs, epoch, b, cfg, ckpt_path, state)
                     )
                 optimizer.zero_grad(set_to_none=True)
                 loss.backward()
@@ -588,10 +711,13 @@ def fit(
     epochs_bar.close()
 
     # The last weights, then the best ones back into the policy (idempotent, so a run killed
-    # here and resumed just redoes it).
+    # here and resumed just redoes it). metrics.jsonl and a damaged or missing best.pt are
+    # rewritten from the checkpoint, so resuming a finished run repairs them.
     policy.load_state_dict(state["model"])
     policy.save(run_dir / "last.pt")
     policy.load_state_dict(state["best"]["model"])
+    _write_metrics(run_dir, state["history"])
+    _repair_policy_file(policy, run_dir / "best.pt")
     result = FitResult(
         run_dir=run_dir,
         best_epoch=int(state["best"]["epoch"]),

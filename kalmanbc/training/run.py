@@ -11,7 +11,6 @@ continues a run from its directory alone.
 from __future__ import annotations
 
 import hashlib
-import json
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -26,7 +25,14 @@ from kalmanbc.core.checks import check_choice
 from kalmanbc.core.registry import HIDDEN_ARG, POLICY_NAMES, SEQ_LEN_ARG
 from kalmanbc.data import EpisodeDataset, WindowDataset, load_dataset, split_episodes
 from kalmanbc.policies import make_policy
-from kalmanbc.training.fit import FitResult, TrainConfig, fit
+from kalmanbc.training.fit import (
+    MAX_ABS_INPUT,
+    FitResult,
+    TrainConfig,
+    check_run_dir,
+    fit,
+    read_run_config,
+)
 
 __all__ = [
     "HIDDEN_ARG",
@@ -153,8 +159,10 @@ def train_bc(
     kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
     kwargs.setdefault("seed", train.seed)
     split_seed = train.seed if split_seed is None else split_seed
+    check_run_dir(run_dir, resume)  # before the dataset is even read
     path = Path(dataset).resolve()
     ds = load_dataset(path)
+    check_training_inputs(ds, path)
     model = build_policy(policy, ds, kwargs)
     length = int(model.context_length)
     train_eps, val_eps = split_episodes(ds, val_fraction, split_seed)
@@ -204,16 +212,40 @@ def train_bc(
     )
 
 
+def check_training_inputs(ds: Any, path: str | Path) -> None:
+    """Refuse observations too large to train on, naming the first such step.
+
+    Non-finite values never reach here (the dataset refuses them); ``|obs| > MAX_ABS_INPUT``
+    (``1e6``) would overflow float32 losses (±3e38 gives NaN at once) or train to a meaningless
+    loss (all-1e30 observations train to a loss of about 1e29), so it is a ``ValueError`` before
+    any work.
+    """
+    import numpy as np
+
+    big = np.abs(ds.obs).max(axis=1) > MAX_ABS_INPUT
+    if np.any(big):
+        i = int(np.argmax(big))
+        e, t = int(ds.episode[i]), int(ds.step_in_episode()[i])
+        raise ValueError(
+            f"{path}: observations too large to train on: |obs| = "
+            f"{float(np.abs(ds.obs[i]).max()):.3g} at step {i} (episode {e}, step {t} of that "
+            f"episode), above {MAX_ABS_INPUT:g}, in {int(big.sum())} step(s); standardise the "
+            "observations first"
+        )
+
+
 def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
     """Continue (or, if it finished, just reload) the run in ``run_dir``."""
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
-    if not config_path.is_file():
-        raise FileNotFoundError(f"{config_path} does not exist: {run_dir} is not a training run")
-    config = json.loads(config_path.read_text())
-    data = config.get("data") or {}
-    if "dataset" not in data or "policy" not in data:
-        raise ValueError(f"{config_path} was not written by kalmanbc train (no dataset/policy)")
+    config = read_run_config(run_dir)
+    data = config["data"]
+    needed = ("dataset", "dataset_sha256", "policy", "policy_args", "val_fraction", "split_seed")
+    missing = [k for k in needed if k not in data]
+    if missing:
+        raise ValueError(
+            f"{config_path} was not written by kalmanbc train (data lacks {', '.join(missing)})"
+        )
     dataset = run_dir / data["dataset"]  # relative to the run directory (absolute in old runs)
     if dataset.is_file() and file_sha256(dataset) != data["dataset_sha256"]:
         raise ValueError(

@@ -23,17 +23,22 @@ or as Ray tasks on a local or remote Ray cluster (``backend="ray"``, ``address``
 :func:`kalmanbc.core.parallel.run_tasks`), whose workers write into the same directory (the paths
 are made absolute; on a cluster every node must see them, e.g. on a shared file system). Each
 task's files are written as it ends, so resuming is the same for both backends.
+A marker that does not parse as what it should hold (a damaged ``eval.json``, ``result.json``,
+``metrics.jsonl``, ``config.json`` or collection record) does not count: the task is redone and a
+line on stderr names the file. The whole run holds the output directory's lock
+(:func:`kalmanbc._io.directory_lock`), so two reproductions never write into one directory.
 """
 
 from __future__ import annotations
 
 import json
+import sys
 import time
 from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from kalmanbc._io import atomic_write_json, atomic_write_text
+from kalmanbc._io import atomic_write_json, atomic_write_text, check_writable, directory_lock
 from kalmanbc.core.checks import check_names
 from kalmanbc.core.parallel import check_backend, run_tasks
 from kalmanbc.core.progress import progress_bar
@@ -52,6 +57,7 @@ from kalmanbc.evaluation.reproduce.settings import (
 )
 from kalmanbc.policies import load_policy
 from kalmanbc.training import TrainConfig, train_bc
+from kalmanbc.training.fit import read_run_config
 
 
 # --------------------------------------------------------------------------- configuration
@@ -73,11 +79,75 @@ def _pending_trials(
         for m in models:
             for k in range(trials):
                 run_dir = run_paths(out, s, m, k)
-                if (run_dir / marker).is_file():
+                problem = marker_problem(run_dir, marker)
+                if problem is None:
                     skipped += 1
-                else:
-                    todo.append((s, cfg, m, k, run_dir))
+                    continue
+                if problem != "missing":
+                    _say(f"redoing {s}/{m}/trial{k}: {problem}")
+                todo.append((s, cfg, m, k, run_dir))
     return todo, skipped
+
+
+def _say(line: str) -> None:
+    print(f"kalmanbc reproduce: {line}", file=sys.stderr)
+
+
+def _read_json(path: Path, kind: type, keys: Sequence[str]) -> Any:
+    """The JSON in ``path`` if it is a ``kind`` holding ``keys``; ValueError saying why not."""
+    try:
+        obj = json.loads(path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise ValueError(f"not valid JSON ({exc})") from None
+    if not isinstance(obj, kind):
+        raise ValueError(f"expected a JSON {kind.__name__}, got {type(obj).__name__}")
+    missing = [k for k in keys if k not in obj]
+    if missing:
+        raise ValueError(f"lacks {', '.join(missing)}")
+    return obj
+
+
+_RESULT_KEYS = ("best_epoch", "best", "epochs_run", "stopped_early", "wall_s")
+_METRICS_KEYS = ("epoch", "train_loss", "val_loss", "val_accuracy")
+_EVAL_KEYS = ("offline", "online", "seconds")
+
+
+def marker_problem(run_dir: Path, marker: str) -> str | None:
+    """``None`` if the task that writes ``marker`` (``result.json``: training, ``eval.json``:
+    evaluation) is done in ``run_dir``; ``"missing"`` if it has not run; otherwise what is broken
+    (the file's name and why). A training counts as done when ``config.json``, ``result.json``
+    and every line of ``metrics.jsonl`` parse as what they hold."""
+    if not (run_dir / marker).is_file():
+        return "missing"
+    names = (
+        ("config.json", "result.json", "metrics.jsonl") if marker == "result.json" else (marker,)
+    )
+    for name in names:
+        path = run_dir / name
+        try:
+            if name == "config.json":
+                read_run_config(run_dir)
+            elif name == "result.json":
+                _read_json(path, dict, _RESULT_KEYS)
+            elif name == "eval.json":
+                ev = _read_json(path, dict, _EVAL_KEYS)
+                if not isinstance(ev["offline"], dict) or not isinstance(ev["online"], dict):
+                    raise ValueError("offline or online is not an object")
+            else:
+                lines = path.read_text().splitlines()
+                if not lines:
+                    raise ValueError("empty")
+                for i, line in enumerate(lines, 1):
+                    try:
+                        row = json.loads(line)
+                    except json.JSONDecodeError as exc:
+                        raise ValueError(f"line {i} is not valid JSON ({exc})") from None
+                    if not isinstance(row, dict) or any(k not in row for k in _METRICS_KEYS):
+                        raise ValueError(f"line {i} is not an epoch record")
+        except (ValueError, OSError) as exc:
+            text = str(exc).removeprefix(f"{path}: ")
+            return f"{name} is damaged ({text})"
+    return None
 
 
 # --------------------------------------------------------------------------- stage workers
@@ -114,7 +184,7 @@ def _evaluate_task(spec: Mapping[str, Any]) -> dict[str, Any]:
     t0 = time.perf_counter()
     run_dir = Path(spec["run_dir"])
     policy = load_policy(run_dir / "best.pt")
-    data = json.loads((run_dir / "config.json").read_text())["data"]
+    data = read_run_config(run_dir)["data"]
     train_ds = load_dataset(spec["train_dataset"])
     test_ds = load_dataset(spec["test_dataset"])
     # Offline as deployed: in the first online mode.
@@ -164,21 +234,38 @@ def _run_stage(
         return
     order = sorted(specs, key=lambda s: -float(s.get("cost", 1.0)))
     errors: list[str] = []
+    kinds: list[str] = []
     with progress_bar(len(order), desc, unit="task", enabled=progress) as bar:
         for spec, _, exc in run_tasks(fn, order, workers, backend, address):
             if exc is not None:
                 errors.append(f"{spec['label']}: {type(exc).__name__}: {exc}")
+                kinds.append(type(exc).__name__)
             bar.update(1)
     if errors:
-        raise RuntimeError(f"{len(errors)} {desc} task(s) failed: " + "; ".join(errors))
+        message = f"{len(errors)} {desc} task(s) failed: " + "; ".join(errors)
+        # Faults of the inputs or the disk stay ValueErrors (one line from the command); any
+        # other failure is a bug and says so.
+        if all(kind in _EXPECTED for kind in kinds):
+            raise ValueError(message)
+        raise RuntimeError(message)
+
+
+_EXPECTED = {"ValueError", "FileNotFoundError", "PermissionError", "OSError", "TrainingDiverged"}
 
 
 # --------------------------------------------------------------------------- the pipeline
 def _check_dataset(
     path: Path, env_id: str, wrappers: list[dict[str, Any]], episodes: int, seed: int
 ) -> bool:
-    """True if ``path`` holds the dataset asked for; ValueError if it holds another one."""
+    """True if ``path`` holds the dataset asked for (and its collection record); ValueError if it
+    holds another one."""
     if not path.is_file():
+        return False
+    side = path.with_suffix(".json")
+    try:
+        _read_json(side, dict, ("seconds",))
+    except (ValueError, OSError) as exc:
+        _say(f"collecting {path.name} again: {side.name} is damaged or missing ({exc})")
         return False
     meta = load_dataset(path).metadata
     want = {"env_id": env_id, "wrappers": wrappers, "n_episodes": episodes, "seed": seed}
@@ -205,17 +292,35 @@ def reproduce(
     """Run (or resume) the pipeline into ``out_dir``; return the results (also results.json).
 
     ``workers``, ``backend`` (``"process"`` or ``"ray"``) and ``address`` (a Ray cluster) as in
-    :func:`kalmanbc.core.parallel.run_tasks`.
+    :func:`kalmanbc.core.parallel.run_tasks`. ``out_dir`` is checked for writing before any
+    work and locked for the whole run.
     """
     settings = check_names("settings", settings, SETTINGS)
     models = check_names("models", models, MODELS)
     check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     # Ray workers may start elsewhere than this process's working directory.
     out = Path(out_dir).resolve() if backend == "ray" else Path(out_dir)
+    check_writable(out, "out_dir", directory=True)
     configs = {s: load_setting(s) for s in settings}
     for cfg in configs.values():
         cfg["wrappers"] = validate_wrappers(cfg["wrappers"])
-    out.mkdir(parents=True, exist_ok=True)
+    with directory_lock(out, "kalmanbc reproduce"):
+        return _reproduce_locked(
+            out, configs, scale, models, workers, progress, command, backend, address
+        )
+
+
+def _reproduce_locked(
+    out: Path,
+    configs: dict[str, dict[str, Any]],
+    scale: Scale,
+    models: Sequence[str],
+    workers: int,
+    progress: bool,
+    command: str | None,
+    backend: str,
+    address: str | None,
+) -> dict[str, Any]:
     session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
     t_all = time.perf_counter()
 
@@ -324,7 +429,12 @@ def reproduce(
     session["backend"] = backend
     session["command"] = command
     timings_path = out / "timings.json"
-    timings = json.loads(timings_path.read_text()) if timings_path.is_file() else []
+    timings: list[Any] = []
+    if timings_path.is_file():
+        try:
+            timings = _read_json(timings_path, list, ())
+        except ValueError as exc:
+            _say(f"starting {timings_path.name} afresh: the old one is damaged ({exc})")
     timings.append(session)
     atomic_write_json(timings_path, timings)
     results["timings"] = {"this_session": session, "sessions": timings}
