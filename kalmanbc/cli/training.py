@@ -201,11 +201,14 @@ def _run_tune(args: argparse.Namespace) -> int:
     # A search is a few epochs per configuration without early stopping, as in the thesis.
     given = dataclass_values(args, TrainConfig, TRAIN_OPTIONS)
     train = TrainConfig(**{**TUNE_TRAIN_DEFAULTS, **given})
+    from kalmanbc._io import check_writable
+
+    out = check_writable(args.out or f"runs/tune-{args.policy}", "--out", directory=True)
     try:
         state = tune(
             args.dataset,
             args.policy,
-            args.out or f"runs/tune-{args.policy}",
+            out,
             grid=grid,
             train=train,
             policy_args=dict(args.policy_arg),

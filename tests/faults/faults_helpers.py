@@ -103,3 +103,13 @@ def same_weights(a: dict, b: dict) -> bool:
     import torch
 
     return a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+# A process that holds the lock of the directory argv[1] until it is killed.
+HOLD_LOCK = (
+    "import sys, time\n"
+    "from kalmanbc._io import directory_lock\n"
+    "with directory_lock(sys.argv[1], 'a test'):\n"
+    "    print('locked', flush=True)\n"
+    "    time.sleep(120)\n"
+)

@@ -10,7 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from faults_helpers import assert_one_line_error, env_one_thread
+from faults_helpers import HOLD_LOCK, assert_one_line_error, env_one_thread
 
 from kalmanbc._io import LOCK_NAME, directory_lock
 
@@ -65,21 +65,12 @@ def test_out_of_range_data_is_refused_by_dataset_info_and_train(
 
 
 # --------------------------------------------------------------------------- locks
-_HOLD = (
-    "import sys, time\n"
-    "from kalmanbc._io import directory_lock\n"
-    "with directory_lock(sys.argv[1], 'a test'):\n"
-    "    print('locked', flush=True)\n"
-    "    time.sleep(120)\n"
-)
-
-
 def test_a_held_lock_names_its_holder_and_a_dead_holders_lock_is_taken_over(
     tmp_path, fault
 ) -> None:
     d = tmp_path / "out"
     holder = subprocess.Popen(
-        [sys.executable, "-c", _HOLD, str(d)],
+        [sys.executable, "-c", HOLD_LOCK, str(d)],
         stdout=subprocess.PIPE,
         text=True,
         env=env_one_thread(),

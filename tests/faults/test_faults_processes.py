@@ -3,9 +3,29 @@ concurrent runs on one output."""
 
 from __future__ import annotations
 
-import numpy as np
-from faults_helpers import kill9, popen_kalmanbc, same_weights, wait_for
+import json
+import os
+import resource
+import shlex
+import shutil
+import subprocess
+import sys
 
+import numpy as np
+import pytest
+from faults_helpers import (
+    HOLD_LOCK,
+    Outcome,
+    assert_one_line_error,
+    env_one_thread,
+    kalmanbc,
+    kill9,
+    popen_kalmanbc,
+    same_weights,
+    wait_for,
+)
+
+from kalmanbc._io import LOCK_NAME
 from kalmanbc.data.dataset import load_dataset
 from kalmanbc.policies import load_policy
 from kalmanbc.training.fit import load_checkpoint
@@ -72,3 +92,156 @@ def test_collect_killed_between_its_two_datasets_reruns_bit_identical(
         for mine, theirs in zip(out, ref, strict=True):
             _same_dataset(load_dataset(mine), load_dataset(theirs))
         assert not list(tmp_path.glob(".*.tmp"))
+
+
+# --------------------------------------------------------------------------- concurrent runs
+def test_a_second_train_into_a_running_one_is_refused(cartpole, tmp_path, run_cli, fault) -> None:
+    out = tmp_path / "run"
+    args = ["train", cartpole["train"], "--policy", "ff", "--epochs", "6", "--batch-size", "16",
+            "--checkpoint-every", "0", "--quiet", "--out", out]  # fmt: skip
+    with fault("concurrency", "two trains into one --out (--seed 1 and --seed 2)"):
+        first = popen_kalmanbc(*args, "--seed", "1")
+        try:
+            wait_for((out / LOCK_NAME).exists, first, "the first run's lock")
+            second = run_cli(*args, "--seed", "2")
+            line = assert_one_line_error(second, out)
+            assert f"pid {first.pid}" in line and "in use" in line
+        finally:
+            first.wait(timeout=120)
+        assert first.returncode == 0, first.stderr.read().decode()
+        config = json.loads((out / "config.json").read_text())
+        assert config["train"]["seed"] == 1
+        state = load_checkpoint(out)
+        assert same_weights(load_policy(out / "last.pt").state_dict(), state["model"])
+        assert not (out / LOCK_NAME).exists()
+    with fault("concurrency", "a reproduce into a directory another holds"):
+        rep = tmp_path / "rep"
+        hold = [sys.executable, "-c", HOLD_LOCK, str(rep)]
+        holder = subprocess.Popen(hold, stdout=subprocess.PIPE, text=True, env=env_one_thread())
+        try:
+            assert holder.stdout.readline().strip() == "locked"
+            o = run_cli("reproduce", "--out", rep, "--settings", "cartpole-v0", "--quiet")
+            assert f"pid {holder.pid}" in assert_one_line_error(o, rep, "in use")
+        finally:
+            holder.kill()
+            holder.wait()
+        assert sorted(p.name for p in rep.iterdir()) == [LOCK_NAME]  # nothing written
+
+
+# --------------------------------------------------------------------------- the file system
+_DRIVER = """
+import contextlib, io, json, sys
+from kalmanbc.cli import main
+out = []
+for name, args in json.loads(sys.argv[1]):
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
+        try:
+            rc = main(args)
+        except BaseException as exc:  # a traceback would be a fault: report it
+            rc, err = -1, io.StringIO(f"Traceback: {type(exc).__name__}: {exc}")
+    out.append({"name": name, "rc": rc, "err": err.getvalue()})
+print(json.dumps(out))
+"""
+
+
+def _drop_root_prefix() -> tuple[str, ...]:
+    """As root, file permissions do not bind: drop CAP_DAC_OVERRIDE for the child."""
+    if os.geteuid() != 0:
+        return ()
+    if shutil.which("setpriv") is None:
+        pytest.skip("running as root without setpriv: a read-only folder would not bind")
+    caps = "-dac_override,-dac_read_search"
+    return ("setpriv", "--bounding-set", caps, "--inh-caps", caps)
+
+
+def test_a_read_only_destination_fails_before_any_work(cartpole, tmp_path, fault) -> None:
+    ro = tmp_path / "ro"
+    ro.mkdir()
+    (ro / "keep.txt").write_text("earlier work")
+    ro_run = tmp_path / "ro_run"
+    shutil.copytree(cartpole["run"], ro_run)
+    before = {p.name: p.read_bytes() for p in ro_run.iterdir()}
+    data, test, run = (str(cartpole[k]) for k in ("train", "test", "run"))
+    collect = ["collect", "--env", "CartPole-v1", "--episodes", "2", "--quiet"]
+    cases = [
+        ("collect --out", [*collect, "--out", f"{ro}/x.npz"]),
+        ("collect --test-out", [*collect, "--out", f"{tmp_path}/ok.npz",
+                                "--test-out", f"{ro}/t.npz"]),
+        ("train --out", ["train", data, "--policy", "ff", "--quiet", "--out", f"{ro}/run"]),
+        ("train --resume of a read-only run", ["train", "--resume", str(ro_run), "--quiet"]),
+        ("tune --out", ["tune", data, "--policy", "ff", "--out", f"{ro}/tune", "--quiet"]),
+        ("evaluate --plot", ["evaluate", run, "--test", test, "--offline-only",
+                             "--plot", f"{ro}/d.png"]),
+        ("reproduce --out", ["reproduce", "--out", f"{ro}/rep", "--quiet"]),
+        ("expert train --out", ["expert", "train", "--env", "CartPole-v1", "--out",
+                                f"{ro}/experts"]),
+    ]  # fmt: skip
+    for p in (ro, ro_run):
+        p.chmod(0o555)
+    try:
+        child = subprocess.run(
+            [*_drop_root_prefix(), sys.executable, "-c", _DRIVER, json.dumps(cases)],
+            capture_output=True, text=True, timeout=300, env=env_one_thread(),
+        )  # fmt: skip
+    finally:
+        for p in (ro, ro_run):
+            p.chmod(0o755)
+    assert child.returncode == 0, child.stderr[-2000:]
+    for r in json.loads(child.stdout):
+        with fault("read-only", r["name"]):
+            o = Outcome(r["rc"], "", r["err"])
+            line = assert_one_line_error(o, "cannot write")
+            assert str(ro) in line or str(ro_run) in line
+    assert sorted(p.name for p in ro.iterdir()) == ["keep.txt"]
+    assert {p.name: p.read_bytes() for p in ro_run.iterdir()} == before
+    assert not (tmp_path / "ok.npz").exists()  # refused before the first dataset too
+
+
+def _limit_file_size(limit: int):
+    def preexec() -> None:
+        resource.setrlimit(resource.RLIMIT_FSIZE, (limit, limit))
+
+    return preexec
+
+
+def test_a_file_size_limit_is_one_line_and_leaves_no_partial_file(
+    cartpole, tmp_path, run_cli, fault
+) -> None:
+    with fault("file-size", "ulimit -f during collect"):
+        earlier = tmp_path / "earlier.npz"
+        shutil.copy(cartpole["test"], earlier)
+        big = tmp_path / "big.npz"
+        o = kalmanbc("collect", "--env", "CartPole-v1", "--episodes", "4", "--n-envs", "4",
+                     "--out", big, "--quiet", preexec_fn=_limit_file_size(64 * 1024))  # fmt: skip
+        assert_one_line_error(o, big, "File too large")
+        assert not big.exists() and not list(tmp_path.glob(".*.tmp"))
+        load_dataset(earlier)  # untouched
+    with fault("file-size", "ulimit -f during train; then a rerun without the limit works"):
+        out = tmp_path / "run"
+        args = ["train", cartpole["train"], "--policy", "ff", "--epochs", "1", "--quiet",
+                "--out", out]  # fmt: skip
+        o = kalmanbc(*args, preexec_fn=_limit_file_size(8 * 1024))
+        line = assert_one_line_error(o, "File too large")
+        assert "checkpoint.pt" in line or "best.pt" in line, line
+        assert not (out / "checkpoint.pt").exists() and not list(out.glob(".*.tmp"))
+        assert run_cli(*args).rc == 0
+
+
+def test_a_closed_stdout_ends_quietly(cartpole, fault) -> None:
+    with fault("pipe", "dataset info with its stdout closed early"):
+        child = subprocess.Popen(
+            [sys.executable, "-m", "kalmanbc", "dataset", "info", str(cartpole["train"]), "--json"],
+            stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env_one_thread(),
+        )  # fmt: skip
+        child.stdout.close()  # before it writes anything: its first write meets a closed pipe
+        err = child.stderr.read().decode()
+        child.wait(timeout=120)
+        assert child.returncode == 141 and err == "", err
+    with fault("pipe", "kalmanbc dataset info FILE | head -1"):
+        p = subprocess.run(
+            f"{shlex.quote(sys.executable)} -m kalmanbc dataset info "
+            f"{shlex.quote(str(cartpole['train']))} | head -1",
+            shell=True, capture_output=True, text=True, env=env_one_thread(), timeout=120,
+        )  # fmt: skip
+        assert p.stdout.count("\n") == 1 and p.stderr == "", p.stderr
