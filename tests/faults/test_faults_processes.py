@@ -10,6 +10,7 @@ import shlex
 import shutil
 import subprocess
 import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -245,3 +246,95 @@ def test_a_closed_stdout_ends_quietly(cartpole, fault) -> None:
             shell=True, capture_output=True, text=True, env=env_one_thread(), timeout=120,
         )  # fmt: skip
         assert p.stdout.count("\n") == 1 and p.stderr == "", p.stderr
+
+
+# --------------------------------------------------------------------------- reproduce
+REPRO = ["reproduce", "--settings", "cartpole-v0", "--models", "ff", "--trials", "1",
+         "--train-episodes", "6", "--test-episodes", "2", "--online-episodes", "2",
+         "--epochs", "3", "--workers", "1", "--quiet"]  # fmt: skip
+TRIAL = Path("runs/cartpole-v0/ff/trial0")
+
+
+def _timeless(obj):
+    """results.json without what depends on the clock (timings, wall times, the command)."""
+    if isinstance(obj, dict):
+        return {
+            k: _timeless(v)
+            for k, v in obj.items()
+            if k not in ("timings", "command", "stage_compute_s", "started")
+            and not k.endswith(("wall_s", "seconds"))
+        }
+    if isinstance(obj, list):
+        return [_timeless(v) for v in obj]
+    return obj
+
+
+def _snapshot(out: Path) -> dict:
+    """What a reproduction must give again: results.json without the clock, the trial's weights
+    and its evaluation."""
+    return {
+        "results": _timeless(json.loads((out / "results.json").read_text())),
+        "weights": {n: load_policy(out / TRIAL / n).state_dict() for n in ("best.pt", "last.pt")},
+        "eval": _timeless(json.loads((out / TRIAL / "eval.json").read_text())),
+    }
+
+
+def _same_reproduction(out: Path, reference: dict) -> None:
+    mine = _snapshot(out)
+    assert mine["results"] == reference["results"]
+    assert mine["eval"] == reference["eval"]
+    for name, w in reference["weights"].items():
+        assert same_weights(mine["weights"][name], w), name
+
+
+@pytest.fixture(scope="module")
+def reproduction(tmp_path_factory) -> tuple[Path, dict]:
+    """An uninterrupted tiny reproduction and its snapshot: the reference of the kill cases, and
+    the directory the marker cases damage (each leaves it repaired)."""
+    from kalmanbc.cli import main
+
+    out = tmp_path_factory.mktemp("reproduce") / "ref"
+    assert main([*REPRO, "--out", str(out)]) == 0
+    return out, _snapshot(out)
+
+
+def test_reproduce_killed_in_train_and_in_evaluate_reruns_bit_identical(
+    reproduction, tmp_path, run_cli, fault
+) -> None:
+    out = tmp_path / "rep"
+    with fault("kill", "kill -9 in reproduce's train stage, then in its evaluate stage, then "
+               "rerun: bit-identical"):  # fmt: skip
+        child = popen_kalmanbc(*REPRO, "--out", out)
+        wait_for((out / TRIAL / "checkpoint.pt").exists, child, "the trial's first checkpoint")
+        kill9(child)
+        assert not (out / TRIAL / "result.json").exists()
+        child = popen_kalmanbc(*REPRO, "--out", out)
+        wait_for((out / TRIAL / "result.json").exists, child, "the end of training")
+        kill9(child)
+        assert not (out / TRIAL / "eval.json").exists()
+        o = run_cli(*REPRO, "--out", out)
+        assert o.rc == 0, o.err
+        assert "stale lock" in o.err  # the killed run's lock was taken over, and said
+        _same_reproduction(out, reproduction[1])
+
+
+@pytest.mark.parametrize(
+    ("marker", "damage"),
+    [
+        ("eval.json", ""),
+        ("eval.json", '{"offline": 1'),
+        ("metrics.jsonl", '{"epoch": 0}\nnot json\n'),
+        ("result.json", "[]"),
+    ],
+)
+def test_reproduce_redoes_a_task_whose_marker_is_damaged(
+    marker, damage, reproduction, tmp_path, run_cli, fault
+) -> None:
+    out, reference = reproduction
+    with fault("reproduce-markers", f"{marker} holding {damage[:12]!r}: rerun repairs it"):
+        (out / TRIAL / marker).write_text(damage)
+        o = run_cli(*REPRO, "--out", out)
+        assert o.rc == 0, o.err
+        assert f"redoing cartpole-v0/ff/trial0: {marker} is damaged" in o.err
+        _same_reproduction(out, reference)
+        assert run_cli(*REPRO, "--out", out).err == ""  # repaired: nothing to redo
