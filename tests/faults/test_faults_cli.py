@@ -118,7 +118,7 @@ def test_a_module_that_fails_to_import_is_one_line(cartpole, tmp_path, run_cli, 
     (run / "config.json").write_text(json.dumps(config))
     with fault("input", "evaluate: the env's module fails to import"):
         o = run_cli("evaluate", run, "--online-only", "--episodes", 1)
-        assert_one_line_error(o, "no_such_module_here", "cannot be imported")
+        assert_one_line_error(o, "no_such_module_here", "cannot import module")
     with fault("input", "collect: the env's module fails to import"):
         o = run_cli("collect", "--env", "no_such_module_here:X-v0", "--out", tmp_path / "x.npz")
         assert_one_line_error(o, "no_such_module_here")
