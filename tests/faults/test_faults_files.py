@@ -274,3 +274,17 @@ def test_stale_temporary_rules(tmp_path) -> None:
     removed = remove_stale_temporaries(target)
     assert sorted(removed) == sorted([dead, old_style_old])
     assert live.exists() and old_style_new.exists() and foreign.exists()
+
+
+def test_resuming_a_finished_run_repairs_a_damaged_best_pt(cartpole, tmp_path, run_cli, fault):
+    run = _copy_run(cartpole, tmp_path)
+    with fault("integrity", "a finished run with a damaged best.pt: train --resume repairs it"):
+        flip_byte(run / "best.pt", tensor_data_offset(run / "best.pt"))
+        (run / "metrics.jsonl").write_text("")
+        o = run_cli("train", "--resume", run, "--quiet")
+        assert o.rc == 0 and "rewriting best.pt" in o.err, o.err
+        best = load_checkpoint(run)["best"]["model"]
+        got = load_policy(run / "best.pt").state_dict()
+        assert all(torch.equal(got[k], best[k]) for k in best)
+        original = (cartpole["run"] / "metrics.jsonl").read_text()
+        assert (run / "metrics.jsonl").read_text() == original
