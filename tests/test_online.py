@@ -163,7 +163,8 @@ def test_evaluate_a_run_offline_and_online(tiny_run: dict[str, Path], tmp_path: 
     assert conf["calibrator"] in conf["calibrators"]
     saved = load_calibrator(tiny_run["run"] / "calibrator.json")
     assert saved.to_dict() == conf["calibrators"][conf["calibrator"]]["params"]
-    assert off["calibrator_json"] == str(tiny_run["run"] / "calibrator.json")
+    assert off["calibrator_json"] == "calibrator.json"  # relative to the run directory
+    assert (tiny_run["run"] / "calibrator.json").is_file()
     raw_rc = conf["selective"]["raw"]
     assert raw_rc["n"] == off["n"] and 0.0 <= raw_rc["aurc"] <= 1.0
     assert raw_rc["accuracy_at"]["1"] == pytest.approx(off["raw"]["accuracy"])

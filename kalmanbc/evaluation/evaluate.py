@@ -23,6 +23,7 @@ episodes all serve for the temperature).
 
 from __future__ import annotations
 
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -192,7 +193,8 @@ def evaluate_offline(
         title=title,
     )
     if "calibrator" in written:
-        report["calibrator_json"] = written.pop("calibrator")
+        # Relative to the run directory, like every path a run records (it moves with the run).
+        report["calibrator_json"] = os.path.relpath(written.pop("calibrator"), run_dir)
     report.update({f"{k}_png": v for k, v in written.items()})
     if filter_png is not None:
         traces = dataset_filter_traces(policy, test, max_episodes=filter_episodes)
