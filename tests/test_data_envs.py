@@ -132,3 +132,18 @@ def test_vec_env_resets_with_explicit_seeds_and_observes_through_wrappers() -> N
     np.testing.assert_array_equal(obs[1], single)
     np.testing.assert_array_equal(info["state"][1], single_info["state"])
     vec.close()
+
+
+def test_freeze_holds_an_entry_at_its_reset_value():
+    from kalmanbc.data import make_env, validate_wrappers
+
+    env = make_env("CartPole-v1", [{"kind": "freeze", "indices": [2]}])
+    obs, info = env.reset(seed=3)
+    held = obs[2]
+    for _ in range(10):
+        obs, *_, info = env.step(1)
+        assert obs[2] == held and obs[0] == info["state"][0]
+    assert info["state"][2] != held  # the true pole angle moved
+    env.close()
+    with pytest.raises(ValueError, match="freeze"):
+        validate_wrappers([{"kind": "freeze", "indices": [7]}], obs_dim=4)

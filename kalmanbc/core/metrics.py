@@ -235,6 +235,26 @@ def expected_calibration_error(logits: Any, labels: Any, n_bins: int = N_BINS) -
     return reliability_bins(logits, labels, n_bins).ece
 
 
+def auroc(positive: Any, negative: Any) -> float:
+    """P(s₊ > s₋) + ½ P(s₊ = s₋) for scores of positives and negatives: the Mann-Whitney
+    statistic U / (n₊ n₋), with r_i the (average, for ties) rank of s_i among all scores::
+
+        AUROC = (Σ_{i positive} r_i - n₊(n₊+1)/2) / (n₊ n₋)
+
+    1: every positive scores above every negative; 0.5: no separation.
+    """
+    p = np.asarray(positive, dtype=np.float64).ravel()
+    q = np.asarray(negative, dtype=np.float64).ravel()
+    if p.size == 0 or q.size == 0 or np.isnan(p).any() or np.isnan(q).any():
+        raise ValueError(
+            f"positive, negative: expected non-empty score arrays without NaN, got sizes "
+            f"{p.size} and {q.size}"
+        )
+    ranks = rankdata(np.concatenate([p, q]), method="average")
+    u = ranks[: p.size].sum() - p.size * (p.size + 1) / 2.0
+    return float(u / (p.size * q.size))
+
+
 def confidence_auroc(logits: Any, labels: Any) -> float | None:
     """AUROC of the top-1 confidence as a score for "this prediction is right".
 
@@ -255,9 +275,7 @@ def confidence_auroc(logits: Any, labels: Any) -> float | None:
     n_neg = len(y) - n_pos
     if n_pos == 0 or n_neg == 0:
         return None
-    ranks = rankdata(conf, method="average")
-    u = ranks[right].sum() - n_pos * (n_pos + 1) / 2.0
-    return float(u / (n_pos * n_neg))
+    return auroc(conf[right], conf[~right])
 
 
 def fit_temperature(

@@ -14,6 +14,8 @@ A wrapper spec is a list of dicts, applied in order, that :func:`make_env` and
   pole's length, 0.5 by default), ``force_mag``; Acrobot: ``LINK_MASS_1, LINK_MASS_2,
   LINK_LENGTH_1, LINK_LENGTH_2, LINK_COM_POS_1, LINK_COM_POS_2, LINK_MOI``. Any other numeric
   attribute of the unwrapped environment can be set too.
+* ``{"kind": "freeze", "indices": [2]}``: a stuck sensor, ``o_t[i] = o_0[i]`` for ``i`` in
+  ``indices`` (the value at the episode's reset is held for the whole episode).
 
 The expert always acts on the true state: every environment built here carries the (physics-
 changed) state ``s_t`` in ``info["state"]``, taken BEFORE the observation wrappers; the
@@ -46,7 +48,7 @@ from kalmanbc.core.checks import check_positive_int
 
 WrapperSpec = list[dict[str, Any]]
 
-_KINDS = ("mask", "noise", "physics")
+_KINDS = ("mask", "noise", "physics", "freeze")
 # env id -> the module whose import (through import_modules) registered it.
 _REGISTERED_BY: dict[str, str] = {}
 #: Simulator constants of CartPole and Acrobot that are physical quantities > 0: a zero or
@@ -80,7 +82,7 @@ def validate_wrappers(
         if not isinstance(w, dict) or w.get("kind") not in _KINDS:
             raise ValueError(f"wrappers[{i}] must be a dict with 'kind' in {_KINDS}, got {w!r}")
         kind = w["kind"]
-        if kind == "mask":
+        if kind in ("mask", "freeze"):
             extra = set(w) - {"kind", "indices"}
             idx = w.get("indices")
             if (
@@ -90,14 +92,14 @@ def validate_wrappers(
                 or not all(isinstance(j, numbers.Integral) and not isinstance(j, bool) for j in idx)
             ):
                 raise ValueError(
-                    f"wrappers[{i}] (mask) needs 'indices': a non-empty list of ints, got {w!r}"
+                    f"wrappers[{i}] ({kind}) needs 'indices': a non-empty list of ints, got {w!r}"
                 )
             idx = sorted({int(j) for j in idx})
             if obs_dim is not None and (idx[0] < 0 or idx[-1] >= obs_dim):
                 raise ValueError(
-                    f"wrappers[{i}] (mask) indices must lie in [0, {obs_dim}), got {idx}"
+                    f"wrappers[{i}] ({kind}) indices must lie in [0, {obs_dim}), got {idx}"
                 )
-            out.append({"kind": "mask", "indices": idx})
+            out.append({"kind": kind, "indices": idx})
         elif kind == "noise":
             extra = set(w) - {"kind", "std"}
             std = w.get("std")
@@ -279,6 +281,26 @@ class GaussianObservationNoise(gym.ObservationWrapper):
         return (observation + noise).astype(observation.dtype)
 
 
+class FreezeObservation(gym.Wrapper):
+    """A stuck sensor: ``o_t[i] = o_0[i]`` for ``i`` in ``indices``, held from each reset."""
+
+    def __init__(self, env: gym.Env, indices: Sequence[int]) -> None:
+        super().__init__(env)
+        self.indices = np.asarray(sorted(indices), dtype=np.int64)
+        self._held: np.ndarray | None = None
+
+    def reset(self, **kwargs: Any) -> tuple[np.ndarray, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._held = np.array(obs, copy=True)[self.indices]
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        obs = np.array(obs, copy=True)
+        obs[self.indices] = self._held
+        return obs, reward, terminated, truncated, info
+
+
 def apply_physics(env: gym.Env, params: dict[str, float]) -> None:
     """Set simulator constants on ``env.unwrapped`` (and recompute CartPole's derived ones)."""
     base = env.unwrapped
@@ -415,6 +437,8 @@ def make_env(
             env = MaskObservation(env, w["indices"])
         elif w["kind"] == "noise":
             env = GaussianObservationNoise(env, w["std"])
+        elif w["kind"] == "freeze":
+            env = FreezeObservation(env, w["indices"])
     return env
 
 
