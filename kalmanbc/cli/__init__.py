@@ -24,6 +24,7 @@ from collections.abc import Sequence
 from kalmanbc import __version__
 from kalmanbc.cli.data import add_collect, add_dataset, add_expert
 from kalmanbc.cli.evaluation import add_evaluate, add_reproduce, add_shift, add_validate
+from kalmanbc.cli.monitor import add_monitor
 from kalmanbc.cli.training import add_train, add_tune
 
 __all__ = ["build_parser", "main"]
@@ -40,6 +41,7 @@ _COMMANDS = (
     add_evaluate,
     add_shift,
     add_reproduce,
+    add_monitor,
 )
 
 

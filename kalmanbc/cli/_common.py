@@ -93,6 +93,11 @@ def add_wrapper_args(p: argparse.ArgumentParser) -> None:
         " repeatable",
     )
     g.add_argument(
+        "--freeze",
+        metavar="I,J",
+        help="observation entries held at their value at reset (a stuck sensor), e.g. 2",
+    )
+    g.add_argument(
         "--wrappers",
         metavar="JSON",
         help='a full wrapper spec list instead, e.g. \'[{"kind": "mask", "indices": [1, 3]}]\'',
@@ -103,14 +108,15 @@ def wrappers_from_args(args: argparse.Namespace) -> list[dict]:
     from kalmanbc.data.envs import parse_wrapper_args, validate_wrappers
 
     if args.wrappers is not None:
-        if args.mask is not None or args.noise is not None or args.physics:
-            raise ValueError("--wrappers cannot be combined with --mask/--noise/--physics")
+        freeze = getattr(args, "freeze", None)
+        if args.mask is not None or args.noise is not None or args.physics or freeze:
+            raise ValueError("--wrappers cannot be combined with --mask/--noise/--physics/--freeze")
         try:
             spec = json.loads(args.wrappers)
         except json.JSONDecodeError as exc:
             raise ValueError(f"--wrappers is not valid JSON: {exc}") from None
         return validate_wrappers(spec)
-    return parse_wrapper_args(args.mask, args.noise, args.physics)
+    return parse_wrapper_args(args.mask, args.noise, args.physics, getattr(args, "freeze", None))
 
 
 def seed_list(text: str) -> list[int]:

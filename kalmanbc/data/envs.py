@@ -151,11 +151,15 @@ def validate_wrappers(
 
 
 def parse_wrapper_args(
-    mask: str | None = None, noise: str | None = None, physics: Sequence[str] | None = None
+    mask: str | None = None,
+    noise: str | None = None,
+    physics: Sequence[str] | None = None,
+    freeze: str | None = None,
 ) -> WrapperSpec:
-    """Build a spec from CLI strings: ``mask="1,3"``, ``noise="0.005"``, ``physics=["length=1"]``.
+    """Build a spec from CLI strings: ``mask="1,3"``, ``noise="0.005"``, ``physics=["length=1"]``,
+    ``freeze="2"``.
 
-    The order is physics, noise, mask: masked entries stay exactly 0 (no noise on them).
+    The order is physics, noise, freeze, mask: masked entries stay exactly 0 (no noise on them).
     """
     spec: WrapperSpec = []
     if physics:
@@ -177,12 +181,14 @@ def parse_wrapper_args(
                 f"--noise expects a number or comma-separated numbers, got {noise!r}"
             ) from None
         spec.append({"kind": "noise", "std": std[0] if len(std) == 1 else std})
-    if mask is not None:
+    for kind, text in (("freeze", freeze), ("mask", mask)):
+        if text is None:
+            continue
         try:
-            idx = [int(s) for s in mask.split(",") if s.strip()]
+            idx = [int(s) for s in text.split(",") if s.strip()]
         except ValueError:
-            raise ValueError(f"--mask expects comma-separated ints, got {mask!r}") from None
-        spec.append({"kind": "mask", "indices": idx})
+            raise ValueError(f"--{kind} expects comma-separated ints, got {text!r}") from None
+        spec.append({"kind": kind, "indices": idx})
     return validate_wrappers(spec)
 
 
