@@ -78,6 +78,15 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
     )
     t.add_argument("--eval-episodes", type=int, default=100, help="default 100")
     t.add_argument("--eval-seed", type=int, default=10_000, help="default 10000")
+    g = t.add_argument_group(
+        "a sub-optimal expert: the first checkpoint whose greedy mean return over "
+        "--eval-episodes lies within --tolerance of --target-return (written as "
+        "dqn_<name>.pt/.json; exits 1 if no seed had one)"
+    )
+    g.add_argument("--target-return", type=float, help="e.g. -170 (Acrobot-v1), 195 (CartPole)")
+    g.add_argument("--tolerance", type=float, default=10.0, help="half-width of the band (10)")
+    g.add_argument("--eval-every", type=int, default=1000, help="steps between checks (1000)")
+    g.add_argument("--name", help="file name stem (default <env>-target<target>)")
     t.add_argument(
         "--out",
         default=str(USER_EXPERTS_DIR),
@@ -128,6 +137,8 @@ def _run_expert_train(args: argparse.Namespace) -> int:
         cmd += f" --hyperparams '{args.hyperparams}'"
     if args.eval_episodes != 100 or args.eval_seed != 10_000:
         cmd += f" --eval-episodes {args.eval_episodes} --eval-seed {args.eval_seed}"
+    if args.target_return is not None:
+        return _run_expert_target(args, cmd)
     res = train_until_solved(
         args.env,
         seeds=args.seeds,
@@ -197,6 +208,51 @@ def _json_object(text: str, what: str) -> object:
         return json.loads(text)
     except json.JSONDecodeError as exc:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
+
+
+def _run_expert_target(args: argparse.Namespace, cmd: str) -> int:
+    from kalmanbc.data.suboptimal import train_to_target
+
+    if args.hyperparams or args.threshold is not None:
+        raise ValueError(
+            "--target-return: uses the zoo's hyperparameters and its own band; drop "
+            "--hyperparams and --threshold"
+        )
+    cmd = cmd.replace(f" --budget {args.budget:g}", "")
+    cmd += (
+        f" --target-return {args.target_return:g} --tolerance {args.tolerance:g}"
+        f" --eval-every {args.eval_every}" + (f" --name {args.name}" if args.name else "")
+    )
+    res = train_to_target(
+        args.env,
+        args.target_return,
+        args.tolerance,
+        seeds=args.seeds,
+        eval_every=args.eval_every,
+        eval_episodes=args.eval_episodes,
+        eval_seed=args.eval_seed,
+        total_timesteps=args.timesteps,
+        out_dir=args.out,
+        name=args.name,
+        command=cmd,
+        log=(lambda s: None) if args.json else print,
+    )
+    out = {
+        "found": res.found,
+        "seed": res.seed,
+        "timesteps": res.timesteps,
+        "eval": res.eval,
+        "weights": res.weights_path,
+        "manifest": res.manifest_path,
+    }
+    if args.json:
+        print_json(out)
+    else:
+        print(
+            f"{'FOUND' if res.found else 'NOT FOUND'}: seed {res.seed}, {res.timesteps} steps, "
+            f"weights {res.weights_path}, manifest {res.manifest_path}"
+        )
+    return 0 if res.found else 1
 
 
 def _run_expert_eval(args: argparse.Namespace) -> int:

@@ -560,11 +560,15 @@ def train_dqn(
     seed: int,
     total_timesteps: int | None = None,
     hyperparams: dict[str, Any] | None = None,
+    on_checkpoint: Callable[[QNetwork, int], bool] | None = None,
+    check_every: int = 1000,
 ) -> tuple[QNetwork, float]:
     """Train SB3's DQN on the true-state ``env_id``; return ``(Q-network, seconds)``.
 
     ``hyperparams`` default to :func:`zoo_hyperparams`; ``total_timesteps`` overrides their
-    ``n_timesteps``. The same seed gives the same network on CPU.
+    ``n_timesteps``. The same seed gives the same network on CPU. ``on_checkpoint(qnet,
+    timesteps)``, called every ``check_every`` environment steps with a copy of the current
+    Q-network, stops the training (and that network is returned) when it returns True.
     """
     DQN = require_stable_baselines3().DQN
 
@@ -594,11 +598,30 @@ def train_dqn(
     except TypeError as exc:  # an argument DQN does not take
         env.close()
         raise ValueError(f"hyperparams: stable_baselines3.DQN rejects them ({exc})") from None
+
+    def snapshot() -> QNetwork:
+        qnet = QNetwork(obs_dim, n_actions, net_arch)
+        qnet.net.load_state_dict(model.q_net.q_net.state_dict())
+        return qnet
+
+    callback = None
+    if on_checkpoint is not None:
+        from stable_baselines3.common.callbacks import BaseCallback
+
+        if not isinstance(check_every, int) or check_every < 1:
+            raise ValueError(f"check_every: expected a positive int, got {check_every!r}")
+
+        class _Checkpoints(BaseCallback):
+            def _on_step(self) -> bool:
+                if self.num_timesteps % check_every:
+                    return True
+                return not on_checkpoint(snapshot(), int(self.num_timesteps))
+
+        callback = _Checkpoints()
     t0 = time.perf_counter()
-    model.learn(total_timesteps=steps)
+    model.learn(total_timesteps=steps, callback=callback)
     seconds = time.perf_counter() - t0
-    qnet = QNetwork(obs_dim, n_actions, net_arch)
-    qnet.net.load_state_dict(model.q_net.q_net.state_dict())
+    qnet = snapshot()
     env.close()
     return qnet, seconds
 
