@@ -8,17 +8,19 @@ Steps (every intermediate lands in ``--work`` and is reused by a rerun):
 1. ``kalmanbc collect --env CartPole-v1 --mask 1,3``: the shipped expert's nominal episodes.
 2. ``kalmanbc train --policy dkf`` (the masked-CartPole DKF with its linear head, which
    balances the pole online) and ``--policy lstm``, on them.
-3. :func:`kalmanbc.training.sysid.fit_dataset`: a linear-Gaussian model (n = 4) of the observed
-   channels (cart position, pole angle) with the previous action as input.
+3. The DKF is deployed on nominal episodes, and :func:`kalmanbc.training.sysid.fit_dataset`
+   fits them a linear-Gaussian model (n = 4) of the observed channels (cart position, pole
+   angle) with the previous action as input: the monitor's model of the deployed system.
 4. The DKF is deployed (sliding window, greedy) in the nominal environment (calibration and test
    episodes, different seeds) and under each shift (pole length, pole and cart mass,
    observation noise, a frozen sensor); every step is recorded.
 5. Per episode: the NIS of the fitted filter, the NIS of the DKF's filter as deployed, and the
    baselines 1 - top-1 probability of the DKF and of the LSTM. For each score: the AUROC of
    shifted against nominal test episodes from the mean over the first k steps, the alarm of the
-   window test (w = 10) at a 1 % false-alarm rate calibrated on the nominal calibration
-   episodes, its false-alarm rate on the nominal test episodes, the detection rate and delay
-   under each shift; and the χ² test's (uncalibrated) false-alarm rate.
+   window test (w = 10) at a 1 % false-alarm rate per episode (over the whole episode, and over
+   its first 50 steps) calibrated on the nominal calibration episodes, its false-alarm rate on
+   the nominal test episodes, the detection rate and delay under each shift; and the χ² test's
+   (uncalibrated) false-alarm rate.
 
 Writes ``results.json``, ``README.md`` (the tables) and ``roc.png``, ``returns.png`` under
 ``--out``.
@@ -37,7 +39,7 @@ import torch
 
 from kalmanbc._io import atomic_write_json, atomic_write_text
 from kalmanbc.core.metrics import auroc
-from kalmanbc.data import collect, load_dataset, run_episodes
+from kalmanbc.data import collect, run_episodes
 from kalmanbc.data.experts import library_versions
 from kalmanbc.evaluation.monitor import (
     alarm_steps,
@@ -128,10 +130,12 @@ def train(work: Path, sizes: dict[str, int]) -> tuple[Any, Any, LinearGaussianMo
             log(f"train the {kind}")
             train_bc(data, kind, work / kind, cfg, policy_args=args, progress=False)
         policies[kind] = load_policy(best)
-    model_path = work / "sysid.json"
+    # The monitor's model is fitted to nominal episodes of the DEPLOYED system (the DKF acting):
+    # the states it visits differ from the expert's, and a linear model is only locally right.
+    model_path = work / "sysid-deployed.json"
     if not model_path.is_file():
-        ds = load_dataset(data).subset(np.arange(sizes["sysid_episodes"]))
-        log(f"fit the linear-Gaussian model on {ds.n_episodes} episodes")
+        ds = rollout(policies["dkf"], [MASK], sizes["sysid_episodes"], seed=99)
+        log(f"fit the linear-Gaussian model on {ds.n_episodes} deployed nominal episodes")
         res = fit_dataset(
             ds,
             4,
@@ -199,7 +203,13 @@ def main() -> int:
         s: {c: window_statistic(d["scores"][s], w, dims.get(s), alpha) for c, d in data.items()}
         for s in SCORES
     }
-    thresholds = {s: calibrate_threshold(stats[s]["nominal (calibration)"], alpha) for s in SCORES}
+    # Alarms over the whole episode, and over its first H = max(KS) steps only (the target's
+    # horizon: a per-episode false-alarm rate over those steps).
+    horizons = {"episode": None, f"first {max(KS)} steps": max(KS)}
+    thresholds = {
+        h: {s: calibrate_threshold(stats[s]["nominal (calibration)"], alpha, hz) for s in SCORES}
+        for h, hz in horizons.items()
+    }
     results: dict[str, Any] = {
         "command": "python validation/run_monitor.py" + (" --quick" if args.quick else ""),
         "sizes": sizes,
@@ -214,15 +224,18 @@ def main() -> int:
         },
         "thresholds": thresholds,
         "false_alarm_rate": {
-            s: {
-                "calibrated": float(
-                    (alarm_steps(stats[s]["nominal (test)"], thresholds[s]) >= 0).mean()
-                ),
-                "chi2": None
-                if s not in dims
-                else float((alarm_steps(stats[s]["nominal (test)"], 1.0) >= 0).mean()),
+            h: {
+                s: {
+                    "calibrated": float(
+                        (alarm_steps(stats[s]["nominal (test)"], thresholds[h][s], hz) >= 0).mean()
+                    ),
+                    "chi2": None
+                    if s not in dims
+                    else float((alarm_steps(stats[s]["nominal (test)"], 1.0, hz) >= 0).mean()),
+                }
+                for s in SCORES
             }
-            for s in SCORES
+            for h, hz in horizons.items()
         },
         "nominal_mean_nis": {s: float(np.nanmean(test["scores"][s])) for s in dims},
         "shifts": {},
@@ -242,15 +255,22 @@ def main() -> int:
                 str(k): auroc(first_k_mean(d["scores"][s], k), first_k_mean(test["scores"][s], k))
                 for k in KS
             }
-            steps = alarm_steps(stats[s][name], thresholds[s])
-            fired = steps >= 0
             entry[s] = {
                 "auroc": au,
-                "detection_rate": float(fired.mean()),
-                # Steps observed until the alarm (the shift is present from the first step).
-                "median_delay": float(np.median(steps[fired] + 1)) if fired.any() else None,
-                "mean_delay": float(np.mean(steps[fired] + 1)) if fired.any() else None,
+                # The best of both directions, chosen after the fact: an upper bound for a
+                # score whose direction under a shift is not known in advance.
+                "auroc_either_direction": {k: max(a, 1.0 - a) for k, a in au.items()},
+                "alarm": {},
             }
+            for h, hz in horizons.items():
+                steps = alarm_steps(stats[s][name], thresholds[h][s], hz)
+                fired = steps >= 0
+                entry[s]["alarm"][h] = {
+                    "detection_rate": float(fired.mean()),
+                    # Steps observed until the alarm (the shift is present from the first step).
+                    "median_delay": float(np.median(steps[fired] + 1)) if fired.any() else None,
+                    "mean_delay": float(np.mean(steps[fired] + 1)) if fired.any() else None,
+                }
         results["shifts"][name] = entry
     results["wall_seconds"] = round(time.perf_counter() - t0, 1)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -305,57 +325,76 @@ def plot(data: dict[str, dict[str, Any]], test: dict[str, Any], out: Path) -> No
 
 def report(r: dict[str, Any]) -> str:
     ks = r["ks"]
+    hs = list(r["false_alarm_rate"])
     lines = [
         "# The shift monitor on masked CartPole-v1",
         "",
-        f"    {r['command']}        # {r['wall_seconds']} s",
+        f"    {r['command']}        # {r['wall_seconds']} s, 1 torch thread, a shared machine",
         "",
         "The shipped expert's nominal episodes (cart and pole velocities masked) train a DKF and "
-        "an LSTM; a linear-Gaussian model (n = 4, the previous action as input) is fitted to the "
-        "observed cart position and pole angle by maximum likelihood "
-        f"({json.dumps(r['sizes'])}). The DKF is then deployed (greedy, sliding window) "
-        "in the nominal environment and under each shift. Scores per step: the NIS of the "
-        "fitted filter, the NIS of the DKF's filter, and the baselines 1 - top-1 probability "
-        "of the DKF and of the LSTM on the same observations.",
+        "an LSTM (`kalmanbc train`, 3 epochs). The DKF is deployed (greedy, sliding window of "
+        "16) and its nominal episodes fit the monitor's linear-Gaussian model (n = 4, the "
+        "previous action as input) of the observed cart position and pole angle by maximum "
+        "likelihood. The DKF is then deployed in the nominal environment (calibration and test "
+        "episodes, different seeds) and under each shift. Scores per step: the NIS of the "
+        "fitted filter, the NIS of the DKF's own filter (as deployed), and the baselines "
+        "1 - top-1 probability of the DKF and of the LSTM on the same observations. Sizes: "
+        f"`{json.dumps(r['sizes'])}`.",
         "",
         f"Nominal return {r['nominal_return']:.1f} per episode. Alarm: the window test "
-        f"(w = {r['window']}) with its threshold calibrated to a false-alarm rate of "
-        f"{r['alpha']:.0%} per episode on the nominal calibration episodes.",
+        f"(w = {r['window']}) with its threshold calibrated so that {r['alpha']:.0%} of the "
+        "nominal calibration episodes alarm, over the whole episode or over its first "
+        f"{max(ks)} steps.",
         "",
-        "False alarms on the nominal test episodes (whole episodes):",
+        "False alarms on the nominal test episodes:",
         "",
-        "| score | calibrated threshold | χ² threshold (exact-model theory) |",
-        "|---|---|---|",
+        "| score | "
+        + " | ".join(f"calibrated, {h} | χ² (exact-model theory), {h}" for h in hs)
+        + " |",
+        "|---|" + "---|" * (2 * len(hs)),
     ]
     for s in SCORES:
-        fa = r["false_alarm_rate"][s]
-        chi = "n/a" if fa["chi2"] is None else f"{fa['chi2']:.1%}"
-        lines.append(f"| {LABELS[s]} | {fa['calibrated']:.1%} | {chi} |")
+        cells = []
+        for h in hs:
+            fa = r["false_alarm_rate"][h][s]
+            cells += [
+                f"{fa['calibrated']:.1%}",
+                "n/a" if fa["chi2"] is None else f"{fa['chi2']:.1%}",
+            ]
+        lines.append(f"| {LABELS[s]} | " + " | ".join(cells) + " |")
     lines += [
         "",
-        "Mean NIS per step on nominal test episodes (χ² theory: the observation dimension): "
-        + ", ".join(f"{LABELS[s]} {v:.2f}" for s, v in r["nominal_mean_nis"].items())
+        "Mean NIS per step on nominal test episodes (χ² theory: the observation dimension, "
+        f"{len(r['sysid']['channels'])} for the fitted filter, 4 for "
+        "the DKF's): "
+        + ", ".join(f"{LABELS[s]} {v:.3g}" for s, v in r["nominal_mean_nis"].items())
         + ".",
         "",
-        "AUROC (shifted against nominal test episodes, mean score over the first k steps), "
-        "detection rate within the episode and median delay (steps observed until the alarm):",
+        "AUROC of shifted against nominal test episodes from the mean score over the first k "
+        "steps (in brackets: the better of the two directions, chosen after the fact); "
+        "detection rate and median delay (steps observed until the alarm) at the calibrated "
+        f"{r['alpha']:.0%} false-alarm rate:",
         "",
         "| shift | return (cost) | score | "
         + " | ".join(f"AUROC k={k}" for k in ks)
-        + " | detected | median delay |",
-        "|---|---|---|" + "---|" * (len(ks) + 2),
+        + " | "
+        + " | ".join(f"detected, {h} | delay, {h}" for h in hs)
+        + " |",
+        "|---|---|---|" + "---|" * (len(ks) + 2 * len(hs)),
     ]
     for name, e in r["shifts"].items():
         first = True
         for s in SCORES:
             x = e[s]
             head = f"{name} | {e['mean_return']:.1f} ({e['return_cost']:.0%})" if first else " | "
-            delay = "-" if x["median_delay"] is None else f"{x['median_delay']:.0f}"
-            lines.append(
-                f"| {head} | {LABELS[s]} | "
-                + " | ".join(f"{x['auroc'][str(k)]:.3f}" for k in ks)
-                + f" | {x['detection_rate']:.0%} | {delay} |"
-            )
+            cells = [
+                f"{x['auroc'][str(k)]:.3f} ({x['auroc_either_direction'][str(k)]:.2f})" for k in ks
+            ]
+            for h in hs:
+                al = x["alarm"][h]
+                delay = "-" if al["median_delay"] is None else f"{al['median_delay']:.0f}"
+                cells += [f"{al['detection_rate']:.0%}", delay]
+            lines.append(f"| {head} | {LABELS[s]} | " + " | ".join(cells) + " |")
             first = False
     lines += ["", "![ROC curves](roc.png)", "", "![returns](returns.png)", ""]
     lines += target_lines(r)
@@ -365,14 +404,23 @@ def report(r: dict[str, Any]) -> str:
 def target_lines(r: dict[str, Any]) -> list[str]:
     """The target: AUROC >= 0.95 within 50 steps for every shift costing > 10 % of the return,
     and above the confidence baselines."""
-    out = ["## Target", ""]
+    out = [
+        "## Target",
+        "",
+        "AUROC >= 0.95 within 50 steps for every shift that costs the policy more than 10 % of "
+        "its return, above the confidence baselines (taken in their better direction).",
+        "",
+    ]
     k = str(max(r["ks"]))
     for name, e in r["shifts"].items():
         if e["return_cost"] <= 0.10:
             out.append(f"- {name}: costs {e['return_cost']:.0%} of the return (not a target).")
             continue
         best_nis = max(e["sysid_nis"]["auroc"][k], e["dkf_nis"]["auroc"][k])
-        best_conf = max(e["dkf_confidence"]["auroc"][k], e["lstm_confidence"]["auroc"][k])
+        best_conf = max(
+            e["dkf_confidence"]["auroc_either_direction"][k],
+            e["lstm_confidence"]["auroc_either_direction"][k],
+        )
         met = best_nis >= 0.95 and best_nis > best_conf
         out.append(
             f"- {name}: costs {e['return_cost']:.0%}; best NIS AUROC at k={k} {best_nis:.3f}, "
