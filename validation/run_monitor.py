@@ -8,9 +8,9 @@ Steps (every intermediate lands in ``--work`` and is reused by a rerun):
 1. ``kalmanbc collect --env CartPole-v1 --mask 1,3``: the shipped expert's nominal episodes.
 2. ``kalmanbc train --policy dkf`` (the masked-CartPole DKF with its linear head, which
    balances the pole online) and ``--policy lstm``, on them.
-3. The DKF is deployed on nominal episodes, and :func:`kalmanbc.training.sysid.fit_dataset`
-   fits them a linear-Gaussian model (n = 4) of the observed channels (cart position, pole
-   angle) with the previous action as input: the monitor's model of the deployed system.
+3. :func:`kalmanbc.training.sysid.fit_dataset` fits the expert's first episodes a
+   linear-Gaussian model (n = 4) of the observed channels (cart position, pole angle) with the
+   previous action as input: the monitor's model.
 4. The DKF is deployed (sliding window, greedy) in the nominal environment (calibration and test
    episodes, different seeds) and under each shift (pole length, pole and cart mass,
    observation noise, a frozen sensor); every step is recorded.
@@ -39,7 +39,7 @@ import torch
 
 from kalmanbc._io import atomic_write_json, atomic_write_text
 from kalmanbc.core.metrics import auroc
-from kalmanbc.data import collect, run_episodes
+from kalmanbc.data import collect, load_dataset, run_episodes
 from kalmanbc.data.experts import library_versions
 from kalmanbc.evaluation.monitor import (
     alarm_steps,
@@ -130,12 +130,11 @@ def train(work: Path, sizes: dict[str, int]) -> tuple[Any, Any, LinearGaussianMo
             log(f"train the {kind}")
             train_bc(data, kind, work / kind, cfg, policy_args=args, progress=False)
         policies[kind] = load_policy(best)
-    # The monitor's model is fitted to nominal episodes of the DEPLOYED system (the DKF acting):
-    # the states it visits differ from the expert's, and a linear model is only locally right.
-    model_path = work / "sysid-deployed.json"
+    # The monitor's model is fitted to the expert's nominal episodes (the training data).
+    model_path = work / "sysid.json"
     if not model_path.is_file():
-        ds = rollout(policies["dkf"], [MASK], sizes["sysid_episodes"], seed=99)
-        log(f"fit the linear-Gaussian model on {ds.n_episodes} deployed nominal episodes")
+        ds = load_dataset(data).subset(np.arange(sizes["sysid_episodes"]))
+        log(f"fit the linear-Gaussian model on {ds.n_episodes} expert episodes")
         res = fit_dataset(
             ds,
             4,
@@ -333,8 +332,8 @@ def report(r: dict[str, Any]) -> str:
         "",
         "The shipped expert's nominal episodes (cart and pole velocities masked) train a DKF and "
         "an LSTM (`kalmanbc train`, 3 epochs). The DKF is deployed (greedy, sliding window of "
-        "16) and its nominal episodes fit the monitor's linear-Gaussian model (n = 4, the "
-        "previous action as input) of the observed cart position and pole angle by maximum "
+        "16); the expert's first nominal episodes fit the monitor's linear-Gaussian model (n = 4, "
+        "the previous action as input) of the observed cart position and pole angle by maximum "
         "likelihood. The DKF is then deployed in the nominal environment (calibration and test "
         "episodes, different seeds) and under each shift. Scores per step: the NIS of the "
         "fitted filter, the NIS of the DKF's own filter (as deployed), and the baselines "

@@ -20,6 +20,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -75,9 +76,7 @@ def main() -> int:
     work = args.work or args.out / "work"
     t0 = time.perf_counter()
     results: dict[str, Any] = {
-        "command": "python validation/run_suboptimal.py"
-        + (" --quick" if args.quick else "")
-        + f" --seeds {args.seeds}",
+        "command": "python validation/run_suboptimal.py " + " ".join(sys.argv[1:]),
         "train_episodes": n_train,
         "online_episodes": n_online,
         "online_seed": 2,
