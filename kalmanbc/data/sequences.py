@@ -28,6 +28,7 @@ import torch
 from torch.utils.data import Dataset as TorchDataset
 
 from kalmanbc.data.dataset import Dataset
+from kalmanbc.data.windows import episode_ids
 
 
 class EpisodeDataset(TorchDataset):
@@ -43,16 +44,7 @@ class EpisodeDataset(TorchDataset):
         episodes: Sequence[int] | np.ndarray | None = None,
         prev_action: bool = False,
     ) -> None:
-        if episodes is None:
-            eps = np.arange(ds.n_episodes)
-        else:
-            eps = np.unique(np.asarray(episodes, dtype=np.int64))
-            if eps.size == 0 or eps.min() < 0 or eps.max() >= ds.n_episodes:
-                raise ValueError(
-                    f"episodes: expected a non-empty list of ids in [0, {ds.n_episodes}), got "
-                    f"{len(eps)} ids" + (f" ranging {eps.min()}..{eps.max()}" if eps.size else "")
-                )
-        self.episodes = eps
+        self.episodes = eps = episode_ids(ds, episodes)
         self._starts = ds.episode_starts[eps]
         self._lengths = ds.episode_lengths[eps]
         self._obs = torch.from_numpy(ds.obs)

@@ -36,6 +36,20 @@ def split_episodes(
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+def episode_ids(ds: Dataset, episodes: Sequence[int] | np.ndarray | None) -> np.ndarray:
+    """The sorted unique episode ids ``episodes`` of ``ds`` (default: all), checked in range."""
+    if episodes is None:
+        return np.arange(ds.n_episodes)
+    eps = np.unique(np.asarray(episodes, dtype=np.int64))
+    if eps.size == 0 or eps.min() < 0 or eps.max() >= ds.n_episodes:
+        raise ValueError(
+            f"episodes must be a non-empty list of ids in [0, {ds.n_episodes}), got "
+            f"{len(eps)} ids ranging {eps.min() if eps.size else None}.."
+            f"{eps.max() if eps.size else None}"
+        )
+    return eps
+
+
 class WindowDataset(TorchDataset):
     """Windows of length ``L`` ending at EVERY step of the chosen episodes.
 
@@ -56,17 +70,7 @@ class WindowDataset(TorchDataset):
         prev_action: bool = False,
     ) -> None:
         self.length = check_positive_int("length", length)
-        if episodes is None:
-            eps = np.arange(ds.n_episodes)
-        else:
-            eps = np.unique(np.asarray(episodes, dtype=np.int64))
-            if eps.size == 0 or eps.min() < 0 or eps.max() >= ds.n_episodes:
-                raise ValueError(
-                    f"episodes must be a non-empty list of ids in [0, {ds.n_episodes}), got "
-                    f"{len(eps)} ids ranging {eps.min() if eps.size else None}.."
-                    f"{eps.max() if eps.size else None}"
-                )
-        self.episodes = eps
+        self.episodes = eps = episode_ids(ds, episodes)
         steps = np.flatnonzero(np.isin(ds.episode, eps))
         self._step = steps  # global index of each window's last step
         self._t = ds.step_in_episode()[steps]
