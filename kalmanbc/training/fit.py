@@ -44,7 +44,7 @@ import math
 import random
 import sys
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -549,50 +549,19 @@ def _fit_locked(
     progress: bool = True,
     metadata: Mapping[str, Any] | None = None,
 ) -> FitResult:
-    """:func:`fit`'s work, with ``run_dir`` checked and locked."""
+    """:func:`fit`'s work, with ``run_dir`` checked and locked: the epoch loop of the module
+    docstring, one epoch's batches in :func:`_train_epoch`, its validation in :func:`_end_epoch`."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
     obs_shape = _check_windows(train_windows, "train_windows", policy)
     _check_windows(val_windows, "val_windows", policy, obs_shape)
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
-    resolved = _resolved_config(cfg, policy, metadata)
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
+    state = _start_or_resume(policy, optimizer, cfg, run_dir, resume, metadata)
+    episodes = _is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
 
-    if ckpt_path.exists() and not resume:
-        raise ValueError(
-            f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
-            f"resume=True (kalmanbc train --resume) or choose a new directory"
-        )
-    if resume and ckpt_path.exists():
-        stored = read_run_config(run_dir)
-        _check_same_config(stored, resolved, run_dir)
-        state = load_checkpoint(run_dir)
-        policy.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        _set_rng_state(state["rng"])
-    else:
-        run_dir.mkdir(parents=True, exist_ok=True)
-        atomic_write_json(run_dir / "config.json", resolved)
-        seed_everything(cfg.seed)
-        state = {
-            "format": CHECKPOINT_FORMAT,
-            "version": CHECKPOINT_VERSION,
-            "epoch": 0,
-            "batch": 0,
-            "running": None,
-            "history": [],
-            "best": None,
-            "since_best": 0,
-            "finished": False,
-            "stopped_early": False,
-            "wall_s": 0.0,
-        }
-
-    episodes = _is_episodes(train_windows)
-    n = len(train_windows)
-    n_batches = math.ceil(n / cfg.batch_size)
     t_session = time.perf_counter()
     wall_before = float(state["wall_s"])
 
@@ -619,83 +588,22 @@ def _fit_locked(
     policy.train()
     epoch = state["epoch"]
     while not state["finished"] and epoch < cfg.epochs:
-        order = _epoch_order(cfg.seed, epoch, n)
-        run = state["running"] or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
         t_epoch = time.perf_counter()
-        batches_bar = progress_bar(
-            n_batches,
-            f"epoch {epoch}",
-            unit="batch",
-            enabled=progress,
-            initial=state["batch"],
-            leave=False,
+        run = _train_epoch(
+            policy,
+            optimizer,
+            params,
+            train_windows,
+            cfg,
+            epoch,
+            state,
+            checkpoint,
+            progress,
+            ckpt_path,
+            episodes,
         )
-        for b in range(state["batch"], n_batches):
-            idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-            obs, mask, action, prev_action = _fetch(train_windows, idx)
-            # A window batch is one optimizer step; an episode batch one per TBPTT chunk, the
-            # recurrent state carried (detached) from chunk to chunk.
-            seq_state = None
-            for piece in _chunks(obs.shape[1], cfg.tbptt) if episodes else [None]:
-                if piece is None:
-                    logits, labels = _logits(policy, obs, mask, prev_action), action
-                else:
-                    real = mask[:, piece]
-                    if not bool(real.any()):
-                        break  # every episode of the batch has ended
-                    pa = None if prev_action is None else prev_action[:, piece]
-                    z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
-                    seq_state = {k: v.detach() for k, v in seq_state.items()}
-                    logits, labels = z[real], action[:, piece][real]
-                ce = F.cross_entropy(logits, labels)
-                loss = ce
-                if piece is not None and aux is not None:
-                    # The policy's own per-step term (the DKF's observation likelihood); the
-                    # logged train_loss stays the cross-entropy.
-                    loss = ce + aux[real].mean()
-                if not torch.isfinite(loss):
-                    raise TrainingDiverged(
-                        _divergence_message(loss, obs, epoch, b, cfg, ckpt_path, state)
-                    )
-                optimizer.zero_grad(set_to_none=True)
-                loss.backward()
-                max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
-                grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
-                optimizer.step()
-                bsz = len(labels)
-                run["loss_sum"] += ce.item() * bsz
-                run["correct"] += int((logits.argmax(1) == labels).sum())
-                run["count"] += bsz
-                run["grad_norm_sum"] += float(grad_norm)
-                run["updates"] = run.get("updates", 0) + 1
-            batches_bar.update(1)
-            batches_bar.set_postfix(loss=f"{run['loss_sum'] / run['count']:.4f}", refresh=False)
-            if cfg.checkpoint_every and (b + 1) % cfg.checkpoint_every == 0 and b + 1 < n_batches:
-                checkpoint(epoch, b + 1, run)
-        batches_bar.close()
-
-        val_logits, val_labels = predict(policy, val_windows, cfg.eval_batch_size)
-        val = offline_report(val_logits, val_labels)["raw"]
-        record: dict[str, Any] = {
-            "epoch": epoch,
-            "train_loss": run["loss_sum"] / run["count"],
-            "train_accuracy": run["correct"] / run["count"],
-            "grad_norm_mean": run["grad_norm_sum"] / max(1, run.get("updates", n_batches)),
-            "val_loss": val["nll"],
-            "val_accuracy": val["accuracy"],
-            **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
-            "epoch_wall_s": time.perf_counter() - t_epoch,
-        }
-        best = state["best"]
-        improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
-        record["best"] = improved
-        if improved:
-            state["best"] = {"epoch": epoch, "metrics": record, "model": _clone_state(policy)}
-            state["since_best"] = 0
-            policy.save(run_dir / "best.pt")
-        else:
-            state["since_best"] += 1
-        state["history"].append(record)
+        record = _end_epoch(policy, val_windows, cfg, epoch, run, state, run_dir)
+        record["epoch_wall_s"] = time.perf_counter() - t_epoch
         _write_metrics(run_dir, state["history"])
         stop = cfg.patience is not None and state["since_best"] >= cfg.patience
         epoch += 1
@@ -709,10 +617,167 @@ def _fit_locked(
             refresh=False,
         )
     epochs_bar.close()
+    return _finish(policy, state, run_dir)
 
-    # The last weights, then the best ones back into the policy (idempotent, so a run killed
-    # here and resumed just redoes it). metrics.jsonl and a damaged or missing best.pt are
-    # rewritten from the checkpoint, so resuming a finished run repairs them.
+
+def _start_or_resume(
+    policy: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    cfg: TrainConfig,
+    run_dir: Path,
+    resume: bool,
+    metadata: Mapping[str, Any] | None,
+) -> dict[str, Any]:
+    """The training state: restored from ``run_dir/checkpoint.pt`` (the configuration checked to
+    be the same, model, optimizer and RNGs restored), or fresh (``config.json`` written, the RNGs
+    seeded from ``cfg.seed``)."""
+    ckpt_path = run_dir / "checkpoint.pt"
+    resolved = _resolved_config(cfg, policy, metadata)
+    if ckpt_path.exists() and not resume:
+        raise ValueError(
+            f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
+            f"resume=True (kalmanbc train --resume) or choose a new directory"
+        )
+    if resume and ckpt_path.exists():
+        stored = read_run_config(run_dir)
+        _check_same_config(stored, resolved, run_dir)
+        state = load_checkpoint(run_dir)
+        policy.load_state_dict(state["model"])
+        optimizer.load_state_dict(state["optimizer"])
+        _set_rng_state(state["rng"])
+        return state
+    run_dir.mkdir(parents=True, exist_ok=True)
+    atomic_write_json(run_dir / "config.json", resolved)
+    seed_everything(cfg.seed)
+    return {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "epoch": 0,
+        "batch": 0,
+        "running": None,
+        "history": [],
+        "best": None,
+        "since_best": 0,
+        "finished": False,
+        "stopped_early": False,
+        "wall_s": 0.0,
+    }
+
+
+def _train_epoch(
+    policy: nn.Module,
+    optimizer: torch.optim.Optimizer,
+    params: list[nn.Parameter],
+    train_windows: Dataset,
+    cfg: TrainConfig,
+    epoch: int,
+    state: Mapping[str, Any],
+    checkpoint: Callable[[int, int, dict[str, float] | None], None],
+    progress: bool,
+    ckpt_path: Path,
+    episodes: bool,
+) -> dict[str, float]:
+    """One epoch's batches from the saved position ``state["batch"]``; the running sums of the
+    epoch (loss, correct, count, gradient norms, updates). ``checkpoint(epoch, batch, running)``
+    is called every ``cfg.checkpoint_every`` batches; a non-finite loss raises
+    :class:`TrainingDiverged` naming ``ckpt_path``."""
+    n = len(train_windows)
+    n_batches = math.ceil(n / cfg.batch_size)
+    order = _epoch_order(cfg.seed, epoch, n)
+    run = state["running"] or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
+    batches_bar = progress_bar(
+        n_batches,
+        f"epoch {epoch}",
+        unit="batch",
+        enabled=progress,
+        initial=state["batch"],
+        leave=False,
+    )
+    for b in range(state["batch"], n_batches):
+        idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
+        obs, mask, action, prev_action = _fetch(train_windows, idx)
+        # A window batch is one optimizer step; an episode batch one per TBPTT chunk, the
+        # recurrent state carried (detached) from chunk to chunk.
+        seq_state = None
+        for piece in _chunks(obs.shape[1], cfg.tbptt) if episodes else [None]:
+            aux = None
+            if piece is None:
+                logits, labels = _logits(policy, obs, mask, prev_action), action
+            else:
+                real = mask[:, piece]
+                if not bool(real.any()):
+                    break  # every episode of the batch has ended
+                pa = None if prev_action is None else prev_action[:, piece]
+                z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
+                seq_state = {k: v.detach() for k, v in seq_state.items()}
+                logits, labels = z[real], action[:, piece][real]
+            ce = F.cross_entropy(logits, labels)
+            # The policy's own per-step term (the DKF's observation likelihood); the logged
+            # train_loss stays the cross-entropy.
+            loss = ce if aux is None else ce + aux[real].mean()
+            if not torch.isfinite(loss):
+                raise TrainingDiverged(
+                    _divergence_message(loss, obs, epoch, b, cfg, ckpt_path, state)
+                )
+            optimizer.zero_grad(set_to_none=True)
+            loss.backward()
+            max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
+            grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+            optimizer.step()
+            bsz = len(labels)
+            run["loss_sum"] += ce.item() * bsz
+            run["correct"] += int((logits.argmax(1) == labels).sum())
+            run["count"] += bsz
+            run["grad_norm_sum"] += float(grad_norm)
+            run["updates"] = run.get("updates", 0) + 1
+        batches_bar.update(1)
+        batches_bar.set_postfix(loss=f"{run['loss_sum'] / run['count']:.4f}", refresh=False)
+        if cfg.checkpoint_every and (b + 1) % cfg.checkpoint_every == 0 and b + 1 < n_batches:
+            checkpoint(epoch, b + 1, run)
+    batches_bar.close()
+    run.setdefault("updates", n_batches)
+    return run
+
+
+def _end_epoch(
+    policy: nn.Module,
+    val_windows: Dataset,
+    cfg: TrainConfig,
+    epoch: int,
+    run: Mapping[str, float],
+    state: dict[str, Any],
+    run_dir: Path,
+) -> dict[str, Any]:
+    """The epoch's record (training sums, validation metrics) appended to ``state["history"]``;
+    the best model so far updated by ``cfg.select`` (``best.pt`` rewritten when it improves)."""
+    val_logits, val_labels = predict(policy, val_windows, cfg.eval_batch_size)
+    val = offline_report(val_logits, val_labels)["raw"]
+    record: dict[str, Any] = {
+        "epoch": epoch,
+        "train_loss": run["loss_sum"] / run["count"],
+        "train_accuracy": run["correct"] / run["count"],
+        "grad_norm_mean": run["grad_norm_sum"] / max(1, run["updates"]),
+        "val_loss": val["nll"],
+        "val_accuracy": val["accuracy"],
+        **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
+    }
+    best = state["best"]
+    improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
+    record["best"] = improved
+    if improved:
+        state["best"] = {"epoch": epoch, "metrics": record, "model": _clone_state(policy)}
+        state["since_best"] = 0
+        policy.save(run_dir / "best.pt")
+    else:
+        state["since_best"] += 1
+    state["history"].append(record)
+    return record
+
+
+def _finish(policy: nn.Module, state: Mapping[str, Any], run_dir: Path) -> FitResult:
+    """``last.pt``, the best weights back into the policy, ``metrics.jsonl`` and ``best.pt``
+    repaired from the checkpoint, ``result.json``; the :class:`FitResult`."""
+    # Idempotent, so a run killed here and resumed just redoes it.
     policy.load_state_dict(state["model"])
     policy.save(run_dir / "last.pt")
     policy.load_state_dict(state["best"]["model"])
