@@ -6,7 +6,7 @@ from pathlib import Path
 
 # minari[hdf5] is in the [test] extra: where it is missing these tests fail rather than skip.
 import h5py  # noqa: F401
-import minari  # noqa: F401
+import minari
 import numpy as np
 import pytest
 
@@ -64,3 +64,43 @@ def test_cli_export_and_import(minari_root: Path, tmp_path: Path) -> None:
     a, b = load_dataset(src), load_dataset(dst)
     np.testing.assert_array_equal(a.obs, b.obs)
     np.testing.assert_array_equal(a.action, b.action)
+
+
+def _buffer_dataset(dataset_id: str, actions: np.ndarray, action_space: object) -> None:
+    """A Minari dataset of one 3-step episode written from a buffer (no infos, no env spec)."""
+    import gymnasium as gym
+    from minari.data_collector import EpisodeBuffer
+
+    episode = EpisodeBuffer(
+        observations=np.zeros((4, 2), np.float32),
+        actions=actions,
+        rewards=np.ones(3, np.float32),
+        terminations=np.array([False, False, True]),
+        truncations=np.zeros(3, bool),
+    )
+    with pytest.warns(UserWarning):  # Minari warns that no environment is given
+        minari.create_dataset_from_buffers(
+            dataset_id,
+            [episode],
+            observation_space=gym.spaces.Box(-1, 1, (2,)),
+            action_space=action_space,
+            algorithm_name="test",
+        )
+
+
+def test_import_of_a_foreign_dataset_without_infos(minari_root: Path) -> None:
+    import gymnasium as gym
+
+    _buffer_dataset("other/int-v0", np.array([0, 1, 0]), gym.spaces.Discrete(2))
+    ds = import_minari("other/int-v0")
+    np.testing.assert_array_equal(ds.action, [0, 1, 0])
+    assert ds.n_episodes == 1 and ds.state is None and ds.metadata["env_id"] is None
+
+
+def test_import_refuses_non_integer_actions_rather_than_cast_them(minari_root: Path) -> None:
+    import gymnasium as gym
+
+    actions = np.array([[0.5], [1.0], [0.0]], np.float32)
+    _buffer_dataset("other/float-v0", actions, gym.spaces.Box(-1, 1, (1,)))
+    with pytest.raises(ValueError, match="action: expected integer actions"):
+        import_minari("other/float-v0")

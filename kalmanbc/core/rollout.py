@@ -27,18 +27,22 @@ import numpy as np
 from kalmanbc.core.checks import check_nonnegative_int, check_positive_int
 from kalmanbc.core.progress import progress_bar
 
-#: the per-step arrays a recorded rollout holds, in this order
-STEP_FIELDS = (
-    "obs",
-    "action",
-    "reward",
-    "next_obs",
-    "terminated",
-    "truncated",
-    "episode",
-    "state",
-    "next_state",
-)
+#: the per-step arrays a recorded rollout (and a dataset) holds, in this order, with their dtypes;
+#: ``state`` / ``next_state`` only where the environment exposes its true state
+STEP_DTYPES: dict[str, type] = {
+    "obs": np.float32,
+    "action": np.int64,
+    "reward": np.float32,
+    "next_obs": np.float32,
+    "terminated": np.bool_,
+    "truncated": np.bool_,
+    "episode": np.int64,
+    "state": np.float32,
+    "next_state": np.float32,
+}
+STEP_FIELDS = tuple(STEP_DTYPES)
+#: the step fields a dataset may lack
+OPTIONAL_STEP_FIELDS = ("state", "next_state")
 
 
 class VecPolicy(Protocol):

@@ -35,21 +35,14 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import _json_default, atomic_save, safe_load_error
-from kalmanbc.core.rollout import episode_statistics
+from kalmanbc.core.rollout import OPTIONAL_STEP_FIELDS, STEP_DTYPES, episode_statistics
 
 FORMAT = "kalmanbc.dataset"
 SCHEMA_VERSION = 1
 
-_STEP_FIELDS: dict[str, type] = {
-    "obs": np.float32,
-    "action": np.int64,
-    "reward": np.float32,
-    "next_obs": np.float32,
-    "terminated": np.bool_,
-    "truncated": np.bool_,
-    "episode": np.int64,
-}
-_OPTIONAL_FIELDS: dict[str, type] = {"state": np.float32, "next_state": np.float32}
+# The step fields (kalmanbc.core.rollout: one list for rollouts, datasets and Minari).
+_STEP_FIELDS = {k: v for k, v in STEP_DTYPES.items() if k not in OPTIONAL_STEP_FIELDS}
+_OPTIONAL_FIELDS = {k: STEP_DTYPES[k] for k in OPTIONAL_STEP_FIELDS}
 
 
 @dataclass

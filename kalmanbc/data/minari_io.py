@@ -17,6 +17,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import _json_default
+from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_env
 
@@ -95,20 +96,7 @@ def import_minari(dataset_id: str) -> Dataset:
     as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from us."""
     minari = _require_minari()
     mds = minari.load_dataset(dataset_id)
-    cols: dict[str, list[np.ndarray]] = {
-        k: []
-        for k in (
-            "obs",
-            "next_obs",
-            "action",
-            "reward",
-            "terminated",
-            "truncated",
-            "episode",
-            "state",
-            "next_state",
-        )
-    }
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELDS}
     seeds: list[int] = []
     for k, ep in enumerate(mds.iterate_episodes()):
         obs = np.asarray(ep.observations, dtype=np.float32)
@@ -119,13 +107,15 @@ def import_minari(dataset_id: str) -> Dataset:
             )
         cols["obs"].append(obs[:-1])
         cols["next_obs"].append(obs[1:])
-        cols["action"].append(np.asarray(ep.actions, dtype=np.int64).reshape(-1))
+        # the stored dtype is kept: Dataset refuses non-integer actions rather than cast them
+        cols["action"].append(np.asarray(ep.actions).reshape(-1))
         cols["reward"].append(np.asarray(ep.rewards, dtype=np.float32))
         cols["terminated"].append(np.asarray(ep.terminations, dtype=bool))
         cols["truncated"].append(np.asarray(ep.truncations, dtype=bool))
         cols["episode"].append(np.full(len(ep), k, dtype=np.int64))
-        if "state" in ep.infos:
-            st = np.asarray(ep.infos["state"], dtype=np.float32)
+        infos = ep.infos or {}  # None in datasets recorded without infos
+        if "state" in infos:
+            st = np.asarray(infos["state"], dtype=np.float32)
             cols["state"].append(st[:-1])
             cols["next_state"].append(st[1:])
         seeds.append(-1)
