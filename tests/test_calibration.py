@@ -227,7 +227,7 @@ def test_argument_errors() -> None:
         cal.PositionCalibrator.fit(z, y, {"t": np.arange(3)}, 2)
     with pytest.raises(ValueError, match=r"features\['t'\]: expected integer steps >= 0"):
         cal.PositionCalibrator.fit(z, y, {"t": np.array([0, 1, -1, 2])}, 2)
-    with pytest.raises(ValueError, match="n_positions: expected an int >= 1, got 0"):
+    with pytest.raises(ValueError, match="n_positions: expected a positive int, got 0"):
         cal.PositionCalibrator.fit(z, y, {"t": np.arange(4)}, 0)
     with pytest.raises(ValueError, match=r"features\['logdet_S'\]: expected finite values"):
         cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": np.array([0, 1, np.nan, 2])}, "logdet_S")

@@ -76,7 +76,7 @@ def test_probe_argument_errors() -> None:
         fit_linear_probe(h, h, np.zeros(len(h)))
     with pytest.raises(ValueError, match="state: expected finite values"):
         fit_linear_probe(h, np.full_like(h, np.nan), ep)
-    with pytest.raises(ValueError, match="ridge: expected a number > 0, got 0"):
+    with pytest.raises(ValueError, match="ridge: expected a finite number > 0, got 0"):
         fit_linear_probe(h, h, ep, ridge=0)
     with pytest.raises(ValueError, match="names: expected 6 names"):
         fit_linear_probe(h, h, ep, names=["x"])

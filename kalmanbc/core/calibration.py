@@ -63,6 +63,7 @@ from scipy.optimize import minimize
 from scipy.special import log_softmax, softmax
 
 from kalmanbc._io import atomic_write_json
+from kalmanbc.core.checks import check_int, check_number
 from kalmanbc.core.metrics import _check, _to_numpy, fit_temperature, negative_log_likelihood
 
 FILE_FORMAT = "kalmanbc.calibrator"
@@ -135,21 +136,6 @@ def _nll_terms(z: np.ndarray, y: np.ndarray, log_t: np.ndarray) -> np.ndarray:
     """Per-decision NLL ``-log softmax(z_i / T_i)_{y_i}`` ``(N,)``."""
     logp = log_softmax(z * np.exp(-log_t)[:, None], axis=1)
     return -logp[np.arange(len(y)), y]
-
-
-def _check_positive_float(name: str, v: Any) -> float:
-    if isinstance(v, bool) or not isinstance(v, (int, float, np.floating, np.integer)):
-        raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
-    f = float(v)
-    if not (math.isfinite(f) and f > 0):
-        raise ValueError(f"{name}: expected a finite number > 0, got {v!r}")
-    return f
-
-
-def _check_int(name: str, v: Any, minimum: int) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < minimum:
-        raise ValueError(f"{name}: expected an int >= {minimum}, got {v!r}")
-    return int(v)
 
 
 def covariance_features(P: Any, floor: float = 0.0) -> dict[str, Any]:
@@ -263,7 +249,7 @@ class TemperatureCalibrator(Calibrator):
     kind = "temperature"
 
     def __init__(self, temperature: float) -> None:
-        self.temperature = _check_positive_float("temperature", temperature)
+        self.temperature = check_number("temperature", temperature)
 
     @property
     def n_parameters(self) -> int:
@@ -311,7 +297,7 @@ class PositionCalibrator(Calibrator):
         global_temperature: float,
         min_count: int = DEFAULT_MIN_COUNT,
     ) -> None:
-        T = [_check_positive_float("temperatures", t) for t in temperatures]
+        T = [check_number("temperatures", t) for t in temperatures]
         if len(T) < 2:
             raise ValueError(
                 f"temperatures: expected L + 1 >= 2 entries (L >= 1 positions), got {len(T)}"
@@ -322,10 +308,10 @@ class PositionCalibrator(Calibrator):
                 f"{len(counts)} and {len(fallback)}"
             )
         self.temperatures_ = T
-        self.counts = [_check_int("counts", c, 0) for c in counts]
+        self.counts = [check_int("counts", c, 0) for c in counts]
         self.fallback = [bool(f) for f in fallback]
-        self.global_temperature = _check_positive_float("global_temperature", global_temperature)
-        self.min_count = _check_int("min_count", min_count, 1)
+        self.global_temperature = check_number("global_temperature", global_temperature)
+        self.min_count = check_int("min_count", min_count, 1)
 
     @property
     def n_positions(self) -> int:
@@ -348,8 +334,8 @@ class PositionCalibrator(Calibrator):
         """Fit on validation logits ``(N, A)``, labels ``(N,)`` and ``features["t"]`` ``(N,)``;
         ``n_positions`` = L (the policy's context length, or a number of buckets)."""
         z, y = _check(logits, labels)
-        L = _check_int("n_positions", n_positions, 1)
-        min_count = _check_int("min_count", min_count, 1)
+        L = check_int("n_positions", n_positions, 1)
+        min_count = check_int("min_count", min_count, 1)
         b = np.minimum(_steps(features, len(y)), L)
         t_global = fit_temperature(z, y)
         counts = np.bincount(b, minlength=L + 1)
@@ -424,7 +410,7 @@ class UncertaintyCalibrator(Calibrator):
         self.feature = feature
         self.transform = transform
         self.mean = float(mean)
-        self.std = _check_positive_float("std", std)
+        self.std = check_number("std", std)
         self.u_min, self.u_max = float(u_min), float(u_max)
         self.a, self.b = float(a), float(b)
         self.required_features = (feature,)
@@ -577,7 +563,7 @@ class IsotonicCalibrator(Calibrator):
         if (np.diff(xs) < 0).any() or (np.diff(ys) < -1e-12).any():
             raise ValueError("x, y: expected non-decreasing breakpoints")
         self.x, self.y = xs, ys
-        self.n_actions = _check_int("n_actions", n_actions, 2)
+        self.n_actions = check_int("n_actions", n_actions, 2)
 
     @property
     def n_parameters(self) -> int:
@@ -761,10 +747,10 @@ def select_calibrator(
     z, y = _check(logits, labels)
     n = len(y)
     if n_positions is not None:
-        n_positions = _check_int("n_positions", n_positions, 1)
-    n_folds = _check_int("n_folds", n_folds, 2)
-    seed = _check_int("seed", seed, 0)
-    min_count = _check_int("min_count", min_count, 1)
+        n_positions = check_int("n_positions", n_positions, 1)
+    n_folds = check_int("n_folds", n_folds, 2)
+    seed = check_int("seed", seed, 0)
+    min_count = check_int("min_count", min_count, 1)
     if features is not None:
         if not isinstance(features, Mapping):
             raise ValueError(

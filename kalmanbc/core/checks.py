@@ -49,6 +49,21 @@ def check_optional_positive_int(name: str, value: object) -> int | None:
     return None if value is None else check_positive_int(name, value)
 
 
+def check_number(name: str, value: object, minimum: float = 0.0, strict: bool = True) -> float:
+    """``value`` as a finite ``float`` ``> minimum`` (``>= minimum`` when not ``strict``)."""
+    ok = (
+        isinstance(value, (int, float, np.integer, np.floating))
+        and not isinstance(value, (bool, np.bool_))
+        and np.isfinite(value)
+        and (value > minimum if strict else value >= minimum)
+    )
+    if not ok:
+        raise ValueError(
+            f"{name}: expected a finite number {'>' if strict else '>='} {minimum:g}, got {value!r}"
+        )
+    return float(value)  # type: ignore[arg-type]
+
+
 def check_choice(name: str, value: T, choices: Iterable[T]) -> T:
     """``value`` if it is one of ``choices``."""
     options = tuple(choices)

@@ -35,6 +35,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import _json_default, atomic_save, safe_load_error
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.rollout import OPTIONAL_STEP_FIELDS, STEP_DTYPES, episode_statistics
 
 FORMAT = "kalmanbc.dataset"
@@ -109,10 +110,8 @@ class Dataset:
         if np.any(done & ~last):
             raise ValueError("terminated/truncated is set on a step that is not its episode's last")
         n_actions = self.metadata.get("n_actions")
-        if n_actions is not None and (
-            not isinstance(n_actions, int) or isinstance(n_actions, bool) or n_actions < 1
-        ):
-            raise ValueError(f"metadata n_actions: expected a positive int, got {n_actions!r}")
+        if n_actions is not None:
+            check_positive_int("metadata n_actions", n_actions)
         bad = self.action < 0
         if n_actions is not None:
             bad |= self.action >= n_actions

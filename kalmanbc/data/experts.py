@@ -34,6 +34,7 @@ import torch
 from torch import nn
 
 from kalmanbc._io import atomic_write_json, load_torch, save_torch
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.data.envs import env_info
 from kalmanbc.data.rollout import evaluate_policy
 
@@ -608,8 +609,7 @@ def train_dqn(
     if on_checkpoint is not None:
         from stable_baselines3.common.callbacks import BaseCallback
 
-        if not isinstance(check_every, int) or check_every < 1:
-            raise ValueError(f"check_every: expected a positive int, got {check_every!r}")
+        check_positive_int("check_every", check_every)
 
         class _Checkpoints(BaseCallback):
             def _on_step(self) -> bool:

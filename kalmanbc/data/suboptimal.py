@@ -20,6 +20,7 @@ from pathlib import Path
 from typing import Any
 
 from kalmanbc._io import atomic_write_json
+from kalmanbc.core.checks import check_number, check_positive_int
 from kalmanbc.data.experts import (
     EXPERTS_DIR,
     Expert,
@@ -71,10 +72,8 @@ def train_to_target(
     """
     from kalmanbc.data.rollout import evaluate_policy
 
-    if not isinstance(tolerance, (int, float)) or tolerance <= 0:
-        raise ValueError(f"tolerance: expected a number > 0, got {tolerance!r}")
-    if not isinstance(eval_every, int) or eval_every < 1:
-        raise ValueError(f"eval_every: expected a positive int, got {eval_every!r}")
+    check_number("tolerance", tolerance)
+    check_positive_int("eval_every", eval_every)
     if not seeds:
         raise ValueError("seeds: expected at least one seed, got none")
     train_env = expert_env_id(env_id)

@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import atomic_write_bytes
+from kalmanbc.core.checks import check_positive_int
 
 __all__ = [
     "FilterTrace",
@@ -154,8 +155,7 @@ def dataset_filter_traces(
     """:func:`dkf_filter_trace` of the first ``max_episodes`` of ``episodes`` (default: all
     episodes, in order) of a dataset ``ds``, each filtered from its first step, with the
     episode's own previous actions as control input (-1 at its first step)."""
-    if isinstance(max_episodes, bool) or not isinstance(max_episodes, int) or max_episodes < 1:
-        raise ValueError(f"max_episodes: expected a positive int, got {max_episodes!r}")
+    max_episodes = check_positive_int("max_episodes", max_episodes)
     eps = list(range(ds.n_episodes)) if episodes is None else [int(e) for e in episodes]
     starts, lengths = ds.episode_starts, ds.episode_lengths
     traces = []

@@ -37,6 +37,7 @@ import torch
 import torch.nn.functional as nnf
 from scipy.stats import chi2
 
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
 from kalmanbc.data import Dataset, WindowDataset
 from kalmanbc.filters import torchkf
@@ -158,9 +159,7 @@ def _check_scores(name: str, scores: np.ndarray) -> np.ndarray:
 
 
 def _check_window(window: int) -> int:
-    if not isinstance(window, (int, np.integer)) or isinstance(window, bool) or window < 1:
-        raise ValueError(f"window: expected a positive int, got {window!r}")
-    return int(window)
+    return check_positive_int("window", window)
 
 
 def running_mean(scores: np.ndarray, window: int) -> np.ndarray:

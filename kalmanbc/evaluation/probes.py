@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc.core.checks import check_nonnegative_int, check_number
 from kalmanbc.core.metrics import _to_numpy
 
 DEFAULT_RIDGE = 1e-6
@@ -107,10 +108,8 @@ def fit_linear_probe(
     names = [str(v) for v in names]
     if len(names) != s.shape[1]:
         raise ValueError(f"names: expected {s.shape[1]} names (one per component), got {names}")
-    if isinstance(ridge, bool) or not isinstance(ridge, (int, float)) or not ridge > 0:
-        raise ValueError(f"ridge: expected a number > 0, got {ridge!r}")
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise ValueError(f"seed: expected an int >= 0, got {seed!r}")
+    ridge = check_number("ridge", ridge)
+    seed = check_nonnegative_int("seed", seed)
     uniq = np.unique(ep)
     if len(uniq) < 2:
         raise ValueError(

@@ -47,7 +47,7 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor, nn
 
-from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.checks import check_nonnegative_int, check_number, check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
 from kalmanbc.dynamics import CovarianceODE, ODEConfig, normalised_innovation
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params
@@ -151,17 +151,14 @@ class DKFPolicy(Policy):
             raise ValueError(
                 f"head_inputs: expected distinct names from {HEAD_INPUTS}, got {head_inputs!r}"
             )
-        if not isinstance(head_hidden, int) or isinstance(head_hidden, bool) or head_hidden < 0:
-            raise ValueError(f"head_hidden: expected an int >= 0, got {head_hidden!r}")
-        if not isinstance(f_init_scale, (int, float)) or f_init_scale < 0:
-            raise ValueError(f"f_init_scale: expected a number >= 0, got {f_init_scale!r}")
+        check_nonnegative_int("head_hidden", head_hidden)
+        check_number("f_init_scale", f_init_scale, strict=False)
         unknown = sorted(set(ode_settings) - set(_ODE_FIELD))
         if unknown:
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
         ode_cfg = ODEConfig.from_kwargs(**{_ODE_FIELD[k]: v for k, v in ode_settings.items()})
         min_eigenvalue = ode_cfg.min_eigenvalue
-        if not isinstance(nll_weight, (int, float)) or not 0 <= nll_weight < float("inf"):
-            raise ValueError(f"nll_weight: expected a finite number >= 0, got {nll_weight!r}")
+        check_number("nll_weight", nll_weight, strict=False)
         if nll_weight > 0 and ode_cfg.mode != "autonomous":
             raise ValueError(f"nll_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         super().__init__(

@@ -38,6 +38,7 @@ import torch
 from torch import Tensor, nn
 
 from kalmanbc._io import atomic_write_json
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, params_from_covariance
 from kalmanbc.filters import torchkf
 
@@ -398,8 +399,7 @@ def fit_lgssm(
     if method not in ("lbfgs", "adam"):
         raise ValueError(f"method: expected 'lbfgs' or 'adam', got {method!r}")
     for name, v in (("state_dim", state_dim), ("restarts", restarts), ("iterations", iterations)):
-        if not isinstance(v, int) or isinstance(v, bool) or v < 1:
-            raise ValueError(f"{name}: expected a positive int, got {v!r}")
+        check_positive_int(name, v)
     if not lr > 0:
         raise ValueError(f"lr: expected > 0, got {lr!r}")
     z, u, mask = _check_sequences(zs, us)
