@@ -56,6 +56,13 @@ def test_validate_json_and_exit_codes(capsys, monkeypatch):
     assert "FAIL" in capsys.readouterr().out
 
 
+def test_validate_off_a_terminal_prints_plain_progress_lines(capsys):
+    # stderr is captured here, so not a terminal: plain lines, never a redrawn tqdm bar
+    assert cli.main(["validate", "--json", "--cases", "4", "--max-length", "10"]) == 0
+    err = capsys.readouterr().err
+    assert "validate" in err and "4/4" in err and "\r" not in err
+
+
 def test_bad_arguments_exit_2_with_a_message(capsys):
     assert cli.main(["validate", "--cases", "2", "--quiet"]) == 2
     assert "n_cases: expected at least 4" in capsys.readouterr().err

@@ -71,6 +71,18 @@ def add_quiet_arg(p: argparse.ArgumentParser) -> None:
     )
 
 
+def add_json_arg(p: argparse.ArgumentParser, what: str = "the result") -> None:
+    """``--json``: print ``what`` as one JSON object instead of the text summary."""
+    p.add_argument("--json", action="store_true", help=f"print {what} as JSON")
+
+
+def add_n_envs_arg(p: argparse.ArgumentParser, default: int) -> None:
+    """``--n-envs``: how many environments a rollout steps at once (one vectorised batch)."""
+    p.add_argument(
+        "--n-envs", type=int, default=default, help=f"environments stepped at once ({default})"
+    )
+
+
 def add_wrapper_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("observation and physics wrappers (recorded in the metadata)")
     g.add_argument(

@@ -10,6 +10,8 @@ from pathlib import Path
 from kalmanbc.cli._common import (
     ENV_HELP,
     add_import_arg,
+    add_json_arg,
+    add_n_envs_arg,
     add_quiet_arg,
     add_wrapper_args,
     print_json,
@@ -93,7 +95,7 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
         help=f"output folder (default {USER_EXPERTS_DIR}/ in the current directory; the "
         "experts shipped in the package are never overwritten unless this names their folder)",
     )
-    t.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_json_arg(t)
     add_import_arg(t)
     t.set_defaults(func=_run_expert_train)
     e = esub.add_parser(
@@ -107,9 +109,9 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
     e.add_argument("--seed", type=int, default=10_000, help="default 10000")
     e.add_argument("--epsilon", type=float, default=0.0, help="random-action probability")
     e.add_argument("--expert", help=EXPERT_HELP)
-    e.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
+    add_n_envs_arg(e, 16)
     add_wrapper_args(e)
-    e.add_argument("--json", action="store_true", help="print one JSON object")
+    add_json_arg(e)
     add_import_arg(e)
     add_quiet_arg(e)
     e.set_defaults(func=_run_expert_eval)
@@ -309,9 +311,9 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
         help="epsilon-greedy expert: random action with this probability (default 0)",
     )
     p.add_argument("--expert", help=EXPERT_HELP)
-    p.add_argument("--n-envs", type=int, default=16, help="environments run at once (16)")
+    add_n_envs_arg(p, 16)
     add_wrapper_args(p)
-    p.add_argument("--json", action="store_true", help="print the summary as JSON")
+    add_json_arg(p, "the summary")
     add_import_arg(p)
     add_quiet_arg(p)
     p.set_defaults(func=_run_collect)
@@ -398,7 +400,7 @@ def add_dataset(sub: argparse._SubParsersAction) -> None:
         "the metadata of a dataset file.",
     )
     i.add_argument("file", help="dataset .npz")
-    i.add_argument("--json", action="store_true", help="print one JSON object")
+    add_json_arg(i, "the summary")
     i.set_defaults(func=_run_dataset_info)
     x = dsub.add_parser(
         "export-minari",

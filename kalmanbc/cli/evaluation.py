@@ -11,6 +11,8 @@ from kalmanbc.cli._common import (
     add_backend_args,
     add_dataclass_options,
     add_import_arg,
+    add_json_arg,
+    add_n_envs_arg,
     add_quiet_arg,
     dataclass_values,
     name_list,
@@ -29,8 +31,8 @@ def add_validate(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--cases", type=int, default=500, help="number of random systems (default 500)")
     p.add_argument("--max-length", type=int, default=1000, help="longest sequence (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random systems")
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of a table")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_json_arg(p, "the maxima")
+    add_quiet_arg(p)
     p.set_defaults(func=_run_validate)
 
 
@@ -81,7 +83,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="window: the last L observations through forward(), left-padded as in training; "
         "stream: the recurrent state carried with step() (default: as the policy was trained)",
     )
-    p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
+    add_n_envs_arg(p, 100)
     p.add_argument(
         "--plot", metavar="PNG", help="write the reliability diagram (one panel per calibrator)"
     )
@@ -94,7 +96,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="DKF: write its learned Q(t), R(t) and predictive variance against the squared "
         "innovations on the first test episodes",
     )
-    p.add_argument("--json", action="store_true", help="print the full report as JSON")
+    add_json_arg(p, "the full report")
     _add_shift_args(p)
     add_import_arg(p)
     add_quiet_arg(p)
@@ -232,8 +234,8 @@ def add_shift(sub: argparse._SubParsersAction) -> None:
     from kalmanbc.policies.deployment import MODES
 
     p.add_argument("--mode", choices=MODES, default=MODES[0], help="as in evaluate (window)")
-    p.add_argument("--n-envs", type=int, default=100, help="parallel environments (100)")
-    p.add_argument("--json", action="store_true", help="print shift.json's content")
+    add_n_envs_arg(p, 100)
+    add_json_arg(p, "shift.json's content")
     add_import_arg(p)
     add_quiet_arg(p)
     p.set_defaults(func=_run_shift)
@@ -353,7 +355,7 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
             for n in SCALE_OPTIONS
         },
     )
-    p.add_argument("--json", action="store_true", help="print results.json's content")
+    add_json_arg(p, "results.json's content")
     add_quiet_arg(p)
     p.set_defaults(func=_run_reproduce)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from kalmanbc.cli._common import print_json
+from kalmanbc.cli._common import add_json_arg, add_quiet_arg, print_json
 
 
 def add_monitor(sub: argparse._SubParsersAction) -> None:
@@ -36,8 +36,8 @@ def add_monitor(sub: argparse._SubParsersAction) -> None:
     f.add_argument("--restarts", type=int, default=1, help="seeded starts, best kept (1)")
     f.add_argument("--seed", type=int, default=0, help="seed of the start (0)")
     f.add_argument("--no-control", action="store_true", help="no action input (B = 0)")
-    f.add_argument("--quiet", action="store_true", help="no progress lines")
-    f.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_quiet_arg(f)
+    add_json_arg(f)
     f.set_defaults(func=_run_fit)
     r = msub.add_parser(
         "run",
@@ -55,7 +55,7 @@ def add_monitor(sub: argparse._SubParsersAction) -> None:
     r.add_argument("--nominal", help="dataset of nominal episodes to calibrate the threshold on")
     r.add_argument("--alpha", type=float, default=0.01, help="false-alarm rate per episode (0.01)")
     r.add_argument("--window", type=int, default=10, help="steps in the window (10)")
-    r.add_argument("--json", action="store_true", help="print one JSON object (per episode too)")
+    add_json_arg(r, "the result (per episode too)")
     r.set_defaults(func=_run_monitor)
 
 

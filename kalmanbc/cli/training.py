@@ -9,6 +9,7 @@ import sys
 from kalmanbc.cli._common import (
     add_backend_args,
     add_dataclass_options,
+    add_json_arg,
     add_quiet_arg,
     dataclass_values,
     policy_arg,
@@ -57,7 +58,7 @@ def _add_training_args(p: argparse.ArgumentParser, defaults: dict[str, object] |
         "e.g. ode_depth=3 (see kalmanbc.policies)",
     )
     add_quiet_arg(p)
-    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    add_json_arg(p)
 
 
 def _train_config(args: argparse.Namespace, **overrides: object) -> object:

@@ -34,6 +34,7 @@ from typing import Any
 import numpy as np
 import torch
 
+from kalmanbc.core.progress import progress_bar
 from kalmanbc.filters import reference, torchkf
 
 TOL_FILTERPY_WELL = 1e-9
@@ -457,8 +458,6 @@ def run_validation(
     dkf_cases: int = 20,
 ) -> dict[str, Any]:
     """Run every comparison; return one JSON-ready dict (``passed`` is the overall verdict)."""
-    from tqdm import tqdm
-
     if n_cases < 4:
         raise ValueError(f"n_cases: expected at least 4 (3 filterpy scenarios + 1), got {n_cases}")
     if max_length < 2:
@@ -505,7 +504,9 @@ def run_validation(
     tags: dict[str, int] = {}
     worst_cond = 0.0
     skipped_smoother = 0
-    for s in tqdm(systems, desc="validate", disable=not progress, unit="system"):
+    # a bar on a terminal, plain periodic lines elsewhere (kalmanbc.core.progress)
+    bar = progress_bar(len(systems), "validate", unit="system", enabled=progress)
+    for s in systems:
         for tag in s.tags:
             tags[tag] = tags.get(tag, 0) + 1
         ours = _run_ours(s)
@@ -551,6 +552,8 @@ def run_validation(
                 rows["torch64_partial_vs_reference"].add(
                     sp.name, {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
                 )
+        bar.update(1)
+    bar.close()
     comparisons = {name: c.report() for name, c in rows.items()}
     comparisons["gradcheck"] = gradcheck_filter(gradcheck_cases, seed)
     if dkf_cases > 0:
