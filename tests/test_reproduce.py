@@ -15,6 +15,7 @@ from kalmanbc.core.metrics import calibration_bins
 from kalmanbc.evaluation.reproduce import MODELS, QUICK, SETTINGS, load_setting, scale_from
 from kalmanbc.evaluation.reproduce.aggregation import check_targets, mean_se, pool_bins
 from kalmanbc.evaluation.reproduce.report import render_markdown
+from kalmanbc.evaluation.reproduce.settings import HARD_SETTING
 from kalmanbc.policies import make_policy
 
 TINY = [
@@ -240,3 +241,50 @@ def test_packaged_configs_build_their_policies(setting: str) -> None:
     assert set(cfg["seeds"]) == {"train", "test", "online"}
     assert len({cfg["seeds"]["train"], cfg["seeds"]["test"], cfg["seeds"]["online"]}) == 3
     assert os.path.basename(cfg["name"]) == setting
+
+
+def test_targets_of_the_calibrators_the_probe_and_the_harder_level() -> None:
+    res = _fake_results(
+        {
+            ("cartpole-v1-masked", "dkf"): 500.0,
+            (HARD_SETTING, "dkf"): 260.0,
+            (HARD_SETTING, "lstm"): 240.0,
+        },
+        0.05,  # the global temperature's ECE: above 0.02
+    )
+    res["settings"][HARD_SETTING]["title"] = "harder level"
+
+    def cal(nll: float) -> dict:
+        return {"nll": {"mean": nll}}
+
+    dkf = res["settings"]["cartpole-v1-masked"]["models"]["dkf"]
+    dkf["offline"]["confidence"] = {
+        "chosen_ece": {"mean": 0.004},
+        "calibrators": {
+            "temperature": cal(0.33),
+            "uncertainty:logdet_P": cal(0.34),
+            "uncertainty:trace_P": cal(0.329),
+        },
+        "probe_r2": {"s1": {"mean": 0.95}, "s3": {"mean": 0.89}},
+    }
+    hard = res["settings"][HARD_SETTING]["models"]
+    hard["dkf"]["online"]["window"]["per_episode"]["se"] = 6.0
+    hard["lstm"]["online"]["window"]["per_episode"]["se"] = 8.0
+    t = {x["target"]: x for x in check_targets(res)}
+    # the chosen calibrator's ECE where there is a confidence report, the temperature's elsewhere
+    assert t["cartpole-v1-masked DKF ECE after its calibrator < 0.02"]["met"] is True
+    assert t[f"{HARD_SETTING} DKF ECE after temperature scaling < 0.02"]["met"] is False
+    # the better of the two filter-based calibrators against the global temperature
+    filt = t["cartpole-v1-masked DKF filter-based calibrator NLL <= the global temperature's"]
+    assert filt["value"] == 0.329 and filt["met"] is True
+    # 260 against 240 + 2 sqrt(6² + 8²) = 260: not above
+    above = t["harder level: DKF above the LSTM by more than 2 SE of the difference"]
+    assert above["bound"] == pytest.approx(260.0) and above["met"] is False
+    assert t["masked CartPole-v1 DKF probe R² of the cart velocity (s1) >= 0.9"]["met"] is True
+    assert (
+        t["masked CartPole-v1 DKF probe R² of the pole angular velocity (s3) >= 0.9"]["met"]
+        is False
+    )
+    hard["dkf"]["online"]["window"]["per_episode"]["mean"] = 260.5
+    t = {x["target"]: x for x in check_targets(res)}
+    assert t["harder level: DKF above the LSTM by more than 2 SE of the difference"]["met"] is True

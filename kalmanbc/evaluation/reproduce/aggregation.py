@@ -22,7 +22,13 @@ from kalmanbc import __version__
 from kalmanbc.core.rollout import mean_se
 from kalmanbc.data import load_dataset
 from kalmanbc.evaluation.confidence import summarise_confidence
-from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, MODELS, Scale, run_paths
+from kalmanbc.evaluation.reproduce.settings import (
+    HARD_SETTING,
+    MODEL_NAMES,
+    MODELS,
+    Scale,
+    run_paths,
+)
 
 
 def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -231,12 +237,29 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     )
     for s, sres in results["settings"].items():
         for m, mres in sres["models"].items():
-            e = mres["offline"]["scaled"]["ece"]["mean"]
+            # The chosen calibrator's test ECE; the global temperature's where an evaluation
+            # reports no calibrators.
+            conf = mres["offline"].get("confidence")
+            if conf:
+                e, how = conf["chosen_ece"]["mean"], "its calibrator"
+            else:
+                e, how = mres["offline"]["scaled"]["ece"]["mean"], "temperature scaling"
             add(
-                f"{s} {MODEL_NAMES[m]} ECE after temperature scaling < 0.02",
+                f"{s} {MODEL_NAMES[m]} ECE after {how} < 0.02",
                 e,
                 0.02,
                 None if e is None else e < 0.02,
+            )
+        conf = ((sres["models"].get("dkf") or {}).get("offline") or {}).get("confidence")
+        cals = (conf or {}).get("calibrators") or {}
+        filt = [c["nll"]["mean"] for n, c in cals.items() if n.startswith("uncertainty:")]
+        if "temperature" in cals and filt:
+            best, temp = min(filt), cals["temperature"]["nll"]["mean"]
+            add(
+                f"{s} DKF filter-based calibrator NLL <= the global temperature's",
+                best,
+                temp,
+                best <= temp,
             )
     v = _per_episode(results, "cartpole-v1-masked", "dkf")
     add("masked CartPole-v1 DKF >= 400 per episode", v, 400.0, None if v is None else v >= 400)
@@ -258,6 +281,29 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
                 dkf["mean"],
                 bound,
                 dkf["mean"] >= bound,
+            )
+    dkf, lstm = _online(results, HARD_SETTING, "dkf"), _online(results, HARD_SETTING, "lstm")
+    if dkf is not None and lstm is not None and None not in (dkf["mean"], lstm["mean"]):
+        # two standard errors of the difference of two independent means
+        bound = lstm["mean"] + 2.0 * float(np.hypot(dkf["se"] or 0.0, lstm["se"] or 0.0))
+        title = results["settings"][HARD_SETTING].get("title", HARD_SETTING)
+        add(
+            f"{title}: DKF above the LSTM by more than 2 SE of the difference",
+            dkf["mean"],
+            bound,
+            dkf["mean"] > bound,
+        )
+    probe = (
+        ((results["settings"].get("cartpole-v1-masked") or {}).get("models") or {}).get("dkf") or {}
+    ).get("offline", {}).get("confidence") or {}
+    for comp, name in (("s1", "cart velocity"), ("s3", "pole angular velocity")):
+        r2 = ((probe.get("probe_r2") or {}).get(comp) or {}).get("mean")
+        if r2 is not None:
+            add(
+                f"masked CartPole-v1 DKF probe R² of the {name} ({comp}) >= 0.9",
+                r2,
+                0.9,
+                r2 >= 0.9,
             )
     dkf, ff = _online(results, "acrobot-v1", "dkf"), _online(results, "acrobot-v1", "ff")
     if dkf is not None and ff is not None and None not in (dkf["mean"], ff["mean"]):

@@ -16,7 +16,16 @@ from typing import Any
 from kalmanbc.core.checks import check_optional_positive_int, check_positive_int
 from kalmanbc.core.registry import DISPLAY_NAMES, POLICY_NAMES
 
-SETTINGS = ("cartpole-v0", "acrobot-v1", "cartpole-v1-masked", "cartpole-v1-masked-noise")
+SETTINGS = (
+    "cartpole-v0",
+    "acrobot-v1",
+    "cartpole-v1-masked",
+    "cartpole-v1-masked-noise",
+    "cartpole-v1-masked-noise-0.01",
+)
+#: The harder masked level: observation noise std 0.01, where the 500-step cap binds for no model
+#: (kalmanbc/configs/cartpole-v1-masked-noise-0.01.json says how it was chosen).
+HARD_SETTING = "cartpole-v1-masked-noise-0.01"
 MODELS = POLICY_NAMES
 MODEL_NAMES = DISPLAY_NAMES
 STAGES = ("collect", "train", "evaluate", "report")
