@@ -244,8 +244,10 @@ def add_shift(sub: argparse._SubParsersAction) -> None:
 def _run_shift(args: argparse.Namespace) -> int:
     from pathlib import Path
 
+    from kalmanbc._io import check_writable
     from kalmanbc.evaluation.shift import parse_axis, shift_sweep, write_shift_report
 
+    check_writable(args.out, "--out", directory=True)  # before the sweep, not after it
     axes = [parse_axis(text) for text in args.vary]
     targets: dict[str, str] = {}
     for text in args.targets:

@@ -11,12 +11,14 @@ reset seed in the episode's ``seed``, so an import gives back the same arrays.
 from __future__ import annotations
 
 import json
+import os
 import warnings
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default
+from kalmanbc._io import _json_default, check_writable
 from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_env
@@ -42,6 +44,9 @@ def export_minari(
     minari = _require_minari()
     from minari.data_collector import EpisodeBuffer
 
+    # Before any work: Minari writes under its datasets folder (and creates it).
+    root = os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets"
+    check_writable(root, "the Minari datasets folder (MINARI_DATASETS_PATH)", directory=True)
     env_id = ds.metadata.get("env_id")
     if not isinstance(env_id, str):
         raise ValueError("ds.metadata must name the 'env_id' the dataset was collected in")

@@ -45,7 +45,14 @@ def test_a_malformed_run_config_is_one_line_naming_it(
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
 
 
-def test_bad_destinations_fail_before_any_work(cartpole, tmp_path, run_cli, fault) -> None:
+def _no_work(*args: object, **kwargs: object) -> None:
+    raise AssertionError("the work started before the destination was checked")
+
+
+def test_bad_destinations_fail_before_any_work(
+    cartpole, tmp_path, run_cli, fault, monkeypatch
+) -> None:
+    monkeypatch.setattr("kalmanbc.evaluation.shift.shift_sweep", _no_work)
     folder = tmp_path / "folder"
     folder.mkdir()
     (folder / "notes.txt").write_text("mine")
@@ -69,11 +76,29 @@ def test_bad_destinations_fail_before_any_work(cartpole, tmp_path, run_cli, faul
         ),
         "evaluate --plot a directory": ([*evaluate, "--plot", folder], folder, "is a directory"),
         "reproduce --out a file": (["reproduce", "--out", a_file, "--quiet"], a_file, "is a file"),
+        "shift --out a file": (
+            ["shift", cartpole["run"], "--vary", "noise=0", "--out", a_file, "--quiet"],
+            a_file,
+            "is a file",
+        ),
     }
     for name, (args, named, says) in cases.items():
         with fault("destination", name):
             assert_one_line_error(run_cli(*args), named, says)
     assert [p.name for p in folder.iterdir()] == ["notes.txt"]
+    assert a_file.read_text() == "mine"
+
+
+def test_export_minari_into_an_unwritable_folder_fails_before_any_work(
+    cartpole, tmp_path, run_cli, fault, monkeypatch
+) -> None:
+    a_file = tmp_path / "a_file.txt"
+    a_file.write_text("mine")
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(a_file))
+    monkeypatch.setattr("kalmanbc.data.minari_io.make_env", _no_work)
+    with fault("destination", "dataset export-minari with MINARI_DATASETS_PATH a file"):
+        o = run_cli("dataset", "export-minari", cartpole["train"], "--dataset-id", "kb/x-v0")
+        assert_one_line_error(o, a_file, "expected a directory")
     assert a_file.read_text() == "mine"
 
 
