@@ -288,3 +288,14 @@ def test_targets_of_the_calibrators_the_probe_and_the_harder_level() -> None:
     hard["dkf"]["online"]["window"]["per_episode"]["mean"] = 260.5
     t = {x["target"]: x for x in check_targets(res)}
     assert t["harder level: DKF above the LSTM by more than 2 SE of the difference"]["met"] is True
+
+
+def test_the_primary_mode_is_the_configured_deployment_not_the_first_key() -> None:
+    from kalmanbc.evaluation.reproduce.aggregation import _primary_mode
+
+    # eval.json is written with sorted keys: "stream" comes before "window"
+    ev = {"offline": {"mode": "window"}, "online": {"stream": {}, "window": {}}}
+    assert _primary_mode(ev) == "window"
+    ev["offline"]["mode"] = "stream"
+    assert _primary_mode(ev) == "stream"
+    assert _primary_mode({"offline": {}, "online": {"window": {}}}) == "window"

@@ -97,7 +97,9 @@ def _summarise_model(out: Path, setting: str, model: str, scale: Scale) -> dict[
         "train": {k: v for k, v in trained["train"].items() if k != "seed"},
         "offline": offline,
         "online": online,
-        "primary_mode": next(iter(evals[0]["online"])),
+        # the configured deployment (the first of the setting's online modes), in which the
+        # offline figures were computed too; eval.json's keys are sorted, so not its first key
+        "primary_mode": _primary_mode(evals[0]),
         "training": {
             "best_epoch": mean_se([f["best_epoch"] for f in fits]),
             "epochs_run": mean_se([f["epochs_run"] for f in fits]),
@@ -107,6 +109,11 @@ def _summarise_model(out: Path, setting: str, model: str, scale: Scale) -> dict[
         },
         "eval_wall_s": mean_se([e["seconds"] for e in evals]),
     }
+
+
+def _primary_mode(ev: Mapping[str, Any]) -> str:
+    mode = ev["offline"].get("mode")
+    return mode if mode in ev["online"] else next(iter(ev["online"]))
 
 
 def _histogram(returns: np.ndarray, bins: int = 40) -> dict[str, list[float]]:
