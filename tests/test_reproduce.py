@@ -265,7 +265,7 @@ def test_targets_of_the_calibrators_the_probe_and_the_harder_level() -> None:
             "uncertainty:logdet_P": cal(0.34),
             "uncertainty:trace_P": cal(0.329),
         },
-        "probe_r2": {"s1": {"mean": 0.95}, "s3": {"mean": 0.89}},
+        "probe_r2": {"cart velocity": {"mean": 0.95}, "s3": {"mean": 0.89}},
     }
     hard = res["settings"][HARD_SETTING]["models"]
     hard["dkf"]["online"]["window"]["per_episode"]["se"] = 6.0

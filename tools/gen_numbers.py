@@ -38,7 +38,14 @@ from pathlib import Path
 from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
-DOCUMENTS = ("README.md", "docs/policies.md", "docs/metrics.md", "docs/data.md", "docs/training.md")
+DOCUMENTS = (
+    "README.md",
+    "docs/policies.md",
+    "docs/metrics.md",
+    "docs/data.md",
+    "docs/training.md",
+    "validation/reproduce/README.md",
+)
 REGION = re.compile(
     r"(?P<open><!-- numbers (?P<source>\S+)\n(?P<template>.*?)\n-->\n)"
     r"(?P<body>.*?)"
@@ -83,13 +90,21 @@ class _MeanSE:
 class _Formatter(string.Formatter):
     def get_field(self, field_name: str, args: Any, kwargs: Any) -> tuple[Any, str]:
         value: Any = kwargs["data"]
-        for key in field_name.split("."):
+        parts = field_name.split(".")
+        i = 0
+        while i < len(parts):
             if isinstance(value, list):
-                value = value[int(key)]
-            elif key in value:
-                value = value[key]
+                value, i = value[int(parts[i])], i + 1
+                continue
+            # The longest run of parts that is a key: a key may hold dots
+            # ("cartpole-v1-masked-noise-0.01").
+            for j in range(len(parts), i, -1):
+                key = ".".join(parts[i:j])
+                if key in value:
+                    value, i = value[key], j
+                    break
             else:
-                raise KeyError(f"{field_name}: no key {key!r}")
+                raise KeyError(f"{field_name}: no key {parts[i]!r}")
         return value, field_name
 
     def convert_field(self, value: Any, conversion: str | None) -> Any:

@@ -304,7 +304,9 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
         ((results["settings"].get("cartpole-v1-masked") or {}).get("models") or {}).get("dkf") or {}
     ).get("offline", {}).get("confidence") or {}
     for comp, name in (("s1", "cart velocity"), ("s3", "pole angular velocity")):
-        r2 = ((probe.get("probe_r2") or {}).get(comp) or {}).get("mean")
+        # the probe names CartPole's state components; unnamed ones are s0, s1, ...
+        r2s = probe.get("probe_r2") or {}
+        r2 = (r2s.get(name) or r2s.get(comp) or {}).get("mean")
         if r2 is not None:
             add(
                 f"masked CartPole-v1 DKF probe R² of the {name} ({comp}) >= 0.9",

@@ -1,0 +1,25 @@
+"""tools/gen_numbers.py: the fields of a generated region."""
+
+from __future__ import annotations
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+_spec = importlib.util.spec_from_file_location(
+    "gen_numbers", Path(__file__).resolve().parents[1] / "tools" / "gen_numbers.py"
+)
+gen_numbers = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(gen_numbers)
+
+
+def test_fields_follow_dotted_paths_whose_keys_may_hold_dots() -> None:
+    data = {
+        "settings": {"noise-0.01": {"ret": {"mean": 280.94, "se": 22.4}}, "noise": {"x": 1}},
+        "rows": [{"v": 0.5}],
+    }
+    assert gen_numbers.render("{settings.noise-0.01.ret!m:.1f}", data) == "280.9 ± 22.4"
+    assert gen_numbers.render("{settings.noise.x} {rows.0.v!2}", data) == "1 0.50"
+    with pytest.raises(KeyError, match="no key 'missing'"):
+        gen_numbers.render("{settings.missing.x}", data)
