@@ -213,6 +213,15 @@ def _online(results: Mapping[str, Any], setting: str, model: str) -> dict[str, A
     return dict(m["online"][m["primary_mode"]]["per_episode"])
 
 
+def _confidence(results: Mapping[str, Any], setting: str, model: str) -> Mapping[str, Any]:
+    """The calibrators, chosen calibrator and probe summary of a model ({} where absent)."""
+    try:
+        m = results["settings"][setting]["models"][model]
+    except KeyError:
+        return {}
+    return m["offline"].get("confidence") or {}
+
+
 def _per_episode(results: Mapping[str, Any], setting: str, model: str) -> float | None:
     on = _online(results, setting, model)
     return None if on is None else on["mean"]
@@ -257,8 +266,7 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
                 0.02,
                 None if e is None else e < 0.02,
             )
-        conf = ((sres["models"].get("dkf") or {}).get("offline") or {}).get("confidence")
-        cals = (conf or {}).get("calibrators") or {}
+        cals = _confidence(results, s, "dkf").get("calibrators") or {}
         filt = [c["nll"]["mean"] for n, c in cals.items() if n.startswith("uncertainty:")]
         if "temperature" in cals and filt:
             best, temp = min(filt), cals["temperature"]["nll"]["mean"]
@@ -300,12 +308,9 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
             bound,
             dkf["mean"] > bound,
         )
-    probe = (
-        ((results["settings"].get("cartpole-v1-masked") or {}).get("models") or {}).get("dkf") or {}
-    ).get("offline", {}).get("confidence") or {}
+    r2s = _confidence(results, "cartpole-v1-masked", "dkf").get("probe_r2") or {}
     for comp, name in (("s1", "cart velocity"), ("s3", "pole angular velocity")):
         # the probe names CartPole's state components; unnamed ones are s0, s1, ...
-        r2s = probe.get("probe_r2") or {}
         r2 = (r2s.get(name) or r2s.get(comp) or {}).get("mean")
         if r2 is not None:
             add(
