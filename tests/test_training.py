@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import signal
@@ -264,6 +265,8 @@ def test_resume_with_other_config_is_refused(reference_run) -> None:
         ({"patience": 0}, "patience"),
         ({"grad_clip": -1.0}, "grad_clip"),
         ({"seed": -1}, "seed"),
+        ({"ema": 1.0}, "ema must be"),
+        ({"ema": True}, "ema must be"),
     ],
 )
 def test_bad_config(kwargs, match) -> None:
@@ -323,6 +326,70 @@ def test_resume_after_crash_mid_epoch_gives_the_same_weights(reference_run, tmp_
         progress=False,
     )
     assert _strip_wall(again.history) == _strip_wall(result.history)
+
+
+# --------------------------------------------------------------------------- weight average
+EMA_CFG = dataclasses.replace(CFG, ema=0.9)
+
+
+def test_weight_average_is_the_stated_recursion_and_what_is_validated(tmp_path) -> None:
+    from kalmanbc.training.fit import _WeightAverage
+
+    # The recursion by hand on a module whose weights we set.
+    module = nn.Linear(2, 1)
+    avg = _WeightAverage(module, 0.9, None)
+    expected = module.weight.detach().clone()
+    for t in range(1, 30):
+        with torch.no_grad():
+            module.weight.add_(1.0)
+        avg.update()
+        d = min(0.9, (1 + t) / (10 + t))
+        expected = d * expected + (1 - d) * module.weight.detach()
+        torch.testing.assert_close(avg.avg["weight"], expected)
+    with avg.swapped():
+        torch.testing.assert_close(module.weight.detach(), expected)
+    assert not torch.allclose(module.weight.detach(), expected)  # raw weights back after
+
+    # In fit: best.pt / last.pt hold the average, not the raw iterate, and validation scored it.
+    run = tmp_path / "run"
+    result = fit(
+        _policy(), make_windows(N_TRAIN, 1), make_windows(80, 2), EMA_CFG, run, progress=False
+    )
+    state = load_checkpoint(run)
+    raw, averaged = state["model"], state["ema"]["avg"]
+    assert any(not torch.equal(raw[k], averaged[k]) for k in raw)
+    _same_state(TinyPolicy.load(run / "last.pt").state_dict(), averaged)
+    best = _policy()
+    best.load_state_dict(state["best"]["model"])
+    best.eval()
+    val = make_windows(80, 2)
+    acc = float((best(val.tensors[0], val.tensors[1]).argmax(1) == val.tensors[2]).float().mean())
+    assert acc == pytest.approx(result.best["val_accuracy"])
+
+
+def test_resume_with_a_weight_average_gives_the_same_weights(tmp_path) -> None:
+    ref = tmp_path / "ref"
+    fit(_policy(), make_windows(N_TRAIN, 1), make_windows(80, 2), EMA_CFG, ref, progress=False)
+    run = tmp_path / "run"
+    crashing = CrashAfter(make_windows(N_TRAIN, 1), N_TRAIN + 10 * 16 + 5)
+    with pytest.raises(CrashAfter.Crash):
+        fit(_policy(), crashing, make_windows(80, 2), EMA_CFG, run, progress=False)
+    fit(
+        _policy(seed=99),
+        make_windows(N_TRAIN, 1),
+        make_windows(80, 2),
+        EMA_CFG,
+        run,
+        resume=True,
+        progress=False,
+    )
+    a, b = load_checkpoint(run), load_checkpoint(ref)
+    _same_state(a["model"], b["model"])
+    _same_state(a["ema"]["avg"], b["ema"]["avg"])
+    assert a["ema"]["updates"] == b["ema"]["updates"]
+    _same_state(
+        TinyPolicy.load(run / "best.pt").state_dict(), TinyPolicy.load(ref / "best.pt").state_dict()
+    )
 
 
 class PrevActionPolicy(TinyPolicy):

@@ -29,6 +29,7 @@ TRAIN_OPTIONS = (
     "checkpoint_every",
     "unit",
     "tbptt",
+    "ema",
 )
 
 

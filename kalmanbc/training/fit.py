@@ -7,8 +7,10 @@ The loop, in the order it runs (CleanRL style: one readable function, :func:`fit
         for batch b in order:                    # skipped up to the saved position on resume
             loss = CE(policy(obs, mask), action) = -(1/B) Σ_i log softmax(z_i)_{a_i}
             g = ∇loss, clipped to ‖g‖₂ ≤ grad_clip;  Adam step
+            with cfg.ema = d:  θ̄ ← d_t θ̄ + (1 - d_t) θ,  d_t = min(d, (1 + t) / (10 + t))
             every checkpoint_every batches: checkpoint.pt   (mid-epoch position)
         validation metrics (accuracy, NLL, ECE, Brier, AUROC: evaluation.metrics.offline_report)
+                                                 # of the averaged weights θ̄ when cfg.ema is set
         better by cfg.select ?  ->  best.pt
         metrics.jsonl, checkpoint.pt (start of epoch e + 1)
         no improvement for cfg.patience epochs ?  ->  stop
@@ -24,7 +26,7 @@ The run directory (every file written atomically through :mod:`kalmanbc._io`):
                      optimizer state, the torch / numpy / Python RNG states, the running sums of
                      the epoch, the best model so far, the history
 ``best.pt``          the policy (``policy.save``) at the best validation epoch
-``last.pt``          the policy at the end of training
+``last.pt``          the policy at the end of training (the averaged weights with ``ema``)
 ``result.json``      summary: best epoch and its metrics, epochs run, early stop, wall time
 ===================  ========================================================================
 
@@ -38,6 +40,7 @@ tensor for tensor, as an uninterrupted one (``tests/test_training.py`` proves it
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
@@ -105,6 +108,12 @@ class TrainConfig:
     ``tbptt``: with episodes, the chunk length of truncated backpropagation through time (one
     optimizer step per chunk, the recurrent state carried, detached, into the next chunk);
     ``None``: one step per batch through whole episodes.
+    ``ema``: the decay d of an exponential moving average of the weights (Polyak averaging),
+    updated after every optimizer step with the usual warm-up d_t = min(d, (1 + t) / (10 + t));
+    validation, the best checkpoint and ``last.pt`` then use the averaged weights, while Adam
+    keeps stepping the raw ones. ``None``: off. Averaging removes most of the iterate noise of a
+    high learning rate, which is what makes the online return differ between seeds of the same
+    validation accuracy.
     """
 
     # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
@@ -140,6 +149,14 @@ class TrainConfig:
     tbptt: int | None = field(
         default=None, metadata={"help": "with --unit episode: backpropagation chunk in steps"}
     )
+    ema: float | None = field(
+        default=None,
+        metadata={
+            "help": "decay of a moving average of the weights, used for validation and the "
+            "saved models, 0 = off",
+            "cli_none": 0,
+        },
+    )
 
     def __post_init__(self) -> None:
         if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
@@ -156,6 +173,9 @@ class TrainConfig:
         check_nonnegative_int("checkpoint_every", self.checkpoint_every)
         check_choice("unit", self.unit, UNITS)
         check_optional_positive_int("tbptt", self.tbptt)
+        number = isinstance(self.ema, (int, float)) and not isinstance(self.ema, bool)
+        if self.ema is not None and not (number and 0 < self.ema < 1):
+            raise ValueError(f"ema must be None or a number in (0, 1), got {self.ema!r}")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
@@ -360,6 +380,55 @@ def _clone_state(module: nn.Module) -> dict[str, torch.Tensor]:
     return {k: v.detach().clone() for k, v in module.state_dict().items()}
 
 
+class _WeightAverage:
+    """The exponential moving average θ̄ of a module's state (``TrainConfig.ema``).
+
+    Floating-point entries are averaged, ``θ̄ ← d_t θ̄ + (1 - d_t) θ`` with the warm-up
+    ``d_t = min(d, (1 + t) / (10 + t))`` after the t-th update; the others (counters) copied.
+    ``swapped()`` puts θ̄ into the module for validation and saving and the raw weights back after.
+    """
+
+    def __init__(self, module: nn.Module, decay: float, state: Mapping[str, Any] | None) -> None:
+        self.module, self.decay = module, float(decay)
+        live = module.state_dict()
+        self.avg = _clone_state(module) if state is None else dict(state["avg"])
+        self.updates = 0 if state is None else int(state["updates"])
+        if set(self.avg) != set(live):
+            raise ValueError("the checkpoint's weight average does not match the policy's state")
+        floats = [k for k, v in live.items() if v.is_floating_point()]
+        self._avg_f = [self.avg[k] for k in floats]
+        self._live_f = [live[k] for k in floats]
+        self._other = [(self.avg[k], live[k]) for k in live if k not in set(floats)]
+
+    @torch.no_grad()
+    def update(self) -> None:
+        self.updates += 1
+        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
+        torch._foreach_lerp_(self._avg_f, self._live_f, 1.0 - d)
+        for a, v in self._other:
+            a.copy_(v)
+
+    def state(self) -> dict[str, Any]:
+        return {"avg": self.avg, "updates": self.updates}
+
+    def swapped(self) -> _Swap:
+        return _Swap(self.module, self.avg)
+
+
+class _Swap:
+    """Context: ``module`` holds ``weights`` inside, its own state again after."""
+
+    def __init__(self, module: nn.Module, weights: Mapping[str, torch.Tensor]) -> None:
+        self.module, self.weights = module, weights
+
+    def __enter__(self) -> None:
+        self.raw = _clone_state(self.module)
+        self.module.load_state_dict(self.weights)
+
+    def __exit__(self, *exc: object) -> None:
+        self.module.load_state_dict(self.raw)
+
+
 def _resolved_config(
     cfg: TrainConfig, policy: nn.Module, metadata: Mapping[str, Any] | None
 ) -> dict[str, Any]:
@@ -561,6 +630,7 @@ def _fit_locked(
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     state = _start_or_resume(policy, optimizer, cfg, run_dir, resume, metadata)
     episodes = _is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
+    average = None if cfg.ema is None else _WeightAverage(policy, cfg.ema, state.get("ema"))
 
     t_session = time.perf_counter()
     wall_before = float(state["wall_s"])
@@ -575,6 +645,8 @@ def _fit_locked(
             rng=_rng_state(),
             wall_s=wall_before + time.perf_counter() - t_session,
         )
+        if average is not None:
+            state["ema"] = average.state()
         _save_checkpoint(ckpt_path, state)
 
     # A bar on a terminal; elsewhere a plain line every so often (kalmanbc.core.progress).
@@ -601,8 +673,10 @@ def _fit_locked(
             progress,
             ckpt_path,
             episodes,
+            average,
         )
-        record = _end_epoch(policy, val_windows, cfg, epoch, run, state, run_dir)
+        with average.swapped() if average is not None else contextlib.nullcontext():
+            record = _end_epoch(policy, val_windows, cfg, epoch, run, state, run_dir)
         record["epoch_wall_s"] = time.perf_counter() - t_epoch
         _write_metrics(run_dir, state["history"])
         stop = cfg.patience is not None and state["since_best"] >= cfg.patience
@@ -676,11 +750,13 @@ def _train_epoch(
     progress: bool,
     ckpt_path: Path,
     episodes: bool,
+    average: _WeightAverage | None = None,
 ) -> dict[str, float]:
     """One epoch's batches from the saved position ``state["batch"]``; the running sums of the
     epoch (loss, correct, count, gradient norms, updates). ``checkpoint(epoch, batch, running)``
     is called every ``cfg.checkpoint_every`` batches; a non-finite loss raises
-    :class:`TrainingDiverged` naming ``ckpt_path``."""
+    :class:`TrainingDiverged` naming ``ckpt_path``. ``average`` (``cfg.ema``) is updated after
+    every optimizer step."""
     n = len(train_windows)
     n_batches = math.ceil(n / cfg.batch_size)
     order = _epoch_order(cfg.seed, epoch, n)
@@ -724,6 +800,8 @@ def _train_epoch(
             max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
             grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
             optimizer.step()
+            if average is not None:
+                average.update()
             bsz = len(labels)
             run["loss_sum"] += ce.item() * bsz
             run["correct"] += int((logits.argmax(1) == labels).sum())
@@ -777,8 +855,9 @@ def _end_epoch(
 def _finish(policy: nn.Module, state: Mapping[str, Any], run_dir: Path) -> FitResult:
     """``last.pt``, the best weights back into the policy, ``metrics.jsonl`` and ``best.pt``
     repaired from the checkpoint, ``result.json``; the :class:`FitResult`."""
-    # Idempotent, so a run killed here and resumed just redoes it.
-    policy.load_state_dict(state["model"])
+    # Idempotent, so a run killed here and resumed just redoes it. With a weight average the
+    # last model is the average (what validation saw), not the raw iterate.
+    policy.load_state_dict(state["ema"]["avg"] if state.get("ema") else state["model"])
     policy.save(run_dir / "last.pt")
     policy.load_state_dict(state["best"]["model"])
     _write_metrics(run_dir, state["history"])
