@@ -95,6 +95,17 @@ def test_summary_and_markdown_over_trials() -> None:
     ece = [r["calibrators"]["temperature"]["test"]["ece"] for r in reps]
     assert s["calibrators"]["temperature"]["ece"]["mean"] == pytest.approx(np.mean(ece))
     assert s["aurc_raw"]["n"] == 3
+    # the mean curves, point by point over the trials, raw and the chosen calibrator's
+    curves = s["curves"]
+    assert len(curves["coverage"]) == len(curves["raw"]) == len(curves["calibrated"]) > 10
+    np.testing.assert_allclose(
+        curves["raw"], np.mean([r["selective"]["raw"]["risk"] for r in reps], axis=0)
+    )
+    np.testing.assert_allclose(
+        curves["calibrated"],
+        np.mean([r["selective"][r["calibrator"]]["risk"] for r in reps], axis=0),
+    )
+    assert all(o <= r + 1e-12 for o, r in zip(curves["oracle"], curves["raw"], strict=True))
     assert set(s["probe_r2"]) == {"s0", "s1", "s2", "s3"}
     rows = calibrator_rows({"toy": {"dkf": s, "ff": None}}, model_names={"dkf": "DKF"})
     assert len(rows) == 5 and rows[2].startswith("| toy | DKF | position |")  # 5 calibrators

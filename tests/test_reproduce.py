@@ -57,7 +57,7 @@ def test_tiny_run_writes_every_output(tiny: Path) -> None:
             assert (run / "best.pt").is_file() and (run / "eval.json").is_file()
             cfg = json.loads((run / "config.json").read_text())
             assert cfg["train"]["seed"] == k and cfg["train"]["epochs"] == 1  # trial = seed
-    for kind in ("reliability", "learning_curves", "returns"):
+    for kind in ("reliability", "learning_curves", "returns", "risk_coverage"):
         assert res["plots"][kind]
         for name in res["plots"][kind]:
             assert (tiny / "plots" / name).stat().st_size > 1000

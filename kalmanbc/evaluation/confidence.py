@@ -210,8 +210,9 @@ def summarise_confidence(reports: Sequence[Mapping[str, Any] | None]) -> dict[st
     """Mean ± SE over trials of the :func:`confidence_report` dicts ``reports`` (one per trial
     of a setting and model; ``None`` entries are skipped): per calibrator its test ECE, NLL and
     Brier and its validation NLL; how often each was chosen; the AURC of the raw and of the
-    chosen calibrator's confidence; the probe's R² per state component. ``None`` if no trial
-    has a report."""
+    chosen calibrator's confidence, and their risk-coverage curves (``curves``: the mean risk
+    over trials at the shared coverages j / 100, raw, calibrated and the oracle's); the probe's
+    R² per state component. ``None`` if no trial has a report."""
     reps = [r for r in reports if r]
     if not reps:
         return None
@@ -234,6 +235,7 @@ def summarise_confidence(reports: Sequence[Mapping[str, Any] | None]) -> dict[st
         "chosen_nll": mean_se([r["calibrators"][r["calibrator"]]["test"]["nll"] for r in reps]),
         "aurc_raw": mean_se([r["selective"]["raw"]["aurc"] for r in reps]),
         "aurc_calibrated": mean_se([r["selective"][r["calibrator"]]["aurc"] for r in reps]),
+        "curves": _mean_curves(reps),
         "probe_r2": None,
     }
     probes = [r["probe"] for r in reps if r.get("probe")]
@@ -241,6 +243,29 @@ def summarise_confidence(reports: Sequence[Mapping[str, Any] | None]) -> dict[st
         comps = list(dict.fromkeys(c for p in probes for c in p["r2"]))
         out["probe_r2"] = {c: mean_se([p["r2"].get(c) for p in probes]) for c in comps}
     return out
+
+
+def _mean_curves(reps: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:
+    """The risk-coverage curves of the raw and the chosen calibrator's confidence, averaged over
+    the trials ``reps`` point by point (every report samples the same coverages); ``None`` for
+    reports written without curves."""
+    raw = [r["selective"]["raw"] for r in reps]
+    cal = [r["selective"][r["calibrator"]] for r in reps]
+    if not all("risk" in c for c in raw + cal):
+        return None
+    coverage = raw[0]["coverage"]
+    if any(not np.allclose(c["coverage"], coverage) for c in raw + cal):
+        raise ValueError("the trials' risk-coverage curves sample different coverages")
+
+    def mean(curves: list[Mapping[str, Any]], key: str) -> list[float]:
+        return np.mean([c[key] for c in curves], axis=0).tolist()
+
+    return {
+        "coverage": list(coverage),
+        "raw": mean(raw, "risk"),
+        "calibrated": mean(cal, "risk"),
+        "oracle": mean(raw, "oracle_risk"),
+    }
 
 
 def _ms(x: Mapping[str, Any] | None, digits: int = 4) -> str:

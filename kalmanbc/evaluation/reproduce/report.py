@@ -50,10 +50,16 @@ def _save_png(fig: Any, path: Path) -> None:
 
 def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[str]]:
     """Per setting: reliability diagrams (one per model, raw and scaled, pooled over trials),
-    learning curves and return distributions. Returns the file names by kind."""
+    learning curves, return distributions and risk-coverage curves. Returns the file names by
+    kind."""
     from matplotlib.ticker import MaxNLocator
 
-    names: dict[str, list[str]] = {"reliability": [], "learning_curves": [], "returns": []}
+    names: dict[str, list[str]] = {
+        "reliability": [],
+        "learning_curves": [],
+        "returns": [],
+        "risk_coverage": [],
+    }
     for s, sres in results["settings"].items():
         models = sres["models"]
         for m, mres in models.items():
@@ -121,7 +127,46 @@ def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[st
         path = plot_dir / f"returns_{s}.png"
         _save_png(fig, path)
         names["returns"].append(path.name)
+        path = plot_dir / f"risk_coverage_{s}.png"
+        if _plot_risk_coverage(path, sres):
+            names["risk_coverage"].append(path.name)
     return names
+
+
+def _plot_risk_coverage(path: Path, sres: Mapping[str, Any]) -> bool:
+    """One setting's risk-coverage curves (the error rate of the most confident fraction of the
+    test decisions), mean over trials: per model the chosen calibrator's confidence (solid), the
+    raw one (dashed) and the oracle's (dotted). False, and nothing written, where no model has
+    curves."""
+    fig, (ax,) = _figure(1, width=5.6, height=4.4)
+    drawn = False
+    for m, mres in sres["models"].items():
+        conf = mres["offline"].get("confidence") or {}
+        curves = conf.get("curves")
+        if not curves:
+            continue
+        drawn = True
+        cov, color, name = curves["coverage"], _COLORS[m], MODEL_NAMES[m]
+        cal = conf["aurc_calibrated"]["mean"]
+        ax.plot(cov, curves["calibrated"], color=color, linewidth=1.6,
+                label=f"{name} calibrated (AURC {cal:.4f})")  # fmt: skip
+        ax.plot(cov, curves["raw"], "--", color=color, linewidth=1.0,
+                label=f"{name} raw (AURC {conf['aurc_raw']['mean']:.4f})")  # fmt: skip
+        ax.plot(cov, curves["oracle"], ":", color=color, linewidth=0.8)
+    if not drawn:
+        return False
+    ax.set(
+        xlim=(0, 1),
+        ylim=(0, None),
+        xlabel="coverage (fraction of the test decisions kept, most confident first)",
+        ylabel="risk (error rate of the kept)",
+        title=f"{sres['title']}: risk-coverage, mean over trials (dotted: oracle)",
+    )
+    ax.title.set_fontsize(9)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+    _save_png(fig, path)
+    return True
 
 
 # --------------------------------------------------------------------------- results.md
