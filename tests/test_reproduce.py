@@ -108,6 +108,36 @@ def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(tiny: Path) -
     assert (run / "best.pt").stat().st_mtime_ns == best  # resumed, not retrained
 
 
+def test_a_failed_session_is_recorded_in_the_timings(
+    tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import shutil
+
+    from kalmanbc.evaluation.reproduce import pipeline
+
+    out = tmp_path / "out"
+    shutil.copytree(tiny, out)
+    (out / "runs" / "cartpole-v0" / "ff" / "trial0" / "eval.json").unlink()
+
+    def broken(spec):
+        raise ValueError("simulated failure\nsecond line")
+
+    monkeypatch.setattr(pipeline, "_evaluate_task", broken)
+    n_before = len(json.loads((out / "timings.json").read_text()))
+    assert main(["reproduce", "--out", str(out), "--workers", "1", *TINY]) != 0
+    timings = json.loads((out / "timings.json").read_text())
+    assert len(timings) == n_before + 1
+    last = timings[-1]
+    assert "simulated failure" in last["error"] and "second line" not in last["error"]
+    assert last["stages"]["evaluate"]["failed"] and last["stages"]["evaluate"]["tasks_run"] == 1
+    assert "report" not in last["stages"] and last["wall_s"] >= 0
+    # the next session finishes the work and the table marks the failed one
+    monkeypatch.undo()
+    assert main(["reproduce", "--out", str(out), "--workers", "1", *TINY]) == 0
+    md = (out / "results.md").read_text()
+    assert "(1 / 5, failed)" in md
+
+
 def test_a_different_scale_in_the_same_directory_is_refused(
     tiny: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

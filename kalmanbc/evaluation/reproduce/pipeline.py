@@ -323,6 +323,52 @@ def _reproduce_locked(
 ) -> dict[str, Any]:
     session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
     t_all = time.perf_counter()
+    session.update(workers=workers, backend=backend, command=command)
+    try:
+        results = _run_stages(out, configs, scale, models, workers, progress, backend, address,
+                              session)  # fmt: skip
+    except BaseException as exc:
+        # An interrupted or failed session is recorded too (its finished tasks are kept and
+        # skipped by the next one), with the stage it stopped in and why.
+        session["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+        _record_session(out, session, t_all)
+        raise
+    timings = _record_session(out, session, t_all)
+    results["timings"] = {"this_session": session, "sessions": timings}
+    results["command"] = command
+    atomic_write_json(out / "results.json", results)
+    atomic_write_text(out / "results.md", render_markdown(results))
+    return results
+
+
+def _record_session(out: Path, session: dict[str, Any], t_all: float) -> list[Any]:
+    """Append ``session`` (its wall time now set) to ``out/timings.json``; all sessions."""
+    session["wall_s"] = round(time.perf_counter() - t_all, 2)
+    timings_path = out / "timings.json"
+    timings: list[Any] = []
+    if timings_path.is_file():
+        try:
+            timings = _read_json(timings_path, list, ())
+        except ValueError as exc:
+            _say(f"starting {timings_path.name} afresh: the old one is damaged ({exc})")
+    timings.append(session)
+    atomic_write_json(timings_path, timings)
+    return timings
+
+
+def _run_stages(
+    out: Path,
+    configs: dict[str, dict[str, Any]],
+    scale: Scale,
+    models: Sequence[str],
+    workers: int,
+    progress: bool,
+    backend: str,
+    address: str | None,
+    session: dict[str, Any],
+) -> dict[str, Any]:
+    """Collect, train, evaluate, report; each stage's time and task counts into
+    ``session["stages"]`` (a stage that raises is recorded with ``"failed": True``)."""
 
     def run_stage(
         fn: Callable[[Mapping[str, Any]], dict[str, Any]], specs: list, desc: str
@@ -331,12 +377,14 @@ def _reproduce_locked(
 
     def timed(stage: str, n_todo: int, n_done: int, run: Callable[[], None]) -> None:
         t0 = time.perf_counter()
-        run()
-        session["stages"][stage] = {
-            "wall_s": round(time.perf_counter() - t0, 2),
-            "tasks_run": n_todo,
-            "tasks_skipped": n_done,
-        }
+        entry = session["stages"][stage] = {"tasks_run": n_todo, "tasks_skipped": n_done}
+        try:
+            run()
+        except BaseException:
+            entry["failed"] = True
+            raise
+        finally:
+            entry["wall_s"] = round(time.perf_counter() - t0, 2)
 
     # 1. collect
     specs, skipped = [], 0
@@ -424,21 +472,4 @@ def _reproduce_locked(
         drop_returns(results)
 
     timed("report", 1, 0, report)
-    session["wall_s"] = round(time.perf_counter() - t_all, 2)
-    session["workers"] = workers
-    session["backend"] = backend
-    session["command"] = command
-    timings_path = out / "timings.json"
-    timings: list[Any] = []
-    if timings_path.is_file():
-        try:
-            timings = _read_json(timings_path, list, ())
-        except ValueError as exc:
-            _say(f"starting {timings_path.name} afresh: the old one is damaged ({exc})")
-    timings.append(session)
-    atomic_write_json(timings_path, timings)
-    results["timings"] = {"this_session": session, "sessions": timings}
-    results["command"] = command
-    atomic_write_json(out / "results.json", results)
-    atomic_write_text(out / "results.md", render_markdown(results))
     return results

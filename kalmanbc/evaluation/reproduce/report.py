@@ -367,10 +367,11 @@ def _sessions(sessions: list[Mapping[str, Any]]) -> str:
         cells = []
         for stage in STAGES:
             v = ses.get("stages", {}).get(stage)
+            failed = ", failed" if v and v.get("failed") else ""
             cells.append(
                 "n/a"
                 if v is None
-                else f"{v['wall_s']:.1f} ({v['tasks_run']} / {v['tasks_skipped']})"
+                else f"{v['wall_s']:.1f} ({v['tasks_run']} / {v['tasks_skipped']}{failed})"
             )
         rows.append(
             _row(
