@@ -212,3 +212,39 @@ def test_desynchronised_streams_read_the_gain_of_their_step_count() -> None:
         ref = policy.step(obs[1:2, 1], prev[1:2, 1])
     assert not torch.allclose(before, after)
     torch.testing.assert_close(after[1:2], ref, rtol=1e-10, atol=1e-10)
+
+
+def test_window_memory_penalty_is_the_closed_loop_norm_and_trains_it_down() -> None:
+    torch.manual_seed(0)
+    p = DKFPolicy(2, 2, dt=0.1, latent_dim=4, window=5, memory_weight=0.5, seed=1)
+    obs = torch.randn(8, 5, 2)
+    mask = torch.ones(8, 5, dtype=torch.bool)
+    p.eval()
+    p(obs, mask)
+    assert p.training_penalty() is None  # only a training forward with autograd has one
+    p.train()
+    p(obs, mask)
+    penalty = p.training_penalty()
+    assert penalty is not None and p.training_penalty() is None  # handed over once
+    # by hand: the gain of step L - 1 from the (exact, separately computed) covariance pass
+    with torch.no_grad():
+        p.eval()
+        _, K = p._gain_grid(5)
+        A = (torch.eye(4) - K[4] @ p.H) @ p.F
+        expected = 0.5 * torch.linalg.matrix_power(A, 5).square().sum()
+    torch.testing.assert_close(penalty.detach(), expected, rtol=1e-5, atol=1e-7)
+    # the penalty alone, minimised, lowers the memory (its gradient reaches F, H and the ODE)
+    p.train()
+    opt = torch.optim.Adam(p.parameters(), lr=0.05)
+    first = float(penalty.detach())
+    for _ in range(30):
+        p(obs, mask)
+        loss = p.training_penalty()
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    assert float(loss.detach()) < 0.5 * first
+    with pytest.raises(ValueError, match="memory_weight"):
+        DKFPolicy(2, 2, dt=0.1, memory_weight=-1.0)
+    with pytest.raises(ValueError, match="memory_weight: needs mode='autonomous'"):
+        DKFPolicy(2, 2, dt=0.1, memory_weight=0.1, mode="innovation")

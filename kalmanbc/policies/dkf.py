@@ -113,6 +113,12 @@ class DKFPolicy(Policy):
             at every step to the behavioural-cloning loss: the filter's own negative
             log-likelihood of the observations, which ties the latent to the observed dynamics
             (system identification) instead of leaving it any linear recurrent feature.
+        memory_weight: μ ≥ 0. Training on windows adds μ ‖A^L‖_F² to the loss, where
+            A = (I − K H) F is the mean recursion's closed-loop matrix at the window's last step
+            (K its gain) and L the window: the part of what the filter knew L steps ago that
+            survives a window. A window policy never sees older information, so this costs it
+            nothing it could use, and it makes the streamed filter (which starts at the
+            episode's start) forget as fast as a window does, so the two deployments agree.
         seed: seed of the initialisation.
     """
 
@@ -132,6 +138,7 @@ class DKFPolicy(Policy):
         head_hidden: int = 0,
         f_init_scale: float = 0.01,
         nll_weight: float = 0.0,
+        memory_weight: float = 0.0,
         seed: int = 0,
         **ode_settings: Any,
     ) -> None:
@@ -159,6 +166,9 @@ class DKFPolicy(Policy):
         ode_cfg = ODEConfig.from_kwargs(**{_ODE_FIELD[k]: v for k, v in ode_settings.items()})
         min_eigenvalue = ode_cfg.min_eigenvalue
         check_number("nll_weight", nll_weight, strict=False)
+        check_number("memory_weight", memory_weight, strict=False)
+        if memory_weight > 0 and ode_cfg.mode != "autonomous":
+            raise ValueError(f"memory_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         if nll_weight > 0 and ode_cfg.mode != "autonomous":
             raise ValueError(f"nll_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         super().__init__(
@@ -173,6 +183,7 @@ class DKFPolicy(Policy):
             head_hidden=head_hidden,
             f_init_scale=f_init_scale,
             nll_weight=float(nll_weight),
+            memory_weight=float(memory_weight),
             seed=seed,
             **{_ode_arg(k): v for k, v in asdict(ode_cfg).items()},
         )
@@ -185,6 +196,8 @@ class DKFPolicy(Policy):
         self.head_inputs = tuple(head_inputs)
         self.min_eigenvalue = float(min_eigenvalue)
         self.nll_weight = float(nll_weight)
+        self.memory_weight = float(memory_weight)
+        self._penalty: Tensor | None = None
         if not (isinstance(p0_init, (int, float)) and p0_init > min_eigenvalue):
             raise ValueError(
                 f"p0_init: expected a number > min_eigenvalue={min_eigenvalue}, got {p0_init!r}"
@@ -330,6 +343,10 @@ class DKFPolicy(Policy):
             res = torchkf.kalman_filter(
                 z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u, validate=False
             )
+            if self.memory_weight > 0 and self.training and torch.is_grad_enabled():
+                self._penalty = self.memory_weight * self._window_memory(
+                    res.P_prior[(0,) * (res.P_prior.dim() - 3) + (T - 1,)], R[T - 1]
+                )
             return _Run(res.x, res.P, res.log_likelihoods, lengths)
         # Innovation-driven: θ depends on the filter's innovations, so integrate step by step.
         x, P = x0.expand(B, self.n), P0
@@ -350,6 +367,22 @@ class DKFPolicy(Policy):
             Ps.append(P)
             lls.append(up.log_likelihood)
         return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
+
+    def _window_memory(self, P_prior: Tensor, R: Tensor) -> Tensor:
+        """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹, S = H P⁻ Hᵀ + R (a solve, not an
+        inverse): the closed-loop memory of one window at the gain of step L (``memory_weight``)."""
+        H = self.H
+        S = H @ P_prior @ H.mT + R
+        K = torch.linalg.solve(S, H @ P_prior).mT  # S is symmetric: (S⁻¹ H P⁻)ᵀ = P⁻ Hᵀ S⁻¹
+        A = (torch.eye(self.n, dtype=K.dtype, device=K.device) - K @ H) @ self.F
+        return torch.linalg.matrix_power(A, self.window).square().sum()
+
+    def training_penalty(self) -> Tensor | None:
+        """The regulariser of the last training forward pass (``memory_weight`` μ ‖A^L‖_F²),
+        handed over once to the training loop (:func:`kalmanbc.training.fit` adds it to the
+        loss); None when there is none."""
+        penalty, self._penalty = self._penalty, None
+        return penalty
 
     def _head(self, x: Tensor, P: Tensor | None, z: Tensor) -> Tensor:
         parts = []

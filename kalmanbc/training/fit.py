@@ -788,9 +788,13 @@ def _train_epoch(
                 seq_state = {k: v.detach() for k, v in seq_state.items()}
                 logits, labels = z[real], action[:, piece][real]
             ce = F.cross_entropy(logits, labels)
-            # The policy's own per-step term (the DKF's observation likelihood); the logged
-            # train_loss stays the cross-entropy.
+            # The policy's own per-step term (the DKF's observation likelihood) and its own
+            # regulariser (the DKF's window memory); the logged train_loss stays the
+            # cross-entropy.
             loss = ce if aux is None else ce + aux[real].mean()
+            penalty = policy.training_penalty() if hasattr(policy, "training_penalty") else None
+            if penalty is not None:
+                loss = loss + penalty
             if not torch.isfinite(loss):
                 raise TrainingDiverged(
                     _divergence_message(loss, obs, epoch, b, cfg, ckpt_path, state)
