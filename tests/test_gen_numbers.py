@@ -23,3 +23,9 @@ def test_fields_follow_dotted_paths_whose_keys_may_hold_dots() -> None:
     assert gen_numbers.render("{settings.noise.x} {rows.0.v!2}", data) == "1 0.50"
     with pytest.raises(KeyError, match="no key 'missing'"):
         gen_numbers.render("{settings.missing.x}", data)
+
+
+def test_lowest_and_highest_of_an_entry_or_a_list() -> None:
+    data = {"ret": {"mean": 480.0, "se": 11.8, "values": [500.0, 400.0, 419.5]}, "xs": [3, 1, 2]}
+    assert gen_numbers.render("{ret!l:.1f} to {ret!h:.1f}", data) == "400.0 to 500.0"
+    assert gen_numbers.render("{xs!l:.0f}/{xs!h:.0f}", data) == "1/3"

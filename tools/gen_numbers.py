@@ -19,7 +19,9 @@ indices), then an optional conversion and a ``format()`` spec:
 * ``!e``: a float whose exponent is written short (``{x!e:.1e}`` gives ``5.3e-13``, not
   ``5.3e-13``'s padded ``1e-09`` form for tolerances);
 * ``!m``: a ``{"mean", "se"}`` entry as ``mean ± se`` in the format given (``± se`` left out when
-  the standard error is 0).
+  the standard error is 0);
+* ``!l``, ``!h``: the lowest / highest of a list, or of an entry's ``values`` (the worst and best
+  seed of a ``{"mean", "se", "values"}`` entry).
 
 ``python tools/gen_numbers.py`` rewrites every region; ``--check`` changes nothing and exits 1,
 naming each region whose text differs from what its JSON gives (CI runs it: the documents cannot
@@ -118,6 +120,9 @@ class _Formatter(string.Formatter):
             return _MeanSE(value)
         if conversion == "e":
             return _Exponent(float(value))
+        if conversion in ("l", "h"):
+            values = value["values"] if isinstance(value, dict) else value
+            return (min if conversion == "l" else max)(float(v) for v in values)
         return super().convert_field(value, conversion)
 
 
