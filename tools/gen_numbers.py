@@ -46,6 +46,7 @@ DOCUMENTS = (
     "docs/metrics.md",
     "docs/data.md",
     "docs/training.md",
+    "docs/dkf_study.md",
     "validation/reproduce/README.md",
 )
 REGION = re.compile(
