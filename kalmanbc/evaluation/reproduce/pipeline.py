@@ -305,40 +305,24 @@ def reproduce(
     for cfg in configs.values():
         cfg["wrappers"] = validate_wrappers(cfg["wrappers"])
     with directory_lock(out, "kalmanbc reproduce"):
-        return _reproduce_locked(
-            out, configs, scale, models, workers, progress, command, backend, address
-        )
-
-
-def _reproduce_locked(
-    out: Path,
-    configs: dict[str, dict[str, Any]],
-    scale: Scale,
-    models: Sequence[str],
-    workers: int,
-    progress: bool,
-    command: str | None,
-    backend: str,
-    address: str | None,
-) -> dict[str, Any]:
-    session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
-    t_all = time.perf_counter()
-    session.update(workers=workers, backend=backend, command=command)
-    try:
-        results = _run_stages(out, configs, scale, models, workers, progress, backend, address,
-                              session)  # fmt: skip
-    except BaseException as exc:
-        # An interrupted or failed session is recorded too (its finished tasks are kept and
-        # skipped by the next one), with the stage it stopped in and why.
-        session["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
-        _record_session(out, session, t_all)
-        raise
-    timings = _record_session(out, session, t_all)
-    results["timings"] = {"this_session": session, "sessions": timings}
-    results["command"] = command
-    atomic_write_json(out / "results.json", results)
-    atomic_write_text(out / "results.md", render_markdown(results))
-    return results
+        session: dict[str, Any] = {"started": time.strftime("%Y-%m-%d %H:%M:%S"), "stages": {}}
+        t_all = time.perf_counter()
+        session.update(workers=workers, backend=backend, command=command)
+        try:
+            results = _run_stages(out, configs, scale, models, workers, progress, backend,
+                                  address, session)  # fmt: skip
+        except BaseException as exc:
+            # An interrupted or failed session is recorded too (its finished tasks are kept
+            # and skipped by the next one), with the stage it stopped in and why.
+            session["error"] = f"{type(exc).__name__}: {exc}".splitlines()[0][:300]
+            _record_session(out, session, t_all)
+            raise
+        timings = _record_session(out, session, t_all)
+        results["timings"] = {"this_session": session, "sessions": timings}
+        results["command"] = command
+        atomic_write_json(out / "results.json", results)
+        atomic_write_text(out / "results.md", render_markdown(results))
+        return results
 
 
 def _record_session(out: Path, session: dict[str, Any], t_all: float) -> list[Any]:
