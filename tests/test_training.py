@@ -289,22 +289,32 @@ def test_bad_windows_and_policy(tmp_path) -> None:
 
 
 # --------------------------------------------------------------------------- exact resume
+def _crash_mid_epoch(cfg: TrainConfig, run: Path) -> None:
+    """A run of ``cfg`` killed in epoch 1 after 10 of its 19 batches plus 5 windows: its last
+    checkpoint is the one after batch 8 of epoch 1."""
+    crashing = CrashAfter(make_windows(N_TRAIN, 1), N_TRAIN + 10 * 16 + 5)
+    with pytest.raises(CrashAfter.Crash):
+        fit(_policy(), crashing, make_windows(80, 2), cfg, run, progress=False)
+
+
+def _resume(cfg: TrainConfig, run: Path, policy: TinyPolicy | None = None) -> Any:
+    """Resume ``run`` into a differently initialised policy: everything must come from the
+    checkpoint."""
+    policy = _policy(seed=99) if policy is None else policy
+    return fit(
+        policy, make_windows(N_TRAIN, 1), make_windows(80, 2), cfg, run, resume=True, progress=False
+    )
+
+
 def test_resume_after_crash_mid_epoch_gives_the_same_weights(reference_run, tmp_path) -> None:
     ref_dir, ref_result, ref_policy = reference_run
     run = tmp_path / "run"
-    # Crash in epoch 1 after 10 of its 19 batches plus 5 windows: the last checkpoint is the
-    # one after batch 8 of epoch 1.
-    crashing = CrashAfter(make_windows(N_TRAIN, 1), N_TRAIN + 10 * 16 + 5)
-    with pytest.raises(CrashAfter.Crash):
-        fit(_policy(), crashing, make_windows(80, 2), CFG, run, progress=False)
+    _crash_mid_epoch(CFG, run)
     state = load_checkpoint(run)
     assert (state["epoch"], state["batch"]) == (1, 8)
     assert len(state["history"]) == 1
-    # A differently initialised policy: everything must come from the checkpoint.
     policy = _policy(seed=99)
-    result = fit(
-        policy, make_windows(N_TRAIN, 1), make_windows(80, 2), CFG, run, resume=True, progress=False
-    )
+    result = _resume(CFG, run, policy)
     _same_state(policy.state_dict(), ref_policy.state_dict())
     _same_state(
         TinyPolicy.load(run / "last.pt").state_dict(),
@@ -316,15 +326,7 @@ def test_resume_after_crash_mid_epoch_gives_the_same_weights(reference_run, tmp_
     assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
     assert _strip_wall(result.history) == _strip_wall(ref_result.history)
     # Resuming a finished run changes nothing.
-    again = fit(
-        _policy(seed=7),
-        make_windows(N_TRAIN, 1),
-        make_windows(80, 2),
-        CFG,
-        run,
-        resume=True,
-        progress=False,
-    )
+    again = _resume(CFG, run, _policy(seed=7))
     assert _strip_wall(again.history) == _strip_wall(result.history)
 
 
@@ -371,18 +373,8 @@ def test_resume_with_a_weight_average_gives_the_same_weights(tmp_path) -> None:
     ref = tmp_path / "ref"
     fit(_policy(), make_windows(N_TRAIN, 1), make_windows(80, 2), EMA_CFG, ref, progress=False)
     run = tmp_path / "run"
-    crashing = CrashAfter(make_windows(N_TRAIN, 1), N_TRAIN + 10 * 16 + 5)
-    with pytest.raises(CrashAfter.Crash):
-        fit(_policy(), crashing, make_windows(80, 2), EMA_CFG, run, progress=False)
-    fit(
-        _policy(seed=99),
-        make_windows(N_TRAIN, 1),
-        make_windows(80, 2),
-        EMA_CFG,
-        run,
-        resume=True,
-        progress=False,
-    )
+    _crash_mid_epoch(EMA_CFG, run)
+    _resume(EMA_CFG, run)
     a, b = load_checkpoint(run), load_checkpoint(ref)
     _same_state(a["model"], b["model"])
     _same_state(a["ema"]["avg"], b["ema"]["avg"])

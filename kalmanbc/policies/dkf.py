@@ -165,12 +165,11 @@ class DKFPolicy(Policy):
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
         ode_cfg = ODEConfig.from_kwargs(**{_ODE_FIELD[k]: v for k, v in ode_settings.items()})
         min_eigenvalue = ode_cfg.min_eigenvalue
-        check_number("nll_weight", nll_weight, strict=False)
-        check_number("memory_weight", memory_weight, strict=False)
-        if memory_weight > 0 and ode_cfg.mode != "autonomous":
-            raise ValueError(f"memory_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
-        if nll_weight > 0 and ode_cfg.mode != "autonomous":
-            raise ValueError(f"nll_weight: needs mode='autonomous', got mode={ode_cfg.mode!r}")
+        # Both terms read the covariance pass that only the autonomous mode shares.
+        for name, weight in (("nll_weight", nll_weight), ("memory_weight", memory_weight)):
+            check_number(name, weight, strict=False)
+            if weight > 0 and ode_cfg.mode != "autonomous":
+                raise ValueError(f"{name}: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         super().__init__(
             obs_dim,
             n_actions,

@@ -395,10 +395,10 @@ class _WeightAverage:
         self.updates = 0 if state is None else int(state["updates"])
         if set(self.avg) != set(live):
             raise ValueError("the checkpoint's weight average does not match the policy's state")
-        floats = [k for k, v in live.items() if v.is_floating_point()]
-        self._avg_f = [self.avg[k] for k in floats]
-        self._live_f = [live[k] for k in floats]
-        self._other = [(self.avg[k], live[k]) for k in live if k not in set(floats)]
+        floats = {k for k, v in live.items() if v.is_floating_point()}
+        self._avg_f = [self.avg[k] for k in live if k in floats]
+        self._live_f = [live[k] for k in live if k in floats]
+        self._other = [(self.avg[k], live[k]) for k in live if k not in floats]
 
     @torch.no_grad()
     def update(self) -> None:
