@@ -93,6 +93,15 @@ def test_to_dict_and_plot(tmp_path) -> None:
         tmp_path / "rc.png", {"raw": rc, "calibrated": d}, title="t", dashed=["raw"]
     )
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # several models on one plot: colours by name, each named curve's own oracle
+    png2 = sel.plot_risk_coverage(
+        tmp_path / "rc2.png",
+        {"A": rc, "A raw": {k: d[k] for k in ("coverage", "risk", "aurc")}, "B": d},
+        dashed=["A raw"],
+        colors={"A": "tab:blue", "A raw": "tab:blue", "B": "tab:green"},
+        oracles=["A", "B"],
+    )
+    assert png2.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png2.read_bytes() != png.read_bytes()
 
 
 def test_argument_errors() -> None:

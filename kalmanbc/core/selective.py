@@ -161,11 +161,15 @@ def plot_risk_coverage(
     curves: Mapping[str, RiskCoverage | Mapping[str, Any]],
     title: str | None = None,
     dashed: Sequence[str] = (),
+    colors: Mapping[str, str] | None = None,
+    oracles: Sequence[str] | None = None,
 ) -> Path:
     """Write a PNG with one risk-coverage curve per entry of ``curves`` (a
     :class:`RiskCoverage` or its ``to_dict()``), atomically; the legend gives each AURC.
-    Curves named in ``dashed`` are drawn dashed (for example the raw confidences); the first
-    curve's oracle (every right decision kept before every wrong one) is drawn dotted."""
+    Curves named in ``dashed`` are drawn dashed (for example the raw confidences), in the colour
+    ``colors[name]`` where given. The oracle (every right decision kept before every wrong one)
+    is drawn dotted: the first curve's, in gray and labelled, or, with ``oracles``, that of each
+    curve named there, in its colour (several models on one plot, each with its own oracle)."""
     if not curves:
         raise ValueError("curves: expected at least one curve, got none")
     from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -174,36 +178,42 @@ def plot_risk_coverage(
     fig = Figure(figsize=(5.6, 4.4), layout="constrained")
     FigureCanvasAgg(fig)
     ax = fig.subplots()
-    oracle = None
+    colors = colors or {}
+    first_oracle = None
     for name, rc in curves.items():
         if isinstance(rc, RiskCoverage):
             cov, risk, aurc = rc.coverage, rc.risk, rc.aurc
-            oracle = (cov, rc.oracle_risk, rc.oracle_aurc) if oracle is None else oracle
+            oracle = (cov, rc.oracle_risk, rc.oracle_aurc)
         else:
             try:
                 cov, risk, aurc = rc["coverage"], rc["risk"], rc["aurc"]
-                if oracle is None and "oracle_risk" in rc:
-                    oracle = (cov, rc["oracle_risk"], rc["oracle_aurc"])
+                oracle = None
+                if "oracle_risk" in rc:
+                    oracle = (cov, rc["oracle_risk"], rc.get("oracle_aurc", math.nan))
             except (KeyError, TypeError) as exc:
                 raise ValueError(
                     f"curves[{name!r}]: expected a RiskCoverage or a dict with coverage, risk "
                     f"and aurc, got {type(rc).__name__}"
                 ) from exc
-        ax.plot(
+        first_oracle = oracle if first_oracle is None else first_oracle
+        line = ax.plot(
             cov,
             risk,
             linestyle="--" if name in dashed else "-",
             linewidth=1.2,
+            color=colors.get(name),
             label=f"{name} (AURC {aurc:.4f})",
-        )
-    if oracle is not None:
+        )[0]
+        if oracles is not None and name in oracles and oracle is not None:
+            ax.plot(oracle[0], oracle[1], ":", color=line.get_color(), linewidth=0.8)
+    if oracles is None and first_oracle is not None:
         ax.plot(
-            oracle[0],
-            oracle[1],
+            first_oracle[0],
+            first_oracle[1],
             ":",
             color="gray",
             linewidth=1,
-            label=f"oracle (AURC {oracle[2]:.4f})",
+            label=f"oracle (AURC {first_oracle[2]:.4f})",
         )
     ax.set(xlim=(0, 1), ylim=(0, None), xlabel="coverage", ylabel="risk (error rate of the kept)")
     ax.grid(alpha=0.3)

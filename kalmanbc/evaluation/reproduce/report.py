@@ -22,6 +22,7 @@ import numpy as np
 
 from kalmanbc._io import atomic_write_bytes
 from kalmanbc.core.metrics import plot_reliability_diagram
+from kalmanbc.core.selective import plot_risk_coverage
 from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
 
@@ -138,34 +139,29 @@ def _plot_risk_coverage(path: Path, sres: Mapping[str, Any]) -> bool:
     test decisions), mean over trials: per model the chosen calibrator's confidence (solid), the
     raw one (dashed) and the oracle's (dotted). False, and nothing written, where no model has
     curves."""
-    fig, (ax,) = _figure(1, width=5.6, height=4.4)
-    drawn = False
+    curves: dict[str, dict[str, Any]] = {}
+    colors: dict[str, str] = {}
     for m, mres in sres["models"].items():
         conf = mres["offline"].get("confidence") or {}
-        curves = conf.get("curves")
-        if not curves:
+        c = conf.get("curves")
+        if not c:
             continue
-        drawn = True
-        cov, color, name = curves["coverage"], _COLORS[m], MODEL_NAMES[m]
-        cal = conf["aurc_calibrated"]["mean"]
-        ax.plot(cov, curves["calibrated"], color=color, linewidth=1.6,
-                label=f"{name} calibrated (AURC {cal:.4f})")  # fmt: skip
-        ax.plot(cov, curves["raw"], "--", color=color, linewidth=1.0,
-                label=f"{name} raw (AURC {conf['aurc_raw']['mean']:.4f})")  # fmt: skip
-        ax.plot(cov, curves["oracle"], ":", color=color, linewidth=0.8)
-    if not drawn:
+        cal, raw = f"{MODEL_NAMES[m]} calibrated", f"{MODEL_NAMES[m]} raw"
+        cov = c["coverage"]
+        curves[cal] = {"coverage": cov, "risk": c["calibrated"], "oracle_risk": c["oracle"],
+                       "aurc": conf["aurc_calibrated"]["mean"]}  # fmt: skip
+        curves[raw] = {"coverage": cov, "risk": c["raw"], "aurc": conf["aurc_raw"]["mean"]}
+        colors[cal] = colors[raw] = _COLORS[m]
+    if not curves:
         return False
-    ax.set(
-        xlim=(0, 1),
-        ylim=(0, None),
-        xlabel="coverage (fraction of the test decisions kept, most confident first)",
-        ylabel="risk (error rate of the kept)",
+    plot_risk_coverage(
+        path,
+        curves,
         title=f"{sres['title']}: risk-coverage, mean over trials (dotted: oracle)",
+        dashed=[n for n in curves if n.endswith(" raw")],
+        colors=colors,
+        oracles=[n for n in curves if n.endswith(" calibrated")],
     )
-    ax.title.set_fontsize(9)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
-    _save_png(fig, path)
     return True
 
 
