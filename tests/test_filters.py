@@ -403,8 +403,9 @@ def test_gradcheck_through_a_partial_update():
 
 
 def test_checkpointed_recursions_equal_the_plain_graph():
-    """checkpoint=c recomputes the per-step graphs in the backward pass: the same values (bit
-    for bit) and gradients (to accumulation order) as keeping them, for every input."""
+    """checkpoint=c recomputes the per-step graphs in the backward pass: the same covariances
+    (bit for bit), means (to rounding: the mean pass's scan restarts at every chunk) and
+    gradients as keeping them, for every input."""
     F, H, Q, R, x0, P0, zs = _partial_zs(T=40, m=2)
     zs[10] = np.nan
     B, us = np.random.default_rng(2).standard_normal((4, 1)), np.ones((40, 1))
@@ -419,8 +420,10 @@ def test_checkpointed_recursions_equal_the_plain_graph():
 
     plain, g0 = run(0)
     chunked, g1 = run(7)
+    for a, b in zip((plain.P_prior, plain.P), (chunked.P_prior, chunked.P), strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
     for a, b in zip(plain, chunked, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0, equal_nan=True)
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13, equal_nan=True)
     for a, b in zip(g0, g1, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     # Past the bitwise steady state the graph-free forward reuses P, S, K: still the same.
@@ -432,8 +435,9 @@ def test_checkpointed_recursions_equal_the_plain_graph():
     fast = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=128)
     full = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=0)
     assert torch.equal(fast.P[-1], fast.P[-2])  # the steady state was reached
+    assert torch.equal(fast.P, full.P) and torch.equal(fast.P_prior, full.P_prior)
     for a, b in zip(fast, full, strict=True):
-        assert torch.equal(a, b)
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
     ga, gb = (torch.autograd.grad(r.log_likelihood, Fg)[0] for r in (fast, full))
     torch.testing.assert_close(ga, gb, rtol=1e-12, atol=1e-12)
     F_, Q_ = (a.requires_grad_(True) for a in _t(F, Q))
@@ -446,3 +450,94 @@ def test_checkpointed_recursions_equal_the_plain_graph():
         return r.log_likelihood, r.x[-1]
 
     assert torch.autograd.gradcheck(f, (F_, Q_), eps=1e-6, atol=1e-5, rtol=1e-4)
+
+
+@pytest.mark.parametrize("T", [1, 5, 32, 77])
+@pytest.mark.parametrize("per_sequence", [False, True], ids=["shared A", "per-sequence A"])
+def test_the_mean_scan_equals_the_step_loop(T, per_sequence):
+    """x_k = A_k x_{k-1} + c_k composed by blocked prefix scans equals the plain loop, values
+    and gradients, for T below, at and above the block length and not a multiple of it."""
+    g = torch.Generator().manual_seed(T)
+    shape = (3,) if per_sequence else ()
+    A = (0.4 * torch.randn(*shape, T, 4, 4, generator=g, dtype=torch.float64)).requires_grad_()
+    c = torch.randn(3, T, 4, generator=g, dtype=torch.float64).requires_grad_()
+    x0 = torch.randn(3, 4, generator=g, dtype=torch.float64).requires_grad_()
+    x, loop = x0, []
+    for k in range(T):
+        x = (A[..., k, :, :] @ x.unsqueeze(-1)).squeeze(-1) + c[..., k, :]
+        loop.append(x)
+    want = torch.stack(loop, -2)
+    for block in (1, 4, 32):
+        got = torchkf._affine_scan(x0, A, c, block)
+        torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
+        w = torch.randn(want.shape, generator=g, dtype=torch.float64)
+        ga = torch.autograd.grad((got * w).sum(), (A, c, x0))
+        gb = torch.autograd.grad((want * w).sum(), (A, c, x0), retain_graph=True)
+        for a, b in zip(ga, gb, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("general", [False, True], ids=["shared covariances", "per-sequence P0"])
+def test_the_filter_is_the_same_with_the_scan_or_the_step_loop(monkeypatch, general):
+    """The mean pass picks the scan for small batches and the loop for large ones; forcing
+    either gives the same filter (values and gradients), with controls and missing steps."""
+    F, H, Q, R, x0, P0, zs = _partial_zs(T=70, m=2)
+    zs = np.stack([zs, zs[::-1].copy()])
+    B, us = np.random.default_rng(5).standard_normal((4, 1)), np.ones((2, 70, 1))
+    P0 = np.broadcast_to(P0, (2, 4, 4)) if general else P0
+
+    def run(max_work):
+        monkeypatch.setattr(torchkf, "SCAN_MAX_WORK", max_work)
+        args = [a.requires_grad_(True) for a in _t(zs, F, H, Q, R, x0, P0, B, us)]
+        args[0] = args[0].detach()
+        r = torchkf.kalman_filter(*args, validate=False)
+        loss = r.log_likelihood.sum() + r.x.square().sum() + r.x_prior.sum()
+        return r, torch.autograd.grad(loss, args[1:])
+
+    (scan, g0), (loop, g1) = run(10**9), run(0)
+    for a, b in zip(scan, loop, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+    for a, b in zip(g0, g1, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-10)
+
+
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_small_batched_triangular_solves_equal_lapack(m):
+    """The row-by-row substitution used for batches of small triangular systems equals LAPACK's
+    solve, lower and upper, values and gradients (in L and in b)."""
+    g = torch.Generator().manual_seed(m)
+    G = torch.randn(300, m, m, generator=g, dtype=torch.float64)
+    L0 = torch.linalg.cholesky(G @ G.mT + 0.1 * torch.eye(m, dtype=torch.float64))
+    b0 = torch.randn(300, m, 5, generator=g, dtype=torch.float64)
+    assert torchkf._small(L0)
+    outs = []
+    for solve in (
+        torchkf._solve_triangular,
+        lambda L, b, upper: torch.linalg.solve_triangular(L, b, upper=upper),
+    ):
+        L, b = L0.clone().requires_grad_(), b0.clone().requires_grad_()
+        w = solve(L, b, upper=False)
+        v = solve(L.mT, w, upper=True)
+        outs.append((w, v, *torch.autograd.grad((w.sin() + v.cos()).sum(), (L, b))))
+    for a, b_ in zip(*outs, strict=True):
+        torch.testing.assert_close(a, b_, rtol=1e-12, atol=1e-12)
+
+
+def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch):
+    """A batch with a prior per sequence (m=2, so the elementwise solves are taken) equals the
+    filter that calls LAPACK for every solve, and a singular S still names its element."""
+    F, H, Q, R, x0, P0, zs = _partial_zs(T=30, m=2)
+    zs = np.random.default_rng(3).standard_normal((300, 30, 2))
+    zs[:, 5, 1] = np.nan
+    P0b = np.stack([P0 * (1 + 0.01 * i) for i in range(300)])
+    args = _t(zs, F, H, Q, R, x0, P0b)
+    fast = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(torchkf, "SMALL_BATCH", 10**9)
+    slow = torchkf.kalman_filter(*args)
+    for a, b in zip(fast, slow, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+    monkeypatch.undo()
+    R_bad = np.broadcast_to(R, (300, 30, 2, 2)).copy()
+    R_bad[213, 4] = -10 * np.eye(2)
+    with pytest.raises(ValueError, match=r"213"):
+        torchkf.kalman_filter(*_t(zs, F, H, Q, R_bad, x0, P0b), validate=False)

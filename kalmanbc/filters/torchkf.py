@@ -15,10 +15,17 @@ Speed. The covariance recursion does not depend on the observed values, so it ru
 shape of (F, H, Q, R, P0) and of the missing pattern only: with shared matrices and a missing
 pattern that every sequence shares (or nothing missing), P, S and K are computed once per step
 for the whole batch and only the means are batched. The returned covariances are then expanded
-views (no copy). With constant matrices, a step whose P_{k-1} and pattern repeat an earlier
-step's bit for bit reuses its results (outside autograd, on the CPU;
-:class:`kalmanbc.filters._reuse.StepReuse`): past the steady state the covariance pass costs a
-hash a step, and the results are identical.
+views (no copy) and the means views of the column layout below (not contiguous). With constant
+matrices, a step whose P_{k-1} and pattern repeat an earlier step's bit for bit reuses its
+results (outside autograd, on the CPU; :class:`kalmanbc.filters._reuse.StepReuse`): past the
+steady state the covariance pass stops and its last step stands for the rest, and the results
+are identical. The mean recursion that follows is one small product a step: with shared
+covariances the sequences are the columns of one (T, n, N) array (:func:`_shared_means`), and
+where a step is too small to pay for a Python call (small batches) the steps are composed by a
+blocked prefix scan instead of looped over (:func:`_affine_scan`; equal to the loop to
+rounding). ``torch.compile`` was measured and is not used: at n = 4-16 on the CPU a compiled
+step or a compiled 16-step covariance pass is no faster than eager (a compiled step's call costs
+more than its 20 eager ops) and compiles for tens of seconds.
 
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
@@ -100,12 +107,51 @@ def _mv(A: Tensor, v: Tensor, op=torch.matmul) -> Tensor:
     return op(A, v.unsqueeze(-1)).squeeze(-1)
 
 
+SMALL_M = 3  # triangular systems of at most this size are solved elementwise ...
+SMALL_BATCH = 256  # ... when a batch holds at least this many of them
+
+
+def _small(L: Tensor) -> bool:
+    """Whether (..., m, m) is a batch of many small matrices: LAPACK is called once per matrix
+    there (0.3-0.4 µs each), while substitution row by row is a few vectorised ops. (Measured
+    at m = 2: 1,024 systems with 4 right-hand sides 77 µs against LAPACK's 447 µs; 204,800 with
+    one 1.8 ms against 13.5 ms. The Cholesky factorisation itself was slower elementwise below
+    about 10⁵ matrices, so it stays LAPACK's.)"""
+    m = L.shape[-1]
+    return L.dim() > 2 and m <= SMALL_M and L.numel() >= SMALL_BATCH * m * m
+
+
+def _solve_triangular(L: Tensor, b: Tensor, upper: bool) -> Tensor:
+    """``torch.linalg.solve_triangular(L, b, upper=upper)`` for L (..., m, m), b (..., m, c).
+
+    For a batch of small L, forward (or back) substitution row by row on the batch at once.
+    """
+    if not _small(L):
+        return torch.linalg.solve_triangular(L, b, upper=upper)
+    m = L.shape[-1]
+    # unbind, not an index per entry: cheaper, and so is its backward (see _steps).
+    Lij = [row.unsqueeze(-1).unbind(-2) for row in L.unbind(-2)]  # Lij[i][j]: (..., 1)
+    rows = b.unbind(-2)
+    w: list[Tensor | None] = [None] * m
+    for i in range(m - 1, -1, -1) if upper else range(m):
+        v = rows[i]
+        for k in range(i + 1, m) if upper else range(i):
+            v = v - Lij[i][k] * w[k]  # type: ignore[operator]
+        w[i] = v / Lij[i][i]
+    return torch.stack(w, -2)  # type: ignore[arg-type]
+
+
 def _solve_lower(L: Tensor, b: Tensor) -> Tensor:
-    return torch.linalg.solve_triangular(L, b, upper=False)
+    return _solve_triangular(L, b, upper=False)
 
 
-def _at(a: Tensor, k: int) -> Tensor:
-    return a if a.dim() == 2 else a[..., k, :, :]
+def _steps(a: Tensor, k0: int, k1: int) -> list[Tensor] | tuple[Tensor, ...]:
+    """Steps k0..k1-1 of a constant (r, c) or time-varying (..., T, r, c) matrix, as a sequence.
+
+    One slice and an unbind rather than an index per step: under autograd each indexing op's
+    backward fills a zero tensor of the whole (..., T, r, c), which is quadratic in T.
+    """
+    return [a] * (k1 - k0) if a.dim() == 2 else a[..., k0:k1, :, :].unbind(-3)
 
 
 def _eps(dtype: torch.dtype) -> float:
@@ -163,8 +209,8 @@ def _gain(P: Tensor, H: Tensor, R: Tensor, eye: Tensor) -> _Gain:
     L, info = torch.linalg.cholesky_ex(S)
     # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (cholesky_solve would also
     # synchronise to check for errors, which cholesky_ex has already reported).
-    W = torch.linalg.solve_triangular(L, HP, upper=False)
-    K = torch.linalg.solve_triangular(L.mT, W, upper=True).mT
+    W = _solve_triangular(L, HP, upper=False)
+    K = _solve_triangular(L.mT, W, upper=True).mT
     I_KH = _addmm(eye.expand(K.shape[:-2] + eye.shape), K, H, alpha=-1.0)
     KR = K @ R
     P_post = (
@@ -228,7 +274,7 @@ def _innovation_stats(
         y = torch.where(seen, y, torch.zeros_like(y))
         dim = seen.sum(-1).to(y.dtype)
     w = _mv(L, y, _solve_lower)
-    nis = (w * w).sum(-1)
+    nis = (w * w) @ w.new_ones(w.shape[-1])  # a product, faster than a sum over a short axis
     logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
     ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
     if observed is not None:
@@ -351,7 +397,8 @@ def kalman_filter(
 
     ``checkpoint``: under autograd, the recursions run in chunks of this many steps whose
     graphs are not kept but recomputed in the backward pass (:class:`_Recompute`: the same
-    operations, so the same values and gradients), so memory holds the outputs and one chunk's
+    operations, so the same values and gradients; the means differ from an unchunked pass by
+    rounding, as the scan restarts at each chunk), so memory holds the outputs and one chunk's
     graph instead of every step's (about 40 KB a step at n=2; first-order gradients only). The
     default checkpoints sequences longer than ``CHECKPOINT_LENGTH`` in chunks of
     ``CHECKPOINT_CHUNK``; 0 never does. The price is one more forward pass, run during the
@@ -404,32 +451,37 @@ def kalman_filter(
     # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
     I_KH = eye - K @ H
     A = I_KH @ F
-    c = _mv(K, zs)
-    Bu = None
-    if B is not None:
-        Bu = _mv(B, us)
-        c = c + _mv(I_KH, Bu)
-    c = c.expand(*d.batch, d.T, d.n)
-    x = x0.expand(*d.batch, d.n)
     grad = grad or (torch.is_grad_enabled() and any(
         a is not None and a.requires_grad for a in (zs, x0, B, us)
     ))  # fmt: skip
     chunk = _checkpoint_chunk(checkpoint, d.T, grad)
-    if chunk:
-        parts = []
-        for k0 in range(0, d.T, chunk):
-            k1 = min(k0 + chunk, d.T)
-            (part,) = _Recompute.apply(_mean_steps, 3, x, A[..., k0:k1, :, :], c[..., k0:k1, :])
-            parts.append(part)
-            x = part[..., -1, :]
-        x_post = torch.cat(parts, -2)
+    if not cov_batch and not chunk and (B is None or B.dim() <= 3):
+        x_prior, x_post, ll, nis = _shared_means(
+            zs, F, H, B, us, x0, A, K, I_KH, L, observed, seen, d.batch
+        )
     else:
-        (x_post,) = _mean_steps(x, A, c)
-    # The priors and innovations follow without recursion.
-    x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
-    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
-    y = zs - _mv(H, x_prior)
-    ll, nis = _innovation_stats(y, L, observed, seen)
+        c = _mv(K, zs)
+        Bu = None
+        if B is not None:
+            Bu = _mv(B, us)
+            c = c + _mv(I_KH, Bu)
+        c = c.expand(*d.batch, d.T, d.n)
+        x = x0.expand(*d.batch, d.n)
+        if chunk:
+            parts = []
+            for k0 in range(0, d.T, chunk):
+                k1 = min(k0 + chunk, d.T)
+                (part,) = _Recompute.apply(_mean_steps, 3, x, A[..., k0:k1, :, :], c[..., k0:k1, :])
+                parts.append(part)
+                x = part[..., -1, :]
+            x_post = torch.cat(parts, -2)
+        else:
+            (x_post,) = _mean_steps(x, A, c)
+        # The priors and innovations follow without recursion.
+        x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
+        x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
+        y = zs - _mv(H, x_prior)
+        ll, nis = _innovation_stats(y, L, observed, seen)
     ll = ll.expand(*d.batch, d.T)
     return FilterResult(
         x_prior=x_prior.expand(*d.batch, d.T, d.n),
@@ -440,6 +492,80 @@ def kalman_filter(
         nis=nis.expand(*d.batch, d.T),
         log_likelihood=ll.sum(-1),
     )
+
+
+def _shared_means(
+    zs: Tensor,
+    F: Tensor,
+    H: Tensor,
+    B: Tensor | None,
+    us: Tensor | None,
+    x0: Tensor,
+    A: Tensor,
+    K: Tensor,
+    I_KH: Tensor,
+    L: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+    batch: tuple[int, ...],
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pass 2 when the batch shares its covariances: (x⁻, x, log-likelihoods, NIS).
+
+    Every sequence is a column: the means are held as (T, n, N) for the N = prod(batch)
+    sequences, so that each step is one fused x_k = c_k + A_k x_{k-1} on contiguous columns
+    (or the scan of :func:`_affine_scan` for small batches) and the priors, innovations and
+    triangular solves are one product each over all steps, with no copies between layouts.
+    The results are returned as (..., T, ·) views of that layout (not contiguous).
+    """
+    T, m = zs.shape[-2:]
+    n = A.shape[-1]
+    N = math.prod(batch)
+
+    def cols(a: Tensor, width: int) -> Tensor:  # (..., T, w) -> (T, w, N)
+        return a.expand(*batch, T, width).reshape(N, T, width).permute(1, 2, 0)
+
+    def rows(a: Tensor) -> Tensor:  # (T, w, N) -> (..., T, w)
+        return a.permute(2, 0, 1).reshape(*batch, T, a.shape[1])
+
+    def bmm(M: Tensor, X: Tensor) -> Tensor:  # M (r, c) or (T, r, c), X (T, c, N)
+        # Always a batched product: matmul would fold a 2-D M into one product when it needs
+        # no gradient and not when it does, which changes the rounding.
+        return torch.bmm(M.expand(T, *M.shape[-2:]), X)
+
+    Z = cols(zs, m)
+    C = bmm(K, Z)  # (T, n, N)
+    BU = None
+    if B is not None:
+        assert us is not None
+        BU = bmm(B, cols(us, us.shape[-1]))
+        C = C + bmm(I_KH, BU)
+    X0 = x0.expand(*batch, n).reshape(N, n).T  # (n, N)
+    if T > 1 and n**3 + N * n <= SCAN_MAX_WORK:
+        X = _affine_scan(X0.T, A, C.permute(2, 0, 1), SCAN_BLOCK).permute(1, 2, 0)
+    else:
+        xs, x = [], X0
+        # unbind, not C[k]: under autograd each indexing op's backward would fill a zero
+        # tensor of the whole (T, n, N) (quadratic in T); unbind's backward is one stack.
+        for Ak, Ck in zip(A.unbind(0), C.unbind(0), strict=True):
+            x = torch.addmm(Ck, Ak, x)
+            xs.append(x)
+        X = torch.stack(xs)
+    X_prior = bmm(F, torch.cat([X0.unsqueeze(0), X[:-1]]))
+    if BU is not None:
+        X_prior = X_prior + BU
+    Y = Z - bmm(H, X_prior)  # (T, m, N)
+    dim: float | Tensor = float(m)
+    if seen is not None:
+        Y = torch.where(seen[..., None], Y, torch.zeros((), dtype=Y.dtype, device=Y.device))
+        dim = seen.sum(-1, keepdim=True).to(Y.dtype)
+    W = _solve_triangular(L, Y, upper=False)
+    nis = (W * W).sum(-2)  # (T, N)
+    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1, keepdim=True)
+    ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
+    if observed is not None:
+        ll = torch.where(observed[:, None], ll, torch.zeros_like(ll))
+        nis = torch.where(observed[:, None], nis, torch.full_like(nis, float("nan")))
+    return rows(X_prior), rows(X), ll.T.reshape(*batch, T), nis.T.reshape(*batch, T)
 
 
 class _Recompute(torch.autograd.Function):
@@ -532,6 +658,7 @@ def _covariance_steps(
     frozen = False
     np_observed = None if observed is None or not memo.enabled else observed.numpy(force=True)
     np_seen = None if seen is None or not memo.enabled else seen.numpy(force=True)
+    Fs, Hs, Qs, Rs = (_steps(a, k0, k1) for a in (F, H, Q, R))
     Pps, Ps, Ls, Ks, infos = [], [], [], [], []
     for k in range(k0, k1):
         j = memo.lookup(
@@ -540,17 +667,19 @@ def _covariance_steps(
             None if np_observed is None else np_observed[..., k],
             None if np_seen is None else np_seen[..., k, :],
         )
-        if j is not None or frozen:
+        if memo.frozen is not None or frozen:
+            break  # the bitwise steady state: every later step repeats the last one
+        if j is not None:
             for seq in (Pps, Ps, Ls, Ks, infos):
-                seq.append(seq[-1 if j is None else j])
+                seq.append(seq[j])
             P = Ps[-1]
             continue
         P_last = P
-        Fk = _at(F, k)
-        Qk = _at(Q, k)
+        Fk = Fs[k - k0]
+        Qk = Qs[k - k0]
         FP = Fk @ P
         Pp = _sym(_addmm(Qk, FP, Fk.mT) if Qk.dim() >= FP.dim() else FP @ Fk.mT + Qk)
-        Hk, Rk = _select(_at(H, k), _at(R, k), None if seen is None else seen[..., k, :])
+        Hk, Rk = _select(Hs[k - k0], Rs[k - k0], None if seen is None else seen[..., k, :])
         g = _gain(Pp, Hk, Rk, eye)
         K, P, info = g.K, g.P, g.info
         if observed is not None:
@@ -564,17 +693,96 @@ def _covariance_steps(
         Ks.append(K)
         infos.append(info)
         frozen = steady_gpu and k % 16 == 0 and torch.equal(P, P_last)
-    stack = torch.stack
-    return stack(Pps, -3), stack(Ps, -3), stack(Ls, -3), stack(Ks, -3), stack(infos)
+    # Past the steady state the last step's results stand for the remaining ones: expanded,
+    # not appended one by one (one copy in the concatenation instead of a stack of T tensors).
+    rest = k1 - k0 - len(Ps)
+    return tuple(  # type: ignore[return-value]
+        _stack_repeating(seq, rest, dim) for seq, dim in zip(
+            (Pps, Ps, Ls, Ks, infos), (-3, -3, -3, -3, 0), strict=True
+        )
+    )  # fmt: skip
+
+
+def _stack_repeating(seq: list[Tensor], rest: int, dim: int) -> Tensor:
+    """``torch.stack(seq + [seq[-1]] * rest, dim)`` without building the repeated list."""
+    out = torch.stack(seq, dim)
+    if not rest:
+        return out
+    last = seq[-1].unsqueeze(dim)
+    shape = list(last.shape)
+    shape[dim] = rest
+    return torch.cat([out, last.expand(shape)], dim)
+
+
+SCAN_BLOCK = 32  # block length of the mean pass's scan
+SCAN_MAX_WORK = 512  # scan when one step is at most this many multiply-adds (overhead-bound)
 
 
 def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
-    """x_k = A_k x_{k-1} + c_k over the steps of A (..., k, n, n) and c (..., k, n), from x."""
+    """x_k = A_k x_{k-1} + c_k over the steps of A (..., k, n, n) and c (..., k, n), from x.
+
+    A step is one small matrix-vector product, so a Python loop over steps costs its per-call
+    overhead, not its arithmetic, when the batch is small. Then (one step at most
+    ``SCAN_MAX_WORK`` multiply-adds) the steps are composed as a scan (:func:`_affine_scan`):
+    about 2·log2(32) + T/32 calls instead of T. Larger batches loop over steps. The choice
+    depends on shapes only, so a forward pass and its recomputation agree bit for bit.
+    """
+    n = x.shape[-1]
+    shared = A.dim() == 3
+    per_step = (1 if shared else A[..., 0, :, :].numel() // (n * n)) * n**3 + x.numel() * n
+    if A.shape[-3] > 1 and per_step <= SCAN_MAX_WORK and (shared or A.shape[:-3] == c.shape[:-2]):
+        return (_affine_scan(x, A, c, SCAN_BLOCK),)
+    if shared:
+        # Time-major, batch flattened: each step is one fused x_k = c_k + x_{k-1} A_kᵀ on
+        # contiguous rows, and the steps stack without a strided copy.
+        batch, T = c.shape[:-2], c.shape[-2]
+        cT = c.reshape(-1, T, n).transpose(0, 1).contiguous()  # (T, N, n)
+        xf = x.expand(*batch, n).reshape(-1, n)
+        xs = []
+        for Ak, ck in zip(A.unbind(0), cT.unbind(0), strict=True):  # (unbind: see _shared_means)
+            xf = torch.addmm(ck, xf, Ak.mT)
+            xs.append(xf)
+        return (torch.stack(xs).transpose(0, 1).reshape(*batch, T, n),)
     xs = []
-    for k in range(A.shape[-3]):
-        x = _mv(A[..., k, :, :], x) + c[..., k, :]
+    for Ak, ck in zip(A.unbind(-3), c.unbind(-2), strict=True):
+        x = _mv(Ak, x) + ck
         xs.append(x)
     return (torch.stack(xs, -2),)
+
+
+def _affine_scan(x0: Tensor, A: Tensor, c: Tensor, block: int) -> Tensor:
+    """x_k = A_k x_{k-1} + c_k for k < T from x_{-1} = x0, by blocks of ``block`` steps.
+
+    Within a block the affine maps e_k = (A_k, c_k) are composed by an inclusive prefix scan
+    (Hillis-Steele: at offset d = 1, 2, 4, …, e_k ← e_k ∘ e_{k-d}, all k at once), which gives
+    (Ã_k, c̃_k) with x_k = Ã_k s + c̃_k for the block's entry state s. The entry states follow
+    block by block (s' = Ã_last s + c̃_last), then every x_k in one product. Shapes: x0
+    (..., n), A (T, n, n) (shared) or (..., T, n, n), c (..., T, n); returns (..., T, n).
+    Exact in exact arithmetic; in floating point the sums run in another order than the plain
+    loop's (differences of a few ulps, amplified by at most ‖Ã‖ within a block).
+    """
+    T, n = c.shape[-2:]
+    C = min(block, T)
+    nb = -(-T // C)
+    pad = nb * C - T
+    if pad:  # identity maps to fill the last block
+        eye = torch.eye(n, dtype=A.dtype, device=A.device)
+        A = torch.cat([A, eye.expand(*A.shape[:-3], pad, n, n)], -3)
+        c = torch.cat([c, c.new_zeros(*c.shape[:-2], pad, n)], -2)
+    A = A.reshape(*A.shape[:-3], nb, C, n, n)
+    c = c.reshape(*c.shape[:-2], nb, C, n)
+    d = 1
+    while d < C:
+        c = torch.cat([c[..., :d, :], _mv(A[..., d:, :, :], c[..., :-d, :]) + c[..., d:, :]], -2)
+        A = torch.cat([A[..., :d, :, :], A[..., d:, :, :] @ A[..., :-d, :, :]], -3)
+        d *= 2
+    s, starts = x0, []
+    for A_last, c_last in zip(A[..., -1, :, :].unbind(-3), c[..., -1, :].unbind(-2), strict=True):
+        starts.append(s)
+        s = _mv(A_last, s) + c_last
+    S = torch.stack(starts, -2).unsqueeze(-2).expand(c.shape)
+    x = _mv(A, S) + c
+    return x.reshape(*x.shape[:-3], nb * C, n)[..., :T, :]
 
 
 def _solve_psd(A: Tensor, b: Tensor) -> Tensor:
@@ -591,15 +799,18 @@ def rts_smoother(result: FilterResult, F: Tensor) -> SmootherResult:
     T, n = result.x.shape[-2:]
     check_matrix_shape("F", F, n, n, T)
     F = F.to(dtype=result.x.dtype, device=result.x.device)
-    xs: list[Tensor] = [result.x[..., -1, :]] * T
-    Ps: list[Tensor] = [result.P[..., -1, :, :]] * T
-    Gs: list[Tensor] = [torch.zeros_like(result.P[..., 0, :, :])] * T
+    # Every per-step tensor unbound once (see _steps): indexing per step under autograd
+    # would be quadratic in T.
+    x, x_prior = result.x.unbind(-2), result.x_prior.unbind(-2)
+    P, P_prior = result.P.unbind(-3), result.P_prior.unbind(-3)
+    Fs = _steps(F, 0, T)
+    xs: list[Tensor] = [x[-1]] * T
+    Ps: list[Tensor] = [P[-1]] * T
+    Gs: list[Tensor] = [torch.zeros_like(P[0])] * T
     for k in range(T - 2, -1, -1):
-        Fk = _at(F, k + 1)
-        P = result.P[..., k, :, :]
-        Pp = result.P_prior[..., k + 1, :, :]
-        G = _solve_psd(Pp, Fk @ P).mT  # P⁻ symmetric: Gᵀ = (P⁻)⁻¹ F P
-        xs[k] = result.x[..., k, :] + _mv(G, xs[k + 1] - result.x_prior[..., k + 1, :])
-        Ps[k] = _sym(P + G @ (Ps[k + 1] - Pp) @ G.mT)
+        Pp = P_prior[k + 1]
+        G = _solve_psd(Pp, Fs[k + 1] @ P[k]).mT  # P⁻ symmetric: Gᵀ = (P⁻)⁻¹ F P
+        xs[k] = x[k] + _mv(G, xs[k + 1] - x_prior[k + 1])
+        Ps[k] = _sym(P[k] + G @ (Ps[k + 1] - Pp) @ G.mT)
         Gs[k] = G
     return SmootherResult(torch.stack(xs, -2), torch.stack(Ps, -3), torch.stack(Gs, -3))
