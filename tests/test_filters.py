@@ -541,3 +541,48 @@ def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch
     R_bad[213, 4] = -10 * np.eye(2)
     with pytest.raises(ValueError, match=r"213"):
         torchkf.kalman_filter(*_t(zs, F, H, Q, R_bad, x0, P0b), validate=False)
+
+
+@pytest.mark.parametrize("T, checkpoint", [(30, None), (700, None), (700, 64)])
+def test_steady_state_backward_equals_the_plain_graph(T, checkpoint):
+    """Under autograd the covariance pass stops at the bitwise steady state and differentiates
+    its tail in closed form (a scan of the adjoint); values and gradients in every input equal
+    the plain graph's (``checkpoint=0``), also with the head recomputed in chunks and when the
+    sequence ends before the steady state."""
+    dt = 0.1
+    F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
+    H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    zs = np.random.default_rng(0).standard_normal((3, T, 2))
+
+    def run(cp):
+        args = [a.requires_grad_(True) for a in _t(F, H, 0.01 * np.eye(4), 0.5 * np.eye(2))]
+        x0, P0 = (a.requires_grad_(True) for a in _t(np.zeros(4), np.eye(4)))
+        r = torchkf.kalman_filter(_t(zs)[0], *args, x0, P0, validate=False, checkpoint=cp)
+        loss = r.log_likelihood.sum() + r.x.square().sum() + r.P.sum() + r.P_prior.square().sum()
+        return r, torch.autograd.grad(loss, [*args, x0, P0])
+
+    (fast, g0), (plain, g1) = run(checkpoint), run(0)
+    if T > 100:
+        assert torch.equal(fast.P[0, -1], fast.P[0, -2])  # the tail was taken
+    assert torch.equal(fast.P, plain.P) and torch.equal(fast.P_prior, plain.P_prior)
+    for a, b in zip(fast, plain, strict=True):  # (a chunked mean pass differs by rounding)
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    for a, b in zip(g0, g1, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+def test_gradcheck_through_the_steady_state_tail():
+    """Finite differences agree with the closed-form tail's gradients (n=2, T past the steady
+    state)."""
+    F0 = np.array([[0.9, 0.2], [0.0, 0.8]])
+    args = [a.requires_grad_(True) for a in _t(F0, np.array([[1.0, 0.5]]), 0.1 * np.eye(2))]
+    z = _t(np.random.default_rng(4).standard_normal((150, 1)))[0]
+    R, x0, P0 = _t(0.3 * np.eye(1), np.zeros(2), np.eye(2))
+
+    def f(F, H, Q):
+        r = torchkf.kalman_filter(z, F, H, torchkf._sym(Q), R, x0, P0, validate=False)
+        return r.log_likelihood, r.P[-1], r.x[-1]
+
+    r = torchkf.kalman_filter(z, *args[:2], args[2], R, x0, P0, validate=False)
+    assert torch.equal(r.P[-1], r.P[-2])  # the steady state is reached well before T
+    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-6, rtol=1e-5)

@@ -23,9 +23,10 @@ are identical. The mean recursion that follows is one small product a step: with
 covariances the sequences are the columns of one (T, n, N) array (:func:`_shared_means`), and
 where a step is too small to pay for a Python call (small batches) the steps are composed by a
 blocked prefix scan instead of looped over (:func:`_affine_scan`; equal to the loop to
-rounding). ``torch.compile`` was measured and is not used: at n = 4-16 on the CPU a compiled
-step or a compiled 16-step covariance pass is no faster than eager (a compiled step's call costs
-more than its 20 eager ops) and compiles for tens of seconds.
+rounding). Under autograd the steady state is kept too, its tail differentiated in closed
+form (:class:`_SteadyCovariance`). ``torch.compile`` was measured and is not used: at n = 4-16
+on the CPU a compiled step or a compiled 16-step covariance pass is no faster than eager (a
+compiled step's call costs more than its 20 eager ops) and compiles for tens of seconds.
 
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
@@ -403,6 +404,13 @@ def kalman_filter(
     default checkpoints sequences longer than ``CHECKPOINT_LENGTH`` in chunks of
     ``CHECKPOINT_CHUNK``; 0 never does. The price is one more forward pass, run during the
     backward.
+
+    With constant matrices, a shared P0 and nothing missing, the covariance pass under autograd
+    stops at the bitwise steady state as it does without (:class:`_SteadyCovariance`): the
+    steps after it are differentiated in closed form, so a backward pass costs the steps
+    before the steady state (about 50-200), not T, and its memory does not grow with T. The
+    values are identical and the gradients equal the plain graph's to rounding.
+    ``checkpoint=0`` keeps the plain graph of every step (the reference for the tests).
     """
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
@@ -425,7 +433,13 @@ def kalman_filter(
     P = P0.expand(*cov_batch, d.n, d.n)
     grad = torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))
     chunk = _checkpoint_chunk(checkpoint, d.T, grad)
-    if chunk:
+    if grad and checkpoint != 0 and _steady_applies(P, F, H, Q, R, observed, seen):
+        # The steady-state reuse kept under autograd (the tail's backward in closed form).
+        long = d.T > CHECKPOINT_LENGTH
+        P_prior, P_post, L, K, info = _SteadyCovariance.apply(
+            P, F, H, Q, R, eye, d.T, checkpoint or (CHECKPOINT_CHUNK if long else 0)
+        )
+    elif chunk:
         # Under autograd over a long sequence: chunks of steps whose graphs are recomputed in
         # the backward pass (the same operations, so the same numbers), so that only one
         # chunk's graph is held at a time.
@@ -616,6 +630,164 @@ class _Recompute(torch.autograd.Function):
         )
 
 
+def _steady_applies(
+    P: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+) -> bool:
+    """Whether :class:`_SteadyCovariance` runs the pass: constant matrices and a P0 shared by
+    the batch, nothing missing (then a bitwise steady state is a fixed point of one map)."""
+    return all(a.dim() == 2 for a in (P, F, H, Q, R)) and observed is None and seen is None
+
+
+def _covariance_step(
+    P: Tensor, F: Tensor, H: Tensor, Q: Tensor, R: Tensor, eye: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """One step of the covariance pass with constant matrices and nothing missing, the same
+    operations as :func:`_covariance_loop`'s: (P⁻, P, L, K)."""
+    FP = F @ P
+    Pp = _sym(_addmm(Q, FP, F.mT))
+    g = _gain(Pp, H, R, eye)
+    return Pp, g.P, g.L, g.K
+
+
+class _SteadyCovariance(torch.autograd.Function):
+    """The covariance pass with shared constant matrices and nothing missing, under autograd,
+    with the steady-state reuse kept.
+
+    Forward: graph-free, stopping at the bitwise steady state after h steps (the T - h steps
+    after it are the same function at the same point P*, so they give the same outputs).
+    Backward: the h head steps are recomputed under autograd (the same operations, in chunks
+    of ``CHECKPOINT_CHUNK`` past ``CHECKPOINT_LENGTH``), and the tail is differentiated in
+    closed form. Every tail step has the same vector-Jacobian product V at P*, linear in the
+    cotangents v_k of its outputs: the adjoint of P obeys a_k = gP_k + W_rest g_{k+1} + W_P a_{k+1}
+    (W the P-input block of V, materialised by one batched VJP over a basis), a linear recursion
+    with a constant matrix solved by a prefix scan, and the parameters' gradient from the tail is
+    V_θ(Σ_k v_k), one VJP. The same sums as the unrolled backward, in another order.
+    """
+
+    @staticmethod
+    def forward(ctx, P0, F, H, Q, R, eye, T, chunk):  # type: ignore[override]
+        with torch.no_grad():
+            *seqs, rest = _covariance_loop(P0, F, H, Q, R, None, None, eye, 0, T, reuse=True)
+        ctx.save_for_backward(P0, F, H, Q, R, eye)
+        ctx.h, ctx.T, ctx.chunk = T - rest, T, chunk
+        ctx.P_star = seqs[1][-1]  # the head's last P: the point of every tail step
+        out = tuple(
+            _stack_repeating(seq, rest, dim)
+            for seq, dim in zip(seqs, (-3, -3, -3, -3, 0), strict=True)
+        )
+        ctx.shapes = [o.shape for o in out[:4]]
+        ctx.mark_non_differentiable(out[4])
+        return out
+
+    @staticmethod
+    def backward(ctx, *grads):  # type: ignore[override]
+        P0, F, H, Q, R, eye = ctx.saved_tensors
+        h, T = ctx.h, ctx.T
+        cot = [
+            torch.zeros(shape, dtype=P0.dtype, device=P0.device) if g is None else g
+            for g, shape in zip(grads[:4], ctx.shapes, strict=True)
+        ]
+        inputs = [a.detach().requires_grad_(a.requires_grad) for a in (P0, F, H, Q, R)]
+        tail: list[Tensor | None] = [None] * 4
+        head_cot = [c[:h] for c in cot]
+        if h < T:
+            tail, a_last = _steady_tail(inputs[1:], ctx.P_star, eye, cot, h)
+            head_cot[1] = torch.cat([head_cot[1][: h - 1], a_last.unsqueeze(0)])
+        head = _head_backward(inputs, eye, head_cot, h, ctx.chunk)
+        theta = [
+            t if g is None else (g if t is None else t + g)
+            for t, g in zip(head[1:], tail, strict=True)
+        ]
+        return (head[0], *theta, None, None, None)
+
+
+def _steady_tail(
+    theta: list[Tensor], P_star: Tensor, eye: Tensor, cot: list[Tensor], h: int
+) -> tuple[list[Tensor | None], Tensor]:
+    """The tail steps h..T-1 of :class:`_SteadyCovariance`'s backward: the gradients of
+    (F, H, Q, R) through them, and the adjoint a_{h-1} of the head's last P (its own cotangent
+    included). ``cot``: the cotangents of (P⁻, P, L, K), each (T, ., .)."""
+    T = cot[0].shape[0]
+    th = [a.detach().requires_grad_(a.requires_grad) for a in theta]
+    Pst = P_star.detach().requires_grad_(True)
+    with torch.enable_grad():
+        outs = _covariance_step(Pst, *th, eye)
+    sizes = [o.numel() for o in outs]
+    D, n2 = sum(sizes), sizes[1]
+    # W (n², D): the vector-Jacobian product into the step's input P, one column per basis
+    # cotangent of its outputs (one batched VJP).
+    E = torch.eye(D, dtype=Pst.dtype, device=Pst.device)
+    offs = [sum(sizes[:i]) for i in range(4)]
+    basis = [
+        E[:, o : o + z].reshape(D, *t.shape) for o, z, t in zip(offs, sizes, outs, strict=True)
+    ]
+    (Wt,) = torch.autograd.grad(outs, Pst, basis, is_grads_batched=True, retain_graph=True)
+    W = Wt.reshape(D, n2).mT
+    W_P = W[:, offs[1] : offs[1] + n2]
+    W_rest = torch.cat([W[:, : offs[1]], W[:, offs[2] :]], 1)
+    flat = [c.reshape(T, -1) for c in cot]
+    g_rest = torch.cat([flat[0], flat[2], flat[3]], 1)
+    # a_k = gP_k + W_rest g_rest_{k+1} + W_P a_{k+1} (k = T-2 … h-1), a_{T-1} = gP_{T-1}: in
+    # reversed time j = T-1-k, a linear recursion with the constant matrix W_P.
+    c = flat[1][h - 1 :].flip(0)
+    c = torch.cat([c[:1], c[1:] + g_rest[h:].flip(0) @ W_rest.mT])
+    a = _constant_affine_scan(W_P, c).flip(0)  # a[i] is a_{h-1+i}
+    total = [flat[0][h:].sum(0), a[1:].sum(0), flat[2][h:].sum(0), flat[3][h:].sum(0)]
+    total = [t.reshape(o.shape) for t, o in zip(total, outs, strict=True)]
+    wrt = [t for t in th if t.requires_grad]
+    got = iter(torch.autograd.grad(outs, wrt, total, allow_unused=True) if wrt else [])
+    grads = [next(got) if t.requires_grad else None for t in th]
+    return grads, a[0].reshape(P_star.shape)
+
+
+def _constant_affine_scan(A: Tensor, c: Tensor) -> Tensor:
+    """x_j = A x_{j-1} + c_j for j < L from x_{-1} = 0, with A (d, d) constant and c (L, d):
+    an inclusive prefix scan over offsets 1, 2, 4, … with the powers of A by squaring."""
+    d, Ad = 1, A
+    while d < c.shape[0]:
+        c = torch.cat([c[:d], c[d:] + c[:-d] @ Ad.mT])
+        Ad = Ad @ Ad
+        d *= 2
+    return c
+
+
+def _head_backward(
+    inputs: list[Tensor], eye: Tensor, cot: list[Tensor], h: int, chunk: int
+) -> list[Tensor | None]:
+    """The gradients of (P0, F, H, Q, R) through the first h covariance steps, recomputed under
+    autograd (in chunks of ``chunk`` steps, 0 for one, from a graph-free pass's chunk starts)."""
+    P0, *theta = inputs
+    bounds = [(k0, min(k0 + chunk, h)) for k0 in range(0, h, chunk)] if chunk else [(0, h)]
+    starts = [P0.detach()]
+    with torch.no_grad():
+        for k0, k1 in bounds[:-1]:
+            starts.append(_covariance_steps(starts[-1], *theta, None, None, eye, k0, k1)[1][-1])
+    grads: list[Tensor | None] = [None] * 5
+    carry = None
+    for (k0, k1), start in reversed(list(zip(bounds, starts, strict=True))):
+        Pin = P0 if k0 == 0 else start.requires_grad_(True)
+        with torch.enable_grad():
+            outs = _covariance_steps(Pin, *theta, None, None, eye, k0, k1)[:4]
+        cots = [c[k0:k1] for c in cot]
+        if carry is not None:
+            cots[1] = torch.cat([cots[1][:-1], (cots[1][-1] + carry).unsqueeze(0)])
+        wrt = [a for a in (Pin, *theta) if a.requires_grad]
+        got = iter(torch.autograd.grad(outs, wrt, cots, allow_unused=True) if wrt else [])
+        mine = [next(got) if a.requires_grad else None for a in (Pin, *theta)]
+        carry = mine[0]
+        for i, gi in enumerate(mine[1:], start=1):
+            if gi is not None:
+                grads[i] = gi if grads[i] is None else grads[i] + gi
+    grads[0] = carry if P0.requires_grad else None
+    return grads
+
+
 CHECKPOINT_LENGTH = 4096  # sequences longer than this are checkpointed under autograd
 CHECKPOINT_CHUNK = 512
 
@@ -643,7 +815,28 @@ def _covariance_steps(
     reuse: bool = False,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Steps k0..k1-1 of the covariance pass from P = P_{k0-1}: (P⁻, P, L, K) (..., k, ., .)
-    and the Cholesky infos (k, ...).
+    and the Cholesky infos (k, ...); arguments as for :func:`_covariance_loop`."""
+    *seqs, rest = _covariance_loop(P, F, H, Q, R, observed, seen, eye, k0, k1, reuse)
+    return tuple(  # type: ignore[return-value]
+        _stack_repeating(seq, rest, dim) for seq, dim in zip(seqs, (-3, -3, -3, -3, 0), strict=True)
+    )
+
+
+def _covariance_loop(
+    P: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+    eye: Tensor,
+    k0: int,
+    k1: int,
+    reuse: bool = False,
+) -> tuple[list[Tensor], list[Tensor], list[Tensor], list[Tensor], list[Tensor], int]:
+    """The steps of :func:`_covariance_steps` as lists (P⁻, P, L, K, info) up to the bitwise
+    steady state, and how many steps after them repeat the last one.
 
     ``reuse``: steps that repeat an earlier one bit for bit reuse it (identical results); not
     under autograd, where reusing one step's tensors would change the graph, and only on the
@@ -695,12 +888,9 @@ def _covariance_steps(
         frozen = steady_gpu and k % 16 == 0 and torch.equal(P, P_last)
     # Past the steady state the last step's results stand for the remaining ones: expanded,
     # not appended one by one (one copy in the concatenation instead of a stack of T tensors).
-    rest = k1 - k0 - len(Ps)
-    return tuple(  # type: ignore[return-value]
-        _stack_repeating(seq, rest, dim) for seq, dim in zip(
-            (Pps, Ps, Ls, Ks, infos), (-3, -3, -3, -3, 0), strict=True
-        )
-    )  # fmt: skip
+    # The last computed step's input and output P are then equal: every later step is the same
+    # function at the same point (what _SteadyCovariance's backward relies on).
+    return Pps, Ps, Ls, Ks, infos, k1 - k0 - len(Ps)
 
 
 def _stack_repeating(seq: list[Tensor], rest: int, dim: int) -> Tensor:
