@@ -310,18 +310,18 @@ class DKFPolicy(Policy):
         return cache["P"], cache["K"]
 
     def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> tuple[Tensor, Tensor]:
-        """One autonomous step for streams at steps k (B,): x_k = A_k x + c_k with the gain of
-        step count k from :meth:`_gain_grid` (the filter's mean recursion, batched gains)."""
+        """One autonomous step for streams at steps k (B,): x_k = x⁻ + K_k (z − H x⁻) with the
+        gain of step count k from :meth:`_gain_grid` (the filter's mean update, batched gains)."""
         s = self._state
         assert s is not None
         P_grid, K_grid = self._gain_grid(int(k.max()) + 1)
         K = K_grid[k]  # (B, n, m)
-        eye = torch.eye(self.n, dtype=K.dtype, device=K.device)
-        I_KH = eye - K @ self.H
         xp = s["x"] @ self.F.mT
         if u is not None:
             xp = xp + u @ self.B.mT
-        x = (I_KH @ xp.unsqueeze(-1) + K @ obs.to(K.dtype).unsqueeze(-1)).squeeze(-1)
+        # x = x⁻ + K (z − H x⁻), i.e. (I − K H) x⁻ + K z without forming a (B, n, n) I − K H.
+        y = obs.to(K.dtype) - xp @ self.H.mT
+        x = xp + (K @ y.unsqueeze(-1)).squeeze(-1)
         return x, P_grid[k]
 
     # ------------------------------------------------------------------ window filtering
