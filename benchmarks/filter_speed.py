@@ -25,7 +25,13 @@ Every figure is the best of ``--repeats`` runs after a warm-up (JIT compilation 
 row has the ratio of every figure to filterpy's, and of ours to each peer's in the same case.
 
 ``long``: B=1, T=100,000, n=2, m=1 (``--tiny``: T=2,000): reference and torch float64 with none,
-20% random and every-fifth-step missing observations (time, and the ratio to none missing).
+20% random and every-fifth-step missing observations (time, µs per step, and the ratio to none
+missing); and torch float64 forward + backward over the whole sequence (nothing missing), with
+its peak resident memory, in a fresh process.
+
+``torch32_shared_covariance_pass`` is the rate of the shared case's covariance pass alone and
+``torch32_steps_to_steady_state`` the steps it computes before the bitwise steady state (the
+rest of the shared case's time is the mean pass).
 """
 
 from __future__ import annotations
@@ -33,8 +39,10 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import multiprocessing
 import os
 import platform
+import resource
 import time
 from collections.abc import Callable
 from typing import Any
@@ -124,6 +132,20 @@ def _ours(
             ),
         }
         if tag == "32":
+            # Where the shared case's time goes: the covariance pass alone (the rest is the
+            # mean pass), and how many of its steps precede the bitwise steady state.
+            eye = torch.eye(N, dtype=dtype)
+            P = torchkf._covariance_steps(
+                t["P0"], t["F"], t["H"], t["Q"], t["R"], None, None, eye, 0, T, reuse=True
+            )[1]
+            out["torch32_shared_covariance_pass"] = steps / _best(
+                lambda t=t, eye=eye: torchkf._covariance_steps(
+                    t["P0"], t["F"], t["H"], t["Q"], t["R"], None, None, eye, 0, T, reuse=True
+                ),
+                repeats,
+            )
+            same = [k for k in range(1, T) if torch.equal(P[k], P[k - 1])]
+            out["torch32_steps_to_steady_state"] = same[0] if same else T
             Fg = t["F"].clone().requires_grad_(True)
 
             def fwd_bwd(zt=zt, t=t, Fg=Fg):
@@ -259,7 +281,58 @@ def _long(tiny: bool, repeats: int) -> dict[str, Any]:
             out[f"{name}_{case}_s"] = _best(run, max(1, repeats - 2))
         for case in ("random_20pct", "every_5th"):
             out[f"{name}_{case}_over_none"] = out[f"{name}_{case}_s"] / out[f"{name}_none_s"]
+        for case in zs:
+            out[f"{name}_{case}_us_per_step"] = 1e6 * out[f"{name}_{case}_s"] / T
+    # Forward + backward (d loglik / dF) over the whole sequence, in a fresh process so that its
+    # peak resident memory is its own.
+    with multiprocessing.get_context("spawn").Pool(1) as pool:
+        out |= pool.apply(_forward_backward_memory, (sys_, z))
     return out
+
+
+def _forward_backward_memory(sys_: dict[str, np.ndarray], z: np.ndarray) -> dict[str, float]:
+    """Seconds and peak resident memory (MB above the resident memory before it) of one torch
+    float64 forward + backward pass over z (T, m)."""
+    torch.set_num_threads(1)
+    t = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in sys_.items()}
+    zt = torch.as_tensor(z, dtype=torch.float64)
+    F = t.pop("F").requires_grad_(True)
+    before = _reset_peak_kib()
+    t0 = time.perf_counter()
+    torchkf.kalman_filter(zt, F, **t, validate=False).log_likelihood.backward()
+    seconds = time.perf_counter() - t0
+    return {
+        "torch64_forward_backward_s": seconds,
+        "torch64_forward_backward_peak_mb": (_peak_kib() - before) / 1024,
+    }
+
+
+def _status_kib(field: str) -> float | None:
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(field + ":"):
+                    return float(line.split()[1])
+    except OSError:
+        pass
+    return None
+
+
+def _reset_peak_kib() -> float:
+    """Reset the peak resident memory to the current one and return it, in KiB. (Linux; a
+    spawned process's ru_maxrss starts at its parent's size at the fork, so the peak is read
+    from /proc after clearing it. Elsewhere ru_maxrss, an upper bound.)"""
+    try:
+        with open("/proc/self/clear_refs", "w") as f:
+            f.write("5")
+    except OSError:
+        return 0.0
+    return _status_kib("VmRSS") or 0.0
+
+
+def _peak_kib() -> float:
+    peak = _status_kib("VmHWM")
+    return peak if peak is not None else resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 
 
 def main() -> None:
@@ -298,7 +371,11 @@ def main() -> None:
             row |= _simdkalman(sys_, data["zs"], repeats)
             row |= _dynamax(sys_, data, repeats)
         fp = row["filterpy"]
-        rates = {k: v for k, v in row.items() if k not in ("B", "T", "filterpy")}
+        rates = {
+            k: v
+            for k, v in row.items()
+            if k not in ("B", "T", "filterpy", "torch32_steps_to_steady_state")
+        }
         row |= {f"{k}_vs_filterpy": v / fp for k, v in rates.items()}
         for case in CASES:
             ours = row.get(f"torch32_{case}")

@@ -18,9 +18,11 @@ Each figure is given as wall-clock time (``*_ms``) and as CPU time of the measur
 (``*_cpu_ms``, ``time.thread_time``); on a shared machine the CPU time is the steadier of the two
 (waiting for a core is not counted). The targets are judged on wall-clock time.
 
-The DKF runs with its defaults (autonomous ODE, rk4, one step per dt = 0.02 s, full covariances)
-and, separately, in the innovation-driven mode. Targets at n = 16: DKF fwd+bwd ≤ 5× LSTM's; a
-streaming DKF step < 1 ms for 1,000 environments.
+The DKF runs with its defaults (autonomous ODE, rk4, one step per dt = 0.02 s, full covariances),
+with the euler solver every shipped configuration uses (``dkf_euler``; for both, ``*_parts``
+splits the training pass into the ODE and the filter), and in the innovation-driven mode.
+``targets``: DKF fwd+bwd ≤ 2.5× the LSTM's at n = 16 and ≤ 2× at n = 64; the innovation-driven
+fwd+bwd ≤ 5× the autonomous DKF's; a desynchronised streaming step ≤ 1.5× the synchronised one.
 
     python benchmarks/policy_speed.py --json [--threads 1] [--repeats 30]
 """
@@ -38,6 +40,7 @@ from typing import Any
 import torch
 
 import kalmanbc
+from kalmanbc.filters import torchkf
 from kalmanbc.policies import PolicyRunner, make_policy
 
 OBS_DIM, N_ACTIONS, WINDOW, BATCH, ENVS = 4, 2, 16, 256, 1000
@@ -61,6 +64,17 @@ def _policies(n: int) -> dict[str, Any]:
         "ff": make_policy("ff", OBS_DIM, N_ACTIONS, seed=0),
         "lstm": make_policy("lstm", OBS_DIM, N_ACTIONS, hidden=n, window=WINDOW, seed=0),
         "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n, window=WINDOW, seed=0),
+        # The solver every shipped configuration uses (one ODE evaluation a step, not four).
+        "dkf_euler": make_policy(
+            "dkf",
+            OBS_DIM,
+            N_ACTIONS,
+            dt=0.02,
+            latent_dim=n,
+            window=WINDOW,
+            method="euler",
+            seed=0,
+        ),
         "dkf_innovation": make_policy(
             "dkf",
             OBS_DIM,
@@ -71,6 +85,33 @@ def _policies(n: int) -> dict[str, Any]:
             mode="innovation",
             seed=0,
         ),
+    }
+
+
+def _dkf_parts(policy: Any, obs: torch.Tensor, repeats: int) -> dict[str, float]:
+    """The autonomous DKF's training pass in pieces (median wall-clock ms): the Neural ODE's
+    Q(t), R(t) over the window, forward and backward; the torch filter over the window with
+    those covariances held fixed, forward and backward (the rest is the head and the loss)."""
+    L = obs.shape[1]
+
+    def ode() -> None:
+        policy.zero_grad(set_to_none=True)
+        Q, R = policy._covariance_grid(L)
+        (Q.sum() + R.sum()).backward()
+
+    with torch.no_grad():
+        Q0, R0 = (a[:L].clone() for a in policy._covariance_grid(L))
+
+    def filt() -> None:
+        policy.zero_grad(set_to_none=True)
+        r = torchkf.kalman_filter(
+            obs, policy.F, policy.H, Q0, R0, policy.x0, policy.P0(), validate=False
+        )
+        r.x[:, -1].sum().backward()
+
+    return {
+        "ode_fwd_bwd_ms": _median_ms(ode, repeats)[0],
+        "filter_fwd_bwd_ms": _median_ms(filt, repeats)[0],
     }
 
 
@@ -124,7 +165,9 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
             "stream_step_desync_ms": 1e3 * statistics.median(wall[mid + 1 :]),
             "window_step_ms": 1e3 * statistics.median(win[3:]),
         }
-    for key in ("dkf", "dkf_innovation"):
+        if name in ("dkf", "dkf_euler"):
+            out[name]["parts"] = _dkf_parts(policy, obs, repeats)
+    for key in ("dkf", "dkf_euler", "dkf_innovation"):
         for fig in (
             "fwd_bwd_ms",
             "fwd_bwd_cpu_ms",
@@ -135,6 +178,30 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
         ):
             ratio = fig.replace("_ms", "_over_lstm")
             out[key][ratio] = out[key][fig] / out["lstm"][fig]
+    return out
+
+
+def _targets(results: dict[str, dict[str, dict[str, float]]]) -> dict[str, dict[str, Any]]:
+    """The speed targets, judged on this run's wall-clock figures."""
+    out: dict[str, dict[str, Any]] = {}
+
+    def target(name: str, value: float, bound: float) -> None:
+        out[name] = {"value": value, "target": bound, "met": value <= bound}
+
+    for n, bound in (("16", 2.5), ("64", 2.0)):
+        if n in results:
+            r = results[n]
+            target(f"dkf_fwd_bwd_over_lstm_at_{n}", r["dkf"]["fwd_bwd_over_lstm"], bound)
+            target(
+                f"dkf_innovation_over_dkf_at_{n}",
+                r["dkf_innovation"]["fwd_bwd_ms"] / r["dkf"]["fwd_bwd_ms"],
+                5.0,
+            )
+            target(
+                f"dkf_desync_over_in_step_at_{n}",
+                r["dkf"]["stream_step_desync_ms"] / r["dkf"]["stream_step_ms"],
+                1.5,
+            )
     return out
 
 
@@ -153,7 +220,6 @@ def main() -> None:
     torch.set_num_threads(args.threads)
     torch.manual_seed(0)
     results = {str(n): measure(n, args.repeats) for n in args.sizes}
-    at16 = results.get("16")
     report = {
         "benchmark": "policy_speed",
         "kalmanbc_version": kalmanbc.__version__,
@@ -167,20 +233,7 @@ def main() -> None:
         "batch": BATCH,
         "stream_envs": ENVS,
         "results": results,
-        "targets": None
-        if at16 is None
-        else {
-            "dkf_fwd_bwd_over_lstm_at_16": {
-                "value": at16["dkf"]["fwd_bwd_over_lstm"],
-                "target": 5.0,
-                "met": at16["dkf"]["fwd_bwd_over_lstm"] <= 5.0,
-            },
-            "dkf_stream_step_ms_at_16": {
-                "value": at16["dkf"]["stream_step_ms"],
-                "target": 1.0,
-                "met": at16["dkf"]["stream_step_ms"] < 1.0,
-            },
-        },
+        "targets": _targets(results),
     }
     if args.json:
         print(json.dumps(report, indent=2))

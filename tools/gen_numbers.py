@@ -47,6 +47,7 @@ DOCUMENTS = (
     "docs/data.md",
     "docs/training.md",
     "docs/dkf_study.md",
+    "docs/speed.md",
     "validation/reproduce/README.md",
 )
 REGION = re.compile(
