@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import json
 import math
-import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -75,8 +74,16 @@ def main() -> int:
     max_epochs = args.max_epochs or (1 if args.quick else 5)
     work = args.work or args.out / "work"
     t0 = time.perf_counter()
+    # The command as it bears on the results (--out and --work only say where they go).
+    flags = [f"--seeds {args.seeds}", f"--envs {args.envs}"] + [
+        f"--{k.replace('_', '-')} {v}"
+        for k, v in vars(args).items()
+        if k in ("train_episodes", "online_episodes", "max_epochs") and v is not None
+    ]
     results: dict[str, Any] = {
-        "command": "python validation/run_suboptimal.py " + " ".join(sys.argv[1:]),
+        "command": "python validation/run_suboptimal.py "
+        + ("--quick " if args.quick else "")
+        + " ".join(flags),
         "train_episodes": n_train,
         "online_episodes": n_online,
         "online_seed": 2,
@@ -86,6 +93,7 @@ def main() -> int:
         "versions": library_versions(),
     }
     for env_id in args.envs.split(","):
+        t_env = time.perf_counter()
         spec = SETTINGS[env_id]
         cfg = load_setting(spec["config"])
         expert_path = EXPERTS_DIR / spec["expert"]
@@ -143,8 +151,17 @@ def main() -> int:
                 "minus_expert": ms["mean"] - ev["mean_return"],
                 "seeds_above_expert": sum(r["mean_return"] > ev["mean_return"] for r in per_seed),
             }
+        # Compute time summed over the invocations that built this environment's runs (a
+        # resumed or split run reports its whole cost, not only its last part).
+        spent = d / "seconds.json"
+        total = (json.loads(spent.read_text())["seconds"] if spent.is_file() else 0.0) + (
+            time.perf_counter() - t_env
+        )
+        atomic_write_json(spent, {"seconds": round(total, 1)})
+        entry["seconds"] = round(total, 1)
         results["envs"][env_id] = entry
     results["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    results["seconds"] = round(sum(e["seconds"] for e in results["envs"].values()), 1)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "results.json", results)
     plot(results, args.out / "returns.png")
@@ -187,12 +204,19 @@ def report(r: dict[str, Any]) -> str:
     lines = [
         "# Behavioural cloning against a sub-optimal expert",
         "",
-        f"    {r['command']}        # {r['wall_seconds']} s",
+        f"    {r['command']}",
+        "",
+        f"Compute: {r['seconds']:.0f} s on one core ("
+        + ", ".join(f"{k} {e['seconds']:.0f} s" for k, e in r["envs"].items())
+        + "), summed over the invocations that trained and evaluated the runs.",
         "",
         f"{r['train_episodes']} expert episodes to train on (seed 0); {len(r['seeds'])} "
-        f"training seeds per model ({', '.join(map(str, r['seeds']))}); epochs capped at "
-        f"{r['max_epochs']}; every policy and the expert rolled out on the same "
-        f"{r['online_episodes']} online episodes (seed {r['online_seed']}), greedy.",
+        f"training seeds per model ({', '.join(map(str, r['seeds']))}); the configuration's "
+        f"epochs, capped at {r['max_epochs']}; every policy and the expert rolled out on the "
+        f"same {r['online_episodes']} online episodes (seed {r['online_seed']}), greedy. The "
+        "comparison is paired: each seed's mean is over the very episodes the expert's is, so "
+        "'beats' means by more than twice the standard error over seeds on these episodes "
+        "(the expert's own standard error over episodes is in its row, for scale).",
         "",
         "| env | policy | mean return ± SE over seeds | minus the expert | seeds above the "
         "expert | per seed |",
@@ -203,7 +227,8 @@ def report(r: dict[str, Any]) -> str:
         ex = e["expert_online"]
         lines.append(
             f"| {env_id} | expert ({e['expert']}) | {ex['mean_return']:.2f} "
-            f"(std {ex['std_return']:.1f} over episodes) | | | |"
+            f"(std {ex['std_return']:.1f} over episodes, SE "
+            f"{ex['stderr_return']:.1f}) | | | |"
         )
         for m in MODELS:
             x = e["models"][m]
