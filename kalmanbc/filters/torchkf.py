@@ -952,6 +952,13 @@ def _affine_scan(x0: Tensor, A: Tensor, c: Tensor, block: int) -> Tensor:
     loop's (differences of a few ulps, amplified by at most ‖Ã‖ within a block).
     """
     T, n = c.shape[-2:]
+    if c.dtype != torch.float64 and c.device.type == "cpu":
+        # The scan runs where a step is overhead-bound, so float64 costs nothing here, and its
+        # sums, in another order than the loop's, then carry no float32 round-off: the result
+        # rounded to float32 is at least as accurate as the float32 loop's.
+        dtype = c.dtype
+        x = _affine_scan(x0.double(), A.double(), c.double(), block)
+        return x.to(dtype)
     C = min(block, T)
     nb = -(-T // C)
     pad = nb * C - T
