@@ -259,14 +259,15 @@ def test_resume_with_other_config_is_refused(reference_run) -> None:
 @pytest.mark.parametrize(
     ("kwargs", "match"),
     [
-        ({"lr": 0.0}, "lr must be"),
+        ({"lr": 0.0}, "lr: expected a finite number > 0"),
         ({"batch_size": 0}, "batch_size"),
         ({"select": "f1"}, "select: expected one of"),
         ({"patience": 0}, "patience"),
         ({"grad_clip": -1.0}, "grad_clip"),
         ({"seed": -1}, "seed"),
-        ({"ema": 1.0}, "ema must be"),
-        ({"ema": True}, "ema must be"),
+        ({"ema": 1.0}, "ema: expected a finite number > 0 and < 1"),
+        ({"ema": True}, "ema: expected"),
+        ({"grad_clip": float("inf")}, "grad_clip: expected a finite number"),
     ],
 )
 def test_bad_config(kwargs, match) -> None:

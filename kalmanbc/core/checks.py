@@ -49,17 +49,27 @@ def check_optional_positive_int(name: str, value: object) -> int | None:
     return None if value is None else check_positive_int(name, value)
 
 
-def check_number(name: str, value: object, minimum: float = 0.0, strict: bool = True) -> float:
-    """``value`` as a finite ``float`` ``> minimum`` (``>= minimum`` when not ``strict``)."""
+def check_number(
+    name: str,
+    value: object,
+    minimum: float = 0.0,
+    strict: bool = True,
+    below: float | None = None,
+) -> float:
+    """``value`` as a finite ``float`` ``> minimum`` (``>= minimum`` when not ``strict``) and,
+    with ``below``, ``< below``."""
     ok = (
         isinstance(value, (int, float, np.integer, np.floating))
         and not isinstance(value, (bool, np.bool_))
         and np.isfinite(value)
         and (value > minimum if strict else value >= minimum)
+        and (below is None or value < below)
     )
     if not ok:
+        upper = "" if below is None else f" and < {below:g}"
         raise ValueError(
-            f"{name}: expected a finite number {'>' if strict else '>='} {minimum:g}, got {value!r}"
+            f"{name}: expected a finite number {'>' if strict else '>='} {minimum:g}{upper}, "
+            f"got {value!r}"
         )
     return float(value)  # type: ignore[arg-type]
 

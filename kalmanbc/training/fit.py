@@ -73,6 +73,7 @@ from kalmanbc._io import (
 from kalmanbc.core.checks import (
     check_choice,
     check_nonnegative_int,
+    check_number,
     check_optional_positive_int,
     check_positive_int,
 )
@@ -159,23 +160,19 @@ class TrainConfig:
     )
 
     def __post_init__(self) -> None:
-        if not (isinstance(self.lr, (int, float)) and math.isfinite(self.lr) and self.lr > 0):
-            raise ValueError(f"lr must be a finite number > 0, got {self.lr!r}")
+        check_number("lr", self.lr)
         for name in ("batch_size", "epochs", "eval_batch_size"):
             check_positive_int(name, getattr(self, name))
         check_optional_positive_int("patience", self.patience)
         check_choice("select", self.select, SELECT_METRICS)
-        if self.grad_clip is not None and not (
-            isinstance(self.grad_clip, (int, float)) and self.grad_clip > 0
-        ):
-            raise ValueError(f"grad_clip must be None or a number > 0, got {self.grad_clip!r}")
+        if self.grad_clip is not None:
+            check_number("grad_clip", self.grad_clip)
         check_nonnegative_int("seed", self.seed)
         check_nonnegative_int("checkpoint_every", self.checkpoint_every)
         check_choice("unit", self.unit, UNITS)
         check_optional_positive_int("tbptt", self.tbptt)
-        number = isinstance(self.ema, (int, float)) and not isinstance(self.ema, bool)
-        if self.ema is not None and not (number and 0 < self.ema < 1):
-            raise ValueError(f"ema must be None or a number in (0, 1), got {self.ema!r}")
+        if self.ema is not None:
+            check_number("ema", self.ema, below=1.0)
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
