@@ -586,3 +586,24 @@ def test_gradcheck_through_the_steady_state_tail():
     r = torchkf.kalman_filter(z, *args[:2], args[2], R, x0, P0, validate=False)
     assert torch.equal(r.P[-1], r.P[-2])  # the steady state is reached well before T
     assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-6, rtol=1e-5)
+
+
+def test_second_derivatives_need_the_plain_graph():
+    """The closed-form steady-state tail gives first-order gradients; asking it for a second
+    derivative raises instead of returning a wrong one, and checkpoint=0 gives it."""
+    F0 = np.array([[0.9, 0.2], [0.0, 0.8]])
+    z = _t(np.random.default_rng(4).standard_normal((150, 1)))[0]
+    H, Q, R, x0, P0 = _t(
+        np.array([[1.0, 0.5]]), 0.1 * np.eye(2), 0.3 * np.eye(1), np.zeros(2), np.eye(2)
+    )
+    for cp in (None, 0):
+        F = _t(F0)[0].requires_grad_(True)
+        r = torchkf.kalman_filter(z, F, H, Q, R, x0, P0, validate=False, checkpoint=cp)
+        if cp is None:
+            with pytest.raises(RuntimeError, match="checkpoint=0"):
+                torch.autograd.grad(r.log_likelihood, F, create_graph=True)
+            assert torch.autograd.grad(r.log_likelihood, F)[0].abs().sum() > 0  # first order
+        else:
+            (g,) = torch.autograd.grad(r.log_likelihood, F, create_graph=True)
+            (h,) = torch.autograd.grad(g.sum(), F)
+            assert torch.isfinite(h).all() and h.abs().sum() > 0

@@ -409,8 +409,10 @@ def kalman_filter(
     stops at the bitwise steady state as it does without (:class:`_SteadyCovariance`): the
     steps after it are differentiated in closed form, so a backward pass costs the steps
     before the steady state (about 50-200), not T, and its memory does not grow with T. The
-    values are identical and the gradients equal the plain graph's to rounding.
-    ``checkpoint=0`` keeps the plain graph of every step (the reference for the tests).
+    values are identical and the gradients equal the plain graph's to rounding. Like the
+    checkpointed chunks it gives first-order gradients only (a second derivative raises);
+    ``checkpoint=0`` keeps the plain graph of every step, for higher orders and as the
+    reference of the tests.
     """
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
@@ -582,6 +584,16 @@ def _shared_means(
     return rows(X_prior), rows(X), ll.T.reshape(*batch, T), nis.T.reshape(*batch, T)
 
 
+def _first_order_only() -> None:
+    """Raise in a backward pass asked for its own graph (``create_graph=True``): the recomputed
+    and closed-form backward passes give first-order gradients only."""
+    if torch.is_grad_enabled():
+        raise RuntimeError(
+            "kalman_filter: second derivatives (create_graph=True) need the plain graph of "
+            "every step; pass checkpoint=0"
+        )
+
+
 class _Recompute(torch.autograd.Function):
     """``fn(*args)`` run without a graph; the backward pass runs it again under autograd.
 
@@ -607,6 +619,7 @@ class _Recompute(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, *grads):  # type: ignore[override]
+        _first_order_only()
         inputs = [a.detach().requires_grad_(a.requires_grad) for a in ctx.saved_tensors]
         rest = (*ctx.rest[:-1], False) if ctx.fn is _covariance_steps else ctx.rest
         with torch.enable_grad():
@@ -687,6 +700,7 @@ class _SteadyCovariance(torch.autograd.Function):
 
     @staticmethod
     def backward(ctx, *grads):  # type: ignore[override]
+        _first_order_only()
         P0, F, H, Q, R, eye = ctx.saved_tensors
         h, T = ctx.h, ctx.T
         cot = [
