@@ -659,13 +659,14 @@ def _steady_applies(
 
 def _covariance_step(
     P: Tensor, F: Tensor, H: Tensor, Q: Tensor, R: Tensor, eye: Tensor
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """One step of the covariance pass with constant matrices and nothing missing, the same
-    operations as :func:`_covariance_loop`'s: (P⁻, P, L, K)."""
+) -> tuple[Tensor, _Gain]:
+    """One step of the covariance pass from P = P_{k-1} with the step's F, H, Q, R (H and R
+    already reduced to the observed entries): P⁻ = F P Fᵀ + Q (symmetrised) and the update's
+    S, L, K, P (:func:`_gain`). The one home of the step: the loop and the closed-form
+    steady-state backward both call it."""
     FP = F @ P
-    Pp = _sym(_addmm(Q, FP, F.mT))
-    g = _gain(Pp, H, R, eye)
-    return Pp, g.P, g.L, g.K
+    Pp = _sym(_addmm(Q, FP, F.mT) if Q.dim() >= FP.dim() else FP @ F.mT + Q)
+    return Pp, _gain(Pp, H, R, eye)
 
 
 class _SteadyCovariance(torch.autograd.Function):
@@ -731,7 +732,8 @@ def _steady_tail(
     th = [a.detach().requires_grad_(a.requires_grad) for a in theta]
     Pst = P_star.detach().requires_grad_(True)
     with torch.enable_grad():
-        outs = _covariance_step(Pst, *th, eye)
+        Pp, g = _covariance_step(Pst, *th, eye)
+        outs = (Pp, g.P, g.L, g.K)
     sizes = [o.numel() for o in outs]
     D, n2 = sum(sizes), sizes[1]
     # W (n², D): the vector-Jacobian product into the step's input P, one column per basis
@@ -882,12 +884,8 @@ def _covariance_loop(
             P = Ps[-1]
             continue
         P_last = P
-        Fk = Fs[k - k0]
-        Qk = Qs[k - k0]
-        FP = Fk @ P
-        Pp = _sym(_addmm(Qk, FP, Fk.mT) if Qk.dim() >= FP.dim() else FP @ Fk.mT + Qk)
         Hk, Rk = _select(Hs[k - k0], Rs[k - k0], None if seen is None else seen[..., k, :])
-        g = _gain(Pp, Hk, Rk, eye)
+        Pp, g = _covariance_step(P, Fs[k - k0], Hk, Qs[k - k0], Rk, eye)
         K, P, info = g.K, g.P, g.info
         if observed is not None:
             o = observed[..., k]
