@@ -276,7 +276,19 @@ def _innovation_stats(
         dim = seen.sum(-1).to(y.dtype)
     w = _mv(L, y, _solve_lower)
     nis = (w * w) @ w.new_ones(w.shape[-1])  # a product, faster than a sum over a short axis
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+    return _loglik(nis, _logdet(L), dim, observed)
+
+
+def _logdet(L: Tensor) -> Tensor:
+    """log det(L Lᵀ) (...) of Cholesky factors L (..., m, m)."""
+    return 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1)
+
+
+def _loglik(
+    nis: Tensor, logdet: Tensor, dim: float | Tensor, observed: Tensor | None
+) -> tuple[Tensor, Tensor]:
+    """(log N(y; 0, S), NIS) from the NIS yᵀ S⁻¹ y, log det S and the dimension of y; where
+    ``observed`` (broadcasting against nis) is False, 0 and NaN."""
     ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
     if observed is not None:
         ll = torch.where(observed, ll, torch.zeros_like(ll))
@@ -556,7 +568,7 @@ def _shared_means(
         BU = bmm(B, cols(us, us.shape[-1]))
         C = C + bmm(I_KH, BU)
     X0 = x0.expand(*batch, n).reshape(N, n).T  # (n, N)
-    if T > 1 and n**3 + N * n <= SCAN_MAX_WORK:
+    if _scans(T, n, 1, N):
         X = _affine_scan(X0.T, A, C.permute(2, 0, 1), SCAN_BLOCK).permute(1, 2, 0)
     else:
         xs, x = [], X0
@@ -575,12 +587,12 @@ def _shared_means(
         Y = torch.where(seen[..., None], Y, torch.zeros((), dtype=Y.dtype, device=Y.device))
         dim = seen.sum(-1, keepdim=True).to(Y.dtype)
     W = _solve_triangular(L, Y, upper=False)
-    nis = (W * W).sum(-2)  # (T, N)
-    logdet = 2.0 * torch.log(torch.diagonal(L, dim1=-2, dim2=-1)).sum(-1, keepdim=True)
-    ll = -0.5 * (dim * _LOG_2PI + logdet + nis)
-    if observed is not None:
-        ll = torch.where(observed[:, None], ll, torch.zeros_like(ll))
-        nis = torch.where(observed[:, None], nis, torch.full_like(nis, float("nan")))
+    ll, nis = _loglik(
+        (W * W).sum(-2),  # (T, N)
+        _logdet(L)[:, None],
+        dim,
+        None if observed is None else observed[:, None],
+    )
     return rows(X_prior), rows(X), ll.T.reshape(*batch, T), nis.T.reshape(*batch, T)
 
 
@@ -687,14 +699,11 @@ class _SteadyCovariance(torch.autograd.Function):
     @staticmethod
     def forward(ctx, P0, F, H, Q, R, eye, T, chunk):  # type: ignore[override]
         with torch.no_grad():
-            *seqs, rest = _covariance_loop(P0, F, H, Q, R, None, None, eye, 0, T, reuse=True)
-        ctx.save_for_backward(P0, F, H, Q, R, eye)
-        ctx.h, ctx.T, ctx.chunk = T - rest, T, chunk
-        ctx.P_star = seqs[1][-1]  # the head's last P: the point of every tail step
-        out = tuple(
-            _stack_repeating(seq, rest, dim)
-            for seq, dim in zip(seqs, (-3, -3, -3, -3, 0), strict=True)
-        )
+            loop = _covariance_loop(P0, F, H, Q, R, None, None, eye, 0, T, reuse=True)
+        out = _stack_steps(*loop)
+        # P_post: the head's last P (the point of every tail step) and its chunks' starts.
+        ctx.save_for_backward(P0, F, H, Q, R, eye, out[1])
+        ctx.h, ctx.T, ctx.chunk = T - loop[-1], T, chunk
         ctx.shapes = [o.shape for o in out[:4]]
         ctx.mark_non_differentiable(out[4])
         return out
@@ -702,7 +711,7 @@ class _SteadyCovariance(torch.autograd.Function):
     @staticmethod
     def backward(ctx, *grads):  # type: ignore[override]
         _first_order_only()
-        P0, F, H, Q, R, eye = ctx.saved_tensors
+        P0, F, H, Q, R, eye, P_post = ctx.saved_tensors
         h, T = ctx.h, ctx.T
         cot = [
             torch.zeros(shape, dtype=P0.dtype, device=P0.device) if g is None else g
@@ -712,9 +721,9 @@ class _SteadyCovariance(torch.autograd.Function):
         tail: list[Tensor | None] = [None] * 4
         head_cot = [c[:h] for c in cot]
         if h < T:
-            tail, a_last = _steady_tail(inputs[1:], ctx.P_star, eye, cot, h)
+            tail, a_last = _steady_tail(inputs[1:], P_post[h - 1], eye, cot, h)
             head_cot[1] = torch.cat([head_cot[1][: h - 1], a_last.unsqueeze(0)])
-        head = _head_backward(inputs, eye, head_cot, h, ctx.chunk)
+        head = _head_backward(inputs, P_post, eye, head_cot, h, ctx.chunk)
         theta = [
             t if g is None else (g if t is None else t + g)
             for t, g in zip(head[1:], tail, strict=True)
@@ -774,16 +783,14 @@ def _constant_affine_scan(A: Tensor, c: Tensor) -> Tensor:
 
 
 def _head_backward(
-    inputs: list[Tensor], eye: Tensor, cot: list[Tensor], h: int, chunk: int
+    inputs: list[Tensor], P_post: Tensor, eye: Tensor, cot: list[Tensor], h: int, chunk: int
 ) -> list[Tensor | None]:
     """The gradients of (P0, F, H, Q, R) through the first h covariance steps, recomputed under
-    autograd (in chunks of ``chunk`` steps, 0 for one, from a graph-free pass's chunk starts)."""
+    autograd (in chunks of ``chunk`` steps, 0 for one, each from the forward pass's P_post
+    (T, n, n) before it: the same values the recomputation would give)."""
     P0, *theta = inputs
     bounds = [(k0, min(k0 + chunk, h)) for k0 in range(0, h, chunk)] if chunk else [(0, h)]
-    starts = [P0.detach()]
-    with torch.no_grad():
-        for k0, k1 in bounds[:-1]:
-            starts.append(_covariance_steps(starts[-1], *theta, None, None, eye, k0, k1)[1][-1])
+    starts = [P0.detach()] + [P_post[k0 - 1].detach() for k0, _ in bounds[1:]]
     grads: list[Tensor | None] = [None] * 5
     carry = None
     for (k0, k1), start in reversed(list(zip(bounds, starts, strict=True))):
@@ -832,10 +839,7 @@ def _covariance_steps(
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """Steps k0..k1-1 of the covariance pass from P = P_{k0-1}: (P⁻, P, L, K) (..., k, ., .)
     and the Cholesky infos (k, ...); arguments as for :func:`_covariance_loop`."""
-    *seqs, rest = _covariance_loop(P, F, H, Q, R, observed, seen, eye, k0, k1, reuse)
-    return tuple(  # type: ignore[return-value]
-        _stack_repeating(seq, rest, dim) for seq, dim in zip(seqs, (-3, -3, -3, -3, 0), strict=True)
-    )
+    return _stack_steps(*_covariance_loop(P, F, H, Q, R, observed, seen, eye, k0, k1, reuse))
 
 
 def _covariance_loop(
@@ -905,6 +909,22 @@ def _covariance_loop(
     return Pps, Ps, Ls, Ks, infos, k1 - k0 - len(Ps)
 
 
+def _stack_steps(
+    Pps: list[Tensor],
+    Ps: list[Tensor],
+    Ls: list[Tensor],
+    Ks: list[Tensor],
+    infos: list[Tensor],
+    rest: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(P⁻, P, L, K, info) stacked over time from :func:`_covariance_loop`'s lists and its
+    count of steps that repeat the last one."""
+    seqs = (Pps, Ps, Ls, Ks, infos)
+    return tuple(  # type: ignore[return-value]
+        _stack_repeating(seq, rest, dim) for seq, dim in zip(seqs, (-3, -3, -3, -3, 0), strict=True)
+    )
+
+
 def _stack_repeating(seq: list[Tensor], rest: int, dim: int) -> Tensor:
     """``torch.stack(seq + [seq[-1]] * rest, dim)`` without building the repeated list."""
     out = torch.stack(seq, dim)
@@ -920,6 +940,12 @@ SCAN_BLOCK = 32  # block length of the mean pass's scan
 SCAN_MAX_WORK = 512  # scan when one step is at most this many multiply-adds (overhead-bound)
 
 
+def _scans(T: int, n: int, n_A: int, N: int) -> bool:
+    """Whether the mean pass over T steps composes them by a scan: a step (n_A products of
+    n×n matrices in the scan, N state vectors) is at most ``SCAN_MAX_WORK`` multiply-adds."""
+    return T > 1 and n_A * n**3 + N * n <= SCAN_MAX_WORK
+
+
 def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
     """x_k = A_k x_{k-1} + c_k over the steps of A (..., k, n, n) and c (..., k, n), from x.
 
@@ -931,8 +957,8 @@ def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
     """
     n = x.shape[-1]
     shared = A.dim() == 3
-    per_step = (1 if shared else A[..., 0, :, :].numel() // (n * n)) * n**3 + x.numel() * n
-    if A.shape[-3] > 1 and per_step <= SCAN_MAX_WORK and (shared or A.shape[:-3] == c.shape[:-2]):
+    n_A = 1 if shared else A[..., 0, :, :].numel() // (n * n)
+    if _scans(A.shape[-3], n, n_A, x.numel() // n) and (shared or A.shape[:-3] == c.shape[:-2]):
         return (_affine_scan(x, A, c, SCAN_BLOCK),)
     if shared:
         # Time-major, batch flattened: each step is one fused x_k = c_k + x_{k-1} A_kᵀ on
