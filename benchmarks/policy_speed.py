@@ -60,31 +60,14 @@ def _median_ms(fn: Callable[[], Any], repeats: int, warmup: int = 3) -> tuple[fl
 
 
 def _policies(n: int) -> dict[str, Any]:
+    dkf = {"dt": 0.02, "latent_dim": n, "window": WINDOW, "seed": 0}
     return {
         "ff": make_policy("ff", OBS_DIM, N_ACTIONS, seed=0),
         "lstm": make_policy("lstm", OBS_DIM, N_ACTIONS, hidden=n, window=WINDOW, seed=0),
-        "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, dt=0.02, latent_dim=n, window=WINDOW, seed=0),
+        "dkf": make_policy("dkf", OBS_DIM, N_ACTIONS, **dkf),
         # The solver every shipped configuration uses (one ODE evaluation a step, not four).
-        "dkf_euler": make_policy(
-            "dkf",
-            OBS_DIM,
-            N_ACTIONS,
-            dt=0.02,
-            latent_dim=n,
-            window=WINDOW,
-            method="euler",
-            seed=0,
-        ),
-        "dkf_innovation": make_policy(
-            "dkf",
-            OBS_DIM,
-            N_ACTIONS,
-            dt=0.02,
-            latent_dim=n,
-            window=WINDOW,
-            mode="innovation",
-            seed=0,
-        ),
+        "dkf_euler": make_policy("dkf", OBS_DIM, N_ACTIONS, **dkf, method="euler"),
+        "dkf_innovation": make_policy("dkf", OBS_DIM, N_ACTIONS, **dkf, mode="innovation"),
     }
 
 
