@@ -1,5 +1,7 @@
 """The shift monitor: NIS of the fitted filter and of the DKF, the window test, AUROC."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 import torch
@@ -10,10 +12,14 @@ from kalmanbc.evaluation.monitor import (
     alarm_steps,
     calibrate_threshold,
     chi2_threshold,
+    control_gain_scores,
     dkf_nis,
+    first_k_gain,
     first_k_mean,
+    gain_statistic,
     model_nis,
     monitor_episodes,
+    monitor_statistic,
     per_episode,
     policy_confidence,
     roc_curve,
@@ -171,3 +177,74 @@ def test_bad_inputs_raise_value_errors():
         monitor_episodes(s)
     with pytest.raises(ValueError, match="values"):
         per_episode(np.ones(3), synthetic_dataset([5]))
+
+
+def _controlled(B_scale: float, episodes: int, T: int, seed: int):
+    """A dataset of a controlled model's observations, its actions random, and the model; the
+    world's B is the model's times ``B_scale`` (an action does more, or less, than modelled)."""
+    model = _model()
+    model.B = np.array([[0.6, -0.4], [0.1, 0.5]])
+    ds = synthetic_dataset([T] * episodes, obs_dim=2, n_actions=2, seed=seed)
+    prev = np.zeros((episodes, T, 2))
+    a = ds.action.reshape(episodes, T)
+    prev[:, 1:] = np.eye(2)[a[:, :-1]]  # u_k = one-hot(a_{k-1}), none at the first step
+    world = dataclasses.replace(model, B=B_scale * model.B)
+    _, zs = world.simulate(T, episodes, seed=seed + 1, us=prev)
+    ds.obs[:] = zs.reshape(-1, 2)
+    return model, ds
+
+
+def test_the_gain_score_is_the_log_likelihoods_derivative():
+    model, ds = _controlled(1.0, 3, 30, seed=0)
+    ds = ds.subset(np.arange(3))
+    s, info = control_gain_scores(model, ds)
+    assert s.shape == info.shape == (3, 30) and (info[:, 1:] > 0).all()
+    # B u -> B ū + (1 + ε) B (u - ū): B + ε B (I - 11ᵀ/2) on one-hot u
+    eps = 1e-6
+    centre = np.eye(2) - 0.5
+    lik = []
+    for e in (eps, -eps):
+        m = dataclasses.replace(model, B=model.B + e * model.B @ centre)
+        zs = ds.obs.reshape(3, 30, 2)
+        us = np.zeros((3, 30, 2))
+        us[:, 1:] = np.eye(2)[ds.action.reshape(3, 30)[:, :-1]]
+        lik.append(m.filter(zs, us).log_likelihoods.numpy().sum(1))
+    np.testing.assert_allclose(s.sum(1), (lik[0] - lik[1]) / (2 * eps), rtol=1e-5, atol=1e-6)
+
+
+def test_the_gain_test_is_standard_normal_for_the_right_model_and_sees_a_weaker_actuator():
+    model, nominal = _controlled(1.0, 400, 60, seed=1)
+    _, weaker = _controlled(0.5, 100, 60, seed=2)
+    s0, i0 = control_gain_scores(model, nominal)
+    z0 = first_k_gain(s0, i0, 60)
+    assert abs(z0.mean()) < 0.15 and 0.85 < z0.std() < 1.15  # N(0, 1)
+    s1, i1 = control_gain_scores(model, weaker)
+    z1 = first_k_gain(s1, i1, 50)
+    assert z1.mean() < -2.0  # the actions did less than the model says: ε < 0
+    gain_auc = auroc(np.abs(z1), np.abs(first_k_gain(s0, i0, 50)))
+    nis_auc = auroc(
+        first_k_mean(model_nis(model, weaker), 50), first_k_mean(model_nis(model, nominal), 50)
+    )
+    assert gain_auc > 0.95 and gain_auc > nis_auc
+    # The statistic's exact threshold keeps its false-alarm rate on the right model...
+    stat = gain_statistic(s0, i0, window=10, alpha=0.05)
+    assert stat.shape == (400, 60) and (alarm_steps(stat, 1.0) >= 0).mean() <= 0.05 + 0.03
+    # ...the cumulative one at the last step is |Z| over it, over the two-sided threshold...
+    from scipy.stats import norm
+
+    whole = gain_statistic(s0, i0, alpha=0.05)
+    np.testing.assert_allclose(whole[:, -1], np.abs(z0) / norm.ppf(1 - 0.05 / 120))
+    # ...and a monitor calibrated on nominal episodes alarms on the weaker actuator.
+    rep = monitor_statistic(
+        gain_statistic(s1, i1, 10, 0.05), stat, window=10, alpha=0.05, horizon=50
+    )
+    assert rep.calibrated and rep.summary()["alarm_rate"] > 0.8
+
+
+def test_the_gain_test_needs_a_control_input_and_matching_arrays():
+    with pytest.raises(ValueError, match="control matrix B"):
+        control_gain_scores(_model(), synthetic_dataset([5], obs_dim=2))
+    with pytest.raises(ValueError, match="information: expected shape"):
+        gain_statistic(np.ones((2, 5)), np.ones((2, 4)))
+    with pytest.raises(ValueError, match="window"):
+        gain_statistic(np.ones((2, 5)), np.ones((2, 5)), window=0)

@@ -43,11 +43,15 @@ def test_monitor_fit_then_run(tmp_path, capsys):
     rep = out["scores"]["model"]
     assert rep["calibrated"] and rep["episodes"] == 12 and len(rep["alarm_step"]) == 12
     assert rep["alarm_rate"] > 0.8  # the noisier sensor is flagged
-    assert set(out["scores"]) == {"model", "dkf"}
+    # the fitted model has the actions as input: its control-gain test is reported too
+    assert set(out["scores"]) == {"model", "model-gain", "dkf"}
+    gain = out["scores"]["model-gain"]
+    assert gain["calibrated"] and len(gain["alarm_step"]) == 12 and gain["window"] == 10
     # Without nominal episodes: the chi-square threshold (1 on the normalised statistic).
     assert cli.main([*run[:5], "--window", "5"]) == 0
     text = capsys.readouterr().out
     assert "chi-square" in text and "episodes alarmed" in text
+    assert "model-gain: threshold 1.000 (normal" in text
 
 
 def test_monitor_run_needs_a_model(tmp_path, capsys):

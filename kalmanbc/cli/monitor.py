@@ -15,7 +15,8 @@ def add_monitor(sub: argparse._SubParsersAction) -> None:
         description="A Kalman filter's normalised innovation squared (NIS) is chi-square(m) "
         "when its model is right. `monitor fit` fits a linear-Gaussian model to nominal "
         "episodes by maximum likelihood; `monitor run` computes, per episode of a dataset, the "
-        "NIS of that model's filter (and of a DKF policy's filter), the window test at a "
+        "NIS of that model's filter (and of a DKF policy's filter), the score test of the "
+        "model's control gain, the window test at a "
         "stated false-alarm rate calibrated on nominal episodes, and the step at which the "
         "alarm fires.",
     )
@@ -45,9 +46,13 @@ def add_monitor(sub: argparse._SubParsersAction) -> None:
         description="For each episode of DATASET: the window statistic (the mean NIS over the "
         "last --window steps, divided by its chi-square threshold) of the fitted model's filter "
         "(--model) and/or of a DKF policy's filter (--dkf, as deployed on its sliding window); "
-        "the alarm fires at the first step where it exceeds the threshold calibrated on "
-        "--nominal episodes so that a fraction --alpha of them alarm (without --nominal: the "
-        "chi-square threshold, exact only if the model is).",
+        "for a model fitted with the actions as input, also the score test of its control gain "
+        "over the same window (model-gain: |sum of the scores| / sqrt(their information), "
+        "divided by its normal threshold), which sees what an action does change (a heavier "
+        "cart, a weaker motor) where the NIS does not; the alarm fires at the first step where "
+        "it exceeds the threshold calibrated on --nominal episodes so that a fraction --alpha "
+        "of them alarm (without --nominal: the chi-square or normal threshold, exact only if "
+        "the model is).",
     )
     r.add_argument("dataset", help="dataset (.npz) of the episodes to monitor")
     r.add_argument("--model", help="a model written by `kalmanbc monitor fit`")
@@ -103,7 +108,15 @@ def _run_fit(args: argparse.Namespace) -> int:
 
 def _run_monitor(args: argparse.Namespace) -> int:
     from kalmanbc.data import load_dataset
-    from kalmanbc.evaluation.monitor import dkf_nis, model_nis, monitor_episodes, per_episode
+    from kalmanbc.evaluation.monitor import (
+        control_gain_scores,
+        dkf_nis,
+        gain_statistic,
+        model_nis,
+        monitor_statistic,
+        per_episode,
+        window_statistic,
+    )
     from kalmanbc.policies import load_policy
     from kalmanbc.training.sysid import LinearGaussianModel
 
@@ -111,28 +124,36 @@ def _run_monitor(args: argparse.Namespace) -> int:
         raise ValueError("give --model MODEL.json and/or --dkf POLICY.pt")
     ds = load_dataset(args.dataset)
     nominal = load_dataset(args.nominal) if args.nominal else None
-    scorers: dict[str, tuple[Any, int]] = {}
+    w, alpha = args.window, args.alpha
+    # name -> the alarm statistic of a dataset, scaled so that 1 is its exact test's threshold
+    statistics: dict[str, Any] = {}
     if args.model is not None:
         model = LinearGaussianModel.load(args.model)
-        scorers["model"] = (lambda d: model_nis(model, d), model.m)
+        statistics["model"] = lambda d: window_statistic(model_nis(model, d), w, model.m, alpha)
+        if model.B is not None:
+            statistics["model-gain"] = lambda d: gain_statistic(
+                *control_gain_scores(model, d), w, alpha
+            )
     if args.dkf is not None:
         dkf = load_policy(args.dkf)
-        scorers["dkf"] = (lambda d: per_episode(dkf_nis(dkf, d), d), dkf.obs_dim)
+        statistics["dkf"] = lambda d: window_statistic(
+            per_episode(dkf_nis(dkf, d), d), w, dkf.obs_dim, alpha
+        )
     out: dict[str, Any] = {"dataset": args.dataset, "nominal": args.nominal, "scores": {}}
-    for name, (score, m) in scorers.items():
-        rep = monitor_episodes(
-            score(ds),
-            None if nominal is None else score(nominal),
-            window=args.window,
-            alpha=args.alpha,
-            m=m,
+    for name, statistic in statistics.items():
+        rep = monitor_statistic(
+            statistic(ds),
+            None if nominal is None else statistic(nominal),
+            window=w,
+            alpha=alpha,
         )
         out["scores"][name] = rep.summary()
     if args.json:
         print_json(out)
         return 0
     for name, s in out["scores"].items():
-        how = "calibrated on --nominal" if s["calibrated"] else "chi-square"
+        exact = "normal" if name == "model-gain" else "chi-square"
+        how = "calibrated on --nominal" if s["calibrated"] else exact
         step = "-" if s["median_alarm_step"] is None else f"{s['median_alarm_step']:.0f}"
         print(
             f"{name}: threshold {s['threshold']:.3f} ({how}, alpha {s['alpha']}, window "

@@ -23,6 +23,20 @@ module computes
 * the AUROC of telling shifted from nominal episodes by the mean score over their first k steps
   (:func:`kalmanbc.core.metrics.auroc`, :func:`first_k_mean`).
 
+The NIS is blind in one direction: it tests the size of the innovations, not whether they
+point where a particular model error would push them. A change of what an action does (a heavier
+cart, a weaker motor) moves the innovations along the control's predicted effect, and the score
+test of the control gain finds it (:func:`control_gain_scores`, :func:`gain_statistic`): with
+B u_k replaced by B ū + (1 + ε) B (u_k - ū) (ū the mean action), the log-likelihood's
+derivative at ε = 0 and its Fisher information are sums over steps of
+
+    s_k = g_kᵀ S_k⁻¹ y_k,    I_k = g_kᵀ S_k⁻¹ g_k,    g_k = H δx⁻_k = -∂y_k/∂ε,
+    δx⁻_k = F δx_{k-1} + B (u_k - ū),    δx_k = (I - K_k H) δx⁻_k,    δx_0 = 0
+
+(the covariances, and so K_k and S_k, do not depend on B). With the model right, s_k is a
+martingale difference with conditional variance I_k, and ``Z = Σ s_k / sqrt(Σ I_k)`` over any
+run of steps is N(0, 1): Rao's score test, the classical residual test of a model's inputs.
+
 Scores are arrays (E, T) with NaN after an episode's end (:func:`per_episode`). For the
 confidence baseline, the score is ``1 - top-1 probability`` (less confident: more surprised).
 """
@@ -35,7 +49,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.nn.functional as nnf
-from scipy.stats import chi2
+from scipy.stats import chi2, norm
 
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
@@ -61,6 +75,12 @@ def model_nis(model: LinearGaussianModel, ds: Dataset) -> np.ndarray:
 
     z_k = obs_k[model.channels]; u_k = one-hot(a_{k-1}) when the model has a B.
     """
+    zs, us, _ = dataset_sequences(ds, _model_channels(model, ds), control=model.k > 0)
+    return model.filter(zs, us).nis.numpy()
+
+
+def _model_channels(model: LinearGaussianModel, ds: Dataset) -> list[int]:
+    """The observation entries ``model`` filters, checked against ``ds``."""
     if model.channels is not None and max(model.channels) >= ds.obs_dim:
         raise ValueError(
             f"model: its channels {model.channels} do not fit observations of dimension "
@@ -71,8 +91,76 @@ def model_nis(model: LinearGaussianModel, ds: Dataset) -> np.ndarray:
     chans = model.channels if model.channels is not None else list(range(ds.obs_dim))
     if len(chans) != model.m:
         raise ValueError(f"model: expected observations of dimension {model.m}, got {len(chans)}")
-    zs, us, _ = dataset_sequences(ds, chans, control=model.k > 0)
-    return model.filter(zs, us).nis.numpy()
+    return chans
+
+
+def control_gain_scores(model: LinearGaussianModel, ds: Dataset) -> tuple[np.ndarray, np.ndarray]:
+    """(s (E, T), I (E, T)): the score and Fisher information of the control gain ε at every
+    step of each episode of ``ds`` under ``model``'s filter (module docstring), NaN after the
+    end. ``model`` needs a B (it was fitted with the previous action as input)."""
+    if model.B is None:
+        raise ValueError("model: expected a model with a control matrix B (fitted with control)")
+    chans = _model_channels(model, ds)
+    zs, us, _ = dataset_sequences(ds, chans, control=True)
+    res = model.filter(zs, us)
+    F, H, B, n = model.F, model.H, model.B, model.n
+    P_prior = res.P_prior.numpy()
+    y = zs - res.x_prior.numpy() @ H.T  # (E, T, m)
+    S = H @ P_prior @ H.T + model.R  # (E, T, m, m)
+    # K_k = P⁻ Hᵀ S⁻¹, by a solve: (S⁻¹ H P⁻)ᵀ, P⁻ and S symmetric
+    K = np.linalg.solve(S, H @ P_prior).swapaxes(-1, -2)
+    observed = ~np.isnan(zs[..., 0])
+    # u_k - ū: at an episode's first step u_k = 0 (no previous action), and so is its deviation
+    u_dev = us - us.sum(-1, keepdims=True) / us.shape[-1]
+    E, T = observed.shape
+    s, info = np.full((E, T), np.nan), np.full((E, T), np.nan)
+    dx = np.zeros((E, n))
+    eye = np.eye(n)
+    for k in range(T):
+        dx_prior = dx @ F.T + u_dev[:, k] @ B.T
+        g = dx_prior @ H.T
+        w = np.linalg.solve(S[:, k], g[..., None])[..., 0]  # S⁻¹ g
+        ok = observed[:, k]
+        s[ok, k] = np.einsum("em,em->e", w, np.nan_to_num(y[:, k]))[ok]
+        info[ok, k] = np.einsum("em,em->e", w, g)[ok]
+        # an unobserved step is predicted, not updated: δx = δx⁻ there
+        upd = np.einsum("eij,ej->ei", eye - K[:, k] @ H, dx_prior)
+        dx = np.where(ok[:, None], upd, dx_prior)
+    return s, info
+
+
+def gain_statistic(
+    scores: np.ndarray, information: np.ndarray, window: int | None = None, alpha: float = 0.01
+) -> np.ndarray:
+    """The alarm statistic (E, T) of the control-gain score test: |Z_k| / z_{1-α/(2K)}, with
+    Z_k = Σ s_j / sqrt(Σ I_j) over the last ``window`` steps up to k (from the episode's start
+    when None), so that 1 is the two-sided test's threshold at every one of K = T steps
+    (Bonferroni, as for the NIS). ``scores``, ``information``: :func:`control_gain_scores`."""
+    s = _check_scores("scores", scores)
+    i = _check_scores("information", information)
+    if i.shape != s.shape:
+        raise ValueError(f"information: expected shape {s.shape}, got {i.shape}")
+    _check_alpha(alpha)
+    if window is None:
+        num, den = _running_sum(s, s.shape[1]), _running_sum(i, s.shape[1])
+    else:
+        num, den = _running_sum(s, _check_window(window)), _running_sum(i, window)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        z = np.abs(num) / np.sqrt(den)
+    # no information yet (the first step, before any action): no evidence either way
+    z = np.where(den > 0, z, 0.0)
+    z = np.where(np.isnan(s), np.nan, z)
+    return z / norm.ppf(1.0 - alpha / (2 * s.shape[1]))
+
+
+def first_k_gain(scores: np.ndarray, information: np.ndarray, k: int) -> np.ndarray:
+    """Z (E,) = Σ s_j / sqrt(Σ I_j) over each episode's first ``k`` steps (signed; all of them if
+    it is shorter): the score test's statistic at the horizon k."""
+    s = _check_scores("scores", scores)[:, : _check_window(k)]
+    i = _check_scores("information", information)[:, :k]
+    den = np.nansum(i, axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        return np.where(den > 0, np.nansum(s, axis=1) / np.sqrt(den), 0.0)
 
 
 @torch.no_grad()
@@ -162,20 +250,22 @@ def _check_window(window: int) -> int:
     return check_positive_int("window", window)
 
 
+def _running_sum(values: np.ndarray, window: int) -> np.ndarray:
+    """Σ of the last ``window`` values (E, T) up to each step, NaN counted as 0."""
+    c = np.cumsum(np.nan_to_num(values, nan=0.0), axis=1)
+    lag = np.zeros_like(c)
+    lag[:, window:] = c[:, :-window]
+    return c - lag
+
+
 def running_mean(scores: np.ndarray, window: int) -> np.ndarray:
     """W (E, T): mean of the last ``window`` scores up to each step (fewer at the start); NaN
     where the episode has ended."""
     s = _check_scores("scores", scores)
     w = _check_window(window)
     valid = ~np.isnan(s)
-    c = np.cumsum(np.where(valid, s, 0.0), axis=1)
-    n = np.cumsum(valid, axis=1)
-    c_lag = np.zeros_like(c)
-    n_lag = np.zeros_like(n)
-    c_lag[:, w:] = c[:, :-w]
-    n_lag[:, w:] = n[:, :-w]
     with np.errstate(invalid="ignore", divide="ignore"):
-        out = (c - c_lag) / (n - n_lag)
+        out = _running_sum(s, w) / _running_sum(valid.astype(np.float64), w)
     return np.where(valid, out, np.nan)
 
 
@@ -290,18 +380,36 @@ def monitor_episodes(
     Alarms count within ``horizon`` steps (default: all).
     """
     _check_alpha(alpha)
-    stat = window_statistic(scores, window, m, alpha)
-    if nominal is not None:
-        c = calibrate_threshold(window_statistic(nominal, window, m, alpha), alpha, horizon)
-    elif m is not None:
-        c = 1.0
-    else:
+    if nominal is None and m is None:
         raise ValueError("nominal, m: expected nominal episodes to calibrate on, or m for χ²")
+    return monitor_statistic(
+        window_statistic(scores, window, m, alpha),
+        None if nominal is None else window_statistic(nominal, window, m, alpha),
+        window=window,
+        alpha=alpha,
+        horizon=horizon,
+    )
+
+
+def monitor_statistic(
+    statistic: np.ndarray,
+    nominal: np.ndarray | None = None,
+    *,
+    window: int,
+    alpha: float = 0.01,
+    horizon: int | None = None,
+) -> MonitorReport:
+    """The alarm on a statistic (E, T) scaled so that 1 is its exact test's threshold
+    (:func:`window_statistic` with m, :func:`gain_statistic`): the threshold is calibrated on
+    the ``nominal`` episodes' statistic (E₀, T₀) when given (:func:`calibrate_threshold`), else
+    1. ``window`` is recorded in the report. Alarms count within ``horizon`` steps."""
+    _check_alpha(alpha)
+    c = 1.0 if nominal is None else calibrate_threshold(nominal, alpha, horizon)
     return MonitorReport(
         threshold=c,
         window=_check_window(window),
         alpha=float(alpha),
         calibrated=nominal is not None,
-        alarm_step=alarm_steps(stat, c, horizon),
-        statistic=stat,
+        alarm_step=alarm_steps(statistic, c, horizon),
+        statistic=_check_scores("statistic", statistic),
     )
