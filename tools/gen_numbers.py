@@ -48,6 +48,7 @@ DOCUMENTS = (
     "docs/training.md",
     "docs/dkf_study.md",
     "docs/speed.md",
+    "docs/monitor.md",
     "validation/reproduce/README.md",
 )
 REGION = re.compile(

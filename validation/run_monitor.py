@@ -1,4 +1,4 @@
-"""The shift monitor on masked CartPole-v1: can the filter's NIS tell a changed world?
+"""The shift monitor on masked CartPole-v1: can the filter's statistics tell a changed world?
 
     python validation/run_monitor.py                 # the committed run (validation/monitor/)
     python validation/run_monitor.py --quick --out results/monitor-quick    # CI-sized, minutes
@@ -14,13 +14,15 @@ Steps (every intermediate lands in ``--work`` and is reused by a rerun):
 4. The DKF is deployed (sliding window, greedy) in the nominal environment (calibration and test
    episodes, different seeds) and under each shift (pole length, pole and cart mass,
    observation noise, a frozen sensor); every step is recorded.
-5. Per episode: the NIS of the fitted filter, the NIS of the DKF's filter as deployed, and the
-   baselines 1 - top-1 probability of the DKF and of the LSTM. For each score: the AUROC of
-   shifted against nominal test episodes from the mean over the first k steps, the alarm of the
-   window test (w = 10) at a 1 % false-alarm rate per episode (over the whole episode, and over
-   its first 50 steps) calibrated on the nominal calibration episodes, its false-alarm rate on
-   the nominal test episodes, the detection rate and delay under each shift; and the χ² test's
-   (uncalibrated) false-alarm rate.
+5. Per episode: the NIS of the fitted filter, the score test of the fitted filter's control
+   gain (:func:`kalmanbc.evaluation.monitor.control_gain_scores`), the NIS of the DKF's filter
+   as deployed, and the baselines 1 - top-1 probability of the DKF and of the LSTM. For each:
+   the AUROC of shifted against nominal test episodes from the first k steps (the mean score;
+   for the gain test |Z| over those steps), the alarm of the window test (w = 10) at a 1 %
+   false-alarm rate per episode (over the whole episode, and over its first 50 steps)
+   calibrated on the nominal calibration episodes, its false-alarm rate on the nominal test
+   episodes, the detection rate and delay under each shift; and the exact-model test's
+   (χ² or normal, uncalibrated) false-alarm rate.
 
 Writes ``results.json``, ``README.md`` (the tables) and ``roc.png``, ``returns.png`` under
 ``--out``.
@@ -44,8 +46,11 @@ from kalmanbc.data.experts import library_versions
 from kalmanbc.evaluation.monitor import (
     alarm_steps,
     calibrate_threshold,
+    control_gain_scores,
     dkf_nis,
+    first_k_gain,
     first_k_mean,
+    gain_statistic,
     model_nis,
     per_episode,
     policy_confidence,
@@ -71,9 +76,13 @@ SHIFTS: dict[str, list[dict[str, Any]]] = {
     "frozen angle": [{"kind": "freeze", "indices": [2]}],
     "frozen position": [{"kind": "freeze", "indices": [0]}],
 }
-SCORES = ("sysid_nis", "dkf_nis", "dkf_confidence", "lstm_confidence")
+SCORES = ("sysid_nis", "sysid_gain", "dkf_nis", "dkf_confidence", "lstm_confidence")
+#: the filters' own statistics (the others are the policies' confidence baselines)
+FILTER_SCORES = ("sysid_nis", "sysid_gain", "dkf_nis")
+CONFIDENCE_SCORES = ("dkf_confidence", "lstm_confidence")
 LABELS = {
     "sysid_nis": "NIS, fitted linear-Gaussian filter",
+    "sysid_gain": "control-gain score test, fitted filter",
     "dkf_nis": "NIS, the DKF's filter",
     "dkf_confidence": "1 - top-1 probability, DKF",
     "lstm_confidence": "1 - top-1 probability, LSTM",
@@ -153,13 +162,29 @@ def rollout(dkf: Any, wrappers: list[dict[str, Any]], n: int, seed: int) -> Any:
     return r.to_dataset({"env_id": ENV, "wrappers": wrappers, "n_actions": 2})
 
 
-def scores(ds: Any, dkf: Any, lstm: Any, model: LinearGaussianModel) -> dict[str, np.ndarray]:
+def scores(ds: Any, dkf: Any, lstm: Any, model: LinearGaussianModel) -> dict[str, Any]:
+    """Per score: its per-step values (E, T); the gain test's as (scores, information)."""
     return {
         "sysid_nis": model_nis(model, ds),
+        "sysid_gain": control_gain_scores(model, ds),
         "dkf_nis": per_episode(dkf_nis(dkf, ds), ds),
         "dkf_confidence": per_episode(1.0 - policy_confidence(dkf, ds), ds),
         "lstm_confidence": per_episode(1.0 - policy_confidence(lstm, ds), ds),
     }
+
+
+def statistic(name: str, values: Any, window: int, m: int | None, alpha: float) -> np.ndarray:
+    """The alarm statistic (E, T) of score ``name`` (1: the exact-model test's threshold)."""
+    if name == "sysid_gain":
+        return gain_statistic(*values, window, alpha)
+    return window_statistic(values, window, m, alpha)
+
+
+def first_k(name: str, values: Any, k: int) -> np.ndarray:
+    """The per-episode score (E,) from the first k steps that the AUROC ranks."""
+    if name == "sysid_gain":
+        return np.abs(first_k_gain(*values, k))
+    return first_k_mean(values, k)
 
 
 def main() -> int:
@@ -177,6 +202,17 @@ def main() -> int:
     work = args.work or args.out / "work"
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    # what a rerun takes from --work instead of computing it again
+    reused = [
+        name
+        for name, path in (
+            ("data", "train.npz"),
+            ("dkf", "dkf/best.pt"),
+            ("lstm", "lstm/best.pt"),
+            ("sysid", "sysid.json"),
+        )
+        if (work / path).is_file()
+    ]
     dkf, lstm, model = train(work, sizes)
 
     conditions = {
@@ -199,7 +235,7 @@ def main() -> int:
     # The χ² dimension of each NIS: the filter's observation dimension (None: not a NIS).
     dims = {"sysid_nis": model.m, "dkf_nis": dkf.obs_dim}
     stats = {
-        s: {c: window_statistic(d["scores"][s], w, dims.get(s), alpha) for c, d in data.items()}
+        s: {c: statistic(s, d["scores"][s], w, dims.get(s), alpha) for c, d in data.items()}
         for s in SCORES
     }
     # Alarms over the whole episode, and over its first H = max(KS) steps only (the target's
@@ -229,7 +265,7 @@ def main() -> int:
                         (alarm_steps(stats[s]["nominal (test)"], thresholds[h][s], hz) >= 0).mean()
                     ),
                     "chi2": None
-                    if s not in dims
+                    if s not in FILTER_SCORES
                     else float((alarm_steps(stats[s]["nominal (test)"], 1.0, hz) >= 0).mean()),
                 }
                 for s in SCORES
@@ -251,7 +287,7 @@ def main() -> int:
         }
         for s in SCORES:
             au = {
-                str(k): auroc(first_k_mean(d["scores"][s], k), first_k_mean(test["scores"][s], k))
+                str(k): auroc(first_k(s, d["scores"][s], k), first_k(s, test["scores"][s], k))
                 for k in KS
             }
             entry[s] = {
@@ -270,8 +306,18 @@ def main() -> int:
                     "median_delay": float(np.median(steps[fired] + 1)) if fired.any() else None,
                     "mean_delay": float(np.mean(steps[fired] + 1)) if fired.any() else None,
                 }
+        # the best of the policies' confidence baselines, in its better direction, and of the
+        # filters' statistics (what the target compares)
+        entry["best_confidence_auroc"] = {
+            str(k): max(entry[s]["auroc_either_direction"][str(k)] for s in CONFIDENCE_SCORES)
+            for k in KS
+        }
+        entry["best_filter_auroc"] = {
+            str(k): max(entry[s]["auroc"][str(k)] for s in FILTER_SCORES) for k in KS
+        }
         results["shifts"][name] = entry
     results["wall_seconds"] = round(time.perf_counter() - t0, 1)
+    results["reused"] = reused
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(args.out / "results.json", results)
     plot(data, test, args.out)
@@ -295,8 +341,8 @@ def plot(data: dict[str, dict[str, Any]], test: dict[str, Any], out: Path) -> No
     fig, axes = plt.subplots(rows, cols, figsize=(4 * cols, 3.8 * rows), squeeze=False)
     for ax, name in zip(axes.ravel(), names, strict=False):
         for s in SCORES:
-            pos = first_k_mean(data[name]["scores"][s], k)
-            neg = first_k_mean(test["scores"][s], k)
+            pos = first_k(s, data[name]["scores"][s], k)
+            neg = first_k(s, test["scores"][s], k)
             fpr, tpr = roc_curve(pos, neg)
             ax.plot(fpr, tpr, label=f"{LABELS[s]} ({auroc(pos, neg):.2f})")
         ax.plot([0, 1], [0, 1], color="grey", lw=0.5, ls="--")
@@ -328,7 +374,13 @@ def report(r: dict[str, Any]) -> str:
     lines = [
         "# The shift monitor on masked CartPole-v1",
         "",
-        f"    {r['command']}        # {r['wall_seconds']} s, 1 torch thread, a shared machine",
+        f"    {r['command']}        # {r['wall_seconds']} s, 1 torch thread, a shared machine"
+        + (
+            f" (reusing from its work directory: {', '.join(r['reused'])}; the fit took "
+            f"{r['sysid']['fit_seconds']} s)"
+            if r.get("reused")
+            else ""
+        ),
         "",
         "The shipped expert's nominal episodes (cart and pole velocities masked) train a DKF and "
         "an LSTM (`kalmanbc train`, 3 epochs). The DKF is deployed (greedy, sliding window of "
@@ -336,7 +388,8 @@ def report(r: dict[str, Any]) -> str:
         "the previous action as input) of the observed cart position and pole angle by maximum "
         "likelihood. The DKF is then deployed in the nominal environment (calibration and test "
         "episodes, different seeds) and under each shift. Scores per step: the NIS of the "
-        "fitted filter, the NIS of the DKF's own filter (as deployed), and the baselines "
+        "fitted filter, the score test of its control gain (does an action do what the model "
+        "says?), the NIS of the DKF's own filter (as deployed), and the baselines "
         "1 - top-1 probability of the DKF and of the LSTM on the same observations. Sizes: "
         f"`{json.dumps(r['sizes'])}`.",
         "",
@@ -348,7 +401,7 @@ def report(r: dict[str, Any]) -> str:
         "False alarms on the nominal test episodes:",
         "",
         "| score | "
-        + " | ".join(f"calibrated, {h} | χ² (exact-model theory), {h}" for h in hs)
+        + " | ".join(f"calibrated, {h} | χ² or normal (exact-model theory), {h}" for h in hs)
         + " |",
         "|---|" + "---|" * (2 * len(hs)),
     ]
@@ -370,7 +423,8 @@ def report(r: dict[str, Any]) -> str:
         + ".",
         "",
         "AUROC of shifted against nominal test episodes from the mean score over the first k "
-        "steps (in brackets: the better of the two directions, chosen after the fact); "
+        "steps (the gain test: |Z| over them; in brackets: the better of the two directions, "
+        "chosen after the fact); "
         "detection rate and median delay (steps observed until the alarm) at the calibrated "
         f"{r['alpha']:.0%} false-alarm rate:",
         "",
@@ -415,14 +469,11 @@ def target_lines(r: dict[str, Any]) -> list[str]:
         if e["return_cost"] <= 0.10:
             out.append(f"- {name}: costs {e['return_cost']:.0%} of the return (not a target).")
             continue
-        best_nis = max(e["sysid_nis"]["auroc"][k], e["dkf_nis"]["auroc"][k])
-        best_conf = max(
-            e["dkf_confidence"]["auroc_either_direction"][k],
-            e["lstm_confidence"]["auroc_either_direction"][k],
-        )
+        best_nis, best_conf = e["best_filter_auroc"][k], e["best_confidence_auroc"][k]
         met = best_nis >= 0.95 and best_nis > best_conf
         out.append(
-            f"- {name}: costs {e['return_cost']:.0%}; best NIS AUROC at k={k} {best_nis:.3f}, "
+            f"- {name}: costs {e['return_cost']:.0%}; best filter statistic's AUROC at k={k} "
+            f"{best_nis:.3f}, "
             f"best confidence baseline {best_conf:.3f}: {'met' if met else 'NOT met'}."
         )
     return out
