@@ -36,6 +36,38 @@ def test_env_info_thresholds_and_dt() -> None:
     assert (cp1["obs_dim"], cp1["n_actions"], ac["obs_dim"], ac["n_actions"]) == (4, 2, 6, 3)
 
 
+class _FixedRateWorld(gym.Env):
+    """An environment that, like gymnasium's Box2D ones, keeps its step as a module's FPS."""
+
+    observation_space = gym.spaces.Box(-1.0, 1.0, (2,))
+    action_space = gym.spaces.Discrete(2)
+
+
+FPS = 25
+
+
+def test_dt_falls_back_to_the_modules_fps_and_else_is_none() -> None:
+    from kalmanbc.data.envs import env_dt
+
+    assert env_dt(_FixedRateWorld()) == pytest.approx(1 / 25)
+    stepless = type("Stepless", (gym.Env,), {"__module__": "builtins"})
+    assert env_dt(stepless()) is None
+
+
+def test_masked_lunarlander_hides_its_velocities() -> None:
+    pytest.importorskip("Box2D")
+    from kalmanbc.evaluation.reproduce import load_setting
+
+    cfg = load_setting("lunarlander-v3-masked")
+    info = env_info(cfg["env_id"], cfg["wrappers"])
+    assert (info["obs_dim"], info["n_actions"], info["max_episode_steps"]) == (8, 4, 1000)
+    assert info["dt"] == pytest.approx(0.02)  # the world advances 1/50 s a step
+    obs, states = _rollout(make_env(cfg["env_id"], cfg["wrappers"]), 3, [2, 1, 3, 0] * 10)
+    np.testing.assert_array_equal(obs[:, [2, 3, 5]], 0.0)
+    np.testing.assert_array_equal(obs[:, [0, 1, 4, 6, 7]], states[:, [0, 1, 4, 6, 7]])
+    assert np.abs(states[:, [2, 3, 5]]).max() > 0.01
+
+
 def test_mask_zeroes_entries_and_keeps_true_state() -> None:
     plain = make_env("CartPole-v1")
     masked = make_env("CartPole-v1", [{"kind": "mask", "indices": [3, 1]}])

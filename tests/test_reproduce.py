@@ -12,7 +12,15 @@ import pytest
 
 from kalmanbc.cli import main
 from kalmanbc.core.metrics import calibration_bins
-from kalmanbc.evaluation.reproduce import MODELS, QUICK, SETTINGS, load_setting, scale_from
+from kalmanbc.evaluation.reproduce import (
+    ALL_SETTINGS,
+    MODELS,
+    OPTIONAL_SETTINGS,
+    QUICK,
+    SETTINGS,
+    load_setting,
+    scale_from,
+)
 from kalmanbc.evaluation.reproduce.aggregation import check_targets, mean_se, pool_bins
 from kalmanbc.evaluation.reproduce.report import render_markdown
 from kalmanbc.evaluation.reproduce.settings import HARD_SETTING
@@ -259,10 +267,13 @@ def test_markdown_rows_follow_the_results(tiny: Path) -> None:
     assert "CartPole-v0 FF: online 199.50 per episode against the thesis's 196.46 (+3.04)" in md
 
 
-@pytest.mark.parametrize("setting", SETTINGS)
+@pytest.mark.parametrize("setting", ALL_SETTINGS)
 def test_packaged_configs_build_their_policies(setting: str) -> None:
     cfg = load_setting(setting)
-    obs_dim, n_actions, dt = (6, 3, 0.2) if cfg["env_id"] == "Acrobot-v1" else (4, 2, 0.02)
+    obs_dim, n_actions, dt = {
+        "Acrobot-v1": (6, 3, 0.2),
+        "LunarLander-v3": (8, 4, 0.02),
+    }.get(cfg["env_id"], (4, 2, 0.02))
     for m in MODELS:
         args = dict(cfg["models"][m]["policy_args"])
         if m == "dkf":
@@ -318,6 +329,31 @@ def test_targets_of_the_calibrators_the_probe_and_the_harder_level() -> None:
     hard["dkf"]["online"]["window"]["per_episode"]["mean"] = 260.5
     t = {x["target"]: x for x in check_targets(res)}
     assert t["harder level: DKF above the LSTM by more than 2 SE of the difference"]["met"] is True
+
+
+def test_targets_of_the_optional_lunarlander_setting() -> None:
+    lunar = OPTIONAL_SETTINGS[0]
+    res = _fake_results({(lunar, "ff"): 20.0, (lunar, "lstm"): 150.0, (lunar, "dkf"): 140.0}, 0.01)
+    res["settings"][lunar]["title"] = "lunar"
+    for m, se in (("ff", 10.0), ("lstm", 6.0), ("dkf", 8.0)):
+        res["settings"][lunar]["models"][m]["online"]["window"]["per_episode"]["se"] = se
+    t = {x["target"]: x for x in check_targets(res)}
+    # 140 against 20 + 2 sqrt(8² + 10²): above; 140 against 150 - (6 + 8): no worse
+    wide = t["lunar: DKF above the FF by more than 2 SE of the difference"]
+    assert wide["bound"] == pytest.approx(20.0 + 2.0 * np.hypot(8.0, 10.0)) and wide["met"]
+    assert t["lunar: DKF no worse than the LSTM (beyond their combined SE)"]["met"] is True
+    res["settings"][lunar]["models"]["dkf"]["online"]["window"]["per_episode"]["mean"] = 135.0
+    t = {x["target"]: x for x in check_targets(res)}
+    assert t["lunar: DKF no worse than the LSTM (beyond their combined SE)"]["met"] is False
+    # the default run has no such setting, and so no such target
+    assert not [x for x in check_targets(_fake_results({}, 0.01)) if "lunar" in x["target"]]
+
+
+def test_optional_settings_run_only_when_named() -> None:
+    assert set(OPTIONAL_SETTINGS).isdisjoint(SETTINGS)
+    assert ALL_SETTINGS == SETTINGS + OPTIONAL_SETTINGS
+    with pytest.raises(ValueError, match="setting must be one of"):
+        load_setting("lunarlander-v2")
 
 
 def test_the_primary_mode_is_the_configured_deployment_not_the_first_key() -> None:

@@ -323,14 +323,23 @@ SCALE_OPTIONS = ("trials", "train_episodes", "test_episodes", "online_episodes",
 
 
 def add_reproduce(sub: argparse._SubParsersAction) -> None:
-    from kalmanbc.evaluation.reproduce import FULL, MODELS, QUICK, SETTINGS, Scale
+    from kalmanbc.evaluation.reproduce import (
+        ALL_SETTINGS,
+        FULL,
+        MODELS,
+        OPTIONAL_SETTINGS,
+        QUICK,
+        SETTINGS,
+        Scale,
+    )
 
     p = sub.add_parser(
         "reproduce",
         help="the thesis's pipeline end to end: Table 4.4 beside ours, masked CartPole",
         description="Collect expert data, train FF/LSTM/DKF over independent trials, evaluate "
         "offline and online, and write OUT/results.json, OUT/results.md (the thesis's Table 4.4 "
-        "beside ours) and OUT/plots/. Settings: " + ", ".join(SETTINGS) + "; hyperparameters "
+        "beside ours) and OUT/plots/. Settings: " + ", ".join(SETTINGS) + " (and, only when "
+        "named in --settings, " + ", ".join(OPTIONAL_SETTINGS) + "); hyperparameters "
         "from kalmanbc/configs/<setting>.json. Resumable: run it again to continue; finished "
         f"work is skipped. Full scale: {FULL.train_episodes}/{FULL.test_episodes} episodes, "
         f"{FULL.trials} trials, {FULL.online_episodes} online episodes. --quick: "
@@ -342,7 +351,11 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--quick", action="store_true", help="the small version (minutes)")
     p.add_argument("--out", help="output directory (results/reproduce or results/quick)")
     add_backend_args(p, 2, "collections, trainings and evaluations")
-    p.add_argument("--settings", type=name_list(SETTINGS, "--settings"), help="subset, a,b")
+    p.add_argument(
+        "--settings",
+        type=name_list(ALL_SETTINGS, "--settings"),
+        help="settings to run, a,b (default: " + ",".join(SETTINGS) + ")",
+    )
     p.add_argument("--models", type=name_list(MODELS, "--models"), help="subset, e.g. ff,dkf")
     g = p.add_argument_group(
         "scale (kalmanbc.evaluation.reproduce.Scale; defaults: full or --quick)"

@@ -472,12 +472,17 @@ def make_vec_env(
 
 
 def env_dt(env: gym.Env) -> float | None:
-    """The simulator's time step in seconds: ``dt`` (Acrobot 0.2) or ``tau`` (CartPole 0.02)."""
+    """The simulator's time step in seconds: ``dt`` (Acrobot 0.2) or ``tau`` (CartPole 0.02) of
+    the unwrapped environment, else ``1 / FPS`` of its module (gymnasium's Box2D environments
+    advance their world by ``1 / FPS`` a step: LunarLander 0.02); None when it has none."""
     base = env.unwrapped
     for name in ("dt", "tau"):
         value = getattr(base, name, None)
         if isinstance(value, numbers.Real) and not isinstance(value, bool):
             return float(value)
+    fps = getattr(sys.modules.get(type(base).__module__), "FPS", None)
+    if isinstance(fps, numbers.Real) and not isinstance(fps, bool) and fps > 0:
+        return 1.0 / float(fps)
     return None
 
 

@@ -88,6 +88,21 @@ ZOO_DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
         "exploration_final_eps": 0.1,
         "net_arch": [256, 256],
     },
+    # The zoo's entry is LunarLander-v2's; v3 is the same task with v2's bugs fixed.
+    "LunarLander-v3": {
+        "n_timesteps": 100_000,
+        "learning_rate": 6.3e-4,
+        "batch_size": 128,
+        "buffer_size": 50_000,
+        "learning_starts": 0,
+        "gamma": 0.99,
+        "target_update_interval": 250,
+        "train_freq": 4,
+        "gradient_steps": -1,
+        "exploration_fraction": 0.12,
+        "exploration_final_eps": 0.1,
+        "net_arch": [256, 256],
+    },
 }
 
 #: Environments served by another environment's expert: CartPole-v0 has the same dynamics as

@@ -13,9 +13,11 @@ torch nor the environments; import the stages from their modules.
 """
 
 from kalmanbc.evaluation.reproduce.settings import (
+    ALL_SETTINGS,
     FULL,
     MODEL_NAMES,
     MODELS,
+    OPTIONAL_SETTINGS,
     QUICK,
     SETTINGS,
     STAGES,
@@ -26,9 +28,11 @@ from kalmanbc.evaluation.reproduce.settings import (
 )
 
 __all__ = [
+    "ALL_SETTINGS",
     "FULL",
     "MODELS",
     "MODEL_NAMES",
+    "OPTIONAL_SETTINGS",
     "QUICK",
     "SETTINGS",
     "STAGES",

@@ -24,6 +24,7 @@ from kalmanbc.data import load_dataset
 from kalmanbc.evaluation.confidence import summarise_confidence
 from kalmanbc.evaluation.reproduce.settings import (
     HARD_SETTING,
+    LUNAR_SETTING,
     MODEL_NAMES,
     MODELS,
     Scale,
@@ -235,6 +236,20 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     def add(name: str, value: float | None, bound: float | None, met: bool | None) -> None:
         t.append({"target": name, "value": value, "bound": bound, "met": met})
 
+    def ran(*onlines: Mapping[str, Any] | None) -> bool:
+        return all(o is not None and o["mean"] is not None for o in onlines)
+
+    def no_worse(name: str, a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
+        """a's mean no worse than b's beyond their combined standard errors."""
+        bound = b["mean"] - (b["se"] + a["se"])
+        add(name, a["mean"], bound, a["mean"] >= bound)
+
+    def above(name: str, a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
+        """a's mean above b's by more than two standard errors of the difference of two
+        independent means."""
+        bound = b["mean"] + 2.0 * float(np.hypot(a["se"] or 0.0, b["se"] or 0.0))
+        add(name, a["mean"], bound, a["mean"] > bound)
+
     for m in MODELS:
         v = _per_episode(results, "cartpole-v0", m)
         add(
@@ -289,25 +304,21 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
         add(f"{label}: DKF standard error <= 5", dkf["se"], 5.0, dkf["se"] <= 5.0)
         worst = min(dkf["values"])
         add(f"{label}: DKF worst seed >= 450", worst, 450.0, worst >= 450.0)
-        if lstm is not None and lstm["mean"] is not None:
-            bound = lstm["mean"] - (lstm["se"] + dkf["se"])
-            add(
-                f"{label}: DKF no worse than the LSTM (beyond their combined SE)",
-                dkf["mean"],
-                bound,
-                dkf["mean"] >= bound,
-            )
+        if ran(lstm):
+            no_worse(f"{label}: DKF no worse than the LSTM (beyond their combined SE)", dkf, lstm)
     dkf, lstm = _online(results, HARD_SETTING, "dkf"), _online(results, HARD_SETTING, "lstm")
-    if dkf is not None and lstm is not None and None not in (dkf["mean"], lstm["mean"]):
-        # two standard errors of the difference of two independent means
-        bound = lstm["mean"] + 2.0 * float(np.hypot(dkf["se"] or 0.0, lstm["se"] or 0.0))
+    if ran(dkf, lstm):
         title = results["settings"][HARD_SETTING].get("title", HARD_SETTING)
-        add(
-            f"{title}: DKF above the LSTM by more than 2 SE of the difference",
-            dkf["mean"],
-            bound,
-            dkf["mean"] > bound,
-        )
+        above(f"{title}: DKF above the LSTM by more than 2 SE of the difference", dkf, lstm)
+    # The harder, partially observed environment (run only when named): the filter should beat
+    # the memoryless policy clearly and be at least the generic recurrent one.
+    dkf, ff, lstm = (_online(results, LUNAR_SETTING, m) for m in ("dkf", "ff", "lstm"))
+    if ran(dkf, ff):
+        title = results["settings"][LUNAR_SETTING].get("title", LUNAR_SETTING)
+        above(f"{title}: DKF above the FF by more than 2 SE of the difference", dkf, ff)
+    if ran(dkf, lstm):
+        title = results["settings"][LUNAR_SETTING].get("title", LUNAR_SETTING)
+        no_worse(f"{title}: DKF no worse than the LSTM (beyond their combined SE)", dkf, lstm)
     r2s = _confidence(results, "cartpole-v1-masked", "dkf").get("probe_r2") or {}
     for comp, name in (("s1", "cart velocity"), ("s3", "pole angular velocity")):
         # the probe names CartPole's state components; unnamed ones are s0, s1, ...
@@ -320,14 +331,8 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
                 r2 >= 0.9,
             )
     dkf, ff = _online(results, "acrobot-v1", "dkf"), _online(results, "acrobot-v1", "ff")
-    if dkf is not None and ff is not None and None not in (dkf["mean"], ff["mean"]):
-        bound = ff["mean"] - (ff["se"] + dkf["se"])
-        add(
-            "Acrobot-v1 DKF no worse than the FF (beyond their combined SE)",
-            dkf["mean"],
-            bound,
-            dkf["mean"] >= bound,
-        )
+    if ran(dkf, ff):
+        no_worse("Acrobot-v1 DKF no worse than the FF (beyond their combined SE)", dkf, ff)
     for s, sres in results["settings"].items():
         online = (sres["models"].get("dkf") or {}).get("online") or {}
         if "window" in online and "stream" in online:

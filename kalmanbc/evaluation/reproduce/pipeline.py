@@ -48,6 +48,7 @@ from kalmanbc.evaluation.online import evaluate_online
 from kalmanbc.evaluation.reproduce.aggregation import build_results, drop_returns
 from kalmanbc.evaluation.reproduce.report import render_markdown, write_plots
 from kalmanbc.evaluation.reproduce.settings import (
+    ALL_SETTINGS,
     FULL,
     MODELS,
     SETTINGS,
@@ -295,7 +296,7 @@ def reproduce(
     :func:`kalmanbc.core.parallel.run_tasks`. ``out_dir`` is checked for writing before any
     work and locked for the whole run.
     """
-    settings = check_names("settings", settings, SETTINGS)
+    settings = check_names("settings", settings, ALL_SETTINGS)
     models = check_names("models", models, MODELS)
     check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     # Ray workers may start elsewhere than this process's working directory.

@@ -23,6 +23,13 @@ SETTINGS = (
     "cartpole-v1-masked-noise",
     "cartpole-v1-masked-noise-0.01",
 )
+#: Settings run only when named (``--settings``), so that the default run keeps its time budget:
+#: LunarLander-v3 with its velocities masked needs gymnasium's ``box2d`` extra and about as much
+#: compute as the five settings above together.
+LUNAR_SETTING = "lunarlander-v3-masked"
+OPTIONAL_SETTINGS = (LUNAR_SETTING,)
+#: Every setting that ``--settings`` accepts.
+ALL_SETTINGS = SETTINGS + OPTIONAL_SETTINGS
 #: The harder masked level: observation noise std 0.01, where the 500-step cap binds for no model
 #: (kalmanbc/configs/cartpole-v1-masked-noise-0.01.json says how it was chosen).
 HARD_SETTING = "cartpole-v1-masked-noise-0.01"
@@ -69,8 +76,8 @@ QUICK = Scale(
 
 def load_setting(name: str) -> dict[str, Any]:
     """The packaged configuration ``kalmanbc/configs/<name>.json`` of a setting."""
-    if name not in SETTINGS:
-        raise ValueError(f"setting must be one of {SETTINGS}, got {name!r}")
+    if name not in ALL_SETTINGS:
+        raise ValueError(f"setting must be one of {ALL_SETTINGS}, got {name!r}")
     text = resources.files("kalmanbc").joinpath("configs", f"{name}.json").read_text()
     cfg = json.loads(text)
     missing = [k for k in ("env_id", "wrappers", "seeds", "models", "title") if k not in cfg]
