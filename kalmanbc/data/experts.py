@@ -58,6 +58,22 @@ def require_stable_baselines3() -> Any:
     return stable_baselines3
 
 
+# rl-baselines3-zoo's entry for Acrobot-v1, and the same values for LunarLander-v2.
+_ZOO_ACROBOT_LUNARLANDER: dict[str, Any] = {
+    "n_timesteps": 100_000,
+    "learning_rate": 6.3e-4,
+    "batch_size": 128,
+    "buffer_size": 50_000,
+    "learning_starts": 0,
+    "gamma": 0.99,
+    "target_update_interval": 250,
+    "train_freq": 4,
+    "gradient_steps": -1,
+    "exploration_fraction": 0.12,
+    "exploration_final_eps": 0.1,
+    "net_arch": [256, 256],
+}
+
 #: rl-baselines3-zoo ``hyperparams/dqn.yml`` (DLR-RM/rl-baselines3-zoo), entries for DQN.
 ZOO_DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
     "CartPole-v1": {
@@ -74,35 +90,10 @@ ZOO_DQN_HYPERPARAMS: dict[str, dict[str, Any]] = {
         "exploration_final_eps": 0.04,
         "net_arch": [256, 256],
     },
-    "Acrobot-v1": {
-        "n_timesteps": 100_000,
-        "learning_rate": 6.3e-4,
-        "batch_size": 128,
-        "buffer_size": 50_000,
-        "learning_starts": 0,
-        "gamma": 0.99,
-        "target_update_interval": 250,
-        "train_freq": 4,
-        "gradient_steps": -1,
-        "exploration_fraction": 0.12,
-        "exploration_final_eps": 0.1,
-        "net_arch": [256, 256],
-    },
-    # The zoo's entry is LunarLander-v2's; v3 is the same task with v2's bugs fixed.
-    "LunarLander-v3": {
-        "n_timesteps": 100_000,
-        "learning_rate": 6.3e-4,
-        "batch_size": 128,
-        "buffer_size": 50_000,
-        "learning_starts": 0,
-        "gamma": 0.99,
-        "target_update_interval": 250,
-        "train_freq": 4,
-        "gradient_steps": -1,
-        "exploration_fraction": 0.12,
-        "exploration_final_eps": 0.1,
-        "net_arch": [256, 256],
-    },
+    # The zoo tunes Acrobot-v1 and LunarLander-v2 to one set of values; LunarLander-v3 is v2 with
+    # v2's bugs fixed.
+    "Acrobot-v1": _ZOO_ACROBOT_LUNARLANDER,
+    "LunarLander-v3": _ZOO_ACROBOT_LUNARLANDER,
 }
 
 #: Environments served by another environment's expert: CartPole-v0 has the same dynamics as
