@@ -265,6 +265,12 @@ def test_markdown_rows_follow_the_results(tiny: Path) -> None:
     assert cells[2:4] == ["0.9516 ± 00", "0.9877 ± 0.0012"]
     assert cells[7:] == ["196460", "199500 ± 250", "196.46 ± 0.135", "199.50 ± 0.25"]
     assert "CartPole-v0 FF: online 199.50 per episode against the thesis's 196.46 (+3.04)" in md
+    assert "## Table 4.4, the thesis beside ours" in md
+    # A run without a setting of the thesis's table has no Table 4.4 section.
+    res["settings"] = {"other-setting": res["settings"]["cartpole-v0"]}
+    md = render_markdown(res)
+    assert "## Table 4.4" not in md and "Where they differ" not in md
+    assert "\n## Every setting, every figure" in md
 
 
 @pytest.mark.parametrize("setting", ALL_SETTINGS)

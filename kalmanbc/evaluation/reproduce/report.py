@@ -407,7 +407,8 @@ def _calibration(st: Mapping[str, Any]) -> str:
 
 
 def render_markdown(results: Mapping[str, Any]) -> str:
-    """results.md: Table 4.4 beside ours, the full tables, the targets, timings and plots."""
+    """results.md: Table 4.4 beside ours (where the run has a setting of the thesis's table),
+    the full tables, the targets, timings and plots."""
     sc = results["scale"]
     st = results["settings"]
     plots = [
@@ -419,6 +420,20 @@ def render_markdown(results: Mapping[str, Any]) -> str:
         for kind, files in results.get("plots", {}).items()
     ]
     comp = results.get("stage_compute_s", {})
+    table44 = _table44_rows(st)
+    # Table 4.4 and its comparison only where the run has a setting of the thesis's table
+    thesis = (
+        _fill(
+            "thesis_section",
+            table44="\n".join(table44),
+            comparison_rows="\n".join(_comparison_rows(st)),
+            ece_range=_ece_range(st),
+            experts=_experts(st),
+        )
+        + "\n\n"
+        if table44
+        else ""
+    )
     text = _fill(
         "document",
         version=results["kalmanbc_version"],
@@ -428,10 +443,7 @@ def render_markdown(results: Mapping[str, Any]) -> str:
         trials=sc["trials"],
         online_episodes=sc["online_episodes"],
         epochs_cap=_fill("epochs_cap", max_epochs=sc["max_epochs"]) if sc["max_epochs"] else "",
-        table44="\n".join(_table44_rows(st)),
-        comparison_rows="\n".join(_comparison_rows(st)),
-        ece_range=_ece_range(st),
-        experts=_experts(st),
+        thesis_section=thesis,
         settings="\n\n".join(_setting(sres) for sres in st.values()) + "\n",
         calibration=_calibration(st),
         targets="\n".join(_target_rows(results["targets"])),
