@@ -389,6 +389,67 @@ def test_periodic_missing_steps_reuse_the_covariance_orbit(monkeypatch):
     np.testing.assert_allclose(fast.x.numpy(), ref.x, rtol=1e-10, atol=1e-11)
 
 
+@pytest.mark.parametrize(
+    "n, m, time_varying, batch",
+    [(2, 1, False, ()), (3, 2, True, (3,)), (5, 3, False, (2,))],
+    ids=["n=2 shared pattern", "n=3 time-varying, per-sequence", "n=5 (LU), per-sequence"],
+)
+def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_varying, batch):
+    """Randomly missing steps and entries (no repeating pattern) or time-varying matrices over a
+    long sequence: the covariance pass runs as a prefix scan; every output equals the step
+    loop's and the numpy reference's to rounding."""
+    rng = np.random.default_rng(n)
+    T = 400
+    F, H, Q, R, x0, P0, _ = _system(seed=n, n=n, m=m, T=T)
+    if time_varying:
+        Q = Q + 0.05 * np.abs(np.sin(np.arange(T)))[:, None, None] * np.eye(n)
+        R = R * (1.0 + 0.5 * np.cos(np.arange(T)))[:, None, None]
+    zs = rng.standard_normal((*batch, T, m))
+    zs[..., rng.random(T) < 0.2, :] = np.nan  # whole steps missing at random
+    zs[..., rng.random(T) < 0.1, 0] = np.nan  # and single entries
+    args = _t(zs, F, H, Q, R, x0, P0)
+    assert torchkf._parallel_applies(T, n, *args[1:5], *torchkf._missing_pattern(args[0], None)[1:])
+    scan = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
+    loop = torchkf.kalman_filter(*args)
+    for a, b in zip(scan, loop, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    np.testing.assert_allclose(scan.P.numpy(), ref.P, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(scan.x.numpy(), ref.x, rtol=1e-9, atol=1e-10)
+    np.testing.assert_allclose(scan.log_likelihood.numpy(), ref.log_likelihood, rtol=1e-10)
+
+
+def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
+    F, H, Q, R = _t(*_system(T=2)[:4])
+    T = 1000
+    random = torch.as_tensor(np.random.default_rng(0).random(T) > 0.2)
+    periodic = torch.arange(T) % 5 != 4
+    applies = torchkf._parallel_applies
+    assert applies(T, 4, F, H, Q, R, random, None)
+    assert not applies(T, 4, F, H, Q, R, periodic, None)  # an orbit the loop reuses
+    assert not applies(T, 4, F, H, Q, R, None, None)  # the steady state
+    assert not applies(100, 4, F, H, Q, R, random, None)  # too short to pay off
+    assert not applies(T, 16, F, H, Q, R, random, None)  # batched products too large
+    assert applies(T, 4, F, H, Q.expand(T, 4, 4), R, None, None)  # time-varying: no reuse
+    # entries missing periodically (one every 3 steps) on top of random whole-step gaps
+    seen = torch.ones(T, 2, dtype=torch.bool)
+    seen[1::3, 1] = False
+    assert not applies(T, 4, F, H, Q, R, None, seen)
+    assert applies(T, 4, F, H, Q, R, random, seen)
+
+
+def test_small_inverses_by_cofactors_equal_lapacks():
+    g = torch.Generator().manual_seed(0)
+    for n in (1, 2, 3):
+        X = torch.eye(n, dtype=torch.float64) + torch.randn(
+            50, n, n, generator=g, dtype=torch.float64
+        )
+        torch.testing.assert_close(
+            torchkf._small_inverse(X), torch.linalg.inv(X), rtol=1e-10, atol=1e-10
+        )
+
+
 def test_gradcheck_through_a_partial_update():
     F, H, Q, R, x0, P0, zs = _partial_zs(T=6, m=2)
     zs[2, 0], zs[3, 1] = np.nan, np.nan

@@ -468,6 +468,10 @@ def kalman_filter(
         P_prior, P_post, L, K, info = (torch.cat(a, dim) for a, dim in zip(
             zip(*parts, strict=True), (-3, -3, -3, -3, 0), strict=True
         ))  # fmt: skip
+    elif not grad and _parallel_applies(d.T, d.n, F, H, Q, R, observed, seen):
+        # Nothing to reuse (time-varying matrices, or steps missing in no repeating pattern)
+        # over a long sequence: the covariance pass as a prefix scan, log2(T) batched steps.
+        P_prior, P_post, L, K, info = _covariance_scan(P, F, H, Q, R, observed, seen, eye, d.T)
     else:
         P_prior, P_post, L, K, info = _covariance_steps(
             P, F, H, Q, R, observed, seen, eye, 0, d.T, reuse=not grad
@@ -907,6 +911,161 @@ def _covariance_loop(
     # The last computed step's input and output P are then equal: every later step is the same
     # function at the same point (what _SteadyCovariance's backward relies on).
     return Pps, Ps, Ls, Ks, infos, k1 - k0 - len(Ps)
+
+
+PARALLEL_MIN_LENGTH = 256  # the covariance pass is a prefix scan from this many steps ...
+PARALLEL_MAX_STATE = 8  # ... for states of at most this dimension (small batched products)
+PARALLEL_MAX_PERIOD = 64  # a missing pattern repeating within this many steps is reused instead
+
+
+def _parallel_applies(
+    T: int,
+    n: int,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+) -> bool:
+    """Whether the forward covariance pass runs as :func:`_covariance_scan`: a long sequence
+    (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state (n ≤ ``PARALLEL_MAX_STATE``) whose loop
+    would reuse nothing: time-varying matrices, or constant ones with steps missing in a
+    pattern that does not repeat (a repeating one reaches a periodic orbit the loop reuses, as
+    nothing missing reaches the steady state)."""
+    if T < PARALLEL_MIN_LENGTH or n > PARALLEL_MAX_STATE:
+        return False
+    if not all(a.dim() == 2 for a in (F, H, Q, R)):
+        return True
+    if observed is None and seen is None:
+        return False
+    return not _repeats(observed, seen, T)
+
+
+def _repeats(observed: Tensor | None, seen: Tensor | None, T: int) -> bool:
+    """Whether the missing pattern's second half repeats with a period of at most
+    ``PARALLEL_MAX_PERIOD`` steps (the same entries observed p steps apart, whole batch)."""
+    cols = []
+    if observed is not None:
+        cols.append(observed.reshape(-1, T))
+    if seen is not None:
+        cols.append(seen.movedim(-2, -1).reshape(-1, T))
+    pattern = torch.cat(cols, 0)[:, T // 2 :]
+    return any(
+        torch.equal(pattern[:, p:], pattern[:, :-p])
+        for p in range(1, min(PARALLEL_MAX_PERIOD, pattern.shape[1] - 1) + 1)
+    )
+
+
+def _covariance_scan(
+    P0: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+    eye: Tensor,
+    T: int,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The covariance pass of :func:`_covariance_steps` (P⁻, P, L, K, info) as a parallel
+    prefix scan (Särkkä and García-Fernández, 2021, the covariance half of their elements).
+
+    Step k's covariance map P_{k-1} ↦ P_k is the element e_k = (A_k, C_k, J_k): with the gain
+    K̄_k = Q_k H̃_kᵀ (H̃_k Q_k H̃_kᵀ + R̃_k)⁻¹ of a step that starts from P_{k-1} = 0,
+    A_k = (I − K̄_k H̃_k) F_k, C_k the Joseph-form posterior of that step and
+    J_k = F_kᵀ H̃_kᵀ S̄_k⁻¹ H̃_k F_k (a missing step: A = F, C = Q, J = 0); the first element
+    is P0's update itself (A = 0, C = P_0, J = 0). Two elements combine, i before j, as
+
+        M = (I + C_i J_j)⁻¹,  A = A_j M A_i,  C = A_j M C_i A_jᵀ + C_j,
+        J = A_iᵀ Mᵀ J_j A_i + J_i,
+
+    an associative operation, so an inclusive Hillis-Steele scan (offsets 1, 2, 4, …) gives
+    every P_k = C of e_1 ∘ … ∘ e_k in log2(T) batched steps instead of T sequential ones. Each
+    P⁻_k = F_k P_{k-1} F_kᵀ + Q_k and its update (S, L, K, the Joseph-form P) are then
+    computed for all k at once, exactly as the loop computes them from P_{k-1}: the results
+    agree with the loop's to rounding (the tests hold them to 1e-12 in float64).
+    """
+    n = P0.shape[-1]
+    Ft, Ht, Qt, Rt = (a if a.dim() > 2 else a.expand(T, *a.shape) for a in (F, H, Q, R))
+    if seen is not None:
+        Ht, Rt = _select(Ht, Rt, seen)
+    zero = torch.zeros((), dtype=P0.dtype, device=P0.device)
+    bar = _gain(Qt, Ht, Rt, eye)
+    W = _solve_triangular(bar.L, Ht @ Ft, upper=False)  # L̄⁻¹ H̃ F
+    A, C, J = (eye - bar.K @ Ht) @ Ft, bar.P, W.mT @ W
+    if observed is not None:
+        o = observed[..., None, None]
+        A, C, J = torch.where(o, A, Ft), torch.where(o, C, Qt), torch.where(o, J, zero)
+    batch = torch.broadcast_shapes(A.shape[:-3], C.shape[:-3], J.shape[:-3], P0.shape[:-2])
+    Pp0 = _sym(Ft[..., 0, :, :] @ P0 @ Ft[..., 0, :, :].mT + Qt[..., 0, :, :])
+    C0 = _gain(Pp0, Ht[..., 0, :, :], Rt[..., 0, :, :], eye).P
+    if observed is not None:
+        C0 = torch.where(observed[..., 0, None, None], C0, Pp0)
+
+    def first(head: Tensor, rest: Tensor) -> Tensor:
+        """The element sequence at the batch shape, with e_1 replaced by ``head``."""
+        tail = rest.expand(*batch, T, n, n)[..., 1:, :, :]
+        return torch.cat([head.expand(*batch, 1, n, n), tail], -3)
+
+    A = first(torch.zeros_like(eye), A)
+    C = first(C0.unsqueeze(-3), C)
+    J = first(torch.zeros_like(eye), J)
+    d = 1
+    while d < T:
+        Ai, Ci, Ji = A[..., :-d, :, :], C[..., :-d, :, :], J[..., :-d, :, :]
+        Aj, Cj, Jj = A[..., d:, :, :], C[..., d:, :, :], J[..., d:, :, :]
+        X = eye + Ci @ Jj  # eigenvalues ≥ 1: C and J are positive semi-definite
+        JA = Jj @ Ai
+        if n <= _SMALL_INVERSE:
+            Xi = _small_inverse(X)
+            MA, MC, MJA = Xi @ Ai, Xi @ Ci, Xi.mT @ JA
+        else:
+            LU, piv = torch.linalg.lu_factor(X)
+            MAC = torch.linalg.lu_solve(LU, piv, torch.cat([Ai, Ci], -1))
+            MA, MC = MAC[..., :n], MAC[..., n:]
+            MJA = torch.linalg.lu_solve(LU, piv, JA, adjoint=True)
+        A = torch.cat([A[..., :d, :, :], Aj @ MA], -3)
+        C = torch.cat([C[..., :d, :, :], _sym(Aj @ MC @ Aj.mT + Cj)], -3)
+        J = torch.cat([J[..., :d, :, :], _sym(Ai.mT @ MJA + Ji)], -3)
+        d *= 2
+    P_prev = torch.cat([P0.expand(*batch, n, n).unsqueeze(-3), C[..., :-1, :, :]], -3)
+    Pp = _sym(Ft @ P_prev @ Ft.mT + Qt)
+    g = _gain(Pp, Ht, Rt, eye)
+    K, P, info = g.K, g.P, g.info
+    if observed is not None:
+        o = observed[..., None, None]
+        K, P = torch.where(o, K, zero), torch.where(o, P, Pp)
+        info = torch.where(observed, info, torch.zeros_like(info))  # an unused S may be anything
+    return Pp, P, g.L, K, info.movedim(-1, 0)
+
+
+_SMALL_INVERSE = 3  # matrices up to this size are inverted by cofactors, elementwise
+
+
+def _small_inverse(X: Tensor) -> Tensor:
+    """X⁻¹ for (..., n, n), n ≤ 3, by cofactors over the batch: a batched LU of many 2×2 or 3×3
+    matrices costs its per-matrix overhead. For the scan's X = I + C J, whose determinant is at
+    least 1, no pivoting is needed."""
+    n = X.shape[-1]
+    if n == 1:
+        return 1.0 / X
+    x = [[X[..., i, j] for j in range(n)] for i in range(n)]
+    if n == 2:
+        adj = [[x[1][1], -x[0][1]], [-x[1][0], x[0][0]]]
+        det = x[0][0] * x[1][1] - x[0][1] * x[1][0]
+    else:
+
+        def cof(i: int, j: int) -> Tensor:
+            r = [k for k in range(3) if k != i]
+            c = [k for k in range(3) if k != j]
+            minor = x[r[0]][c[0]] * x[r[1]][c[1]] - x[r[0]][c[1]] * x[r[1]][c[0]]
+            return minor if (i + j) % 2 == 0 else -minor
+
+        adj = [[cof(j, i) for j in range(3)] for i in range(3)]
+        det = x[0][0] * adj[0][0] + x[0][1] * adj[1][0] + x[0][2] * adj[2][0]
+    out = torch.stack([torch.stack(row, -1) for row in adj], -2)
+    return out / det[..., None, None]
 
 
 def _stack_steps(
