@@ -420,6 +420,24 @@ def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_va
     np.testing.assert_allclose(scan.log_likelihood.numpy(), ref.log_likelihood, rtol=1e-10)
 
 
+def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop(monkeypatch):
+    """In float32 the scan runs in float64 on the CPU: its error against the float64 reference
+    is the loop's, not the one of float32 round-off composed over log2(T) levels."""
+    F, H, Q, R, x0, P0, _ = _system(seed=3, n=2, m=1, T=2)
+    rng = np.random.default_rng(3)
+    zs = rng.standard_normal((1000, 1))
+    zs[rng.random(1000) < 0.2] = np.nan
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
+    scan = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
+    loop = torchkf.kalman_filter(*args)
+    for name in ("P", "x", "log_likelihoods"):
+        err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
+        err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
+        assert err_scan <= 2 * err_loop + 1e-6, (name, err_scan, err_loop)
+
+
 def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
     F, H, Q, R = _t(*_system(T=2)[:4])
     T = 1000

@@ -984,12 +984,45 @@ def _covariance_scan(
     every P_k = C of e_1 ∘ … ∘ e_k in log2(T) batched steps instead of T sequential ones. Each
     P⁻_k = F_k P_{k-1} F_kᵀ + Q_k and its update (S, L, K, the Joseph-form P) are then
     computed for all k at once, exactly as the loop computes them from P_{k-1}: the results
-    agree with the loop's to rounding (the tests hold them to 1e-12 in float64).
+    agree with the loop's to rounding (the tests hold them to 1e-12 in float64). On the CPU a
+    float32 pass scans in float64: composed through the inverses, float32 round-off would
+    accumulate over the levels (ten times the loop's error in P); the last step, from each
+    P_{k-1} rounded to float32, is then the loop's own.
     """
-    n = P0.shape[-1]
     Ft, Ht, Qt, Rt = (a if a.dim() > 2 else a.expand(T, *a.shape) for a in (F, H, Q, R))
     if seen is not None:
         Ht, Rt = _select(Ht, Rt, seen)
+    wide = P0.dtype != torch.float64 and P0.device.type == "cpu"
+    args = [P0, Ft, Ht, Qt, Rt, eye]
+    C = _scan_posteriors(*[a.double() for a in args] if wide else args, observed, T)
+    C = C.to(P0.dtype)
+    P_prev = torch.cat(
+        [P0.expand(C.shape[:-3] + P0.shape[-2:]).unsqueeze(-3), C[..., :-1, :, :]], -3
+    )
+    Pp = _sym(Ft @ P_prev @ Ft.mT + Qt)
+    g = _gain(Pp, Ht, Rt, eye)
+    K, P, info = g.K, g.P, g.info
+    if observed is not None:
+        o = observed[..., None, None]
+        zero = torch.zeros((), dtype=P0.dtype, device=P0.device)
+        K, P = torch.where(o, K, zero), torch.where(o, P, Pp)
+        info = torch.where(observed, info, torch.zeros_like(info))  # an unused S may be anything
+    return Pp, P, g.L, K, info.movedim(-1, 0)
+
+
+def _scan_posteriors(
+    P0: Tensor,
+    Ft: Tensor,
+    Ht: Tensor,
+    Qt: Tensor,
+    Rt: Tensor,
+    eye: Tensor,
+    observed: Tensor | None,
+    T: int,
+) -> Tensor:
+    """Every P_k (..., T, n, n) of :func:`_covariance_scan`'s prefix scan, from the step
+    matrices stacked over time (H̃ and R̃ already reduced to the observed entries)."""
+    n = P0.shape[-1]
     zero = torch.zeros((), dtype=P0.dtype, device=P0.device)
     bar = _gain(Qt, Ht, Rt, eye)
     W = _solve_triangular(bar.L, Ht @ Ft, upper=False)  # L̄⁻¹ H̃ F
@@ -1029,15 +1062,7 @@ def _covariance_scan(
         C = torch.cat([C[..., :d, :, :], _sym(Aj @ MC @ Aj.mT + Cj)], -3)
         J = torch.cat([J[..., :d, :, :], _sym(Ai.mT @ MJA + Ji)], -3)
         d *= 2
-    P_prev = torch.cat([P0.expand(*batch, n, n).unsqueeze(-3), C[..., :-1, :, :]], -3)
-    Pp = _sym(Ft @ P_prev @ Ft.mT + Qt)
-    g = _gain(Pp, Ht, Rt, eye)
-    K, P, info = g.K, g.P, g.info
-    if observed is not None:
-        o = observed[..., None, None]
-        K, P = torch.where(o, K, zero), torch.where(o, P, Pp)
-        info = torch.where(observed, info, torch.zeros_like(info))  # an unused S may be anything
-    return Pp, P, g.L, K, info.movedim(-1, 0)
+    return C
 
 
 _SMALL_INVERSE = 3  # matrices up to this size are inverted by cofactors, elementwise
