@@ -50,6 +50,7 @@ DOCUMENTS = (
     "docs/speed.md",
     "docs/monitor.md",
     "validation/reproduce/README.md",
+    "validation/lunarlander/README.md",
 )
 REGION = re.compile(
     r"(?P<open><!-- numbers (?P<source>\S+)\n(?P<template>.*?)\n-->\n)"
