@@ -425,6 +425,11 @@ def kalman_filter(
     checkpointed chunks it gives first-order gradients only (a second derivative raises);
     ``checkpoint=0`` keeps the plain graph of every step, for higher orders and as the
     reference of the tests.
+
+    Without autograd, a long sequence (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state whose
+    covariance loop would reuse nothing (time-varying matrices, or steps missing in no
+    repeating pattern) runs its covariance pass as a parallel prefix scan in log2(T) batched
+    steps (:func:`_covariance_scan`), equal to the loop to rounding.
     """
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
