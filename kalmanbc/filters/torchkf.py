@@ -683,11 +683,26 @@ def _covariance_step(
 ) -> tuple[Tensor, _Gain]:
     """One step of the covariance pass from P = P_{k-1} with the step's F, H, Q, R (H and R
     already reduced to the observed entries): P⁻ = F P Fᵀ + Q (symmetrised) and the update's
-    S, L, K, P (:func:`_gain`). The one home of the step: the loop and the closed-form
-    steady-state backward both call it."""
+    S, L, K, P (:func:`_gain`). The one home of the step: the loop, the closed-form
+    steady-state backward and the parallel pass (batched over time) all call it."""
     FP = F @ P
     Pp = _sym(_addmm(Q, FP, F.mT) if Q.dim() >= FP.dim() else FP @ F.mT + Q)
     return Pp, _gain(Pp, H, R, eye)
+
+
+def _skip_unobserved(
+    Pp: Tensor, g: _Gain, observed: Tensor | None
+) -> tuple[Tensor, Tensor, Tensor]:
+    """(K, P, info) of an update where a step is not observed (``observed`` (...) False) keeps
+    its prediction: K = 0, P = P⁻, info 0 (an unused S may be anything)."""
+    if observed is None:
+        return g.K, g.P, g.info
+    o = observed[..., None, None]
+    return (
+        torch.where(o, g.K, torch.zeros_like(g.K)),
+        torch.where(o, g.P, Pp),
+        torch.where(observed, g.info, torch.zeros_like(g.info)),
+    )
 
 
 class _SteadyCovariance(torch.autograd.Function):
@@ -899,12 +914,7 @@ def _covariance_loop(
         P_last = P
         Hk, Rk = _select(Hs[k - k0], Rs[k - k0], None if seen is None else seen[..., k, :])
         Pp, g = _covariance_step(P, Fs[k - k0], Hk, Qs[k - k0], Rk, eye)
-        K, P, info = g.K, g.P, g.info
-        if observed is not None:
-            o = observed[..., k]
-            K = torch.where(o[..., None, None], K, torch.zeros_like(K))
-            P = torch.where(o[..., None, None], P, Pp)
-            info = torch.where(o, info, torch.zeros_like(info))  # an unused S may be anything
+        K, P, info = _skip_unobserved(Pp, g, None if observed is None else observed[..., k])
         Pps.append(Pp)
         Ps.append(P)
         Ls.append(g.L)
@@ -1004,14 +1014,8 @@ def _covariance_scan(
     P_prev = torch.cat(
         [P0.expand(C.shape[:-3] + P0.shape[-2:]).unsqueeze(-3), C[..., :-1, :, :]], -3
     )
-    Pp = _sym(Ft @ P_prev @ Ft.mT + Qt)
-    g = _gain(Pp, Ht, Rt, eye)
-    K, P, info = g.K, g.P, g.info
-    if observed is not None:
-        o = observed[..., None, None]
-        zero = torch.zeros((), dtype=P0.dtype, device=P0.device)
-        K, P = torch.where(o, K, zero), torch.where(o, P, Pp)
-        info = torch.where(observed, info, torch.zeros_like(info))  # an unused S may be anything
+    Pp, g = _covariance_step(P_prev, Ft, Ht, Qt, Rt, eye)
+    K, P, info = _skip_unobserved(Pp, g, observed)
     return Pp, P, g.L, K, info.movedim(-1, 0)
 
 
@@ -1036,10 +1040,9 @@ def _scan_posteriors(
         o = observed[..., None, None]
         A, C, J = torch.where(o, A, Ft), torch.where(o, C, Qt), torch.where(o, J, zero)
     batch = torch.broadcast_shapes(A.shape[:-3], C.shape[:-3], J.shape[:-3], P0.shape[:-2])
-    Pp0 = _sym(Ft[..., 0, :, :] @ P0 @ Ft[..., 0, :, :].mT + Qt[..., 0, :, :])
-    C0 = _gain(Pp0, Ht[..., 0, :, :], Rt[..., 0, :, :], eye).P
-    if observed is not None:
-        C0 = torch.where(observed[..., 0, None, None], C0, Pp0)
+    first_step = (a[..., 0, :, :] for a in (Ft, Ht, Qt, Rt))
+    Pp0, g0 = _covariance_step(P0, *first_step, eye)
+    C0 = _skip_unobserved(Pp0, g0, None if observed is None else observed[..., 0])[1]
 
     def first(head: Tensor, rest: Tensor) -> Tensor:
         """The element sequence at the batch shape, with e_1 replaced by ``head``."""
