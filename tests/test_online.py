@@ -8,6 +8,7 @@ import json
 import math
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -341,3 +342,48 @@ def test_dkf_hidden_layer_head_streams_like_its_windows_and_round_trips(tmp_path
         torch.testing.assert_close(again(batch[0], batch[1], batch[3]), logits)
     with pytest.raises(ValueError, match="head_hidden"):
         make_policy("dkf", 4, 2, dt=0.02, head_hidden=-1)
+
+
+def test_dkf_residual_head_starts_as_its_linear_part_and_round_trips(tmp_path: Path) -> None:
+    # head_residual: logits = W h + b + W2 ReLU(W1 h + b1) + b2 with W2 = 0, b2 = 0 at the
+    # start, so the untrained policy is the linear head; after any change to W2 the sum is
+    # the two parts' sum, and the file keeps both.
+    kwargs: dict[str, Any] = dict(
+        dt=0.02,
+        latent_dim=3,
+        window=4,
+        control=True,
+        head_inputs=["mean", "prediction", "obs"],
+        head_hidden=5,
+        head_residual=True,
+        seed=1,
+    )
+    policy = make_policy("dkf", 4, 2, **kwargs)
+    g = torch.Generator().manual_seed(0)
+    obs = torch.randn(3, 4, 4, generator=g)
+    mask = torch.tensor([[False, True, True, True], [True] * 4, [False, False, True, True]])
+    prev = torch.randint(0, 2, (3, 4), generator=g)
+    head = policy.head
+    features = torch.randn(3, 10, generator=g)
+    with torch.no_grad():
+        torch.testing.assert_close(head(features), head.linear(features))
+        head.correction[2].weight.normal_(generator=g)
+        head.correction[2].bias.normal_(generator=g)
+        hidden = torch.relu(features @ head.correction[0].weight.T + head.correction[0].bias)
+        expected = (
+            features @ head.linear.weight.T
+            + head.linear.bias
+            + hidden @ head.correction[2].weight.T
+            + head.correction[2].bias
+        )
+        torch.testing.assert_close(head(features), expected)
+        logits = policy(obs, mask, prev)
+    policy.save(tmp_path / "dkf.pt")
+    again = load_policy(tmp_path / "dkf.pt")
+    assert again.config["head_residual"] is True
+    with torch.no_grad():
+        torch.testing.assert_close(again(obs, mask, prev), logits)
+    with pytest.raises(ValueError, match="head_residual: needs head_hidden > 0"):
+        make_policy("dkf", 4, 2, dt=0.02, head_residual=True)
+    with pytest.raises(TypeError, match="head_residual"):
+        make_policy("dkf", 4, 2, dt=0.02, head_hidden=3, head_residual="yes")

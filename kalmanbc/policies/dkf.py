@@ -12,7 +12,7 @@ learned; Q(t) and R(t) come from the Neural ODE :class:`kalmanbc.dynamics.Covari
 (autonomous, or driven by the previous step's normalised innovation). A window of L observations
 is filtered by the torch Kalman filter :mod:`kalmanbc.filters.torchkf` (predict, then update, at
 every real step), and the last filtered state goes through a linear head (or, with
-``head_hidden``, a one-hidden-layer MLP)::
+``head_hidden``, a one-hidden-layer MLP; with ``head_residual`` as well, the sum of the two)::
 
     logits = W [x_L | log diag P_L | F x_L | z_L] + b        (the parts named in ``head_inputs``)
 
@@ -57,6 +57,24 @@ from kalmanbc.policies.base import Policy
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 #: the policy's names of the ODEConfig fields whose bare names would be ambiguous in a policy
 _ODE_PREFIXED = {"hidden": "ode_hidden", "depth": "ode_depth", "activation": "ode_activation"}
+
+
+def _mlp_head(features: int, hidden: int, n_actions: int) -> nn.Sequential:
+    return nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, n_actions))
+
+
+class _ResidualHead(nn.Module):
+    """W h + b + W₂ ReLU(W₁ h + b₁) + b₂ for h (..., features), W₂ = 0 and b₂ = 0 at the start."""
+
+    def __init__(self, features: int, hidden: int, n_actions: int) -> None:
+        super().__init__()
+        self.linear = nn.Linear(features, n_actions)
+        self.correction = _mlp_head(features, hidden, n_actions)
+        nn.init.zeros_(self.correction[2].weight)
+        nn.init.zeros_(self.correction[2].bias)
+
+    def forward(self, h: Tensor) -> Tensor:
+        return self.linear(h) + self.correction(h)
 
 
 def _ode_arg(name: str) -> str:
@@ -108,6 +126,10 @@ class DKFPolicy(Policy):
             log diag P_L, F x_L, z_L).
         head_hidden: 0 for the linear head W [...] + b; h > 0 for one hidden layer of h ReLU
             units, W₂ ReLU(W₁ [...] + b₁) + b₂ (a non-linear policy of the filtered state).
+        head_residual: with ``head_hidden`` h > 0, the sum of the two heads,
+            W [...] + b + W₂ ReLU(W₁ [...] + b₁) + b₂, with W₂ and b₂ zero at initialisation:
+            training starts from the linear head (a linear feedback of the filtered state) and
+            the hidden layer learns a correction to it.
         f_init_scale: s in F = (1 - s) I + s G / √n, G ~ N(0, 1)ⁿˣⁿ, at initialisation.
         nll_weight: λ ≥ 0. Training on whole episodes adds λ · (−log N(z_k; H x⁻_k, S_k)) / m
             at every step to the behavioural-cloning loss: the filter's own negative
@@ -136,6 +158,7 @@ class DKFPolicy(Policy):
         control: bool = False,
         head_inputs: Sequence[str] = ("mean",),
         head_hidden: int = 0,
+        head_residual: bool = False,
         f_init_scale: float = 0.01,
         nll_weight: float = 0.0,
         memory_weight: float = 0.0,
@@ -159,6 +182,13 @@ class DKFPolicy(Policy):
                 f"head_inputs: expected distinct names from {HEAD_INPUTS}, got {head_inputs!r}"
             )
         check_nonnegative_int("head_hidden", head_hidden)
+        if not isinstance(head_residual, bool):
+            raise TypeError(f"head_residual: expected True or False, got {head_residual!r}")
+        if head_residual and head_hidden == 0:
+            raise ValueError(
+                "head_residual: needs head_hidden > 0 (the hidden layer it adds to the "
+                "linear head), got head_hidden=0"
+            )
         check_number("f_init_scale", f_init_scale, strict=False)
         unknown = sorted(set(ode_settings) - set(_ODE_FIELD))
         if unknown:
@@ -180,6 +210,7 @@ class DKFPolicy(Policy):
             control=control,
             head_inputs=head_inputs,
             head_hidden=head_hidden,
+            head_residual=head_residual,
             f_init_scale=f_init_scale,
             nll_weight=float(nll_weight),
             memory_weight=float(memory_weight),
@@ -218,13 +249,13 @@ class DKFPolicy(Policy):
             )
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
             features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
-            self.head: nn.Module = (
-                nn.Linear(features, n_actions)
-                if head_hidden == 0
-                else nn.Sequential(
-                    nn.Linear(features, head_hidden), nn.ReLU(), nn.Linear(head_hidden, n_actions)
-                )
-            )
+            self.head: nn.Module
+            if head_hidden == 0:
+                self.head = nn.Linear(features, n_actions)
+            elif head_residual:
+                self.head = _ResidualHead(features, head_hidden, n_actions)
+            else:
+                self.head = _mlp_head(features, head_hidden, n_actions)
         self._grid_cache: dict[str, Any] | None = None
         self._gain_cache: dict[str, Any] | None = None
 
