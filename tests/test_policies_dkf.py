@@ -248,3 +248,43 @@ def test_window_memory_penalty_is_the_closed_loop_norm_and_trains_it_down() -> N
         DKFPolicy(2, 2, dt=0.1, memory_weight=-1.0)
     with pytest.raises(ValueError, match="memory_weight: needs mode='autonomous'"):
         DKFPolicy(2, 2, dt=0.1, memory_weight=0.1, mode="innovation")
+
+
+def test_streams_on_the_grid_keep_step_counts_not_covariances() -> None:
+    """Desynchronised autonomous streams keep their step counts, not a (B, n, n) P: the state
+    has no P, and the covariance read from the grid by step count equals each episode's own,
+    streamed alone."""
+    policy = make_policy(
+        "dkf", 3, 2, dt=0.05, latent_dim=4, zero_init=False, control=True, seed=2
+    ).double()
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(3, 30, 3, generator=g, dtype=torch.float64)
+    prev = torch.randint(-1, 2, (3, 30), generator=g)
+    starts = [7, 12, 0]  # env i restarts at starts[i] (0: never)
+
+    def stream(z: torch.Tensor) -> list[torch.Tensor]:
+        policy.reset(3)
+        out = []
+        for t in range(30):
+            done = torch.tensor([t == s and s > 0 for s in starts])
+            if done.any():
+                policy.reset_where(done)
+            out.append(policy.step(z[:, t], prev[:, t]))
+        return out
+
+    def alone(i: int, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        policy.reset(1)
+        for t in range(starts[i], 30):
+            ref = policy.step(z[i : i + 1, t], prev[i : i + 1, t])
+        assert policy._state is not None
+        return ref, policy._state_covariance(policy._state)[0]
+
+    with torch.no_grad():
+        out = stream(obs)
+        assert policy._state is not None and "P" not in policy._state
+        P = policy._state_covariance(policy._state)
+        assert P.shape == (3, 4, 4)
+        for i in range(3):
+            ref, P_ref = alone(i, obs)
+            torch.testing.assert_close(out[-1][i : i + 1], ref, rtol=1e-10, atol=1e-10)
+            torch.testing.assert_close(P[i], P_ref, rtol=1e-10, atol=1e-12)

@@ -197,7 +197,7 @@ class PolicyRunner:
             with torch.inference_mode():
                 if self.mode == "stream":
                     assert p._state is not None
-                    P = p._state["P"]
+                    P = p._state_covariance(p._state)
                 else:
                     assert self._last_window is not None
                     P = p.filter_window(*self._last_window).P_last

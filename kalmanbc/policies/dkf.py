@@ -340,20 +340,47 @@ class DKFPolicy(Policy):
             cache = self._gain_cache = {"key": key, "P": Ps, "K": Ks}
         return cache["P"], cache["K"]
 
-    def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> tuple[Tensor, Tensor]:
+    def _step_by_count(
+        self, obs: Tensor, u: Tensor | None, k: Tensor
+    ) -> tuple[Tensor, Tensor | None]:
         """One autonomous step for streams at steps k (B,): x_k = x⁻ + K_k (z − H x⁻) with the
-        gain of step count k from :meth:`_gain_grid` (the filter's mean update, batched gains)."""
+        gain of step count k from :meth:`_gain_grid` (the filter's mean update, batched gains).
+        Returns x (B, n) and, only when the head reads it, P_k (B, n, n): the state keeps the
+        step counts, from which :meth:`_state_covariance` reads P when it is asked for."""
         s = self._state
         assert s is not None
         P_grid, K_grid = self._gain_grid(int(k.max()) + 1)
-        K = K_grid[k]  # (B, n, m)
+        K = K_grid[k]  # (B, n, m), m ≪ n: the gather of P (B, n, n) is what is saved
         xp = s["x"] @ self.F.mT
         if u is not None:
             xp = xp + u @ self.B.mT
         # x = x⁻ + K (z − H x⁻), i.e. (I − K H) x⁻ + K z without forming a (B, n, n) I − K H.
         y = obs.to(K.dtype) - xp @ self.H.mT
         x = xp + (K @ y.unsqueeze(-1)).squeeze(-1)
-        return x, P_grid[k]
+        return x, P_grid[k] if "logvar" in self.head_inputs else None
+
+    def _state_covariance(self, state: dict[str, Tensor]) -> Tensor:
+        """The filtered P (B, n, n) of a stream state. A state without "P" (autonomous mode,
+        every stream on the covariance grid: P depends on its step count c only) reads it
+        from the grid, P_0 at c = 0 and the grid's P after real step c − 1 otherwise; a
+        broadcast view when all streams are at one step."""
+        if "P" in state:
+            return state["P"]
+        k = state["steps"]
+        B, n = k.shape[0], self.n
+        with torch.no_grad():
+            P0 = self.P0()
+        c = int(k.max())
+        P_grid = self._gain_grid(c)[0] if c > 0 else P0[None]
+        if bool((k == k[0]).all()):
+            return (P0 if c == 0 else P_grid[c - 1]).expand(B, n, n)
+        return torch.where((k == 0).view(B, 1, 1), P0, P_grid[(k - 1).clamp(min=0)])
+
+    def _on_grid(self, state: dict[str, Tensor]) -> bool:
+        """Whether every stream's P is known to be the grid's P of its step count: the
+        autonomous mode, and P either read from the grid or still the batch's one shared
+        recursion (a step under autograd writes each stream's own P)."""
+        return self.ode.mode == "autonomous" and ("P" not in state or state["P"].stride(0) == 0)
 
     # ------------------------------------------------------------------ window filtering
     def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
@@ -497,10 +524,12 @@ class DKFPolicy(Policy):
             x, P, k0 = self.x0.expand(B, self.n), self.P0(), 0
         else:
             k = state["steps"]
-            shared = state["P"].stride(0) == 0 and bool((k == k[0]).all())
-            if not shared or self.ode.mode != "autonomous":
+            if self.ode.mode != "autonomous":
                 return (*super().forward_sequence(obs, prev_action, state), None)
-            x, P, k0 = state["x"], state["P"][0], int(k[0])
+            P_state = self._state_covariance(state)
+            if not (P_state.stride(0) == 0 and bool((k == k[0]).all())):
+                return (*super().forward_sequence(obs, prev_action, state), None)
+            x, P, k0 = state["x"], P_state[0], int(k[0])
         if self.ode.mode != "autonomous":
             return (*super().forward_sequence(obs, prev_action, state), None)
         z = obs.to(self._dtype())
@@ -570,6 +599,14 @@ class DKFPolicy(Policy):
         self._grid_cache = None
         self._gain_cache = None
 
+    def reset_where(self, done: Tensor) -> None:
+        s = self._state
+        if s is not None and self._on_grid(s):
+            # Restarted streams are at step 0 of the grid and the others stay on it: keep the
+            # step counts only, instead of writing a (B, n, n) P.
+            s.pop("P", None)
+        super().reset_where(done)
+
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """One filter step per episode from the kept (x, P, t[, θ, c]); O(1) per step."""
         obs = self.check_step(obs, prev_action)
@@ -579,12 +616,14 @@ class DKFPolicy(Policy):
         u = self._controls(prev_action)
         if self.ode.mode == "autonomous":
             Qg, Rg = self._covariance_grid(int(k.max()) + 1)
-            P = s["P"]
-            synchronised = P.stride(0) == 0 and bool((k == k[0]).all())
-            if not synchronised and not torch.is_grad_enabled() and not bool(obs.isnan().any()):
-                x, P = self._step_by_count(obs, u, k)
-                s["x"], s["P"], s["steps"] = x, P, k + 1
-                return self._head(x, P, obs)
+            together = bool((k == k[0]).all())
+            if not together and self._on_grid(s) and not torch.is_grad_enabled():
+                x, P_k = self._step_by_count(obs, u, k)
+                s.pop("P", None)
+                s["x"], s["steps"] = x, k + 1
+                return self._head(x, P_k, obs)
+            P = self._state_covariance(s)
+            synchronised = together and P.stride(0) == 0
             if synchronised:
                 k0 = int(k[0])  # in step: one shared covariance recursion
                 Q, R, P = Qg[k0], Rg[k0], P[0]
