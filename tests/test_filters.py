@@ -686,3 +686,104 @@ def test_second_derivatives_need_the_plain_graph():
             (g,) = torch.autograd.grad(r.log_likelihood, F, create_graph=True)
             (h,) = torch.autograd.grad(g.sum(), F)
             assert torch.isfinite(h).all() and h.abs().sum() > 0
+
+
+def _time_varying_system(T: int, n: int = 4, m: int = 2, seed: int = 0):
+    """Shared F, H, P0 with SPD Q_k, R_k per step (the DKF's case), float64 tensors."""
+    g = torch.Generator().manual_seed(seed)
+
+    def spd(*shape: int) -> torch.Tensor:
+        A = torch.randn(*shape, generator=g, dtype=torch.float64)
+        eye = torch.eye(shape[-1], dtype=torch.float64)
+        return A @ A.mT / shape[-1] + 0.3 * eye
+
+    F = 0.9 * torch.eye(n, dtype=torch.float64) + 0.1 * torch.randn(
+        n, n, generator=g, dtype=torch.float64
+    )
+    H = torch.randn(m, n, generator=g, dtype=torch.float64)
+    zs = torch.randn(5, T, m, generator=g, dtype=torch.float64)
+    x0 = torch.randn(n, generator=g, dtype=torch.float64)
+    return zs, F, H, spd(T, n, n), spd(T, m, m), x0, spd(n, n)
+
+
+@pytest.mark.parametrize("output", ["x", "P", "P_prior", "log_likelihoods", "all"])
+@pytest.mark.parametrize("constant", [None, "Q", "R"])
+def test_adjoint_covariance_backward_equals_the_plain_graph(output, constant):
+    """Under autograd, shared F, H, P0 with Q, R per step run the covariance pass graph-free
+    and differentiate it by the closed-form adjoint recursion (_AdjointCovariance): values and
+    the gradients of every input equal the plain graph's (checkpoint=0), for a loss on each
+    output alone (each reaches the pass through another cotangent: K, P, P⁻, L) and on all,
+    with Q or R constant as well."""
+    zs, F, H, Q, R, x0, P0 = _time_varying_system(12)
+    if constant == "Q":
+        Q = Q[3]
+    elif constant == "R":
+        R = R[3]
+    g = torch.Generator().manual_seed(7)
+    shapes = {"x": (5, 12, 4), "P": (12, 4, 4), "P_prior": (12, 4, 4), "log_likelihoods": (5, 12)}
+    weights = {k: torch.randn(*v, generator=g, dtype=torch.float64) for k, v in shapes.items()}
+
+    def run(cp):
+        args = [a.clone().requires_grad_(True) for a in (F, H, Q, R, x0, P0)]
+        r = torchkf.kalman_filter(zs, *args[:4], *args[4:], validate=False, checkpoint=cp)
+        terms = {
+            "x": (r.x * weights["x"]).sum(),
+            "P": (r.P[0] * weights["P"]).sum(),
+            "P_prior": (r.P_prior[0] * weights["P_prior"]).sum(),
+            "log_likelihoods": (r.log_likelihoods * weights["log_likelihoods"]).sum(),
+        }
+        loss = sum(terms.values()) if output == "all" else terms[output]
+        return r, torch.autograd.grad(loss, args, allow_unused=True)
+
+    (fast, g_fast), (plain, g_plain) = run(None), run(0)
+    names = []
+    node = fast.P.grad_fn
+    while node is not None and len(names) < 10:
+        names.append(type(node).__name__)
+        node = node.next_functions[0][0] if node.next_functions else None
+    assert any("_AdjointCovariance" in n for n in names), names
+    for a, b in zip(fast, plain, strict=True):
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-13)
+    for a, b, name in zip(g_fast, g_plain, ["F", "H", "Q", "R", "x0", "P0"], strict=True):
+        if b is None:
+            assert a is None or not a.abs().any(), name
+            continue
+        assert a is not None, name
+        torch.testing.assert_close(a, b, rtol=1e-10, atol=1e-11, msg=name)
+
+
+def test_gradcheck_through_the_adjoint_covariance_pass():
+    """Finite differences agree with the adjoint recursion's gradients (n=3, m=2, T=6)."""
+    zs, F, H, Q, R, x0, P0 = _time_varying_system(6, n=3, m=2, seed=1)
+    args = [a.requires_grad_(True) for a in (F, H, Q, R, P0)]
+    sym = torchkf._sym
+
+    def f(F, H, Q, R, P0):
+        r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
+        return r.log_likelihood, r.x[:, -1], r.P[0, -1], r.P_prior[0, 2]
+
+    assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-6, rtol=1e-5)
+    r = torchkf.kalman_filter(zs, *args[:4], x0, args[4], validate=False)
+    with pytest.raises(RuntimeError, match="checkpoint=0"):
+        torch.autograd.grad(r.log_likelihood.sum(), args[0], create_graph=True)
+
+
+def test_adjoint_covariance_pass_in_float32_is_as_accurate_as_the_plain_graph():
+    """float32 gradients through the adjoint recursion are as close to the float64 ones as
+    the plain float32 graph's (a DKF-sized pass, n=16, m=4, T=16)."""
+    zs, F, H, Q, R, x0, P0 = _time_varying_system(16, n=16, m=4, seed=2)
+
+    def grads(dtype, cp):
+        args = [a.to(dtype).requires_grad_(True) for a in (F, H, Q, R, P0)]
+        r = torchkf.kalman_filter(
+            zs.to(dtype), *args[:4], x0.to(dtype), args[4], validate=False, checkpoint=cp
+        )
+        return torch.autograd.grad(r.x[:, -1].sum() + r.log_likelihood.sum(), args)
+
+    exact = grads(torch.float64, 0)
+    fast32, plain32 = grads(torch.float32, None), grads(torch.float32, 0)
+    for fast, plain, e in zip(fast32, plain32, exact, strict=True):
+        scale = float(e.abs().max())
+        err_fast = float((fast.double() - e).abs().max()) / scale
+        err_plain = float((plain.double() - e).abs().max()) / scale
+        assert err_fast <= max(2.0 * err_plain, 1e-5), (err_fast, err_plain)

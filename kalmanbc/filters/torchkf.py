@@ -24,9 +24,11 @@ covariances the sequences are the columns of one (T, n, N) array (:func:`_shared
 where a step is too small to pay for a Python call (small batches) the steps are composed by a
 blocked prefix scan instead of looped over (:func:`_affine_scan`; equal to the loop to
 rounding). Under autograd the steady state is kept too, its tail differentiated in closed
-form (:class:`_SteadyCovariance`). ``torch.compile`` was measured and is not used: at n = 4-16
-on the CPU a compiled step or a compiled 16-step covariance pass is no faster than eager (a
-compiled step's call costs more than its 20 eager ops) and compiles for tens of seconds.
+form (:class:`_SteadyCovariance`), and a pass with Q or R per step is differentiated by its
+adjoint recursion (:class:`_AdjointCovariance`) instead of a graph of every step.
+``torch.compile`` was measured and is not used: at n = 4-16 on the CPU a compiled step or a
+compiled 16-step covariance pass is no faster than eager (a compiled step's call costs more
+than its 20 eager ops) and compiles for tens of seconds.
 
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
@@ -426,6 +428,11 @@ def kalman_filter(
     ``checkpoint=0`` keeps the plain graph of every step, for higher orders and as the
     reference of the tests.
 
+    With shared F, H and P0 and a Q or R per step (the DKF's covariances from its Neural ODE),
+    nothing missing, the covariance pass under autograd keeps no graph either: its backward is
+    the adjoint recursion in closed form (:class:`_AdjointCovariance`), equal to the plain
+    graph's gradients to rounding, first-order only.
+
     Without autograd, a long sequence (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state whose
     covariance loop would reuse nothing (time-varying matrices, or steps missing in no
     repeating pattern) runs its covariance pass as a parallel prefix scan in log2(T) batched
@@ -458,6 +465,10 @@ def kalman_filter(
         P_prior, P_post, L, K, info = _SteadyCovariance.apply(
             P, F, H, Q, R, eye, d.T, checkpoint or (CHECKPOINT_CHUNK if long else 0)
         )
+    elif grad and checkpoint != 0 and _adjoint_applies(P, F, H, Q, R, observed, seen, d.T):
+        # Shared matrices with Q, R per step (the DKF's): the backward in closed form, the
+        # adjoint recursion, instead of the graph of every step; no graph is kept.
+        P_prior, P_post, L, K, info = _AdjointCovariance.apply(P, F, H, Q, R, eye, d.T)
     elif chunk:
         # Under autograd over a long sequence: chunks of steps whose graphs are recomputed in
         # the backward pass (the same operations, so the same numbers), so that only one
@@ -753,6 +764,125 @@ class _SteadyCovariance(torch.autograd.Function):
             for t, g in zip(head[1:], tail, strict=True)
         ]
         return (head[0], *theta, None, None, None)
+
+
+def _adjoint_applies(
+    P: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+    T: int,
+) -> bool:
+    """Whether :class:`_AdjointCovariance` runs the pass under autograd: F, H and P0 shared and
+    constant, Q and R shared, constant or time-varying (T, ., .), nothing missing."""
+    return (
+        all(a.dim() == 2 for a in (P, F, H))
+        and all(a.dim() == 2 or (a.dim() == 3 and a.shape[0] == T) for a in (Q, R))
+        and observed is None
+        and seen is None
+    )
+
+
+def _cholesky_vjp(L: Tensor, gL: Tensor) -> Tensor:
+    """The cotangent of S from that of its Cholesky factor L (..., m, m): S̄ = L⁻ᵀ Φ L⁻¹ with
+    Φ = ½ (tril(Lᵀ L̄) + tril(Lᵀ L̄, −1)ᵀ) (Murray 2016; torch's own formula, symmetric)."""
+    X = (L.mT @ gL).tril()
+    X = 0.5 * (X + X.tril(-1).mT)
+    X = torch.linalg.solve_triangular(L.mT, X, upper=True)
+    return torch.linalg.solve_triangular(L, X, upper=False, left=False)
+
+
+def _summed(g: Tensor, like: Tensor) -> Tensor:
+    """A per-step cotangent (T, ., .) reduced to the shape of the argument it belongs to."""
+    return g.sum(0) if like.dim() == 2 else g
+
+
+class _AdjointCovariance(torch.autograd.Function):
+    """The covariance pass under autograd with shared F, H, P0 and shared Q, R (constant or
+    one per step), nothing missing: a graph-free forward and the adjoint recursion as the
+    backward, in closed form.
+
+    Step k maps P_{k-1} to P⁻_k = sym(F P_{k-1} Fᵀ + Q_k), S_k = H P⁻_k Hᵀ + R_k = L_k L_kᵀ,
+    K_k = P⁻_k Hᵀ S_k⁻¹ and P_k = sym(A_k P⁻_k A_kᵀ + K_k R_k K_kᵀ), A_k = I − K_k H. With
+    cotangents Ḡ⁻_k, Ḡ_k, L̄_k, K̄_k of the outputs (P⁻, P, L, K):
+
+        X_k = K̄_k S_k⁻¹,   S̄_k = −sym(K_kᵀ X_k) + chol_vjp(L_k, L̄_k)
+        C_k = Ḡ⁻_k + X_k H + Hᵀ S̄_k H                     (everything but the adjoint chain)
+        a_{k-1} = sym(Ḡ_{k-1}) + Fᵀ sym(C_k) F + Φ_kᵀ a_k Φ_k,   a_{T-1} = sym(Ḡ_{T-1}),
+        Φ_k = A_k F
+
+    a_k is the adjoint of P_k, and a_{-1} that of P0. The Joseph form's derivative in K is
+    2 ā (K S − P⁻ Hᵀ), zero at the optimal gain, which is why the gain drops out of the chain
+    (the plain graph's backward carries it as a rounding-level term). Then, for every step at
+    once, M̄_k = sym(C_k) + A_kᵀ a_k A_k and
+
+        Q̄_k = M̄_k,   R̄_k = S̄_k + K_kᵀ a_k K_k,   F̄ = Σ_k M̄_k F (P_{k-1} + P_{k-1}ᵀ),
+        H̄ = Σ_k (X_kᵀ + 2 S̄_k H − 2 K_kᵀ a_k A_k) P⁻_k
+
+    (sums over k for a constant Q or R). The chain is two small products a step; the plain
+    graph's backward is about 40 autograd nodes a step. First-order gradients only.
+    """
+
+    @staticmethod
+    def forward(ctx, P0, F, H, Q, R, eye, T):  # type: ignore[override]
+        with torch.no_grad():
+            out = _covariance_steps(P0, F, H, Q, R, None, None, eye, 0, T)
+        ctx.save_for_backward(P0, F, H, Q, R, eye, *out[:4])
+        ctx.mark_non_differentiable(out[4])
+        ctx.set_materialize_grads(False)
+        return out
+
+    @staticmethod
+    def backward(ctx, gPp, gP, gL, gK, _):  # type: ignore[override]
+        _first_order_only()
+        P0, F, H, Q, R, eye, Pp, P, L, K = ctx.saved_tensors
+        T = Pp.shape[0]
+        A = eye - K @ H  # (T, n, n)
+        C = torch.zeros_like(Pp) if gPp is None else gPp.clone()
+        gS = None
+        gH = H.new_zeros(T, *H.shape)
+        if gK is not None:
+            X = torch.cholesky_solve(gK.mT, L).mT  # K̄ S⁻¹ (S is symmetric)
+            C = C + X @ H
+            gS = -_sym(K.mT @ X)
+            gH = gH + X.mT @ Pp
+        if gL is not None:
+            gS_L = _cholesky_vjp(L, gL)
+            gS = gS_L if gS is None else gS + gS_L
+        if gS is not None:
+            C = C + H.mT @ gS @ H
+            gH = gH + 2.0 * (gS @ H) @ Pp
+        C = _sym(C)
+        G = None if gP is None else _sym(gP)
+        D = F.mT @ C @ F  # (T, n, n): step k's share of the adjoint of P_{k-1}
+        Phi = A @ F
+        a = G[-1] if G is not None else torch.zeros_like(P0)
+        adj = [a]
+        for k in range(T - 1, 0, -1):  # a_{k-1} = sym(Ḡ_{k-1}) + D_k + Φ_kᵀ a_k Φ_k
+            a = torch.addmm(D[k] if G is None else D[k] + G[k - 1], Phi[k].mT, a @ Phi[k])
+            adj.append(a)
+        gP0 = torch.addmm(D[0], Phi[0].mT, a @ Phi[0])
+        a = _sym(torch.stack(adj[::-1]))  # a_k for k = 0 … T-1
+        aA = a @ A
+        M = C + A.mT @ aA
+        P_prev = torch.cat([P0.unsqueeze(0), P[:-1]])
+        gF = (M @ F @ (P_prev + P_prev.mT)).sum(0)
+        gH = (gH - 2.0 * (K.mT @ aA) @ Pp).sum(0)
+        gR = K.mT @ a @ K
+        if gS is not None:
+            gR = gR + gS
+        return (
+            gP0 if ctx.needs_input_grad[0] else None,
+            gF if ctx.needs_input_grad[1] else None,
+            gH if ctx.needs_input_grad[2] else None,
+            _summed(M, Q) if ctx.needs_input_grad[3] else None,
+            _summed(gR, R) if ctx.needs_input_grad[4] else None,
+            None,
+            None,
+        )
 
 
 def _steady_tail(
