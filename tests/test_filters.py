@@ -232,9 +232,11 @@ def test_smoother_with_singular_prior_covariance(module):
     np.testing.assert_allclose(x[-1], np.asarray(r.x)[-1])
 
 
-def test_steady_state_reuse_gives_identical_results():
+def test_steady_state_reuse_gives_identical_results(monkeypatch):
     """Past the bitwise steady state the covariance pass reuses P, S, K; under autograd it runs
-    every step. Both must give the same numbers, bit for bit, and the reference must agree."""
+    every step. Both must give the same numbers, bit for bit, and the reference must agree.
+    Without autograd the head before the steady state is a prefix scan (_steady_scan): equal
+    to the loop to rounding, its steady state expanded the same way."""
     dt = 0.1
     F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
     H = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
@@ -242,12 +244,19 @@ def test_steady_state_reuse_gives_identical_results():
     zs = np.random.default_rng(0).standard_normal((3, 600, 2))
     for dtype in (torch.float32, torch.float64):
         args = _t(zs, F, H, Q, R, np.zeros(4), np.eye(4), dtype=dtype)
-        fast = torchkf.kalman_filter(*args)
+        scanned = torchkf.kalman_filter(*args)
+        with monkeypatch.context() as mp:
+            mp.setattr(torchkf, "STEADY_SCAN_MIN_LENGTH", 10**9)  # the loop
+            fast = torchkf.kalman_filter(*args)
         args[1].requires_grad_(True)  # F under autograd: no reuse
         full = torchkf.kalman_filter(*args)
         for a, b in zip(fast, full, strict=True):
             assert torch.equal(a, b.detach())
         assert torch.equal(fast.P[0, -1], fast.P[0, -2])  # the steady state was reached
+        assert torch.equal(scanned.P[0, -1], scanned.P[0, -2])
+        tol = 1e-12 if dtype == torch.float64 else 2e-5
+        for a, b in zip(scanned, fast, strict=True):
+            torch.testing.assert_close(a, b, rtol=tol, atol=tol)
     ref = reference.kalman_filter(zs, F, H, Q, R, np.zeros(4), np.eye(4))
     np.testing.assert_allclose(ref.P, full.P.detach().numpy(), rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(ref.x, full.x.detach().numpy(), rtol=1e-11, atol=1e-12)
@@ -787,3 +796,44 @@ def test_adjoint_covariance_pass_in_float32_is_as_accurate_as_the_plain_graph():
         err_fast = float((fast.double() - e).abs().max()) / scale
         err_plain = float((plain.double() - e).abs().max()) / scale
         assert err_fast <= max(2.0 * err_plain, 1e-5), (err_fast, err_plain)
+
+
+@pytest.mark.parametrize("T", [64, 100, 1000])
+def test_steady_scan_equals_the_loop_and_doubles_its_head_until_settled(T, monkeypatch):
+    """Constant matrices, nothing missing, no autograd: the covariance pass scans its head and
+    expands the steady state (_steady_scan). Equal to the loop to 1e-12; a system that settles
+    slowly (a marginally damped mode, the loop's steady state after several hundred steps)
+    doubles the head until its last quarter has settled, and still equals the loop."""
+    rng = np.random.default_rng(T)
+    n, m = 4, 2
+    fast_F = np.kron(np.eye(2), np.array([[1.0, 0.1], [0.0, 1.0]]))
+    slow_F = np.diag([0.999, 0.5, 0.3, 0.2])  # an unobserved, barely damped first component
+    H_slow = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
+    H_fast = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
+    calls = []
+    real = torchkf._covariance_scan
+    monkeypatch.setattr(torchkf, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a))
+    for F, H in ((fast_F, H_fast), (slow_F, H_slow)):
+        zs = rng.standard_normal((2, T, m))
+        args = _t(zs, F, H, 0.01 * np.eye(n), 0.5 * np.eye(m), np.zeros(n), np.eye(n))
+        calls.clear()
+        scanned = torchkf.kalman_filter(*args)
+        assert calls and calls[0] == min(T, torchkf.STEADY_SCAN_HEAD)
+        with monkeypatch.context() as mp:
+            mp.setattr(torchkf, "STEADY_SCAN_MIN_LENGTH", 10**9)
+            loop = torchkf.kalman_filter(*args)
+        for a, b in zip(scanned, loop, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+        if F is slow_F and T == 1000:
+            assert len(calls) > 1 and calls[-1] > torchkf.STEADY_SCAN_HEAD  # it doubled
+    with torch.no_grad():
+        P0 = torch.eye(n, dtype=torch.float64)
+        assert torchkf._steady_scan_applies(P0, n, 64, P0, P0[:2], P0, P0[:2, :2], None, None)
+        assert not torchkf._steady_scan_applies(P0, n, 63, P0, P0[:2], P0, P0[:2, :2], None, None)
+        assert not torchkf._steady_scan_applies(
+            P0.expand(3, n, n), n, 64, P0, P0[:2], P0, P0[:2, :2], None, None
+        )
+        observed = torch.ones(64, dtype=torch.bool)
+        assert not torchkf._steady_scan_applies(
+            P0, n, 64, P0, P0[:2], P0, P0[:2, :2], observed, None
+        )

@@ -484,6 +484,10 @@ def kalman_filter(
         P_prior, P_post, L, K, info = (torch.cat(a, dim) for a, dim in zip(
             zip(*parts, strict=True), (-3, -3, -3, -3, 0), strict=True
         ))  # fmt: skip
+    elif not grad and _steady_scan_applies(P, d.n, d.T, F, H, Q, R, observed, seen):
+        # Constant matrices, nothing missing: the head before the steady state as a prefix
+        # scan (log2 of its length in batched steps), then the steady state.
+        P_prior, P_post, L, K, info = _steady_scan(P, F, H, Q, R, eye, d.T)
     elif not grad and _parallel_applies(d.T, d.n, F, H, Q, R, observed, seen):
         # Nothing to reuse (time-varying matrices, or steps missing in no repeating pattern)
         # over a long sequence: the covariance pass as a prefix scan, log2(T) batched steps.
@@ -1085,6 +1089,59 @@ def _parallel_applies(
     if observed is None and seen is None:
         return False
     return not _repeats(observed, seen, T)
+
+
+STEADY_SCAN_MIN_LENGTH = 64  # constant matrices: the head before the steady state is scanned
+STEADY_SCAN_HEAD = 128  # ... over this many steps first (doubled until the scan has settled)
+STEADY_SCAN_TOL = 16.0  # settled: the last quarter within this many ulps of P's largest entry
+
+
+def _steady_scan_applies(
+    P: Tensor,
+    n: int,
+    T: int,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    observed: Tensor | None,
+    seen: Tensor | None,
+) -> bool:
+    """Whether the forward covariance pass runs as :func:`_steady_scan`: constant matrices and
+    a P0 shared by the batch, nothing missing, a small state and T ≥ ``STEADY_SCAN_MIN_LENGTH``
+    (the loop would compute its 50-200 steps before the steady state one by one)."""
+    return (
+        T >= STEADY_SCAN_MIN_LENGTH
+        and n <= PARALLEL_MAX_STATE
+        and all(a.dim() == 2 for a in (P, F, H, Q, R))
+        and observed is None
+        and seen is None
+    )
+
+
+def _steady_scan(
+    P0: Tensor, F: Tensor, H: Tensor, Q: Tensor, R: Tensor, eye: Tensor, T: int
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The covariance pass with constant matrices as a prefix scan of its head, and the
+    steady state after it: :func:`_covariance_scan` over h = ``STEADY_SCAN_HEAD`` steps (log2 h
+    batched steps instead of the loop's 50-200 sequential ones); when its P over the last
+    quarter of the head stays within ``STEADY_SCAN_TOL`` ulps of its last value, the last
+    step's results stand for the remaining T − h steps (expanded, as the loop does past its
+    bitwise steady state); otherwise h doubles, up to T. Equal to the loop to rounding."""
+    h = min(T, STEADY_SCAN_HEAD)
+    while True:
+        out = _covariance_scan(P0, F, H, Q, R, None, None, eye, h)
+        P = out[1]
+        tail = P[-max(2, h // 4) :]
+        spread = float((tail - P[-1]).abs().max())
+        if h == T or spread <= STEADY_SCAN_TOL * _eps(P.dtype) * float(P[-1].abs().max()):
+            break
+        h = min(2 * h, T)
+    if h == T:
+        return out
+    return tuple(  # type: ignore[return-value]
+        torch.cat([o, o[-1:].expand(T - h, *o.shape[1:])], 0) for o in out
+    )
 
 
 def _repeats(observed: Tensor | None, seen: Tensor | None, T: int) -> bool:
