@@ -433,10 +433,13 @@ def kalman_filter(
     the adjoint recursion in closed form (:class:`_AdjointCovariance`), equal to the plain
     graph's gradients to rounding, first-order only.
 
-    Without autograd, a long sequence (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state whose
-    covariance loop would reuse nothing (time-varying matrices, or steps missing in no
-    repeating pattern) runs its covariance pass as a parallel prefix scan in log2(T) batched
-    steps (:func:`_covariance_scan`), equal to the loop to rounding.
+    Without autograd, constant matrices with a shared P0 and nothing missing (T ≥
+    ``STEADY_SCAN_MIN_LENGTH``, a small state) scan the head before the steady state instead of
+    looping over it (:func:`_steady_scan`), equal to the loop to rounding; a long sequence
+    (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state whose covariance loop would reuse nothing
+    (time-varying matrices, or steps missing in no repeating pattern) runs its covariance pass
+    as a parallel prefix scan in log2(T) batched steps (:func:`_covariance_scan`), equal to the
+    loop to rounding.
     """
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
