@@ -29,9 +29,11 @@ row has the ratio of every figure to filterpy's, and of ours to each peer's in t
 missing); and torch float64 forward + backward over the whole sequence (nothing missing), with
 its peak resident memory, in a fresh process.
 
-``torch32_shared_covariance_pass`` is the rate of the shared case's covariance pass alone and
-``torch32_steps_to_steady_state`` the steps it computes before the bitwise steady state (the
-rest of the shared case's time is the mean pass).
+``torch32_shared_covariance_pass`` is the rate of the shared case's covariance pass alone, as
+``kalman_filter`` runs it without autograd (the prefix scan of its head, then the steady state),
+``torch32_shared_covariance_loop`` that of the step-by-step loop it replaces (the path under
+autograd), and ``torch32_steps_to_steady_state`` the steps the loop computes before the bitwise
+steady state (the rest of the shared case's time is the mean pass).
 """
 
 from __future__ import annotations
@@ -133,17 +135,22 @@ def _ours(
         }
         if tag == "32":
             # Where the shared case's time goes: the covariance pass alone (the rest is the
-            # mean pass), and how many of its steps precede the bitwise steady state.
+            # mean pass), as kalman_filter runs it and as the loop it replaces, and how many
+            # of the loop's steps precede the bitwise steady state.
             eye = torch.eye(N, dtype=dtype)
-            P = torchkf._covariance_steps(
-                t["P0"], t["F"], t["H"], t["Q"], t["R"], None, None, eye, 0, T, reuse=True
-            )[1]
-            out["torch32_shared_covariance_pass"] = steps / _best(
-                lambda t=t, eye=eye: torchkf._covariance_steps(
-                    t["P0"], t["F"], t["H"], t["Q"], t["R"], None, None, eye, 0, T, reuse=True
-                ),
-                repeats,
-            )
+            mats = (t["P0"], t["F"], t["H"], t["Q"], t["R"])
+
+            def loop(mats=mats, eye=eye):
+                return torchkf._covariance_steps(*mats, None, None, eye, 0, T, reuse=True)
+
+            def scanned(mats=mats, eye=eye):
+                if torchkf._steady_scan_applies(mats[0], N, T, *mats[1:], None, None):
+                    return torchkf._steady_scan(*mats, eye, T)
+                return loop()
+
+            P = loop()[1]
+            out["torch32_shared_covariance_pass"] = steps / _best(scanned, repeats)
+            out["torch32_shared_covariance_loop"] = steps / _best(loop, repeats)
             same = [k for k in range(1, T) if torch.equal(P[k], P[k - 1])]
             out["torch32_steps_to_steady_state"] = same[0] if same else T
             Fg = t["F"].clone().requires_grad_(True)
