@@ -292,9 +292,13 @@ def test_dkf_defaults_are_derived_from_the_dataset(tmp_path: Path) -> None:
     policy = build_policy("dkf", ds, {})
     assert (policy.n, policy.window, policy.uses_prev_action) == (12, rule["window"], True)
     assert policy.config["head_inputs"] == ["mean", "prediction", "obs"]
-    # What the user gives wins.
+    assert policy.config["head_hidden"] == 64 and policy.config["head_residual"] is True
+    # What the user gives wins; a head given without the residual flag is that head alone.
     given = build_policy("dkf", ds, {"latent_dim": 5, "control": False})
     assert given.n == 5 and not given.uses_prev_action
+    linear = build_policy("dkf", ds, {"head_hidden": 0})
+    assert linear.config["head_hidden"] == 0 and linear.config["head_residual"] is False
+    assert isinstance(linear.head, torch.nn.Linear)
     no_dt = _dataset(12)
     no_dt.metadata = {"env_id": "Synthetic-v0"}
     with pytest.raises(ValueError, match="no time step dt"):

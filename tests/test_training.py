@@ -584,7 +584,8 @@ def test_cli_train_dkf_with_control_input(small_dataset, tmp_path, capsys) -> No
         "seed": 0,
         "dt": 0.02,
         "head_inputs": ["mean", "prediction", "obs"],
-        "head_hidden": 0,
+        "head_hidden": 64,
+        "head_residual": True,
         "method": "euler",
     }
     assert "best epoch 0 of 1" in capsys.readouterr().out

@@ -93,9 +93,13 @@ def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
     * ``window`` L = clip(T̃ // 4, 2, 16): the 16 steps of the tuned configurations, shorter
       only where episodes are short;
     * ``control=True``: the previous action enters the latent dynamics as B u_k;
-    * a linear head on [x_L, F x_L, z_L] (the filtered state, its one-step prediction and the
-      current observation): a linear feedback of the estimated state, the most robust policy
-      online in the measured settings; calibration is left to the filter-based calibrators;
+    * a residual head on [x_L, F x_L, z_L] (the filtered state, its one-step prediction and
+      the current observation): a linear feedback of the estimated state plus a hidden layer
+      of 64 ReLU units whose output starts at zero (``head_hidden=64, head_residual=True``).
+      On masked Acrobot it is level with the LSTM where the linear head is 13% behind; on
+      masked CartPole the linear head is the more reliable (docs/dkf_study.md, which is why
+      the shipped CartPole configurations keep it); calibration is left to the filter-based
+      calibrators;
     * Euler steps for the Neural ODE (its field starts at zero; higher orders cost more and
       changed nothing measurable).
     """
@@ -113,7 +117,8 @@ def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
         "window": int(np.clip(median_length // 4, 2, 16)),
         "control": True,
         "head_inputs": ["mean", "prediction", "obs"],
-        "head_hidden": 0,
+        "head_hidden": 64,
+        "head_residual": True,
         "method": "euler",
     }
 
@@ -127,7 +132,11 @@ def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
             "the dataset's metadata has no time step dt, which the DKF needs; "
             "pass it as a policy argument (dt=...)"
         )
-    for key, value in dataset_defaults(policy, ds).items():
+    rule = dataset_defaults(policy, ds)
+    if "head_hidden" in kwargs:
+        # The user picked the head: the rule's residual flag belongs to its own hidden layer.
+        rule.pop("head_residual", None)
+    for key, value in rule.items():
         kwargs.setdefault(key, value)
     try:
         return make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)
