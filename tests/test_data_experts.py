@@ -87,8 +87,14 @@ def test_loading_and_collecting_need_no_stable_baselines3() -> None:
     subprocess.run([sys.executable, "-c", code], check=True, timeout=120)
 
 
-def test_train_dqn_is_deterministic_for_a_seed() -> None:
+def test_train_dqn_is_deterministic_for_a_seed(tmp_path, monkeypatch) -> None:
+    # ... and leaves no log directory in the temporary folder (stable-baselines3's default
+    # logger makes an empty SB3-<date> there at every learn()).
+    import tempfile
+
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp_path))
     a, _ = train_dqn("CartPole-v1", seed=3, total_timesteps=300)
+    assert list(tmp_path.glob("SB3-*")) == []
     b, _ = train_dqn("CartPole-v1", seed=3, total_timesteps=300)
     c, _ = train_dqn("CartPole-v1", seed=4, total_timesteps=300)
     sa, sb, sc = a.state_dict(), b.state_dict(), c.state_dict()

@@ -624,6 +624,11 @@ def train_dqn(
                 return not on_checkpoint(snapshot(), int(self.num_timesteps))
 
         callback = _Checkpoints()
+    # A logger with no outputs: stable-baselines3's default one makes an empty directory in the
+    # system's temporary folder at every learn(), even with nothing to log.
+    from stable_baselines3.common.logger import Logger
+
+    model.set_logger(Logger(folder=None, output_formats=[]))
     t0 = time.perf_counter()
     model.learn(total_timesteps=steps, callback=callback)
     seconds = time.perf_counter() - t0
