@@ -421,8 +421,9 @@ def kalman_filter(
 
     With constant matrices, a shared P0 and nothing missing, the covariance pass under autograd
     stops at the bitwise steady state as it does without (:class:`_SteadyCovariance`): the
-    steps after it are differentiated in closed form, so a backward pass costs the steps
-    before the steady state (about 50-200), not T, and its memory does not grow with T. The
+    steps after it are differentiated in closed form, and the steps before it (about 50-200)
+    by the adjoint recursion of :class:`_AdjointCovariance`, so a backward pass costs those
+    steps, not T, and its memory does not grow with T. The
     values are identical and the gradients equal the plain graph's to rounding. Like the
     checkpointed chunks it gives first-order gradients only (a second derivative raises);
     ``checkpoint=0`` keeps the plain graph of every step, for higher orders and as the
@@ -464,10 +465,7 @@ def kalman_filter(
     chunk = _checkpoint_chunk(checkpoint, d.T, grad)
     if grad and checkpoint != 0 and _steady_applies(P, F, H, Q, R, observed, seen):
         # The steady-state reuse kept under autograd (the tail's backward in closed form).
-        long = d.T > CHECKPOINT_LENGTH
-        P_prior, P_post, L, K, info = _SteadyCovariance.apply(
-            P, F, H, Q, R, eye, d.T, checkpoint or (CHECKPOINT_CHUNK if long else 0)
-        )
+        P_prior, P_post, L, K, info = _SteadyCovariance.apply(P, F, H, Q, R, eye, d.T)
     elif grad and checkpoint != 0 and _adjoint_applies(P, F, H, Q, R, observed, seen, d.T):
         # Shared matrices with Q, R per step (the DKF's): the backward in closed form, the
         # adjoint recursion, instead of the graph of every step; no graph is kept.
@@ -729,9 +727,9 @@ class _SteadyCovariance(torch.autograd.Function):
 
     Forward: graph-free, stopping at the bitwise steady state after h steps (the T - h steps
     after it are the same function at the same point P*, so they give the same outputs).
-    Backward: the h head steps are recomputed under autograd (the same operations, in chunks
-    of ``CHECKPOINT_CHUNK`` past ``CHECKPOINT_LENGTH``), and the tail is differentiated in
-    closed form. Every tail step has the same vector-Jacobian product V at P*, linear in the
+    Backward: the h head steps by the adjoint recursion of :class:`_AdjointCovariance` (their
+    P⁻, L, K recomputed from the saved P in one batched step), and the tail in closed form.
+    Every tail step has the same vector-Jacobian product V at P*, linear in the
     cotangents v_k of its outputs: the adjoint of P obeys a_k = gP_k + W_rest g_{k+1} + W_P a_{k+1}
     (W the P-input block of V, materialised by one batched VJP over a basis), a linear recursion
     with a constant matrix solved by a prefix scan, and the parameters' gradient from the tail is
@@ -739,13 +737,13 @@ class _SteadyCovariance(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, P0, F, H, Q, R, eye, T, chunk):  # type: ignore[override]
+    def forward(ctx, P0, F, H, Q, R, eye, T):  # type: ignore[override]
         with torch.no_grad():
             loop = _covariance_loop(P0, F, H, Q, R, None, None, eye, 0, T, reuse=True)
         out = _stack_steps(*loop)
-        # P_post: the head's last P (the point of every tail step) and its chunks' starts.
+        # P_post: the head's P (its last is the point of every tail step).
         ctx.save_for_backward(P0, F, H, Q, R, eye, out[1])
-        ctx.h, ctx.T, ctx.chunk = T - loop[-1], T, chunk
+        ctx.h, ctx.T = T - loop[-1], T
         ctx.shapes = [o.shape for o in out[:4]]
         ctx.mark_non_differentiable(out[4])
         return out
@@ -765,12 +763,17 @@ class _SteadyCovariance(torch.autograd.Function):
         if h < T:
             tail, a_last = _steady_tail(inputs[1:], P_post[h - 1], eye, cot, h)
             head_cot[1] = torch.cat([head_cot[1][: h - 1], a_last.unsqueeze(0)])
-        head = _head_backward(inputs, P_post, eye, head_cot, h, ctx.chunk)
+        # The head's steps again, batched: each from the P before it, as the forward computed them.
+        P_head = P_post[:h]
+        P_prev = torch.cat([P0.unsqueeze(0), P_head[:-1]])
+        Pp, g = _covariance_step(P_prev, F, H, Q, R, eye)
+        grads = _adjoint_backward(P0, F, H, Q, R, eye, Pp, P_head, g.L, g.K, *head_cot)
+        head = [gi if a.requires_grad else None for gi, a in zip(grads, inputs, strict=True)]
         theta = [
             t if g is None else (g if t is None else t + g)
             for t, g in zip(head[1:], tail, strict=True)
         ]
-        return (head[0], *theta, None, None, None)
+        return (head[0], *theta, None, None)
 
 
 def _adjoint_applies(
@@ -846,50 +849,66 @@ class _AdjointCovariance(torch.autograd.Function):
     def backward(ctx, gPp, gP, gL, gK, _):  # type: ignore[override]
         _first_order_only()
         P0, F, H, Q, R, eye, Pp, P, L, K = ctx.saved_tensors
-        T = Pp.shape[0]
-        A = eye - K @ H  # (T, n, n)
-        C = torch.zeros_like(Pp) if gPp is None else gPp.clone()
-        gS = None
-        gH = H.new_zeros(T, *H.shape)
-        if gK is not None:
-            X = torch.cholesky_solve(gK.mT, L).mT  # K̄ S⁻¹ (S is symmetric)
-            C = C + X @ H
-            gS = -_sym(K.mT @ X)
-            gH = gH + X.mT @ Pp
-        if gL is not None:
-            gS_L = _cholesky_vjp(L, gL)
-            gS = gS_L if gS is None else gS + gS_L
-        if gS is not None:
-            C = C + H.mT @ gS @ H
-            gH = gH + 2.0 * (gS @ H) @ Pp
-        C = _sym(C)
-        G = None if gP is None else _sym(gP)
-        D = F.mT @ C @ F  # (T, n, n): step k's share of the adjoint of P_{k-1}
-        Phi = A @ F
-        a = G[-1] if G is not None else torch.zeros_like(P0)
-        adj = [a]
-        for k in range(T - 1, 0, -1):  # a_{k-1} = sym(Ḡ_{k-1}) + D_k + Φ_kᵀ a_k Φ_k
-            a = torch.addmm(D[k] if G is None else D[k] + G[k - 1], Phi[k].mT, a @ Phi[k])
-            adj.append(a)
-        gP0 = torch.addmm(D[0], Phi[0].mT, a @ Phi[0])
-        a = _sym(torch.stack(adj[::-1]))  # a_k for k = 0 … T-1
-        aA = a @ A
-        M = C + A.mT @ aA
-        P_prev = torch.cat([P0.unsqueeze(0), P[:-1]])
-        gF = (M @ F @ (P_prev + P_prev.mT)).sum(0)
-        gH = (gH - 2.0 * (K.mT @ aA) @ Pp).sum(0)
-        gR = K.mT @ a @ K
-        if gS is not None:
-            gR = gR + gS
-        return (
-            gP0 if ctx.needs_input_grad[0] else None,
-            gF if ctx.needs_input_grad[1] else None,
-            gH if ctx.needs_input_grad[2] else None,
-            _summed(M, Q) if ctx.needs_input_grad[3] else None,
-            _summed(gR, R) if ctx.needs_input_grad[4] else None,
-            None,
-            None,
-        )
+        grads = _adjoint_backward(P0, F, H, Q, R, eye, Pp, P, L, K, gPp, gP, gL, gK)
+        needs = ctx.needs_input_grad[:5]
+        return (*(g if need else None for g, need in zip(grads, needs, strict=True)), None, None)
+
+
+def _adjoint_backward(
+    P0: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    eye: Tensor,
+    Pp: Tensor,
+    P: Tensor,
+    L: Tensor,
+    K: Tensor,
+    gPp: Tensor | None,
+    gP: Tensor | None,
+    gL: Tensor | None,
+    gK: Tensor | None,
+) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """The gradients (P̄0, F̄, H̄, Q̄, R̄) of :class:`_AdjointCovariance`'s pass from the
+    cotangents of its outputs (P⁻, P, L, K) (T, ., .) (None: zero), by the adjoint recursion of
+    its docstring; Q̄ and R̄ have the shapes of Q and R (summed over steps when constant)."""
+    T = Pp.shape[0]
+    A = eye - K @ H  # (T, n, n)
+    C = torch.zeros_like(Pp) if gPp is None else gPp.clone()
+    gS = None
+    gH = H.new_zeros(T, *H.shape)
+    if gK is not None:
+        X = torch.cholesky_solve(gK.mT, L).mT  # K̄ S⁻¹ (S is symmetric)
+        C = C + X @ H
+        gS = -_sym(K.mT @ X)
+        gH = gH + X.mT @ Pp
+    if gL is not None:
+        gS_L = _cholesky_vjp(L, gL)
+        gS = gS_L if gS is None else gS + gS_L
+    if gS is not None:
+        C = C + H.mT @ gS @ H
+        gH = gH + 2.0 * (gS @ H) @ Pp
+    C = _sym(C)
+    G = None if gP is None else _sym(gP)
+    D = F.mT @ C @ F  # (T, n, n): step k's share of the adjoint of P_{k-1}
+    Phi = A @ F
+    a = G[-1] if G is not None else torch.zeros_like(P0)
+    adj = [a]
+    for k in range(T - 1, 0, -1):  # a_{k-1} = sym(Ḡ_{k-1}) + D_k + Φ_kᵀ a_k Φ_k
+        a = torch.addmm(D[k] if G is None else D[k] + G[k - 1], Phi[k].mT, a @ Phi[k])
+        adj.append(a)
+    gP0 = torch.addmm(D[0], Phi[0].mT, a @ Phi[0])
+    a = _sym(torch.stack(adj[::-1]))  # a_k for k = 0 … T-1
+    aA = a @ A
+    M = C + A.mT @ aA
+    P_prev = torch.cat([P0.unsqueeze(0), P[:-1]])
+    gF = (M @ F @ (P_prev + P_prev.mT)).sum(0)
+    gH = (gH - 2.0 * (K.mT @ aA) @ Pp).sum(0)
+    gR = K.mT @ a @ K
+    if gS is not None:
+        gR = gR + gS
+    return gP0, gF, gH, _summed(M, Q), _summed(gR, R)
 
 
 def _steady_tail(
@@ -941,35 +960,6 @@ def _constant_affine_scan(A: Tensor, c: Tensor) -> Tensor:
         Ad = Ad @ Ad
         d *= 2
     return c
-
-
-def _head_backward(
-    inputs: list[Tensor], P_post: Tensor, eye: Tensor, cot: list[Tensor], h: int, chunk: int
-) -> list[Tensor | None]:
-    """The gradients of (P0, F, H, Q, R) through the first h covariance steps, recomputed under
-    autograd (in chunks of ``chunk`` steps, 0 for one, each from the forward pass's P_post
-    (T, n, n) before it: the same values the recomputation would give)."""
-    P0, *theta = inputs
-    bounds = [(k0, min(k0 + chunk, h)) for k0 in range(0, h, chunk)] if chunk else [(0, h)]
-    starts = [P0.detach()] + [P_post[k0 - 1].detach() for k0, _ in bounds[1:]]
-    grads: list[Tensor | None] = [None] * 5
-    carry = None
-    for (k0, k1), start in reversed(list(zip(bounds, starts, strict=True))):
-        Pin = P0 if k0 == 0 else start.requires_grad_(True)
-        with torch.enable_grad():
-            outs = _covariance_steps(Pin, *theta, None, None, eye, k0, k1)[:4]
-        cots = [c[k0:k1] for c in cot]
-        if carry is not None:
-            cots[1] = torch.cat([cots[1][:-1], (cots[1][-1] + carry).unsqueeze(0)])
-        wrt = [a for a in (Pin, *theta) if a.requires_grad]
-        got = iter(torch.autograd.grad(outs, wrt, cots, allow_unused=True) if wrt else [])
-        mine = [next(got) if a.requires_grad else None for a in (Pin, *theta)]
-        carry = mine[0]
-        for i, gi in enumerate(mine[1:], start=1):
-            if gi is not None:
-                grads[i] = gi if grads[i] is None else grads[i] + gi
-    grads[0] = carry if P0.requires_grad else None
-    return grads
 
 
 CHECKPOINT_LENGTH = 4096  # sequences longer than this are checkpointed under autograd
