@@ -727,8 +727,8 @@ class _SteadyCovariance(torch.autograd.Function):
 
     Forward: graph-free, stopping at the bitwise steady state after h steps (the T - h steps
     after it are the same function at the same point P*, so they give the same outputs).
-    Backward: the h head steps by the adjoint recursion of :class:`_AdjointCovariance` (their
-    P⁻, L, K recomputed from the saved P in one batched step), and the tail in closed form.
+    Backward: the h head steps by the adjoint recursion of :class:`_AdjointCovariance` (from
+    the forward's own P⁻, P, L, K), and the tail in closed form.
     Every tail step has the same vector-Jacobian product V at P*, linear in the
     cotangents v_k of its outputs: the adjoint of P obeys a_k = gP_k + W_rest g_{k+1} + W_P a_{k+1}
     (W the P-input block of V, materialised by one batched VJP over a basis), a linear recursion
@@ -741,34 +741,29 @@ class _SteadyCovariance(torch.autograd.Function):
         with torch.no_grad():
             loop = _covariance_loop(P0, F, H, Q, R, None, None, eye, 0, T, reuse=True)
         out = _stack_steps(*loop)
-        # P_post: the head's P (its last is the point of every tail step).
-        ctx.save_for_backward(P0, F, H, Q, R, eye, out[1])
+        # The outputs: the head's steps for its adjoint; its last P is every tail step's point.
+        ctx.save_for_backward(P0, F, H, Q, R, eye, *out[:4])
         ctx.h, ctx.T = T - loop[-1], T
-        ctx.shapes = [o.shape for o in out[:4]]
         ctx.mark_non_differentiable(out[4])
         return out
 
     @staticmethod
     def backward(ctx, *grads):  # type: ignore[override]
         _first_order_only()
-        P0, F, H, Q, R, eye, P_post = ctx.saved_tensors
+        P0, F, H, Q, R, eye, *outs = ctx.saved_tensors
         h, T = ctx.h, ctx.T
         cot = [
-            torch.zeros(shape, dtype=P0.dtype, device=P0.device) if g is None else g
-            for g, shape in zip(grads[:4], ctx.shapes, strict=True)
+            torch.zeros_like(o) if g is None else g for g, o in zip(grads[:4], outs, strict=True)
         ]
         inputs = [a.detach().requires_grad_(a.requires_grad) for a in (P0, F, H, Q, R)]
         tail: list[Tensor | None] = [None] * 4
         head_cot = [c[:h] for c in cot]
         if h < T:
-            tail, a_last = _steady_tail(inputs[1:], P_post[h - 1], eye, cot, h)
+            tail, a_last = _steady_tail(inputs[1:], outs[1][h - 1], eye, cot, h)
             head_cot[1] = torch.cat([head_cot[1][: h - 1], a_last.unsqueeze(0)])
-        # The head's steps again, batched: each from the P before it, as the forward computed them.
-        P_head = P_post[:h]
-        P_prev = torch.cat([P0.unsqueeze(0), P_head[:-1]])
-        Pp, g = _covariance_step(P_prev, F, H, Q, R, eye)
-        grads = _adjoint_backward(P0, F, H, Q, R, eye, Pp, P_head, g.L, g.K, *head_cot)
-        head = [gi if a.requires_grad else None for gi, a in zip(grads, inputs, strict=True)]
+        head_steps = (o[:h] for o in outs)  # (P⁻, P, L, K) of the head
+        head_grads = _adjoint_backward(P0, F, H, Q, R, eye, *head_steps, *head_cot)
+        head = [gi if a.requires_grad else None for gi, a in zip(head_grads, inputs, strict=True)]
         theta = [
             t if g is None else (g if t is None else t + g)
             for t, g in zip(head[1:], tail, strict=True)
@@ -875,7 +870,7 @@ def _adjoint_backward(
     its docstring; Q̄ and R̄ have the shapes of Q and R (summed over steps when constant)."""
     T = Pp.shape[0]
     A = eye - K @ H  # (T, n, n)
-    C = torch.zeros_like(Pp) if gPp is None else gPp.clone()
+    C = torch.zeros_like(Pp) if gPp is None else gPp
     gS = None
     gH = H.new_zeros(T, *H.shape)
     if gK is not None:
@@ -1106,9 +1101,7 @@ def _steady_scan_applies(
     return (
         T >= STEADY_SCAN_MIN_LENGTH
         and n <= PARALLEL_MAX_STATE
-        and all(a.dim() == 2 for a in (P, F, H, Q, R))
-        and observed is None
-        and seen is None
+        and _steady_applies(P, F, H, Q, R, observed, seen)
     )
 
 
