@@ -8,7 +8,6 @@ import json
 import math
 import shutil
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import pytest
@@ -348,7 +347,10 @@ def test_dkf_residual_head_starts_as_its_linear_part_and_round_trips(tmp_path: P
     # head_residual: logits = W h + b + W2 ReLU(W1 h + b1) + b2 with W2 = 0, b2 = 0 at the
     # start, so the untrained policy is the linear head; after any change to W2 the sum is
     # the two parts' sum, and the file keeps both.
-    kwargs: dict[str, Any] = dict(
+    policy = make_policy(
+        "dkf",
+        4,
+        2,
         dt=0.02,
         latent_dim=3,
         window=4,
@@ -358,7 +360,6 @@ def test_dkf_residual_head_starts_as_its_linear_part_and_round_trips(tmp_path: P
         head_residual=True,
         seed=1,
     )
-    policy = make_policy("dkf", 4, 2, **kwargs)
     g = torch.Generator().manual_seed(0)
     obs = torch.randn(3, 4, 4, generator=g)
     mask = torch.tensor([[False, True, True, True], [True] * 4, [False, False, True, True]])

@@ -172,6 +172,22 @@ def test_dkf_specific_bad_arguments() -> None:
         DKFPolicy(4, 2, dt=-0.1)
 
 
+def _stream_with_restarts(
+    policy: DKFPolicy, obs: torch.Tensor, prev: torch.Tensor, starts: list[int]
+) -> list[torch.Tensor]:
+    """The logits of every step of obs (B, T, d) streamed from a reset, environment i restarted
+    (reset_where) at step starts[i] (0: never)."""
+    B, T = obs.shape[:2]
+    policy.reset(B)
+    outs = []
+    for t in range(T):
+        done = torch.tensor([t == s and s > 0 for s in starts])
+        if done.any():
+            policy.reset_where(done)
+        outs.append(policy.step(obs[:, t], prev[:, t]))
+    return outs
+
+
 def test_desynchronised_streams_read_the_gain_of_their_step_count() -> None:
     """After reset_where, autonomous streams at different steps take their covariance and gain
     from one cached pass by step count (extended past its first 64 steps): the logits equal
@@ -185,13 +201,7 @@ def test_desynchronised_streams_read_the_gain_of_their_step_count() -> None:
     prev = torch.randint(-1, 2, (4, 90), generator=g)
     starts = [0, 10, 25, 40]  # env i restarts (a new episode from its data) at starts[i]
     with torch.no_grad():
-        policy.reset(4)
-        outs = []
-        for t in range(90):
-            done = torch.tensor([t == s and s > 0 for s in starts])
-            if done.any():
-                policy.reset_where(done)
-            outs.append(policy.step(obs[:, t], prev[:, t]))
+        outs = _stream_with_restarts(policy, obs, prev, starts)
         assert policy._gain_cache is not None and policy._gain_cache["P"].shape[0] >= 80
         for i, s in enumerate(starts):
             policy.reset(1)
@@ -262,29 +272,19 @@ def test_streams_on_the_grid_keep_step_counts_not_covariances() -> None:
     prev = torch.randint(-1, 2, (3, 30), generator=g)
     starts = [7, 12, 0]  # env i restarts at starts[i] (0: never)
 
-    def stream(z: torch.Tensor) -> list[torch.Tensor]:
-        policy.reset(3)
-        out = []
-        for t in range(30):
-            done = torch.tensor([t == s and s > 0 for s in starts])
-            if done.any():
-                policy.reset_where(done)
-            out.append(policy.step(z[:, t], prev[:, t]))
-        return out
-
-    def alone(i: int, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    def alone(i: int) -> tuple[torch.Tensor, torch.Tensor]:
         policy.reset(1)
         for t in range(starts[i], 30):
-            ref = policy.step(z[i : i + 1, t], prev[i : i + 1, t])
+            ref = policy.step(obs[i : i + 1, t], prev[i : i + 1, t])
         assert policy._state is not None
         return ref, policy._state_covariance(policy._state)[0]
 
     with torch.no_grad():
-        out = stream(obs)
+        out = _stream_with_restarts(policy, obs, prev, starts)
         assert policy._state is not None and "P" not in policy._state
         P = policy._state_covariance(policy._state)
         assert P.shape == (3, 4, 4)
         for i in range(3):
-            ref, P_ref = alone(i, obs)
+            ref, P_ref = alone(i)
             torch.testing.assert_close(out[-1][i : i + 1], ref, rtol=1e-10, atol=1e-10)
             torch.testing.assert_close(P[i], P_ref, rtol=1e-10, atol=1e-12)

@@ -340,24 +340,20 @@ class DKFPolicy(Policy):
             cache = self._gain_cache = {"key": key, "P": Ps, "K": Ks}
         return cache["P"], cache["K"]
 
-    def _step_by_count(
-        self, obs: Tensor, u: Tensor | None, k: Tensor
-    ) -> tuple[Tensor, Tensor | None]:
+    def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> Tensor:
         """One autonomous step for streams at steps k (B,): x_k = x⁻ + K_k (z − H x⁻) with the
         gain of step count k from :meth:`_gain_grid` (the filter's mean update, batched gains).
-        Returns x (B, n) and, only when the head reads it, P_k (B, n, n): the state keeps the
-        step counts, from which :meth:`_state_covariance` reads P when it is asked for."""
+        Only the gain is gathered: the state keeps the step counts, from which
+        :meth:`_state_covariance` reads P when it is asked for."""
         s = self._state
         assert s is not None
-        P_grid, K_grid = self._gain_grid(int(k.max()) + 1)
-        K = K_grid[k]  # (B, n, m), m ≪ n: the gather of P (B, n, n) is what is saved
+        K = self._gain_grid(int(k.max()) + 1)[1][k]  # (B, n, m), m ≪ n, not P's (B, n, n)
         xp = s["x"] @ self.F.mT
         if u is not None:
             xp = xp + u @ self.B.mT
         # x = x⁻ + K (z − H x⁻), i.e. (I − K H) x⁻ + K z without forming a (B, n, n) I − K H.
         y = obs.to(K.dtype) - xp @ self.H.mT
-        x = xp + (K @ y.unsqueeze(-1)).squeeze(-1)
-        return x, P_grid[k] if "logvar" in self.head_inputs else None
+        return xp + (K @ y.unsqueeze(-1)).squeeze(-1)
 
     def _state_covariance(self, state: dict[str, Tensor]) -> Tensor:
         """The filtered P (B, n, n) of a stream state. A state without "P" (autonomous mode,
@@ -368,12 +364,14 @@ class DKFPolicy(Policy):
             return state["P"]
         k = state["steps"]
         B, n = k.shape[0], self.n
+        c, together = int(k.max()), bool((k == k[0]).all())
+        if together and c > 0:
+            return self._gain_grid(c)[0][c - 1].expand(B, n, n)
         with torch.no_grad():
             P0 = self.P0()
-        c = int(k.max())
-        P_grid = self._gain_grid(c)[0] if c > 0 else P0[None]
-        if bool((k == k[0]).all()):
-            return (P0 if c == 0 else P_grid[c - 1]).expand(B, n, n)
+        if together:
+            return P0.expand(B, n, n)
+        P_grid = self._gain_grid(c)[0]
         return torch.where((k == 0).view(B, 1, 1), P0, P_grid[(k - 1).clamp(min=0)])
 
     def _on_grid(self, state: dict[str, Tensor]) -> bool:
@@ -524,8 +522,6 @@ class DKFPolicy(Policy):
             x, P, k0 = self.x0.expand(B, self.n), self.P0(), 0
         else:
             k = state["steps"]
-            if self.ode.mode != "autonomous":
-                return (*super().forward_sequence(obs, prev_action, state), None)
             P_state = self._state_covariance(state)
             if not (P_state.stride(0) == 0 and bool((k == k[0]).all())):
                 return (*super().forward_sequence(obs, prev_action, state), None)
@@ -615,13 +611,14 @@ class DKFPolicy(Policy):
         k = s["steps"]
         u = self._controls(prev_action)
         if self.ode.mode == "autonomous":
-            Qg, Rg = self._covariance_grid(int(k.max()) + 1)
             together = bool((k == k[0]).all())
             if not together and self._on_grid(s) and not torch.is_grad_enabled():
-                x, P_k = self._step_by_count(obs, u, k)
+                x = self._step_by_count(obs, u, k)
                 s.pop("P", None)
                 s["x"], s["steps"] = x, k + 1
+                P_k = self._state_covariance(s) if "logvar" in self.head_inputs else None
                 return self._head(x, P_k, obs)
+            Qg, Rg = self._covariance_grid(int(k.max()) + 1)
             P = self._state_covariance(s)
             synchronised = together and P.stride(0) == 0
             if synchronised:
