@@ -344,7 +344,7 @@ def add_reproduce(sub: argparse._SubParsersAction) -> None:
         f"work is skipped. Full scale: {FULL.train_episodes}/{FULL.test_episodes} episodes, "
         f"{FULL.trials} trials, {FULL.online_episodes} online episodes. --quick: "
         f"{QUICK.train_episodes}/{QUICK.test_episodes} episodes, {QUICK.trials} trials, "
-        f"{QUICK.online_episodes} online episodes, at most {QUICK.max_epochs} epochs. "
+        f"{QUICK.online_episodes} online episodes, every configured epoch. "
         "--backend ray distributes the tasks over a Ray cluster (`ray start --head` on one "
         "machine, `ray start --address HEAD:6379` on the others, then --address auto).",
     )

@@ -63,13 +63,14 @@ class Scale:
 
 #: The thesis's setup: 800 / 400 episodes, 10 trials, 1,000 online episodes.
 FULL = Scale()
-#: ``--quick``: the same pipeline, smaller everywhere (under 5 minutes on 2 cores).
+#: ``--quick``: the same pipeline and the same configurations (every model trains its configured
+#: epochs: capping them changed the models and with them the ranking) on less data, fewer trials
+#: and fewer online episodes (under 5 minutes on 2 cores).
 QUICK = Scale(
     train_episodes=200,
     test_episodes=50,
     trials=2,
     online_episodes=100,
-    max_epochs=4,
     online_envs=100,
 )
 
