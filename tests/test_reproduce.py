@@ -163,6 +163,21 @@ def test_bad_arguments() -> None:
     assert scale_from(True) == QUICK and scale_from(True, trials=5).trials == 5
 
 
+def test_quick_trains_the_configured_models() -> None:
+    """--quick runs the shipped configurations on less data: every model of every setting
+    trains its configured epochs (a cap changed the models, and the ranking with them); an
+    explicit --epochs still caps them."""
+    from kalmanbc.evaluation.reproduce.pipeline import _train_config
+    from kalmanbc.evaluation.reproduce.settings import ALL_SETTINGS, load_setting
+
+    for name in ALL_SETTINGS:
+        for model, mcfg in load_setting(name)["models"].items():
+            train = dict(mcfg.get("train") or {})
+            assert _train_config(mcfg, 3, QUICK) == {**train, "seed": 3}, (name, model)
+            capped = _train_config(mcfg, 3, scale_from(True, max_epochs=2))
+            assert capped["epochs"] == min(int(train.get("epochs", 20)), 2)
+
+
 def test_pooled_bins_equal_the_bins_of_the_pooled_predictions() -> None:
     rng = np.random.default_rng(0)
     c1, c2 = rng.uniform(0.5, 1.0, 200), rng.uniform(0.5, 1.0, 50)
