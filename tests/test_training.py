@@ -336,11 +336,11 @@ EMA_CFG = dataclasses.replace(CFG, ema=0.9)
 
 
 def test_weight_average_is_the_stated_recursion_and_what_is_validated(tmp_path) -> None:
-    from kalmanbc.training.fit import _WeightAverage
+    from kalmanbc.training.averaging import WeightAverage
 
     # The recursion by hand on a module whose weights we set.
     module = nn.Linear(2, 1)
-    avg = _WeightAverage(module, 0.9, None)
+    avg = WeightAverage(module, 0.9, None)
     expected = module.weight.detach().clone()
     for t in range(1, 30):
         with torch.no_grad():
@@ -761,3 +761,20 @@ def test_run_files_hold_paths_relative_to_the_run_directory(small_dataset, tmp_p
         tmp_path / "b" / "data" / "d.npz"
     )
     assert resume_bc(moved, progress=False).epochs_run == 1  # finished: reloads, trains nothing
+
+
+def test_polyak_update_is_the_stated_lerp_and_copies_integer_state() -> None:
+    from kalmanbc.training.averaging import polyak_update
+
+    target, source = nn.BatchNorm1d(3), nn.BatchNorm1d(3)
+    with torch.no_grad():
+        source.weight.fill_(2.0)
+        target.weight.fill_(1.0)
+    source.num_batches_tracked.fill_(7)
+    polyak_update(target, source, 0.25)
+    torch.testing.assert_close(target.weight.detach(), torch.full((3,), 1.25))
+    assert int(target.num_batches_tracked) == 7
+    polyak_update(target, source, 1.0)
+    torch.testing.assert_close(target.weight.detach(), source.weight.detach())
+    with pytest.raises(ValueError, match="different state entries"):
+        polyak_update(nn.Linear(2, 1), nn.Linear(2, 1, bias=False), 0.5)

@@ -1,6 +1,7 @@
 """Behavioural cloning by mini-batch Adam on the cross-entropy, with a resumable run directory.
 
-The loop, in the order it runs (CleanRL style: one readable function, :func:`fit`)::
+The loop, in the order it runs (CleanRL style: :func:`_fit_locked` reads top to bottom, one epoch
+in :func:`_train_epoch`, its validation in :func:`_end_epoch`)::
 
     for epoch e:
         order = permutation of the training windows drawn from seed (cfg.seed, e)
@@ -42,168 +43,50 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
 import math
-import random
-import sys
 import time
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
 from torch.utils.data import Dataset, default_collate
 
-from kalmanbc import __version__
-from kalmanbc._io import (
-    LOCK_NAME,
-    _json_default,
-    atomic_write_json,
-    atomic_write_text,
-    check_writable,
-    directory_lock,
-    load_torch,
-    save_torch,
-    seed_everything,
-)
-from kalmanbc.core.checks import (
-    check_choice,
-    check_nonnegative_int,
-    check_number,
-    check_optional_positive_int,
-    check_positive_int,
-)
+from kalmanbc._io import atomic_write_json, directory_lock, seed_everything
 from kalmanbc.core.metrics import offline_report
 from kalmanbc.core.progress import progress_bar
+from kalmanbc.training.averaging import WeightAverage, clone_state
+from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
+from kalmanbc.training.rundir import (
+    CHECKPOINT_FORMAT,
+    CHECKPOINT_VERSION,
+    check_run_dir,
+    check_same_config,
+    load_checkpoint,
+    read_run_config,
+    repair_policy_file,
+    resolved_config,
+    rng_state,
+    save_checkpoint,
+    set_rng_state,
+    write_metrics,
+)
 
-CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
-CHECKPOINT_VERSION = 1
-SELECT_METRICS = ("accuracy", "loss")
-UNITS = ("window", "episode")
-#: Observations larger than this in magnitude are refused before training (see
-#: :func:`kalmanbc.training.run.check_training_inputs`): float32 training on them overflows
-#: or learns nothing.
-MAX_ABS_INPUT = 1e6
+__all__ = [
+    "FitResult",
+    "TrainConfig",
+    "TrainingDiverged",
+    "check_run_dir",
+    "fit",
+    "load_checkpoint",
+    "predict",
+    "read_run_config",
+]
 
 # The validation figures logged each epoch (from offline_report's "raw" part).
 _VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Hyperparameters of :func:`fit` (the policy's own live in ``policy.config``).
-
-    ``patience``: stop after this many epochs without a better validation score (``None``: run
-    all ``epochs``). ``select``: ``"accuracy"`` (higher is better, ties broken by lower loss, the
-    thesis's rule) or ``"loss"`` (the validation NLL; ties broken by higher accuracy).
-    ``grad_clip``: the largest ℓ2 norm of the whole gradient (``None``: no clipping).
-    ``checkpoint_every``: also checkpoint after every this many batches (0: at epoch ends only).
-    ``unit``: what a training item is: ``"window"`` (the last L steps before each decision,
-    filtered from the prior: :class:`~kalmanbc.data.WindowDataset`) or ``"episode"`` (whole
-    episodes from their first step, a loss at every step, for policies deployed as recursive
-    filters: :class:`~kalmanbc.data.EpisodeDataset`); ``batch_size`` counts items.
-    ``tbptt``: with episodes, the chunk length of truncated backpropagation through time (one
-    optimizer step per chunk, the recurrent state carried, detached, into the next chunk);
-    ``None``: one step per batch through whole episodes.
-    ``ema``: the decay d of an exponential moving average of the weights (Polyak averaging),
-    updated after every optimizer step with the usual warm-up d_t = min(d, (1 + t) / (10 + t));
-    validation, the best checkpoint and ``last.pt`` then use the averaged weights, while Adam
-    keeps stepping the raw ones. ``None``: off. Averaging removes most of the iterate noise of a
-    high learning rate, which is what makes the online return differ between seeds of the same
-    validation accuracy.
-    """
-
-    # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
-    # for None on the command line (kalmanbc train/tune build their options from these fields).
-    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    batch_size: int = field(default=32, metadata={"help": "mini-batch size"})
-    epochs: int = field(default=20, metadata={"help": "epochs"})
-    patience: int | None = field(
-        default=5, metadata={"help": "early-stopping patience in epochs, 0 = off", "cli_none": 0}
-    )
-    select: str = field(
-        default="accuracy",
-        metadata={"help": "validation metric for the best checkpoint", "choices": SELECT_METRICS},
-    )
-    grad_clip: float | None = field(
-        default=1.0, metadata={"help": "max gradient L2 norm, 0 = off", "cli_none": 0}
-    )
-    seed: int = field(
-        default=0, metadata={"help": "seed of the weights, the batches and the split"}
-    )
-    checkpoint_every: int = field(
-        default=200, metadata={"help": "also checkpoint every K batches, 0 = at epoch ends only"}
-    )
-    eval_batch_size: int = field(default=4096, metadata={"help": "batch size of evaluation"})
-    unit: str = field(
-        default="window",
-        metadata={
-            "help": "training item: windows of the policy's context length, or whole episodes "
-            "(a loss at every step; the policy is then deployed streaming)",
-            "choices": UNITS,
-        },
-    )
-    tbptt: int | None = field(
-        default=None, metadata={"help": "with --unit episode: backpropagation chunk in steps"}
-    )
-    ema: float | None = field(
-        default=None,
-        metadata={
-            "help": "decay of a moving average of the weights, used for validation and the "
-            "saved models, 0 = off",
-            "cli_none": 0,
-        },
-    )
-
-    def __post_init__(self) -> None:
-        check_number("lr", self.lr)
-        for name in ("batch_size", "epochs", "eval_batch_size"):
-            check_positive_int(name, getattr(self, name))
-        check_optional_positive_int("patience", self.patience)
-        check_choice("select", self.select, SELECT_METRICS)
-        if self.grad_clip is not None:
-            check_number("grad_clip", self.grad_clip)
-        check_nonnegative_int("seed", self.seed)
-        check_nonnegative_int("checkpoint_every", self.checkpoint_every)
-        check_choice("unit", self.unit, UNITS)
-        check_optional_positive_int("tbptt", self.tbptt)
-        if self.ema is not None:
-            check_number("ema", self.ema, below=1.0)
-
-    @classmethod
-    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
-        known = {f.name for f in dataclasses.fields(cls)}
-        unknown = sorted(set(d) - known)
-        if unknown:
-            raise ValueError(f"unknown training options {unknown}; known: {sorted(known)}")
-        return cls(**dict(d))
-
-
-@dataclass
-class FitResult:
-    """What :func:`fit` returns; ``history`` has one dict per finished epoch."""
-
-    run_dir: Path
-    best_epoch: int
-    best: dict[str, Any]
-    history: list[dict[str, Any]] = field(repr=False)
-    epochs_run: int
-    stopped_early: bool
-    wall_s: float
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "run_dir": str(self.run_dir),
-            "best_epoch": self.best_epoch,
-            "best": self.best,
-            "epochs_run": self.epochs_run,
-            "stopped_early": self.stopped_early,
-            "wall_s": self.wall_s,
-        }
 
 
 # --------------------------------------------------------------------------- helpers
@@ -342,143 +225,6 @@ def _score(metrics: Mapping[str, Any], select: str) -> tuple[float, float]:
     return (acc, -loss) if select == "accuracy" else (-loss, acc)
 
 
-def _rng_state() -> dict[str, Any]:
-    kind, keys, pos, has_gauss, cached = np.random.get_state()
-    return {
-        "torch": torch.get_rng_state(),
-        "numpy": {
-            "kind": kind,
-            "keys": torch.from_numpy(keys.astype(np.int64)),
-            "pos": int(pos),
-            "has_gauss": int(has_gauss),
-            "cached_gaussian": float(cached),
-        },
-        "python": random.getstate(),
-    }
-
-
-def _set_rng_state(s: Mapping[str, Any]) -> None:
-    torch.set_rng_state(s["torch"])
-    n = s["numpy"]
-    np.random.set_state(
-        (
-            n["kind"],
-            n["keys"].numpy().astype(np.uint32),
-            n["pos"],
-            n["has_gauss"],
-            n["cached_gaussian"],
-        )
-    )
-    version, internal, gauss = s["python"]
-    random.setstate((version, tuple(internal), gauss))
-
-
-def _clone_state(module: nn.Module) -> dict[str, torch.Tensor]:
-    return {k: v.detach().clone() for k, v in module.state_dict().items()}
-
-
-class _WeightAverage:
-    """The exponential moving average θ̄ of a module's state (``TrainConfig.ema``).
-
-    Floating-point entries are averaged, ``θ̄ ← d_t θ̄ + (1 - d_t) θ`` with the warm-up
-    ``d_t = min(d, (1 + t) / (10 + t))`` after the t-th update; the others (counters) copied.
-    ``swapped()`` puts θ̄ into the module for validation and saving and the raw weights back after.
-    """
-
-    def __init__(self, module: nn.Module, decay: float, state: Mapping[str, Any] | None) -> None:
-        self.module, self.decay = module, float(decay)
-        live = module.state_dict()
-        self.avg = _clone_state(module) if state is None else dict(state["avg"])
-        self.updates = 0 if state is None else int(state["updates"])
-        if set(self.avg) != set(live):
-            raise ValueError("the checkpoint's weight average does not match the policy's state")
-        floats = {k for k, v in live.items() if v.is_floating_point()}
-        self._avg_f = [self.avg[k] for k in live if k in floats]
-        self._live_f = [live[k] for k in live if k in floats]
-        self._other = [(self.avg[k], live[k]) for k in live if k not in floats]
-
-    @torch.no_grad()
-    def update(self) -> None:
-        self.updates += 1
-        d = min(self.decay, (1 + self.updates) / (10 + self.updates))
-        torch._foreach_lerp_(self._avg_f, self._live_f, 1.0 - d)
-        for a, v in self._other:
-            a.copy_(v)
-
-    def state(self) -> dict[str, Any]:
-        return {"avg": self.avg, "updates": self.updates}
-
-    def swapped(self) -> _Swap:
-        return _Swap(self.module, self.avg)
-
-
-class _Swap:
-    """Context: ``module`` holds ``weights`` inside, its own state again after."""
-
-    def __init__(self, module: nn.Module, weights: Mapping[str, torch.Tensor]) -> None:
-        self.module, self.weights = module, weights
-
-    def __enter__(self) -> None:
-        self.raw = _clone_state(self.module)
-        self.module.load_state_dict(self.weights)
-
-    def __exit__(self, *exc: object) -> None:
-        self.module.load_state_dict(self.raw)
-
-
-def _resolved_config(
-    cfg: TrainConfig, policy: nn.Module, metadata: Mapping[str, Any] | None
-) -> dict[str, Any]:
-    return {
-        "train": dataclasses.asdict(cfg),
-        "policy": {"class": type(policy).__name__, "config": dict(policy.config)},
-        "data": dict(metadata or {}),
-        "kalmanbc_version": __version__,
-    }
-
-
-def _check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_dir: Path) -> None:
-    # Compare through JSON so that tuples/lists and numpy scalars compare as they were written.
-    def norm(x: Any) -> Any:
-        return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
-
-    diffs = []
-    for section in ("train", "policy", "data"):
-        a, b = norm(stored.get(section, {})), norm(new.get(section, {}))
-        diffs += [
-            f"{section}.{k}: {a.get(k)!r} in the run, {b.get(k)!r} now"
-            for k in sorted(set(a) | set(b))
-            if a.get(k) != b.get(k)
-        ]
-    if diffs:
-        raise ValueError(f"cannot resume {run_dir}: its configuration differs: " + "; ".join(diffs))
-
-
-def _write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    text = "".join(json.dumps(r, sort_keys=True, default=_json_default) + "\n" for r in history)
-    atomic_write_text(run_dir / "metrics.jsonl", text)
-
-
-def _save_checkpoint(path: Path, state: dict[str, Any]) -> None:
-    save_torch(path, state)
-
-
-def load_checkpoint(run_dir: str | Path) -> dict[str, Any]:
-    """The resume state of a run directory (see the module docstring)."""
-    path = Path(run_dir) / "checkpoint.pt"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: no checkpoint to resume from")
-    state = load_torch(path, "training checkpoint")
-    if state.get("format") != CHECKPOINT_FORMAT:
-        raise ValueError(f"{path} is not a kalmanbc training checkpoint")
-    if state.get("version") != CHECKPOINT_VERSION:
-        raise ValueError(
-            f"{path} has checkpoint version {state.get('version')!r}, this kalmanbc "
-            f"reads version {CHECKPOINT_VERSION}"
-        )
-    return state
-
-
 class TrainingDiverged(ValueError):
     """The loss became NaN or infinite: a fault of the inputs' scale or the learning rate."""
 
@@ -512,16 +258,6 @@ def _divergence_message(
     )
 
 
-def _repair_policy_file(policy: nn.Module, path: Path) -> None:
-    from kalmanbc.policies.base import read_policy_file
-
-    try:
-        read_policy_file(path)
-    except (ValueError, FileNotFoundError) as exc:
-        print(f"kalmanbc: rewriting {path.name} from the checkpoint ({exc})", file=sys.stderr)
-        policy.save(path)
-
-
 # --------------------------------------------------------------------------- fit
 def fit(
     policy: nn.Module,
@@ -553,58 +289,6 @@ def fit(
         )
 
 
-def check_run_dir(run_dir: str | Path, resume: bool) -> Path:
-    """Check, before any work, that a training run may write into ``run_dir``; return it.
-
-    It must be writable (:func:`kalmanbc._io.check_writable`); for a fresh run it must not hold a
-    checkpoint, and if it exists it must be empty or a run that died before its first checkpoint
-    (a ``config.json``), never a folder of other files. Raises ``ValueError`` naming it.
-    """
-    run_dir = check_writable(run_dir, "run_dir", directory=True)
-    if resume or not run_dir.is_dir():
-        return run_dir
-    if (run_dir / "checkpoint.pt").exists():
-        raise ValueError(
-            f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
-            f"resume=True (kalmanbc train --resume) or choose a new directory"
-        )
-    others = sorted(
-        p.name
-        for p in run_dir.iterdir()
-        if p.name != LOCK_NAME and not (p.name.startswith(".") and p.name.endswith(".tmp"))
-    )
-    if others and "config.json" not in others:
-        shown = ", ".join(others[:5]) + (", ..." if len(others) > 5 else "")
-        raise ValueError(
-            f"run_dir {run_dir} is not empty and holds no kalmanbc run ({shown}); a run is "
-            "not written beside other files: choose a new or an empty directory"
-        )
-    return run_dir
-
-
-def read_run_config(run_dir: str | Path) -> dict[str, Any]:
-    """``run_dir/config.json`` checked: a JSON object with the sections ``train``, ``policy`` and
-    ``data``. Raises ``FileNotFoundError`` or ``ValueError`` naming the file and what is wrong."""
-    path = Path(run_dir) / "config.json"
-    if not path.is_file():
-        raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a training run")
-    try:
-        config = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(config, dict):
-        raise ValueError(
-            f"{path}: expected a JSON object with train, policy and data, got "
-            f"{type(config).__name__}"
-        )
-    missing = [k for k in ("train", "policy", "data") if not isinstance(config.get(k), dict)]
-    if missing:
-        raise ValueError(
-            f"{path}: not a run configuration written by kalmanbc (no {', '.join(missing)} section)"
-        )
-    return config
-
-
 def _fit_locked(
     policy: nn.Module,
     train_windows: Dataset,
@@ -627,7 +311,7 @@ def _fit_locked(
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     state = _start_or_resume(policy, optimizer, cfg, run_dir, resume, metadata)
     episodes = _is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
-    average = None if cfg.ema is None else _WeightAverage(policy, cfg.ema, state.get("ema"))
+    average = None if cfg.ema is None else WeightAverage(policy, cfg.ema, state.get("ema"))
 
     t_session = time.perf_counter()
     wall_before = float(state["wall_s"])
@@ -639,12 +323,12 @@ def _fit_locked(
             running=running,
             model=policy.state_dict(),
             optimizer=optimizer.state_dict(),
-            rng=_rng_state(),
+            rng=rng_state(),
             wall_s=wall_before + time.perf_counter() - t_session,
         )
         if average is not None:
             state["ema"] = average.state()
-        _save_checkpoint(ckpt_path, state)
+        save_checkpoint(ckpt_path, state)
 
     # A bar on a terminal; elsewhere a plain line every so often (kalmanbc.core.progress).
     epochs_bar = progress_bar(
@@ -675,7 +359,7 @@ def _fit_locked(
         with average.swapped() if average is not None else contextlib.nullcontext():
             record = _end_epoch(policy, val_windows, cfg, epoch, run, state, run_dir)
         record["epoch_wall_s"] = time.perf_counter() - t_epoch
-        _write_metrics(run_dir, state["history"])
+        write_metrics(run_dir, state["history"])
         stop = cfg.patience is not None and state["since_best"] >= cfg.patience
         epoch += 1
         state["finished"] = stop or epoch >= cfg.epochs
@@ -703,7 +387,7 @@ def _start_or_resume(
     be the same, model, optimizer and RNGs restored), or fresh (``config.json`` written, the RNGs
     seeded from ``cfg.seed``)."""
     ckpt_path = run_dir / "checkpoint.pt"
-    resolved = _resolved_config(cfg, policy, metadata)
+    resolved = resolved_config(dataclasses.asdict(cfg), policy, metadata)
     if ckpt_path.exists() and not resume:
         raise ValueError(
             f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
@@ -711,11 +395,11 @@ def _start_or_resume(
         )
     if resume and ckpt_path.exists():
         stored = read_run_config(run_dir)
-        _check_same_config(stored, resolved, run_dir)
+        check_same_config(stored, resolved, run_dir)
         state = load_checkpoint(run_dir)
         policy.load_state_dict(state["model"])
         optimizer.load_state_dict(state["optimizer"])
-        _set_rng_state(state["rng"])
+        set_rng_state(state["rng"])
         return state
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", resolved)
@@ -747,7 +431,7 @@ def _train_epoch(
     progress: bool,
     ckpt_path: Path,
     episodes: bool,
-    average: _WeightAverage | None = None,
+    average: WeightAverage | None = None,
 ) -> dict[str, float]:
     """One epoch's batches from the saved position ``state["batch"]``; the running sums of the
     epoch (loss, correct, count, gradient norms, updates). ``checkpoint(epoch, batch, running)``
@@ -844,7 +528,7 @@ def _end_epoch(
     improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
     record["best"] = improved
     if improved:
-        state["best"] = {"epoch": epoch, "metrics": record, "model": _clone_state(policy)}
+        state["best"] = {"epoch": epoch, "metrics": record, "model": clone_state(policy)}
         state["since_best"] = 0
         policy.save(run_dir / "best.pt")
     else:
@@ -861,8 +545,8 @@ def _finish(policy: nn.Module, state: Mapping[str, Any], run_dir: Path) -> FitRe
     policy.load_state_dict(state["ema"]["avg"] if state.get("ema") else state["model"])
     policy.save(run_dir / "last.pt")
     policy.load_state_dict(state["best"]["model"])
-    _write_metrics(run_dir, state["history"])
-    _repair_policy_file(policy, run_dir / "best.pt")
+    write_metrics(run_dir, state["history"])
+    repair_policy_file(policy, run_dir / "best.pt")
     result = FitResult(
         run_dir=run_dir,
         best_epoch=int(state["best"]["epoch"]),

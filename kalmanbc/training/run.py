@@ -25,14 +25,9 @@ from kalmanbc.core.checks import check_choice
 from kalmanbc.core.registry import HIDDEN_ARG, POLICY_NAMES, SEQ_LEN_ARG
 from kalmanbc.data import EpisodeDataset, WindowDataset, load_dataset, split_episodes
 from kalmanbc.policies import make_policy
-from kalmanbc.training.fit import (
-    MAX_ABS_INPUT,
-    FitResult,
-    TrainConfig,
-    check_run_dir,
-    fit,
-    read_run_config,
-)
+from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
+from kalmanbc.training.fit import fit
+from kalmanbc.training.rundir import check_run_dir, read_run_config
 
 __all__ = [
     "HIDDEN_ARG",

@@ -1,0 +1,147 @@
+"""The configuration and result types of behavioural cloning (:func:`kalmanbc.training.fit`).
+
+:class:`TrainConfig` holds the loop's hyperparameters (the policy's own live in
+``policy.config``); its field metadata builds ``kalmanbc train``'s options. :class:`FitResult` is
+what a finished run returns and writes as ``result.json``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from kalmanbc.core.checks import (
+    check_choice,
+    check_nonnegative_int,
+    check_number,
+    check_optional_positive_int,
+    check_positive_int,
+)
+
+__all__ = ["MAX_ABS_INPUT", "SELECT_METRICS", "UNITS", "FitResult", "TrainConfig"]
+
+SELECT_METRICS = ("accuracy", "loss")
+UNITS = ("window", "episode")
+#: Observations larger than this in magnitude are refused before training (see
+#: :func:`kalmanbc.training.run.check_training_inputs`): float32 training on them overflows
+#: or learns nothing.
+MAX_ABS_INPUT = 1e6
+
+# The validation figures logged each epoch (from offline_report's "raw" part).
+_VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Hyperparameters of :func:`fit` (the policy's own live in ``policy.config``).
+
+    ``patience``: stop after this many epochs without a better validation score (``None``: run
+    all ``epochs``). ``select``: ``"accuracy"`` (higher is better, ties broken by lower loss, the
+    thesis's rule) or ``"loss"`` (the validation NLL; ties broken by higher accuracy).
+    ``grad_clip``: the largest ℓ2 norm of the whole gradient (``None``: no clipping).
+    ``checkpoint_every``: also checkpoint after every this many batches (0: at epoch ends only).
+    ``unit``: what a training item is: ``"window"`` (the last L steps before each decision,
+    filtered from the prior: :class:`~kalmanbc.data.WindowDataset`) or ``"episode"`` (whole
+    episodes from their first step, a loss at every step, for policies deployed as recursive
+    filters: :class:`~kalmanbc.data.EpisodeDataset`); ``batch_size`` counts items.
+    ``tbptt``: with episodes, the chunk length of truncated backpropagation through time (one
+    optimizer step per chunk, the recurrent state carried, detached, into the next chunk);
+    ``None``: one step per batch through whole episodes.
+    ``ema``: the decay d of an exponential moving average of the weights (Polyak averaging),
+    updated after every optimizer step with the usual warm-up d_t = min(d, (1 + t) / (10 + t));
+    validation, the best checkpoint and ``last.pt`` then use the averaged weights, while Adam
+    keeps stepping the raw ones. ``None``: off. Averaging removes most of the iterate noise of a
+    high learning rate, which is what makes the online return differ between seeds of the same
+    validation accuracy.
+    """
+
+    # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
+    # for None on the command line (kalmanbc train/tune build their options from these fields).
+    lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
+    batch_size: int = field(default=32, metadata={"help": "mini-batch size"})
+    epochs: int = field(default=20, metadata={"help": "epochs"})
+    patience: int | None = field(
+        default=5, metadata={"help": "early-stopping patience in epochs, 0 = off", "cli_none": 0}
+    )
+    select: str = field(
+        default="accuracy",
+        metadata={"help": "validation metric for the best checkpoint", "choices": SELECT_METRICS},
+    )
+    grad_clip: float | None = field(
+        default=1.0, metadata={"help": "max gradient L2 norm, 0 = off", "cli_none": 0}
+    )
+    seed: int = field(
+        default=0, metadata={"help": "seed of the weights, the batches and the split"}
+    )
+    checkpoint_every: int = field(
+        default=200, metadata={"help": "also checkpoint every K batches, 0 = at epoch ends only"}
+    )
+    eval_batch_size: int = field(default=4096, metadata={"help": "batch size of evaluation"})
+    unit: str = field(
+        default="window",
+        metadata={
+            "help": "training item: windows of the policy's context length, or whole episodes "
+            "(a loss at every step; the policy is then deployed streaming)",
+            "choices": UNITS,
+        },
+    )
+    tbptt: int | None = field(
+        default=None, metadata={"help": "with --unit episode: backpropagation chunk in steps"}
+    )
+    ema: float | None = field(
+        default=None,
+        metadata={
+            "help": "decay of a moving average of the weights, used for validation and the "
+            "saved models, 0 = off",
+            "cli_none": 0,
+        },
+    )
+
+    def __post_init__(self) -> None:
+        check_number("lr", self.lr)
+        for name in ("batch_size", "epochs", "eval_batch_size"):
+            check_positive_int(name, getattr(self, name))
+        check_optional_positive_int("patience", self.patience)
+        check_choice("select", self.select, SELECT_METRICS)
+        if self.grad_clip is not None:
+            check_number("grad_clip", self.grad_clip)
+        check_nonnegative_int("seed", self.seed)
+        check_nonnegative_int("checkpoint_every", self.checkpoint_every)
+        check_choice("unit", self.unit, UNITS)
+        check_optional_positive_int("tbptt", self.tbptt)
+        if self.ema is not None:
+            check_number("ema", self.ema, below=1.0)
+
+    @classmethod
+    def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - known)
+        if unknown:
+            raise ValueError(f"unknown training options {unknown}; known: {sorted(known)}")
+        return cls(**dict(d))
+
+
+@dataclass
+class FitResult:
+    """What :func:`fit` returns; ``history`` has one dict per finished epoch."""
+
+    run_dir: Path
+    best_epoch: int
+    best: dict[str, Any]
+    history: list[dict[str, Any]] = field(repr=False)
+    epochs_run: int
+    stopped_early: bool
+    wall_s: float
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run_dir": str(self.run_dir),
+            "best_epoch": self.best_epoch,
+            "best": self.best,
+            "epochs_run": self.epochs_run,
+            "stopped_early": self.stopped_early,
+            "wall_s": self.wall_s,
+        }
