@@ -149,6 +149,15 @@ def atomic_save(path: str | os.PathLike[str], save: Callable[[IO[bytes]], None])
 
 
 # --------------------------------------------------------------------------- verified torch files
+def file_sha256(path: str | os.PathLike[str]) -> str:
+    """The sha256 hex digest of a file's bytes, read in chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
 def payload_sha256(obj: Any) -> str:
     """sha256 over a nested payload of tensors and plain values, in order.
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -311,6 +312,14 @@ def add_collect(sub: argparse._SubParsersAction) -> None:
         help="epsilon-greedy expert: random action with this probability (default 0)",
     )
     p.add_argument("--expert", help=EXPERT_HELP)
+    p.add_argument(
+        "--recipe",
+        choices=("expert", "medium", "random", "medium-replay"),
+        help="the offline RL datasets (D4RL's recipe; instead of --expert/--epsilon): expert, "
+        "medium (the early checkpoint, epsilon 0.1), random, medium-replay (the early "
+        "checkpoint at epsilon 0.1, 0.3, 0.5 and random actions, a quarter each); see "
+        "kalmanbc.data.recipes",
+    )
     add_n_envs_arg(p, 16)
     add_wrapper_args(p)
     add_json_arg(p, "the summary")
@@ -325,6 +334,8 @@ def _run_collect(args: argparse.Namespace) -> int:
     from kalmanbc.data.collect import collect
 
     wrappers = wrappers_from_args(args)
+    if args.recipe is not None and (args.expert is not None or args.epsilon):
+        raise ValueError("--recipe names the behaviour policy: drop --expert and --epsilon")
     if args.test_out is not None and args.test_out == args.out:
         raise ValueError("--test-out must differ from --out")
     test_seed = args.seed + 1 if args.test_seed is None else args.test_seed
@@ -348,19 +359,34 @@ def _run_collect(args: argparse.Namespace) -> int:
             f" --wrappers '{json.dumps(wrappers)}' --epsilon {args.epsilon:g}"
             + "".join(f" --import {m}" for m in args.imports)
             + (f" --expert {args.expert}" if args.expert else "")
+            + (f" --recipe {args.recipe}" if args.recipe else "")
         )
         t0 = time.perf_counter()
-        ds = collect(
-            args.env,
-            n,
-            seed=seed,
-            wrappers=wrappers,
-            epsilon=args.epsilon,
-            expert=args.expert,
-            n_envs=args.n_envs,
-            command=cmd,
-            progress=not (args.quiet or args.json),
-        )
+        if args.recipe is not None:
+            from kalmanbc.data.recipes import collect_recipe
+
+            ds = collect_recipe(
+                args.env,
+                args.recipe,
+                n,
+                seed=seed,
+                wrappers=wrappers,
+                n_envs=args.n_envs,
+                command=cmd,
+                progress=not (args.quiet or args.json),
+            )
+        else:
+            ds = collect(
+                args.env,
+                n,
+                seed=seed,
+                wrappers=wrappers,
+                epsilon=args.epsilon,
+                expert=args.expert,
+                n_envs=args.n_envs,
+                command=cmd,
+                progress=not (args.quiet or args.json),
+            )
         seconds = time.perf_counter() - t0
         ds.save(path)
         s = ds.summary()
@@ -421,9 +447,78 @@ def add_dataset(sub: argparse._SubParsersAction) -> None:
     m.add_argument("dataset_id", help="a local Minari dataset id")
     m.add_argument("--out", required=True, help="dataset .npz to write")
     m.set_defaults(func=_run_dataset_import_minari)
+    g = dsub.add_parser(
+        "merge",
+        help="merge datasets of one environment in stated proportions",
+        description="Draw round(p N) episodes (without replacement, --seed) from each FILE:p and "
+        "write them as one dataset; the proportions sum to 1, N (--episodes) defaults to the "
+        "largest every file can supply. The metadata records each episode's source (file, "
+        "sha256, episode ids) and the data's mean return. Example, the 'mixed' dataset: "
+        "kalmanbc dataset merge random.npz:0.5 expert.npz:0.5 --out mixed.npz",
+    )
+    g.add_argument("sources", nargs="+", metavar="FILE:P", help="a dataset and its share")
+    g.add_argument("--out", required=True, help="dataset .npz to write")
+    g.add_argument("--episodes", type=int, help="episodes of the merge (the most available)")
+    g.add_argument("--seed", type=int, default=0, help="seed of the draw (0)")
+    add_json_arg(g, "the summary")
+    g.set_defaults(func=_run_dataset_merge)
+
+
+def _merge_source(text: str) -> tuple[str, float]:
+    path, sep, share = text.rpartition(":")
+    try:
+        value = float(share)
+    except ValueError:
+        value = float("nan")
+    if not sep or not path or not value == value:
+        raise ValueError(f"merge source: expected FILE:PROPORTION (e.g. a.npz:0.5), got {text!r}")
+    return path, value
+
+
+def _run_dataset_merge(args: argparse.Namespace) -> int:
+    from kalmanbc._io import check_writable
+    from kalmanbc.data.dataset import load_dataset
+    from kalmanbc.data.recipes import describe_file, merge
+
+    specs = [_merge_source(t) for t in args.sources]
+    out = check_writable(args.out, "--out")
+    for path, _ in specs:
+        if Path(path).exists() and out.exists() and os.path.samefile(path, out):
+            raise ValueError(f"--out {args.out} is one of the merged files ({path})")
+    sources = [(describe_file(p, load_dataset(p)), share, Path(p).name) for p, share in specs]
+    ds = merge(sources, n_episodes=args.episodes, seed=args.seed)
+    ds.metadata["command"] = (
+        "kalmanbc dataset merge "
+        + " ".join(f"{Path(p).name}:{share:g}" for p, share in specs)
+        + f" --episodes {ds.n_episodes} --seed {args.seed} --out {out.name}"
+    )
+    ds.save(out)
+    summary = {
+        "out": str(args.out),
+        "episodes": ds.n_episodes,
+        "transitions": ds.n_transitions,
+        "behaviour_return": ds.metadata["behaviour_return"],
+        "sources": [
+            {k: src[k] for k in ("label", "episodes", "mean_return")}
+            for src in ds.metadata["sources"]
+        ],
+    }
+    if args.json:
+        print_json(summary)
+        return 0
+    parts = ", ".join(
+        f"{s['label']} {s['episodes']} (return {s['mean_return']:.2f})" for s in summary["sources"]
+    )
+    print(
+        f"{args.out}: {ds.n_episodes} episodes, {ds.n_transitions} transitions from {parts}; "
+        f"behaviour return {summary['behaviour_return']:.2f}"
+    )
+    return 0
 
 
 def _run_dataset_info(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from kalmanbc.data.dataset import load_dataset
 
     s = load_dataset(args.file).summary()
@@ -441,10 +536,20 @@ def _run_dataset_info(args: argparse.Namespace) -> int:
         f"  returns      mean {r['mean_return']:.2f}  std {r['std_return']:.2f}  "
         f"min {r['min_return']:.2f}  max {r['max_return']:.2f}"
     )
+    print(
+        f"  behaviour    the data's mean return {r['mean_return']:.2f} ± {r['stderr_return']:.2f} "
+        "(standard error): what an offline learner must beat"
+    )
     print(f"  actions      {s['action_counts']}   true state stored: {s['has_state']}")
     print("  metadata")
     for key in sorted(meta):
-        print(f"    {key}: {json.dumps(meta[key], sort_keys=True)}")
+        value = meta[key]
+        if key == "episode_source" and isinstance(value, list):
+            ids, n = np.unique(value, return_counts=True)
+            counts = {int(k): int(c) for k, c in zip(ids, n, strict=True)}
+            print(f"    {key}: episodes per source {counts}")
+            continue
+        print(f"    {key}: {json.dumps(value, sort_keys=True)}")
     return 0
 
 

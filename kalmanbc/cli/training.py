@@ -18,6 +18,8 @@ from kalmanbc.cli._common import (
 )
 from kalmanbc.core.registry import POLICY_NAMES
 
+ALGO_NAMES = ("bc", "cql", "iql")
+
 #: the TrainConfig fields the command line sets (eval_batch_size is an internal knob)
 TRAIN_OPTIONS = (
     "epochs",
@@ -62,6 +64,49 @@ def _add_training_args(p: argparse.ArgumentParser, defaults: dict[str, object] |
     add_json_arg(p)
 
 
+#: offline RL's own options (kalmanbc.training.offline_rl's config dataclasses): the class that
+#: declares each field
+RL_OPTIONS = {
+    "steps": "OfflineRLConfig",
+    "gamma": "OfflineRLConfig",
+    "tau": "OfflineRLConfig",
+    "eval_every": "OfflineRLConfig",
+    "alpha": "CQLConfig",
+    "expectile": "IQLConfig",
+    "beta": "IQLConfig",
+    "max_weight": "IQLConfig",
+}
+#: the options behavioural cloning and offline RL share (each algorithm's own default applies)
+SHARED_OPTIONS = ("lr", "batch_size", "seed", "grad_clip", "checkpoint_every", "unit")
+#: behavioural cloning's own options
+BC_ONLY = tuple(n for n in ("lr", *TRAIN_OPTIONS) if n not in SHARED_OPTIONS)
+
+
+def _add_rl_args(p: argparse.ArgumentParser) -> None:
+    from kalmanbc.training import offline_rl
+
+    g = p.add_argument_group(
+        "offline RL (--algo cql|iql; kalmanbc.training.offline_rl.CQLConfig / IQLConfig)",
+        "--lr, --batch-size, --seed, --grad-clip, --checkpoint-every and --unit apply too, with "
+        "the learners' defaults: lr 3e-4, batch 256 transitions, grad clip 10, checkpoint "
+        "every 2000 steps",
+    )
+    for name, cls in RL_OPTIONS.items():
+        add_dataclass_options(g, getattr(offline_rl, cls), (name,))
+
+
+def _rl_config(args: argparse.Namespace) -> object:
+    from kalmanbc.training.offline_rl import config_class
+
+    cls = config_class(args.algo)
+    own = {f for f, c in RL_OPTIONS.items() if c in ("OfflineRLConfig", cls.__name__)}
+    foreign = [n for n in (*BC_ONLY, *(set(RL_OPTIONS) - own)) if getattr(args, n) is not None]
+    if foreign:
+        flags = ", ".join("--" + n.replace("_", "-") for n in sorted(foreign))
+        raise ValueError(f"--algo {args.algo} does not take {flags}")
+    return cls(**dataclass_values(args, cls, (*SHARED_OPTIONS, *sorted(own))))
+
+
 def _train_config(args: argparse.Namespace, **overrides: object) -> object:
     from kalmanbc.training import TrainConfig
 
@@ -86,12 +131,21 @@ def add_train(sub: argparse._SubParsersAction) -> None:
         "checkpoint (mid-epoch included) and ends with the same weights as an uninterrupted run.",
     )
     p.add_argument("dataset", nargs="?", help="dataset file (.npz) written by kalmanbc collect")
-    p.add_argument("--policy", choices=POLICY_NAMES, help="policy to train")
-    p.add_argument("--out", help="run directory to create (default runs/<policy>-seed<seed>)")
+    p.add_argument("--policy", choices=POLICY_NAMES, help="policy to train (the encoder)")
+    p.add_argument(
+        "--algo",
+        choices=ALGO_NAMES,
+        help="bc: behavioural cloning (default); cql, iql: offline RL on the rewards, the "
+        "policy's network as the encoder of the observation history",
+    )
+    p.add_argument(
+        "--out", help="run directory to create (default runs/[<algo>-]<policy>-seed<seed>)"
+    )
     p.add_argument("--resume", metavar="RUN", help="continue the run in RUN (no other options)")
     p.add_argument("--hidden", type=int, help="hidden size: FF/LSTM width, DKF latent dimension")
     p.add_argument("--seq-len", type=int, help="window length L (FF frame stack, LSTM/DKF window)")
     _add_training_args(p, defaults=None)
+    _add_rl_args(p)
     p.set_defaults(func=_run_train)
 
 
@@ -109,23 +163,69 @@ def _print_fit(result: object, as_json: bool) -> None:
     )
 
 
+def _print_offline(result: object, as_json: bool) -> None:
+    summary = result.to_dict()
+    if as_json:
+        print_json(summary)
+        return
+    final = summary["final"]
+    val = {k[len("val_") :].replace("_", " "): v for k, v in final.items() if k.startswith("val_")}
+    figures = ", ".join(f"{k} {v:.4g}" for k, v in val.items())
+    print(
+        f"{summary['run_dir']}: {summary['algo']}, {summary['steps']} steps "
+        f"({summary['updates_per_s']:.0f} updates/s); validation: {figures}; "
+        f"{summary['wall_s']:.1f} s"
+    )
+
+
 def _run_train(args: argparse.Namespace) -> int:
     from kalmanbc.training.run import resume_bc, train_bc
 
     if args.resume:
-        names = ("dataset", "policy", "out", "lr", "hidden", "seq_len", *TRAIN_OPTIONS)
-        names += ("val_fraction", "split_seed")
-        given = [n for n in names if getattr(args, n) is not None] + (
+        names = ("dataset", "policy", "algo", "out", "hidden", "seq_len", *BC_ONLY)
+        names += (*SHARED_OPTIONS, *RL_OPTIONS, "val_fraction", "split_seed")
+        given = [n for n in dict.fromkeys(names) if getattr(args, n) is not None] + (
             ["policy_arg"] if args.policy_arg else []
         )
         if given:
             raise ValueError(f"--resume takes its settings from RUN/config.json; drop {given}")
+        from kalmanbc.training.rundir import read_run_config
+
+        if read_run_config(args.resume)["train"].get("algo") in ALGO_NAMES[1:]:
+            from kalmanbc.training.offline_rl import resume_offline
+
+            _print_offline(resume_offline(args.resume, progress=not args.quiet), args.json)
+            return 0
         result = resume_bc(args.resume, progress=not args.quiet)
     else:
         if args.dataset is None or args.policy is None:
             raise ValueError(
                 f"give a DATASET and --policy {'|'.join(POLICY_NAMES)} (or --resume RUN)"
             )
+        algo = args.algo or "bc"
+        if algo != "bc":
+            from kalmanbc.training.offline_rl import train_offline
+
+            cfg = _rl_config(args)
+            out = args.out or f"runs/{algo}-{args.policy}-seed{cfg.seed}"
+            result = train_offline(
+                args.dataset,
+                algo,
+                args.policy,
+                out,
+                cfg,
+                hidden=args.hidden,
+                seq_len=args.seq_len,
+                policy_args=dict(args.policy_arg),
+                progress=not args.quiet,
+                **_split_options(args),
+            )
+            _print_offline(result, args.json)
+            return 0
+        foreign = [n for n in RL_OPTIONS if getattr(args, n) is not None]
+        if foreign:
+            flags = ", ".join("--" + n.replace("_", "-") for n in foreign)
+            raise ValueError(f"{flags}: offline RL options, for --algo cql|iql (not bc)")
         train = _train_config(args, lr=args.lr)
         out = args.out or f"runs/{args.policy}-seed{train.seed}"
         result = train_bc(

@@ -77,4 +77,7 @@ def collect(
         "command": command,
         "versions": library_versions(),
     }
-    return r.to_dataset(metadata)
+    ds = r.to_dataset(metadata)
+    # What an offline learner must beat: the behaviour policy's own mean return on these episodes.
+    ds.metadata["behaviour_return"] = float(ds.episode_returns().mean())
+    return ds

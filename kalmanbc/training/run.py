@@ -10,7 +10,6 @@ continues a run from its directory alone.
 
 from __future__ import annotations
 
-import hashlib
 import os
 from collections.abc import Mapping
 from pathlib import Path
@@ -18,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc._io import file_sha256
 from kalmanbc.core.checks import check_choice
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
@@ -69,14 +69,6 @@ def policy_kwargs(
     return kwargs
 
 
-def file_sha256(path: str | Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
     """The DKF's hyperparameters derived from a dataset, for environments without a tuned
     configuration (every other policy: ``{}``). The rule, for observations of dimension d, the
@@ -118,10 +110,11 @@ def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
     }
 
 
-def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
-    """``make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)``; the arguments not given are
-    filled in ``kwargs`` from the dataset (:func:`dataset_defaults`: the DKF's ``dt``, latent
-    size, window...). Bad arguments raise ValueError."""
+def build_policy(policy: str, ds: Any, kwargs: dict[str, Any], n_outputs: int | None = None) -> Any:
+    """``make_policy(policy, ds.obs_dim, n_outputs or ds.n_actions, **kwargs)``; the arguments
+    not given are filled in ``kwargs`` from the dataset (:func:`dataset_defaults`: the DKF's
+    ``dt``, latent size, window...). ``n_outputs`` builds a value network (the offline RL
+    learners' Q and V heads) on the same encoder. Bad arguments raise ValueError."""
     if policy == "dkf" and "dt" not in kwargs and ds.metadata.get("dt") is None:
         raise ValueError(
             "the dataset's metadata has no time step dt, which the DKF needs; "
@@ -134,7 +127,7 @@ def build_policy(policy: str, ds: Any, kwargs: dict[str, Any]) -> Any:
     for key, value in rule.items():
         kwargs.setdefault(key, value)
     try:
-        return make_policy(policy, ds.obs_dim, ds.n_actions, **kwargs)
+        return make_policy(policy, ds.obs_dim, n_outputs or ds.n_actions, **kwargs)
     except TypeError as exc:  # an unknown keyword: bad input, not a bug
         raise ValueError(
             f"policy arguments {sorted(kwargs)} do not fit {policy!r}: {exc}"
@@ -178,32 +171,11 @@ def train_bc(
     else:
         train_windows = WindowDataset(ds, length, episodes=train_eps, prev_action=control)
         val_windows = WindowDataset(ds, length, episodes=val_eps, prev_action=control)
-    # Paths in the run's files are relative to the run directory (the run stays readable when
-    # the directory and its data move together, and no machine path is written).
-    dataset_rel = os.path.relpath(path, Path(run_dir).resolve())
-    metadata = {
-        "dataset": dataset_rel,
-        "dataset_sha256": file_sha256(path),
-        "env_id": ds.metadata.get("env_id"),
-        "policy": policy,
-        "policy_args": kwargs,
-        "seq_len": length,
-        "val_fraction": val_fraction,
-        "split_seed": split_seed,
-        "train_episodes": len(train_eps),
-        "val_episode_ids": [int(e) for e in val_eps],
-        "train_windows": len(train_windows),
-        "val_windows": len(val_windows),
-    }
-    # Provenance inside the policy files (best.pt, last.pt) too.
-    model.metadata = {
-        "run_dir": ".",  # the policy files are written in the run directory
-        "dataset": dataset_rel,
-        "dataset_sha256": metadata["dataset_sha256"],
-        "env_id": metadata["env_id"],
-        # Deploy as trained: a policy trained on whole episodes runs as a recursive filter.
-        "deployment": "stream" if train.unit == "episode" else "window",
-    }
+    metadata = run_metadata(
+        path, ds, run_dir, policy, kwargs, length, val_fraction, split_seed, train_eps, val_eps
+    )
+    metadata.update(train_windows=len(train_windows), val_windows=len(val_windows))
+    model.metadata = policy_provenance(metadata, train.unit)
     return fit(
         model,
         train_windows,
@@ -216,30 +188,51 @@ def train_bc(
     )
 
 
-def check_training_inputs(ds: Any, path: str | Path) -> None:
-    """Refuse observations too large to train on, naming the first such step.
+def run_metadata(
+    path: Path,
+    ds: Any,
+    run_dir: str | Path,
+    policy: str,
+    kwargs: Mapping[str, Any],
+    length: int,
+    val_fraction: float,
+    split_seed: int,
+    train_eps: np.ndarray,
+    val_eps: np.ndarray,
+) -> dict[str, Any]:
+    """The ``data`` section of a run's ``config.json``: what redoes the run (dataset, its
+    digest, policy and arguments, the split) and what evaluation reads (the validation
+    episodes). The dataset's path is relative to the run directory (the run stays readable when
+    the directory and its data move together, and no machine path is written)."""
+    return {
+        "dataset": os.path.relpath(path, Path(run_dir).resolve()),
+        "dataset_sha256": file_sha256(path),
+        "env_id": ds.metadata.get("env_id"),
+        "policy": policy,
+        "policy_args": dict(kwargs),
+        "seq_len": length,
+        "val_fraction": val_fraction,
+        "split_seed": split_seed,
+        "train_episodes": len(train_eps),
+        "val_episode_ids": [int(e) for e in val_eps],
+    }
 
-    Non-finite values never reach here (the dataset refuses them); ``|obs| > MAX_ABS_INPUT``
-    (``1e6``) would overflow float32 losses (±3e38 gives NaN at once) or train to a meaningless
-    loss (all-1e30 observations train to a loss of about 1e29), so it is a ``ValueError`` before
-    any work.
-    """
-    import numpy as np
 
-    big = np.abs(ds.obs).max(axis=1) > MAX_ABS_INPUT
-    if np.any(big):
-        i = int(np.argmax(big))
-        e, t = int(ds.episode[i]), int(ds.step_in_episode()[i])
-        raise ValueError(
-            f"{path}: observations too large to train on: |obs| = "
-            f"{float(np.abs(ds.obs[i]).max()):.3g} at step {i} (episode {e}, step {t} of that "
-            f"episode), above {MAX_ABS_INPUT:g}, in {int(big.sum())} step(s); standardise the "
-            "observations first"
-        )
+def policy_provenance(metadata: Mapping[str, Any], unit: str) -> dict[str, Any]:
+    """The provenance stored in a run's policy files (``best.pt``, ``last.pt``), and how to
+    deploy them: as trained, a policy trained on whole episodes runs as a recursive filter."""
+    return {
+        "run_dir": ".",  # the policy files are written in the run directory
+        "dataset": metadata["dataset"],
+        "dataset_sha256": metadata["dataset_sha256"],
+        "env_id": metadata["env_id"],
+        "deployment": "stream" if unit == "episode" else "window",
+    }
 
 
-def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
-    """Continue (or, if it finished, just reload) the run in ``run_dir``."""
+def stored_run(run_dir: str | Path) -> tuple[dict[str, Any], Path]:
+    """``(config, dataset path)`` of the run in ``run_dir``, checked for a resume: the
+    configuration written by ``kalmanbc train``, the dataset unchanged since (its sha256)."""
     run_dir = Path(run_dir)
     config_path = run_dir / "config.json"
     config = read_run_config(run_dir)
@@ -255,6 +248,33 @@ def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
         raise ValueError(
             f"cannot resume {run_dir}: {dataset} changed since the run began (its sha256 differs)"
         )
+    return config, dataset
+
+
+def check_training_inputs(ds: Any, path: str | Path) -> None:
+    """Refuse observations too large to train on, naming the first such step.
+
+    Non-finite values never reach here (the dataset refuses them); ``|obs| > MAX_ABS_INPUT``
+    (``1e6``) would overflow float32 losses (±3e38 gives NaN at once) or train to a meaningless
+    loss (all-1e30 observations train to a loss of about 1e29), so it is a ``ValueError`` before
+    any work.
+    """
+    big = np.abs(ds.obs).max(axis=1) > MAX_ABS_INPUT
+    if np.any(big):
+        i = int(np.argmax(big))
+        e, t = int(ds.episode[i]), int(ds.step_in_episode()[i])
+        raise ValueError(
+            f"{path}: observations too large to train on: |obs| = "
+            f"{float(np.abs(ds.obs[i]).max()):.3g} at step {i} (episode {e}, step {t} of that "
+            f"episode), above {MAX_ABS_INPUT:g}, in {int(big.sum())} step(s); standardise the "
+            "observations first"
+        )
+
+
+def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
+    """Continue (or, if it finished, just reload) the run in ``run_dir``."""
+    config, dataset = stored_run(run_dir)
+    data = config["data"]
     return train_bc(
         dataset,
         data["policy"],

@@ -1,0 +1,177 @@
+"""Transitions for temporal-difference learning: each decision with the history after it.
+
+A TD learner needs, for every step t of an episode, the history h_t the policy acts from, the
+action a_t, the reward r_{t+1}, whether the episode ended in a terminal state, and the history
+h_{t+1} one step later (whose newest observation is ``next_obs[t]``: at an episode's last step
+the true final observation). Two layouts, the same two units as behavioural cloning:
+
+:class:`TransitionWindows` (``unit="window"``, the stored-window scheme)
+    item t: the window of ``L + 1`` steps ending at t + 1, so that positions ``[:L]`` are the
+    window of h_t and ``[1:]`` the window of h_{t+1}, both padded by
+    :func:`kalmanbc.core.windows.window_mask` exactly as :class:`~kalmanbc.data.WindowDataset`
+    pads a policy's training windows (``L`` is the policy's context length)::
+
+        obs (B, L+1, d), mask (B, L+1), action (B,), reward (B,), terminated (B,)[, prev_action
+        (B, L+1)]
+
+:class:`EpisodeTransitions` (``unit="episode"``, whole episodes for policies deployed streaming)
+    item e: the episode's observations followed by its final ``next_obs``, so that a recurrent
+    pass over ``T_e + 1`` steps gives h_0 ... h_{T_e} at once; right-padded to the batch's longest
+    episode, ``valid`` True at the ``T_e`` positions that have a transition::
+
+        obs (B, T+1, d), mask (B, T+1), valid (B, T+1), action, reward, terminated (B, T+1)
+        [, prev_action (B, T+1)]
+
+A step that ends its episode by truncation (the time limit) is not terminal: its target
+bootstraps from h_{t+1}, as every step's does except a terminal one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.windows import window_mask
+from kalmanbc.data.dataset import Dataset
+from kalmanbc.data.windows import episode_ids
+
+__all__ = ["EpisodeTransitions", "TransitionBatch", "TransitionWindows"]
+
+
+class TransitionBatch(NamedTuple):
+    """A batch of transitions (see the module docstring for the two layouts).
+
+    ``valid`` is None for windows (every item is one transition) and ``(B, T+1)`` bool for
+    episodes.
+    """
+
+    obs: Tensor
+    mask: Tensor
+    action: Tensor
+    reward: Tensor
+    terminated: Tensor
+    prev_action: Tensor | None
+    valid: Tensor | None
+
+
+class TransitionWindows:
+    """Windows of ``length + 1`` steps ending at the successor of every step of ``episodes``."""
+
+    def __init__(
+        self,
+        ds: Dataset,
+        length: int,
+        episodes: Sequence[int] | np.ndarray | None = None,
+        prev_action: bool = False,
+    ) -> None:
+        self.length = check_positive_int("length", length)
+        self.episodes = eps = episode_ids(ds, episodes)
+        self._step = np.flatnonzero(np.isin(ds.episode, eps))
+        self._t = ds.step_in_episode()[self._step]
+        self._obs = torch.from_numpy(ds.obs)
+        self._next_obs = torch.from_numpy(ds.next_obs)
+        self._action = torch.from_numpy(ds.action)
+        self._reward = torch.from_numpy(ds.reward)
+        self._terminated = torch.from_numpy(ds.terminated)
+        self.obs_dim = ds.obs_dim
+        self.prev_action = bool(prev_action)
+
+    def __len__(self) -> int:
+        return int(self._step.size)
+
+    @property
+    def n_transitions(self) -> int:
+        return len(self)
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray | Tensor) -> TransitionBatch:
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size == 0 or idx.min() < -len(self) or idx.max() >= len(self):
+            raise IndexError(f"transition index out of range [0, {len(self)})")
+        L = self.length
+        step, t = self._step[idx], self._t[idx]
+        first = step - t  # each item's episode start
+        mask = np.concatenate([window_mask(t, L), np.ones((idx.size, 1), bool)], axis=1)
+        # Positions 0..L-1 hold steps t-L+1..t (padded ones point at the episode's first step
+        # and are zeroed); position L holds next_obs[t].
+        pos = step[:, None] - (L - 1) + np.arange(L)[None, :]
+        pos = np.where(mask[:, :L], pos, first[:, None])
+        mask_t = torch.from_numpy(mask)
+        step_t = torch.from_numpy(step)
+        obs = torch.cat([self._obs[torch.from_numpy(pos)], self._next_obs[step_t][:, None]], 1)
+        obs = obs * mask_t.unsqueeze(-1)
+        prev = None
+        if self.prev_action:
+            # The action before position j's observation: a_{s-1} for j < L (none at the
+            # episode's first step and at padding), a_t before next_obs[t].
+            has_prev = pos > first[:, None]
+            before = self._action[torch.from_numpy(np.maximum(pos - 1, 0))]
+            before = torch.where(torch.from_numpy(has_prev), before, -1)
+            prev = torch.cat([before, self._action[step_t][:, None]], 1)
+        return TransitionBatch(
+            obs,
+            mask_t,
+            self._action[step_t],
+            self._reward[step_t],
+            self._terminated[step_t],
+            prev,
+            None,
+        )
+
+
+class EpisodeTransitions:
+    """Whole episodes of ``episodes``, each followed by its final ``next_obs``."""
+
+    def __init__(
+        self,
+        ds: Dataset,
+        episodes: Sequence[int] | np.ndarray | None = None,
+        prev_action: bool = False,
+    ) -> None:
+        self.episodes = eps = episode_ids(ds, episodes)
+        self._starts = ds.episode_starts[eps]
+        self._lengths = ds.episode_lengths[eps]
+        self._obs = torch.from_numpy(ds.obs)
+        self._next_obs = torch.from_numpy(ds.next_obs)
+        self._action = torch.from_numpy(ds.action)
+        self._reward = torch.from_numpy(ds.reward)
+        self._terminated = torch.from_numpy(ds.terminated)
+        self.obs_dim = ds.obs_dim
+        self.prev_action = bool(prev_action)
+
+    def __len__(self) -> int:
+        return int(self.episodes.size)
+
+    @property
+    def n_transitions(self) -> int:
+        return int(self._lengths.sum())
+
+    def get_batch(self, indices: Sequence[int] | np.ndarray | Tensor) -> TransitionBatch:
+        idx = np.asarray(indices, dtype=np.int64).reshape(-1)
+        if idx.size == 0 or idx.min() < -len(self) or idx.max() >= len(self):
+            raise IndexError(f"episode item index out of range [0, {len(self)})")
+        starts, lengths = self._starts[idx], self._lengths[idx]
+        T = int(lengths.max())
+        j = np.arange(T + 1)[None, :]
+        valid = j < lengths[:, None]  # a transition leaves position j
+        mask = j <= lengths[:, None]  # position j holds an observation
+        last = starts + lengths - 1
+        pos = torch.from_numpy(np.where(valid, starts[:, None] + j, last[:, None]))
+        valid_t, mask_t = torch.from_numpy(valid), torch.from_numpy(mask)
+        final = torch.from_numpy(~valid & mask)  # the successor of the last step
+        obs = torch.where(final.unsqueeze(-1), self._next_obs[pos], self._obs[pos])
+        obs = obs * mask_t.unsqueeze(-1)
+        action = torch.where(valid_t, self._action[pos], 0)
+        reward = torch.where(valid_t, self._reward[pos], 0.0)
+        terminated = valid_t & self._terminated[pos]
+        prev = None
+        if self.prev_action:
+            before = self._action[(pos - 1).clamp(min=0)]
+            has_prev = torch.from_numpy(valid & (j > 0))
+            prev = torch.where(has_prev, before, -1)
+            prev = torch.where(final, self._action[pos], prev)  # a_{T-1} before next_obs
+        return TransitionBatch(obs, mask_t, action, reward, terminated, prev, valid_t)

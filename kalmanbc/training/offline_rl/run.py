@@ -1,0 +1,146 @@
+"""From a dataset file to an offline RL run: what ``kalmanbc train --algo cql|iql`` runs.
+
+:func:`train_offline` does what :func:`kalmanbc.training.train_bc` does (load, check, split BY
+EPISODE, build the networks with the dataset's defaults, record the run's ``data`` section),
+with transitions instead of labelled windows, and the learner's loop
+(:func:`~kalmanbc.training.offline_rl.loop.fit_offline`) instead of the cross-entropy's.
+:func:`resume_offline` continues a run from its directory alone.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from kalmanbc.data import load_dataset, split_episodes
+from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
+from kalmanbc.training.offline_rl.config import OfflineRLConfig
+from kalmanbc.training.offline_rl.cql import CQL
+from kalmanbc.training.offline_rl.iql import IQL
+from kalmanbc.training.offline_rl.loop import OfflineResult, fit_offline
+from kalmanbc.training.run import (
+    build_policy,
+    check_training_inputs,
+    policy_kwargs,
+    policy_provenance,
+    run_metadata,
+    stored_run,
+)
+from kalmanbc.training.rundir import check_run_dir
+
+__all__ = ["check_rl_inputs", "make_learner", "resume_offline", "train_offline"]
+
+LEARNERS = {"cql": CQL, "iql": IQL}
+
+
+def check_rl_inputs(ds: Any, path: str | Path) -> None:
+    """Refuse a dataset a TD learner cannot use, naming the file and the first bad step: a step
+    flagged both terminated and truncated (its target would either bootstrap or not), and
+    rewards that are all zero with no terminal step (nothing to learn a value from: a dataset
+    written without rewards). Missing or non-finite rewards are refused when it is read."""
+    both = ds.terminated & ds.truncated
+    if np.any(both):
+        i = int(np.argmax(both))
+        e, t = int(ds.episode[i]), int(ds.step_in_episode()[i])
+        raise ValueError(
+            f"{path}: step {i} (episode {e}, step {t} of that episode) is flagged both "
+            f"terminated and truncated ({int(both.sum())} such step(s)); a TD target needs one: "
+            "terminated if the episode reached a terminal state"
+        )
+    if not np.any(ds.reward) and not np.any(ds.terminated):
+        raise ValueError(
+            f"{path}: every reward is 0 and no episode terminates: the dataset carries no "
+            "reward signal to learn values from (collected without rewards?)"
+        )
+
+
+def make_learner(
+    algo: str, policy: str, ds: Any, kwargs: Mapping[str, Any], cfg: OfflineRLConfig
+) -> CQL | IQL:
+    """The learner ``algo`` with its networks of kind ``policy`` built for ``ds``."""
+    if algo not in LEARNERS or cfg.algo != algo:
+        raise ValueError(f"algo: expected one of {tuple(LEARNERS)} with its config, got {algo!r}")
+
+    def make_net(n_outputs: int, seed: int) -> Any:
+        return build_policy(policy, ds, {**kwargs, "seed": seed}, n_outputs=n_outputs)
+
+    return LEARNERS[algo](make_net, ds.n_actions, cfg)
+
+
+def train_offline(
+    dataset: str | Path,
+    algo: str,
+    policy: str,
+    run_dir: str | Path,
+    config: OfflineRLConfig,
+    hidden: int | None = None,
+    seq_len: int | None = None,
+    policy_args: Mapping[str, Any] | None = None,
+    val_fraction: float = 0.2,
+    split_seed: int | None = None,
+    resume: bool = False,
+    progress: bool = True,
+) -> OfflineResult:
+    """Train ``algo`` ("cql", "iql") with ``policy`` ("ff", "lstm", "dkf") encoders on the
+    dataset file ``dataset``; the arguments are :func:`kalmanbc.training.train_bc`'s."""
+    kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
+    kwargs.setdefault("seed", config.seed)
+    split_seed = config.seed if split_seed is None else split_seed
+    check_run_dir(run_dir, resume)  # before the dataset is even read
+    path = Path(dataset).resolve()
+    ds = load_dataset(path)
+    check_training_inputs(ds, path)
+    check_rl_inputs(ds, path)
+    learner = make_learner(algo, policy, ds, kwargs, config)
+    # The stored arguments rebuild the deployable policy; the filled-in defaults are in them.
+    kwargs = {k: v for k, v in learner.policy.config.items() if k not in ("obs_dim", "n_actions")}
+    length = int(learner.policy.context_length)
+    train_eps, val_eps = split_episodes(ds, val_fraction, split_seed)
+    control = bool(getattr(learner.policy, "uses_prev_action", False))
+    if config.unit == "episode":
+        train_items: Any = EpisodeTransitions(ds, train_eps, prev_action=control)
+        val_items: Any = EpisodeTransitions(ds, val_eps, prev_action=control)
+    else:
+        train_items = TransitionWindows(ds, length, train_eps, prev_action=control)
+        val_items = TransitionWindows(ds, length, val_eps, prev_action=control)
+    metadata = run_metadata(
+        path, ds, run_dir, policy, kwargs, length, val_fraction, split_seed, train_eps, val_eps
+    )
+    metadata.update(
+        algo=algo,
+        train_transitions=train_items.n_transitions,
+        val_transitions=val_items.n_transitions,
+        behaviour_return=float(ds.episode_returns().mean()),
+    )
+    learner.policy.metadata = {**policy_provenance(metadata, config.unit), "algo": algo}
+    return fit_offline(
+        learner,
+        train_items,
+        val_items,
+        run_dir,
+        resume=resume,
+        progress=progress,
+        metadata=metadata,
+    )
+
+
+def resume_offline(run_dir: str | Path, progress: bool = True) -> OfflineResult:
+    """Continue (or, if it finished, just rewrite the files of) the offline RL run ``run_dir``."""
+    config, dataset = stored_run(run_dir)
+    data = config["data"]
+    cfg = OfflineRLConfig.from_dict(config["train"])
+    return train_offline(
+        dataset,
+        cfg.algo,
+        data["policy"],
+        run_dir,
+        cfg,
+        policy_args=data["policy_args"],
+        val_fraction=data["val_fraction"],
+        split_seed=data["split_seed"],
+        resume=True,
+        progress=progress,
+    )
