@@ -141,6 +141,13 @@ def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
     atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
 
 
+def save_png(fig: Any, path: str | os.PathLike[str], dpi: int = 100) -> None:
+    """Write a matplotlib figure as a PNG, atomically (rendered in memory, then replaced)."""
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=dpi)
+    atomic_write_bytes(path, buf.getvalue())
+
+
 def atomic_save(path: str | os.PathLike[str], save: Callable[[IO[bytes]], None]) -> None:
     """Serialise with ``save(buffer)`` (``torch.save``, ``np.savez``...) and write atomically."""
     buf = io.BytesIO()

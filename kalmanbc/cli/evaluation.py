@@ -96,6 +96,14 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="DKF: write its learned Q(t), R(t) and predictive variance against the squared "
         "innovations on the first test episodes",
     )
+    p.add_argument(
+        "--ope",
+        action="store_true",
+        help="also fitted Q evaluation (FQE) of the policy's discounted return on held-out "
+        "episodes (--test, else the run's validation episodes), with a bootstrap interval over "
+        "episodes, beside the online discounted return at the same discount",
+    )
+    p.add_argument("--ope-steps", type=int, help="FQE gradient steps of each fit (4000)")
     add_json_arg(p, "the full report")
     _add_shift_args(p)
     add_import_arg(p)
@@ -165,6 +173,13 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         from kalmanbc._io import check_writable
 
         check_writable(args.plot, "--plot")
+    ope = None
+    if args.ope:
+        from kalmanbc.training.offline_rl.fqe import FQEConfig
+
+        ope = FQEConfig(**({} if args.ope_steps is None else {"steps": args.ope_steps}))
+    elif args.ope_steps is not None:
+        raise ValueError("--ope-steps is an option of --ope")
     report = evaluate(
         args.target,
         test_dataset=args.test,
@@ -179,6 +194,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         risk_coverage_png=args.risk_plot,
         filter_png=args.filter_plot,
         progress=not args.quiet,
+        ope=ope,
         **_shift_from_args(args),
     )
     if args.json:
@@ -203,6 +219,25 @@ def _run_evaluate(args: argparse.Namespace) -> int:
             f"episodes, seed {on['seed']}: cumulative reward {on['cumulative_reward']:.1f}; per "
             f"episode {on['mean_return']:.2f} ± {on['stderr_return']:.2f} (s.e.), min "
             f"{on['min_return']:.0f}, max {on['max_return']:.0f}; {on['seconds']:.1f} s"
+        )
+        if "discounted" in on:
+            d = on["discounted"]
+            print(
+                f"online discounted return (gamma {d['gamma']:g}): {d['mean']:.2f} ± "
+                f"{d['stderr']:.2f} (s.e.)"
+            )
+    if report["ope"] is not None:
+        o = report["ope"]
+        lo, hi = o["interval"]
+        print(
+            f"off-policy estimate (FQE on {o['episodes']} {o['data']} episodes, gamma "
+            f"{o['gamma']:g}): {o['estimate']:.2f}, {o['level']:.0%} interval [{lo:.2f}, {hi:.2f}]"
+        )
+    if report["critic"] is not None:
+        c = report["critic"]
+        print(
+            f"the learner's own critic: initial value {c['initial_value']:.2f}, Q of the data's "
+            f"actions {c['data_action_q']:.2f}"
         )
     return 0
 

@@ -163,15 +163,23 @@ def merge(
 _SAME_KEYS = ("env_id", "obs_dim", "n_actions", "wrappers", "dt")
 
 
+def _value(ds: Dataset, key: str) -> Any:
+    return getattr(ds, key) if key in ("obs_dim", "n_actions") else ds.metadata.get(key)
+
+
 def _concatenate(parts: Sequence[tuple[Dataset, str]]) -> Dataset:
     """One dataset of the parts' episodes in order, with ``sources`` and ``episode_source``."""
     first = parts[0][0].metadata
+    ref = parts[0][0]
     for ds, label in parts[1:]:
         diffs = [k for k in _SAME_KEYS if ds.metadata.get(k) != first.get(k)]
+        for name in ("obs_dim", "n_actions"):  # the arrays' own, whatever the metadata says
+            if getattr(ds, name) != getattr(ref, name) and name not in diffs:
+                diffs.append(name)
         if diffs:
             raise ValueError(
                 f"{label}: cannot merge datasets that differ in {', '.join(diffs)} "
-                f"({', '.join(f'{k} {ds.metadata.get(k)!r} vs {first.get(k)!r}' for k in diffs)})"
+                f"({', '.join(f'{k} {_value(ds, k)!r} vs {_value(ref, k)!r}' for k in diffs)})"
             )
 
     def cat(name: str) -> np.ndarray | None:

@@ -56,7 +56,9 @@ from kalmanbc.evaluation.online import (
     evaluate_online,
 )
 from kalmanbc.policies import DKFPolicy, Policy, load_policy, read_policy_file
-from kalmanbc.training.fit import read_run_config
+from kalmanbc.policies.deployment import default_mode
+from kalmanbc.training.offline_rl.fqe import FQEConfig, fqe
+from kalmanbc.training.rundir import read_run_config
 
 
 @dataclass
@@ -224,8 +226,15 @@ def evaluate(
     mask: Sequence[int] | None = None,
     risk_coverage_png: str | Path | None = None,
     filter_png: str | Path | None = None,
+    ope: FQEConfig | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    With ``ope`` (a :class:`~kalmanbc.training.offline_rl.fqe.FQEConfig`), also fitted Q
+    evaluation of the policy (``out["ope"]``) on held-out episodes: the test dataset's, else the
+    run's validation episodes; the online report then carries the discounted return at the same
+    γ, its like-for-like comparison. An offline RL run's own critic's values are reported in
+    ``out["critic"]``.
 
     Offline, the calibrators are fitted on the validation data and the chosen one is written to
     the run directory's ``calibrator.json`` (when the run directory is known); without
@@ -255,6 +264,11 @@ def evaluate(
     else:
         val_ds, val_eps = train_ds, tgt.val_episodes
     test_ds = load_dataset(test_dataset) if test_dataset is not None else None
+    if ope is not None and test_ds is None and (val_ds is None or val_eps is None):
+        raise ValueError(
+            f"off-policy evaluation needs held-out episodes: {target} has no reachable training "
+            "dataset with validation episodes; pass a test dataset (--test FILE)"
+        )
     out: dict[str, Any] = {
         "target": str(target),
         "policy": {
@@ -265,6 +279,8 @@ def evaluate(
         },
         "offline": None,
         "online": None,
+        "ope": None,
+        "critic": None,
         "warnings": [],
     }
     if online:
@@ -329,6 +345,7 @@ def evaluate(
             mode=mode,
             n_envs=n_envs,
             progress=progress,
+            discount=None if ope is None else ope.gamma,
         )
         out["online"]["trained_on"] = (
             None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}
@@ -337,4 +354,42 @@ def evaluate(
             base_env,
             base_wrappers,
         )
+    if ope is not None:
+        held_out, eps, which = (
+            (test_ds, None, "test") if test_ds is not None else (val_ds, val_eps, "validation")
+        )
+        out["ope"] = {**fqe(policy, held_out, eps, ope, mode=mode), "data": which}
+    critic_path = tgt.run_dir / "critic.pt" if tgt.run_dir is not None else None
+    if critic_path is not None and critic_path.is_file():
+        held_out = test_ds if test_ds is not None else val_ds
+        if held_out is not None:
+            eps = None if test_ds is not None else val_eps
+            out["critic"] = critic_values(load_policy(critic_path), policy, held_out, eps, mode)
     return out
+
+
+def critic_values(
+    critic: Policy,
+    policy: Policy,
+    ds: Dataset,
+    episodes: Sequence[int] | np.ndarray | None = None,
+    mode: str | None = None,
+) -> dict[str, float]:
+    """An offline RL run's own value estimates on ``episodes`` of ``ds``: the mean value of the
+    episodes' first histories (IQL's V; CQL's Q at the policy's action) and the mean Q of the
+    data's actions. These are the learner's beliefs, to read beside FQE's independent estimate
+    and the online return (an over-estimating learner shows here)."""
+    from kalmanbc.data.windows import episode_ids
+
+    eps = episode_ids(ds, episodes)
+    d = policy_decisions(critic, ds, eps, mode=mode if mode is not None else default_mode(policy))
+    A = policy.n_actions
+    values = d.logits
+    first = d.t == 0
+    if critic.n_actions == A + 1:  # IQL: Q for each action, then V
+        v0 = values[first, A]
+    else:
+        greedy = policy_decisions(policy, ds, eps, mode=mode).logits.argmax(-1)
+        v0 = values[first][np.arange(int(first.sum())), greedy[first]]
+    q_data = values[np.arange(len(d)), d.labels]
+    return {"initial_value": float(v0.mean()), "data_action_q": float(q_data.mean())}

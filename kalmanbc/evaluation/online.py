@@ -62,13 +62,16 @@ def evaluate_online(
     n_envs: int = 100,
     window: int | None = None,
     progress: bool = False,
+    discount: float | None = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
     Returns a JSON-ready dict: ``env_id, wrappers, runner`` (kind, mode, window), ``seed``,
     ``n_episodes``, ``cumulative_reward`` ``Σ_k G_k``, ``mean_return`` ``Ḡ``, ``stderr_return``
     ``s/√N``, ``std_return, min_return, max_return, mean_length``, ``seconds``, and per episode
-    (``(N,)`` lists, in episode order) ``returns``, ``lengths`` and ``episode_seeds``.
+    (``(N,)`` lists, in episode order) ``returns``, ``lengths`` and ``episode_seeds``. With
+    ``discount`` γ also ``discounted``: ``{gamma, mean, stderr, returns}`` of ``Σ_t γ^t r_t`` per
+    episode (what fitted Q evaluation estimates).
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -92,11 +95,25 @@ def evaluate_online(
         seed,
         wrappers=spec,
         n_envs=n_envs,
-        record=False,
+        record=discount is not None,
         progress=progress,
     )
     returns = rollout.returns.astype(np.float64)
     stats = episode_statistics(returns, rollout.lengths)
+    extra: dict[str, Any] = {}
+    if discount is not None:
+        # Steps are episode-major in time order: t restarts at each episode's first step.
+        ep = np.asarray(rollout.episode)
+        starts = np.r_[0, np.flatnonzero(ep[1:] != ep[:-1]) + 1]
+        t = np.arange(ep.size) - np.repeat(starts, np.diff(np.r_[starts, ep.size]))
+        disc = np.bincount(ep, weights=rollout.reward * discount**t, minlength=n_episodes)
+        d = episode_statistics(disc)
+        extra["discounted"] = {
+            "gamma": float(discount),
+            "mean": d["mean_return"],
+            "stderr": d["stderr_return"],
+            "returns": disc.tolist(),
+        }
     return {
         "env_id": env_id,
         "wrappers": spec,
@@ -110,4 +127,5 @@ def evaluate_online(
         "returns": returns.tolist(),
         "lengths": rollout.lengths.astype(int).tolist(),
         "episode_seeds": [int(s) for s in rollout.seeds],
+        **extra,
     }
