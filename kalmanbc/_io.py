@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import contextlib
 import datetime
+import errno
 import fcntl
 import hashlib
 import io
@@ -31,11 +32,12 @@ import os
 import random
 import re
 import socket
+import stat
 import sys
 import tempfile
 import time
 import zipfile
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import IO, Any
 
@@ -418,6 +420,124 @@ def check_writable(path: str | os.PathLike[str], what: str, directory: bool = Fa
     except OSError as exc:
         raise ValueError(f"{what} {path}: cannot write in {probe_dir}: {exc.strerror}") from None
     return path
+
+
+# --------------------------------------------------------------------------- reading files
+def check_input_file(path: str | os.PathLike[str], what: str) -> Path:
+    """``path`` as a ``Path`` if it is a readable regular file; otherwise a one-line error naming
+    it: ``FileNotFoundError`` (missing), ``ValueError`` (a directory, a symbolic-link loop)."""
+    path = Path(path)
+    try:
+        st = os.stat(path)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: no such {what} file") from None
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ValueError(f"{path}: a loop of symbolic links, not a {what} file") from None
+        raise
+    if not stat.S_ISREG(st.st_mode):
+        kind = "a directory" if stat.S_ISDIR(st.st_mode) else "not a regular file"
+        raise ValueError(f"{path}: expected a {what} file, it is {kind}")
+    return path
+
+
+def resolved(path: str | os.PathLike[str], what: str) -> Path:
+    """``Path(path).resolve()``, with a symbolic-link loop a ``ValueError`` naming ``path``
+    (Python before 3.13 raises ``RuntimeError`` there)."""
+    try:
+        return Path(path).resolve()
+    except (RuntimeError, OSError) as exc:
+        if isinstance(exc, OSError) and exc.errno != errno.ELOOP:
+            raise
+        raise ValueError(f"{path}: a loop of symbolic links, not a {what}") from None
+
+
+_JSON_TYPES = {dict: "object", list: "array", str: "string", int: "number", float: "number",
+               bool: "boolean", type(None): "null"}  # fmt: skip
+
+
+def _json_type_name(t: type) -> str:
+    return _JSON_TYPES.get(t, t.__name__)
+
+
+def read_json(
+    path: str | os.PathLike[str], expected_type: type | tuple[type, ...], what: str
+) -> Any:
+    """The JSON value in ``path``, checked to be of ``expected_type`` (``dict``: a JSON object).
+
+    Every fault of the file is a ``ValueError`` that names it and ``what`` it should be: empty,
+    not UTF-8 text (a binary file), not valid JSON, or JSON of another type (``[]`` where an
+    object belongs). A missing file is a ``FileNotFoundError`` naming it.
+    """
+    path = check_input_file(path, what)
+    data = path.read_bytes()
+    if not data.strip():
+        raise ValueError(f"{path}: not a {what} (the file is empty)")
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError:
+        raise ValueError(f"{path}: not a {what} (not UTF-8 text: a binary file?)") from None
+    try:
+        obj = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: not a {what} (not valid JSON: {exc})") from None
+    types = expected_type if isinstance(expected_type, tuple) else (expected_type,)
+    if not isinstance(obj, types) or (bool not in types and isinstance(obj, bool)):
+        want = " or ".join(dict.fromkeys(_json_type_name(t) for t in types))
+        got = _json_type_name(type(obj))
+        raise ValueError(f"{path}: not a {what} (expected a JSON {want}, got a JSON {got})")
+    return obj
+
+
+@contextlib.contextmanager
+def reading(path: str | os.PathLike[str], what: str) -> Iterator[None]:
+    """Interpret the contents of ``path`` inside the block: any error there (a missing key, a
+    value of the wrong type, a malformed array) is a fault of the file, re-raised as a
+    ``ValueError`` that names it. ``OSError`` (the file system's faults) passes unchanged, and so
+    does a ``ValueError`` that already names the file."""
+    try:
+        yield
+    except OSError:
+        raise
+    except Exception as exc:
+        text = " ".join(str(exc).split())
+        if isinstance(exc, ValueError) and str(path) in text:
+            raise
+        if isinstance(exc, KeyError):
+            text = f"no {exc}"
+        elif not isinstance(exc, ValueError):
+            text = f"{type(exc).__name__}: {text}" if text else type(exc).__name__
+        raise ValueError(f"{path}: not a valid {what} ({text})") from exc
+
+
+def check_distinct(
+    destinations: Mapping[str, str | os.PathLike[str] | None],
+    inputs: Mapping[str, str | os.PathLike[str] | None],
+) -> None:
+    """Refuse, before any work, a destination that is a file the command reads, or another
+    destination: ``destinations`` and ``inputs`` map what each path is (``--out``, ``the
+    dataset``) to it (None: not given). The same file is found through symbolic links, ``..``
+    and hard links (``os.path.samefile``: device and inode); for a path that does not exist yet,
+    through its resolved name. Raises ``ValueError`` naming both."""
+    dests = [(k, Path(v)) for k, v in destinations.items() if v is not None]
+    ins = [(k, Path(v)) for k, v in inputs.items() if v is not None]
+    for i, (name, dest) in enumerate(dests):
+        for other, src in ins:
+            if _same_file(dest, src):
+                raise ValueError(
+                    f"{name} {dest} is {other} ({src}): writing it would destroy what the command "
+                    "reads; choose another destination"
+                )
+        for other, dest2 in dests[i + 1 :]:
+            if _same_file(dest, dest2):
+                raise ValueError(f"{name} {dest} and {other} {dest2} are the same file")
+
+
+def _same_file(a: Path, b: Path) -> bool:
+    try:
+        return os.path.samefile(a, b)
+    except OSError:  # one of them does not exist (yet): compare the names it resolves to
+        return os.path.realpath(a) == os.path.realpath(b)
 
 
 def _json_default(o: Any) -> Any:

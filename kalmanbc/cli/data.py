@@ -127,6 +127,13 @@ def _run_expert_train(args: argparse.Namespace) -> int:
         from kalmanbc._io import check_writable
 
         check_writable(args.out, "--out", directory=True)
+        if args.hyperparams and Path(args.hyperparams).is_file():
+            from kalmanbc._io import check_distinct
+            from kalmanbc.data.experts import expert_paths
+
+            pt, manifest = expert_paths(args.env, args.out)
+            check_distinct({"--out's weights": pt, "--out's manifest": manifest},
+                           {"--hyperparams": args.hyperparams})  # fmt: skip
     cmd = (
         f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
         f"--budget {args.budget:g}"
@@ -341,12 +348,13 @@ def _run_collect(args: argparse.Namespace) -> int:
     test_seed = args.seed + 1 if args.test_seed is None else args.test_seed
     if args.test_out is not None and test_seed == args.seed:
         raise ValueError(f"--test-seed must differ from --seed ({args.seed})")
-    from kalmanbc._io import check_writable
+    from kalmanbc._io import check_distinct, check_writable
 
     # Before any episode is run: a destination that cannot be written fails now, not after.
     check_writable(args.out, "--out")
     if args.test_out is not None:
         check_writable(args.test_out, "--test-out")
+    check_distinct({"--out": args.out, "--test-out": args.test_out}, _expert_files(args))
     jobs = [(args.out, args.episodes, args.seed)]
     if args.test_out is not None:
         jobs.append((args.test_out, args.test_episodes, test_seed))
@@ -409,6 +417,19 @@ def _run_collect(args: argparse.Namespace) -> int:
     if args.json:
         print_json(report if len(report) > 1 else report[0])
     return 0
+
+
+def _expert_files(args: argparse.Namespace) -> dict[str, Path]:
+    """The files ``--expert`` reads: a weights file and its manifest, or a folder's."""
+    from kalmanbc.data.experts import expert_paths
+
+    if args.expert is None or (":" in args.expert and not Path(args.expert).exists()):
+        return {}  # the shipped expert, or MODULE:ATTR
+    path = Path(args.expert)
+    pt, manifest = (
+        (path, path.with_suffix(".json")) if path.is_file() else expert_paths(args.env, path)
+    )
+    return {"the expert": pt, "the expert's manifest": manifest}
 
 
 def add_dataset(sub: argparse._SubParsersAction) -> None:

@@ -155,16 +155,34 @@ def _shift_from_args(args: argparse.Namespace) -> dict:
             "mask": mask}  # fmt: skip
 
 
+def _check_evaluate_destinations(args: argparse.Namespace) -> None:
+    """Before any work: each plot can be written and is none of the files evaluate reads (the
+    policy, the run's files, the datasets) nor another destination."""
+    from kalmanbc._io import check_distinct, check_writable
+    from kalmanbc.core.calibration import CALIBRATOR_FILE
+    from kalmanbc.evaluation.evaluate import resolve_target
+
+    plots = {"--plot": args.plot, "--risk-plot": args.risk_plot, "--filter-plot": args.filter_plot}
+    for flag, path in plots.items():
+        if path is not None:
+            check_writable(path, flag)
+    tgt = resolve_target(args.target)
+    inputs = {"the policy file": tgt.policy_path, "--test": args.test, "--val": args.val,
+              "the training dataset": tgt.train_dataset}  # fmt: skip
+    if tgt.run_dir is not None:
+        inputs.update({f"the run's {p.name}": p for p in sorted(tgt.run_dir.iterdir())})
+        inputs.pop(f"the run's {CALIBRATOR_FILE}", None)  # written by evaluate: a destination
+        plots["the run's calibrator"] = tgt.run_dir / CALIBRATOR_FILE
+    check_distinct(plots, inputs)
+
+
 def _run_evaluate(args: argparse.Namespace) -> int:
     from kalmanbc.evaluation.evaluate import evaluate
 
     offline = not args.online_only
     if offline and args.test is None:
         raise ValueError("--test FILE is needed for the offline metrics (or pass --online-only)")
-    if args.plot is not None:
-        from kalmanbc._io import check_writable
-
-        check_writable(args.plot, "--plot")
+    _check_evaluate_destinations(args)
     report = evaluate(
         args.target,
         test_dataset=args.test,
@@ -248,6 +266,7 @@ def _run_shift(args: argparse.Namespace) -> int:
     from kalmanbc.evaluation.shift import parse_axis, shift_sweep, write_shift_report
 
     check_writable(args.out, "--out", directory=True)  # before the sweep, not after it
+    _check_shift_destinations(args)
     axes = [parse_axis(text) for text in args.vary]
     targets: dict[str, str] = {}
     for text in args.targets:
@@ -275,6 +294,23 @@ def _run_shift(args: argparse.Namespace) -> int:
     print(render_shift_markdown(results))
     print(f"wrote {paths['json']}, {paths['markdown']} and {paths['png']}")
     return 0
+
+
+def _check_shift_destinations(args: argparse.Namespace) -> None:
+    """shift's three files are none of the files its targets are or hold."""
+    from pathlib import Path
+
+    from kalmanbc._io import check_distinct
+
+    inputs: dict[str, Path] = {}
+    for text in args.targets:
+        path = Path(text.partition("=")[2] or text)
+        files = sorted(path.iterdir()) if path.is_dir() else [path]
+        inputs.update({f"the target {f}": f for f in files})
+    out = Path(args.out)
+    check_distinct(
+        {f"--out's {n}": out / n for n in ("shift.json", "shift.md", "shift.png")}, inputs
+    )
 
 
 def _print_offline(off: dict) -> None:

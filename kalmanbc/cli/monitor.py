@@ -67,9 +67,12 @@ def add_monitor(sub: argparse._SubParsersAction) -> None:
 def _run_fit(args: argparse.Namespace) -> int:
     import numpy as np
 
+    from kalmanbc._io import check_distinct, check_writable
     from kalmanbc.data import load_dataset
     from kalmanbc.training.sysid import fit_dataset
 
+    check_writable(args.out, "--out")  # before the fit, not after it
+    check_distinct({"--out": args.out}, {"the dataset": args.dataset})
     ds = load_dataset(args.dataset)
     if args.episodes is not None:
         if args.episodes < 1:

@@ -149,6 +149,22 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_train)
 
 
+#: the files a run directory holds (kalmanbc.training.fit writes them)
+RUN_FILES = ("config.json", "metrics.jsonl", "checkpoint.pt", "best.pt", "last.pt", "result.json")
+
+
+def _check_not_written(dataset: str, out: str, names: tuple[str, ...], grid: str | None = None):
+    """Before any work: none of the files written into ``out`` is the dataset (or grid) read."""
+    from pathlib import Path
+
+    from kalmanbc._io import check_distinct
+
+    check_distinct(
+        {f"--out's {n}": Path(out) / n for n in names},
+        {"the dataset": dataset, "--grid": grid},
+    )
+
+
 def _print_fit(result: object, as_json: bool) -> None:
     summary = result.to_dict()
     if as_json:
@@ -228,6 +244,7 @@ def _run_train(args: argparse.Namespace) -> int:
             raise ValueError(f"{flags}: offline RL options, for --algo cql|iql (not bc)")
         train = _train_config(args, lr=args.lr)
         out = args.out or f"runs/{args.policy}-seed{train.seed}"
+        _check_not_written(args.dataset, out, RUN_FILES)
         result = train_bc(
             args.dataset,
             args.policy,
@@ -306,6 +323,7 @@ def _run_tune(args: argparse.Namespace) -> int:
     from kalmanbc._io import check_writable
 
     out = check_writable(args.out or f"runs/tune-{args.policy}", "--out", directory=True)
+    _check_not_written(args.dataset, out, ("tune.json",), args.grid)
     try:
         state = tune(
             args.dataset,
