@@ -253,7 +253,9 @@ def test_load_refuses_other_files(tmp_path) -> None:
     with pytest.raises(ValueError, match=r"expected a kalmanbc\.calibrator file"):
         cal.load_calibrator(p)
     p.write_text("{not json")
-    with pytest.raises(ValueError, match="not a JSON calibrator file"):
+    with pytest.raises(
+        ValueError, match=r"calibrator\.json: not a calibrator file \(not valid JSON"
+    ):
         cal.load_calibrator(p)
 
 

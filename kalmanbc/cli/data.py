@@ -189,10 +189,12 @@ def _load_hyperparams(text: str, env_id: str) -> dict:
     if path.suffix in (".json", ".yml", ".yaml") and not text.lstrip().startswith("{"):
         if not path.is_file():
             raise FileNotFoundError(f"--hyperparams: no file at {path}")
-        raw = path.read_text()
         if path.suffix == ".json":
-            hp = _json_object(raw, f"--hyperparams {path}")
+            from kalmanbc._io import read_json
+
+            hp = read_json(path, dict, "--hyperparams file (a JSON object)")
         else:
+            raw = path.read_text()
             try:
                 import yaml
             except ImportError:
@@ -207,7 +209,7 @@ def _load_hyperparams(text: str, env_id: str) -> dict:
     else:
         hp = _json_object(text, "--hyperparams")
     if not isinstance(hp, dict):
-        raise ValueError(f"--hyperparams: expected a mapping, got {type(hp).__name__}")
+        raise ValueError(f"--hyperparams {text}: expected a mapping, got {type(hp).__name__}")
     if env_id in hp and isinstance(hp[env_id], dict):
         hp = hp[env_id]
     return hp

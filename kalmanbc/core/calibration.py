@@ -50,7 +50,6 @@ write and read a run directory's ``calibrator.json`` (atomically).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -62,7 +61,7 @@ import numpy as np
 from scipy.optimize import minimize
 from scipy.special import log_softmax, softmax
 
-from kalmanbc._io import atomic_write_json
+from kalmanbc._io import atomic_write_json, read_json, reading
 from kalmanbc.core.checks import check_int, check_number
 from kalmanbc.core.metrics import _check, _to_numpy, fit_temperature, negative_log_likelihood
 
@@ -850,13 +849,11 @@ def save_calibrator(
 def load_calibrator(path: str | os.PathLike[str]) -> Calibrator:
     """The calibrator of a file written by :func:`save_calibrator`."""
     path = Path(path)
-    try:
-        d = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path}: not a JSON calibrator file ({exc})") from exc
-    if not isinstance(d, dict) or d.get("format") != FILE_FORMAT:
+    d = read_json(path, dict, "calibrator file")
+    if d.get("format") != FILE_FORMAT:
         raise ValueError(f"{path}: expected a {FILE_FORMAT} file, got format {d.get('format')!r}")
     if d.get("format_version") != FILE_FORMAT_VERSION:
         got = d.get("format_version")
         raise ValueError(f"{path}: expected format_version {FILE_FORMAT_VERSION}, got {got!r}")
-    return calibrator_from_dict(d.get("calibrator"))
+    with reading(path, "calibrator file"):
+        return calibrator_from_dict(d.get("calibrator"))

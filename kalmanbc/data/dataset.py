@@ -109,6 +109,11 @@ class Dataset:
         done = self.terminated | self.truncated
         if np.any(done & ~last):
             raise ValueError("terminated/truncated is set on a step that is not its episode's last")
+        if not isinstance(self.metadata, dict):
+            raise ValueError(
+                f"metadata: expected a JSON object (env id, wrappers...), got "
+                f"{type(self.metadata).__name__}"
+            )
         n_actions = self.metadata.get("n_actions")
         if n_actions is not None:
             check_positive_int("metadata n_actions", n_actions)

@@ -18,7 +18,6 @@ a function ``f(s (n, d)) -> actions (n,)`` of the true states, or an object with
 from __future__ import annotations
 
 import ast
-import json
 import numbers
 import platform
 import re
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kalmanbc._io import atomic_write_json, load_torch, save_torch
+from kalmanbc._io import atomic_write_json, load_torch, read_json, save_torch
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.data.envs import env_info
 from kalmanbc.data.rollout import evaluate_policy
@@ -536,7 +535,9 @@ def load_expert(env_id: str, epsilon: float = 0.0, path: str | Path | None = Non
             f"no expert for {env_id!r} at {weights}; train one with "
             f"`kalmanbc expert train --env {expert_env_id(env_id)}`"
         )
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+    manifest = (
+        read_json(manifest_path, dict, "expert manifest") if manifest_path.is_file() else None
+    )
     return Expert(load_qnetwork(weights), env_id=env_id, epsilon=epsilon, manifest=manifest)
 
 
@@ -749,7 +750,7 @@ def train_until_solved(
             atomic_write_json(manifest_path, manifest)
         else:
             # Keep the attempt log complete even when this seed was not the best.
-            manifest = json.loads(manifest_path.read_text())
+            manifest = read_json(manifest_path, dict, "expert manifest")
             manifest["attempts"] = attempts
             atomic_write_json(manifest_path, manifest)
         if ok:

@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default, check_writable
+from kalmanbc._io import _json_default, check_writable, reading
 from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_env
@@ -100,7 +100,13 @@ def import_minari(dataset_id: str) -> Dataset:
     """Read the local Minari dataset ``dataset_id`` (any discrete-action, Box-observation one)
     as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from us."""
     minari = _require_minari()
-    mds = minari.load_dataset(dataset_id)
+    from minari.storage import get_dataset_path
+
+    # Minari reads DATASET/data/metadata.json; a damaged one would fail without naming it.
+    meta_path = Path(get_dataset_path(dataset_id)) / "data" / "metadata.json"
+    with reading(meta_path, f"Minari dataset metadata of {dataset_id!r}"):
+        mds = minari.load_dataset(dataset_id)
+        description = mds.storage.metadata.get("description") or ""
     cols: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELDS}
     seeds: list[int] = []
     for k, ep in enumerate(mds.iterate_episodes()):
@@ -128,10 +134,15 @@ def import_minari(dataset_id: str) -> Dataset:
     for k, meta in enumerate(mds.storage.get_episode_metadata(range(mds.total_episodes))):
         if meta.get("seed") is not None:
             seeds[k] = int(meta["seed"])
-    description = mds.storage.metadata.get("description") or ""
     metadata: dict[str, Any] = {"imported_from_minari": dataset_id}
     if _META_TAG in description:
-        metadata = {**json.loads(description.split(_META_TAG, 1)[1]), **metadata}
+        with reading(meta_path, f"Minari dataset metadata of {dataset_id!r}"):
+            stored = json.loads(description.split(_META_TAG, 1)[1])
+            if not isinstance(stored, dict):
+                raise ValueError(
+                    f"the kalmanbc metadata in its description is a {type(stored).__name__}"
+                )
+        metadata = {**stored, **metadata}
     else:
         spec = mds.env_spec
         metadata["env_id"] = None if spec is None else spec.id

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import file_sha256
-from kalmanbc.core.checks import check_choice
+from kalmanbc._io import file_sha256, reading
+from kalmanbc.core.checks import check_choice, check_nonnegative_int, check_number
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
 # "seq_len" (the window length L, the policy's context_length) for each policy.
@@ -243,6 +243,14 @@ def stored_run(run_dir: str | Path) -> tuple[dict[str, Any], Path]:
         raise ValueError(
             f"{config_path} was not written by kalmanbc train (data lacks {', '.join(missing)})"
         )
+    with reading(config_path, "run configuration"):  # its values, before any work
+        for key, kind in (("policy_args", dict), ("dataset", str), ("dataset_sha256", str)):
+            if not isinstance(data[key], kind):
+                raise ValueError(f"data.{key}: expected a {kind.__name__}, got {data[key]!r}")
+        policy_kwargs(data["policy"], policy_args=data["policy_args"])
+        check_number("data.val_fraction", data["val_fraction"], below=1.0)
+        if data["split_seed"] is not None:
+            check_nonnegative_int("data.split_seed", data["split_seed"])
     dataset = run_dir / data["dataset"]  # relative to the run directory (absolute in old runs)
     if dataset.is_file() and file_sha256(dataset) != data["dataset_sha256"]:
         raise ValueError(
@@ -275,11 +283,13 @@ def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
     """Continue (or, if it finished, just reload) the run in ``run_dir``."""
     config, dataset = stored_run(run_dir)
     data = config["data"]
+    with reading(Path(run_dir) / "config.json", "run configuration"):
+        train = TrainConfig.from_dict(config["train"])
     return train_bc(
         dataset,
         data["policy"],
         run_dir,
-        TrainConfig.from_dict(config["train"]),
+        train,
         policy_args=data["policy_args"],
         val_fraction=data["val_fraction"],
         split_seed=data["split_seed"],

@@ -28,6 +28,7 @@ from kalmanbc._io import (
     atomic_write_text,
     check_writable,
     load_torch,
+    read_json,
     save_torch,
 )
 
@@ -192,15 +193,7 @@ def read_run_config(run_dir: str | Path) -> dict[str, Any]:
     path = Path(run_dir) / "config.json"
     if not path.is_file():
         raise FileNotFoundError(f"{path} does not exist: {run_dir} is not a training run")
-    try:
-        config = json.loads(path.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise ValueError(f"{path}: not valid JSON ({exc})") from None
-    if not isinstance(config, dict):
-        raise ValueError(
-            f"{path}: expected a JSON object with train, policy and data, got "
-            f"{type(config).__name__}"
-        )
+    config = read_json(path, dict, "run configuration (a JSON object with train, policy, data)")
     missing = [k for k in ("train", "policy", "data") if not isinstance(config.get(k), dict)]
     if missing:
         raise ValueError(

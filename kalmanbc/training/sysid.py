@@ -25,7 +25,6 @@ the DKF's control input); :func:`fit_dataset` fits them.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -37,7 +36,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from kalmanbc._io import atomic_write_json
+from kalmanbc._io import atomic_write_json, read_json, reading
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, params_from_covariance
 from kalmanbc.filters import torchkf
@@ -242,13 +241,9 @@ class LinearGaussianModel:
     @classmethod
     def load(cls, path: str | Path) -> LinearGaussianModel:
         path = Path(path)
-        if not path.is_file():
-            raise FileNotFoundError(f"no model file at {path}")
-        try:
-            d = json.loads(path.read_text())
-        except json.JSONDecodeError as exc:
-            raise ValueError(f"{path} is not a kalmanbc model file: {exc}") from exc
-        return cls.from_dict(d)
+        d = read_json(path, dict, "kalmanbc monitor model file")
+        with reading(path, "kalmanbc monitor model file"):
+            return cls.from_dict(d)
 
 
 # --------------------------------------------------------------------------- fitting

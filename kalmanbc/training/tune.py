@@ -25,7 +25,7 @@ from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from kalmanbc._io import atomic_write_json
+from kalmanbc._io import atomic_write_json, read_json, reading
 from kalmanbc.core.checks import check_choice
 from kalmanbc.core.parallel import MissingExtraError, check_backend, run_tasks
 from kalmanbc.core.progress import progress_bar
@@ -116,13 +116,25 @@ def check_grid(grid: Mapping[str, Any]) -> dict[str, list[Any]]:
 def load_grid(path: str | Path) -> dict[str, list[Any]]:
     """Read a grid from a JSON file ``{"lr": [...], "hidden": [...], "seq_len": [...]}``."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no grid file at {path}")
-    try:
-        grid = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from None
-    return check_grid(grid)
+    grid = read_json(path, dict, "tune grid")
+    with reading(path, "tune grid"):
+        return check_grid(grid)
+
+
+def read_tune_state(path: Path) -> dict[str, Any]:
+    """An earlier run's ``tune.json``, checked: a JSON object whose ``trials`` map keys to scores
+    (objects with :data:`RESULT_KEYS`) and whose ``failed`` map keys to errors. A damaged file is
+    a ``ValueError`` naming it (remove it to start the search again)."""
+    state = read_json(path, dict, "tune results file")
+    what = "tune results file (remove it to start the search again)"
+    with reading(path, what):
+        trials, failed = state.get("trials") or {}, state.get("failed") or {}
+        if not isinstance(trials, dict) or not isinstance(failed, dict):
+            raise ValueError("trials and failed must be JSON objects")
+        for key, t in trials.items():
+            if not isinstance(t, dict) or any(k not in t for k in RESULT_KEYS):
+                raise ValueError(f"trial {key!r} lacks its score ({', '.join(RESULT_KEYS)})")
+    return state
 
 
 def trial_key(lr: float, hidden: int, seq_len: int) -> str:
@@ -226,7 +238,7 @@ def tune(
     }
     state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}, "failed": {}}
     if results_path.is_file():
-        previous = json.loads(results_path.read_text())
+        previous = read_tune_state(results_path)
         if json.loads(json.dumps(previous.get("search"))) != json.loads(json.dumps(search)):
             raise ValueError(
                 f"{results_path} holds a different search (dataset, policy or "

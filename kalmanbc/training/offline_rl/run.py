@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc._io import reading
 from kalmanbc.data import load_dataset, split_episodes
 from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
 from kalmanbc.training.offline_rl.config import OfflineRLConfig
@@ -131,7 +132,8 @@ def resume_offline(run_dir: str | Path, progress: bool = True) -> OfflineResult:
     """Continue (or, if it finished, just rewrite the files of) the offline RL run ``run_dir``."""
     config, dataset = stored_run(run_dir)
     data = config["data"]
-    cfg = OfflineRLConfig.from_dict(config["train"])
+    with reading(Path(run_dir) / "config.json", "run configuration"):
+        cfg = OfflineRLConfig.from_dict(config["train"])
     return train_offline(
         dataset,
         cfg.algo,
