@@ -87,3 +87,14 @@ def cartpole(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     run = root / "run"
     train_bc(train, "ff", run, TrainConfig(epochs=1, batch_size=256), progress=False)
     return {"train": train, "test": test, "run": run, "root": root}
+
+
+@pytest.fixture(scope="session")
+def lstm_run(cartpole: dict[str, Path]) -> Path:
+    """An LSTM trained for one epoch on the same data: a valid run of another policy type."""
+    from kalmanbc.training import TrainConfig, train_bc
+
+    run = cartpole["root"] / "lstm_run"
+    train_bc(cartpole["train"], "lstm", run, TrainConfig(epochs=1, batch_size=256), hidden=8,
+             seq_len=4, progress=False)  # fmt: skip
+    return run

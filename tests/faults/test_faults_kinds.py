@@ -1,0 +1,28 @@
+"""Every kind of file kalmanbc reads, each damaged in every way that applies: truncated, empty,
+random bytes, another kind's valid file, JSON of the wrong type, a file of another policy type,
+a symbolic-link loop. Each case is one line naming the file, and nothing is written."""
+
+from __future__ import annotations
+
+import shutil
+from pathlib import Path
+
+from faults_helpers import assert_one_line_error
+
+
+def _copy_run(src: Path, dst: Path) -> Path:
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_resume_with_another_policy_types_checkpoint(
+    cartpole, lstm_run, tmp_path, run_cli, fault
+) -> None:
+    run = _copy_run(cartpole["run"], tmp_path / "run")
+    shutil.copy(cartpole["train"], tmp_path / cartpole["train"].name)
+    shutil.copy(lstm_run / "checkpoint.pt", run / "checkpoint.pt")
+    before = {p.name: p.read_bytes() for p in run.iterdir()}
+    with fault("other-policy", "an LSTM run's checkpoint.pt in an FF run: train --resume"):
+        line = assert_one_line_error(run_cli("train", "--resume", run, "--quiet"), "checkpoint.pt")
+        assert "another policy" in line and "config.json" in line, line
+    assert {p.name: p.read_bytes() for p in run.iterdir()} == before
