@@ -10,8 +10,9 @@ Errors: every expected fault (bad input or data, a damaged file, a full, read-on
 destination, a directory another run holds: ``ValueError`` and ``OSError``) ends the command with
 ONE line on stderr, ``kalmanbc COMMAND: error: ...``, naming the path and the cause, and exit
 status 2; ``--debug`` or ``KALMANBC_DEBUG=1`` shows the traceback instead. A closed stdout
-(``kalmanbc dataset info FILE | head``) ends the command quietly. Anything else is a bug and keeps
-its traceback.
+(``kalmanbc dataset info FILE | head``) ends the command quietly. Ctrl-C (SIGINT) ends it with
+one line, ``kalmanbc COMMAND: interrupted`` and how to resume where that applies (a handler sets
+``args.on_interrupt``), and exit status 130. Anything else is a bug and keeps its traceback.
 """
 
 from __future__ import annotations
@@ -100,10 +101,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.threads < 1:
         print(f"kalmanbc: error: --threads: expected >= 1, got {args.threads}", file=sys.stderr)
         return 2
-    import torch
-
-    torch.set_num_threads(args.threads)
     try:
+        import torch
+
+        torch.set_num_threads(args.threads)
         if getattr(args, "imports", None):
             from kalmanbc.data.envs import import_modules
 
@@ -113,6 +114,15 @@ def main(argv: Sequence[str] | None = None) -> int:
         return rc
     except BrokenPipeError:
         return _stdout_closed()
+    except KeyboardInterrupt:
+        if _debug(args):
+            raise
+        # Every write is atomic and every run resumable: say how to go on, no traceback.
+        hint = getattr(args, "on_interrupt", None)
+        hint = hint() if callable(hint) else hint
+        print(f"kalmanbc {args.command}: interrupted" + (f"; {hint}" if hint else ""),
+              file=sys.stderr)  # fmt: skip
+        return 130  # 128 + SIGINT, what a shell reports for a command stopped by Ctrl-C
     except (ValueError, OSError) as exc:  # json.JSONDecodeError is a ValueError
         if _debug(args):
             raise

@@ -437,6 +437,7 @@ def _run_reproduce(args: argparse.Namespace) -> int:
         + (" --quick" if args.quick else "")
         + "".join(f" {k} {v}" for k, v in flags.items() if v is not None)
     )
+    args.on_interrupt = "run the same command again: finished work is kept"
     results = reproduce(
         out,
         scale=scale,

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import shlex
 import sys
 
 from kalmanbc.cli._common import (
@@ -165,6 +166,18 @@ def _check_not_written(dataset: str, out: str, names: tuple[str, ...], grid: str
     )
 
 
+def _resume_hint(out: str) -> object:
+    """What Ctrl-C says: how to resume, once the run has its config.json (before, rerun)."""
+    from pathlib import Path
+
+    def hint() -> str | None:
+        if (Path(out) / "config.json").is_file():
+            return f"resume with: kalmanbc train --resume {shlex.quote(str(out))}"
+        return None
+
+    return hint
+
+
 def _print_fit(result: object, as_json: bool) -> None:
     summary = result.to_dict()
     if as_json:
@@ -205,6 +218,7 @@ def _run_train(args: argparse.Namespace) -> int:
         )
         if given:
             raise ValueError(f"--resume takes its settings from RUN/config.json; drop {given}")
+        args.on_interrupt = _resume_hint(args.resume)
         from kalmanbc.training.rundir import read_run_config
 
         if read_run_config(args.resume)["train"].get("algo") in ALGO_NAMES[1:]:
@@ -224,6 +238,8 @@ def _run_train(args: argparse.Namespace) -> int:
 
             cfg = _rl_config(args)
             out = args.out or f"runs/{algo}-{args.policy}-seed{cfg.seed}"
+            _check_not_written(args.dataset, out, RUN_FILES)
+            args.on_interrupt = _resume_hint(out)
             result = train_offline(
                 args.dataset,
                 algo,
@@ -245,6 +261,7 @@ def _run_train(args: argparse.Namespace) -> int:
         train = _train_config(args, lr=args.lr)
         out = args.out or f"runs/{args.policy}-seed{train.seed}"
         _check_not_written(args.dataset, out, RUN_FILES)
+        args.on_interrupt = _resume_hint(out)
         result = train_bc(
             args.dataset,
             args.policy,
@@ -324,6 +341,7 @@ def _run_tune(args: argparse.Namespace) -> int:
 
     out = check_writable(args.out or f"runs/tune-{args.policy}", "--out", directory=True)
     _check_not_written(args.dataset, out, ("tune.json",), args.grid)
+    args.on_interrupt = "run the same command again: the scored configurations are kept"
     try:
         state = tune(
             args.dataset,

@@ -338,3 +338,36 @@ def test_reproduce_redoes_a_task_whose_marker_is_damaged(
         assert f"redoing cartpole-v0/ff/trial0: {marker} is damaged" in o.err
         _same_reproduction(out, reference)
         assert run_cli(*REPRO, "--out", out).err == ""  # repaired: nothing to redo
+
+
+# --------------------------------------------------------------------------- Ctrl-C
+def _sigint(child: subprocess.Popen) -> Outcome:
+    import signal
+
+    os.kill(child.pid, signal.SIGINT)
+    _, err = child.communicate(timeout=60)
+    return Outcome(child.returncode, "", err.decode())
+
+
+def test_ctrl_c_in_train_and_collect_is_one_line_and_exit_130(
+    cartpole, tmp_path, run_cli, fault
+) -> None:
+    with fault("interrupt", "Ctrl-C in train mid-epoch: one line naming the resume, exit 130"):
+        run = tmp_path / "run"
+        child = popen_kalmanbc("train", cartpole["train"], *TRAIN, "--out", run)
+        wait_for((run / "checkpoint.pt").exists, child, "the first checkpoint")
+        o = _sigint(child)
+        line = assert_one_line_error(o, "interrupted", f"kalmanbc train --resume {run}")
+        assert o.rc == 130, line
+        assert not (run / LOCK_NAME).exists() and not list(run.glob(".*.tmp"))
+        assert run_cli("train", "--resume", run, "--quiet").rc == 0
+    with fault("interrupt", "Ctrl-C in collect between its datasets: one line, exit 130"):
+        out = (tmp_path / "train.npz", tmp_path / "test.npz")
+        child = popen_kalmanbc("collect", "--env", "CartPole-v1", "--episodes", 2,
+                               "--test-episodes", 5000, "--quiet", "--out", out[0],
+                               "--test-out", out[1])  # fmt: skip
+        wait_for(out[0].exists, child, "the training split's file")
+        o = _sigint(child)
+        assert_one_line_error(o, "kalmanbc collect: interrupted")
+        assert o.rc == 130
+        assert not out[1].exists() and not list(tmp_path.glob(".*.tmp"))
