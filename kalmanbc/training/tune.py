@@ -18,14 +18,23 @@ extended between runs.
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from kalmanbc._io import atomic_write_json, read_json, reading
+from kalmanbc._io import (
+    atomic_write_json,
+    check_input_file,
+    directory_lock,
+    read_json,
+    reading,
+    resolved,
+)
 from kalmanbc.core.checks import check_choice
 from kalmanbc.core.parallel import MissingExtraError, check_backend, run_tasks
 from kalmanbc.core.progress import progress_bar
@@ -196,6 +205,23 @@ def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]])
 
 
 # --------------------------------------------------------------------------- the search
+def _locks_out_dir(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
+    """Run ``fn`` holding the lock of its ``out_dir`` (:func:`kalmanbc._io.directory_lock`): two
+    searches into one directory would each rewrite ``tune.json`` from what they alone know (the
+    last writer wins, and a configuration the other finished is lost), so the second is
+    refused, naming the first."""
+    signature = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def locked(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        out_dir = signature.bind(*args, **kwargs).arguments["out_dir"]
+        with directory_lock(resolved(out_dir, "tune directory"), "kalmanbc tune"):
+            return fn(*args, **kwargs)
+
+    return locked
+
+
+@_locks_out_dir
 def tune(
     dataset: str | Path,
     policy: str,
@@ -222,10 +248,8 @@ def tune(
     check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     grid = check_grid(DEFAULT_GRID if grid is None else grid)
     train = TrainConfig(**TUNE_TRAIN_DEFAULTS) if train is None else train
-    dataset = Path(dataset).resolve()
-    if not dataset.is_file():
-        raise FileNotFoundError(f"no dataset file at {dataset}")
-    out_dir = Path(out_dir).resolve()
+    dataset = check_input_file(resolved(dataset, "dataset file"), "dataset")
+    out_dir = resolved(out_dir, "tune directory")
     results_path = out_dir / "tune.json"
     search = {
         "dataset": os.path.relpath(dataset, out_dir),  # relative to the search directory

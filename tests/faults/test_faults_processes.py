@@ -371,3 +371,19 @@ def test_ctrl_c_in_train_and_collect_is_one_line_and_exit_130(
         assert_one_line_error(o, "kalmanbc collect: interrupted")
         assert o.rc == 130
         assert not out[1].exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+def test_a_second_tune_into_a_running_one_is_refused(cartpole, tmp_path, run_cli, fault) -> None:
+    out = tmp_path / "tune"
+    holder = subprocess.Popen([sys.executable, "-c", HOLD_LOCK, str(out)], stdout=subprocess.PIPE,
+                              text=True, env=env_one_thread())  # fmt: skip
+    with fault("concurrency", "a tune into a directory another tune holds"):
+        try:
+            assert holder.stdout.readline().strip() == "locked"
+            grid = ["--lr", "0.001", "--hidden", "8", "--seq-len", "1", "--epochs", "1"]
+            o = run_cli("tune", cartpole["train"], "--policy", "ff", *grid, "--out", out, "--quiet")
+            assert f"pid {holder.pid}" in assert_one_line_error(o, out, "in use")
+        finally:
+            holder.kill()
+            holder.wait()
+        assert sorted(p.name for p in out.iterdir()) == [LOCK_NAME]  # no tune.json, no trial
