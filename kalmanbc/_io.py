@@ -224,9 +224,7 @@ def load_torch(path: str | os.PathLike[str], what: str) -> dict[str, Any]:
     """
     import torch
 
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: no such {what} file")
+    path = check_input_file(path, what)
     with open(path, "rb") as f:  # OSError (permissions...) passes up as it is
         try:
             with zipfile.ZipFile(f) as z:

@@ -34,7 +34,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default, atomic_save, safe_load_error
+from kalmanbc._io import _json_default, atomic_save, check_input_file, safe_load_error
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.rollout import OPTIONAL_STEP_FIELDS, STEP_DTYPES, episode_statistics
 
@@ -255,9 +255,7 @@ def load_dataset(path: str | Path) -> Dataset:
     Raises ``FileNotFoundError`` for a missing file and ``ValueError`` for a file of another
     format or schema version, or one that is truncated or corrupt.
     """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no dataset file at {path}")
+    path = check_input_file(path, "dataset")
     try:
         with np.load(path, allow_pickle=False) as z:
             members = set(z.files)

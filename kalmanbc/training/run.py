@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import file_sha256, reading
+from kalmanbc._io import file_sha256, reading, resolved
 from kalmanbc.core.checks import check_choice, check_nonnegative_int, check_number
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
@@ -157,7 +157,7 @@ def train_bc(
     kwargs.setdefault("seed", train.seed)
     split_seed = train.seed if split_seed is None else split_seed
     check_run_dir(run_dir, resume)  # before the dataset is even read
-    path = Path(dataset).resolve()
+    path = resolved(dataset, "dataset file")
     ds = load_dataset(path)
     check_training_inputs(ds, path)
     model = build_policy(policy, ds, kwargs)

@@ -26,3 +26,20 @@ def test_resume_with_another_policy_types_checkpoint(
         line = assert_one_line_error(run_cli("train", "--resume", run, "--quiet"), "checkpoint.pt")
         assert "another policy" in line and "config.json" in line, line
     assert {p.name: p.read_bytes() for p in run.iterdir()} == before
+
+
+def test_a_symlink_loop_as_the_dataset(cartpole, tmp_path, run_cli, fault) -> None:
+    loop = tmp_path / "loop.npz"
+    loop.symlink_to(tmp_path / "loop2.npz")
+    (tmp_path / "loop2.npz").symlink_to(loop)
+    cases = {
+        "train": ["train", loop, "--policy", "ff", "--out", tmp_path / "run", "--quiet"],
+        "tune": ["tune", loop, "--policy", "ff", "--out", tmp_path / "tune", "--quiet"],
+        "dataset info": ["dataset", "info", loop],
+        "evaluate --test": ["evaluate", cartpole["run"], "--test", loop, "--offline-only"],
+        "monitor fit": ["monitor", "fit", loop, "--out", tmp_path / "m.json"],
+    }
+    for name, args in cases.items():
+        with fault("symlink-loop", f"the dataset a symbolic-link loop: {name}"):
+            assert_one_line_error(run_cli(*args), loop)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["loop.npz", "loop2.npz"]

@@ -15,7 +15,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import reading
+from kalmanbc._io import reading, resolved
 from kalmanbc.data import load_dataset, split_episodes
 from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
 from kalmanbc.training.offline_rl.config import OfflineRLConfig
@@ -91,7 +91,7 @@ def train_offline(
     kwargs.setdefault("seed", config.seed)
     split_seed = config.seed if split_seed is None else split_seed
     check_run_dir(run_dir, resume)  # before the dataset is even read
-    path = Path(dataset).resolve()
+    path = resolved(dataset, "dataset file")
     ds = load_dataset(path)
     check_training_inputs(ds, path)
     check_rl_inputs(ds, path)
