@@ -112,6 +112,11 @@ class TrainConfig:
         check_nonnegative_int("checkpoint_every", self.checkpoint_every)
         check_choice("unit", self.unit, UNITS)
         check_optional_positive_int("tbptt", self.tbptt)
+        if self.tbptt is not None and self.unit != "episode":
+            raise ValueError(
+                f"tbptt={self.tbptt}: chunks whole episodes, so it needs unit='episode' (--unit "
+                f"episode); with unit={self.unit!r} it would be ignored"
+            )
         if self.ema is not None:
             check_number("ema", self.ema, below=1.0)
 

@@ -99,3 +99,73 @@ def test_a_held_lock_names_its_holder_and_a_dead_holders_lock_is_taken_over(
                 pass
             assert (d / LOCK_NAME).is_file()
         assert not (d / LOCK_NAME).exists()
+
+
+# --------------------------------------------------------------------------- conflicting options
+def test_tbptt_without_whole_episodes_is_refused(cartpole, tmp_path, run_cli, fault) -> None:
+    with fault("input", "train --tbptt 5 without --unit episode"):
+        out = tmp_path / "run"
+        o = run_cli("train", cartpole["train"], "--policy", "ff", "--tbptt", 5, "--out", out,
+                    "--quiet")  # fmt: skip
+        assert_one_line_error(o, "tbptt", "unit")
+        assert not out.exists()
+
+
+# --------------------------------------------------------------------------- the filters' inputs
+def _lgssm(T: int = 5):
+    n = 2
+    return {"F": np.eye(n), "H": np.eye(n), "Q": 0.1 * np.eye(n), "R": np.eye(n),
+            "x0": np.zeros(n), "P0": np.eye(n), "zs": np.ones((T, n))}  # fmt: skip
+
+
+def _both_filters(args: dict, **extra):
+    """(name, call) for the numpy reference and the torch filter on the same arguments."""
+    import torch
+
+    from kalmanbc.filters import reference, torchkf
+
+    def as_torch(v):
+        return torch.as_tensor(v) if isinstance(v, np.ndarray) else v
+
+    order = ("zs", "F", "H", "Q", "R", "x0", "P0")
+    yield "reference", lambda: reference.kalman_filter(*(args[k] for k in order), **extra)
+    yield (
+        "torch",
+        lambda: torchkf.kalman_filter(
+            *(as_torch(args[k]) for k in order), **{k: as_torch(v) for k, v in extra.items()}
+        ),
+    )
+
+
+@pytest.mark.parametrize("value", [1e155, 1e200, 1e300])
+def test_huge_observations_are_refused_by_both_filters(value, fault) -> None:
+    args = _lgssm()
+    args["zs"][3, 1] = value
+    for name, call in _both_filters(args):
+        with (
+            fault("input", f"{name} filter: an observation of {value:g}"),
+            pytest.raises(ValueError, match=r"zs: .*too large"),
+        ):
+            call()
+
+
+def test_a_float_mask_is_refused_by_both_filters(fault) -> None:
+    args = _lgssm()
+    mask = np.array([1.0, 0.5, 1.0, 1.0, 0.0])
+    for name, call in _both_filters(args, mask=mask):
+        with (
+            fault("input", f"{name} filter: a float mask holding 0.5"),
+            pytest.raises(ValueError, match=r"mask: expected bool"),
+        ):
+            call()
+    ok = np.array([True, False, True, True, True])
+    for _, call in _both_filters(args, mask=ok):
+        call()  # a bool mask still works
+
+
+@pytest.mark.parametrize("dt", [float("inf"), float("nan"), -0.02, 0.0])
+def test_a_dkf_with_a_bad_dt_is_refused_at_construction(dt, fault) -> None:
+    from kalmanbc.policies import make_policy
+
+    with fault("input", f"make_policy('dkf', dt={dt})"), pytest.raises(ValueError, match="dt"):
+        make_policy("dkf", 4, 2, dt=dt)
