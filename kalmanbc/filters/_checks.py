@@ -157,13 +157,55 @@ def broadcast_batch(named: dict[str, tuple[int, ...]]) -> tuple[int, ...]:
         raise ValueError(f"batch dimensions do not broadcast: {given}") from None
 
 
+def largest_observation(a: Any) -> float:
+    """The largest ``|z|`` the filters take in ``a``'s precision: ``1e-4·sqrt(max float)``
+    (1.3e150 in float64, 1.8e15 in float32). The squared innovations and their sums over the
+    steps must stay finite; above ``sqrt(max float)`` they overflow, and the log-likelihood
+    becomes -inf and the NIS inf with no error."""
+    dtype = getattr(a, "dtype", None)
+    single = getattr(dtype, "is_floating_point", False) and getattr(dtype, "itemsize", 8) == 4
+    return float(np.sqrt(np.finfo(np.float32 if single else np.float64).max)) * 1e-4
+
+
 def check_finite(name: str, a: Any, allow_nan: bool = False) -> None:
+    """Refuse infinite (and, unless ``allow_nan``, NaN) entries. ``allow_nan`` is for the
+    observations, where NaN marks a missing one: those are also refused above
+    :func:`largest_observation`."""
     v = to_numpy(a)
     bad = np.isinf(v) if allow_nan else ~np.isfinite(v)
     if bad.any():
         idx = tuple(int(i) for i in np.argwhere(bad)[0])
         what = "infinite" if allow_nan else "non-finite"
         raise ValueError(f"{name}: expected finite entries, got a {what} value {v[idx]} at {idx}")
+    if allow_nan:
+        limit = largest_observation(a)
+        with np.errstate(invalid="ignore"):
+            big = np.abs(v) > limit
+        if big.any():
+            idx = tuple(int(i) for i in np.argwhere(big)[0])
+            raise ValueError(
+                f"{name}: observation {v[idx]:.3g} at {idx} is too large for the filter (|z| must "
+                f"be below {limit:.2g} in this precision, or its square overflows); rescale the "
+                "observations"
+            )
+
+
+def check_mask(name: str, a: Any) -> None:
+    """A mask is bool (True where the observation is used); 0/1 integers are accepted too. A
+    float mask is refused: 0.5 would silently count as True."""
+    dtype = getattr(a, "dtype", None)
+    if str(dtype) in ("bool", "torch.bool"):
+        return
+    v = a.detach().cpu().numpy() if hasattr(a, "detach") else np.asarray(a)
+    if v.dtype == bool:
+        return
+    if np.issubdtype(v.dtype, np.integer) and np.isin(v, (0, 1)).all():
+        return
+    odd = v[~np.isin(v, (0, 1))] if v.dtype.kind in "iuf" else v.reshape(-1)
+    example = f", such as {odd.reshape(-1)[0]!r}" if odd.size else ""
+    raise ValueError(
+        f"{name}: expected bool values (True where the observation is used), got {v.dtype}{example}"
+    )
 
 
 def check_covariance(name: str, a: Any, dtype_eps: float) -> None:
@@ -255,6 +297,7 @@ def check_filter_inputs(
         mshape = _shape(mask)
         if len(mshape) < 1 or mshape[-1] != T:
             raise ValueError(f"mask: expected shape (..., T={T}), got {mshape}")
+        check_mask("mask", mask)
         batches["mask"] = mshape[:-1]
     batch = broadcast_batch(batches)
     if values:

@@ -60,6 +60,7 @@ from kalmanbc.filters._checks import (
     check_filter_inputs,
     check_finite,
     check_last2,
+    check_mask,
     check_matrix_shape,
     check_real,
     check_state_shape,
@@ -282,6 +283,8 @@ def update(
     check_finite("z", z, allow_nan=True)
     check_finite("H", H)
     check_covariance("R", R, _EPS64)
+    if mask is not None:
+        check_mask("mask", mask)
     # One step is a sequence of length 1: the same pattern rules as the whole-sequence filter.
     z, observed, seen = _missing_pattern(
         z[..., None, :], None if mask is None else np.asarray(mask, dtype=bool)[..., None]
@@ -337,6 +340,7 @@ def kalman_filter(
     if us is not None:
         us = np.asarray(us, dtype=np.float64)
     if mask is not None:
+        check_mask("mask", mask)
         mask = np.asarray(mask, dtype=bool)
     d = check_filter_inputs(zs, F, H, Q, R, x0, P0, B, us, mask, values=validate)
     zs, observed, seen = _missing_pattern(zs, mask)
