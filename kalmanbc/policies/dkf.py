@@ -39,6 +39,7 @@ this module implements the filter it describes in words.
 from __future__ import annotations
 
 import inspect
+import math
 from collections.abc import Sequence
 from dataclasses import asdict, fields
 from typing import Any, NamedTuple
@@ -165,9 +166,10 @@ class DKFPolicy(Policy):
         seed: int = 0,
         **ode_settings: Any,
     ) -> None:
-        if dt is None or not isinstance(dt, (int, float)) or isinstance(dt, bool) or dt <= 0:
+        finite = isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt)
+        if not finite or dt <= 0:  # inf or NaN would surface later as a bad innovation covariance
             raise ValueError(
-                "dt: expected the environment's time step in seconds (> 0; the "
+                "dt: expected the environment's time step in seconds (finite, > 0; the "
                 f"dataset's metadata['dt'], 0.02 for CartPole), got {dt!r}"
             )
         if isinstance(head_inputs, str):
