@@ -535,9 +535,11 @@ def load_expert(env_id: str, epsilon: float = 0.0, path: str | Path | None = Non
             f"no expert for {env_id!r} at {weights}; train one with "
             f"`kalmanbc expert train --env {expert_env_id(env_id)}`"
         )
-    manifest = (
-        read_json(manifest_path, dict, "expert manifest") if manifest_path.is_file() else None
-    )
+    manifest = None
+    if manifest_path.is_file() or manifest_path.is_symlink():  # a broken link is a fault too
+        manifest = read_json(manifest_path, dict, "expert manifest")
+        if "env_id" not in manifest or "qnet" not in manifest:
+            raise ValueError(f"{manifest_path}: not an expert manifest (no env_id and qnet)")
     return Expert(load_qnetwork(weights), env_id=env_id, epsilon=epsilon, manifest=manifest)
 
 

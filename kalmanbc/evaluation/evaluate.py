@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc._io import check_input_file
 from kalmanbc.core.calibration import CALIBRATOR_FILE, Calibrator, load_calibrator
 from kalmanbc.core.metrics import (
     negative_log_likelihood,
@@ -75,6 +76,8 @@ def resolve_target(target: str | Path) -> Target:
     path = Path(target)
     if path.is_dir():
         policy_path = path / "best.pt"
+        if policy_path.is_symlink():  # a dangling link or a loop: say so, naming it
+            check_input_file(policy_path, "policy")
         if not policy_path.is_file():
             raise FileNotFoundError(
                 f"target {path} is a directory without best.pt: not a kalmanbc training run"
@@ -291,7 +294,7 @@ def evaluate(
         stored = None
         if val_ds is None:
             where = [d / CALIBRATOR_FILE for d in (tgt.run_dir, tgt.policy_path.parent) if d]
-            found = next((p for p in where if p.is_file()), None)
+            found = next((p for p in where if p.is_file() or p.is_symlink()), None)
             if found is None:
                 raise ValueError(
                     f"no validation data for the calibrators: {target} has no reachable run "

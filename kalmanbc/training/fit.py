@@ -393,7 +393,7 @@ def _start_or_resume(
             f"run_dir {run_dir} already holds a run (checkpoint.pt); pass "
             f"resume=True (kalmanbc train --resume) or choose a new directory"
         )
-    if resume and ckpt_path.exists():
+    if resume and (ckpt_path.exists() or ckpt_path.is_symlink()):  # a loop: say so
         stored = read_run_config(run_dir)
         check_same_config(stored, resolved, run_dir)
         state = load_checkpoint(run_dir)

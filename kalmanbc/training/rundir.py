@@ -131,7 +131,7 @@ def save_checkpoint(path: Path, state: dict[str, Any]) -> None:
 def load_checkpoint(run_dir: str | Path, fmt: str = CHECKPOINT_FORMAT) -> dict[str, Any]:
     """The resume state of a run directory, checked to be a checkpoint of format ``fmt``."""
     path = Path(run_dir) / "checkpoint.pt"
-    if not path.is_file():
+    if not path.is_file() and not path.is_symlink():
         raise FileNotFoundError(f"{path} does not exist: no checkpoint to resume from")
     state = load_torch(path, "training checkpoint")
     if state.get("format") != fmt:

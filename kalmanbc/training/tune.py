@@ -261,7 +261,7 @@ def tune(
         "split_seed": train.seed if split_seed is None else split_seed,
     }
     state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}, "failed": {}}
-    if results_path.is_file():
+    if results_path.is_file() or results_path.is_symlink():  # a broken link is a fault too
         previous = read_tune_state(results_path)
         if json.loads(json.dumps(previous.get("search"))) != json.loads(json.dumps(search)):
             raise ValueError(
