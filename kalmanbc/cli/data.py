@@ -292,7 +292,8 @@ def _run_expert_eval(args: argparse.Namespace) -> int:
     else:
         print(
             f"{args.env} (epsilon {args.epsilon}): return {ev['mean_return']:.2f} ± "
-            f"{ev['std_return']:.2f} (min {ev['min_return']:.0f}, max {ev['max_return']:.0f}) "
+            f"{ev['std_return']:.2f} (standard deviation; min {ev['min_return']:.0f}, "
+            f"max {ev['max_return']:.0f}) "
             f"over {args.episodes} episodes in {ev['seconds']:.1f} s"
         )
     return 0

@@ -190,6 +190,11 @@ def _print_fit(result: object, as_json: bool) -> None:
         f"{best['val_accuracy']:.4f}, loss {best['val_loss']:.4f}, ECE {best['val_ece']:.4f}; "
         f"{summary['wall_s']:.1f} s"
     )
+    if summary["best_epoch"] == summary["epochs_run"] - 1 and summary["epochs_run"] > 1:
+        print(
+            "note: the best epoch was the last one: validation was still improving, so more "
+            "--epochs may help (kalmanbc train --resume does not extend a finished run)"
+        )
 
 
 def _print_offline(result: object, as_json: bool) -> None:

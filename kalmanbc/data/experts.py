@@ -495,6 +495,11 @@ def load_qnetwork(path: str | Path) -> QNetwork:
     if not path.is_file():
         raise FileNotFoundError(f"no Q-network file at {path}")
     payload = load_torch(path, "kalmanbc Q-network")
+    if payload.get("format") == "kalmanbc.policy":  # a trained policy (best.pt), not an expert
+        raise ValueError(
+            f"{path} is a kalmanbc policy file, not an expert: --expert takes a Q-network "
+            "(kalmanbc expert train writes them) or MODULE:ATTR"
+        )
     try:
         qnet = QNetwork(**payload["config"])
         qnet.load_state_dict(payload["state_dict"])

@@ -69,12 +69,12 @@ def policy_kwargs(
     return kwargs
 
 
-def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
+def dataset_defaults(policy: str, ds: Any, dt: float | None = None) -> dict[str, Any]:
     """The DKF's hyperparameters derived from a dataset, for environments without a tuned
     configuration (every other policy: ``{}``). The rule, for observations of dimension d, the
     dataset's time step dt and median episode length T̃:
 
-    * ``dt`` = ``metadata["dt"]`` (the ODE's physical time grid);
+    * ``dt`` = ``metadata["dt"]`` (the ODE's physical time grid), unless ``dt`` is given;
     * ``latent_dim`` n = clip(4·d, 8, 32): room for positions, velocities and the features a
       linear model of a non-linear system needs (16 for CartPole, 24 for Acrobot);
     * ``window`` L = clip(T̃ // 4, 2, 16): the 16 steps of the tuned configurations, shorter
@@ -92,14 +92,15 @@ def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
     """
     if policy != "dkf":
         return {}
-    if ds.metadata.get("dt") is None:
+    dt = ds.metadata.get("dt") if dt is None else dt
+    if dt is None:
         raise ValueError(
             "the dataset's metadata has no time step dt, which the DKF needs; "
             "pass it as a policy argument (dt=...)"
         )
     median_length = int(np.median(ds.episode_lengths))
     return {
-        "dt": float(ds.metadata["dt"]),
+        "dt": float(dt),
         "latent_dim": int(np.clip(4 * ds.obs_dim, 8, 32)),
         "window": int(np.clip(median_length // 4, 2, 16)),
         "control": True,
@@ -120,7 +121,8 @@ def build_policy(policy: str, ds: Any, kwargs: dict[str, Any], n_outputs: int | 
             "the dataset's metadata has no time step dt, which the DKF needs; "
             "pass it as a policy argument (dt=...)"
         )
-    rule = dataset_defaults(policy, ds)
+    dt = kwargs.get("dt")
+    rule = dataset_defaults(policy, ds, dt if isinstance(dt, (int, float)) else None)
     if "head_hidden" in kwargs:
         # The user picked the head: the rule's residual flag belongs to its own hidden layer.
         rule.pop("head_residual", None)

@@ -193,3 +193,49 @@ def test_a_divergence_names_the_cause_and_only_an_existing_checkpoint(
         msg = str(info.value)
         assert str(tmp_path / "b" / "checkpoint.pt") in msg
         assert (tmp_path / "b" / "checkpoint.pt").is_file()
+
+
+# --------------------------------------------------------------------------- new users
+def test_dt_as_a_policy_argument_on_a_dataset_without_dt(cartpole, fault) -> None:
+    from kalmanbc.training.run import build_policy
+
+    ds = load_dataset(cartpole["train"])
+    ds.metadata.pop("dt", None)
+    with fault("input", "--policy dkf --policy-arg dt=1.0 on a dataset without dt"):
+        kwargs = {"dt": 1.0}
+        policy = build_policy("dkf", ds, kwargs)
+        assert policy.dt == 1.0 and kwargs["dt"] == 1.0
+        with pytest.raises(ValueError, match="no time step dt"):
+            build_policy("dkf", ds, {})
+
+
+def test_a_policy_file_as_the_expert_says_so(cartpole, tmp_path, run_cli, fault) -> None:
+    with fault("input", "collect --expert RUN/best.pt"):
+        out = tmp_path / "x.npz"
+        o = run_cli("collect", "--env", "CartPole-v1", "--episodes", 1, "--expert",
+                    cartpole["run"] / "best.pt", "--out", out, "--quiet")  # fmt: skip
+        assert_one_line_error(o, "best.pt", "a kalmanbc policy file, not an expert")
+        assert not out.exists()
+
+
+def test_expert_eval_labels_its_spread(run_cli) -> None:
+    o = run_cli("expert", "eval", "--env", "CartPole-v1", "--episodes", 2, "--quiet")
+    assert o.rc == 0 and "(standard deviation;" in o.out, o.out
+
+
+def test_train_says_when_the_best_epoch_was_the_last(capsys) -> None:
+    from kalmanbc.cli.training import _print_fit
+
+    class Result:
+        def __init__(self, best_epoch: int) -> None:
+            self.best_epoch = best_epoch
+
+        def to_dict(self) -> dict:
+            best = {"val_accuracy": 0.9, "val_loss": 0.3, "val_ece": 0.01}
+            return {"run_dir": "r", "best_epoch": self.best_epoch, "epochs_run": 5,
+                    "stopped_early": False, "best": best, "wall_s": 1.0}  # fmt: skip
+
+    _print_fit(Result(4), as_json=False)
+    assert "still improving" in capsys.readouterr().out
+    _print_fit(Result(2), as_json=False)
+    assert "still improving" not in capsys.readouterr().out
