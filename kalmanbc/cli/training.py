@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import inspect
+import shlex
 import sys
 
 from kalmanbc.cli._common import (
@@ -149,6 +150,34 @@ def add_train(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=_run_train)
 
 
+#: the files a run directory holds (kalmanbc.training.fit writes them)
+RUN_FILES = ("config.json", "metrics.jsonl", "checkpoint.pt", "best.pt", "last.pt", "result.json")
+
+
+def _check_not_written(dataset: str, out: str, names: tuple[str, ...], grid: str | None = None):
+    """Before any work: none of the files written into ``out`` is the dataset (or grid) read."""
+    from pathlib import Path
+
+    from kalmanbc._io import check_distinct
+
+    check_distinct(
+        {f"--out's {n}": Path(out) / n for n in names},
+        {"the dataset": dataset, "--grid": grid},
+    )
+
+
+def _resume_hint(out: str) -> object:
+    """What Ctrl-C says: how to resume, once the run has its config.json (before, rerun)."""
+    from pathlib import Path
+
+    def hint() -> str | None:
+        if (Path(out) / "config.json").is_file():
+            return f"resume with: kalmanbc train --resume {shlex.quote(str(out))}"
+        return None
+
+    return hint
+
+
 def _print_fit(result: object, as_json: bool) -> None:
     summary = result.to_dict()
     if as_json:
@@ -161,6 +190,11 @@ def _print_fit(result: object, as_json: bool) -> None:
         f"{best['val_accuracy']:.4f}, loss {best['val_loss']:.4f}, ECE {best['val_ece']:.4f}; "
         f"{summary['wall_s']:.1f} s"
     )
+    if summary["best_epoch"] == summary["epochs_run"] - 1 and summary["epochs_run"] > 1:
+        print(
+            "note: the best epoch was the last one: validation was still improving, so more "
+            "--epochs may help (kalmanbc train --resume does not extend a finished run)"
+        )
 
 
 def _print_offline(result: object, as_json: bool) -> None:
@@ -189,6 +223,7 @@ def _run_train(args: argparse.Namespace) -> int:
         )
         if given:
             raise ValueError(f"--resume takes its settings from RUN/config.json; drop {given}")
+        args.on_interrupt = _resume_hint(args.resume)
         from kalmanbc.training.rundir import read_run_config
 
         if read_run_config(args.resume)["train"].get("algo") in ALGO_NAMES[1:]:
@@ -208,6 +243,8 @@ def _run_train(args: argparse.Namespace) -> int:
 
             cfg = _rl_config(args)
             out = args.out or f"runs/{algo}-{args.policy}-seed{cfg.seed}"
+            _check_not_written(args.dataset, out, RUN_FILES)
+            args.on_interrupt = _resume_hint(out)
             result = train_offline(
                 args.dataset,
                 algo,
@@ -228,6 +265,8 @@ def _run_train(args: argparse.Namespace) -> int:
             raise ValueError(f"{flags}: offline RL options, for --algo cql|iql (not bc)")
         train = _train_config(args, lr=args.lr)
         out = args.out or f"runs/{args.policy}-seed{train.seed}"
+        _check_not_written(args.dataset, out, RUN_FILES)
+        args.on_interrupt = _resume_hint(out)
         result = train_bc(
             args.dataset,
             args.policy,
@@ -306,6 +345,8 @@ def _run_tune(args: argparse.Namespace) -> int:
     from kalmanbc._io import check_writable
 
     out = check_writable(args.out or f"runs/tune-{args.policy}", "--out", directory=True)
+    _check_not_written(args.dataset, out, ("tune.json",), args.grid)
+    args.on_interrupt = "run the same command again: the scored configurations are kept"
     try:
         state = tune(
             args.dataset,

@@ -18,7 +18,6 @@ a function ``f(s (n, d)) -> actions (n,)`` of the true states, or an object with
 from __future__ import annotations
 
 import ast
-import json
 import numbers
 import platform
 import re
@@ -33,7 +32,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from kalmanbc._io import atomic_write_json, load_torch, save_torch
+from kalmanbc._io import atomic_write_json, load_torch, read_json, save_torch
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.data.envs import env_info
 from kalmanbc.data.rollout import evaluate_policy
@@ -496,6 +495,11 @@ def load_qnetwork(path: str | Path) -> QNetwork:
     if not path.is_file():
         raise FileNotFoundError(f"no Q-network file at {path}")
     payload = load_torch(path, "kalmanbc Q-network")
+    if payload.get("format") == "kalmanbc.policy":  # a trained policy (best.pt), not an expert
+        raise ValueError(
+            f"{path} is a kalmanbc policy file, not an expert: --expert takes a Q-network "
+            "(kalmanbc expert train writes them) or MODULE:ATTR"
+        )
     try:
         qnet = QNetwork(**payload["config"])
         qnet.load_state_dict(payload["state_dict"])
@@ -536,7 +540,11 @@ def load_expert(env_id: str, epsilon: float = 0.0, path: str | Path | None = Non
             f"no expert for {env_id!r} at {weights}; train one with "
             f"`kalmanbc expert train --env {expert_env_id(env_id)}`"
         )
-    manifest = json.loads(manifest_path.read_text()) if manifest_path.is_file() else None
+    manifest = None
+    if manifest_path.is_file() or manifest_path.is_symlink():  # a broken link is a fault too
+        manifest = read_json(manifest_path, dict, "expert manifest")
+        if "env_id" not in manifest or "qnet" not in manifest:
+            raise ValueError(f"{manifest_path}: not an expert manifest (no env_id and qnet)")
     return Expert(load_qnetwork(weights), env_id=env_id, epsilon=epsilon, manifest=manifest)
 
 
@@ -749,7 +757,7 @@ def train_until_solved(
             atomic_write_json(manifest_path, manifest)
         else:
             # Keep the attempt log complete even when this seed was not the best.
-            manifest = json.loads(manifest_path.read_text())
+            manifest = read_json(manifest_path, dict, "expert manifest")
             manifest["attempts"] = attempts
             atomic_write_json(manifest_path, manifest)
         if ok:

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import file_sha256
-from kalmanbc.core.checks import check_choice
+from kalmanbc._io import file_sha256, reading, resolved
+from kalmanbc.core.checks import check_choice, check_nonnegative_int, check_number
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
 # "seq_len" (the window length L, the policy's context_length) for each policy.
@@ -69,12 +69,12 @@ def policy_kwargs(
     return kwargs
 
 
-def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
+def dataset_defaults(policy: str, ds: Any, dt: float | None = None) -> dict[str, Any]:
     """The DKF's hyperparameters derived from a dataset, for environments without a tuned
     configuration (every other policy: ``{}``). The rule, for observations of dimension d, the
     dataset's time step dt and median episode length T̃:
 
-    * ``dt`` = ``metadata["dt"]`` (the ODE's physical time grid);
+    * ``dt`` = ``metadata["dt"]`` (the ODE's physical time grid), unless ``dt`` is given;
     * ``latent_dim`` n = clip(4·d, 8, 32): room for positions, velocities and the features a
       linear model of a non-linear system needs (16 for CartPole, 24 for Acrobot);
     * ``window`` L = clip(T̃ // 4, 2, 16): the 16 steps of the tuned configurations, shorter
@@ -92,14 +92,15 @@ def dataset_defaults(policy: str, ds: Any) -> dict[str, Any]:
     """
     if policy != "dkf":
         return {}
-    if ds.metadata.get("dt") is None:
+    dt = ds.metadata.get("dt") if dt is None else dt
+    if dt is None:
         raise ValueError(
             "the dataset's metadata has no time step dt, which the DKF needs; "
             "pass it as a policy argument (dt=...)"
         )
     median_length = int(np.median(ds.episode_lengths))
     return {
-        "dt": float(ds.metadata["dt"]),
+        "dt": float(dt),
         "latent_dim": int(np.clip(4 * ds.obs_dim, 8, 32)),
         "window": int(np.clip(median_length // 4, 2, 16)),
         "control": True,
@@ -120,7 +121,8 @@ def build_policy(policy: str, ds: Any, kwargs: dict[str, Any], n_outputs: int | 
             "the dataset's metadata has no time step dt, which the DKF needs; "
             "pass it as a policy argument (dt=...)"
         )
-    rule = dataset_defaults(policy, ds)
+    dt = kwargs.get("dt")
+    rule = dataset_defaults(policy, ds, dt if isinstance(dt, (int, float)) else None)
     if "head_hidden" in kwargs:
         # The user picked the head: the rule's residual flag belongs to its own hidden layer.
         rule.pop("head_residual", None)
@@ -157,7 +159,7 @@ def train_bc(
     kwargs.setdefault("seed", train.seed)
     split_seed = train.seed if split_seed is None else split_seed
     check_run_dir(run_dir, resume)  # before the dataset is even read
-    path = Path(dataset).resolve()
+    path = resolved(dataset, "dataset file")
     ds = load_dataset(path)
     check_training_inputs(ds, path)
     model = build_policy(policy, ds, kwargs)
@@ -243,6 +245,14 @@ def stored_run(run_dir: str | Path) -> tuple[dict[str, Any], Path]:
         raise ValueError(
             f"{config_path} was not written by kalmanbc train (data lacks {', '.join(missing)})"
         )
+    with reading(config_path, "run configuration"):  # its values, before any work
+        for key, kind in (("policy_args", dict), ("dataset", str), ("dataset_sha256", str)):
+            if not isinstance(data[key], kind):
+                raise ValueError(f"data.{key}: expected a {kind.__name__}, got {data[key]!r}")
+        policy_kwargs(data["policy"], policy_args=data["policy_args"])
+        check_number("data.val_fraction", data["val_fraction"], below=1.0)
+        if data["split_seed"] is not None:
+            check_nonnegative_int("data.split_seed", data["split_seed"])
     dataset = run_dir / data["dataset"]  # relative to the run directory (absolute in old runs)
     if dataset.is_file() and file_sha256(dataset) != data["dataset_sha256"]:
         raise ValueError(
@@ -275,11 +285,13 @@ def resume_bc(run_dir: str | Path, progress: bool = True) -> FitResult:
     """Continue (or, if it finished, just reload) the run in ``run_dir``."""
     config, dataset = stored_run(run_dir)
     data = config["data"]
+    with reading(Path(run_dir) / "config.json", "run configuration"):
+        train = TrainConfig.from_dict(config["train"])
     return train_bc(
         dataset,
         data["policy"],
         run_dir,
-        TrainConfig.from_dict(config["train"]),
+        train,
         policy_args=data["policy_args"],
         val_fraction=data["val_fraction"],
         split_seed=data["split_seed"],

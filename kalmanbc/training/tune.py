@@ -18,14 +18,23 @@ extended between runs.
 
 from __future__ import annotations
 
+import functools
+import inspect
 import json
 import os
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
 
-from kalmanbc._io import atomic_write_json
+from kalmanbc._io import (
+    atomic_write_json,
+    check_input_file,
+    directory_lock,
+    read_json,
+    reading,
+    resolved,
+)
 from kalmanbc.core.checks import check_choice
 from kalmanbc.core.parallel import MissingExtraError, check_backend, run_tasks
 from kalmanbc.core.progress import progress_bar
@@ -116,13 +125,25 @@ def check_grid(grid: Mapping[str, Any]) -> dict[str, list[Any]]:
 def load_grid(path: str | Path) -> dict[str, list[Any]]:
     """Read a grid from a JSON file ``{"lr": [...], "hidden": [...], "seq_len": [...]}``."""
     path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"no grid file at {path}")
-    try:
-        grid = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"{path} is not valid JSON: {exc}") from None
-    return check_grid(grid)
+    grid = read_json(path, dict, "tune grid")
+    with reading(path, "tune grid"):
+        return check_grid(grid)
+
+
+def read_tune_state(path: Path) -> dict[str, Any]:
+    """An earlier run's ``tune.json``, checked: a JSON object whose ``trials`` map keys to scores
+    (objects with :data:`RESULT_KEYS`) and whose ``failed`` map keys to errors. A damaged file is
+    a ``ValueError`` naming it (remove it to start the search again)."""
+    state = read_json(path, dict, "tune results file")
+    what = "tune results file (remove it to start the search again)"
+    with reading(path, what):
+        trials, failed = state.get("trials") or {}, state.get("failed") or {}
+        if not isinstance(trials, dict) or not isinstance(failed, dict):
+            raise ValueError("trials and failed must be JSON objects")
+        for key, t in trials.items():
+            if not isinstance(t, dict) or any(k not in t for k in RESULT_KEYS):
+                raise ValueError(f"trial {key!r} lacks its score ({', '.join(RESULT_KEYS)})")
+    return state
 
 
 def trial_key(lr: float, hidden: int, seq_len: int) -> str:
@@ -184,6 +205,23 @@ def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]])
 
 
 # --------------------------------------------------------------------------- the search
+def _locks_out_dir(fn: Callable[..., dict[str, Any]]) -> Callable[..., dict[str, Any]]:
+    """Run ``fn`` holding the lock of its ``out_dir`` (:func:`kalmanbc._io.directory_lock`): two
+    searches into one directory would each rewrite ``tune.json`` from what they alone know (the
+    last writer wins, and a configuration the other finished is lost), so the second is
+    refused, naming the first."""
+    signature = inspect.signature(fn)
+
+    @functools.wraps(fn)
+    def locked(*args: Any, **kwargs: Any) -> dict[str, Any]:
+        out_dir = signature.bind(*args, **kwargs).arguments["out_dir"]
+        with directory_lock(resolved(out_dir, "tune directory"), "kalmanbc tune"):
+            return fn(*args, **kwargs)
+
+    return locked
+
+
+@_locks_out_dir
 def tune(
     dataset: str | Path,
     policy: str,
@@ -210,10 +248,8 @@ def tune(
     check_backend(backend, workers, address)  # a missing Ray fails here, before any work
     grid = check_grid(DEFAULT_GRID if grid is None else grid)
     train = TrainConfig(**TUNE_TRAIN_DEFAULTS) if train is None else train
-    dataset = Path(dataset).resolve()
-    if not dataset.is_file():
-        raise FileNotFoundError(f"no dataset file at {dataset}")
-    out_dir = Path(out_dir).resolve()
+    dataset = check_input_file(resolved(dataset, "dataset file"), "dataset")
+    out_dir = resolved(out_dir, "tune directory")
     results_path = out_dir / "tune.json"
     search = {
         "dataset": os.path.relpath(dataset, out_dir),  # relative to the search directory
@@ -225,8 +261,8 @@ def tune(
         "split_seed": train.seed if split_seed is None else split_seed,
     }
     state: dict[str, Any] = {"search": search, "grid": grid, "trials": {}, "failed": {}}
-    if results_path.is_file():
-        previous = json.loads(results_path.read_text())
+    if results_path.is_file() or results_path.is_symlink():  # a broken link is a fault too
+        previous = read_tune_state(results_path)
         if json.loads(json.dumps(previous.get("search"))) != json.loads(json.dumps(search)):
             raise ValueError(
                 f"{results_path} holds a different search (dataset, policy or "
