@@ -141,11 +141,13 @@ def _ours(
             mats = (t["P0"], t["F"], t["H"], t["Q"], t["R"])
 
             def loop(mats=mats, eye=eye):
-                return torchkf._covariance_steps(*mats, None, None, eye, 0, T, reuse=True)
+                return torchkf.sequential._covariance_steps(
+                    *mats, None, None, eye, 0, T, reuse=True
+                )
 
             def scanned(mats=mats, eye=eye):
-                if torchkf._steady_scan_applies(mats[0], N, T, *mats[1:], None, None):
-                    return torchkf._steady_scan(*mats, eye, T)
+                if torchkf._dispatch._steady_scan_applies(mats[0], N, T, *mats[1:], None, None):
+                    return torchkf.parallel._steady_scan(*mats, eye, T)
                 return loop()
 
             P = loop()[1]

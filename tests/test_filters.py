@@ -171,7 +171,7 @@ def test_gradcheck_every_input_including_control_and_observations():
     assert inputs[-1].shape == (T, k)
 
     def f(zs, F, H, Q, R, x0, P0, B, us):
-        sym = torchkf._sym
+        sym = torchkf._linalg._sym
         r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), B, us, validate=False)
         sm = torchkf.rts_smoother(r, F)
         return r.log_likelihood, sm.x, sm.P
@@ -246,7 +246,7 @@ def test_steady_state_reuse_gives_identical_results(monkeypatch):
         args = _t(zs, F, H, Q, R, np.zeros(4), np.eye(4), dtype=dtype)
         scanned = torchkf.kalman_filter(*args)
         with monkeypatch.context() as mp:
-            mp.setattr(torchkf, "STEADY_SCAN_MIN_LENGTH", 10**9)  # the loop
+            mp.setattr(torchkf._dispatch, "STEADY_SCAN_MIN_LENGTH", 10**9)  # the loop
             fast = torchkf.kalman_filter(*args)
         args[1].requires_grad_(True)  # F under autograd: no reuse
         full = torchkf.kalman_filter(*args)
@@ -378,7 +378,7 @@ def test_periodic_missing_steps_reuse_the_covariance_orbit(monkeypatch):
             made.append(self)
 
     monkeypatch.setattr(reference, "StepReuse", Spy)
-    monkeypatch.setattr(torchkf, "StepReuse", Spy)
+    monkeypatch.setattr(torchkf.sequential, "StepReuse", Spy)
     F, H, Q, R, x0, P0, _ = _system(T=600)
     zs = np.random.default_rng(1).standard_normal((2, 600, 2))
     zs[:, 1::3, 1] = np.nan  # entry 1 every third step only
@@ -417,9 +417,11 @@ def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_va
     zs[..., rng.random(T) < 0.2, :] = np.nan  # whole steps missing at random
     zs[..., rng.random(T) < 0.1, 0] = np.nan  # and single entries
     args = _t(zs, F, H, Q, R, x0, P0)
-    assert torchkf._parallel_applies(T, n, *args[1:5], *torchkf._missing_pattern(args[0], None)[1:])
+    assert torchkf._dispatch._parallel_applies(
+        T, n, *args[1:5], *torchkf._step._missing_pattern(args[0], None)[1:]
+    )
     scan = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
+    monkeypatch.setattr(torchkf._dispatch, "PARALLEL_MIN_LENGTH", 10**9)
     loop = torchkf.kalman_filter(*args)
     for a, b in zip(scan, loop, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
@@ -439,7 +441,7 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop(monkeypatch):
     ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
     args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
     scan = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
+    monkeypatch.setattr(torchkf._dispatch, "PARALLEL_MIN_LENGTH", 10**9)
     loop = torchkf.kalman_filter(*args)
     for name in ("P", "x", "log_likelihoods"):
         err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
@@ -452,7 +454,7 @@ def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
     T = 1000
     random = torch.as_tensor(np.random.default_rng(0).random(T) > 0.2)
     periodic = torch.arange(T) % 5 != 4
-    applies = torchkf._parallel_applies
+    applies = torchkf._dispatch._parallel_applies
     assert applies(T, 4, F, H, Q, R, random, None)
     assert not applies(T, 4, F, H, Q, R, periodic, None)  # an orbit the loop reuses
     assert not applies(T, 4, F, H, Q, R, None, None)  # the steady state
@@ -473,7 +475,7 @@ def test_small_inverses_by_cofactors_equal_lapacks():
             50, n, n, generator=g, dtype=torch.float64
         )
         torch.testing.assert_close(
-            torchkf._small_inverse(X), torch.linalg.inv(X), rtol=1e-10, atol=1e-10
+            torchkf._linalg._small_inverse(X), torch.linalg.inv(X), rtol=1e-10, atol=1e-10
         )
 
 
@@ -484,7 +486,9 @@ def test_gradcheck_through_a_partial_update():
     z = _t(zs)[0]
 
     def f(F, H, Q, R):
-        r = torchkf.kalman_filter(z, F, H, torchkf._sym(Q), torchkf._sym(R), *_t(x0, P0))
+        r = torchkf.kalman_filter(
+            z, F, H, torchkf._linalg._sym(Q), torchkf._linalg._sym(R), *_t(x0, P0)
+        )
         return r.log_likelihood, r.x[-1], r.P[-1]
 
     assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -533,7 +537,7 @@ def test_checkpointed_recursions_equal_the_plain_graph():
 
     def f(F, Q):
         r = torchkf.kalman_filter(
-            z, F, _t(H)[0], torchkf._sym(Q), *_t(R, x0, P0), validate=False, checkpoint=3
+            z, F, _t(H)[0], torchkf._linalg._sym(Q), *_t(R, x0, P0), validate=False, checkpoint=3
         )
         return r.log_likelihood, r.x[-1]
 
@@ -556,7 +560,7 @@ def test_the_mean_scan_equals_the_step_loop(T, per_sequence):
         loop.append(x)
     want = torch.stack(loop, -2)
     for block in (1, 4, 32):
-        got = torchkf._affine_scan(x0, A, c, block)
+        got = torchkf.parallel._affine_scan(x0, A, c, block)
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
         w = torch.randn(want.shape, generator=g, dtype=torch.float64)
         ga = torch.autograd.grad((got * w).sum(), (A, c, x0))
@@ -575,7 +579,7 @@ def test_the_filter_is_the_same_with_the_scan_or_the_step_loop(monkeypatch, gene
     P0 = np.broadcast_to(P0, (2, 4, 4)) if general else P0
 
     def run(max_work):
-        monkeypatch.setattr(torchkf, "SCAN_MAX_WORK", max_work)
+        monkeypatch.setattr(torchkf._dispatch, "SCAN_MAX_WORK", max_work)
         args = [a.requires_grad_(True) for a in _t(zs, F, H, Q, R, x0, P0, B, us)]
         args[0] = args[0].detach()
         r = torchkf.kalman_filter(*args, validate=False)
@@ -597,10 +601,10 @@ def test_small_batched_triangular_solves_equal_lapack(m):
     G = torch.randn(300, m, m, generator=g, dtype=torch.float64)
     L0 = torch.linalg.cholesky(G @ G.mT + 0.1 * torch.eye(m, dtype=torch.float64))
     b0 = torch.randn(300, m, 5, generator=g, dtype=torch.float64)
-    assert torchkf._small(L0)
+    assert torchkf._dispatch._small(L0)
     outs = []
     for solve in (
-        torchkf._solve_triangular,
+        torchkf._linalg._solve_triangular,
         lambda L, b, upper: torch.linalg.solve_triangular(L, b, upper=upper),
     ):
         L, b = L0.clone().requires_grad_(), b0.clone().requires_grad_()
@@ -620,7 +624,7 @@ def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch
     P0b = np.stack([P0 * (1 + 0.01 * i) for i in range(300)])
     args = _t(zs, F, H, Q, R, x0, P0b)
     fast = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf, "SMALL_BATCH", 10**9)
+    monkeypatch.setattr(torchkf._dispatch, "SMALL_BATCH", 10**9)
     slow = torchkf.kalman_filter(*args)
     for a, b in zip(fast, slow, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
@@ -668,7 +672,7 @@ def test_gradcheck_through_the_steady_state_tail():
     R, x0, P0 = _t(0.3 * np.eye(1), np.zeros(2), np.eye(2))
 
     def f(F, H, Q):
-        r = torchkf.kalman_filter(z, F, H, torchkf._sym(Q), R, x0, P0, validate=False)
+        r = torchkf.kalman_filter(z, F, H, torchkf._linalg._sym(Q), R, x0, P0, validate=False)
         return r.log_likelihood, r.P[-1], r.x[-1]
 
     r = torchkf.kalman_filter(z, *args[:2], args[2], R, x0, P0, validate=False)
@@ -765,7 +769,7 @@ def test_gradcheck_through_the_adjoint_covariance_pass():
     """Finite differences agree with the adjoint recursion's gradients (n=3, m=2, T=6)."""
     zs, F, H, Q, R, x0, P0 = _time_varying_system(6, n=3, m=2, seed=1)
     args = [a.requires_grad_(True) for a in (F, H, Q, R, P0)]
-    sym = torchkf._sym
+    sym = torchkf._linalg._sym
 
     def f(F, H, Q, R, P0):
         r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
@@ -811,29 +815,35 @@ def test_steady_scan_equals_the_loop_and_doubles_its_head_until_settled(T, monke
     H_slow = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
     H_fast = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
     calls = []
-    real = torchkf._covariance_scan
-    monkeypatch.setattr(torchkf, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a))
+    real = torchkf.parallel._covariance_scan
+    monkeypatch.setattr(
+        torchkf.parallel, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a)
+    )
     for F, H in ((fast_F, H_fast), (slow_F, H_slow)):
         zs = rng.standard_normal((2, T, m))
         args = _t(zs, F, H, 0.01 * np.eye(n), 0.5 * np.eye(m), np.zeros(n), np.eye(n))
         calls.clear()
         scanned = torchkf.kalman_filter(*args)
-        assert calls and calls[0] == min(T, torchkf.STEADY_SCAN_HEAD)
+        assert calls and calls[0] == min(T, torchkf._dispatch.STEADY_SCAN_HEAD)
         with monkeypatch.context() as mp:
-            mp.setattr(torchkf, "STEADY_SCAN_MIN_LENGTH", 10**9)
+            mp.setattr(torchkf._dispatch, "STEADY_SCAN_MIN_LENGTH", 10**9)
             loop = torchkf.kalman_filter(*args)
         for a, b in zip(scanned, loop, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
         if F is slow_F and T == 1000:
-            assert len(calls) > 1 and calls[-1] > torchkf.STEADY_SCAN_HEAD  # it doubled
+            assert len(calls) > 1 and calls[-1] > torchkf._dispatch.STEADY_SCAN_HEAD  # it doubled
     with torch.no_grad():
         P0 = torch.eye(n, dtype=torch.float64)
-        assert torchkf._steady_scan_applies(P0, n, 64, P0, P0[:2], P0, P0[:2, :2], None, None)
-        assert not torchkf._steady_scan_applies(P0, n, 63, P0, P0[:2], P0, P0[:2, :2], None, None)
-        assert not torchkf._steady_scan_applies(
+        assert torchkf._dispatch._steady_scan_applies(
+            P0, n, 64, P0, P0[:2], P0, P0[:2, :2], None, None
+        )
+        assert not torchkf._dispatch._steady_scan_applies(
+            P0, n, 63, P0, P0[:2], P0, P0[:2, :2], None, None
+        )
+        assert not torchkf._dispatch._steady_scan_applies(
             P0.expand(3, n, n), n, 64, P0, P0[:2], P0, P0[:2, :2], None, None
         )
         observed = torch.ones(64, dtype=torch.bool)
-        assert not torchkf._steady_scan_applies(
+        assert not torchkf._dispatch._steady_scan_applies(
             P0, n, 64, P0, P0[:2], P0, P0[:2, :2], observed, None
         )

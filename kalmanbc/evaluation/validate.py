@@ -438,7 +438,7 @@ def gradcheck_filter(n_cases: int = 3, seed: int = 0) -> dict[str, Any]:
         ]
 
         def f(F, H, Q, R, x0, P0, zs=zs):
-            sym = torchkf._sym
+            sym = torchkf._linalg._sym
             r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
             return r.log_likelihood, r.x[..., -1, :], r.P[..., -1, :, :]
 

@@ -332,7 +332,7 @@ class DKFPolicy(Policy):
             Qg, Rg = self._covariance_grid(stop)
             P = self.P0() if start == 0 else cache["P"][-1]
             eye = torch.eye(self.n, dtype=P.dtype, device=P.device)
-            _, Ps, _, Ks, _ = torchkf._covariance_steps(
+            _, Ps, _, Ks, _ = torchkf.sequential._covariance_steps(
                 P, self.F, self.H, Qg, Rg, None, None, eye, start, stop
             )
             if start:
