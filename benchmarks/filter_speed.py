@@ -146,7 +146,7 @@ def _ours(
                 )
 
             def scanned(mats=mats, eye=eye):
-                if torchkf._dispatch._steady_scan_applies(mats[0], N, T, *mats[1:], None, None):
+                if torchkf._dispatch.steady_scan_pays(mats[0], N, T, *mats[1:], None, None):
                     return torchkf.parallel._steady_scan(*mats, eye, T)
                 return loop()
 

@@ -11,6 +11,7 @@ from filterpy.kalman import KalmanFilter as FilterpyKF
 
 from kalmanbc.evaluation.validate import random_system, run_validation
 from kalmanbc.filters import KalmanFilter, reference, torchkf
+from kalmanbc.filters.torchkf import _dispatch, _linalg, parallel
 
 
 def _system(seed: int = 0, n: int = 4, m: int = 2, T: int = 30):
@@ -23,6 +24,11 @@ def _system(seed: int = 0, n: int = 4, m: int = 2, T: int = 30):
     x0, P0 = rng.standard_normal(n), np.eye(n)
     zs = rng.standard_normal((T, m))
     return F, H, Q, R, x0, P0, zs
+
+
+def _sym(a):
+    """The symmetric part: gradcheck's perturbations of a covariance stay symmetric."""
+    return 0.5 * (a + a.mT)
 
 
 def _t(*arrays, dtype=torch.float64):
@@ -171,7 +177,7 @@ def test_gradcheck_every_input_including_control_and_observations():
     assert inputs[-1].shape == (T, k)
 
     def f(zs, F, H, Q, R, x0, P0, B, us):
-        sym = torchkf._linalg._sym
+        sym = _sym
         r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), B, us, validate=False)
         sm = torchkf.rts_smoother(r, F)
         return r.log_likelihood, sm.x, sm.P
@@ -232,7 +238,7 @@ def test_smoother_with_singular_prior_covariance(module):
     np.testing.assert_allclose(x[-1], np.asarray(r.x)[-1])
 
 
-def test_steady_state_reuse_gives_identical_results(monkeypatch):
+def test_steady_state_reuse_gives_identical_results():
     """Past the bitwise steady state the covariance pass reuses P, S, K; under autograd it runs
     every step. Both must give the same numbers, bit for bit, and the reference must agree.
     Without autograd the head before the steady state is a prefix scan (_steady_scan): equal
@@ -244,12 +250,13 @@ def test_steady_state_reuse_gives_identical_results(monkeypatch):
     zs = np.random.default_rng(0).standard_normal((3, 600, 2))
     for dtype in (torch.float32, torch.float64):
         args = _t(zs, F, H, Q, R, np.zeros(4), np.eye(4), dtype=dtype)
+        assert torchkf.strategy(*args).covariance == "steady_scan"
         scanned = torchkf.kalman_filter(*args)
-        with monkeypatch.context() as mp:
-            mp.setattr(torchkf._dispatch, "STEADY_SCAN_MIN_LENGTH", 10**9)  # the loop
+        with torchkf.forced(covariance="loop"):
             fast = torchkf.kalman_filter(*args)
         args[1].requires_grad_(True)  # F under autograd: no reuse
-        full = torchkf.kalman_filter(*args)
+        with torchkf.forced(covariance="loop"):
+            full = torchkf.kalman_filter(*args)
         for a, b in zip(fast, full, strict=True):
             assert torch.equal(a, b.detach())
         assert torch.equal(fast.P[0, -1], fast.P[0, -2])  # the steady state was reached
@@ -403,7 +410,7 @@ def test_periodic_missing_steps_reuse_the_covariance_orbit(monkeypatch):
     [(2, 1, False, ()), (3, 2, True, (3,)), (5, 3, False, (2,))],
     ids=["n=2 shared pattern", "n=3 time-varying, per-sequence", "n=5 (LU), per-sequence"],
 )
-def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_varying, batch):
+def test_the_parallel_covariance_pass_equals_the_loop(n, m, time_varying, batch):
     """Randomly missing steps and entries (no repeating pattern) or time-varying matrices over a
     long sequence: the covariance pass runs as a prefix scan; every output equals the step
     loop's and the numpy reference's to rounding."""
@@ -417,12 +424,10 @@ def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_va
     zs[..., rng.random(T) < 0.2, :] = np.nan  # whole steps missing at random
     zs[..., rng.random(T) < 0.1, 0] = np.nan  # and single entries
     args = _t(zs, F, H, Q, R, x0, P0)
-    assert torchkf._dispatch._parallel_applies(
-        T, n, *args[1:5], *torchkf._step._missing_pattern(args[0], None)[1:]
-    )
+    assert torchkf.strategy(*args).covariance == "parallel"
     scan = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf._dispatch, "PARALLEL_MIN_LENGTH", 10**9)
-    loop = torchkf.kalman_filter(*args)
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
     for a, b in zip(scan, loop, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
     ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
@@ -431,7 +436,7 @@ def test_the_parallel_covariance_pass_equals_the_loop(monkeypatch, n, m, time_va
     np.testing.assert_allclose(scan.log_likelihood.numpy(), ref.log_likelihood, rtol=1e-10)
 
 
-def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop(monkeypatch):
+def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
     """In float32 the scan runs in float64 on the CPU: its error against the float64 reference
     is the loop's, not the one of float32 round-off composed over log2(T) levels."""
     F, H, Q, R, x0, P0, _ = _system(seed=3, n=2, m=1, T=2)
@@ -440,9 +445,10 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop(monkeypatch):
     zs[rng.random(1000) < 0.2] = np.nan
     ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
     args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
+    assert torchkf.strategy(*args).covariance == "parallel"
     scan = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf._dispatch, "PARALLEL_MIN_LENGTH", 10**9)
-    loop = torchkf.kalman_filter(*args)
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
     for name in ("P", "x", "log_likelihoods"):
         err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
         err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
@@ -450,22 +456,50 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop(monkeypatch):
 
 
 def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
-    F, H, Q, R = _t(*_system(T=2)[:4])
     T = 1000
+    F, H, Q, R, x0, P0, zs = _t(*_system(T=T))
     random = torch.as_tensor(np.random.default_rng(0).random(T) > 0.2)
     periodic = torch.arange(T) % 5 != 4
-    applies = torchkf._dispatch._parallel_applies
-    assert applies(T, 4, F, H, Q, R, random, None)
-    assert not applies(T, 4, F, H, Q, R, periodic, None)  # an orbit the loop reuses
-    assert not applies(T, 4, F, H, Q, R, None, None)  # the steady state
-    assert not applies(100, 4, F, H, Q, R, random, None)  # too short to pay off
-    assert not applies(T, 16, F, H, Q, R, random, None)  # batched products too large
-    assert applies(T, 4, F, H, Q.expand(T, 4, 4), R, None, None)  # time-varying: no reuse
+
+    def chosen(zs=zs, F=F, H=H, Q=Q, R=R, x0=x0, P0=P0, mask=None):
+        return torchkf.strategy(zs, F, H, Q, R, x0, P0, mask=mask).covariance
+
+    assert chosen(mask=random) == "parallel"
+    assert chosen(mask=periodic) == "loop"  # an orbit the loop reuses
+    assert chosen() == "steady_scan"  # the steady state
+    assert chosen(zs[:100], mask=random[:100]) == "loop"  # too short to pay off
+    big = _t(*_system(n=16, T=T))  # batched products too large
+    assert chosen(*big[6:], *big[:4], big[4], big[5], mask=random) == "loop"
+    assert chosen(Q=Q.expand(T, 4, 4)) == "parallel"  # time-varying: no reuse
     # entries missing periodically (one every 3 steps) on top of random whole-step gaps
-    seen = torch.ones(T, 2, dtype=torch.bool)
-    seen[1::3, 1] = False
-    assert not applies(T, 4, F, H, Q, R, None, seen)
-    assert applies(T, 4, F, H, Q, R, random, seen)
+    gaps = zs.clone()
+    gaps[1::3, 1] = float("nan")
+    assert chosen(gaps) == "loop"
+    assert chosen(gaps, mask=random) == "parallel"
+    # Under autograd the closed-form passes are taken, or the plain graph when asked for.
+    Fg = F.clone().requires_grad_(True)
+    assert chosen(F=Fg) == "steady_adjoint"
+    assert chosen(F=Fg, Q=Q.expand(T, 4, 4)) == "adjoint"
+    assert chosen(F=Fg, mask=random) == "loop"
+    assert torchkf.strategy(zs, Fg, H, Q, R, x0, P0, backward="graph").covariance == "loop"
+    assert torchkf.strategy(zs, Fg, H, Q, R, x0, P0, checkpoint=100, mask=random) == (
+        "chunked",
+        "chunked",
+        100,
+        100,
+    )
+    long = torch.zeros(5000, 2, dtype=torch.float64)
+    assert torchkf.strategy(long, Fg, H, Q, R, x0, P0, mask=long[:, 0] == 0).covariance == (
+        "chunked"
+    )
+    # The means: shared covariances as columns, per-sequence ones at the batch shape.
+    assert torchkf.strategy(zs, F, H, Q, R, x0, P0).means == "shared"
+    assert torchkf.strategy(zs, F, H, Q, R, x0, P0.expand(3, 4, 4)).means == "steps"
+    bad = pytest.raises(ValueError, match="covariance: the strategy 'steady_scan'")
+    with bad, torchkf.forced(covariance="steady_scan"):
+        torchkf.kalman_filter(zs, F, H, Q, R, x0, P0, mask=random)
+    with pytest.raises(ValueError, match="covariance: expected one of"):
+        torchkf.forced(covariance="fast").__enter__()
 
 
 def test_small_inverses_by_cofactors_equal_lapacks():
@@ -475,7 +509,7 @@ def test_small_inverses_by_cofactors_equal_lapacks():
             50, n, n, generator=g, dtype=torch.float64
         )
         torch.testing.assert_close(
-            torchkf._linalg._small_inverse(X), torch.linalg.inv(X), rtol=1e-10, atol=1e-10
+            _linalg._small_inverse(X), torch.linalg.inv(X), rtol=1e-10, atol=1e-10
         )
 
 
@@ -486,9 +520,7 @@ def test_gradcheck_through_a_partial_update():
     z = _t(zs)[0]
 
     def f(F, H, Q, R):
-        r = torchkf.kalman_filter(
-            z, F, H, torchkf._linalg._sym(Q), torchkf._linalg._sym(R), *_t(x0, P0)
-        )
+        r = torchkf.kalman_filter(z, F, H, _sym(Q), _sym(R), *_t(x0, P0))
         return r.log_likelihood, r.x[-1], r.P[-1]
 
     assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-5, rtol=1e-4)
@@ -505,12 +537,13 @@ def test_checkpointed_recursions_equal_the_plain_graph():
     def run(checkpoint):
         args = [a.requires_grad_(True) for a in _t(zs, F, H, Q, R, x0, P0, B, us)]
         args[0] = args[0].detach()  # NaN observations: no gradient to ask for
-        r = torchkf.kalman_filter(*args, validate=False, checkpoint=checkpoint)
+        backward = "graph" if checkpoint is None else "auto"
+        r = torchkf.kalman_filter(*args, validate=False, checkpoint=checkpoint, backward=backward)
         loss = r.log_likelihood + r.x.square().sum() + r.P.sum()
         grads = torch.autograd.grad(loss, args[1:])
         return r, grads
 
-    plain, g0 = run(0)
+    plain, g0 = run(None)
     chunked, g1 = run(7)
     for a, b in zip((plain.P_prior, plain.P), (chunked.P_prior, chunked.P), strict=True):
         torch.testing.assert_close(a, b, rtol=0, atol=0)
@@ -525,7 +558,7 @@ def test_checkpointed_recursions_equal_the_plain_graph():
     args = _t(zs, F, H, 0.01 * np.eye(4), 0.5 * np.eye(2), np.zeros(4), np.eye(4))
     Fg = args[1].clone().requires_grad_(True)
     fast = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=128)
-    full = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, checkpoint=0)
+    full = torchkf.kalman_filter(args[0], Fg, *args[2:], validate=False, backward="graph")
     assert torch.equal(fast.P[-1], fast.P[-2])  # the steady state was reached
     assert torch.equal(fast.P, full.P) and torch.equal(fast.P_prior, full.P_prior)
     for a, b in zip(fast, full, strict=True):
@@ -537,7 +570,7 @@ def test_checkpointed_recursions_equal_the_plain_graph():
 
     def f(F, Q):
         r = torchkf.kalman_filter(
-            z, F, _t(H)[0], torchkf._linalg._sym(Q), *_t(R, x0, P0), validate=False, checkpoint=3
+            z, F, _t(H)[0], _sym(Q), *_t(R, x0, P0), validate=False, checkpoint=3
         )
         return r.log_likelihood, r.x[-1]
 
@@ -560,7 +593,7 @@ def test_the_mean_scan_equals_the_step_loop(T, per_sequence):
         loop.append(x)
     want = torch.stack(loop, -2)
     for block in (1, 4, 32):
-        got = torchkf.parallel._affine_scan(x0, A, c, block)
+        got = parallel._affine_scan(x0, A, c, block)
         torch.testing.assert_close(got, want, rtol=1e-12, atol=1e-12)
         w = torch.randn(want.shape, generator=g, dtype=torch.float64)
         ga = torch.autograd.grad((got * w).sum(), (A, c, x0))
@@ -570,7 +603,7 @@ def test_the_mean_scan_equals_the_step_loop(T, per_sequence):
 
 
 @pytest.mark.parametrize("general", [False, True], ids=["shared covariances", "per-sequence P0"])
-def test_the_filter_is_the_same_with_the_scan_or_the_step_loop(monkeypatch, general):
+def test_the_filter_is_the_same_with_the_scan_or_the_step_loop(general):
     """The mean pass picks the scan for small batches and the loop for large ones; forcing
     either gives the same filter (values and gradients), with controls and missing steps."""
     F, H, Q, R, x0, P0, zs = _partial_zs(T=70, m=2)
@@ -578,15 +611,17 @@ def test_the_filter_is_the_same_with_the_scan_or_the_step_loop(monkeypatch, gene
     B, us = np.random.default_rng(5).standard_normal((4, 1)), np.ones((2, 70, 1))
     P0 = np.broadcast_to(P0, (2, 4, 4)) if general else P0
 
-    def run(max_work):
-        monkeypatch.setattr(torchkf._dispatch, "SCAN_MAX_WORK", max_work)
+    def run(recursion):
         args = [a.requires_grad_(True) for a in _t(zs, F, H, Q, R, x0, P0, B, us)]
         args[0] = args[0].detach()
-        r = torchkf.kalman_filter(*args, validate=False)
-        loss = r.log_likelihood.sum() + r.x.square().sum() + r.x_prior.sum()
-        return r, torch.autograd.grad(loss, args[1:])
+        # (the two sequences' missing patterns differ: covariances per sequence either way)
+        assert torchkf.strategy(*args).means == "steps"
+        with torchkf.forced(recursion=recursion):
+            r = torchkf.kalman_filter(*args, validate=False)
+            loss = r.log_likelihood.sum() + r.x.square().sum() + r.x_prior.sum()
+            return r, torch.autograd.grad(loss, args[1:])
 
-    (scan, g0), (loop, g1) = run(10**9), run(0)
+    (scan, g0), (loop, g1) = run("scan"), run("loop")
     for a, b in zip(scan, loop, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
     for a, b in zip(g0, g1, strict=True):
@@ -601,10 +636,10 @@ def test_small_batched_triangular_solves_equal_lapack(m):
     G = torch.randn(300, m, m, generator=g, dtype=torch.float64)
     L0 = torch.linalg.cholesky(G @ G.mT + 0.1 * torch.eye(m, dtype=torch.float64))
     b0 = torch.randn(300, m, 5, generator=g, dtype=torch.float64)
-    assert torchkf._dispatch._small(L0)
+    assert _dispatch.small(L0)
     outs = []
     for solve in (
-        torchkf._linalg._solve_triangular,
+        _linalg._solve_triangular,
         lambda L, b, upper: torch.linalg.solve_triangular(L, b, upper=upper),
     ):
         L, b = L0.clone().requires_grad_(), b0.clone().requires_grad_()
@@ -615,7 +650,7 @@ def test_small_batched_triangular_solves_equal_lapack(m):
         torch.testing.assert_close(a, b_, rtol=1e-12, atol=1e-12)
 
 
-def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch):
+def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack():
     """A batch with a prior per sequence (m=2, so the elementwise solves are taken) equals the
     filter that calls LAPACK for every solve, and a singular S still names its element."""
     F, H, Q, R, x0, P0, zs = _partial_zs(T=30, m=2)
@@ -624,11 +659,10 @@ def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch
     P0b = np.stack([P0 * (1 + 0.01 * i) for i in range(300)])
     args = _t(zs, F, H, Q, R, x0, P0b)
     fast = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf._dispatch, "SMALL_BATCH", 10**9)
-    slow = torchkf.kalman_filter(*args)
+    with torchkf.forced(solves="lapack"):
+        slow = torchkf.kalman_filter(*args)
     for a, b in zip(fast, slow, strict=True):
         torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12, equal_nan=True)
-    monkeypatch.undo()
     R_bad = np.broadcast_to(R, (300, 30, 2, 2)).copy()
     R_bad[213, 4] = -10 * np.eye(2)
     with pytest.raises(ValueError, match=r"213"):
@@ -639,7 +673,7 @@ def test_per_sequence_filter_is_the_same_with_small_solves_or_lapack(monkeypatch
 def test_steady_state_backward_equals_the_plain_graph(T, checkpoint):
     """Under autograd the covariance pass stops at the bitwise steady state and differentiates
     its tail in closed form (a scan of the adjoint); values and gradients in every input equal
-    the plain graph's (``checkpoint=0``), also with the head recomputed in chunks and when the
+    the plain graph's (``backward="graph"``), also with the head recomputed in chunks and when the
     sequence ends before the steady state."""
     dt = 0.1
     F = np.kron(np.eye(2), np.array([[1.0, dt], [0.0, 1.0]]))
@@ -649,11 +683,15 @@ def test_steady_state_backward_equals_the_plain_graph(T, checkpoint):
     def run(cp):
         args = [a.requires_grad_(True) for a in _t(F, H, 0.01 * np.eye(4), 0.5 * np.eye(2))]
         x0, P0 = (a.requires_grad_(True) for a in _t(np.zeros(4), np.eye(4)))
-        r = torchkf.kalman_filter(_t(zs)[0], *args, x0, P0, validate=False, checkpoint=cp)
+        backward = "graph" if cp == "graph" else "auto"
+        cp = None if cp == "graph" else cp
+        r = torchkf.kalman_filter(
+            _t(zs)[0], *args, x0, P0, validate=False, checkpoint=cp, backward=backward
+        )
         loss = r.log_likelihood.sum() + r.x.square().sum() + r.P.sum() + r.P_prior.square().sum()
         return r, torch.autograd.grad(loss, [*args, x0, P0])
 
-    (fast, g0), (plain, g1) = run(checkpoint), run(0)
+    (fast, g0), (plain, g1) = run(checkpoint), run("graph")
     if T > 100:
         assert torch.equal(fast.P[0, -1], fast.P[0, -2])  # the tail was taken
     assert torch.equal(fast.P, plain.P) and torch.equal(fast.P_prior, plain.P_prior)
@@ -672,7 +710,7 @@ def test_gradcheck_through_the_steady_state_tail():
     R, x0, P0 = _t(0.3 * np.eye(1), np.zeros(2), np.eye(2))
 
     def f(F, H, Q):
-        r = torchkf.kalman_filter(z, F, H, torchkf._linalg._sym(Q), R, x0, P0, validate=False)
+        r = torchkf.kalman_filter(z, F, H, _sym(Q), R, x0, P0, validate=False)
         return r.log_likelihood, r.P[-1], r.x[-1]
 
     r = torchkf.kalman_filter(z, *args[:2], args[2], R, x0, P0, validate=False)
@@ -682,17 +720,22 @@ def test_gradcheck_through_the_steady_state_tail():
 
 def test_second_derivatives_need_the_plain_graph():
     """The closed-form steady-state tail gives first-order gradients; asking it for a second
-    derivative raises instead of returning a wrong one, and checkpoint=0 gives it."""
+    derivative raises instead of returning a wrong one, and backward="graph" gives it; the
+    deprecated checkpoint=0 still means the plain graph."""
     F0 = np.array([[0.9, 0.2], [0.0, 0.8]])
     z = _t(np.random.default_rng(4).standard_normal((150, 1)))[0]
     H, Q, R, x0, P0 = _t(
         np.array([[1.0, 0.5]]), 0.1 * np.eye(2), 0.3 * np.eye(1), np.zeros(2), np.eye(2)
     )
-    for cp in (None, 0):
+    for backward in ("auto", "graph", 0):
         F = _t(F0)[0].requires_grad_(True)
-        r = torchkf.kalman_filter(z, F, H, Q, R, x0, P0, validate=False, checkpoint=cp)
-        if cp is None:
-            with pytest.raises(RuntimeError, match="checkpoint=0"):
+        if backward == 0:
+            with pytest.warns(DeprecationWarning, match="backward='graph'"):
+                r = torchkf.kalman_filter(z, F, H, Q, R, x0, P0, validate=False, checkpoint=0)
+        else:
+            r = torchkf.kalman_filter(z, F, H, Q, R, x0, P0, validate=False, backward=backward)
+        if backward == "auto":
+            with pytest.raises(RuntimeError, match="backward='graph'"):
                 torch.autograd.grad(r.log_likelihood, F, create_graph=True)
             assert torch.autograd.grad(r.log_likelihood, F)[0].abs().sum() > 0  # first order
         else:
@@ -724,7 +767,7 @@ def _time_varying_system(T: int, n: int = 4, m: int = 2, seed: int = 0):
 def test_adjoint_covariance_backward_equals_the_plain_graph(output, constant):
     """Under autograd, shared F, H, P0 with Q, R per step run the covariance pass graph-free
     and differentiate it by the closed-form adjoint recursion (_AdjointCovariance): values and
-    the gradients of every input equal the plain graph's (checkpoint=0), for a loss on each
+    the gradients of every input equal the plain graph's (backward="graph"), for a loss on each
     output alone (each reaches the pass through another cotangent: K, P, P⁻, L) and on all,
     with Q or R constant as well."""
     zs, F, H, Q, R, x0, P0 = _time_varying_system(12)
@@ -738,7 +781,7 @@ def test_adjoint_covariance_backward_equals_the_plain_graph(output, constant):
 
     def run(cp):
         args = [a.clone().requires_grad_(True) for a in (F, H, Q, R, x0, P0)]
-        r = torchkf.kalman_filter(zs, *args[:4], *args[4:], validate=False, checkpoint=cp)
+        r = torchkf.kalman_filter(zs, *args[:4], *args[4:], validate=False, backward=cp)
         terms = {
             "x": (r.x * weights["x"]).sum(),
             "P": (r.P[0] * weights["P"]).sum(),
@@ -748,7 +791,7 @@ def test_adjoint_covariance_backward_equals_the_plain_graph(output, constant):
         loss = sum(terms.values()) if output == "all" else terms[output]
         return r, torch.autograd.grad(loss, args, allow_unused=True)
 
-    (fast, g_fast), (plain, g_plain) = run(None), run(0)
+    (fast, g_fast), (plain, g_plain) = run("auto"), run("graph")
     names = []
     node = fast.P.grad_fn
     while node is not None and len(names) < 10:
@@ -769,7 +812,7 @@ def test_gradcheck_through_the_adjoint_covariance_pass():
     """Finite differences agree with the adjoint recursion's gradients (n=3, m=2, T=6)."""
     zs, F, H, Q, R, x0, P0 = _time_varying_system(6, n=3, m=2, seed=1)
     args = [a.requires_grad_(True) for a in (F, H, Q, R, P0)]
-    sym = torchkf._linalg._sym
+    sym = _sym
 
     def f(F, H, Q, R, P0):
         r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
@@ -777,7 +820,7 @@ def test_gradcheck_through_the_adjoint_covariance_pass():
 
     assert torch.autograd.gradcheck(f, tuple(args), eps=1e-6, atol=1e-6, rtol=1e-5)
     r = torchkf.kalman_filter(zs, *args[:4], x0, args[4], validate=False)
-    with pytest.raises(RuntimeError, match="checkpoint=0"):
+    with pytest.raises(RuntimeError, match="backward='graph'"):
         torch.autograd.grad(r.log_likelihood.sum(), args[0], create_graph=True)
 
 
@@ -789,12 +832,12 @@ def test_adjoint_covariance_pass_in_float32_is_as_accurate_as_the_plain_graph():
     def grads(dtype, cp):
         args = [a.to(dtype).requires_grad_(True) for a in (F, H, Q, R, P0)]
         r = torchkf.kalman_filter(
-            zs.to(dtype), *args[:4], x0.to(dtype), args[4], validate=False, checkpoint=cp
+            zs.to(dtype), *args[:4], x0.to(dtype), args[4], validate=False, backward=cp
         )
         return torch.autograd.grad(r.x[:, -1].sum() + r.log_likelihood.sum(), args)
 
-    exact = grads(torch.float64, 0)
-    fast32, plain32 = grads(torch.float32, None), grads(torch.float32, 0)
+    exact = grads(torch.float64, "graph")
+    fast32, plain32 = grads(torch.float32, "auto"), grads(torch.float32, "graph")
     for fast, plain, e in zip(fast32, plain32, exact, strict=True):
         scale = float(e.abs().max())
         err_fast = float((fast.double() - e).abs().max()) / scale
@@ -815,35 +858,29 @@ def test_steady_scan_equals_the_loop_and_doubles_its_head_until_settled(T, monke
     H_slow = np.array([[0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, 1.0]])
     H_fast = np.array([[1.0, 0, 0, 0], [0, 0, 1.0, 0]])
     calls = []
-    real = torchkf.parallel._covariance_scan
-    monkeypatch.setattr(
-        torchkf.parallel, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a)
-    )
+    real = parallel._covariance_scan  # a spy: how many steps each scan of the head covers
+    monkeypatch.setattr(parallel, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a))
     for F, H in ((fast_F, H_fast), (slow_F, H_slow)):
         zs = rng.standard_normal((2, T, m))
         args = _t(zs, F, H, 0.01 * np.eye(n), 0.5 * np.eye(m), np.zeros(n), np.eye(n))
         calls.clear()
+        assert torchkf.strategy(*args).covariance == "steady_scan"
         scanned = torchkf.kalman_filter(*args)
-        assert calls and calls[0] == min(T, torchkf._dispatch.STEADY_SCAN_HEAD)
-        with monkeypatch.context() as mp:
-            mp.setattr(torchkf._dispatch, "STEADY_SCAN_MIN_LENGTH", 10**9)
+        assert calls and calls[0] == min(T, torchkf.THRESHOLDS.steady_scan_head)
+        with torchkf.forced(covariance="loop"):
             loop = torchkf.kalman_filter(*args)
         for a, b in zip(scanned, loop, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
         if F is slow_F and T == 1000:
-            assert len(calls) > 1 and calls[-1] > torchkf._dispatch.STEADY_SCAN_HEAD  # it doubled
-    with torch.no_grad():
-        P0 = torch.eye(n, dtype=torch.float64)
-        assert torchkf._dispatch._steady_scan_applies(
-            P0, n, 64, P0, P0[:2], P0, P0[:2, :2], None, None
-        )
-        assert not torchkf._dispatch._steady_scan_applies(
-            P0, n, 63, P0, P0[:2], P0, P0[:2, :2], None, None
-        )
-        assert not torchkf._dispatch._steady_scan_applies(
-            P0.expand(3, n, n), n, 64, P0, P0[:2], P0, P0[:2, :2], None, None
-        )
-        observed = torch.ones(64, dtype=torch.bool)
-        assert not torchkf._dispatch._steady_scan_applies(
-            P0, n, 64, P0, P0[:2], P0, P0[:2, :2], observed, None
-        )
+            assert len(calls) > 1 and calls[-1] > torchkf.THRESHOLDS.steady_scan_head  # doubled
+    P0 = torch.eye(n, dtype=torch.float64)
+    zs, x0 = torch.zeros(64, m, dtype=torch.float64), torch.zeros(n, dtype=torch.float64)
+    mats = (P0, P0[:m], P0, P0[:m, :m])
+
+    def chosen(zs=zs, P0=P0, **kw):
+        return torchkf.strategy(zs, *mats, x0, P0, **kw).covariance
+
+    assert chosen() == "steady_scan"
+    assert chosen(zs[:63]) == "loop"  # too short
+    assert chosen(P0=P0.expand(3, n, n)) == "loop"  # a prior per sequence
+    assert chosen(mask=torch.ones(64, dtype=torch.bool)) == "loop"  # a mask: a pattern

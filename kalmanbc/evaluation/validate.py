@@ -412,6 +412,11 @@ class _Comparison:
         }  # fmt: skip
 
 
+def _symmetric_part(a: torch.Tensor) -> torch.Tensor:
+    """(a + aᵀ) / 2: gradcheck's perturbations of a covariance argument then stay symmetric."""
+    return 0.5 * (a + a.mT)
+
+
 def gradcheck_filter(n_cases: int = 3, seed: int = 0) -> dict[str, Any]:
     """``torch.autograd.gradcheck`` in float64 of the filter's log-likelihood and final state.
 
@@ -438,7 +443,7 @@ def gradcheck_filter(n_cases: int = 3, seed: int = 0) -> dict[str, Any]:
         ]
 
         def f(F, H, Q, R, x0, P0, zs=zs):
-            sym = torchkf._linalg._sym
+            sym = _symmetric_part
             r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
             return r.log_likelihood, r.x[..., -1, :], r.P[..., -1, :, :]
 

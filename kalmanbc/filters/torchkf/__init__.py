@@ -35,16 +35,31 @@ break the graph). The time loop is unrolled, so compile time grows with T; the C
 failure check is a single host synchronisation after the loop.
 """
 
-from kalmanbc.filters.torchkf._filter import kalman_filter
+from kalmanbc.filters.torchkf._dispatch import (
+    COVARIANCE,
+    MEANS,
+    THRESHOLDS,
+    Strategy,
+    Thresholds,
+    forced,
+)
+from kalmanbc.filters.torchkf._filter import kalman_filter, strategy
 from kalmanbc.filters.torchkf._step import FilterResult, Update, predict, update
 from kalmanbc.filters.torchkf.sequential import SmootherResult, rts_smoother
 
 __all__ = [
+    "COVARIANCE",
+    "MEANS",
+    "THRESHOLDS",
     "FilterResult",
     "SmootherResult",
+    "Strategy",
+    "Thresholds",
     "Update",
+    "forced",
     "kalman_filter",
     "predict",
     "rts_smoother",
+    "strategy",
     "update",
 ]

@@ -6,6 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from kalmanbc.filters.torchkf._dispatch import current, restored
 from kalmanbc.filters.torchkf._linalg import _sym
 from kalmanbc.filters.torchkf._step import _covariance_step
 from kalmanbc.filters.torchkf.parallel import _constant_affine_scan
@@ -18,7 +19,7 @@ def _first_order_only() -> None:
     if torch.is_grad_enabled():
         raise RuntimeError(
             "kalman_filter: second derivatives (create_graph=True) need the plain graph of "
-            "every step; pass checkpoint=0"
+            "every step; pass backward='graph'"
         )
 
 
@@ -37,6 +38,7 @@ class _Recompute(torch.autograd.Function):
         # (For the covariance steps the last argument is ``reuse``: on in this graph-free pass,
         # where reusing a bitwise-repeated step changes nothing, off in the recomputation.)
         ctx.fn = fn
+        ctx.choices = current()  # the backward's recomputation takes the same kernels
         ctx.n_tensors = n_tensors
         ctx.save_for_backward(*args[:n_tensors])
         ctx.rest = args[n_tensors:]
@@ -50,7 +52,7 @@ class _Recompute(torch.autograd.Function):
         _first_order_only()
         inputs = [a.detach().requires_grad_(a.requires_grad) for a in ctx.saved_tensors]
         rest = (*ctx.rest[:-1], False) if ctx.fn is _covariance_steps else ctx.rest
-        with torch.enable_grad():
+        with torch.enable_grad(), restored(ctx.choices):
             out = ctx.fn(*inputs, *rest)
         pairs = [
             (o, g) for o, g in zip(out, grads, strict=True) if g is not None and o.requires_grad
@@ -94,6 +96,7 @@ class _SteadyCovariance(torch.autograd.Function):
         # The outputs: the head's steps for its adjoint; its last P is every tail step's point.
         ctx.save_for_backward(P0, F, H, Q, R, eye, *out[:4])
         ctx.h, ctx.T = T - loop[-1], T
+        ctx.choices = current()
         ctx.mark_non_differentiable(out[4])
         return out
 
@@ -109,7 +112,8 @@ class _SteadyCovariance(torch.autograd.Function):
         tail: list[Tensor | None] = [None] * 4
         head_cot = [c[:h] for c in cot]
         if h < T:
-            tail, a_last = _steady_tail(inputs[1:], outs[1][h - 1], eye, cot, h)
+            with restored(ctx.choices):
+                tail, a_last = _steady_tail(inputs[1:], outs[1][h - 1], eye, cot, h)
             head_cot[1] = torch.cat([head_cot[1][: h - 1], a_last.unsqueeze(0)])
         head_steps = (o[:h] for o in outs)  # (P⁻, P, L, K) of the head
         head_grads = _adjoint_backward(P0, F, H, Q, R, eye, *head_steps, *head_cot)

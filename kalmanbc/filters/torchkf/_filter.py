@@ -1,20 +1,17 @@
 """The whole-sequence filter: the covariance pass, then the mean pass, each by the strategy
-:mod:`kalmanbc.filters.torchkf._dispatch` picks."""
+that :func:`kalmanbc.filters.torchkf._dispatch.choose` names."""
 
 from __future__ import annotations
+
+import warnings
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
 
 from kalmanbc.filters._checks import check_filter_inputs, check_tensors
 from kalmanbc.filters.torchkf._autograd import _AdjointCovariance, _Recompute, _SteadyCovariance
-from kalmanbc.filters.torchkf._dispatch import (
-    _adjoint_applies,
-    _checkpoint_chunk,
-    _parallel_applies,
-    _steady_applies,
-    _steady_scan_applies,
-)
+from kalmanbc.filters.torchkf._dispatch import Strategy, choose
 from kalmanbc.filters.torchkf._linalg import _as, _common, _eps, _mv
 from kalmanbc.filters.torchkf._step import (
     FilterResult,
@@ -25,8 +22,31 @@ from kalmanbc.filters.torchkf._step import (
 from kalmanbc.filters.torchkf.parallel import _covariance_scan, _steady_scan
 from kalmanbc.filters.torchkf.sequential import _covariance_steps, _mean_steps, _shared_means
 
+BACKWARD = ("auto", "graph")
 
-def kalman_filter(
+
+class _Prepared(NamedTuple):
+    """A filter call's inputs at a common dtype and device, checked, with the missing pattern
+    and the covariance pass's prior P0 at its batch shape."""
+
+    zs: Tensor
+    F: Tensor
+    H: Tensor
+    Q: Tensor
+    R: Tensor
+    x0: Tensor
+    P: Tensor
+    B: Tensor | None
+    us: Tensor | None
+    observed: Tensor | None
+    seen: Tensor | None
+    batch: tuple[int, ...]
+    n: int
+    T: int
+    strategy: Strategy
+
+
+def _prepare(
     zs: Tensor,
     F: Tensor,
     H: Tensor,
@@ -34,51 +54,27 @@ def kalman_filter(
     R: Tensor,
     x0: Tensor,
     P0: Tensor,
-    B: Tensor | None = None,
-    us: Tensor | None = None,
-    mask: Tensor | None = None,
-    validate: bool = True,
-    checkpoint: int | None = None,
-) -> FilterResult:
-    """Filter a whole sequence, as :func:`kalmanbc.filters.reference.kalman_filter` does.
-
-    Shapes: zs (..., T, m); x0 (..., n); P0 (..., n, n); F (n, n) or (..., T, n, n);
-    H (m, n) or (..., T, m, n); Q (n, n) or (..., T, n, n); R (m, m) or (..., T, m, m);
-    B (n, k) or (..., T, n, k) with us (..., T, k); mask (..., T) bool.
-    ``validate=False`` checks shapes only (for covariances that are SPD by construction).
-
-    ``checkpoint``: under autograd, the recursions run in chunks of this many steps whose
-    graphs are not kept but recomputed in the backward pass (:class:`_Recompute`: the same
-    operations, so the same values and gradients; the means differ from an unchunked pass by
-    rounding, as the scan restarts at each chunk), so memory holds the outputs and one chunk's
-    graph instead of every step's (about 40 KB a step at n=2; first-order gradients only). The
-    default checkpoints sequences longer than ``CHECKPOINT_LENGTH`` in chunks of
-    ``CHECKPOINT_CHUNK``; 0 never does. The price is one more forward pass, run during the
-    backward.
-
-    With constant matrices, a shared P0 and nothing missing, the covariance pass under autograd
-    stops at the bitwise steady state as it does without (:class:`_SteadyCovariance`): the
-    steps after it are differentiated in closed form, and the steps before it (about 50-200)
-    by the adjoint recursion of :class:`_AdjointCovariance`, so a backward pass costs those
-    steps, not T, and its memory does not grow with T. The
-    values are identical and the gradients equal the plain graph's to rounding. Like the
-    checkpointed chunks it gives first-order gradients only (a second derivative raises);
-    ``checkpoint=0`` keeps the plain graph of every step, for higher orders and as the
-    reference of the tests.
-
-    With shared F, H and P0 and a Q or R per step (the DKF's covariances from its Neural ODE),
-    nothing missing, the covariance pass under autograd keeps no graph either: its backward is
-    the adjoint recursion in closed form (:class:`_AdjointCovariance`), equal to the plain
-    graph's gradients to rounding, first-order only.
-
-    Without autograd, constant matrices with a shared P0 and nothing missing (T ≥
-    ``STEADY_SCAN_MIN_LENGTH``, a small state) scan the head before the steady state instead of
-    looping over it (:func:`_steady_scan`), equal to the loop to rounding; a long sequence
-    (T ≥ ``PARALLEL_MIN_LENGTH``) of a small state whose covariance loop would reuse nothing
-    (time-varying matrices, or steps missing in no repeating pattern) runs its covariance pass
-    as a parallel prefix scan in log2(T) batched steps (:func:`_covariance_scan`), equal to the
-    loop to rounding.
-    """
+    B: Tensor | None,
+    us: Tensor | None,
+    mask: Tensor | None,
+    validate: bool,
+    checkpoint: int | None,
+    backward: str,
+) -> _Prepared:
+    if checkpoint == 0:
+        warnings.warn(
+            "kalman_filter: checkpoint=0 is deprecated; pass backward='graph' for the plain "
+            "graph of every step",
+            DeprecationWarning,
+            stacklevel=3,
+        )
+        checkpoint, backward = None, "graph"
+    if backward not in BACKWARD:
+        raise ValueError(f"backward: expected one of {BACKWARD}, got {backward!r}")
+    if checkpoint is not None and (
+        isinstance(checkpoint, bool) or not isinstance(checkpoint, int) or checkpoint < 0
+    ):
+        raise ValueError(f"checkpoint: expected None or a chunk length ≥ 1, got {checkpoint!r}")
     check_tensors({"zs": zs, "F": F, "H": H, "Q": Q, "R": R, "x0": x0, "P0": P0, "B": B, "us": us})
     dtype, device = _common(zs, F, H, Q, R, x0, P0, B, us)
     zs, F, H, Q, R, x0, P0, B, us = (_as(a, dtype, device) for a in (zs, F, H, Q, R, x0, P0, B, us))
@@ -94,91 +90,184 @@ def kalman_filter(
         () if observed is None else observed.shape[:-1],
         () if seen is None else seen.shape[:-2],
     )
-    eye = torch.eye(d.n, dtype=dtype, device=device)
-    # Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
-    # missing (then P_k = P⁻_k).
     P = P0.expand(*cov_batch, d.n, d.n)
-    grad = torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))
-    chunk = _checkpoint_chunk(checkpoint, d.T, grad)
-    if grad and checkpoint != 0 and _steady_applies(P, F, H, Q, R, observed, seen):
+    grad_cov = torch.is_grad_enabled() and any(a.requires_grad for a in (F, H, Q, R, P0))
+    grad = grad_cov or (torch.is_grad_enabled() and any(
+        a is not None and a.requires_grad for a in (zs, x0, B, us)
+    ))  # fmt: skip
+    plan = choose(P, F, H, Q, R, B, observed, seen, d.n, d.T, grad_cov, grad, checkpoint, backward)
+    return _Prepared(zs, F, H, Q, R, x0, P, B, us, observed, seen, d.batch, d.n, d.T, plan)
+
+
+def strategy(
+    zs: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    x0: Tensor,
+    P0: Tensor,
+    B: Tensor | None = None,
+    us: Tensor | None = None,
+    mask: Tensor | None = None,
+    checkpoint: int | None = None,
+    backward: str = "auto",
+) -> Strategy:
+    """The strategies :func:`kalman_filter` takes for these arguments (here, under the current
+    grad mode): ``Strategy(covariance, means, covariance_chunk, mean_chunk)`` (the names are
+    those of :mod:`kalmanbc.filters.torchkf._dispatch`). Checks shapes only."""
+    return _prepare(zs, F, H, Q, R, x0, P0, B, us, mask, False, checkpoint, backward).strategy
+
+
+def kalman_filter(
+    zs: Tensor,
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    x0: Tensor,
+    P0: Tensor,
+    B: Tensor | None = None,
+    us: Tensor | None = None,
+    mask: Tensor | None = None,
+    validate: bool = True,
+    checkpoint: int | None = None,
+    backward: str = "auto",
+) -> FilterResult:
+    """Filter a whole sequence, as :func:`kalmanbc.filters.reference.kalman_filter` does.
+
+    Shapes: zs (..., T, m); x0 (..., n); P0 (..., n, n); F (n, n) or (..., T, n, n);
+    H (m, n) or (..., T, m, n); Q (n, n) or (..., T, n, n); R (m, m) or (..., T, m, m);
+    B (n, k) or (..., T, n, k) with us (..., T, k); mask (..., T) bool.
+    ``validate=False`` checks shapes only (for covariances that are SPD by construction).
+
+    ``checkpoint``: under autograd, the recursions run in chunks of this many steps whose
+    graphs are not kept but recomputed in the backward pass (:class:`_Recompute`: the same
+    operations, so the same values and gradients; the means differ from an unchunked pass by
+    rounding, as the scan restarts at each chunk), so memory holds the outputs and one chunk's
+    graph instead of every step's (about 40 KB a step at n=2; first-order gradients only). The
+    default checkpoints sequences longer than ``THRESHOLDS.checkpoint_length`` in chunks of
+    ``THRESHOLDS.checkpoint_chunk`` (with ``backward="auto"``). The price is one more forward
+    pass, run during the backward.
+
+    ``backward``: ``"auto"`` differentiates the covariance pass in closed form where it can
+    (below); ``"graph"`` keeps the plain graph of every step (no chunks unless ``checkpoint``
+    asks for them), for higher-order derivatives and as the reference of the tests.
+    (``checkpoint=0`` is the deprecated spelling of ``backward="graph"``.)
+
+    With constant matrices, a shared P0 and nothing missing, the covariance pass under autograd
+    stops at the bitwise steady state as it does without (:class:`_SteadyCovariance`): the
+    steps after it are differentiated in closed form, and the steps before it (about 50-200)
+    by the adjoint recursion of :class:`_AdjointCovariance`, so a backward pass costs those
+    steps, not T, and its memory does not grow with T. The values are identical and the
+    gradients equal the plain graph's to rounding. Like the checkpointed chunks it gives
+    first-order gradients only (a second derivative raises).
+
+    With shared F, H and P0 and a Q or R per step (the DKF's covariances from its Neural ODE),
+    nothing missing, the covariance pass under autograd keeps no graph either: its backward is
+    the adjoint recursion in closed form (:class:`_AdjointCovariance`), equal to the plain
+    graph's gradients to rounding, first-order only.
+
+    Without autograd, constant matrices with a shared P0 and nothing missing (T ≥
+    ``THRESHOLDS.steady_scan_min_length``, a small state) scan the head before the steady state
+    instead of looping over it (:func:`_steady_scan`), equal to the loop to rounding; a long
+    sequence (T ≥ ``THRESHOLDS.parallel_min_length``) of a small state whose covariance loop
+    would reuse nothing (time-varying matrices, or steps missing in no repeating pattern) runs
+    its covariance pass as a parallel prefix scan in log2(T) batched steps
+    (:func:`_covariance_scan`), equal to the loop to rounding. :func:`strategy` names the
+    strategies a call takes; :func:`forced` overrides them.
+    """
+    p = _prepare(zs, F, H, Q, R, x0, P0, B, us, mask, validate, checkpoint, backward)
+    eye = torch.eye(p.n, dtype=p.P.dtype, device=p.P.device)
+    P_prior, P_post, L, K, info = _covariance_pass(p, eye)
+    _raise_if_not_pd(info)
+    x_prior, x_post, ll, nis = _mean_pass(p, eye, L, K)
+    batch, T, n = p.batch, p.T, p.n
+    ll = ll.expand(*batch, T)
+    return FilterResult(
+        x_prior=x_prior.expand(*batch, T, n),
+        P_prior=P_prior.expand(*batch, T, n, n),
+        x=x_post,
+        P=P_post.expand(*batch, T, n, n),
+        log_likelihoods=ll,
+        nis=nis.expand(*batch, T),
+        log_likelihood=ll.sum(-1),
+    )
+
+
+def _covariance_pass(p: _Prepared, eye: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """Pass 1, the covariances: P⁻_k, S_k = L_k L_kᵀ, K_k and P_k, with K_k = 0 where z_k is
+    missing (then P_k = P⁻_k), and the Cholesky infos; by the strategy of ``p``."""
+    P, F, H, Q, R, observed, seen, T = p.P, p.F, p.H, p.Q, p.R, p.observed, p.seen, p.T
+    name = p.strategy.covariance
+    if name == "steady_adjoint":
         # The steady-state reuse kept under autograd (the tail's backward in closed form).
-        P_prior, P_post, L, K, info = _SteadyCovariance.apply(P, F, H, Q, R, eye, d.T)
-    elif grad and checkpoint != 0 and _adjoint_applies(P, F, H, Q, R, observed, seen, d.T):
+        return _SteadyCovariance.apply(P, F, H, Q, R, eye, T)
+    if name == "adjoint":
         # Shared matrices with Q, R per step (the DKF's): the backward in closed form, the
         # adjoint recursion, instead of the graph of every step; no graph is kept.
-        P_prior, P_post, L, K, info = _AdjointCovariance.apply(P, F, H, Q, R, eye, d.T)
-    elif chunk:
+        return _AdjointCovariance.apply(P, F, H, Q, R, eye, T)
+    if name == "chunked":
         # Under autograd over a long sequence: chunks of steps whose graphs are recomputed in
         # the backward pass (the same operations, so the same numbers), so that only one
         # chunk's graph is held at a time.
-        parts = []
-        for k0 in range(0, d.T, chunk):
-            k1 = min(k0 + chunk, d.T)
+        chunk, parts = p.strategy.covariance_chunk, []
+        for k0 in range(0, T, chunk):
+            k1 = min(k0 + chunk, T)
             out = _Recompute.apply(
                 _covariance_steps, 5, P, F, H, Q, R, observed, seen, eye, k0, k1, True
             )
             parts.append(out)
             P = out[1][..., -1, :, :]
-        P_prior, P_post, L, K, info = (torch.cat(a, dim) for a, dim in zip(
-            zip(*parts, strict=True), (-3, -3, -3, -3, 0), strict=True
-        ))  # fmt: skip
-    elif not grad and _steady_scan_applies(P, d.n, d.T, F, H, Q, R, observed, seen):
+        return tuple(  # type: ignore[return-value]
+            torch.cat(a, dim)
+            for a, dim in zip(zip(*parts, strict=True), (-3, -3, -3, -3, 0), strict=True)
+        )
+    if name == "steady_scan":
         # Constant matrices, nothing missing: the head before the steady state as a prefix
         # scan (log2 of its length in batched steps), then the steady state.
-        P_prior, P_post, L, K, info = _steady_scan(P, F, H, Q, R, eye, d.T)
-    elif not grad and _parallel_applies(d.T, d.n, F, H, Q, R, observed, seen):
+        return _steady_scan(P, F, H, Q, R, eye, T)
+    if name == "parallel":
         # Nothing to reuse (time-varying matrices, or steps missing in no repeating pattern)
         # over a long sequence: the covariance pass as a prefix scan, log2(T) batched steps.
-        P_prior, P_post, L, K, info = _covariance_scan(P, F, H, Q, R, observed, seen, eye, d.T)
-    else:
-        P_prior, P_post, L, K, info = _covariance_steps(
-            P, F, H, Q, R, observed, seen, eye, 0, d.T, reuse=not grad
-        )
-    _raise_if_not_pd(info)
-    # Pass 2, the means: x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with x⁻_k = F_k x_{k-1} + B_k u_k is
-    # the linear recursion x_k = A_k x_{k-1} + c_k, A_k = (I - K_k H_k) F_k,
-    # c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a step. (In a partial
-    # update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and K̃ z = K̃ D z.)
+        return _covariance_scan(P, F, H, Q, R, observed, seen, eye, T)
+    grad = torch.is_grad_enabled() and any(a.requires_grad for a in (P, F, H, Q, R))
+    return _covariance_steps(P, F, H, Q, R, observed, seen, eye, 0, T, reuse=not grad)
+
+
+def _mean_pass(
+    p: _Prepared, eye: Tensor, L: Tensor, K: Tensor
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Pass 2, the means (x⁻, x, log-likelihoods, NIS): x_k = x⁻_k + K_k (z_k - H_k x⁻_k) with
+    x⁻_k = F_k x_{k-1} + B_k u_k is the linear recursion x_k = A_k x_{k-1} + c_k,
+    A_k = (I - K_k H_k) F_k, c_k = K_k z_k + (I - K_k H_k) B_k u_k: one matrix-vector product a
+    step. (In a partial update K̃'s unobserved columns are exactly 0, so K̃ H = K̃ H̃ and
+    K̃ z = K̃ D z.)"""
+    zs, F, H, B, us, x0, batch, T, n = p.zs, p.F, p.H, p.B, p.us, p.x0, p.batch, p.T, p.n
     I_KH = eye - K @ H
     A = I_KH @ F
-    grad = grad or (torch.is_grad_enabled() and any(
-        a is not None and a.requires_grad for a in (zs, x0, B, us)
-    ))  # fmt: skip
-    chunk = _checkpoint_chunk(checkpoint, d.T, grad)
-    if not cov_batch and not chunk and (B is None or B.dim() <= 3):
-        x_prior, x_post, ll, nis = _shared_means(
-            zs, F, H, B, us, x0, A, K, I_KH, L, observed, seen, d.batch
-        )
+    if p.strategy.means == "shared":
+        return _shared_means(zs, F, H, B, us, x0, A, K, I_KH, L, p.observed, p.seen, batch)
+    c = _mv(K, zs)
+    Bu = None
+    if B is not None:
+        Bu = _mv(B, us)
+        c = c + _mv(I_KH, Bu)
+    c = c.expand(*batch, T, n)
+    x = x0.expand(*batch, n)
+    if p.strategy.means == "chunked":
+        chunk, parts = p.strategy.mean_chunk, []
+        for k0 in range(0, T, chunk):
+            k1 = min(k0 + chunk, T)
+            (part,) = _Recompute.apply(_mean_steps, 3, x, A[..., k0:k1, :, :], c[..., k0:k1, :])
+            parts.append(part)
+            x = part[..., -1, :]
+        x_post = torch.cat(parts, -2)
     else:
-        c = _mv(K, zs)
-        Bu = None
-        if B is not None:
-            Bu = _mv(B, us)
-            c = c + _mv(I_KH, Bu)
-        c = c.expand(*d.batch, d.T, d.n)
-        x = x0.expand(*d.batch, d.n)
-        if chunk:
-            parts = []
-            for k0 in range(0, d.T, chunk):
-                k1 = min(k0 + chunk, d.T)
-                (part,) = _Recompute.apply(_mean_steps, 3, x, A[..., k0:k1, :, :], c[..., k0:k1, :])
-                parts.append(part)
-                x = part[..., -1, :]
-            x_post = torch.cat(parts, -2)
-        else:
-            (x_post,) = _mean_steps(x, A, c)
-        # The priors and innovations follow without recursion.
-        x_prev = torch.cat([x0.expand(*d.batch, d.n).unsqueeze(-2), x_post[..., :-1, :]], -2)
-        x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
-        y = zs - _mv(H, x_prior)
-        ll, nis = _innovation_stats(y, L, observed, seen)
-    ll = ll.expand(*d.batch, d.T)
-    return FilterResult(
-        x_prior=x_prior.expand(*d.batch, d.T, d.n),
-        P_prior=P_prior.expand(*d.batch, d.T, d.n, d.n),
-        x=x_post,
-        P=P_post.expand(*d.batch, d.T, d.n, d.n),
-        log_likelihoods=ll,
-        nis=nis.expand(*d.batch, d.T),
-        log_likelihood=ll.sum(-1),
-    )
+        (x_post,) = _mean_steps(x, A, c)
+    # The priors and innovations follow without recursion.
+    x_prev = torch.cat([x0.expand(*batch, n).unsqueeze(-2), x_post[..., :-1, :]], -2)
+    x_prior = _mv(F, x_prev) if Bu is None else _mv(F, x_prev) + Bu
+    y = zs - _mv(H, x_prior)
+    ll, nis = _innovation_stats(y, L, p.observed, p.seen)
+    return x_prior, x_post, ll, nis

@@ -6,7 +6,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from kalmanbc.filters.torchkf._dispatch import _small
+from kalmanbc.filters.torchkf._dispatch import small
 
 
 def _sym(a: Tensor) -> Tensor:
@@ -35,7 +35,7 @@ def _solve_triangular(L: Tensor, b: Tensor, upper: bool) -> Tensor:
 
     For a batch of small L, forward (or back) substitution row by row on the batch at once.
     """
-    if not _small(L):
+    if not small(L):
         return torch.linalg.solve_triangular(L, b, upper=upper)
     m = L.shape[-1]
     # unbind, not an index per entry: cheaper, and so is its backward (see _steps).

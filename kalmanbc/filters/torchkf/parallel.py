@@ -7,7 +7,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from kalmanbc.filters.torchkf import _dispatch
+from kalmanbc.filters.torchkf._dispatch import THRESHOLDS
 from kalmanbc.filters.torchkf._linalg import _eps, _mv, _small_inverse, _solve_triangular, _sym
 from kalmanbc.filters.torchkf._step import _covariance_step, _gain, _select, _skip_unobserved
 
@@ -21,13 +21,15 @@ def _steady_scan(
     quarter of the head stays within ``STEADY_SCAN_TOL`` ulps of its last value, the last
     step's results stand for the remaining T − h steps (expanded, as the loop does past its
     bitwise steady state); otherwise h doubles, up to T. Equal to the loop to rounding."""
-    h = min(T, _dispatch.STEADY_SCAN_HEAD)
+    h = min(T, THRESHOLDS.steady_scan_head)
     while True:
         out = _covariance_scan(P0, F, H, Q, R, None, None, eye, h)
         P = out[1]
         tail = P[-max(2, h // 4) :]
         spread = float((tail - P[-1]).abs().max())
-        if h == T or spread <= _dispatch.STEADY_SCAN_TOL * _eps(P.dtype) * float(P[-1].abs().max()):
+        if h == T or spread <= THRESHOLDS.steady_scan_tol * _eps(P.dtype) * float(
+            P[-1].abs().max()
+        ):
             break
         h = min(2 * h, T)
     if h == T:
@@ -123,7 +125,7 @@ def _scan_posteriors(
         Aj, Cj, Jj = A[..., d:, :, :], C[..., d:, :, :], J[..., d:, :, :]
         X = eye + Ci @ Jj  # eigenvalues ≥ 1: C and J are positive semi-definite
         JA = Jj @ Ai
-        if n <= _dispatch._SMALL_INVERSE:
+        if n <= THRESHOLDS.small_inverse:
             Xi = _small_inverse(X)
             MA, MC, MJA = Xi @ Ai, Xi @ Ci, Xi.mT @ JA
         else:

@@ -11,8 +11,7 @@ from torch import Tensor
 
 from kalmanbc.filters._checks import check_matrix_shape, check_tensors
 from kalmanbc.filters._reuse import StepReuse
-from kalmanbc.filters.torchkf import _dispatch
-from kalmanbc.filters.torchkf._dispatch import _scans
+from kalmanbc.filters.torchkf._dispatch import THRESHOLDS, scans
 from kalmanbc.filters.torchkf._linalg import (
     _logdet,
     _mv,
@@ -150,8 +149,8 @@ def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
     n = x.shape[-1]
     shared = A.dim() == 3
     n_A = 1 if shared else A[..., 0, :, :].numel() // (n * n)
-    if _scans(A.shape[-3], n, n_A, x.numel() // n) and (shared or A.shape[:-3] == c.shape[:-2]):
-        return (_affine_scan(x, A, c, _dispatch.SCAN_BLOCK),)
+    if scans(A.shape[-3], n, n_A, x.numel() // n) and (shared or A.shape[:-3] == c.shape[:-2]):
+        return (_affine_scan(x, A, c, THRESHOLDS.scan_block),)
     if shared:
         # Time-major, batch flattened: each step is one fused x_k = c_k + x_{k-1} A_kᵀ on
         # contiguous rows, and the steps stack without a strided copy.
@@ -216,8 +215,8 @@ def _shared_means(
         BU = bmm(B, cols(us, us.shape[-1]))
         C = C + bmm(I_KH, BU)
     X0 = x0.expand(*batch, n).reshape(N, n).T  # (n, N)
-    if _scans(T, n, 1, N):
-        X = _affine_scan(X0.T, A, C.permute(2, 0, 1), _dispatch.SCAN_BLOCK).permute(1, 2, 0)
+    if scans(T, n, 1, N):
+        X = _affine_scan(X0.T, A, C.permute(2, 0, 1), THRESHOLDS.scan_block).permute(1, 2, 0)
     else:
         xs, x = [], X0
         # unbind, not C[k]: under autograd each indexing op's backward would fill a zero
