@@ -137,18 +137,14 @@ def _ours(
             # Where the shared case's time goes: the covariance pass alone (the rest is the
             # mean pass), as kalman_filter runs it and as the loop it replaces, and how many
             # of the loop's steps precede the bitwise steady state.
-            eye = torch.eye(N, dtype=dtype)
-            mats = (t["P0"], t["F"], t["H"], t["Q"], t["R"])
+            mats = (t["F"], t["H"], t["Q"], t["R"], t["P0"])
 
-            def loop(mats=mats, eye=eye):
-                return torchkf.sequential._covariance_steps(
-                    *mats, None, None, eye, 0, T, reuse=True
-                )
+            def loop(mats=mats):
+                with torchkf.forced(covariance="loop"):
+                    return torchkf.covariances(*mats, T, validate=False)
 
-            def scanned(mats=mats, eye=eye):
-                if torchkf._dispatch.steady_scan_pays(mats[0], N, T, *mats[1:], None, None):
-                    return torchkf.parallel._steady_scan(*mats, eye, T)
-                return loop()
+            def scanned(mats=mats):  # the strategy kalman_filter picks (the steady-state scan)
+                return torchkf.covariances(*mats, T, validate=False)
 
             P = loop()[1]
             out["torch32_shared_covariance_pass"] = steps / _best(scanned, repeats)

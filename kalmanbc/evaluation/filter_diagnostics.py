@@ -134,8 +134,8 @@ def dkf_filter_trace(policy: Any, obs: Any, prev_action: Any = None) -> FilterTr
             us=None if u is None else u.double(),
             validate=False,
         )
-        P_prior = torch.broadcast_to(res.P_prior, (T, p.n, p.n))
-        S = H @ P_prior @ H.mT + R
+        L = torch.broadcast_to(res.L, (T, p.m, p.m))
+        S = L @ L.mT  # the filter's S_k = H P⁻_k Hᵀ + R_k, from its Cholesky factor
         y = z - res.x_prior @ H.mT
         out = FilterTrace(
             Q=Q.numpy().copy(),

@@ -104,11 +104,12 @@ def control_gain_scores(model: LinearGaussianModel, ds: Dataset) -> tuple[np.nda
     zs, us, _ = dataset_sequences(ds, chans, control=True)
     res = model.filter(zs, us)
     F, H, B, n = model.F, model.H, model.B, model.n
-    P_prior = res.P_prior.numpy()
-    y = zs - res.x_prior.numpy() @ H.T  # (E, T, m)
-    S = H @ P_prior @ H.T + model.R  # (E, T, m, m)
-    # K_k = P⁻ Hᵀ S⁻¹, by a solve: (S⁻¹ H P⁻)ᵀ, P⁻ and S symmetric
-    K = np.linalg.solve(S, H @ P_prior).swapaxes(-1, -2)
+    y = np.nan_to_num(zs - res.x_prior.numpy() @ H.T)  # (E, T, m)
+    # The filter's gains K_k and the Cholesky factors L_k of S_k: S⁻¹ v = L⁻ᵀ L⁻¹ v, so that
+    # gᵀ S⁻¹ y = (L⁻¹ g)·(L⁻¹ y) and gᵀ S⁻¹ g = |L⁻¹ g|².
+    K, L = res.K.numpy(), res.L
+    wy = torch.linalg.solve_triangular(L, torch.as_tensor(y).unsqueeze(-1), upper=False)
+    wy = wy.squeeze(-1).numpy()  # L⁻¹ y (E, T, m)
     observed = ~np.isnan(zs[..., 0])
     # u_k - ū: at an episode's first step u_k = 0 (no previous action), and so is its deviation
     u_dev = us - us.sum(-1, keepdims=True) / us.shape[-1]
@@ -119,10 +120,12 @@ def control_gain_scores(model: LinearGaussianModel, ds: Dataset) -> tuple[np.nda
     for k in range(T):
         dx_prior = dx @ F.T + u_dev[:, k] @ B.T
         g = dx_prior @ H.T
-        w = np.linalg.solve(S[:, k], g[..., None])[..., 0]  # S⁻¹ g
+        Lk = L[..., k, :, :].expand(E, *L.shape[-2:])
+        wg = torch.linalg.solve_triangular(Lk, torch.as_tensor(g).unsqueeze(-1), upper=False)
+        wg = wg.squeeze(-1).numpy()  # L⁻¹ g
         ok = observed[:, k]
-        s[ok, k] = np.einsum("em,em->e", w, np.nan_to_num(y[:, k]))[ok]
-        info[ok, k] = np.einsum("em,em->e", w, g)[ok]
+        s[ok, k] = np.einsum("em,em->e", wg, wy[:, k])[ok]
+        info[ok, k] = np.einsum("em,em->e", wg, wg)[ok]
         # an unobserved step is predicted, not updated: δx = δx⁻ there
         upd = np.einsum("eij,ej->ei", eye - K[:, k] @ H, dx_prior)
         dx = np.where(ok[:, None], upd, dx_prior)

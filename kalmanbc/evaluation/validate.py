@@ -361,14 +361,14 @@ def dynamic_range(s: System, ours: dict[str, np.ndarray]) -> float:
     log-likelihood, carry one of about eps32·D. Up to D = 100 the float32 tolerance is 1e-4;
     beyond, it grows in proportion to D.
     """
-    S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
+    S = reference.innovation_covariance(ours["P_prior"], s.H, s.R)
     lam = float(np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2)))[..., 0].min())
     return float(np.nanmax(np.abs(s.zs), initial=0.0)) / np.sqrt(max(lam, 1e-300))
 
 
 def max_cond_S(s: System, ours: dict[str, np.ndarray]) -> float:
     """The largest condition number of the innovation covariance S_k over the sequence."""
-    S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
+    S = reference.innovation_covariance(ours["P_prior"], s.H, s.R)
     return float(np.linalg.cond(S).max())
 
 

@@ -139,6 +139,17 @@ def _predict(x, P, F, Q, Bu):
     return x, _sym(F @ P @ _mT(F) + Q)
 
 
+def innovation_covariance(P_prior: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    """S = H P⁻ Hᵀ + R (..., m, m), as computed in the update (not symmetrised: the Cholesky
+    factorisation reads its lower triangle). Shapes: P_prior (..., n, n), H (..., m, n),
+    R (..., m, m), broadcasting."""
+    return _innovation_covariance(H @ P_prior, H, R)
+
+
+def _innovation_covariance(HP: np.ndarray, H: np.ndarray, R: np.ndarray) -> np.ndarray:
+    return HP @ _mT(H) + R
+
+
 def _gain(P, H, R, observed, step: int):
     """The covariance half of an update: (S, L, K, P) with S = L Lᵀ and the Joseph-form P.
 
@@ -147,7 +158,7 @@ def _gain(P, H, R, observed, step: int):
     left as computed: the Cholesky factorisation reads only its lower triangle.
     """
     HP = H @ P
-    S = HP @ _mT(H) + R
+    S = _innovation_covariance(HP, H, R)
     try:
         L = np.linalg.cholesky(S)
     except np.linalg.LinAlgError:

@@ -331,10 +331,13 @@ class DKFPolicy(Policy):
             stop = max(T, 2 * start, 64)
             Qg, Rg = self._covariance_grid(stop)
             P = self.P0() if start == 0 else cache["P"][-1]
-            eye = torch.eye(self.n, dtype=P.dtype, device=P.device)
-            _, Ps, _, Ks, _ = torchkf.sequential._covariance_steps(
-                P, self.F, self.H, Qg, Rg, None, None, eye, start, stop
-            )
+            # The step loop: continuing it from the last P gives the one-shot grid bit for bit
+            # (a scan of the pass would agree with it to rounding only).
+            with torchkf.forced(covariance="loop"):
+                cov = torchkf.covariances(
+                    self.F, self.H, Qg[start:stop], Rg[start:stop], P, stop - start, validate=False
+                )
+            Ps, Ks = cov.P, cov.K
             if start:
                 Ps, Ks = torch.cat([cache["P"], Ps]), torch.cat([cache["K"], Ks])
             cache = self._gain_cache = {"key": key, "P": Ps, "K": Ks}
@@ -351,9 +354,7 @@ class DKFPolicy(Policy):
         xp = s["x"] @ self.F.mT
         if u is not None:
             xp = xp + u @ self.B.mT
-        # x = x⁻ + K (z − H x⁻), i.e. (I − K H) x⁻ + K z without forming a (B, n, n) I − K H.
-        y = obs.to(K.dtype) - xp @ self.H.mT
-        return xp + (K @ y.unsqueeze(-1)).squeeze(-1)
+        return torchkf.mean_update(xp, obs, self.H, K)
 
     def _state_covariance(self, state: dict[str, Tensor]) -> Tensor:
         """The filtered P (B, n, n) of a stream state. A state without "P" (autonomous mode,
@@ -424,12 +425,11 @@ class DKFPolicy(Policy):
         return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
 
     def _window_memory(self, P_prior: Tensor, R: Tensor) -> Tensor:
-        """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹, S = H P⁻ Hᵀ + R (a solve, not an
-        inverse): the closed-loop memory of one window at the gain of step L (``memory_weight``)."""
-        H = self.H
-        S = H @ P_prior @ H.mT + R
-        K = torch.linalg.solve(S, H @ P_prior).mT  # S is symmetric: (S⁻¹ H P⁻)ᵀ = P⁻ Hᵀ S⁻¹
-        A = (torch.eye(self.n, dtype=K.dtype, device=K.device) - K @ H) @ self.F
+        """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹ the filter's gain at P⁻
+        (:func:`kalmanbc.filters.torchkf.gain`): the closed-loop memory of one window at the gain
+        of step L (``memory_weight``)."""
+        K = torchkf.gain(P_prior, self.H, R, validate=False).K
+        A = (torch.eye(self.n, dtype=K.dtype, device=K.device) - K @ self.H) @ self.F
         return torch.linalg.matrix_power(A, self.window).square().sum()
 
     def training_penalty(self) -> Tensor | None:

@@ -170,25 +170,13 @@ class LinearGaussianModel:
     # ------------------------------------------------------------------ invariants
     def steady_state(self, tol: float = 1e-12, max_steps: int = 100_000) -> dict[str, np.ndarray]:
         """The Riccati recursion's fixed point: prior covariance P⁻∞, S∞ = H P⁻∞ Hᵀ + R and the
-        prior-form gain F K∞ (K∞ = P⁻∞ Hᵀ S∞⁻¹), iterated from P0 in Joseph form."""
-        P = self.P0
-        eye = np.eye(self.n)
-        for _ in range(max_steps):
-            Pp = self.F @ P @ self.F.T + self.Q
-            Pp = 0.5 * (Pp + Pp.T)
-            S = self.H @ Pp @ self.H.T + self.R
-            K = np.linalg.solve(S, self.H @ Pp).T  # S symmetric: K = P⁻ Hᵀ S⁻¹
-            I_KH = eye - K @ self.H
-            P_new = I_KH @ Pp @ I_KH.T + K @ self.R @ K.T
-            P_new = 0.5 * (P_new + P_new.T)
-            if np.max(np.abs(P_new - P)) <= tol * max(1.0, np.max(np.abs(P))):
-                P = P_new
-                break
-            P = P_new
-        Pp = 0.5 * (self.F @ P @ self.F.T + self.Q + (self.F @ P @ self.F.T + self.Q).T)
-        S = self.H @ Pp @ self.H.T + self.R
-        K = np.linalg.solve(S, self.H @ Pp).T
-        return {"P_prior": Pp, "S": 0.5 * (S + S.T), "FK": self.F @ K}
+        prior-form gain F K∞ (K∞ = P⁻∞ Hᵀ S∞⁻¹), iterated from P0 by the filter's own step
+        (:func:`kalmanbc.filters.torchkf.steady_state`, float64; it warns when the recursion
+        does not converge in ``max_steps`` steps)."""
+        t = {k: torch.as_tensor(v, dtype=torch.float64) for k, v in self._arrays().items()}
+        with torch.no_grad():
+            ss = torchkf.steady_state(t["F"], t["H"], t["Q"], t["R"], t["P0"], tol, max_steps)
+        return {"P_prior": ss.P_prior.numpy(), "S": ss.S.numpy(), "FK": self.F @ ss.K.numpy()}
 
     def invariants(self, lags: int = 5) -> dict[str, np.ndarray]:
         """Quantities unchanged by any similarity transform of the state.

@@ -43,23 +43,40 @@ from kalmanbc.filters.torchkf._dispatch import (
     Thresholds,
     forced,
 )
-from kalmanbc.filters.torchkf._filter import kalman_filter, strategy
-from kalmanbc.filters.torchkf._step import FilterResult, Update, predict, update
+from kalmanbc.filters.torchkf._filter import Covariances, covariances, kalman_filter, strategy
+from kalmanbc.filters.torchkf._step import (
+    FilterResult,
+    Gain,
+    SteadyState,
+    Update,
+    gain,
+    mean_update,
+    predict,
+    steady_state,
+    update,
+)
 from kalmanbc.filters.torchkf.sequential import SmootherResult, rts_smoother
 
 __all__ = [
     "COVARIANCE",
     "MEANS",
     "THRESHOLDS",
+    "Covariances",
     "FilterResult",
+    "Gain",
     "SmootherResult",
+    "SteadyState",
     "Strategy",
     "Thresholds",
     "Update",
+    "covariances",
     "forced",
+    "gain",
     "kalman_filter",
+    "mean_update",
     "predict",
     "rts_smoother",
+    "steady_state",
     "strategy",
     "update",
 ]

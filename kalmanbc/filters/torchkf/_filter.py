@@ -182,7 +182,7 @@ def kalman_filter(
     P_prior, P_post, L, K, info = _covariance_pass(p, eye)
     _raise_if_not_pd(info)
     x_prior, x_post, ll, nis = _mean_pass(p, eye, L, K)
-    batch, T, n = p.batch, p.T, p.n
+    batch, T, n, m = p.batch, p.T, p.n, p.zs.shape[-1]
     ll = ll.expand(*batch, T)
     return FilterResult(
         x_prior=x_prior.expand(*batch, T, n),
@@ -192,7 +192,55 @@ def kalman_filter(
         log_likelihoods=ll,
         nis=nis.expand(*batch, T),
         log_likelihood=ll.sum(-1),
+        L=L.expand(*batch, T, m, m),
+        K=K.expand(*batch, T, n, m),
     )
+
+
+class Covariances(NamedTuple):
+    """Result of :func:`covariances`: the covariance half of :class:`FilterResult`."""
+
+    P_prior: Tensor  # (..., T, n, n)
+    P: Tensor  # (..., T, n, n)
+    L: Tensor  # (..., T, m, m) Cholesky factors of S
+    K: Tensor  # (..., T, n, m) gains
+
+
+def covariances(
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    P0: Tensor,
+    T: int,
+    mask: Tensor | None = None,
+    validate: bool = True,
+    checkpoint: int | None = None,
+    backward: str = "auto",
+) -> Covariances:
+    """The covariance pass of :func:`kalman_filter` alone (it depends on no observed value):
+    P⁻_k, P_k, the Cholesky factor of S_k and K_k for k < T, by the same strategies.
+
+    Shapes as for :func:`kalman_filter`, with T the number of steps; ``mask`` (..., T) bool,
+    False where a step is not observed. The results are at the batch shape of the arguments
+    (and mask) they depend on: (T, ., .) for shared matrices.
+    """
+    if isinstance(T, bool) or not isinstance(T, int) or T < 1:
+        raise ValueError(f"T: expected a positive int, got {T!r}")
+    check_tensors({"F": F, "H": H, "Q": Q, "R": R, "P0": P0})
+    if H.dim() < 2 or P0.dim() < 2:
+        raise ValueError(
+            f"H, P0: expected shapes (..., m, n) and (..., n, n), got {tuple(H.shape)} and "
+            f"{tuple(P0.shape)}"
+        )
+    n, m = P0.shape[-1], H.shape[-2]
+    zs = torch.zeros(T, m, dtype=P0.dtype, device=P0.device)
+    x0 = torch.zeros(n, dtype=P0.dtype, device=P0.device)
+    p = _prepare(zs, F, H, Q, R, x0, P0, None, None, mask, validate, checkpoint, backward)
+    eye = torch.eye(n, dtype=p.P.dtype, device=p.P.device)
+    P_prior, P_post, L, K, info = _covariance_pass(p, eye)
+    _raise_if_not_pd(info)
+    return Covariances(P_prior, P_post, L, K)
 
 
 def _covariance_pass(p: _Prepared, eye: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:

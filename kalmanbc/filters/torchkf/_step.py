@@ -1,10 +1,12 @@
 """The one Kalman step: predict, gain (S, its Cholesky factor, K), the Joseph-form update and
 the skip of an unobserved step, with the innovation statistics; the public one-step
-:func:`predict` and :func:`update`."""
+:func:`predict`, :func:`update`, :func:`gain` and :func:`mean_update`, and the Riccati
+recursion's fixed point :func:`steady_state`."""
 
 from __future__ import annotations
 
 import math
+import warnings
 from typing import NamedTuple
 
 import torch
@@ -47,7 +49,14 @@ class Update(NamedTuple):
 
 
 class FilterResult(NamedTuple):
-    """Result of :func:`kalman_filter`; fields as in ``reference.FilterResult``."""
+    """Result of :func:`kalman_filter`; the first seven fields as in ``reference.FilterResult``.
+
+    ``L``: the Cholesky factor of the innovation covariance S_k = H P⁻_k Hᵀ + R of each step
+    (of S̃_k, the observed entries' block and the identity elsewhere, in a partial update; at a
+    step that is not observed, of the S an update would have used). ``K``: the gain
+    K_k = P⁻_k Hᵀ S_k⁻¹ that the update used (0 at a step that is not observed). Like the
+    covariances they are expanded views when the batch shares them.
+    """
 
     x_prior: Tensor  # (..., T, n)
     P_prior: Tensor  # (..., T, n, n)
@@ -56,6 +65,29 @@ class FilterResult(NamedTuple):
     log_likelihoods: Tensor  # (..., T)
     nis: Tensor  # (..., T)
     log_likelihood: Tensor  # (...)
+    L: Tensor  # (..., T, m, m)
+    K: Tensor  # (..., T, n, m)
+
+
+class Gain(NamedTuple):
+    """Result of :func:`gain`: the covariance half of an update."""
+
+    S: Tensor  # (..., m, m) innovation covariance H P⁻ Hᵀ + R (symmetrised)
+    L: Tensor  # (..., m, m) its Cholesky factor
+    K: Tensor  # (..., n, m) gain P⁻ Hᵀ S⁻¹
+    P: Tensor  # (..., n, n) posterior covariance (Joseph form, symmetrised)
+
+
+class SteadyState(NamedTuple):
+    """Result of :func:`steady_state`: the fixed point of the covariance recursion."""
+
+    P_prior: Tensor  # (n, n) P⁻∞
+    P: Tensor  # (n, n) P∞, the update of P⁻∞
+    S: Tensor  # (m, m) S∞ = H P⁻∞ Hᵀ + R (symmetrised)
+    L: Tensor  # (m, m) its Cholesky factor
+    K: Tensor  # (n, m) K∞ = P⁻∞ Hᵀ S∞⁻¹
+    steps: int  # the recursion's steps to convergence
+    converged: bool
 
 
 def _predict(
@@ -231,6 +263,95 @@ def predict(
         check_covariance("P", P, _eps(dtype))
         check_covariance("Q", Q, _eps(dtype))
     return _predict(x, P, F, Q, None if B is None else _mv(B, u))
+
+
+def gain(P_prior: Tensor, H: Tensor, R: Tensor, validate: bool = True) -> Gain:
+    """The covariance half of an update from the prior covariance: S = H P⁻ Hᵀ + R, its
+    Cholesky factor L, the gain K = P⁻ Hᵀ S⁻¹ (two triangular solves, no inverse) and the
+    Joseph-form posterior covariance, the same step as :func:`update` and :func:`kalman_filter`.
+
+    Shapes: P_prior (..., n, n), H (..., m, n), R (..., m, m). Raises, naming the element,
+    where S is not positive definite.
+    """
+    check_tensors({"P_prior": P_prior, "H": H, "R": R})
+    if P_prior.dim() < 2 or P_prior.shape[-1] != P_prior.shape[-2]:
+        raise ValueError(f"P_prior: expected shape (..., n, n), got {tuple(P_prior.shape)}")
+    n = P_prior.shape[-1]
+    if H.dim() < 2:
+        raise ValueError(f"H: expected shape (..., m, {n}), got {tuple(H.shape)}")
+    m = H.shape[-2]
+    check_last2("H", H, m, n)
+    check_last2("R", R, m, m)
+    dtype, device = _common(P_prior, H, R)
+    P_prior, H, R = (_as(a, dtype, device) for a in (P_prior, H, R))
+    if validate:
+        check_finite("H", H)
+        check_covariance("P_prior", P_prior, _eps(dtype))
+        check_covariance("R", R, _eps(dtype))
+    g = _gain(P_prior, H, R, torch.eye(n, dtype=dtype, device=device))
+    _raise_if_not_pd(g.info.unsqueeze(0))
+    return Gain(_sym(g.S), g.L, g.K, g.P)
+
+
+def mean_update(x_prior: Tensor, z: Tensor, H: Tensor, K: Tensor) -> Tensor:
+    """The update's mean with a given gain: x = x⁻ + K (z − H x⁻).
+
+    Shapes: x_prior (..., n), z (..., m), H (m, n), K (..., n, m) (say, a gain of
+    :attr:`FilterResult.K` read for each stream's step). For streams that share a covariance
+    recursion but not their step, this is the filter's update without a (..., n, n) I − K H.
+    """
+    y = z.to(K.dtype) - x_prior @ H.mT
+    return x_prior + (K @ y.unsqueeze(-1)).squeeze(-1)
+
+
+def steady_state(
+    F: Tensor,
+    H: Tensor,
+    Q: Tensor,
+    R: Tensor,
+    P0: Tensor,
+    tol: float = 1e-12,
+    max_steps: int = 100_000,
+) -> SteadyState:
+    """The fixed point of the filter's covariance recursion from P0, by iterating its step
+    (the same predict, gain and Joseph update as :func:`kalman_filter`) until
+    max|P_k − P_{k−1}| ≤ tol · max(1, max|P_{k−1}|).
+
+    Shapes: F, Q, P0 (n, n), H (m, n), R (m, m) (constant matrices). Warns (RuntimeWarning) and
+    returns the last iterate with ``converged=False`` when ``max_steps`` steps do not converge
+    (an unstable unobservable mode, for one).
+    """
+    check_tensors({"F": F, "H": H, "Q": Q, "R": R, "P0": P0})
+    if F.dim() != 2 or F.shape[0] != F.shape[1]:
+        raise ValueError(f"F: expected shape (n, n), got {tuple(F.shape)}")
+    n = F.shape[0]
+    if H.dim() != 2 or H.shape[1] != n:
+        raise ValueError(f"H: expected shape (m, {n}), got {tuple(H.shape)}")
+    m = H.shape[0]
+    for name, a, shape in (("Q", Q, (n, n)), ("R", R, (m, m)), ("P0", P0, (n, n))):
+        if tuple(a.shape) != shape:
+            raise ValueError(f"{name}: expected shape {shape}, got {tuple(a.shape)}")
+    if not isinstance(max_steps, int) or isinstance(max_steps, bool) or max_steps < 1:
+        raise ValueError(f"max_steps: expected a positive int, got {max_steps!r}")
+    dtype, device = _common(F, H, Q, R, P0)
+    F, H, Q, R, P = (_as(a, dtype, device) for a in (F, H, Q, R, P0))
+    eye = torch.eye(n, dtype=dtype, device=device)
+    converged, steps = False, 0
+    while steps < max_steps and not converged:
+        _, g = _covariance_step(P, F, H, Q, R, eye)
+        _raise_if_not_pd(g.info.reshape(1))
+        scale = max(1.0, float(P.abs().max()))
+        converged = float((g.P - P).abs().max()) <= tol * scale
+        P, steps = g.P, steps + 1
+    if not converged:
+        warnings.warn(
+            f"steady_state: the covariance recursion did not converge in {max_steps} steps "
+            f"(tol={tol}); returning its last iterate",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+    Pp, g = _covariance_step(P, F, H, Q, R, eye)
+    return SteadyState(Pp, g.P, _sym(g.S), g.L, g.K, steps, converged)
 
 
 def update(
