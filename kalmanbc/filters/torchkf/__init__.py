@@ -20,12 +20,12 @@ matrices, a step whose P_{k-1} and pattern repeat an earlier step's bit for bit 
 results (outside autograd, on the CPU; :class:`kalmanbc.filters._reuse.StepReuse`): past the
 steady state the covariance pass stops and its last step stands for the rest, and the results
 are identical. The mean recursion that follows is one small product a step: with shared
-covariances the sequences are the columns of one (T, n, N) array (:func:`_shared_means`), and
-where a step is too small to pay for a Python call (small batches) the steps are composed by a
-blocked prefix scan instead of looped over (:func:`_affine_scan`; equal to the loop to
-rounding). Under autograd the steady state is kept too, its tail differentiated in closed
-form (:class:`_SteadyCovariance`), and a pass with Q or R per step is differentiated by its
-adjoint recursion (:class:`_AdjointCovariance`) instead of a graph of every step.
+covariances the sequences are the columns of one (T, n, N) array (the ``"shared"`` mean
+strategy), and where a step is too small to pay for a Python call (small batches) the steps are
+composed by a blocked prefix scan instead of looped over (equal to the loop to rounding).
+Under autograd the steady state is kept too, its tail differentiated in closed form
+(``"steady_adjoint"``), and a pass with Q or R per step is differentiated by its adjoint
+recursion (``"adjoint"``) instead of a graph of every step.
 ``torch.compile`` was measured and is not used: at n = 4-16 on the CPU a compiled step or a
 compiled 16-step covariance pass is no faster than eager (a compiled step's call costs more
 than its 20 eager ops) and compiles for tens of seconds.
@@ -33,6 +33,15 @@ than its 20 eager ops) and compiles for tens of seconds.
 ``torch.compile``: the functions trace with ``validate=False`` (the value checks copy to numpy and
 break the graph). The time loop is unrolled, so compile time grows with T; the Cholesky
 failure check is a single host synchronisation after the loop.
+
+Layout. This package is the public surface: :func:`kalman_filter`, :func:`rts_smoother`, the
+one-step :func:`predict`, :func:`update`, :func:`gain` and :func:`mean_update`, the covariance
+pass alone (:func:`covariances`), the recursion's fixed point (:func:`steady_state`), and
+:func:`strategy` / :func:`forced` with :data:`THRESHOLDS` to see and choose the path a call
+takes. Behind it: ``_step`` (the one Kalman step), ``sequential`` (the step loop, the mean
+recursion, the smoother), ``parallel`` (the prefix scans), ``_autograd`` (the custom backward
+passes), ``_linalg`` (the kernels) and ``_dispatch`` (the thresholds, predicates and
+:func:`~kalmanbc.filters.torchkf._dispatch.choose`).
 """
 
 from kalmanbc.filters.torchkf._dispatch import (

@@ -16,11 +16,12 @@ def _steady_scan(
     P0: Tensor, F: Tensor, H: Tensor, Q: Tensor, R: Tensor, eye: Tensor, T: int
 ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
     """The covariance pass with constant matrices as a prefix scan of its head, and the
-    steady state after it: :func:`_covariance_scan` over h = ``STEADY_SCAN_HEAD`` steps (log2 h
-    batched steps instead of the loop's 50-200 sequential ones); when its P over the last
-    quarter of the head stays within ``STEADY_SCAN_TOL`` ulps of its last value, the last
-    step's results stand for the remaining T − h steps (expanded, as the loop does past its
-    bitwise steady state); otherwise h doubles, up to T. Equal to the loop to rounding."""
+    steady state after it: :func:`_covariance_scan` over h = ``THRESHOLDS.steady_scan_head``
+    steps (log2 h batched steps instead of the loop's 50-200 sequential ones); when its P over
+    the last quarter of the head stays within ``THRESHOLDS.steady_scan_tol`` ulps of its last
+    value, the last step's results stand for the remaining T − h steps (expanded, as the loop
+    does past its bitwise steady state); otherwise h doubles, up to T. Equal to the loop to
+    rounding."""
     h = min(T, THRESHOLDS.steady_scan_head)
     while True:
         out = _covariance_scan(P0, F, H, Q, R, None, None, eye, h)

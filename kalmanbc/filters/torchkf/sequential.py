@@ -142,9 +142,11 @@ def _mean_steps(x: Tensor, A: Tensor, c: Tensor) -> tuple[Tensor]:
 
     A step is one small matrix-vector product, so a Python loop over steps costs its per-call
     overhead, not its arithmetic, when the batch is small. Then (one step at most
-    ``SCAN_MAX_WORK`` multiply-adds) the steps are composed as a scan (:func:`_affine_scan`):
-    about 2·log2(32) + T/32 calls instead of T. Larger batches loop over steps. The choice
-    depends on shapes only, so a forward pass and its recomputation agree bit for bit.
+    ``THRESHOLDS.scan_max_work`` multiply-adds, or ``recursion="scan"`` forced) the steps are
+    composed as a scan (:func:`_affine_scan`): about 2·log2(32) + T/32 calls instead of T.
+    Larger batches loop over steps. The choice depends on shapes (and on the choices forced
+    in the forward pass, which a recomputation restores), so a forward pass and its
+    recomputation agree bit for bit.
     """
     n = x.shape[-1]
     shared = A.dim() == 3
