@@ -361,14 +361,14 @@ def dynamic_range(s: System, ours: dict[str, np.ndarray]) -> float:
     log-likelihood, carry one of about eps32·D. Up to D = 100 the float32 tolerance is 1e-4;
     beyond, it grows in proportion to D.
     """
-    S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
+    S = reference.innovation_covariance(ours["P_prior"], s.H, s.R)
     lam = float(np.linalg.eigvalsh(0.5 * (S + np.swapaxes(S, -1, -2)))[..., 0].min())
     return float(np.nanmax(np.abs(s.zs), initial=0.0)) / np.sqrt(max(lam, 1e-300))
 
 
 def max_cond_S(s: System, ours: dict[str, np.ndarray]) -> float:
     """The largest condition number of the innovation covariance S_k over the sequence."""
-    S = s.H @ ours["P_prior"] @ np.swapaxes(s.H, -1, -2) + s.R
+    S = reference.innovation_covariance(ours["P_prior"], s.H, s.R)
     return float(np.linalg.cond(S).max())
 
 
@@ -412,6 +412,11 @@ class _Comparison:
         }  # fmt: skip
 
 
+def _symmetric_part(a: torch.Tensor) -> torch.Tensor:
+    """(a + aᵀ) / 2: gradcheck's perturbations of a covariance argument then stay symmetric."""
+    return 0.5 * (a + a.mT)
+
+
 def gradcheck_filter(n_cases: int = 3, seed: int = 0) -> dict[str, Any]:
     """``torch.autograd.gradcheck`` in float64 of the filter's log-likelihood and final state.
 
@@ -438,7 +443,7 @@ def gradcheck_filter(n_cases: int = 3, seed: int = 0) -> dict[str, Any]:
         ]
 
         def f(F, H, Q, R, x0, P0, zs=zs):
-            sym = torchkf._sym
+            sym = _symmetric_part
             r = torchkf.kalman_filter(zs, F, H, sym(Q), sym(R), x0, sym(P0), validate=False)
             return r.log_likelihood, r.x[..., -1, :], r.P[..., -1, :, :]
 
