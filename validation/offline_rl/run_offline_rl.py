@@ -53,17 +53,17 @@ ENCODERS: dict[str, dict[str, Any]] = {
     "dkf": {},
 }
 BC_TRAIN = {"lr": 1e-3, "batch_size": 128, "epochs": 15, "patience": 4}
-RL_TRAIN = {"steps": 20_000, "batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 5_000}
+RL_TRAIN = {"batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 1_000}
 RL_ALGO = {"cql": {"alpha": 0.5}, "iql": {"expectile": 0.8, "beta": 3.0}}
 #: steps for the recurrent encoders (a DKF step costs about ten FF steps)
-RL_STEPS = {"ff": 20_000, "lstm": 10_000, "dkf": 6_000}
+RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000}
 FQE = {"steps": 3_000, "n_fits": 2}
 
-#: (env, dataset, observation, algo, encoder)
+#: (env, dataset, observation, algo, encoder), in the order they run
 CELLS: list[tuple[str, str, str, str, str]] = [
-    *[("acrobot", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("acrobot", "mixed", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("cartpole", "mixed", "full", a, "ff") for a in ("bc", "cql", "iql")],
+    *[("acrobot", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("cartpole", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("acrobot", "medium", "masked", a, e) for a in ("bc", "cql") for e in ("lstm", "dkf")],
     *[("cartpole", "medium", "masked", a, e) for a in ("bc", "cql") for e in ("lstm", "dkf")],
@@ -99,7 +99,9 @@ def datasets(work: Path, env: str, quick: bool) -> dict[str, Path]:
                 path = work / "data" / f"{env}-{recipe}{suffix}{split}.npz"
                 if not path.is_file():
                     log(f"collect {path.name}")
-                    ds = collect_recipe(env_id, recipe, n, seed=seed, wrappers=wrappers)
+                    # expert and random are collected for the mixed dataset's halves only
+                    size = n if recipe == "medium" else n // 2
+                    ds = collect_recipe(env_id, recipe, size, seed=seed, wrappers=wrappers)
                     ds.save(path)
                 parts[recipe] = path
             mixed = work / "data" / f"{env}-mixed{suffix}{split}.npz"
