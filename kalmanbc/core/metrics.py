@@ -41,7 +41,6 @@ validation split by minimising the NLL; it leaves ŷ, hence the accuracy, unchan
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from collections.abc import Mapping
@@ -54,7 +53,7 @@ from scipy.optimize import minimize_scalar
 from scipy.special import log_softmax
 from scipy.stats import rankdata
 
-from kalmanbc._io import atomic_write_bytes
+from kalmanbc._io import save_png
 from kalmanbc.core.checks import check_positive_int
 
 N_BINS = 15
@@ -435,8 +434,6 @@ def plot_reliability_diagram(
         ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
     if title:
         fig.suptitle(title)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
     path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=110)
     return path

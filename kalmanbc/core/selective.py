@@ -21,7 +21,6 @@ flat curve at the overall risk r, so AURC = r.
 
 from __future__ import annotations
 
-import io
 import math
 import os
 from collections.abc import Mapping, Sequence
@@ -31,7 +30,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import atomic_write_bytes
+from kalmanbc._io import save_png
 from kalmanbc.core.metrics import _check, _to_numpy, _top1
 
 COVERAGES = (0.5, 0.8, 0.9, 0.95, 1.0)
@@ -220,8 +219,6 @@ def plot_risk_coverage(
     ax.legend(fontsize=7, loc="upper left")
     if title:
         ax.set_title(title, fontsize=9)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=110)
     path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=110)
     return path

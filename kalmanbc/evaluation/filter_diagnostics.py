@@ -17,7 +17,6 @@ filter is over-confident about its prediction; below 1: under-confident.
 from __future__ import annotations
 
 import copy
-import io
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -26,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import atomic_write_bytes
+from kalmanbc._io import save_png
 from kalmanbc.core.checks import check_positive_int
 
 __all__ = [
@@ -253,8 +252,6 @@ def plot_filter_diagnostics(
     ax3.legend(fontsize=7)
     if title:
         fig.suptitle(title)
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
     path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=100)
     return path

@@ -15,14 +15,13 @@ the shift applied (:func:`kalmanbc.data.envs.shift_wrappers`: a masked policy st
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from kalmanbc._io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from kalmanbc._io import atomic_write_json, atomic_write_text, save_png
 from kalmanbc.core.progress import progress_bar
 
 #: The axis name that varies the observation noise std instead of a simulator constant.
@@ -249,10 +248,8 @@ def plot_shift(path: str | Path, results: Mapping[str, Any]) -> Path:
         ax.set(xlabel=xlabel, ylabel="return per episode", title=f"shift in {res['name']}")
         ax.legend(fontsize=8, framealpha=0.9)
     fig.suptitle(f"{results['env_id']}: {results['n_episodes']} episodes per point, ± s.e.")
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=100)
     path = Path(path)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=100)
     return path
 
 

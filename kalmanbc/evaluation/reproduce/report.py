@@ -8,7 +8,6 @@ atomically) are the reliability diagrams, learning curves and return distributio
 
 from __future__ import annotations
 
-import io
 import json
 import re
 from collections.abc import Mapping
@@ -20,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import atomic_write_bytes
+from kalmanbc._io import save_png
 from kalmanbc.core.metrics import plot_reliability_diagram
 from kalmanbc.core.selective import plot_risk_coverage
 from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
@@ -44,9 +43,7 @@ def _figure(ncols: int, width: float = 4.6, height: float = 3.8) -> tuple[Any, A
 
 
 def _save_png(fig: Any, path: Path) -> None:
-    buf = io.BytesIO()
-    fig.savefig(buf, format="png", dpi=90)
-    atomic_write_bytes(path, buf.getvalue())
+    save_png(fig, path, dpi=90)
 
 
 def write_plots(plot_dir: Path, results: Mapping[str, Any]) -> dict[str, list[str]]:
