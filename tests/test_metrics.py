@@ -1,4 +1,4 @@
-"""Tests of kalmanbc.evaluation.metrics against hand-computed values, torch and torchmetrics."""
+"""Tests of kalmanbc.core.metrics against hand-computed values, torch and torchmetrics."""
 
 from __future__ import annotations
 

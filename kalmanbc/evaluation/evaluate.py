@@ -3,7 +3,7 @@
 Offline. The policy predicts the expert's action at every step of the test episodes, from windows
 of its training context length L cut and padded exactly as in training
 (:class:`kalmanbc.data.WindowDataset`; with the previous actions for a policy with a control
-input), through :func:`kalmanbc.training.predict`. The report (:func:`kalmanbc.evaluation.metrics.
+input), through :func:`kalmanbc.training.predict`. The report (:func:`kalmanbc.core.metrics.
 offline_report`) gives accuracy, ECE (15 equal-width bins ``(lo, hi]`` of the top-1 confidence),
 NLL, Brier score and the AUROC of the top-1 confidence, raw and after temperature scaling: one
 temperature ``T* = argmin_T NLL(z / T)`` fitted on the run's VALIDATION episodes (the training
