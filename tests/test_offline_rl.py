@@ -533,3 +533,18 @@ def test_dataset_merge_cli_writes_the_merge_and_refuses_to_overwrite_a_source(
     assert load_dataset(tmp_path / "a.npz").n_episodes == 10
     code, err = _cli(["dataset", "merge", "a.npz", "--out", str(tmp_path / "x.npz")], capsys)
     assert code != 0 and "FILE:PROPORTION" in err
+
+
+def test_resume_refuses_another_runs_checkpoint_naming_the_file(tmp_path) -> None:
+    import shutil
+
+    from kalmanbc.training.offline_rl import resume_offline
+
+    path = _chain_file(tmp_path)
+    for algo, hidden in (("cql", 16), ("iql", 16)):
+        cfg = OfflineRLConfig.from_dict({"algo": algo, "steps": 4, "batch_size": 8,
+                                         "eval_every": 2, "checkpoint_every": 2})  # fmt: skip
+        train_offline(path, algo, "ff", tmp_path / algo, cfg, hidden=hidden, progress=False)
+    shutil.copy(tmp_path / "cql" / "checkpoint.pt", tmp_path / "iql" / "checkpoint.pt")
+    with pytest.raises(ValueError, match=r"iql/checkpoint\.pt"):
+        resume_offline(tmp_path / "iql", progress=False)

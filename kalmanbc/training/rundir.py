@@ -37,6 +37,7 @@ __all__ = [
     "CHECKPOINT_VERSION",
     "check_run_dir",
     "check_same_config",
+    "check_state_fits",
     "load_checkpoint",
     "read_run_config",
     "repair_policy_file",
@@ -200,3 +201,35 @@ def read_run_config(run_dir: str | Path) -> dict[str, Any]:
             f"{path}: not a run configuration written by kalmanbc (no {', '.join(missing)} section)"
         )
     return config
+
+
+def check_state_fits(
+    policy: nn.Module, model: Any, ckpt_path: Path, config: Mapping[str, Any]
+) -> None:
+    """The checkpoint's weights are the configured policy's (the same names and shapes): a
+    checkpoint.pt copied from a run of another policy is refused naming both files, before
+    ``load_state_dict`` would fail with a page of missing and unexpected keys."""
+    want = {k: tuple(v.shape) for k, v in policy.state_dict().items()}
+    if not isinstance(model, Mapping) or not all(
+        isinstance(v, torch.Tensor) for v in model.values()
+    ):
+        raise ValueError(f"{ckpt_path}: not a kalmanbc training checkpoint (no model weights)")
+    got = {k: tuple(v.shape) for k, v in model.items()}
+    if got == want:
+        return
+    missing, unexpected = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    shapes = sorted(k for k in set(want) & set(got) if want[k] != got[k])
+    what = "; ".join(
+        f"{label} {', '.join(keys[:3])}{', ...' if len(keys) > 3 else ''}"
+        for label, keys in (
+            ("missing", missing),
+            ("unexpected", unexpected),
+            ("other shapes of", shapes),
+        )
+        if keys
+    )
+    cls = config.get("policy", {}).get("class", type(policy).__name__)
+    raise ValueError(
+        f"{ckpt_path}: holds the weights of another policy than the {cls} of "
+        f"{ckpt_path.parent / 'config.json'} ({what}); was it copied from another run?"
+    )

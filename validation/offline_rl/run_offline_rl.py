@@ -173,7 +173,11 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
         else:
             result = train_offline(train_path, algo, enc, run, cfg, policy_args=args,
                                    progress=False)  # fmt: skip
-        train_info = {"updates_per_s": result.updates_per_s, "wall_s": result.wall_s}
+        train_info = {
+            "updates_per_s": result.updates_per_s,
+            "updates_per_cpu_s": result.updates_per_cpu_s,
+            "wall_s": result.wall_s,
+        }
     t_train = time.perf_counter() - t0
     fqe_cfg = FQEConfig(**(FQE | ({"steps": 100, "bootstrap": 100} if quick else {})))
     report = evaluate(
@@ -235,6 +239,9 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
             "minus_behaviour": mean_se([m - beh["mean"] for m in means]),
             "behaviour": {k: beh[k] for k in ("mean", "se")},
             "updates_per_s": mean_se([r["train"].get("updates_per_s", float("nan")) for r in runs]),
+            "updates_per_cpu_s": mean_se(
+                [r["train"].get("updates_per_cpu_s", float("nan")) for r in runs]
+            ),
         }
         cells[row["cell"]] = row
         for r in runs:

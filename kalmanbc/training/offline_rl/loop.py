@@ -36,6 +36,7 @@ from kalmanbc.training.offline_rl.config import OfflineRLConfig
 from kalmanbc.training.rundir import (
     check_run_dir,
     check_same_config,
+    check_state_fits,
     load_checkpoint,
     read_run_config,
     repair_policy_file,
@@ -85,6 +86,7 @@ class OfflineResult:
     history: list[dict[str, Any]] = field(repr=False)
     wall_s: float
     updates_per_s: float
+    updates_per_cpu_s: float = float("nan")
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -94,6 +96,7 @@ class OfflineResult:
             "final": self.final,
             "wall_s": self.wall_s,
             "updates_per_s": self.updates_per_s,
+            "updates_per_cpu_s": self.updates_per_cpu_s,
         }
 
 
@@ -164,10 +167,14 @@ def _fit_locked(
     resolved = resolved_config(cfg.to_dict(), learner.policy, metadata)
     modules, optimizers = learner.modules(), learner.optimizers()
     if resume and ckpt_path.exists():
-        check_same_config(read_run_config(run_dir), resolved, run_dir)
+        stored = read_run_config(run_dir)
+        check_same_config(stored, resolved, run_dir)
         state = load_checkpoint(run_dir, CHECKPOINT_FORMAT)
+        saved = state.get("modules") if isinstance(state.get("modules"), dict) else {}
+        for k, m in modules.items():  # another run's checkpoint is named, not a traceback
+            check_state_fits(m, saved.get(k), ckpt_path, stored)
         for k, m in modules.items():
-            m.load_state_dict(state["modules"][k])
+            m.load_state_dict(saved[k])
         for k, o in optimizers.items():
             o.load_state_dict(state["optimizers"][k])
         set_rng_state(state["rng"])
@@ -183,6 +190,7 @@ def _fit_locked(
             "running": {},
             "wall_s": 0.0,
             "train_s": 0.0,
+            "train_cpu_s": 0.0,
         }
     t_session = time.perf_counter()
     wall_before = float(state["wall_s"])
@@ -209,7 +217,7 @@ def _fit_locked(
     n = len(train_items)
     running: dict[str, float] = dict(state["running"])
     for s in range(state["step"], cfg.steps):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         batch = train_items.get_batch(_batch_indices(cfg.seed, s, n, cfg.batch_size).numpy())
         try:
             stats = learner.update(batch)
@@ -225,6 +233,9 @@ def _fit_locked(
                 f"{cfg.lr:g} now); {where}"
             ) from None
         state["train_s"] = float(state["train_s"]) + time.perf_counter() - t0
+        # CPU time too: on a shared machine the wall clock measures the other processes.
+        cpu = time.process_time() - c0
+        state["train_cpu_s"] = float(state.get("train_cpu_s", 0.0)) + cpu
         for k, v in stats.items():
             running[k] = running.get(k, 0.0) + v
         running["updates"] = running.get("updates", 0.0) + 1
@@ -261,7 +272,7 @@ def _finish(learner: Learner, state: Mapping[str, Any], run_dir: Path) -> Offlin
         metadata={**policy.metadata, "role": "critic", "algo": cfg.algo},
     )
     write_metrics(run_dir, list(state["history"]))
-    train_s = float(state["train_s"])
+    train_s, cpu_s = float(state["train_s"]), float(state.get("train_cpu_s", 0.0))
     result = OfflineResult(
         run_dir=run_dir,
         algo=cfg.algo,
@@ -270,6 +281,7 @@ def _finish(learner: Learner, state: Mapping[str, Any], run_dir: Path) -> Offlin
         history=list(state["history"]),
         wall_s=float(state["wall_s"]),
         updates_per_s=cfg.steps / train_s if train_s > 0 else float("nan"),
+        updates_per_cpu_s=cfg.steps / cpu_s if cpu_s > 0 else float("nan"),
     )
     atomic_write_json(run_dir / "result.json", {**result.to_dict(), "run_dir": "."})
     return result
