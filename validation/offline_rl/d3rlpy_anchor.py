@@ -21,7 +21,8 @@ dataset's metadata, on the observation those wrappers produce: episode ``k`` is 
 Writes ``OUT/results.json``: per algorithm and seed the mean return, its standard error over the
 episodes, the per-episode returns, the updates per second (the update calls alone) and the wall
 time; per algorithm the mean ± standard error over the seeds; the versions on both sides. A
-trained seed whose ``OUT/ALGO-seedS/train.json`` matches the settings is reused, not retrained.
+trained seed whose ``OUT/ALGO-seedS/train.json`` matches the settings is reused, not retrained,
+and so is its rollout (``eval.json``) while the policy and the episodes are the same.
 """
 
 from __future__ import annotations
@@ -32,6 +33,7 @@ import os
 import subprocess
 import sys
 import time
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -160,6 +162,41 @@ def train_seed(python: Path, args: argparse.Namespace, algo: str, seed: int, n_a
     return json.loads(done.read_text())
 
 
+def evaluate_seed(run_dir: Path, env_id: str, wrappers: list[dict[str, Any]],
+                  args: argparse.Namespace) -> dict[str, Any]:  # fmt: skip
+    """The greedy rollout of ``run_dir/policy.pt`` on the online episodes, kept in
+    ``run_dir/eval.json`` and reused while the policy and the episodes are the same."""
+    key = {
+        "policy_sha256": file_sha256(run_dir / "policy.pt"),
+        "env_id": env_id,
+        "wrappers": wrappers,
+        "episodes": args.episodes,
+        "episode_seed": args.episode_seed,
+    }
+    done = run_dir / "eval.json"
+    if done.exists():
+        old = json.loads(done.read_text())
+        if {k: old.get(k) for k in key} == key:
+            return old
+    rollout = run_episodes(
+        env_id,
+        ScriptedPolicy(run_dir / "policy.pt"),
+        args.episodes,
+        args.episode_seed,
+        wrappers=wrappers,
+        n_envs=args.n_envs,
+        record=False,
+    )
+    ev = {
+        **key,
+        "returns": rollout.returns.astype(float).tolist(),
+        "lengths": rollout.lengths.astype(int).tolist(),
+        "seconds": round(rollout.seconds, 3),
+    }
+    atomic_write_json(done, ev)
+    return ev
+
+
 class ScriptedPolicy:
     """A TorchScript greedy policy (d3rlpy's ``save_policy``) behind kalmanbc's VecPolicy: it
     maps the wrapped observations ``(n, d)`` to actions ``(n,)`` and keeps no state."""
@@ -167,7 +204,10 @@ class ScriptedPolicy:
     uses_state = False
 
     def __init__(self, path: Path) -> None:
-        self.module = torch.jit.load(str(path), map_location="cpu")
+        with warnings.catch_warnings():
+            # torch 2.13 deprecates TorchScript, but TorchScript is what d3rlpy 2.8 exports.
+            warnings.simplefilter("ignore", DeprecationWarning)
+            self.module = torch.jit.load(str(path), map_location="cpu")
 
     def reset_env(self, env_index: int, episode_seed: int) -> None:
         """Nothing to reset: the policy is memoryless."""
@@ -224,28 +264,20 @@ def main(argv: list[str] | None = None) -> int:
             except RuntimeError as exc:
                 print(f"error: {exc}", file=sys.stderr)
                 return 1
-            rollout = run_episodes(
-                env_id,
-                ScriptedPolicy(run_dir / "policy.pt"),
-                args.episodes,
-                args.episode_seed,
-                wrappers=wrappers,
-                n_envs=args.n_envs,
-                record=False,
-            )
-            stats = episode_statistics(rollout.returns, rollout.lengths)
+            ev = evaluate_seed(run_dir, env_id, wrappers, args)
+            stats = episode_statistics(ev["returns"], ev["lengths"])
             per_seed.append(
                 {
                     "seed": seed,
                     "mean_return": stats["mean_return"],
                     "stderr_return": stats["stderr_return"],
                     "mean_length": stats["mean_length"],
-                    "returns": rollout.returns.astype(float).tolist(),
+                    "returns": ev["returns"],
                     "updates_per_second": train["updates_per_second"],
                     "updates_per_cpu_second": train["updates_per_cpu_second"],
                     "steps_per_second_with_sampling": train["steps_per_second_with_sampling"],
                     "train_wall_seconds": train["wall_seconds"],
-                    "eval_seconds": round(rollout.seconds, 3),
+                    "eval_seconds": ev["seconds"],
                     "final_losses": train["final_losses"],
                     "policy": str(run_dir.relative_to(args.out) / "policy.pt"),
                 }
