@@ -42,6 +42,7 @@ from typing import Any
 ROOT = Path(__file__).resolve().parents[1]
 DOCUMENTS = (
     "README.md",
+    "docs/results.md",
     "docs/policies.md",
     "docs/metrics.md",
     "docs/data.md",
