@@ -52,7 +52,12 @@ ENCODERS: dict[str, dict[str, Any]] = {
     "lstm": {"hidden": 32, "window": 8},
     "dkf": {},
 }
-BC_TRAIN = {"lr": 1e-3, "batch_size": 128, "epochs": 15, "patience": 4}
+#: cloning: the FF as on Acrobot, the LSTM and the DKF as on masked CartPole (kalmanbc/configs)
+BC_TRAIN: dict[str, dict[str, Any]] = {
+    "ff": {"lr": 1e-3, "batch_size": 128, "epochs": 15, "patience": 4},
+    "lstm": {"lr": 1e-2, "batch_size": 512, "epochs": 6, "patience": 2},
+    "dkf": {"lr": 1e-2, "batch_size": 512, "epochs": 6, "patience": 3, "ema": 0.995},
+}
 RL_TRAIN = {"batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 1_000}
 RL_ALGO = {"cql": {"alpha": 0.5}, "iql": {"expectile": 0.8, "beta": 3.0}}
 #: steps for the recurrent encoders (a DKF step costs about ten FF steps)
@@ -156,7 +161,7 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
     t0 = time.perf_counter()
     args = dict(ENCODERS[enc])
     if algo == "bc":
-        cfg = TrainConfig(**{**BC_TRAIN, "seed": seed, **({"epochs": 2} if quick else {})})
+        cfg = TrainConfig(**{**BC_TRAIN[enc], "seed": seed, **({"epochs": 2} if quick else {})})
         resume = (run / "checkpoint.pt").is_file()
         result = train_bc(
             train_path, enc, run, cfg, policy_args=args, resume=resume, progress=False
