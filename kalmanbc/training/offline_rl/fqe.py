@@ -10,7 +10,9 @@ the optimal one, on held-out episodes that neither π nor its learner saw::
 
 and the estimate of π's discounted return is the mean over the held-out episodes of
 ``Q(h_0, π(h_0))`` at their first steps (whose initial states are draws of the environment's own
-reset distribution). Q is a feed-forward network on the last ``frame_stack`` observations, so it
+reset distribution). The targets are clipped to the range every discounted return lies in,
+``[min(0, r_min), max(0, r_max)] / (1 − γ)``, so that a bootstrap on an action the data rarely took
+cannot diverge. Q is a feed-forward network on the last ``frame_stack`` observations, so it
 sees velocities through differences when the observation hides them. Its interval is a bootstrap
 over episodes: ``n_fits`` fits on episode resamples (the fitting's variance) and, within each,
 ``bootstrap`` resamples of the first-step values; the ``level`` interval is the percentile
@@ -176,6 +178,12 @@ def _fit(
     )
     target = copy.deepcopy(q).requires_grad_(False)
     opt = torch.optim.Adam(q.parameters(), lr=cfg.lr)
+    # Every discounted return lies in [min(0, r_min), max(0, r_max)] / (1 - γ): targets are
+    # clipped to it, so that a bootstrap on an action the data rarely took cannot run away (the
+    # deadly triad: off-policy, bootstrapping and a function approximator).
+    r = items.get_batch(pool).reward
+    v_lo = min(0.0, float(r.min())) / (1.0 - cfg.gamma)
+    v_hi = max(0.0, float(r.max())) / (1.0 - cfg.gamma)
     a_next_t = torch.from_numpy(a_next)
     g = torch.Generator().manual_seed(seed * 1_000_003 + 17)
     for _ in range(cfg.steps):
@@ -185,7 +193,7 @@ def _fit(
         with torch.no_grad():
             _, nxt, _ = _passes.outputs(target, batch, now=False)
             v_next = nxt.gather(-1, a_next_t[idx][:, None])[:, 0]
-            y = td_target(batch.reward, batch.terminated, v_next, cfg.gamma)
+            y = td_target(batch.reward, batch.terminated, v_next, cfg.gamma).clamp(v_lo, v_hi)
         loss = F.smooth_l1_loss(out.gather(-1, batch.action[:, None])[:, 0], y)
         opt.zero_grad(set_to_none=True)
         loss.backward()
