@@ -884,3 +884,39 @@ def test_steady_scan_equals_the_loop_and_doubles_its_head_until_settled(T, monke
     assert chosen(zs[:63]) == "loop"  # too short
     assert chosen(P0=P0.expand(3, n, n)) == "loop"  # a prior per sequence
     assert chosen(mask=torch.ones(64, dtype=torch.bool)) == "loop"  # a mask: a pattern
+
+
+@pytest.mark.parametrize("where, doubles", [(-32, True), (-3, True), (-33, False)])
+def test_steady_scan_settles_on_the_last_quarter_of_its_head(where, doubles, monkeypatch):
+    """_steady_scan's head has settled when P over its last quarter stays within
+    THRESHOLDS.steady_scan_tol ulps of its last value: a head whose last two steps agree but
+    one step of the quarter before them (where = -32 or -3 of 128) does not is scanned again,
+    twice as long; a step just before the quarter (-33) does not count. The head's P is perturbed by hand in
+    its first scan (a real system cannot be tuned to agree at exactly two steps)."""
+    F, H, Q, R, x0, P0, _ = _system()
+    args = _t(np.random.default_rng(0).standard_normal((2, 1000, 2)), F, H, Q, R, x0, P0)
+    head = torchkf.THRESHOLDS.steady_scan_head
+    assert head == 128  # the quarter is the last 32 steps
+    real = parallel._covariance_scan
+    calls = []
+
+    def scan(*a):
+        out = real(*a)
+        calls.append(a[-1])
+        if len(calls) == 1:
+            out[1][where] *= 1 + 1e-9  # one step of the head that has not settled
+        return out
+
+    assert torchkf.strategy(*args).covariance == "steady_scan"
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(parallel, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a))
+    torchkf.kalman_filter(*args)
+    assert calls == [head]  # the system settles within the first head
+    calls.clear()
+    monkeypatch.setattr(parallel, "_covariance_scan", scan)
+    scanned = torchkf.kalman_filter(*args)
+    assert calls == ([head, 2 * head] if doubles else [head])
+    if doubles:  # the second head was not perturbed: the loop's result to rounding
+        for a, b in zip(scanned, loop, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
