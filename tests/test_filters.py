@@ -920,3 +920,22 @@ def test_steady_scan_settles_on_the_last_quarter_of_its_head(where, doubles, mon
     if doubles:  # the second head was not perturbed: the loop's result to rounding
         for a, b in zip(scanned, loop, strict=True):
             torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_an_ill_conditioned_update_keeps_its_posterior_variance(module):
+    """A near-noiseless measurement of a vague state, P⁻ = diag(1e8, 1), H = [1, 0],
+    R = 1e-8: by hand the posterior variance of the first component is 1 / (1/P⁻ + 1/R) and
+    the second keeps 1. The gain rounds to exactly 1, so the simple form (1 - K) P⁻ would give
+    0 (a singular posterior); the Joseph form (1 - K)² P⁻ + K² R keeps R. Over three steps
+    with F = I and Q = 0 the variance is 1 / (1/P0 + k/R) after k measurements."""
+    conv = _t if module is torchkf else (lambda *a: a)
+    P0, H, R = np.diag([1e8, 1.0]), np.array([[1.0, 0.0]]), np.array([[1e-8]])
+    u = module.update(*conv(np.zeros(2), P0, np.array([0.5]), H, R))
+    np.testing.assert_allclose(np.asarray(u.P), np.diag([1 / (1e-8 + 1e8), 1.0]), rtol=1e-12)
+    zs = np.array([[0.5], [0.4], [0.6]])
+    r = module.kalman_filter(*conv(zs, np.eye(2), H, np.zeros((2, 2)), R, np.zeros(2), P0))
+    P = np.asarray(r.P)
+    np.testing.assert_allclose(P[:, 0, 0], 1 / (1e-8 + np.arange(1, 4) * 1e8), rtol=1e-12)
+    np.testing.assert_allclose(P[:, 1, 1], 1.0, rtol=1e-12)
+    assert np.isfinite(np.asarray(r.log_likelihood)).all()
