@@ -69,6 +69,10 @@ def test_isotonic_fixes_a_miscalibration_one_temperature_cannot() -> None:
 def test_isotonic_checks_its_arguments() -> None:
     with pytest.raises(ValueError, match="non-decreasing"):
         IsotonicCalibrator([0.6, 0.5], [0.5, 0.6], 2)
+    with pytest.raises(ValueError, match="non-decreasing"):  # a decreasing map
+        IsotonicCalibrator([0.5, 0.6, 0.7], [0.6, 0.8, 0.7], 2)
+    # Flat blocks and ties are a non-decreasing map, and so is a rounding-level dip.
+    IsotonicCalibrator([0.5, 0.5, 0.7], [0.6, 0.6, 0.6 - 1e-15], 2)
     with pytest.raises(ValueError, match="same length"):
         IsotonicCalibrator([0.6], [0.5, 0.6], 2)
     cal = IsotonicCalibrator([0.5, 1.0], [0.5, 1.0], 3)
