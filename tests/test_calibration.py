@@ -182,6 +182,51 @@ def test_select_by_cross_validation_prefers_the_simpler_calibrator_without_struc
     assert picks.count("temperature") >= 5, picks
 
 
+@pytest.mark.parametrize("n_episodes, n_folds", [(7, 3), (2, 3)])
+def test_cross_validation_folds_are_made_of_whole_episodes(
+    n_episodes: int, n_folds: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every fit of the cross-validation is on whole episodes, and the held-out folds (the
+    rest) partition the decisions into min(n_folds, #episodes) folds of whole episodes. The
+    episodes are interleaved, of unequal lengths and with ids that are not 0..E-1, so that no
+    assignment by position or by id can pass."""
+    rng = np.random.default_rng(1)
+    ids = rng.choice(1000, n_episodes, replace=False)
+    ep = rng.permutation(np.repeat(ids, rng.integers(5, 40, n_episodes)))
+    n = len(ep)
+    z = np.stack([np.zeros(n), np.arange(n) / n], 1)  # logit 1 names the row
+    y = rng.integers(0, 2, n)
+    fitted_on: list[np.ndarray] = []
+    real = cal._fitters
+
+    def fitters(*args: object) -> dict:
+        def spy(fit):
+            return lambda z, y, f: (
+                fitted_on.append(np.rint(z[:, 1] * n).astype(int)) or fit(z, y, f)
+            )
+
+        return {k: spy(fit) for k, fit in real(*args).items()}
+
+    monkeypatch.setattr(cal, "_fitters", fitters)
+    sel = cal.select_calibrator(z, y, episodes=ep, n_folds=n_folds)
+    k = min(n_folds, n_episodes)
+    assert sel.n_folds == k
+    per_candidate = len(fitted_on) // len(sel.calibrators)
+    assert per_candidate == k + 1  # the k folds and the refit on everything
+    for i in range(0, len(fitted_on), per_candidate):
+        refit, *folds = fitted_on[i : i + per_candidate]
+        assert refit.tolist() == list(range(n))
+        held_out = []
+        for rows in folds:
+            train = np.zeros(n, bool)
+            train[rows] = True
+            assert 0 < train.sum() < n
+            for e in ids:  # each episode wholly in the fit or wholly held out
+                assert len(set(train[ep == e])) == 1, e
+            held_out.append(~train)
+        assert (np.sum(held_out, 0) == 1).all()  # the held-out folds partition the decisions
+
+
 def test_select_without_episodes_uses_in_sample_nll() -> None:
     z, y = _group(2.0, 3, 1)
     sel = cal.select_calibrator(z, y)
