@@ -190,6 +190,16 @@ def test_out_of_range_and_float_actions_are_refused(tmp_path: Path) -> None:
         ValueError, match=r"integers in \[0, 2\), got 7 at step 4 \(episode 1, step 1"
     ):
         _with(ds, action=action)
+    # The boundary: n_actions itself is out of range, n_actions - 1 and 0 are in it.
+    action = ds.action.copy()
+    action[2] = 2
+    with pytest.raises(ValueError, match=r"integers in \[0, 2\), got 2 at step 2 \(episode 0"):
+        _with(ds, action=action)
+    action[:] = 0
+    action[2] = 1
+    assert _with(ds, action=action).n_actions == 2
+    action = ds.action.copy()
+    action[[4, 6]] = 7
     # Without a stated n_actions any non-negative int is an action.
     assert _with(ds, action=action, metadata={}).n_actions == 8
     with pytest.raises(ValueError, match=r"expected integer actions .* got dtype float64"):
