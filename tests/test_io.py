@@ -1,12 +1,21 @@
-"""Atomic writes: all or nothing, ordinary permissions, no temporary files left behind."""
+"""Atomic writes: all or nothing, ordinary permissions, no temporary files left behind; the
+directory lock taken, released and taken again in one process."""
 
 from __future__ import annotations
 
+import fcntl
+import json
 import os
 
 import pytest
 
-from kalmanbc._io import atomic_write, atomic_write_json, atomic_write_text
+from kalmanbc._io import (
+    LOCK_NAME,
+    atomic_write,
+    atomic_write_json,
+    atomic_write_text,
+    directory_lock,
+)
 
 
 def test_atomic_write_replaces_whole_file_with_umask_permissions(tmp_path):
@@ -36,3 +45,31 @@ def test_bad_mode_is_refused(tmp_path):
         atomic_write(tmp_path / "x", "a"),
     ):
         pass
+
+
+def _locked_by_someone(path) -> bool:
+    """Whether another open file description holds the flock of ``path`` (flocks of two
+    descriptions conflict even within one process)."""
+    fd = os.open(path, os.O_RDWR)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)
+    return False
+
+
+def test_a_released_directory_lock_is_taken_again_for_real(tmp_path):
+    """After its ``with`` block a lock is released in the process too: the next lock of that
+    directory takes the flock again and records its own purpose (not a silent re-entrant hold
+    of the first); a nested lock is re-entrant and leaves the outer one held."""
+    d = tmp_path / "run"
+    for purpose in ("first", "second"):
+        with directory_lock(d, purpose) as path:
+            assert path == d / LOCK_NAME and _locked_by_someone(path)
+            assert json.loads(path.read_text())["purpose"] == purpose
+            with directory_lock(d, "nested"):
+                assert json.loads(path.read_text())["purpose"] == purpose
+            assert _locked_by_someone(path)
+        assert not path.exists() and not d.exists()  # the lock and the folder it made are gone
