@@ -455,6 +455,30 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
         assert err_scan <= 2 * err_loop + 1e-6, (name, err_scan, err_loop)
 
 
+def test_the_parallel_pass_in_float32_scans_in_float64_on_a_slowly_forgetting_system(monkeypatch):
+    """A system that forgets slowly (F near I, small Q, vague P0; steps missing at random):
+    float32 round-off composed over the scan's levels would dominate, so on the CPU the float32
+    scan runs in float64 and its P, x and log-likelihoods are closer to the float64 reference
+    than the float32 loop's (measured: 0.01, 0.2 and 0.3 of the loop's error; scanned in
+    float32 instead, 29, 6 and 2 times)."""
+    rng = np.random.default_rng(3)
+    n, m, T = 4, 2, 1024
+    F = 0.999 * np.eye(n) + 0.001 * rng.standard_normal((n, n))
+    H = rng.standard_normal((m, n))
+    Q, R, x0, P0 = 1e-4 * np.eye(n), 0.01 * np.eye(m), np.zeros(n), 100 * np.eye(n)
+    zs = rng.standard_normal((T, m))
+    zs[rng.random(T) < 0.2] = np.nan
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
+    scan = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
+    loop = torchkf.kalman_filter(*args)
+    for name in ("P", "x", "log_likelihoods"):
+        err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
+        err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
+        assert err_scan <= err_loop, (name, err_scan, err_loop)
+
+
 def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
     T = 1000
     F, H, Q, R, x0, P0, zs = _t(*_system(T=T))
