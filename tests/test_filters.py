@@ -436,6 +436,33 @@ def test_the_parallel_covariance_pass_equals_the_loop(n, m, time_varying, batch)
     np.testing.assert_allclose(scan.log_likelihood.numpy(), ref.log_likelihood, rtol=1e-10)
 
 
+def test_the_parallel_scans_own_covariances_equal_the_loops_in_an_ill_conditioned_case(
+    monkeypatch,
+):
+    """The scan's elements hold Joseph-form posteriors: its own P_k (before the final step
+    recomputes every output from P_{k-1}) equal the loop's to rounding even in the metric of P
+    itself, ‖L⁻¹ (P_scan − P) L⁻ᵀ‖ with P = L Lᵀ, where Q ≫ R makes P ill-conditioned
+    (measured 2e-15; with the elements in the simple form (I − K̄H)Q, 2e-10). The outputs do
+    not show the difference (the final step hides it): this looks at the scan itself."""
+    rng = np.random.default_rng(0)
+    T = 512
+    F, H, Q, R, x0, P0, _ = _system(seed=3, n=3, m=3, T=2)
+    zs = rng.standard_normal((T, 3))
+    zs[rng.random(T) < 0.2] = np.nan  # whole steps missing at random: the parallel pass
+    args = _t(zs, F, H, 1e6 * Q, R, x0, P0)
+    assert torchkf.strategy(*args).covariance == "parallel"
+    real, seen = parallel._scan_posteriors, []
+    monkeypatch.setattr(parallel, "_scan_posteriors", lambda *a: seen.append(real(*a)) or seen[-1])
+    torchkf.kalman_filter(*args)
+    assert len(seen) == 1
+    with torchkf.forced(covariance="loop"):
+        P = torchkf.kalman_filter(*args).P
+    L = torch.linalg.cholesky(P)
+    W = torch.linalg.solve_triangular(L, seen[0] - P, upper=False)
+    W = torch.linalg.solve_triangular(L, W.mT, upper=False)
+    assert float(W.abs().max()) < 1e-12
+
+
 def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
     """In float32 the scan runs in float64 on the CPU: its error against the float64 reference
     is the loop's, not the one of float32 round-off composed over log2(T) levels."""
@@ -455,7 +482,7 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
         assert err_scan <= 2 * err_loop + 1e-6, (name, err_scan, err_loop)
 
 
-def test_the_parallel_pass_in_float32_scans_in_float64_on_a_slowly_forgetting_system(monkeypatch):
+def test_the_parallel_pass_in_float32_scans_in_float64_on_a_slowly_forgetting_system():
     """A system that forgets slowly (F near I, small Q, vague P0; steps missing at random):
     float32 round-off composed over the scan's levels would dominate, so on the CPU the float32
     scan runs in float64 and its P, x and log-likelihoods are closer to the float64 reference
@@ -470,9 +497,10 @@ def test_the_parallel_pass_in_float32_scans_in_float64_on_a_slowly_forgetting_sy
     zs[rng.random(T) < 0.2] = np.nan
     ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
     args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
+    assert torchkf.strategy(*args).covariance == "parallel"
     scan = torchkf.kalman_filter(*args)
-    monkeypatch.setattr(torchkf, "PARALLEL_MIN_LENGTH", 10**9)
-    loop = torchkf.kalman_filter(*args)
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
     for name in ("P", "x", "log_likelihoods"):
         err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
         err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
@@ -915,8 +943,8 @@ def test_steady_scan_settles_on_the_last_quarter_of_its_head(where, doubles, mon
     """_steady_scan's head has settled when P over its last quarter stays within
     THRESHOLDS.steady_scan_tol ulps of its last value: a head whose last two steps agree but
     one step of the quarter before them (where = -32 or -3 of 128) does not is scanned again,
-    twice as long; a step just before the quarter (-33) does not count. The head's P is perturbed by hand in
-    its first scan (a real system cannot be tuned to agree at exactly two steps)."""
+    twice as long; a step just before the quarter (-33) does not count. The head's P is
+    perturbed by hand in its first scan (a real system cannot be tuned to agree at two steps)."""
     F, H, Q, R, x0, P0, _ = _system()
     args = _t(np.random.default_rng(0).standard_normal((2, 1000, 2)), F, H, Q, R, x0, P0)
     head = torchkf.THRESHOLDS.steady_scan_head
