@@ -227,6 +227,22 @@ def test_cross_validation_folds_are_made_of_whole_episodes(
         assert (np.sum(held_out, 0) == 1).all()  # the held-out folds partition the decisions
 
 
+def test_selection_to_dict_names_every_field() -> None:
+    """The selection as written into calibrator.json: the choice, the criterion, the folds,
+    the notes and every candidate's figures beside its calibrator."""
+    z, y, t, ep = _episodes_case(0, structured=True)
+    sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
+    d = sel.to_dict()
+    assert list(d) == ["best", "criterion", "n_folds", "n", "notes", "candidates"]
+    assert (d["best"], d["criterion"], d["n_folds"], d["n"]) == ("position", "cv_nll", 3, len(y))
+    assert d["notes"] == sel.notes and d["notes"] is not sel.notes
+    assert list(d["candidates"]) == list(sel.calibrators)
+    for name, c in d["candidates"].items():
+        assert c == {**sel.figures[name], "calibrator": sel.calibrators[name].to_dict()}
+        assert set(c) == {"nll", "cv_nll", "cv_se", "calibrator"}
+    assert json.loads(json.dumps(d)) == d
+
+
 def test_select_without_episodes_uses_in_sample_nll() -> None:
     z, y = _group(2.0, 3, 1)
     sel = cal.select_calibrator(z, y)
@@ -309,8 +325,20 @@ def test_covariance_features() -> None:
     f = cal.covariance_features(torch.stack([A, 3 * A]))
     np.testing.assert_allclose(f["logdet_P"].numpy(), np.log([1.75, 9 * 1.75]), rtol=1e-12)
     np.testing.assert_allclose(f["trace_P"].numpy(), [3.0, 9.0], rtol=1e-12)
-    with pytest.raises(ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\)"):
+    with pytest.raises(
+        ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\), got \(2, 3\)"
+    ):
         cal.covariance_features(torch.zeros(2, 3))
+    for bad, got in (
+        (torch.zeros(3), r"\(3,\)"),
+        (np.eye(2), "ndarray"),
+    ):  # not a matrix, not torch
+        with pytest.raises(ValueError, match=rf"P: expected a tensor shaped .*, got {got}$"):
+            cal.covariance_features(bad)
+    # float32 in, float64 features out (the deployment's float32 P scores like the offline one)
+    f32 = cal.covariance_features(torch.stack([A, 3 * A]).float())
+    assert f32["logdet_P"].dtype == f32["trace_P"].dtype == torch.float64
+    torch.testing.assert_close(f32["logdet_P"], f["logdet_P"], rtol=1e-6, atol=0)
 
 
 def test_zero_probabilities_are_finite_where_the_label_has_mass() -> None:

@@ -154,12 +154,26 @@ def test_summary_and_subset() -> None:
         "max_return": 6.0,
     }
     assert s["truncated_episodes"] == 3 and s["length"] == {"mean": 10 / 3, "min": 2, "max": 5}
+    ds = _with(ds, state=ds.obs + 0.5, next_state=ds.next_obs + 0.5, episode_seed=ds.episode_seed)
     sub = ds.subset([2, 0])
     assert sub.episode_lengths.tolist() == [2, 3]
-    np.testing.assert_array_equal(sub.obs[:2], ds.obs[8:10])
+    rows = [8, 9, 0, 1, 2]  # episode 2's steps, then episode 0's
+    for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "state",
+                 "next_state"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(sub, name), getattr(ds, name)[rows], err_msg=name)
+    assert sub.episode.tolist() == [0, 0, 1, 1, 1]
     assert sub.episode_seed.tolist() == [102, 100]
-    with pytest.raises(ValueError, match="episodes"):
-        ds.subset([3])
+    assert sub.metadata == {**ds.metadata, "subset_of_episodes": 3}
+    one = ds.subset([1])  # a single episode
+    assert one.n_episodes == 1 and one.obs[:, 0].tolist() == [1001, 1002, 1003, 1004, 1005]
+    for bad in ([3], [-1], [], [[0, 1]]):
+        with pytest.raises(ValueError, match=r"episodes must be a non-empty 1-d list of ids in "
+                           r"\[0, 3\), got"):  # fmt: skip
+            ds.subset(bad)
+    with pytest.raises(ValueError, match=r"got \[-1  0\]$"):  # the ids, or their shape if many
+        ds.subset([-1, 0])
+    with pytest.raises(ValueError, match=r"got \(12,\)$"):
+        ds.subset([0] * 11 + [3])
 
 
 def _with(ds: Dataset, **changes: object) -> Dataset:
