@@ -308,6 +308,40 @@ def test_argument_errors() -> None:
         cal.TemperatureCalibrator(1.0)(np.zeros(3))
 
 
+def test_messages_name_what_was_given(tmp_path) -> None:
+    """Each refusal names the argument, what was expected and what was given."""
+    c = cal.TemperatureCalibrator(2.0)
+    with pytest.raises(ValueError, match=r"^logits: expected shape \(N, A\) .*, got \(0, 2\)$"):
+        c(np.zeros((0, 2)))
+    assert c(np.zeros((1, 2))).shape == (1, 2)  # one decision is enough
+    with pytest.raises(
+        ValueError, match=r"^calibrator: expected a dict with kind in .*got 'nope'$"
+    ):
+        cal.calibrator_from_dict({"kind": "nope"})
+    with pytest.raises(ValueError, match=r"got 'list'$"):
+        cal.calibrator_from_dict([1])
+    with pytest.raises(ValueError, match=r"^calibrator: expected a Calibrator, got str$"):
+        cal.save_calibrator(tmp_path / "c.json", "temperature")
+    p = tmp_path / "calibrator.json"
+    p.write_text('{"format": "something else"}')
+    with pytest.raises(ValueError, match=r"file, got format 'something else'$"):
+        cal.load_calibrator(p)
+    p.write_text(json.dumps({"format": "kalmanbc.calibrator", "format_version": 99}))
+    with pytest.raises(ValueError, match=r"calibrator\.json: expected format_version 1, got 99$"):
+        cal.load_calibrator(p)
+
+
+def test_the_file_holds_the_selection(tmp_path) -> None:
+    z, y, t, ep = _episodes_case(0, structured=True)
+    sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
+    path = cal.save_calibrator(tmp_path / "calibrator.json", sel.calibrator, sel)
+    d = json.loads(path.read_text())
+    assert d["selection"] == json.loads(json.dumps(sel.to_dict()))
+    assert cal.load_calibrator(path) == sel.calibrator
+    d = json.loads(cal.save_calibrator(tmp_path / "bare.json", sel.calibrator).read_text())
+    assert d["selection"] is None
+
+
 def test_load_refuses_other_files(tmp_path) -> None:
     p = tmp_path / "calibrator.json"
     p.write_text('{"format": "something else"}')

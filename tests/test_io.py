@@ -6,8 +6,11 @@ from __future__ import annotations
 import fcntl
 import json
 import os
+import random
 
+import numpy as np
 import pytest
+import torch
 
 from kalmanbc._io import (
     LOCK_NAME,
@@ -15,6 +18,7 @@ from kalmanbc._io import (
     atomic_write_json,
     atomic_write_text,
     directory_lock,
+    seed_everything,
 )
 
 
@@ -73,3 +77,17 @@ def test_a_released_directory_lock_is_taken_again_for_real(tmp_path):
                 assert json.loads(path.read_text())["purpose"] == purpose
             assert _locked_by_someone(path)
         assert not path.exists() and not d.exists()  # the lock and the folder it made are gone
+
+
+def test_seed_everything_seeds_python_numpy_and_torch():
+    """The three global generators draw what generators seeded alone with the seed draw; numpy's
+    takes the seed modulo 2**32 (its range). A negative or non-int seed is refused."""
+    for seed in (3, 2**32 + 3):
+        seed_everything(seed)
+        assert random.random() == random.Random(seed).random()
+        assert np.random.random() == np.random.RandomState(3).random()
+        g = torch.Generator().manual_seed(seed)
+        assert torch.rand(1).item() == torch.rand(1, generator=g).item()
+    for bad in (-1, 1.5):
+        with pytest.raises(ValueError, match=rf"^seed must be a non-negative int, got {bad}$"):
+            seed_everything(bad)
