@@ -141,6 +141,54 @@ def test_inconsistent_arrays_are_refused() -> None:
         )
 
 
+def test_the_schema_at_its_edges() -> None:
+    """The schema's checks one by one, each with its message, and what it must accept: one
+    transition, an episode of one step last, every field cast to its dtype."""
+    ds = synthetic_dataset([3, 1])
+    with pytest.raises(ValueError, match=r"^obs must have shape \(N, d\) with N >= 1, got \(4,\)$"):
+        _with(ds, obs=ds.obs[:, 0])
+    with pytest.raises(ValueError, match=r"got \(0, 3\)$"):
+        _with(ds, **{k: getattr(ds, k)[:0] for k in ("obs", "action", "reward", "next_obs",
+              "terminated", "truncated", "episode")})  # fmt: skip
+    with pytest.raises(ValueError, match=r"^reward must have shape \(4,\), got \(3,\)$"):
+        _with(ds, reward=ds.reward[:3])
+    for episode in ([1, 1, 1, 2], [0, 1, 0, 1], [0, 0, 2, 2]):  # not from 0, decreasing, a gap
+        with pytest.raises(ValueError, match=r"^episode ids must start at 0, be non-decreasing"):
+            _with(ds, episode=np.array(episode), terminated=np.zeros(4, bool))
+    with pytest.raises(ValueError, match=r"^episode_seed must have shape \(2,\), got \(1,\)$"):
+        _with(ds, episode_seed=[7])
+    assert _with(ds, episode_seed=[7, 8]).episode_seed.tolist() == [
+        7,
+        8,
+    ]  # the last episode: 1 step
+    done = np.array([False, False, True, True])  # each episode's last step
+    assert _with(ds, terminated=done, truncated=np.zeros(4, bool)).n_episodes == 2
+    with pytest.raises(ValueError, match=r"^terminated/truncated is set on a step that is not"):
+        _with(ds, terminated=np.array([False, True, False, True]))
+    with pytest.raises(ValueError, match=r"^metadata n_actions: expected a positive int"):
+        _with(ds, metadata={"n_actions": 0})
+    with pytest.raises(ValueError, match=r"^action: expected integers in >= 0, got -1 at step 0"):
+        _with(ds, action=np.array([-1, 0, 0, 0]), metadata={})
+    bad = ds.obs + 0.5
+    bad[2, 1] = np.nan  # next_state checked where state is absent too
+    with pytest.raises(ValueError, match=r"^next_state: expected finite values"):
+        _with(ds, state=None, next_state=bad)
+    one = synthetic_dataset([1])
+    assert one.n_transitions == 1 and one.step_in_episode().tolist() == [0]
+    assert ds.step_in_episode().tolist() == [0, 1, 2, 0]
+    assert ds.step_in_episode().dtype == np.int64
+    # Lists and other dtypes are cast to the schema's, contiguous.
+    cast = _with(ds, obs=ds.obs.astype(np.float64).tolist(), action=ds.action.astype(np.int32),
+                 reward=ds.reward.astype(np.float64), terminated=ds.terminated.astype(int),
+                 state=np.asfortranarray(ds.obs.astype(np.float64)),
+                 episode_seed=np.array([5, 6], dtype=np.int32))  # fmt: skip
+    for name, dtype in (("obs", np.float32), ("action", np.int64), ("reward", np.float32),
+                        ("terminated", np.bool_), ("state", np.float32),
+                        ("episode_seed", np.int64)):  # fmt: skip
+        value = getattr(cast, name)
+        assert value.dtype == dtype and value.flags.c_contiguous, name
+
+
 def test_summary_and_subset() -> None:
     ds = synthetic_dataset([3, 5, 2], done="truncated")
     ds.reward[:3] = 2.0
