@@ -3,13 +3,17 @@
 VENV ?= .venv
 PY := $(VENV)/bin/python
 
-.PHONY: venv test lint numbers smoke lowest ci validate bench reproduce quick
+.PHONY: venv test fast lint numbers smoke lowest ci validate bench reproduce quick mutants
 
 venv:
 	python3 -m venv $(VENV) && $(VENV)/bin/pip install -q -c constraints.txt -e ".[test,bench]"
 
 test:
 	$(PY) -m pytest -q
+
+# The fast loop (docs/testing.md): everything but the tests marked slow.
+fast:
+	$(PY) -m pytest -q -m "not slow"
 
 lint numbers smoke lowest:
 	VENV=$(VENV) .ci/steps $@
@@ -30,3 +34,10 @@ quick:
 
 reproduce:
 	$(VENV)/bin/kalmanbc reproduce
+
+# Mutation testing (docs/testing.md), not part of CI: mutmut over the reference filter, the
+# dataset schema, the calibrators and the file helpers (pyproject.toml's [tool.mutmut]), then the
+# score and the surviving mutants. Needs the mutants extra: pip install -e ".[mutants]".
+mutants:
+	nice -n 19 $(VENV)/bin/mutmut run --max-children 2 < /dev/null
+	$(PY) tools/mutation_report.py

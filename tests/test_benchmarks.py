@@ -8,6 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -19,6 +21,7 @@ def _run(script: str, *args: str) -> dict:
     return json.loads(out.stdout)
 
 
+@pytest.mark.slow
 def test_filter_speed_tiny_prints_every_case() -> None:
     r = _run("filter_speed.py", "--no-long", "--no-pin", "--no-peers")
     assert r["benchmark"] == "filter_speed" and len(r["results"]) == 2
@@ -29,6 +32,7 @@ def test_filter_speed_tiny_prints_every_case() -> None:
     assert row["torch32_forward_backward"] > 0
 
 
+@pytest.mark.slow
 def test_policy_speed_tiny_prints_its_ratios() -> None:
     r = _run("policy_speed.py")
     res = r["results"]["4"]

@@ -36,6 +36,7 @@ def test_every_subcommand_has_help(capsys):
         assert "usage: kalmanbc " + " ".join(path) in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_python_dash_m_kalmanbc():
     out = subprocess.run(
         [sys.executable, "-m", "kalmanbc", "--version"], capture_output=True, text=True, check=True
@@ -43,6 +44,7 @@ def test_python_dash_m_kalmanbc():
     assert out.stdout.startswith("kalmanbc ")
 
 
+@pytest.mark.slow
 def test_validate_json_and_exit_codes(capsys, monkeypatch):
     args = ["validate", "--json", "--cases", "6", "--max-length", "30", "--quiet"]
     assert cli.main(args) == 0
@@ -56,6 +58,7 @@ def test_validate_json_and_exit_codes(capsys, monkeypatch):
     assert "FAIL" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_validate_off_a_terminal_prints_plain_progress_lines(capsys):
     # stderr is captured here, so not a terminal: plain lines, never a redrawn tqdm bar
     assert cli.main(["validate", "--json", "--cases", "4", "--max-length", "10"]) == 0

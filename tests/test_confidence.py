@@ -43,6 +43,7 @@ def _decisions(seed: int, n_ep: int = 40, steps: int = 30) -> SimpleNamespace:
     )
 
 
+@pytest.mark.slow
 def test_report_fits_selects_and_scores(tmp_path) -> None:
     val, test = _decisions(0), _decisions(1)
     report, sel = confidence_report(

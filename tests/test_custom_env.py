@@ -277,6 +277,7 @@ def test_threshold_for_an_env_without_one(
 
 
 # --------------------------------------------------------------------------- end to end, CLI
+@pytest.mark.slow
 def test_custom_env_and_scripted_expert_to_a_dkf_evaluated_under_shift(
     pointmass: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

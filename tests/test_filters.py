@@ -37,6 +37,7 @@ def _t(*arrays, dtype=torch.float64):
     ]
 
 
+@pytest.mark.slow
 def test_validation_against_filterpy_small():
     """A smaller version of `kalmanbc validate`: every comparison within its tolerance."""
     report = run_validation(n_cases=40, max_length=200, seed=1, progress=False, dkf_cases=0)
@@ -185,6 +186,7 @@ def test_gradcheck_every_input_including_control_and_observations():
     assert torch.autograd.gradcheck(f, tuple(inputs), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_torch_compile_traces_the_filter():
     """The filter runs under torch.compile (validate=False); aot_eager keeps the test fast."""
     F, H, Q, R, x0, P0, zs = _system(T=8)

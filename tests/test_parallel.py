@@ -65,6 +65,7 @@ def test_a_missing_ray_says_how_to_install_it(monkeypatch: pytest.MonkeyPatch) -
         check_backend("ray", 2)
 
 
+@pytest.mark.slow
 def test_ray_backend_yields_results_and_the_task_error(ray_instance: Any) -> None:
     specs = [{"x": 3}, {"x": -1}, {"x": 4}]
     got = {s["x"]: (r, e) for s, r, e in run_tasks(_square, specs, workers=2, backend="ray")}
@@ -85,6 +86,7 @@ def _scores(state: dict[str, Any]) -> dict[str, tuple[float, float]]:
     return {k: (t["val_accuracy"], t["val_loss"]) for k, t in state["trials"].items()}
 
 
+@pytest.mark.slow
 def test_tune_on_ray_scores_as_the_process_backend(
     ray_instance: Any, dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -97,6 +99,7 @@ def test_tune_on_ray_scores_as_the_process_backend(
     assert ray_state["failed"] == {} and ray_state["ranking"] == process["ranking"]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("backend", ["process", "ray"])
 def test_a_failed_configuration_is_recorded_the_rest_go_on_and_a_rerun_retries_it(
     backend: str, dataset: Path, tmp_path: Path, request: pytest.FixtureRequest
@@ -123,6 +126,7 @@ def test_a_failed_configuration_is_recorded_the_rest_go_on_and_a_rerun_retries_i
     assert (out / "trials" / "lr0.01_h4_L2" / "result.json").stat().st_mtime_ns == stamp
 
 
+@pytest.mark.slow
 def test_reproduce_on_ray_matches_the_process_backend_and_resumes(
     ray_instance: Any, tmp_path: Path
 ) -> None:

@@ -53,6 +53,7 @@ def _mtimes(out: Path) -> dict[str, int]:
     }
 
 
+@pytest.mark.slow
 def test_tiny_run_writes_every_output(tiny: Path) -> None:
     res = json.loads((tiny / "results.json").read_text())
     md = (tiny / "results.md").read_text()
@@ -76,6 +77,7 @@ def test_tiny_run_writes_every_output(tiny: Path) -> None:
     assert "Acrobot-v1 DKF >= -100 per episode | n/a | -100 | not run |" in md
 
 
+@pytest.mark.slow
 def test_figures_are_mean_and_standard_error_across_trials(tiny: Path) -> None:
     res = json.loads((tiny / "results.json").read_text())
     dkf = res["settings"]["cartpole-v0"]["models"]["dkf"]
@@ -95,6 +97,7 @@ def test_figures_are_mean_and_standard_error_across_trials(tiny: Path) -> None:
     assert len(seeds) == 1
 
 
+@pytest.mark.slow
 def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(tiny: Path) -> None:
     before = _mtimes(tiny)
     assert main(["reproduce", "--out", str(tiny), "--workers", "1", *TINY]) == 0
@@ -116,6 +119,7 @@ def test_rerun_skips_finished_work_and_redoes_only_what_is_missing(tiny: Path) -
     assert (run / "best.pt").stat().st_mtime_ns == best  # resumed, not retrained
 
 
+@pytest.mark.slow
 def test_a_failed_session_is_recorded_in_the_timings(
     tiny: Path, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
 ) -> None:
@@ -146,6 +150,7 @@ def test_a_failed_session_is_recorded_in_the_timings(
     assert "(1 / 5, failed)" in md
 
 
+@pytest.mark.slow
 def test_a_different_scale_in_the_same_directory_is_refused(
     tiny: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -163,6 +168,7 @@ def test_bad_arguments() -> None:
     assert scale_from(True) == QUICK and scale_from(True, trials=5).trials == 5
 
 
+@pytest.mark.slow
 def test_quick_trains_the_configured_models() -> None:
     """--quick runs the shipped configurations on less data: every model of every setting
     trains its configured epochs (a cap changed the models, and the ranking with them); an
@@ -268,6 +274,7 @@ def test_targets_of_the_masked_dkf_and_its_deployments() -> None:
     assert t["cartpole-v1-masked DKF streamed within one SE of (or above) its window mode"]["met"]
 
 
+@pytest.mark.slow
 def test_markdown_rows_follow_the_results(tiny: Path) -> None:
     res = json.loads((tiny / "results.json").read_text())
     ff = res["settings"]["cartpole-v0"]["models"]["ff"]

@@ -31,6 +31,9 @@ from kalmanbc.data.dataset import load_dataset
 from kalmanbc.policies import load_policy
 from kalmanbc.training.fit import load_checkpoint
 
+# Real processes killed, resumed and run side by side: each case takes seconds to minutes.
+pytestmark = pytest.mark.slow
+
 TRAIN = ["--policy", "ff", "--epochs", "2", "--batch-size", "32", "--checkpoint-every", "5",
          "--patience", "5", "--quiet"]  # fmt: skip
 
