@@ -182,6 +182,67 @@ def test_select_by_cross_validation_prefers_the_simpler_calibrator_without_struc
     assert picks.count("temperature") >= 5, picks
 
 
+@pytest.mark.parametrize("n_episodes, n_folds", [(7, 3), (2, 3)])
+def test_cross_validation_folds_are_made_of_whole_episodes(
+    n_episodes: int, n_folds: int, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Every fit of the cross-validation is on whole episodes, and the held-out folds (the
+    rest) partition the decisions into min(n_folds, #episodes) folds of whole episodes. The
+    episodes are interleaved, of unequal lengths and with ids that are not 0..E-1, so that no
+    assignment by position or by id can pass."""
+    rng = np.random.default_rng(1)
+    ids = rng.choice(1000, n_episodes, replace=False)
+    ep = rng.permutation(np.repeat(ids, rng.integers(5, 40, n_episodes)))
+    n = len(ep)
+    z = np.stack([np.zeros(n), np.arange(n) / n], 1)  # logit 1 names the row
+    y = rng.integers(0, 2, n)
+    fitted_on: list[np.ndarray] = []
+    real = cal._fitters
+
+    def fitters(*args: object) -> dict:
+        def spy(fit):
+            return lambda z, y, f: (
+                fitted_on.append(np.rint(z[:, 1] * n).astype(int)) or fit(z, y, f)
+            )
+
+        return {k: spy(fit) for k, fit in real(*args).items()}
+
+    monkeypatch.setattr(cal, "_fitters", fitters)
+    sel = cal.select_calibrator(z, y, episodes=ep, n_folds=n_folds)
+    k = min(n_folds, n_episodes)
+    assert sel.n_folds == k
+    per_candidate = len(fitted_on) // len(sel.calibrators)
+    assert per_candidate == k + 1  # the k folds and the refit on everything
+    for i in range(0, len(fitted_on), per_candidate):
+        refit, *folds = fitted_on[i : i + per_candidate]
+        assert refit.tolist() == list(range(n))
+        held_out = []
+        for rows in folds:
+            train = np.zeros(n, bool)
+            train[rows] = True
+            assert 0 < train.sum() < n
+            for e in ids:  # each episode wholly in the fit or wholly held out
+                assert len(set(train[ep == e])) == 1, e
+            held_out.append(~train)
+        assert (np.sum(held_out, 0) == 1).all()  # the held-out folds partition the decisions
+
+
+def test_selection_to_dict_names_every_field() -> None:
+    """The selection as written into calibrator.json: the choice, the criterion, the folds,
+    the notes and every candidate's figures beside its calibrator."""
+    z, y, t, ep = _episodes_case(0, structured=True)
+    sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
+    d = sel.to_dict()
+    assert list(d) == ["best", "criterion", "n_folds", "n", "notes", "candidates"]
+    assert (d["best"], d["criterion"], d["n_folds"], d["n"]) == ("position", "cv_nll", 3, len(y))
+    assert d["notes"] == sel.notes and d["notes"] is not sel.notes
+    assert list(d["candidates"]) == list(sel.calibrators)
+    for name, c in d["candidates"].items():
+        assert c == {**sel.figures[name], "calibrator": sel.calibrators[name].to_dict()}
+        assert set(c) == {"nll", "cv_nll", "cv_se", "calibrator"}
+    assert json.loads(json.dumps(d)) == d
+
+
 def test_select_without_episodes_uses_in_sample_nll() -> None:
     z, y = _group(2.0, 3, 1)
     sel = cal.select_calibrator(z, y)
@@ -247,6 +308,40 @@ def test_argument_errors() -> None:
         cal.TemperatureCalibrator(1.0)(np.zeros(3))
 
 
+def test_messages_name_what_was_given(tmp_path) -> None:
+    """Each refusal names the argument, what was expected and what was given."""
+    c = cal.TemperatureCalibrator(2.0)
+    with pytest.raises(ValueError, match=r"^logits: expected shape \(N, A\) .*, got \(0, 2\)$"):
+        c(np.zeros((0, 2)))
+    assert c(np.zeros((1, 2))).shape == (1, 2)  # one decision is enough
+    with pytest.raises(
+        ValueError, match=r"^calibrator: expected a dict with kind in .*got 'nope'$"
+    ):
+        cal.calibrator_from_dict({"kind": "nope"})
+    with pytest.raises(ValueError, match=r"got 'list'$"):
+        cal.calibrator_from_dict([1])
+    with pytest.raises(ValueError, match=r"^calibrator: expected a Calibrator, got str$"):
+        cal.save_calibrator(tmp_path / "c.json", "temperature")
+    p = tmp_path / "calibrator.json"
+    p.write_text('{"format": "something else"}')
+    with pytest.raises(ValueError, match=r"file, got format 'something else'$"):
+        cal.load_calibrator(p)
+    p.write_text(json.dumps({"format": "kalmanbc.calibrator", "format_version": 99}))
+    with pytest.raises(ValueError, match=r"calibrator\.json: expected format_version 1, got 99$"):
+        cal.load_calibrator(p)
+
+
+def test_the_file_holds_the_selection(tmp_path) -> None:
+    z, y, t, ep = _episodes_case(0, structured=True)
+    sel = cal.select_calibrator(z, y, {"t": t}, n_positions=8, episodes=ep, min_count=20)
+    path = cal.save_calibrator(tmp_path / "calibrator.json", sel.calibrator, sel)
+    d = json.loads(path.read_text())
+    assert d["selection"] == json.loads(json.dumps(sel.to_dict()))
+    assert cal.load_calibrator(path) == sel.calibrator
+    d = json.loads(cal.save_calibrator(tmp_path / "bare.json", sel.calibrator).read_text())
+    assert d["selection"] is None
+
+
 def test_load_refuses_other_files(tmp_path) -> None:
     p = tmp_path / "calibrator.json"
     p.write_text('{"format": "something else"}')
@@ -264,8 +359,20 @@ def test_covariance_features() -> None:
     f = cal.covariance_features(torch.stack([A, 3 * A]))
     np.testing.assert_allclose(f["logdet_P"].numpy(), np.log([1.75, 9 * 1.75]), rtol=1e-12)
     np.testing.assert_allclose(f["trace_P"].numpy(), [3.0, 9.0], rtol=1e-12)
-    with pytest.raises(ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\)"):
+    with pytest.raises(
+        ValueError, match=r"P: expected a tensor shaped \(\.\.\., n, n\), got \(2, 3\)"
+    ):
         cal.covariance_features(torch.zeros(2, 3))
+    for bad, got in (
+        (torch.zeros(3), r"\(3,\)"),
+        (np.eye(2), "ndarray"),
+    ):  # not a matrix, not torch
+        with pytest.raises(ValueError, match=rf"P: expected a tensor shaped .*, got {got}$"):
+            cal.covariance_features(bad)
+    # float32 in, float64 features out (the deployment's float32 P scores like the offline one)
+    f32 = cal.covariance_features(torch.stack([A, 3 * A]).float())
+    assert f32["logdet_P"].dtype == f32["trace_P"].dtype == torch.float64
+    torch.testing.assert_close(f32["logdet_P"], f["logdet_P"], rtol=1e-6, atol=0)
 
 
 def test_zero_probabilities_are_finite_where_the_label_has_mass() -> None:

@@ -141,6 +141,54 @@ def test_inconsistent_arrays_are_refused() -> None:
         )
 
 
+def test_the_schema_at_its_edges() -> None:
+    """The schema's checks one by one, each with its message, and what it must accept: one
+    transition, an episode of one step last, every field cast to its dtype."""
+    ds = synthetic_dataset([3, 1])
+    with pytest.raises(ValueError, match=r"^obs must have shape \(N, d\) with N >= 1, got \(4,\)$"):
+        _with(ds, obs=ds.obs[:, 0])
+    with pytest.raises(ValueError, match=r"got \(0, 3\)$"):
+        _with(ds, **{k: getattr(ds, k)[:0] for k in ("obs", "action", "reward", "next_obs",
+              "terminated", "truncated", "episode")})  # fmt: skip
+    with pytest.raises(ValueError, match=r"^reward must have shape \(4,\), got \(3,\)$"):
+        _with(ds, reward=ds.reward[:3])
+    for episode in ([1, 1, 1, 2], [0, 1, 0, 1], [0, 0, 2, 2]):  # not from 0, decreasing, a gap
+        with pytest.raises(ValueError, match=r"^episode ids must start at 0, be non-decreasing"):
+            _with(ds, episode=np.array(episode), terminated=np.zeros(4, bool))
+    with pytest.raises(ValueError, match=r"^episode_seed must have shape \(2,\), got \(1,\)$"):
+        _with(ds, episode_seed=[7])
+    assert _with(ds, episode_seed=[7, 8]).episode_seed.tolist() == [
+        7,
+        8,
+    ]  # the last episode: 1 step
+    done = np.array([False, False, True, True])  # each episode's last step
+    assert _with(ds, terminated=done, truncated=np.zeros(4, bool)).n_episodes == 2
+    with pytest.raises(ValueError, match=r"^terminated/truncated is set on a step that is not"):
+        _with(ds, terminated=np.array([False, True, False, True]))
+    with pytest.raises(ValueError, match=r"^metadata n_actions: expected a positive int"):
+        _with(ds, metadata={"n_actions": 0})
+    with pytest.raises(ValueError, match=r"^action: expected integers in >= 0, got -1 at step 0"):
+        _with(ds, action=np.array([-1, 0, 0, 0]), metadata={})
+    bad = ds.obs + 0.5
+    bad[2, 1] = np.nan  # next_state checked where state is absent too
+    with pytest.raises(ValueError, match=r"^next_state: expected finite values"):
+        _with(ds, state=None, next_state=bad)
+    one = synthetic_dataset([1])
+    assert one.n_transitions == 1 and one.step_in_episode().tolist() == [0]
+    assert ds.step_in_episode().tolist() == [0, 1, 2, 0]
+    assert ds.step_in_episode().dtype == np.int64
+    # Lists and other dtypes are cast to the schema's, contiguous.
+    cast = _with(ds, obs=ds.obs.astype(np.float64).tolist(), action=ds.action.astype(np.int32),
+                 reward=ds.reward.astype(np.float64), terminated=ds.terminated.astype(int),
+                 state=np.asfortranarray(ds.obs.astype(np.float64)),
+                 episode_seed=np.array([5, 6], dtype=np.int32))  # fmt: skip
+    for name, dtype in (("obs", np.float32), ("action", np.int64), ("reward", np.float32),
+                        ("terminated", np.bool_), ("state", np.float32),
+                        ("episode_seed", np.int64)):  # fmt: skip
+        value = getattr(cast, name)
+        assert value.dtype == dtype and value.flags.c_contiguous, name
+
+
 def test_summary_and_subset() -> None:
     ds = synthetic_dataset([3, 5, 2], done="truncated")
     ds.reward[:3] = 2.0
@@ -154,12 +202,26 @@ def test_summary_and_subset() -> None:
         "max_return": 6.0,
     }
     assert s["truncated_episodes"] == 3 and s["length"] == {"mean": 10 / 3, "min": 2, "max": 5}
+    ds = _with(ds, state=ds.obs + 0.5, next_state=ds.next_obs + 0.5, episode_seed=ds.episode_seed)
     sub = ds.subset([2, 0])
     assert sub.episode_lengths.tolist() == [2, 3]
-    np.testing.assert_array_equal(sub.obs[:2], ds.obs[8:10])
+    rows = [8, 9, 0, 1, 2]  # episode 2's steps, then episode 0's
+    for name in ("obs", "action", "reward", "next_obs", "terminated", "truncated", "state",
+                 "next_state"):  # fmt: skip
+        np.testing.assert_array_equal(getattr(sub, name), getattr(ds, name)[rows], err_msg=name)
+    assert sub.episode.tolist() == [0, 0, 1, 1, 1]
     assert sub.episode_seed.tolist() == [102, 100]
-    with pytest.raises(ValueError, match="episodes"):
-        ds.subset([3])
+    assert sub.metadata == {**ds.metadata, "subset_of_episodes": 3}
+    one = ds.subset([1])  # a single episode
+    assert one.n_episodes == 1 and one.obs[:, 0].tolist() == [1001, 1002, 1003, 1004, 1005]
+    for bad in ([3], [-1], [], [[0, 1]]):
+        with pytest.raises(ValueError, match=r"episodes must be a non-empty 1-d list of ids in "
+                           r"\[0, 3\), got"):  # fmt: skip
+            ds.subset(bad)
+    with pytest.raises(ValueError, match=r"got \[-1  0\]$"):  # the ids, or their shape if many
+        ds.subset([-1, 0])
+    with pytest.raises(ValueError, match=r"got \(12,\)$"):
+        ds.subset([0] * 11 + [3])
 
 
 def _with(ds: Dataset, **changes: object) -> Dataset:
@@ -190,6 +252,16 @@ def test_out_of_range_and_float_actions_are_refused(tmp_path: Path) -> None:
         ValueError, match=r"integers in \[0, 2\), got 7 at step 4 \(episode 1, step 1"
     ):
         _with(ds, action=action)
+    # The boundary: n_actions itself is out of range, n_actions - 1 and 0 are in it.
+    action = ds.action.copy()
+    action[2] = 2
+    with pytest.raises(ValueError, match=r"integers in \[0, 2\), got 2 at step 2 \(episode 0"):
+        _with(ds, action=action)
+    action[:] = 0
+    action[2] = 1
+    assert _with(ds, action=action).n_actions == 2
+    action = ds.action.copy()
+    action[[4, 6]] = 7
     # Without a stated n_actions any non-negative int is an action.
     assert _with(ds, action=action, metadata={}).n_actions == 8
     with pytest.raises(ValueError, match=r"expected integer actions .* got dtype float64"):

@@ -37,6 +37,7 @@ def _t(*arrays, dtype=torch.float64):
     ]
 
 
+@pytest.mark.slow
 def test_validation_against_filterpy_small():
     """A smaller version of `kalmanbc validate`: every comparison within its tolerance."""
     report = run_validation(n_cases=40, max_length=200, seed=1, progress=False, dkf_cases=0)
@@ -185,6 +186,7 @@ def test_gradcheck_every_input_including_control_and_observations():
     assert torch.autograd.gradcheck(f, tuple(inputs), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+@pytest.mark.slow
 def test_torch_compile_traces_the_filter():
     """The filter runs under torch.compile (validate=False); aot_eager keeps the test fast."""
     F, H, Q, R, x0, P0, zs = _system(T=8)
@@ -436,6 +438,33 @@ def test_the_parallel_covariance_pass_equals_the_loop(n, m, time_varying, batch)
     np.testing.assert_allclose(scan.log_likelihood.numpy(), ref.log_likelihood, rtol=1e-10)
 
 
+def test_the_parallel_scans_own_covariances_equal_the_loops_in_an_ill_conditioned_case(
+    monkeypatch,
+):
+    """The scan's elements hold Joseph-form posteriors: its own P_k (before the final step
+    recomputes every output from P_{k-1}) equal the loop's to rounding even in the metric of P
+    itself, ‖L⁻¹ (P_scan − P) L⁻ᵀ‖ with P = L Lᵀ, where Q ≫ R makes P ill-conditioned
+    (measured 2e-15; with the elements in the simple form (I − K̄H)Q, 2e-10). The outputs do
+    not show the difference (the final step hides it): this looks at the scan itself."""
+    rng = np.random.default_rng(0)
+    T = 512
+    F, H, Q, R, x0, P0, _ = _system(seed=3, n=3, m=3, T=2)
+    zs = rng.standard_normal((T, 3))
+    zs[rng.random(T) < 0.2] = np.nan  # whole steps missing at random: the parallel pass
+    args = _t(zs, F, H, 1e6 * Q, R, x0, P0)
+    assert torchkf.strategy(*args).covariance == "parallel"
+    real, seen = parallel._scan_posteriors, []
+    monkeypatch.setattr(parallel, "_scan_posteriors", lambda *a: seen.append(real(*a)) or seen[-1])
+    torchkf.kalman_filter(*args)
+    assert len(seen) == 1
+    with torchkf.forced(covariance="loop"):
+        P = torchkf.kalman_filter(*args).P
+    L = torch.linalg.cholesky(P)
+    W = torch.linalg.solve_triangular(L, seen[0] - P, upper=False)
+    W = torch.linalg.solve_triangular(L, W.mT, upper=False)
+    assert float(W.abs().max()) < 1e-12
+
+
 def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
     """In float32 the scan runs in float64 on the CPU: its error against the float64 reference
     is the loop's, not the one of float32 round-off composed over log2(T) levels."""
@@ -453,6 +482,31 @@ def test_the_parallel_pass_in_float32_is_as_accurate_as_the_loop():
         err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
         err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
         assert err_scan <= 2 * err_loop + 1e-6, (name, err_scan, err_loop)
+
+
+def test_the_parallel_pass_in_float32_scans_in_float64_on_a_slowly_forgetting_system():
+    """A system that forgets slowly (F near I, small Q, vague P0; steps missing at random):
+    float32 round-off composed over the scan's levels would dominate, so on the CPU the float32
+    scan runs in float64 and its P, x and log-likelihoods are closer to the float64 reference
+    than the float32 loop's (measured: 0.01, 0.2 and 0.3 of the loop's error; scanned in
+    float32 instead, 29, 6 and 2 times)."""
+    rng = np.random.default_rng(3)
+    n, m, T = 4, 2, 1024
+    F = 0.999 * np.eye(n) + 0.001 * rng.standard_normal((n, n))
+    H = rng.standard_normal((m, n))
+    Q, R, x0, P0 = 1e-4 * np.eye(n), 0.01 * np.eye(m), np.zeros(n), 100 * np.eye(n)
+    zs = rng.standard_normal((T, m))
+    zs[rng.random(T) < 0.2] = np.nan
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0)
+    args = _t(zs, F, H, Q, R, x0, P0, dtype=torch.float32)
+    assert torchkf.strategy(*args).covariance == "parallel"
+    scan = torchkf.kalman_filter(*args)
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
+    for name in ("P", "x", "log_likelihoods"):
+        err_scan = np.abs(getattr(scan, name).double().numpy() - getattr(ref, name)).max()
+        err_loop = np.abs(getattr(loop, name).double().numpy() - getattr(ref, name)).max()
+        assert err_scan <= err_loop, (name, err_scan, err_loop)
 
 
 def test_the_parallel_pass_is_chosen_only_where_the_loop_reuses_nothing():
@@ -884,3 +938,58 @@ def test_steady_scan_equals_the_loop_and_doubles_its_head_until_settled(T, monke
     assert chosen(zs[:63]) == "loop"  # too short
     assert chosen(P0=P0.expand(3, n, n)) == "loop"  # a prior per sequence
     assert chosen(mask=torch.ones(64, dtype=torch.bool)) == "loop"  # a mask: a pattern
+
+
+@pytest.mark.parametrize("where, doubles", [(-32, True), (-3, True), (-33, False)])
+def test_steady_scan_settles_on_the_last_quarter_of_its_head(where, doubles, monkeypatch):
+    """_steady_scan's head has settled when P over its last quarter stays within
+    THRESHOLDS.steady_scan_tol ulps of its last value: a head whose last two steps agree but
+    one step of the quarter before them (where = -32 or -3 of 128) does not is scanned again,
+    twice as long; a step just before the quarter (-33) does not count. The head's P is
+    perturbed by hand in its first scan (a real system cannot be tuned to agree at two steps)."""
+    F, H, Q, R, x0, P0, _ = _system()
+    args = _t(np.random.default_rng(0).standard_normal((2, 1000, 2)), F, H, Q, R, x0, P0)
+    head = torchkf.THRESHOLDS.steady_scan_head
+    assert head == 128  # the quarter is the last 32 steps
+    real = parallel._covariance_scan
+    calls = []
+
+    def scan(*a):
+        out = real(*a)
+        calls.append(a[-1])
+        if len(calls) == 1:
+            out[1][where] *= 1 + 1e-9  # one step of the head that has not settled
+        return out
+
+    assert torchkf.strategy(*args).covariance == "steady_scan"
+    with torchkf.forced(covariance="loop"):
+        loop = torchkf.kalman_filter(*args)
+    monkeypatch.setattr(parallel, "_covariance_scan", lambda *a: calls.append(a[-1]) or real(*a))
+    torchkf.kalman_filter(*args)
+    assert calls == [head]  # the system settles within the first head
+    calls.clear()
+    monkeypatch.setattr(parallel, "_covariance_scan", scan)
+    scanned = torchkf.kalman_filter(*args)
+    assert calls == ([head, 2 * head] if doubles else [head])
+    if doubles:  # the second head was not perturbed: the loop's result to rounding
+        for a, b in zip(scanned, loop, strict=True):
+            torch.testing.assert_close(a, b, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_an_ill_conditioned_update_keeps_its_posterior_variance(module):
+    """A near-noiseless measurement of a vague state, P⁻ = diag(1e8, 1), H = [1, 0],
+    R = 1e-8: by hand the posterior variance of the first component is 1 / (1/P⁻ + 1/R) and
+    the second keeps 1. The gain rounds to exactly 1, so the simple form (1 - K) P⁻ would give
+    0 (a singular posterior); the Joseph form (1 - K)² P⁻ + K² R keeps R. Over three steps
+    with F = I and Q = 0 the variance is 1 / (1/P0 + k/R) after k measurements."""
+    conv = _t if module is torchkf else (lambda *a: a)
+    P0, H, R = np.diag([1e8, 1.0]), np.array([[1.0, 0.0]]), np.array([[1e-8]])
+    u = module.update(*conv(np.zeros(2), P0, np.array([0.5]), H, R))
+    np.testing.assert_allclose(np.asarray(u.P), np.diag([1 / (1e-8 + 1e8), 1.0]), rtol=1e-12)
+    zs = np.array([[0.5], [0.4], [0.6]])
+    r = module.kalman_filter(*conv(zs, np.eye(2), H, np.zeros((2, 2)), R, np.zeros(2), P0))
+    P = np.asarray(r.P)
+    np.testing.assert_allclose(P[:, 0, 0], 1 / (1e-8 + np.arange(1, 4) * 1e8), rtol=1e-12)
+    np.testing.assert_allclose(P[:, 1, 1], 1.0, rtol=1e-12)
+    assert np.isfinite(np.asarray(r.log_likelihood)).all()
