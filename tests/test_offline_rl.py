@@ -120,6 +120,7 @@ def _greedy_on_chain(policy: nn.Module) -> list[int]:
         return policy(obs, torch.ones(3, 1, dtype=torch.bool)).argmax(-1).tolist()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "algo, cfg",
     [
@@ -155,6 +156,7 @@ def test_value_learners_recover_the_optimal_policy_from_worse_data(tmp_path, alg
     assert _greedy_on_chain(clone) == [0, 0, 0]  # the clone copies the data: stop
 
 
+@pytest.mark.slow
 def test_cql_values_on_the_chain_match_the_optimal_q() -> None:
     # With a tiny penalty CQL's Q approaches Q*: Q*(s2, go) = 10, Q*(s1, go) = 9, Q*(s0, go) = 8.1,
     # Q*(s, stop) = 1.
@@ -293,6 +295,7 @@ def test_recurrent_encoders_train_in_both_units(tmp_path) -> None:
 
 
 # --------------------------------------------------------------------------- FQE
+@pytest.mark.slow
 def test_fqe_estimates_a_known_policy_value_on_the_chain() -> None:
     ds = chain_dataset(400, p_go=0.5)
     go = FFPolicy(3, 2, hidden=4, seed=0)
@@ -472,6 +475,7 @@ def test_cli_trains_and_resumes_an_offline_run(tmp_path, capsys) -> None:
 
 
 # --------------------------------------------------------------------------- datasets
+@pytest.mark.slow
 def test_recipes_record_their_parts_and_the_behaviour_return() -> None:
     from kalmanbc.data.recipes import RECIPES, collect_recipe
 
