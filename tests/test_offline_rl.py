@@ -552,3 +552,13 @@ def test_resume_refuses_another_runs_checkpoint_naming_the_file(tmp_path) -> Non
     shutil.copy(tmp_path / "cql" / "checkpoint.pt", tmp_path / "iql" / "checkpoint.pt")
     with pytest.raises(ValueError, match=r"iql/checkpoint\.pt"):
         resume_offline(tmp_path / "iql", progress=False)
+
+
+def test_value_bounds_and_clipped_targets() -> None:
+    from kalmanbc.training.offline_rl.targets import value_bounds
+
+    assert value_bounds(torch.tensor([1.0, 1.0]), 0.99) == pytest.approx((0.0, 100.0))
+    assert value_bounds(torch.tensor([-1.0, 0.0]), 0.9) == pytest.approx((-10.0, 0.0))
+    y = td_target(torch.ones(2), torch.zeros(2, dtype=torch.bool), torch.tensor([500.0, 3.0]),
+                  0.99, (0.0, 100.0))  # fmt: skip
+    torch.testing.assert_close(y, torch.tensor([100.0, 1.0 + 0.99 * 3.0]))

@@ -5,7 +5,8 @@ both are kalmanbc policies whose A outputs are read as action values)::
 
     q      = Q(h_t, ·)                                  (N, A), with gradient
     a*     = argmax_a Q(h_{t+1}, a)                     the online network picks (double DQN)
-    y      = r + γ (1 − terminated) Q'(h_{t+1}, a*)     no gradient
+    y      = r + γ (1 − terminated) Q'(h_{t+1}, a*)     no gradient, clipped to the range of
+                                                        the data's discounted returns
     loss   = Huber(q[a_t], y) + α · mean(logsumexp_a q − q[a_t])   (+ the encoder's own terms)
     Adam step on Q (gradient clipped);  Q' ← (1 − τ) Q' + τ Q
 
@@ -36,8 +37,15 @@ __all__ = ["CQL"]
 class CQL:
     """The learner: ``make_net(n_outputs, seed)`` builds one encoder-and-head network."""
 
-    def __init__(self, make_net: Callable[[int, int], Policy], n_actions: int, cfg: CQLConfig):
+    def __init__(
+        self,
+        make_net: Callable[[int, int], Policy],
+        n_actions: int,
+        cfg: CQLConfig,
+        bounds: tuple[float, float] | None = None,
+    ):
         self.cfg = cfg
+        self.bounds = bounds  # the TD targets' range (targets.value_bounds of the data)
         self.q = make_net(n_actions, cfg.seed)
         self.q_target = copy.deepcopy(self.q).requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=cfg.lr)
@@ -68,7 +76,8 @@ class CQL:
                 _, q_next, _ = _passes.outputs(self.q, batch, now=False)
             _, q_next_target, _ = _passes.outputs(self.q_target, batch, now=False)
             a_star = q_next.detach().argmax(-1, keepdim=True)
-            y = td_target(reward, terminated, q_next_target.gather(-1, a_star)[:, 0], cfg.gamma)
+            v_next = q_next_target.gather(-1, a_star)[:, 0]
+            y = td_target(reward, terminated, v_next, cfg.gamma, self.bounds)
         q_data = q.gather(-1, action[:, None]).squeeze(-1)
         td = F.smooth_l1_loss(q_data, y)
         conservative = cql_penalty(q, action)
@@ -101,7 +110,8 @@ class CQL:
         q, q_next, _ = _passes.outputs(self.q, batch)
         _, q_next_target, _ = _passes.outputs(self.q_target, batch, now=False)
         a_star = q_next.argmax(-1, keepdim=True)
-        y = td_target(reward, terminated, q_next_target.gather(-1, a_star)[:, 0], self.cfg.gamma)
+        v_next = q_next_target.gather(-1, a_star)[:, 0]
+        y = td_target(reward, terminated, v_next, self.cfg.gamma, self.bounds)
         q_data = q.gather(-1, action[:, None]).squeeze(-1)
         return {
             "td_loss": F.smooth_l1_loss(q_data, y, reduction="sum").item(),

@@ -43,7 +43,7 @@ from kalmanbc.policies import FFPolicy, Policy
 from kalmanbc.policies.deployment import MODES, default_mode
 from kalmanbc.training.averaging import polyak_update
 from kalmanbc.training.offline_rl import _passes
-from kalmanbc.training.offline_rl.targets import td_target
+from kalmanbc.training.offline_rl.targets import td_target, value_bounds
 
 __all__ = ["FQEConfig", "discounted_returns", "fqe", "policy_actions"]
 
@@ -178,12 +178,9 @@ def _fit(
     )
     target = copy.deepcopy(q).requires_grad_(False)
     opt = torch.optim.Adam(q.parameters(), lr=cfg.lr)
-    # Every discounted return lies in [min(0, r_min), max(0, r_max)] / (1 - γ): targets are
-    # clipped to it, so that a bootstrap on an action the data rarely took cannot run away (the
-    # deadly triad: off-policy, bootstrapping and a function approximator).
-    r = items.get_batch(pool).reward
-    v_lo = min(0.0, float(r.min())) / (1.0 - cfg.gamma)
-    v_hi = max(0.0, float(r.max())) / (1.0 - cfg.gamma)
+    # Targets clipped to the range of every discounted return (a bootstrap on an action the
+    # data rarely took cannot run away).
+    bounds = value_bounds(items.get_batch(pool).reward, cfg.gamma)
     a_next_t = torch.from_numpy(a_next)
     g = torch.Generator().manual_seed(seed * 1_000_003 + 17)
     for _ in range(cfg.steps):
@@ -193,7 +190,7 @@ def _fit(
         with torch.no_grad():
             _, nxt, _ = _passes.outputs(target, batch, now=False)
             v_next = nxt.gather(-1, a_next_t[idx][:, None])[:, 0]
-            y = td_target(batch.reward, batch.terminated, v_next, cfg.gamma).clamp(v_lo, v_hi)
+            y = td_target(batch.reward, batch.terminated, v_next, cfg.gamma, bounds)
         loss = F.smooth_l1_loss(out.gather(-1, batch.action[:, None])[:, 0], y)
         opt.zero_grad(set_to_none=True)
         loss.backward()

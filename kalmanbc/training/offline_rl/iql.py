@@ -10,7 +10,8 @@ best: Ni et al. 2022). One update, top to bottom, over N transitions::
     Q'     = C'(h_t, a_t)                             no gradient
     V_next = V(h_{t+1})                               no gradient
     L_V    = mean |τ − 1[Q' − V < 0]| (Q' − V)²       (expectile regression)
-    L_Q    = mean (Q(h_t, a_t) − (r + γ (1 − terminated) V_next))²
+    L_Q    = mean (Q(h_t, a_t) − y)²,  y = r + γ (1 − terminated) V_next  (clipped to the range
+                                                                    of the discounted returns)
     w      = min(exp(β (Q' − V)), w_max)              no gradient
     L_π    = −mean w · log π(a_t | h_t)
     Adam steps on C (L_Q + L_V) and π (L_π), gradients clipped;  C' ← (1 − τ) C' + τ C
@@ -47,8 +48,15 @@ _ACTOR_SEED = 1
 class IQL:
     """The learner: ``make_net(n_outputs, seed)`` builds one encoder-and-head network."""
 
-    def __init__(self, make_net: Callable[[int, int], Policy], n_actions: int, cfg: IQLConfig):
+    def __init__(
+        self,
+        make_net: Callable[[int, int], Policy],
+        n_actions: int,
+        cfg: IQLConfig,
+        bounds: tuple[float, float] | None = None,
+    ):
         self.cfg = cfg
+        self.bounds = bounds  # the TD targets' range (targets.value_bounds of the data)
         self.n_actions = n_actions
         self.critic_net = make_net(n_actions + 1, cfg.seed)
         self.critic_target = copy.deepcopy(self.critic_net).requires_grad_(False)
@@ -85,7 +93,7 @@ class IQL:
                 _, out_next, _ = _passes.outputs(self.critic_net, batch, now=False)
             q_target_all, _, _ = _passes.outputs(self.critic_target, batch, after=False)
             q_target = q_target_all[:, :A].gather(-1, action[:, None])[:, 0]
-            y = td_target(reward, terminated, out_next.detach()[:, A], cfg.gamma)
+            y = td_target(reward, terminated, out_next.detach()[:, A], cfg.gamma, self.bounds)
         q = out[:, :A].gather(-1, action[:, None])[:, 0]
         v = out[:, A]
         advantage = q_target - v.detach()

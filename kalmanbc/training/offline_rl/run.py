@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from kalmanbc._io import reading, resolved
 from kalmanbc.data import load_dataset, split_episodes
@@ -22,6 +23,7 @@ from kalmanbc.training.offline_rl.config import OfflineRLConfig
 from kalmanbc.training.offline_rl.cql import CQL
 from kalmanbc.training.offline_rl.iql import IQL
 from kalmanbc.training.offline_rl.loop import OfflineResult, fit_offline
+from kalmanbc.training.offline_rl.targets import value_bounds
 from kalmanbc.training.run import (
     build_policy,
     check_training_inputs,
@@ -68,7 +70,8 @@ def make_learner(
     def make_net(n_outputs: int, seed: int) -> Any:
         return build_policy(policy, ds, {**kwargs, "seed": seed}, n_outputs=n_outputs)
 
-    return LEARNERS[algo](make_net, ds.n_actions, cfg)
+    bounds = value_bounds(torch.from_numpy(ds.reward), cfg.gamma)
+    return LEARNERS[algo](make_net, ds.n_actions, cfg, bounds)
 
 
 def train_offline(

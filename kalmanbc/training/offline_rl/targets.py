@@ -10,15 +10,35 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-__all__ = ["awr_weights", "cql_penalty", "expectile_loss", "td_target"]
+__all__ = ["awr_weights", "cql_penalty", "expectile_loss", "td_target", "value_bounds"]
 
 
-def td_target(reward: Tensor, terminated: Tensor, next_value: Tensor, gamma: float) -> Tensor:
+def value_bounds(reward: Tensor, gamma: float) -> tuple[float, float]:
+    """The range every discounted return lies in, ``[min(0, r_min), max(0, r_max)] / (1 − γ)``,
+    from the data's rewards ``(N,)``. The learners clip their TD targets to it: a bootstrap
+    from an over-valued successor cannot then run away (the deadly triad: off-policy data,
+    bootstrapping, a function approximator; on CartPole's mixed data an unclipped CQL's values
+    grew past 900 where no return exceeds 100)."""
+    return (
+        min(0.0, float(reward.min())) / (1.0 - gamma),
+        max(0.0, float(reward.max())) / (1.0 - gamma),
+    )
+
+
+def td_target(
+    reward: Tensor,
+    terminated: Tensor,
+    next_value: Tensor,
+    gamma: float,
+    bounds: tuple[float, float] | None = None,
+) -> Tensor:
     """``y = r + γ (1 − d) v'`` ``(N,)``: ``d`` the terminal flag (a terminal step does not
     bootstrap; a step truncated by the time limit does, since its successor still has a value),
-    ``v'`` the successor's value. ``next_value`` is detached: a target is a constant."""
+    ``v'`` the successor's value, clipped to ``bounds`` (:func:`value_bounds`) when given.
+    ``next_value`` is detached: a target is a constant."""
     not_done = (~terminated.bool()).to(next_value.dtype)
-    return reward.to(next_value.dtype) + gamma * not_done * next_value.detach()
+    y = reward.to(next_value.dtype) + gamma * not_done * next_value.detach()
+    return y if bounds is None else y.clamp(*bounds)
 
 
 def expectile_loss(diff: Tensor, expectile: float) -> Tensor:
