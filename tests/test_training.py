@@ -591,6 +591,7 @@ def test_cli_train_dkf_with_control_input(small_dataset, tmp_path, capsys) -> No
     assert "best epoch 0 of 1" in capsys.readouterr().out
 
 
+@pytest.mark.slow
 def test_cli_train_killed_mid_epoch_resumes_to_the_same_weights(tmp_path, capsys) -> None:
     data = _synthetic_dataset(tmp_path / "big.npz", 150, 1)  # ~3,600 windows, 180 batches
     ref, run = tmp_path / "ref", tmp_path / "run"
@@ -650,6 +651,7 @@ def test_grid_parsing_and_validation(tmp_path) -> None:
     assert load_grid(tmp_path / "g.json") == {"lr": [0.001], "hidden": [4, 8], "seq_len": [2]}
 
 
+@pytest.mark.slow
 def test_cli_tune_parallel_ranked_and_resumable(small_dataset, tmp_path, capsys) -> None:
     out = tmp_path / "search"
     common = (
