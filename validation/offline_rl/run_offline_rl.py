@@ -70,8 +70,12 @@ CELLS: list[tuple[str, str, str, str, str]] = [
     *[("cartpole", "mixed", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("acrobot", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("cartpole", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
-    *[("acrobot", "medium", "masked", a, e) for a in ("bc", "cql") for e in ("lstm", "dkf")],
-    *[("cartpole", "medium", "masked", a, e) for a in ("bc", "cql") for e in ("lstm", "dkf")],
+    *[
+        (env, "medium", "masked", a, e)
+        for env in ("acrobot", "cartpole")
+        for a in ("bc", "iql", "cql")
+        for e in ("dkf", "lstm")
+    ],
 ]
 
 
@@ -83,9 +87,10 @@ def cell_name(cell: tuple[str, ...]) -> str:
     return "-".join(cell)
 
 
-def mean_se(x: list[float]) -> dict[str, float]:
+def mean_se(x: list[float]) -> dict[str, Any]:
+    """Mean and standard error over seeds (``se`` None for one seed)."""
     a = np.asarray(x, dtype=np.float64)
-    se = float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else float("nan")
+    se = float(a.std(ddof=1) / math.sqrt(a.size)) if a.size > 1 else None
     return {"mean": float(a.mean()), "se": se, "n": int(a.size)}
 
 
@@ -298,10 +303,11 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
     return results
 
 
-def _fmt(x: dict[str, float] | None, digits: int = 1) -> str:
-    if not x:
+def _fmt(x: dict[str, Any] | None, digits: int = 1, sign: str = "+") -> str:
+    if not x or "mean" not in x:
         return ""
-    return f"{x['mean']:+.{digits}f} ± {x['se']:.{digits}f}" if "mean" in x else ""
+    se = "" if x["se"] is None else f" ± {x['se']:.{digits}f}"
+    return f"{x['mean']:{sign}.{digits}f}{se}"
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -311,21 +317,21 @@ def markdown(res: dict[str, Any]) -> str:
         "    python validation/offline_rl/run_offline_rl.py --seeds "
         + ",".join(map(str, res["seeds"])),
         "",
-        f"Per cell: {len(res['seeds'])} training seeds; every policy and the behaviour policy "
+        f"Per cell: up to {len(res['seeds'])} training seeds (the 'seeds' column); every "
+        "policy and the behaviour policy "
         f"rolled out greedily on the same {res['settings']['n_online']} online episodes (seed "
         f"{res['settings']['online_seed']}); mean ± standard error over seeds. 'minus behaviour' "
         "and 'minus BC' are paired differences (the same episodes; BC of the same encoder and "
         "seed).",
         "",
-        "| env | data | obs | algo | encoder | return | minus behaviour | minus BC | behaviour "
-        "| per seed |",
-        "|---|---|---|---|---|---|---|---|---|---|",
+        "| env | data | obs | algo | encoder | seeds | return | minus behaviour | minus BC | "
+        "behaviour | per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["cells"].values():
-        ret = r["return"]
         lines.append(
             f"| {r['env']} | {r['data']} | {r['obs']} | {r['algo'].upper()} | "
-            f"{r['encoder'].upper()} | {ret['mean']:.1f} ± {ret['se']:.1f} | "
+            f"{r['encoder'].upper()} | {r['return']['n']} | {_fmt(r['return'], sign='')} | "
             f"{_fmt(r['minus_behaviour'])} | {_fmt(r.get('minus_bc'))} | "
             f"{r['behaviour']['mean']:.1f} | {', '.join(f'{x:.1f}' for x in r['per_seed'])} |"
         )
@@ -356,7 +362,7 @@ def plot(res: dict[str, Any], out: Path) -> None:
     fig, ax = plt.subplots(figsize=(10, 0.35 * len(rows) + 1.5))
     y = np.arange(len(rows))
     ax.errorbar([r["return"]["mean"] for r in rows], y,
-                xerr=[r["return"]["se"] for r in rows], fmt="o", label="policy")  # fmt: skip
+                xerr=[r["return"]["se"] or 0.0 for r in rows], fmt="o", label="policy")  # fmt: skip
     ax.scatter([r["behaviour"]["mean"] for r in rows], y, marker="|", s=200, c="k",
                label="behaviour policy")  # fmt: skip
     ax.set_yticks(y, [r["cell"] for r in rows], fontsize=7)
