@@ -52,6 +52,7 @@ DOCUMENTS = (
     "docs/monitor.md",
     "validation/reproduce/README.md",
     "validation/lunarlander/README.md",
+    "validation/offline_rl/README.md",
 )
 REGION = re.compile(
     r"(?P<open><!-- numbers (?P<source>\S+)\n(?P<template>.*?)\n-->\n)"
