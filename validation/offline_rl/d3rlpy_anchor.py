@@ -2,7 +2,7 @@
 
     python validation/offline_rl/d3rlpy_anchor.py --data medium.npz --algos cql,bcq \\
         --steps 20000 --seeds 0,1,2 --episodes 200 --episode-seed 2 --out results/anchor
-    python validation/offline_rl/d3rlpy_anchor.py --data medium.npz --quick --out /tmp/anchor-q
+    python validation/offline_rl/d3rlpy_anchor.py --data medium.npz --quick --out anchor-quick
 
 d3rlpy 2.8 pins gymnasium 1.0.0 and kalmanbc needs a newer one, so d3rlpy lives in a virtual
 environment of its own (``--venv``, built once with ``pip install d3rlpy==2.8.*`` under the
