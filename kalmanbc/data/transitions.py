@@ -35,10 +35,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kalmanbc.core.checks import check_positive_int
-from kalmanbc.core.windows import window_mask
 from kalmanbc.data.dataset import Dataset
-from kalmanbc.data.windows import episode_ids
+from kalmanbc.data.windows import WindowDataset, episode_ids
 
 __all__ = ["EpisodeTransitions", "TransitionBatch", "TransitionWindows"]
 
@@ -60,7 +58,9 @@ class TransitionBatch(NamedTuple):
 
 
 class TransitionWindows:
-    """Windows of ``length + 1`` steps ending at the successor of every step of ``episodes``."""
+    """Windows of ``length + 1`` steps ending at the successor of every step of ``episodes``:
+    the policy's training window of h_t (:class:`~kalmanbc.data.WindowDataset`, the one home of
+    the padding and the previous actions) with the successor's observation appended."""
 
     def __init__(
         self,
@@ -69,11 +69,9 @@ class TransitionWindows:
         episodes: Sequence[int] | np.ndarray | None = None,
         prev_action: bool = False,
     ) -> None:
-        self.length = check_positive_int("length", length)
-        self.episodes = eps = episode_ids(ds, episodes)
-        self._step = np.flatnonzero(np.isin(ds.episode, eps))
-        self._t = ds.step_in_episode()[self._step]
-        self._obs = torch.from_numpy(ds.obs)
+        self._windows = WindowDataset(ds, length, episodes, prev_action=prev_action)
+        self.length = self._windows.length
+        self.episodes = self._windows.episodes
         self._next_obs = torch.from_numpy(ds.next_obs)
         self._action = torch.from_numpy(ds.action)
         self._reward = torch.from_numpy(ds.reward)
@@ -82,7 +80,7 @@ class TransitionWindows:
         self.prev_action = bool(prev_action)
 
     def __len__(self) -> int:
-        return int(self._step.size)
+        return len(self._windows)
 
     @property
     def n_transitions(self) -> int:
@@ -92,30 +90,18 @@ class TransitionWindows:
         idx = np.asarray(indices, dtype=np.int64).reshape(-1)
         if idx.size == 0 or idx.min() < -len(self) or idx.max() >= len(self):
             raise IndexError(f"transition index out of range [0, {len(self)})")
-        L = self.length
-        step, t = self._step[idx], self._t[idx]
-        first = step - t  # each item's episode start
-        mask = np.concatenate([window_mask(t, L), np.ones((idx.size, 1), bool)], axis=1)
-        # Positions 0..L-1 hold steps t-L+1..t (padded ones point at the episode's first step
-        # and are zeroed); position L holds next_obs[t].
-        pos = step[:, None] - (L - 1) + np.arange(L)[None, :]
-        pos = np.where(mask[:, :L], pos, first[:, None])
-        mask_t = torch.from_numpy(mask)
-        step_t = torch.from_numpy(step)
-        obs = torch.cat([self._obs[torch.from_numpy(pos)], self._next_obs[step_t][:, None]], 1)
-        obs = obs * mask_t.unsqueeze(-1)
+        items = self._windows.get_batch(idx)
+        step_t = torch.from_numpy(self._windows._step[idx])
+        # Position L holds next_obs[t], always real; the action before it is a_t.
+        obs = torch.cat([items[0], self._next_obs[step_t][:, None]], 1)
+        mask = torch.cat([items[1], torch.ones(idx.size, 1, dtype=torch.bool)], 1)
         prev = None
         if self.prev_action:
-            # The action before position j's observation: a_{s-1} for j < L (none at the
-            # episode's first step and at padding), a_t before next_obs[t].
-            has_prev = pos > first[:, None]
-            before = self._action[torch.from_numpy(np.maximum(pos - 1, 0))]
-            before = torch.where(torch.from_numpy(has_prev), before, -1)
-            prev = torch.cat([before, self._action[step_t][:, None]], 1)
+            prev = torch.cat([items[3], self._action[step_t][:, None]], 1)
         return TransitionBatch(
             obs,
-            mask_t,
-            self._action[step_t],
+            mask,
+            items[2],
             self._reward[step_t],
             self._terminated[step_t],
             prev,
