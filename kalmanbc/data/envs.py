@@ -256,9 +256,15 @@ class MaskObservation(gym.ObservationWrapper):
         self.observation_space = gym.spaces.Box(low, high, dtype=space.dtype)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        out = np.array(observation, copy=True)
-        out[self.indices] = 0.0
-        return out
+        return mask_entries(observation, self.indices)
+
+
+def mask_entries(obs: np.ndarray, indices: np.ndarray) -> np.ndarray:
+    """A copy of ``obs (..., d)`` with the entries ``indices`` of its last axis set to 0: the
+    mask wrapper's rule, for one observation (d,) or a batch (N, d)."""
+    out = np.array(obs, copy=True)
+    out[..., indices] = 0.0
+    return out
 
 
 class GaussianObservationNoise(gym.ObservationWrapper):
@@ -271,20 +277,34 @@ class GaussianObservationNoise(gym.ObservationWrapper):
         super().__init__(env)
         space = env.observation_space
         self.std = np.broadcast_to(np.asarray(std, dtype=np.float64), space.shape).copy()
-        self.rng = np.random.default_rng([0, self._TAG])
+        self.rng = self.generator(0)
         # Noise can push an entry past the true state's bounds.
         self.observation_space = gym.spaces.Box(-np.inf, np.inf, space.shape, dtype=space.dtype)
+
+    @classmethod
+    def generator(cls, seed: int) -> np.random.Generator:
+        """The noise generator of an episode reset with ``seed``."""
+        return np.random.default_rng([int(seed), cls._TAG])
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None
     ) -> tuple[np.ndarray, dict[str, Any]]:
         if seed is not None:
-            self.rng = np.random.default_rng([int(seed), self._TAG])
+            self.rng = self.generator(seed)
         return super().reset(seed=seed, options=options)
 
     def observation(self, observation: np.ndarray) -> np.ndarray:
-        noise = self.rng.normal(0.0, 1.0, self.std.shape) * self.std
-        return (observation + noise).astype(observation.dtype)
+        return add_noise(observation, self.draw(self.rng, self.std))
+
+    @staticmethod
+    def draw(rng: np.random.Generator, std: np.ndarray) -> np.ndarray:
+        """One draw ``eps (d,) float64`` of the noise with standard deviations ``std (d,)``."""
+        return rng.normal(0.0, 1.0, std.shape) * std
+
+
+def add_noise(obs: np.ndarray, noise: np.ndarray) -> np.ndarray:
+    """``obs + noise`` in the observation's dtype (the noise wrapper's rule; (d,) or (N, d))."""
+    return (obs + noise).astype(obs.dtype)
 
 
 class FreezeObservation(gym.Wrapper):

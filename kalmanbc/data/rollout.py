@@ -17,7 +17,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import (
     VecPolicy,
     episode_seeds,
@@ -25,7 +25,8 @@ from kalmanbc.core.rollout import (
     rollout_loop,
 )
 from kalmanbc.data.dataset import Dataset
-from kalmanbc.data.envs import make_vec_env, validate_wrappers
+from kalmanbc.data.envs import validate_wrappers
+from kalmanbc.data.vector_envs import VECTOR_ENVS, make_rollout_env
 
 __all__ = ["Rollout", "VecPolicy", "episode_seeds", "evaluate_policy", "run_episodes"]
 
@@ -85,18 +86,23 @@ def run_episodes(
     record: bool = True,
     record_state: bool = False,
     progress: bool = False,
+    vector_env: str = "auto",
 ) -> Rollout:
     """Roll ``policy`` out for ``n_episodes`` episodes in ``n_envs`` wrapped environments.
 
-    Builds the vector environment and runs :func:`kalmanbc.core.rollout.rollout_loop` in it.
+    Builds the vector environment (:func:`kalmanbc.data.vector_envs.make_rollout_env`: numpy
+    arrays for CartPole and Acrobot with ``vector_env="auto"``, gymnasium's ``SyncVectorEnv``
+    otherwise or with ``"gymnasium"``; the same episodes either way) and runs
+    :func:`kalmanbc.core.rollout.rollout_loop` in it.
     """
     n_episodes = check_positive_int("n_episodes", n_episodes)
     n_envs = check_positive_int("n_envs", n_envs)
+    check_choice("vector_env", vector_env, VECTOR_ENVS)
     spec = validate_wrappers(wrappers)
     seeds = episode_seeds(seed, n_episodes)
     n_envs = min(n_envs, n_episodes)
     t0 = time.perf_counter()
-    vec = make_vec_env(env_id, spec, n_envs=n_envs)
+    vec = make_rollout_env(env_id, spec, n_envs=n_envs, vector_env=vector_env)
     try:
         arrays = rollout_loop(
             vec,
@@ -120,8 +126,10 @@ def evaluate_policy(
     wrappers: Sequence[dict[str, Any]] | None = None,
     n_envs: int = 16,
     progress: bool = False,
+    vector_env: str = "auto",
 ) -> dict[str, float]:
-    """Mean, std, min, max return (and mean length) of ``policy`` over ``n_episodes``."""
+    """Mean, std, min, max return (and mean length) of ``policy`` over ``n_episodes``
+    (``vector_env`` as in :func:`run_episodes`)."""
     r = run_episodes(
         env_id,
         policy,
@@ -131,6 +139,7 @@ def evaluate_policy(
         n_envs=n_envs,
         record=False,
         progress=progress,
+        vector_env=vector_env,
     )
     return {
         **episode_statistics(r.returns, r.lengths),

@@ -35,6 +35,7 @@ import numpy as np
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
+from kalmanbc.data.vector_envs import VECTOR_ENVS
 from kalmanbc.policies import Policy, RunnerPolicy
 from kalmanbc.policies.deployment import MODES
 
@@ -63,6 +64,7 @@ def evaluate_online(
     window: int | None = None,
     progress: bool = False,
     discount: float | None = None,
+    vector_env: str = "auto",
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
@@ -71,7 +73,10 @@ def evaluate_online(
     ``s/√N``, ``std_return, min_return, max_return, mean_length``, ``seconds``, and per episode
     (``(N,)`` lists, in episode order) ``returns``, ``lengths`` and ``episode_seeds``. With
     ``discount`` γ also ``discounted``: ``{gamma, mean, stderr, returns}`` of ``Σ_t γ^t r_t`` per
-    episode (what fitted Q evaluation estimates).
+    episode (what fitted Q evaluation estimates). ``vector_env``: the environments as numpy
+    arrays where they apply (``"auto"``: CartPole, Acrobot), or always gymnasium's per-environment
+    ``SyncVectorEnv`` (``"gymnasium"``); the episodes are the same bit for bit
+    (:mod:`kalmanbc.data.vector_envs`).
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -79,6 +84,7 @@ def evaluate_online(
         check_choice("mode", mode, MODES)
     n_episodes = check_positive_int("n_episodes", n_episodes)
     n_envs = check_positive_int("n_envs", n_envs)
+    check_choice("vector_env", vector_env, VECTOR_ENVS)
     spec = validate_wrappers(wrappers)
     info = env_info(env_id, spec)
     if (info["obs_dim"], info["n_actions"]) != (policy.obs_dim, policy.n_actions):
@@ -97,6 +103,7 @@ def evaluate_online(
         n_envs=n_envs,
         record=discount is not None,
         progress=progress,
+        vector_env=vector_env,
     )
     returns = rollout.returns.astype(np.float64)
     stats = episode_statistics(returns, rollout.lengths)
