@@ -28,6 +28,7 @@ bench:
 	$(PY) benchmarks/filter_speed.py --json
 	$(PY) benchmarks/policy_speed.py --json
 	$(PY) benchmarks/collect_speed.py --json
+	$(PY) benchmarks/online_speed.py --json
 
 quick:
 	$(VENV)/bin/kalmanbc reproduce --quick
