@@ -2,12 +2,14 @@
 
 ``evaluate_online`` of the FF, the LSTM and the DKF (the shipped configurations' policy
 arguments, ``kalmanbc/configs/``) on masked CartPole-v1 (velocities hidden) and on Acrobot-v1,
-each run twice in the same process: through gymnasium's ``SyncVectorEnv`` of per-environment
-Python objects (``vector_env="gymnasium"``, the path before the numpy environments) and through
-:class:`kalmanbc.data.vector_envs.NumpyVectorEnv` (``"numpy"``). The two are interleaved, in
-alternating order, ``--repeats`` times, and the figure is the ratio of the median rates; each run
-also checks that both paths gave the same returns. The machine's load average is recorded before
-and after (on a shared machine a ratio within one run is the figure to trust).
+each run twice in the same process: the old path, gymnasium's ``SyncVectorEnv`` of
+per-environment Python objects (``vector_env="gymnasium"``) with the DKF's window covariance pass
+recomputed every step (as before it was read from the DKF's cached grid), and the new one,
+:class:`kalmanbc.data.vector_envs.NumpyVectorEnv` (``"numpy"``) with the cached pass. The two
+are interleaved, in alternating order, ``--repeats`` times, and the figure is the ratio of the
+median rates; each run also checks that both paths gave the same returns. The machine's load
+average is recorded before and after (on a shared machine a ratio within one run is the figure
+to trust).
 
 The policies are trained briefly by behavioural cloning on the shipped expert's episodes (so that
 the episodes are as long as a working policy makes them: 500 steps on CartPole for the DKF); with
@@ -75,11 +77,16 @@ def _measure(policy: Any, mode: str | None, env_id: str, wrappers: list, args: A
     rates: dict[str, list[float]] = {"gymnasium": [], "numpy": []}
     returns: dict[str, list[float]] = {}
     steps = 0
+    dkf_cache = getattr(policy, "_window_covariances", None)
     for path in rates:  # warm up: the DKF's covariance grid, torch's first calls
         evaluate_online(policy, env_id, wrappers, n_episodes=1, mode=mode, vector_env=path)
     for r in range(args.repeats):
         order = ("gymnasium", "numpy") if r % 2 == 0 else ("numpy", "gymnasium")
         for path in order:
+            if dkf_cache is not None:
+                # The old path is the code before the numpy envs AND the DKF's window
+                # covariances read from its grid: this instance recomputes them every step.
+                policy._window_covariances = (lambda T: None) if path == "gymnasium" else dkf_cache
             t0 = time.perf_counter()
             rep = evaluate_online(policy, env_id, wrappers, n_episodes=args.episodes,
                                   seed=args.seed, mode=mode, n_envs=args.n_envs,
@@ -88,6 +95,8 @@ def _measure(policy: Any, mode: str | None, env_id: str, wrappers: list, args: A
             steps = sum(rep["lengths"])
             rates[path].append(steps / seconds)
             returns[path] = rep["returns"]
+    if dkf_cache is not None:
+        del policy._window_covariances  # the class's method again
     old, new = statistics.median(rates["gymnasium"]), statistics.median(rates["numpy"])
     return {
         "mode": rep["runner"]["mode"],

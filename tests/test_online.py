@@ -388,3 +388,32 @@ def test_dkf_residual_head_starts_as_its_linear_part_and_round_trips(tmp_path: P
         make_policy("dkf", 4, 2, dt=0.02, head_residual=True)
     with pytest.raises(TypeError, match="head_residual"):
         make_policy("dkf", 4, 2, dt=0.02, head_hidden=3, head_residual="yes")
+
+
+def test_a_deployed_dkf_reads_its_window_covariances_from_the_grid(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    # Outside autograd the window's covariance pass is the first T steps of the cached gain
+    # grid instead of being recomputed every step: the same loop, so the same bits, for full
+    # and left-padded windows, with the control input and the head reading log P.
+    policy = make_policy(
+        "dkf", 4, 2, dt=0.02, latent_dim=4, window=5, control=True,
+        head_inputs=["mean", "logvar", "prediction"], seed=3,
+    ).eval()  # fmt: skip
+    with torch.no_grad():  # a vector field that is not zero: Q(t), R(t) change along the window
+        for p in policy.ode.parameters():
+            p.add_(0.3 * torch.randn(p.shape, generator=torch.Generator().manual_seed(0)))
+    g = torch.Generator().manual_seed(1)
+    obs = torch.randn(6, 5, 4, generator=g)
+    mask = torch.arange(5).expand(6, 5) >= torch.tensor([0, 0, 1, 2, 3, 4]).view(6, 1)
+    prev = torch.randint(-1, 2, (6, 5), generator=g)
+    with torch.inference_mode():
+        fast = policy(obs, mask, prev)
+        window = policy.filter_window(obs, mask, prev)
+    monkeypatch.setattr(policy, "_window_covariances", lambda T: None)
+    with torch.inference_mode():
+        plain = policy(obs, mask, prev)
+        plain_window = policy.filter_window(obs, mask, prev)
+    assert torch.equal(fast, plain)
+    for a, b in zip(window, plain_window, strict=True):
+        assert torch.equal(a, b)

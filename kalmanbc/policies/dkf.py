@@ -339,11 +339,21 @@ class DKFPolicy(Policy):
                 cov = torchkf.covariances(
                     self.F, self.H, Qg[start:stop], Rg[start:stop], P, stop - start, validate=False
                 )
-            Ps, Ks = cov.P, cov.K
             if start:
-                Ps, Ks = torch.cat([cache["P"], Ps]), torch.cat([cache["K"], Ks])
-            cache = self._gain_cache = {"key": key, "P": Ps, "K": Ks}
+                cov = torchkf.Covariances(
+                    *(torch.cat([a, b]) for a, b in zip(cache["cov"], cov, strict=True))
+                )
+            cache = self._gain_cache = {"key": key, "P": cov.P, "K": cov.K, "cov": cov}
         return cache["P"], cache["K"]
+
+    def _window_covariances(self, T: int) -> torchkf.Covariances:
+        """Autonomous mode, outside autograd: the covariance pass of a window of T real steps,
+        the first T steps of :meth:`_gain_grid`'s (every window starts from P_0 at t = 0 and
+        sees Q(t_j), R(t_j) at its j-th step, so the pass is the same for every window and
+        every call; the same loop, so the same bits as filtering the window afresh)."""
+        self._gain_grid(T)
+        assert self._gain_cache is not None
+        return torchkf.Covariances(*(a[:T] for a in self._gain_cache["cov"]))
 
     def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> Tensor:
         """One autonomous step for streams at steps k (B,): x_k = x⁻ + K_k (z − H x⁻) with the
@@ -397,9 +407,12 @@ class DKFPolicy(Policy):
         F, H, x0, P0 = self.F, self.H, self.x0, self.P0()
         if self.ode.mode == "autonomous":
             Q, R = self._covariance_grid(T)
+            # Outside autograd (deployment) the covariance pass is read from the grid: it is
+            # the same for every window, and was most of a deployed step's cost.
+            cov = None if torch.is_grad_enabled() else self._window_covariances(T)
             # Steps past a row's length are filtered padding: finite, and never read.
             res = torchkf.kalman_filter(
-                z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u, validate=False
+                z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u, validate=False, covariances=cov
             )
             if self.memory_weight > 0 and self.training and torch.is_grad_enabled():
                 self._penalty = self.memory_weight * self._window_memory(

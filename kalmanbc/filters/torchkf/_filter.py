@@ -133,6 +133,7 @@ def kalman_filter(
     validate: bool = True,
     checkpoint: int | None = None,
     backward: str = "auto",
+    covariances: Covariances | None = None,
 ) -> FilterResult:
     """Filter a whole sequence, as :func:`kalmanbc.filters.reference.kalman_filter` does.
 
@@ -176,11 +177,21 @@ def kalman_filter(
     its covariance pass as a parallel prefix scan in log2(T) batched steps
     (:func:`_covariance_scan`), equal to the loop to rounding. :func:`strategy` names the
     strategies a call takes; :func:`forced` overrides them.
+
+    ``covariances``: the covariance pass of these same F, H, Q, R, P0 and mask, computed before
+    (:func:`covariances`, or a slice of a longer one continued by the same loop): it depends on
+    no observed value, so a caller filtering many batches with the same matrices (a deployed
+    DKF, every step) passes it instead of having it recomputed; only the mean pass runs.
     """
     p = _prepare(zs, F, H, Q, R, x0, P0, B, us, mask, validate, checkpoint, backward)
     eye = torch.eye(p.n, dtype=p.P.dtype, device=p.P.device)
-    P_prior, P_post, L, K, info = _covariance_pass(p, eye)
-    _raise_if_not_pd(info)
+    if covariances is None:
+        P_prior, P_post, L, K, info = _covariance_pass(p, eye)
+        _raise_if_not_pd(info)
+    else:
+        P_prior, P_post, L, K = covariances
+        if K.shape[-3] != p.T:
+            raise ValueError(f"covariances: expected {p.T} steps, got {K.shape[-3]}")
     x_prior, x_post, ll, nis = _mean_pass(p, eye, L, K)
     batch, T, n, m = p.batch, p.T, p.n, p.zs.shape[-1]
     ll = ll.expand(*batch, T)
