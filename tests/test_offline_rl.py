@@ -562,3 +562,111 @@ def test_value_bounds_and_clipped_targets() -> None:
     y = td_target(torch.ones(2), torch.zeros(2, dtype=torch.bool), torch.tensor([500.0, 3.0]),
                   0.99, (0.0, 100.0))  # fmt: skip
     torch.testing.assert_close(y, torch.tensor([100.0, 1.0 + 0.99 * 3.0]))
+
+
+# --------------------------------------------------------------------------- the belief
+def _synthetic_file(tmp_path, name: str = "syn.npz") -> object:
+    ds = synthetic_dataset([12] * 10, obs_dim=2, n_actions=2, seed=3)
+    ds.obs[:, 0] = ds.obs[:, 0] / 1000.0  # the synthetic step counter, brought to scale
+    ds.metadata["dt"] = 0.05
+    path = tmp_path / name
+    save_dataset(ds, path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("policy", "args", "unit"),
+    [
+        ("ff", {"hidden": 8}, "window"),
+        ("lstm", {"hidden": 8, "window": 4}, "episode"),
+        ("dkf", {"latent_dim": 4, "window": 4, "head_inputs": ["mean", "obs"]}, "window"),
+        ("dkf", {"latent_dim": 4, "window": 4, "control": True}, "episode"),
+    ],
+)
+def test_a_fixed_encoders_features_give_the_full_networks_outputs(policy, args, unit) -> None:
+    """The heads on the features computed once equal the whole network at h_t and h_{t+1}, in
+    either layout: frozen training optimises exactly what is deployed."""
+    from kalmanbc.training.offline_rl.belief import BeliefTransitions
+
+    ds = synthetic_dataset([6, 3, 9, 5], obs_dim=2, n_actions=3, seed=4)
+    ds.metadata["dt"] = 0.05
+    extra = {"dt": 0.05} if policy == "dkf" else {}
+    net = make_policy(policy, 2, 3, seed=1, **extra, **args).double()
+    control = bool(net.uses_prev_action)
+    items = (
+        EpisodeTransitions(ds, prev_action=control)
+        if unit == "episode"
+        else TransitionWindows(ds, net.context_length, prev_action=control)
+    )
+    belief = BeliefTransitions(net, items, chunk=128)
+    assert belief.n_transitions == ds.n_transitions
+    got_now, got_after, _ = _passes.outputs(net, belief.get_batch(np.arange(len(belief))))
+    with torch.no_grad():
+        rows = [
+            _passes.outputs(net, items.get_batch(np.arange(i, i + 1))) for i in range(len(items))
+        ]
+    torch.testing.assert_close(got_now, torch.cat([r[0] for r in rows]), rtol=0, atol=1e-12)
+    torch.testing.assert_close(got_after, torch.cat([r[1] for r in rows]), rtol=0, atol=1e-12)
+
+
+def test_training_from_an_initial_policy_keeps_a_frozen_encoder_and_resumes(tmp_path) -> None:
+    from kalmanbc.policies import load_policy
+    from kalmanbc.training import TrainConfig, train_bc
+    from kalmanbc.training.offline_rl import resume_offline
+
+    path = _synthetic_file(tmp_path)
+    args = {"latent_dim": 4, "window": 4}
+    train_bc(path, "dkf", tmp_path / "bc", TrainConfig(epochs=1, batch_size=32), policy_args=args,
+             progress=False)  # fmt: skip
+    source = load_policy(tmp_path / "bc" / "best.pt")
+    head = {n for n, _ in source.head_module().named_parameters()}
+
+    cfg = CQLConfig(steps=6, batch_size=8, eval_every=3, checkpoint_every=3, freeze_encoder=True)
+    r = train_offline(path, "cql", None, tmp_path / "q", cfg, init=tmp_path / "bc", progress=False)
+    assert np.isfinite(r.final["val_td_loss"])
+    trained = load_policy(tmp_path / "q" / "best.pt")
+    assert trained.kind == "dkf" and trained.config["latent_dim"] == 4
+    changed = {
+        k for k, v in source.state_dict().items() if not torch.equal(v, trained.state_dict()[k])
+    }
+    assert changed and all(k.startswith("head.") for k in changed)  # only the head learned
+    assert {k.removeprefix("head.") for k in changed} <= {f"{n}" for n in head} | {
+        n for n, _ in trained.head_module().named_buffers()
+    }
+    config = json.loads((tmp_path / "q" / "config.json").read_text())
+    assert config["data"]["init"]["policy"] == "../bc/best.pt"
+
+    # Unfrozen (fine-tuning), the encoder moves too; resumed from its checkpoint, exactly.
+    cfg = IQLConfig(steps=4, batch_size=4, eval_every=2, checkpoint_every=2)
+    train_offline(path, "iql", "dkf", tmp_path / "f", cfg, init=tmp_path / "bc", progress=False)
+    tuned = load_policy(tmp_path / "f" / "best.pt")
+    assert any(
+        not torch.equal(v, tuned.state_dict()[k])
+        for k, v in source.state_dict().items()
+        if not k.startswith("head.")
+    )
+    (tmp_path / "f" / "result.json").unlink()
+    again = resume_offline(tmp_path / "f", progress=False)
+    assert again.steps == 4
+    for k, v in tuned.state_dict().items():
+        assert torch.equal(v, load_policy(tmp_path / "f" / "best.pt").state_dict()[k]), k
+
+
+def test_initial_policies_that_do_not_fit_are_refused_before_any_work(tmp_path) -> None:
+    path = _synthetic_file(tmp_path)
+    other = FFPolicy(3, 2, hidden=4)
+    other.save(tmp_path / "other.pt")
+    ff = FFPolicy(2, 2, hidden=4)
+    ff.save(tmp_path / "ff.pt")
+    cfg = CQLConfig(steps=2, batch_size=4, freeze_encoder=True)
+    with pytest.raises(ValueError, match=r"init: .*other.pt is a policy for 3 observations"):
+        train_offline(path, "cql", None, tmp_path / "a", cfg, init=tmp_path / "other.pt")
+    with pytest.raises(ValueError, match=r"policy: .*ff.pt is a 'ff' policy, not 'dkf'"):
+        train_offline(path, "cql", "dkf", tmp_path / "b", cfg, init=tmp_path / "ff.pt")
+    with pytest.raises(ValueError, match=r"drop \['hidden'\]"):
+        train_offline(path, "cql", None, tmp_path / "c", cfg, hidden=8, init=tmp_path / "ff.pt")
+    with pytest.raises(ValueError, match=r"init: expected a run directory with best\.pt"):
+        train_offline(path, "cql", None, tmp_path / "d", cfg, init=tmp_path / "nowhere")
+    with pytest.raises(ValueError, match="freeze_encoder: needs an initial policy"):
+        train_offline(path, "cql", "ff", tmp_path / "e", cfg)
+    assert not any((tmp_path / n).exists() for n in "abcde")

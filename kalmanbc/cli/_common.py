@@ -210,6 +210,9 @@ def add_dataclass_options(
         }
         if "choices" in f.metadata:
             kwargs["choices"] = tuple(f.metadata["choices"])
+        elif hints[name] is bool:  # a switch: given = True, absent = the field's default
+            kwargs["action"] = "store_true"
+            kwargs["help"] = f.metadata["help"]
         else:
             kwargs["type"] = _option_type(hints[name])
             kwargs["metavar"] = flag.lstrip("-").replace("-", "_").upper()

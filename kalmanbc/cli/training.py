@@ -76,6 +76,7 @@ RL_OPTIONS = {
     "expectile": "IQLConfig",
     "beta": "IQLConfig",
     "max_weight": "IQLConfig",
+    "freeze_encoder": "OfflineRLConfig",
 }
 #: the options behavioural cloning and offline RL share (each algorithm's own default applies)
 SHARED_OPTIONS = ("lr", "batch_size", "seed", "grad_clip", "checkpoint_every", "unit")
@@ -91,6 +92,12 @@ def _add_rl_args(p: argparse.ArgumentParser) -> None:
         "--lr, --batch-size, --seed, --grad-clip, --checkpoint-every and --unit apply too, with "
         "the learners' defaults: lr 3e-4, batch 256 transitions, grad clip 10, checkpoint "
         "every 2000 steps",
+    )
+    g.add_argument(
+        "--init",
+        metavar="RUN",
+        help="start every network from this trained run's policy (its best.pt) or policy file: "
+        "its encoder, a new head; the architecture is that policy's (--policy may be left out)",
     )
     for name, cls in RL_OPTIONS.items():
         add_dataclass_options(g, getattr(offline_rl, cls), (name,))
@@ -217,7 +224,7 @@ def _run_train(args: argparse.Namespace) -> int:
 
     if args.resume:
         names = ("dataset", "policy", "algo", "out", "hidden", "seq_len", *BC_ONLY)
-        names += (*SHARED_OPTIONS, *RL_OPTIONS, "val_fraction", "split_seed")
+        names += (*SHARED_OPTIONS, *RL_OPTIONS, "init", "val_fraction", "split_seed")
         given = [n for n in dict.fromkeys(names) if getattr(args, n) is not None] + (
             ["policy_arg"] if args.policy_arg else []
         )
@@ -233,16 +240,16 @@ def _run_train(args: argparse.Namespace) -> int:
             return 0
         result = resume_bc(args.resume, progress=not args.quiet)
     else:
-        if args.dataset is None or args.policy is None:
+        algo = args.algo or "bc"
+        if args.dataset is None or (args.policy is None and (algo == "bc" or not args.init)):
             raise ValueError(
                 f"give a DATASET and --policy {'|'.join(POLICY_NAMES)} (or --resume RUN)"
             )
-        algo = args.algo or "bc"
         if algo != "bc":
             from kalmanbc.training.offline_rl import train_offline
 
             cfg = _rl_config(args)
-            out = args.out or f"runs/{algo}-{args.policy}-seed{cfg.seed}"
+            out = args.out or f"runs/{algo}-{args.policy or 'init'}-seed{cfg.seed}"
             _check_not_written(args.dataset, out, RUN_FILES)
             args.on_interrupt = _resume_hint(out)
             result = train_offline(
@@ -255,11 +262,12 @@ def _run_train(args: argparse.Namespace) -> int:
                 seq_len=args.seq_len,
                 policy_args=dict(args.policy_arg),
                 progress=not args.quiet,
+                init=args.init,
                 **_split_options(args),
             )
             _print_offline(result, args.json)
             return 0
-        foreign = [n for n in RL_OPTIONS if getattr(args, n) is not None]
+        foreign = [n for n in (*RL_OPTIONS, "init") if getattr(args, n) is not None]
         if foreign:
             flags = ", ".join("--" + n.replace("_", "-") for n in foreign)
             raise ValueError(f"{flags}: offline RL options, for --algo cql|iql (not bc)")

@@ -45,7 +45,8 @@ class TransitionBatch(NamedTuple):
     """A batch of transitions (see the module docstring for the two layouts).
 
     ``valid`` is None for windows (every item is one transition) and ``(B, T+1)`` bool for
-    episodes.
+    episodes. ``belief`` True: ``obs`` holds a fixed encoder's features ``(B, 2, D)`` at h_t and
+    h_{t+1}, computed once (:class:`kalmanbc.training.offline_rl.belief.BeliefTransitions`).
     """
 
     obs: Tensor
@@ -55,6 +56,7 @@ class TransitionBatch(NamedTuple):
     terminated: Tensor
     prev_action: Tensor | None
     valid: Tensor | None
+    belief: bool = False
 
 
 class TransitionWindows:

@@ -80,6 +80,18 @@ class Policy(nn.Module):
     def _device(self) -> torch.device:
         return next(self.parameters()).device
 
+    # ------------------------------------------------------------------ the head
+    def head_module(self) -> nn.Module:
+        """The last layer(s), from the features to the outputs: everything below it is the
+        encoder (the belief a learner may keep fixed, :mod:`kalmanbc.training.offline_rl`).
+        Its input is what the policy acts on, its output the logits (or values)."""
+        return self.head
+
+    def replace_head(self, module: nn.Module) -> None:
+        """Put ``module`` in the head's place (``nn.Identity()`` makes the policy output its
+        features)."""
+        self.head = module
+
     # ------------------------------------------------------------------ input checks
     def check_window(
         self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None

@@ -76,6 +76,12 @@ class FFPolicy(Policy):
             frames = nn.functional.pad(frames, (0, 0, k - frames.shape[1], 0))
         return self.net(frames.reshape(obs.shape[0], -1))
 
+    def head_module(self) -> nn.Module:
+        return self.net[-1]
+
+    def replace_head(self, module: nn.Module) -> None:
+        self.net[-1] = module
+
     def initial_state(self, batch_size: int) -> dict[str, Any]:
         return {
             "frames": torch.zeros(

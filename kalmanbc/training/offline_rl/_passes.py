@@ -31,7 +31,15 @@ def outputs(
 
     Windows: one forward over the windows of h_t, one over those of h_{t+1}. Episodes: one
     recurrent pass over each episode and its final observation gives both (the successor's
-    outputs are the same pass shifted by one step), so the two come from one graph."""
+    outputs are the same pass shifted by one step), so the two come from one graph. Features
+    of a fixed encoder (``batch.belief``): the network's head alone, on them."""
+    if batch.belief:
+        head = net.head_module()
+        return (
+            head(batch.obs[:, 0]) if now else None,
+            head(batch.obs[:, 1]) if after else None,
+            None,
+        )
     if batch.valid is None:
         return (
             _window(net, batch, "now") if now else None,

@@ -58,6 +58,13 @@ class OfflineRLConfig:
         },
     )
     eval_batch_size: int = field(default=2048, metadata={"help": "batch size of validation"})
+    freeze_encoder: bool = field(
+        default=False,
+        metadata={
+            "help": "with an initial policy (--init): keep its encoder fixed and train the "
+            "heads only, on its features computed once"
+        },
+    )
 
     algo: str = dataclasses.field(default="", init=False, repr=False)
 
@@ -72,6 +79,8 @@ class OfflineRLConfig:
             check_number("grad_clip", self.grad_clip)
         check_nonnegative_int("seed", self.seed)
         check_choice("unit", self.unit, UNITS)
+        if not isinstance(self.freeze_encoder, bool):
+            raise ValueError(f"freeze_encoder: expected True or False, got {self.freeze_encoder!r}")
 
     def to_dict(self) -> dict[str, Any]:
         return {"algo": self.algo, **{f.name: getattr(self, f.name) for f in _fields(type(self))}}

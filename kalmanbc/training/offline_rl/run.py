@@ -9,6 +9,7 @@ with transitions instead of labelled windows, and the learner's loop
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -16,9 +17,16 @@ from typing import Any
 import numpy as np
 import torch
 
-from kalmanbc._io import reading, resolved
+from kalmanbc._io import file_sha256, reading, resolved
 from kalmanbc.data import load_dataset, split_episodes
 from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
+from kalmanbc.policies import Policy, load_policy
+from kalmanbc.training.offline_rl.belief import (
+    BeliefTransitions,
+    check_init,
+    init_file,
+    init_network,
+)
 from kalmanbc.training.offline_rl.config import OfflineRLConfig
 from kalmanbc.training.offline_rl.cql import CQL
 from kalmanbc.training.offline_rl.iql import IQL
@@ -61,14 +69,22 @@ def check_rl_inputs(ds: Any, path: str | Path) -> None:
 
 
 def make_learner(
-    algo: str, policy: str, ds: Any, kwargs: Mapping[str, Any], cfg: OfflineRLConfig
+    algo: str,
+    policy: str,
+    ds: Any,
+    kwargs: Mapping[str, Any],
+    cfg: OfflineRLConfig,
+    init: Policy | None = None,
 ) -> CQL | IQL:
-    """The learner ``algo`` with its networks of kind ``policy`` built for ``ds``."""
+    """The learner ``algo`` with its networks of kind ``policy`` built for ``ds``; with
+    ``init``, each starts from that policy's encoder (a new head), fixed if
+    ``cfg.freeze_encoder`` (:mod:`~kalmanbc.training.offline_rl.belief`)."""
     if algo not in LEARNERS or cfg.algo != algo:
         raise ValueError(f"algo: expected one of {tuple(LEARNERS)} with its config, got {algo!r}")
 
     def make_net(n_outputs: int, seed: int) -> Any:
-        return build_policy(policy, ds, {**kwargs, "seed": seed}, n_outputs=n_outputs)
+        net = build_policy(policy, ds, {**kwargs, "seed": seed}, n_outputs=n_outputs)
+        return net if init is None else init_network(net, init, cfg.freeze_encoder)
 
     bounds = value_bounds(torch.from_numpy(ds.reward), cfg.gamma)
     return LEARNERS[algo](make_net, ds.n_actions, cfg, bounds)
@@ -77,7 +93,7 @@ def make_learner(
 def train_offline(
     dataset: str | Path,
     algo: str,
-    policy: str,
+    policy: str | None,
     run_dir: str | Path,
     config: OfflineRLConfig,
     hidden: int | None = None,
@@ -87,10 +103,35 @@ def train_offline(
     split_seed: int | None = None,
     resume: bool = False,
     progress: bool = True,
+    init: str | Path | None = None,
 ) -> OfflineResult:
     """Train ``algo`` ("cql", "iql") with ``policy`` ("ff", "lstm", "dkf") encoders on the
-    dataset file ``dataset``; the arguments are :func:`kalmanbc.training.train_bc`'s."""
-    kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
+    dataset file ``dataset``; the arguments are :func:`kalmanbc.training.train_bc`'s.
+
+    ``init``: a trained run directory (its ``best.pt``) or policy file whose encoder every
+    network starts from; the architecture is then that policy's (``policy`` may be None, and
+    ``hidden``, ``seq_len`` and ``policy_args`` are refused). ``config.freeze_encoder`` keeps
+    it fixed and trains the heads only, on its features computed once."""
+    source: Policy | None = None
+    init_path: Path | None = None
+    if init is None:
+        if config.freeze_encoder:
+            raise ValueError("freeze_encoder: needs an initial policy to freeze (init=RUN)")
+        if policy is None:
+            raise ValueError("policy: expected 'ff', 'lstm' or 'dkf' (or an initial policy)")
+        kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
+    else:
+        given = [n for n, v in (("hidden", hidden), ("seq_len", seq_len)) if v is not None]
+        if policy_args and not resume:
+            given.append("policy_args")
+        if given:
+            raise ValueError(f"init: the architecture is the initial policy's; drop {given}")
+        init_path = init_file(init)
+        source = load_policy(init_path)
+        if policy is not None and policy != source.kind:
+            raise ValueError(f"policy: {init_path} is a {source.kind!r} policy, not {policy!r}")
+        policy = source.kind
+        kwargs = {}
     kwargs.setdefault("seed", config.seed)
     split_seed = config.seed if split_seed is None else split_seed
     check_run_dir(run_dir, resume)  # before the dataset is even read
@@ -98,7 +139,11 @@ def train_offline(
     ds = load_dataset(path)
     check_training_inputs(ds, path)
     check_rl_inputs(ds, path)
-    learner = make_learner(algo, policy, ds, kwargs, config)
+    if source is not None:
+        check_init(source, init_path, ds.obs_dim, ds.n_actions)
+        kwargs = {k: v for k, v in source.config.items() if k not in ("obs_dim", "n_actions")}
+        kwargs["seed"] = config.seed
+    learner = make_learner(algo, policy, ds, kwargs, config, init=source)
     # The stored arguments rebuild the deployable policy; the filled-in defaults are in them.
     kwargs = {k: v for k, v in learner.policy.config.items() if k not in ("obs_dim", "n_actions")}
     length = int(learner.policy.context_length)
@@ -110,6 +155,9 @@ def train_offline(
     else:
         train_items = TransitionWindows(ds, length, train_eps, prev_action=control)
         val_items = TransitionWindows(ds, length, val_eps, prev_action=control)
+    if source is not None and config.freeze_encoder:  # the features, once
+        train_items = BeliefTransitions(source, train_items)
+        val_items = BeliefTransitions(source, val_items)
     metadata = run_metadata(
         path, ds, run_dir, policy, kwargs, length, val_fraction, split_seed, train_eps, val_eps
     )
@@ -119,6 +167,11 @@ def train_offline(
         val_transitions=val_items.n_transitions,
         behaviour_return=float(ds.episode_returns().mean()),
     )
+    if init_path is not None:  # relative to the run directory, as the dataset is
+        metadata["init"] = {
+            "policy": os.path.relpath(init_path, Path(run_dir).resolve()),
+            "sha256": file_sha256(init_path),
+        }
     learner.policy.metadata = {**policy_provenance(metadata, config.unit), "algo": algo}
     return fit_offline(
         learner,
@@ -137,15 +190,24 @@ def resume_offline(run_dir: str | Path, progress: bool = True) -> OfflineResult:
     data = config["data"]
     with reading(Path(run_dir) / "config.json", "run configuration"):
         cfg = OfflineRLConfig.from_dict(config["train"])
+        init = None
+        if data.get("init") is not None:
+            init = Path(run_dir) / data["init"]["policy"]
+            if init.is_file() and file_sha256(init) != data["init"]["sha256"]:
+                raise ValueError(
+                    f"cannot resume {run_dir}: its initial policy {init} changed since the run "
+                    "began (its sha256 differs)"
+                )
     return train_offline(
         dataset,
         cfg.algo,
         data["policy"],
         run_dir,
         cfg,
-        policy_args=data["policy_args"],
+        policy_args=None if init is not None else data["policy_args"],
         val_fraction=data["val_fraction"],
         split_seed=data["split_seed"],
         resume=True,
         progress=progress,
+        init=init,
     )
