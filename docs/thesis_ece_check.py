@@ -1,7 +1,7 @@
 """What the thesis's Table 4.4 ECE values imply (docs/metrics.md prints this script's output).
 
 1. For each row: with accuracy A and ECE E over K classes, the mean top-1 confidence C̄ must lie in
-   [A - E, min(A + E, 2 - A - E)] (see kalmanbc.core.metrics), so the test NLL is at least
+   [A - E, min(A + E, 2 - A - E)] (see kalmanbc.calibration.metrics), so the test NLL is at least
    -log(min(1, 2 - A - E)).
 2. A simulation: a perfectly calibrated classifier, evaluated correctly and with the softmax
    applied twice (probabilities passed where logits are expected). The second caps the top-1
@@ -17,7 +17,7 @@ import math
 import numpy as np
 from scipy.special import softmax
 
-from kalmanbc.core.metrics import accuracy, expected_calibration_error
+from kalmanbc.calibration.metrics import accuracy, expected_calibration_error
 
 # Table 4.4 of the thesis: (environment, model, K, accuracy, ECE).
 TABLE_4_4 = [

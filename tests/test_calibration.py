@@ -1,4 +1,4 @@
-"""Tests of kalmanbc.core.calibration against closed-form optima and brute-force grids.
+"""Tests of kalmanbc.calibration against closed-form optima and brute-force grids.
 
 The closed form: binary logits (0, d) for every decision, of which a share q is right (label 1).
 The NLL-optimal calibrated probability of class 1 is then q, so sigmoid(d / T) = q and
@@ -15,8 +15,9 @@ import pytest
 import torch
 from scipy.special import log_softmax, softmax
 
-from kalmanbc.core import calibration as cal
-from kalmanbc.core.metrics import negative_log_likelihood
+from kalmanbc import calibration as cal
+from kalmanbc.calibration import selection
+from kalmanbc.calibration.metrics import negative_log_likelihood
 
 
 def _group(d: float, right: int, wrong: int) -> tuple[np.ndarray, np.ndarray]:
@@ -197,7 +198,7 @@ def test_cross_validation_folds_are_made_of_whole_episodes(
     z = np.stack([np.zeros(n), np.arange(n) / n], 1)  # logit 1 names the row
     y = rng.integers(0, 2, n)
     fitted_on: list[np.ndarray] = []
-    real = cal._fitters
+    real = selection._fitters
 
     def fitters(*args: object) -> dict:
         def spy(fit):
@@ -207,7 +208,7 @@ def test_cross_validation_folds_are_made_of_whole_episodes(
 
         return {k: spy(fit) for k, fit in real(*args).items()}
 
-    monkeypatch.setattr(cal, "_fitters", fitters)
+    monkeypatch.setattr(selection, "_fitters", fitters)
     sel = cal.select_calibrator(z, y, episodes=ep, n_folds=n_folds)
     k = min(n_folds, n_episodes)
     assert sel.n_folds == k

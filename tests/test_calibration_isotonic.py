@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from kalmanbc.core.calibration import (
+from kalmanbc.calibration import (
     IsotonicCalibrator,
     calibrator_from_dict,
     select_calibrator,

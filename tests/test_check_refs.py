@@ -26,6 +26,6 @@ def test_names_are_found_and_file_formats_skipped() -> None:
 def test_resolution_imports_the_module_and_reads_attributes() -> None:
     assert check_refs.resolves("kalmanbc.training.offline_rl.CQLConfig")
     assert check_refs.resolves("kalmanbc.evaluation.evaluate_offline")
-    assert check_refs.resolves("kalmanbc.core.metrics.offline_report")
+    assert check_refs.resolves("kalmanbc.calibration.metrics.offline_report")
     assert not check_refs.resolves("kalmanbc.evaluation.metrics")
     assert not check_refs.resolves("kalmanbc.training.offline_rl.NoSuchConfig")

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 from scipy.special import softmax
 
-from kalmanbc.core.calibration import load_calibrator
+from kalmanbc.calibration import load_calibrator
 from kalmanbc.evaluation.confidence import (
     calibrator_rows,
     confidence_report,

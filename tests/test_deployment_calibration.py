@@ -7,7 +7,7 @@ import pytest
 import torch
 from scipy.special import softmax
 
-from kalmanbc.core.calibration import PositionCalibrator, UncertaintyCalibrator
+from kalmanbc.calibration import PositionCalibrator, UncertaintyCalibrator
 from kalmanbc.data.dataset import synthetic_dataset
 from kalmanbc.evaluation.confidence import decision_features
 from kalmanbc.evaluation.decisions import policy_decisions

@@ -18,7 +18,8 @@ ROOT = Path(kalmanbc.__file__).resolve().parent
 #: that share a rank (siblings) may not import each other.
 LAYERS: tuple[tuple[str, ...], ...] = (
     ("kalmanbc", "kalmanbc._io"),  # the version and atomic file writes
-    ("kalmanbc.core",),  # checks, window rule, rollout loop, metrics, policy names
+    ("kalmanbc.core",),  # checks, window rule, rollout loop, policy names
+    ("kalmanbc.calibration",),  # metrics, calibrators, selection, selective prediction
     ("kalmanbc.filters",),
     ("kalmanbc.dynamics",),
     ("kalmanbc.policies", "kalmanbc.data"),
@@ -122,7 +123,9 @@ def test_the_graph_sees_lazy_and_relative_imports(tmp_path: Path) -> None:
     graph = import_graph()
     assert "kalmanbc.core.windows" in graph["kalmanbc.policies.deployment"]
     assert "kalmanbc.core.windows" in graph["kalmanbc.data.windows"]
-    assert "kalmanbc.core.metrics" in graph["kalmanbc.training.fit"]
+    assert "kalmanbc.calibration.metrics" in graph["kalmanbc.training.fit"]
+    assert "kalmanbc.core.checks" in graph["kalmanbc.calibration.metrics"]
     # the CLI imports its handlers' layers inside functions
     assert "kalmanbc.data.collect" in graph["kalmanbc.cli.data"]
-    assert layer_of("kalmanbc.core.metrics") == (1, "kalmanbc.core")
+    assert layer_of("kalmanbc.core.checks") == (1, "kalmanbc.core")
+    assert layer_of("kalmanbc.calibration.metrics") == (2, "kalmanbc.calibration")

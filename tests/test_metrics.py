@@ -1,4 +1,4 @@
-"""Tests of kalmanbc.core.metrics against hand-computed values, torch and torchmetrics."""
+"""Tests of kalmanbc.calibration.metrics against hand-computed values, torch and torchmetrics."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import pytest
 import torch
 from scipy.special import softmax
 
-from kalmanbc.core import metrics as m
+from kalmanbc.calibration import metrics as m
 
 
 def _logits_from_top1(conf: list[float], correct: list[bool]) -> tuple[np.ndarray, np.ndarray]:

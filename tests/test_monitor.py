@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from kalmanbc.core.metrics import auroc, confidence_auroc
+from kalmanbc.calibration.metrics import auroc, confidence_auroc
 from kalmanbc.data import synthetic_dataset
 from kalmanbc.evaluation.monitor import (
     alarm_steps,

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from kalmanbc.calibration import load_calibrator
 from kalmanbc.cli import main
-from kalmanbc.core.calibration import load_calibrator
 from kalmanbc.core.rollout import standard_error
 from kalmanbc.data import (
     WindowDataset,

@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from kalmanbc.calibration.metrics import calibration_bins
 from kalmanbc.cli import main
-from kalmanbc.core.metrics import calibration_bins
 from kalmanbc.evaluation.reproduce import (
     ALL_SETTINGS,
     MODELS,

@@ -1,4 +1,4 @@
-"""Tests of kalmanbc.core.selective against brute-force computations."""
+"""Tests of kalmanbc.calibration.selective against brute-force computations."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from kalmanbc.core import selective as sel
+from kalmanbc.calibration import selective as sel
 
 
 def _brute_force_risks(conf: np.ndarray, correct: np.ndarray) -> np.ndarray:

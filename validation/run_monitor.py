@@ -40,7 +40,7 @@ import numpy as np
 import torch
 
 from kalmanbc._io import atomic_write_json, atomic_write_text
-from kalmanbc.core.metrics import auroc
+from kalmanbc.calibration.metrics import auroc
 from kalmanbc.data import collect, load_dataset, run_episodes
 from kalmanbc.data.experts import library_versions
 from kalmanbc.evaluation.monitor import (

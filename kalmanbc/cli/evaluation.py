@@ -167,7 +167,7 @@ def _check_evaluate_destinations(args: argparse.Namespace) -> None:
     """Before any work: each plot can be written and is none of the files evaluate reads (the
     policy, the run's files, the datasets) nor another destination."""
     from kalmanbc._io import check_distinct, check_writable
-    from kalmanbc.core.calibration import CALIBRATOR_FILE
+    from kalmanbc.calibration.selection import CALIBRATOR_FILE
     from kalmanbc.evaluation.evaluate import resolve_target
 
     plots = {"--plot": args.plot, "--risk-plot": args.risk_plot, "--filter-plot": args.filter_plot}

@@ -1,17 +1,13 @@
 """The shared layer under every other package of kalmanbc; it imports none of them.
 
 * :mod:`~kalmanbc.core.checks`: argument validators, one message style
-  (``"name: expected ..., got value"``).
+  (``"name: expected ..., got value"``), and the array validators of the metrics
+  (:func:`~kalmanbc.core.checks.to_numpy`, :func:`~kalmanbc.core.checks.check_logits_labels`).
 * :mod:`~kalmanbc.core.windows`: the window rule (:func:`window_mask`: which positions of a window
   are real) and :func:`shift_real_steps_first`, used by training windows and deployment alike.
 * :mod:`~kalmanbc.core.rollout`: the vectorised-rollout protocol (:class:`VecPolicy`), the
   per-episode seeds, the one rollout loop over a vector environment and the one set of episode
   statistics (sample standard deviation, ddof = 1).
-* :mod:`~kalmanbc.core.metrics`: accuracy, ECE, NLL, Brier, AUROC, temperature scaling, reliability
-  diagrams.
-* :mod:`~kalmanbc.core.calibration`: calibrators (global, per-position and uncertainty
-  temperatures) fitted by validation NLL, their selection and JSON files; applied in deployment.
-* :mod:`~kalmanbc.core.selective`: the risk-coverage curve and its area (AURC).
 * :mod:`~kalmanbc.core.registry`: the policy names and their per-policy argument names.
 * :mod:`~kalmanbc.core.workers`: the initializer of worker processes.
 * :mod:`~kalmanbc.core.parallel`: independent tasks on a process pool or a Ray cluster, each

@@ -2,16 +2,32 @@
 
 Every check raises ``ValueError("<name>: expected <what>, got <value>")`` before any work starts
 and returns the value in its canonical type, so a caller writes ``n = check_positive_int("n", n)``.
+
+The array validators at the end (:func:`to_numpy`, :func:`check_logits_labels`) serve the metrics,
+the calibrators and selective prediction (:mod:`kalmanbc.calibration`) and the probes; they keep
+the messages those have always raised (``"logits must have shape (N, K) ..."``).
 """
 
 from __future__ import annotations
 
 from collections.abc import Iterable
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 
 T = TypeVar("T")
+
+__all__ = [
+    "check_choice",
+    "check_int",
+    "check_logits_labels",
+    "check_names",
+    "check_nonnegative_int",
+    "check_number",
+    "check_optional_positive_int",
+    "check_positive_int",
+    "to_numpy",
+]
 
 
 def _is_int(value: object) -> bool:
@@ -97,3 +113,43 @@ def check_names(name: str, values: object, choices: Iterable[str]) -> tuple[str,
     ):
         raise ValueError(f"{name}: expected a non-empty list from {options}, got {values!r}")
     return vals
+
+
+# --------------------------------------------------------------------------- arrays
+def to_numpy(x: Any, name: str) -> np.ndarray:
+    """``x`` (a numpy array, a torch tensor, a list, ...) as a numpy array, without importing
+    torch: a tensor is detached and moved to the CPU first."""
+    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, without importing torch
+        x = x.detach().cpu().numpy()
+    try:
+        return np.asarray(x)
+    except Exception as exc:  # pragma: no cover - exotic inputs
+        raise ValueError(f"{name} must be an array, got {type(x).__name__}") from exc
+
+
+def check_logits_labels(logits: Any, labels: Any) -> tuple[np.ndarray, np.ndarray]:
+    """Classifier outputs checked and returned as ``(z float64 (N, K), y int64 (N,))``: logits
+    ``(N, K)`` with N >= 1 and K >= 2 (``-inf`` allowed, not NaN, ``+inf`` or an all ``-inf``
+    row) and integer labels ``(N,)`` in ``[0, K)``."""
+    z = to_numpy(logits, "logits")
+    y = to_numpy(labels, "labels")
+    if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 2:
+        raise ValueError(f"logits must have shape (N, K) with N >= 1 and K >= 2, got {z.shape}")
+    if not (np.issubdtype(z.dtype, np.floating) or np.issubdtype(z.dtype, np.integer)):
+        raise ValueError(f"logits must be real numbers, got dtype {z.dtype}")
+    z = z.astype(np.float64, copy=False)
+    # -inf is a legitimate logit (log of a zero probability); NaN and +inf are not.
+    if np.isnan(z).any() or np.isposinf(z).any():
+        raise ValueError("logits must not contain NaN or +inf")
+    if np.isneginf(z).all(axis=1).any():
+        raise ValueError("logits: a row is all -inf (no class has positive probability)")
+    if y.shape != (z.shape[0],):
+        raise ValueError(f"labels must have shape ({z.shape[0]},) to match logits, got {y.shape}")
+    if y.dtype == bool or not np.issubdtype(y.dtype, np.integer):
+        raise ValueError(f"labels must be integers, got dtype {y.dtype}")
+    y = y.astype(np.int64, copy=False)
+    if y.min() < 0 or y.max() >= z.shape[1]:
+        raise ValueError(
+            f"labels must lie in [0, {z.shape[1]}), got values in [{y.min()}, {y.max()}]"
+        )
+    return z, y

@@ -5,14 +5,14 @@
 uncertainty, latent and true state) and returns, in one JSON-ready dict:
 
 ``calibrators``
-    every calibrator of :func:`kalmanbc.core.calibration.select_calibrator` fitted on the
+    every calibrator of :func:`kalmanbc.calibration.select_calibrator` fitted on the
     validation decisions: its parameters, its validation NLL (in-sample and cross-validated over
     episodes) and its test accuracy, ECE, NLL, Brier, AUROC and reliability bins;
 ``calibrator``
     the chosen one (lowest validation NLL, one-standard-error rule);
 ``selective``
     the risk-coverage curve and AURC on the test decisions of every calibrator's confidence
-    (``raw`` is the policy's own); :func:`kalmanbc.core.selective.risk_coverage`;
+    (``raw`` is the policy's own); :func:`kalmanbc.calibration.selective.risk_coverage`;
 ``probe``
     for a policy with a latent (DKF, LSTM) on data with the true state: the linear probe from
     the latent to the true state, fitted on half of the test episodes and scored on the other
@@ -20,7 +20,7 @@ uncertainty, latent and true state) and returns, in one JSON-ready dict:
 
 :func:`write_confidence_artifacts` writes the chosen calibrator to the run directory
 (``calibrator.json``, which deployment and evaluation load with
-:func:`kalmanbc.core.calibration.load_calibrator`), the reliability diagram with one panel per
+:func:`kalmanbc.calibration.load_calibrator`), the reliability diagram with one panel per
 calibrator and the risk-coverage plot.
 """
 
@@ -32,18 +32,17 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc.core.calibration import (
+from kalmanbc.calibration.calibrators import Calibrator, IdentityCalibrator
+from kalmanbc.calibration.features import STEP_FEATURE
+from kalmanbc.calibration.metrics import N_BINS, offline_report, plot_reliability_diagram
+from kalmanbc.calibration.selection import (
     CALIBRATOR_FILE,
-    STEP_FEATURE,
-    Calibrator,
     CalibratorSelection,
-    IdentityCalibrator,
     save_calibrator,
     select_calibrator,
 )
-from kalmanbc.core.metrics import N_BINS, offline_report, plot_reliability_diagram
+from kalmanbc.calibration.selective import plot_risk_coverage, risk_coverage_of_logits
 from kalmanbc.core.rollout import mean_se
-from kalmanbc.core.selective import plot_risk_coverage, risk_coverage_of_logits
 from kalmanbc.evaluation.probes import fit_linear_probe
 
 #: Names of the true-state components of the environments the thesis uses (gymnasium order).

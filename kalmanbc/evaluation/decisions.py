@@ -26,7 +26,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import torch
 
-from kalmanbc.core.calibration import covariance_features
+from kalmanbc.calibration.features import covariance_features
 from kalmanbc.data import Dataset, EpisodeDataset, WindowDataset
 from kalmanbc.policies import DKFPolicy, LSTMPolicy, Policy
 from kalmanbc.policies.deployment import MODES, default_mode

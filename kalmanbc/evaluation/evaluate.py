@@ -3,7 +3,7 @@
 Offline. The policy predicts the expert's action at every step of the test episodes, from windows
 of its training context length L cut and padded exactly as in training
 (:class:`kalmanbc.data.WindowDataset`; with the previous actions for a policy with a control
-input), through :func:`kalmanbc.training.predict`. The report (:func:`kalmanbc.core.metrics.
+input), through :func:`kalmanbc.training.predict`. The report (:func:`kalmanbc.calibration.metrics.
 offline_report`) gives accuracy, ECE (15 equal-width bins ``(lo, hi]`` of the top-1 confidence),
 NLL, Brier score and the AUROC of the top-1 confidence, raw and after temperature scaling: one
 temperature ``T* = argmin_T NLL(z / T)`` fitted on the run's VALIDATION episodes (the training
@@ -32,11 +32,9 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import check_input_file
-from kalmanbc.core.calibration import CALIBRATOR_FILE, Calibrator, load_calibrator
-from kalmanbc.core.metrics import (
-    negative_log_likelihood,
-    offline_report,
-)
+from kalmanbc.calibration.calibrators import Calibrator
+from kalmanbc.calibration.metrics import negative_log_likelihood, offline_report
+from kalmanbc.calibration.selection import CALIBRATOR_FILE, load_calibrator
 from kalmanbc.data import Dataset, load_dataset
 from kalmanbc.evaluation.confidence import (
     confidence_report,

@@ -21,7 +21,7 @@ module computes
   all. A learned or fitted model of a non-linear system is never exact, so the calibrated
   threshold is the one that keeps its stated false-alarm rate;
 * the AUROC of telling shifted from nominal episodes by the mean score over their first k steps
-  (:func:`kalmanbc.core.metrics.auroc`, :func:`first_k_mean`).
+  (:func:`kalmanbc.calibration.metrics.auroc`, :func:`first_k_mean`).
 
 The NIS is blind in one direction: it tests the size of the innovations, not whether they
 point where a particular model error would push them. A change of what an action does (a heavier

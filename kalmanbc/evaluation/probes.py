@@ -24,8 +24,7 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc.core.checks import check_nonnegative_int, check_number
-from kalmanbc.core.metrics import _to_numpy
+from kalmanbc.core.checks import check_nonnegative_int, check_number, to_numpy
 
 DEFAULT_RIDGE = 1e-6
 
@@ -72,7 +71,7 @@ class ProbeResult:
 
 
 def _matrix(x: Any, name: str) -> np.ndarray:
-    a = _to_numpy(x, name)
+    a = to_numpy(x, name)
     if a.ndim != 2 or a.shape[0] < 1 or a.shape[1] < 1:
         raise ValueError(f"{name}: expected shape (N, k) with N, k >= 1, got {a.shape}")
     if not (np.issubdtype(a.dtype, np.floating) or np.issubdtype(a.dtype, np.integer)):
@@ -100,7 +99,7 @@ def fit_linear_probe(
     n = h.shape[0]
     if s.shape[0] != n:
         raise ValueError(f"state: expected {n} rows to match latent, got shape {s.shape}")
-    ep = _to_numpy(episodes, "episodes")
+    ep = to_numpy(episodes, "episodes")
     if ep.shape != (n,):
         raise ValueError(f"episodes: expected shape ({n},) to match latent, got {ep.shape}")
     if names is None:

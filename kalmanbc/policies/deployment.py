@@ -14,7 +14,7 @@ Two modes, for a batch of B environments stepped together:
 
 :meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
 With a calibrator (``PolicyRunner(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
-:mod:`kalmanbc.core.calibration`), :meth:`PolicyRunner.probabilities` and
+:mod:`kalmanbc.calibration`), :meth:`PolicyRunner.probabilities` and
 :meth:`PolicyRunner.act_with_confidence` give the calibrated action probabilities: the step in
 the episode and, for a DKF, the uncertainty of the filtered covariance its head acted on are the
 features the calibrator was fitted on offline. The greedy action is the same either way.
@@ -33,12 +33,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kalmanbc.core.calibration import (
-    FEATURES_OF_P,
-    STEP_FEATURE,
-    Calibrator,
-    covariance_features,
-)
+from kalmanbc.calibration.calibrators import Calibrator
+from kalmanbc.calibration.features import FEATURES_OF_P, STEP_FEATURE, covariance_features
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.windows import window_mask
 from kalmanbc.policies.base import Policy
@@ -188,7 +184,7 @@ class PolicyRunner:
     def features(self) -> dict[str, Tensor]:
         """The calibrator's features of the last decision: ``"t"`` (B,) (its step in the
         episode) and, for a DKF, ``logdet_P`` and ``trace_P`` (B,) of the filtered covariance
-        its head acted on (:func:`kalmanbc.core.calibration.covariance_features`)."""
+        its head acted on (:func:`kalmanbc.calibration.covariance_features`)."""
         if self._decision_t is None:
             raise ValueError("features: no decision yet; call logits, probabilities or act first")
         out = {STEP_FEATURE: self._decision_t}

@@ -55,7 +55,7 @@ from torch import nn
 from torch.utils.data import Dataset, default_collate
 
 from kalmanbc._io import atomic_write_json, directory_lock, seed_everything
-from kalmanbc.core.metrics import offline_report
+from kalmanbc.calibration.metrics import offline_report
 from kalmanbc.core.progress import progress_bar
 from kalmanbc.training.averaging import WeightAverage, clone_state
 from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig

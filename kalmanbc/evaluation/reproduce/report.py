@@ -20,8 +20,8 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import save_png
-from kalmanbc.core.metrics import plot_reliability_diagram
-from kalmanbc.core.selective import plot_risk_coverage
+from kalmanbc.calibration.metrics import plot_reliability_diagram
+from kalmanbc.calibration.selective import plot_risk_coverage
 from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
 

@@ -31,7 +31,8 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import save_png
-from kalmanbc.core.metrics import _check, _to_numpy, _top1
+from kalmanbc.calibration.metrics import top1
+from kalmanbc.core.checks import check_logits_labels, to_numpy
 
 COVERAGES = (0.5, 0.8, 0.9, 0.95, 1.0)
 CURVE_POINTS = 100
@@ -125,8 +126,8 @@ def _curve(order_key: np.ndarray, wrong: np.ndarray) -> np.ndarray:
 def risk_coverage(confidence: Any, correct: Any) -> RiskCoverage:
     """The risk-coverage curve of confidences ``c`` ``(N,)`` for outcomes ``correct`` ``(N,)``
     (bool or 0/1): decisions kept in order of decreasing c (module docstring)."""
-    c = _to_numpy(confidence, "confidence")
-    ok = _to_numpy(correct, "correct")
+    c = to_numpy(confidence, "confidence")
+    ok = to_numpy(correct, "correct")
     if c.ndim != 1 or c.size == 0:
         raise ValueError(f"confidence: expected shape (N,) with N >= 1, got {c.shape}")
     if not (np.issubdtype(c.dtype, np.floating) or np.issubdtype(c.dtype, np.integer)):
@@ -150,8 +151,8 @@ def risk_coverage(confidence: Any, correct: Any) -> RiskCoverage:
 def risk_coverage_of_logits(logits: Any, labels: Any) -> RiskCoverage:
     """The risk-coverage curve of the top-1 confidence ``max_k softmax(z_i)_k`` of logits
     ``(N, A)`` against labels ``(N,)``: right where ``argmax_k z_ik = y_i``."""
-    z, y = _check(logits, labels)
-    pred, conf = _top1(z)
+    z, y = check_logits_labels(logits, labels)
+    pred, conf = top1(z)
     return risk_coverage(conf, pred == y)
 
 

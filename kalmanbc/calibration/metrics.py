@@ -54,7 +54,7 @@ from scipy.special import log_softmax
 from scipy.stats import rankdata
 
 from kalmanbc._io import save_png
-from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.checks import check_logits_labels, check_positive_int, to_numpy
 
 N_BINS = 15
 
@@ -62,6 +62,7 @@ __all__ = [
     "N_BINS",
     "ReliabilityBins",
     "accuracy",
+    "auroc",
     "brier_score",
     "calibration_bins",
     "confidence_auroc",
@@ -71,45 +72,11 @@ __all__ = [
     "offline_report",
     "plot_reliability_diagram",
     "reliability_bins",
+    "top1",
 ]
 
 
 # --------------------------------------------------------------------------- input checks
-def _to_numpy(x: Any, name: str) -> np.ndarray:
-    if hasattr(x, "detach") and hasattr(x, "cpu"):  # a torch tensor, without importing torch
-        x = x.detach().cpu().numpy()
-    try:
-        return np.asarray(x)
-    except Exception as exc:  # pragma: no cover - exotic inputs
-        raise ValueError(f"{name} must be an array, got {type(x).__name__}") from exc
-
-
-def _check(logits: Any, labels: Any) -> tuple[np.ndarray, np.ndarray]:
-    """Validate and return ``(z float64 (N, K), y int64 (N,))``."""
-    z = _to_numpy(logits, "logits")
-    y = _to_numpy(labels, "labels")
-    if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 2:
-        raise ValueError(f"logits must have shape (N, K) with N >= 1 and K >= 2, got {z.shape}")
-    if not (np.issubdtype(z.dtype, np.floating) or np.issubdtype(z.dtype, np.integer)):
-        raise ValueError(f"logits must be real numbers, got dtype {z.dtype}")
-    z = z.astype(np.float64, copy=False)
-    # -inf is a legitimate logit (log of a zero probability); NaN and +inf are not.
-    if np.isnan(z).any() or np.isposinf(z).any():
-        raise ValueError("logits must not contain NaN or +inf")
-    if np.isneginf(z).all(axis=1).any():
-        raise ValueError("logits: a row is all -inf (no class has positive probability)")
-    if y.shape != (z.shape[0],):
-        raise ValueError(f"labels must have shape ({z.shape[0]},) to match logits, got {y.shape}")
-    if y.dtype == bool or not np.issubdtype(y.dtype, np.integer):
-        raise ValueError(f"labels must be integers, got dtype {y.dtype}")
-    y = y.astype(np.int64, copy=False)
-    if y.min() < 0 or y.max() >= z.shape[1]:
-        raise ValueError(
-            f"labels must lie in [0, {z.shape[1]}), got values in [{y.min()}, {y.max()}]"
-        )
-    return z, y
-
-
 def _check_temperature(temperature: float) -> float:
     t = float(temperature)
     if not (math.isfinite(t) and t > 0):
@@ -121,7 +88,7 @@ def _check_n_bins(n_bins: int) -> None:
     check_positive_int("n_bins", n_bins)
 
 
-def _top1(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def top1(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Top-1 class ŷ ``(N,)`` and confidence c ``(N,)`` of logits ``(N, K)``."""
     logp = log_softmax(z, axis=1)
     pred = np.argmax(z, axis=1)
@@ -132,7 +99,7 @@ def _top1(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 # --------------------------------------------------------------------------- metrics
 def accuracy(logits: Any, labels: Any) -> float:
     """``A = (1/N) Σ_i [argmax_k z_ik = y_i]`` for logits ``(N, K)`` and labels ``(N,)``."""
-    z, y = _check(logits, labels)
+    z, y = check_logits_labels(logits, labels)
     return float(np.mean(np.argmax(z, axis=1) == y))
 
 
@@ -142,7 +109,7 @@ def negative_log_likelihood(logits: Any, labels: Any) -> float:
     ``+inf`` if a true class has probability exactly zero (a ``-inf`` logit); that is the honest
     value, not an error.
     """
-    z, y = _check(logits, labels)
+    z, y = check_logits_labels(logits, labels)
     logp = log_softmax(z, axis=1)
     return float(-np.mean(logp[np.arange(len(y)), y]))
 
@@ -153,7 +120,7 @@ def brier_score(logits: Any, labels: Any) -> float:
     Summed over the K classes and averaged over the N predictions (Brier, 1950); some libraries
     divide by K as well.
     """
-    z, y = _check(logits, labels)
+    z, y = check_logits_labels(logits, labels)
     p = np.exp(log_softmax(z, axis=1))
     p[np.arange(len(y)), y] -= 1.0
     return float(np.mean(np.sum(p * p, axis=1)))
@@ -199,8 +166,8 @@ def calibration_bins(confidence: Any, correct: Any, n_bins: int = N_BINS) -> Rel
     Bin m (1-based) of M = ``n_bins`` is ``((m-1)/M, m/M]``; the first is ``[0, 1/M]``.
     """
     _check_n_bins(n_bins)
-    c = _to_numpy(confidence, "confidence").astype(np.float64)
-    ok = _to_numpy(correct, "correct")
+    c = to_numpy(confidence, "confidence").astype(np.float64)
+    ok = to_numpy(correct, "correct")
     if c.ndim != 1 or c.size == 0:
         raise ValueError(f"confidence must have shape (N,) with N >= 1, got {c.shape}")
     if ok.shape != c.shape:
@@ -223,8 +190,8 @@ def calibration_bins(confidence: Any, correct: Any, n_bins: int = N_BINS) -> Rel
 
 def reliability_bins(logits: Any, labels: Any, n_bins: int = N_BINS) -> ReliabilityBins:
     """Bins of the top-1 confidence ``c_i = max_k softmax(z_i)_k`` against ``[ŷ_i = y_i]``."""
-    z, y = _check(logits, labels)
-    pred, conf = _top1(z)
+    z, y = check_logits_labels(logits, labels)
+    pred, conf = top1(z)
     return calibration_bins(conf, pred == y, n_bins)
 
 
@@ -267,8 +234,8 @@ def confidence_auroc(logits: Any, labels: Any) -> float | None:
     confident than every wrong one. ``None`` when all predictions are right or all are wrong
     (no pair to compare; the AUROC is undefined).
     """
-    z, y = _check(logits, labels)
-    pred, conf = _top1(z)
+    z, y = check_logits_labels(logits, labels)
+    pred, conf = top1(z)
     right = pred == y
     n_pos = int(right.sum())
     n_neg = len(y) - n_pos
@@ -288,7 +255,7 @@ def fit_temperature(
     deterministic, no random start) finds it to ``xatol`` in u. When every prediction is right
     and separable, the NLL keeps falling as T → 0, and the lower bound is returned.
     """
-    z, y = _check(logits, labels)
+    z, y = check_logits_labels(logits, labels)
     lo, hi = (float(b) for b in bounds)
     if not (0 < lo < hi and math.isfinite(hi)):
         raise ValueError(f"bounds must satisfy 0 < lo < hi < inf, got {bounds!r}")
@@ -311,7 +278,7 @@ def fit_temperature(
 # --------------------------------------------------------------------------- report
 def _summary(z: np.ndarray, y: np.ndarray, n_bins: int) -> dict[str, Any]:
     bins = reliability_bins(z, y, n_bins)
-    _, conf = _top1(z)
+    _, conf = top1(z)
     return {
         "accuracy": accuracy(z, y),
         "ece": bins.ece,
@@ -332,7 +299,7 @@ def offline_report(
     reliability bins of ``z``; when ``temperature`` T (fitted on the validation split with
     :func:`fit_temperature`) is given, ``scaled`` holds the same for ``z / T``, else ``None``.
     """
-    z, y = _check(logits, labels)
+    z, y = check_logits_labels(logits, labels)
     _check_n_bins(n_bins)
     t = None if temperature is None else _check_temperature(temperature)
     return {

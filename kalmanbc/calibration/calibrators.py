@@ -12,7 +12,7 @@ calibrator that is not a temperature, ``isotonic``). The temperatures:
     T_i = 1.
 ``temperature`` (:class:`TemperatureCalibrator`)
     T_i = T, one global temperature (Guo et al., 2017), fitted by
-    :func:`kalmanbc.core.metrics.fit_temperature`.
+    :func:`kalmanbc.calibration.metrics.fit_temperature`.
 ``position`` (:class:`PositionCalibrator`)
     T_i = T_{b(t_i)} with b(t) = min(t, L): one temperature per step-in-episode t < L (a window
     of the policy's context length L that starts at t = 0 holds L - 1 - t padding steps) and one
@@ -35,43 +35,29 @@ calibrator that is not a temperature, ``isotonic``). The temperatures:
     flexible candidate, listed last, so the one-standard-error rule below keeps a temperature
     wherever one suffices.
 
-Features enter as a mapping of name to ``(N,)`` arrays: ``"t"`` (the step in the episode, an
-int ≥ 0) and the uncertainty names. :func:`select_calibrator` fits every calibrator the features
-allow and keeps the one with the lowest validation NLL. The richer calibrators nest the global
-temperature, so their in-sample NLL can only be lower; when the validation decisions carry episode
-ids the choice is therefore made on the NLL cross-validated over episodes (each fold's decisions
-scored by the calibrator fitted on the other folds), keeping the simplest calibrator within one
-standard error of the lowest, and every calibrator is refitted on all validation decisions.
+Features enter as a mapping of name to ``(N,)`` arrays (:mod:`kalmanbc.calibration.features`):
+``"t"`` (the step in the episode, an int ≥ 0) and the uncertainty names. Which calibrator a run
+keeps is :func:`kalmanbc.calibration.selection.select_calibrator`'s choice.
 
 Every calibrator serialises to JSON (``to_dict`` with a ``kind`` field;
-:func:`calibrator_from_dict` reads it back); :func:`save_calibrator` and :func:`load_calibrator`
-write and read a run directory's ``calibrator.json`` (atomically).
+:func:`calibrator_from_dict` reads it back); :mod:`kalmanbc.calibration.selection` writes and
+reads a run directory's ``calibrator.json``.
 """
 
 from __future__ import annotations
 
 import math
-import os
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
-from pathlib import Path
 from typing import Any, ClassVar
 
 import numpy as np
 from scipy.optimize import minimize
 from scipy.special import log_softmax, softmax
 
-from kalmanbc._io import atomic_write_json, read_json, reading
-from kalmanbc.core.checks import check_int, check_number
-from kalmanbc.core.metrics import _check, _to_numpy, fit_temperature, negative_log_likelihood
+from kalmanbc.calibration.features import STEP_FEATURE, feature_values, step_values
+from kalmanbc.calibration.metrics import fit_temperature, negative_log_likelihood
+from kalmanbc.core.checks import check_int, check_logits_labels, check_number, to_numpy
 
-FILE_FORMAT = "kalmanbc.calibrator"
-FILE_FORMAT_VERSION = 1
-CALIBRATOR_FILE = "calibrator.json"
-STEP_FEATURE = "t"
-UNCERTAINTY_FEATURES = ("logdet_S", "logdet_P", "trace_P")
-#: The features :func:`covariance_features` computes from a filtered covariance P.
-FEATURES_OF_P = ("logdet_P", "trace_P")
 DEFAULT_MIN_COUNT = 50
 # Bounds of the fitted parameters: T within [1e-2, 1e2] as for the global temperature; the slope
 # b of log T in standard deviations of u, so |b| ≤ 5 already spans e^±10 over ±2 σ.
@@ -79,48 +65,20 @@ LOG_T_BOUNDS = (math.log(1e-2), math.log(1e2))
 SLOPE_BOUNDS = (-5.0, 5.0)
 
 __all__ = [
-    "CALIBRATOR_FILE",
+    "DEFAULT_MIN_COUNT",
     "Calibrator",
-    "CalibratorSelection",
     "IdentityCalibrator",
     "IsotonicCalibrator",
     "PositionCalibrator",
     "TemperatureCalibrator",
     "UncertaintyCalibrator",
     "calibrator_from_dict",
-    "covariance_features",
-    "load_calibrator",
-    "save_calibrator",
-    "select_calibrator",
 ]
 
 
-# --------------------------------------------------------------------------- feature checks
-def _feature(features: Mapping[str, Any] | None, name: str, n: int) -> np.ndarray:
-    """Feature ``name`` of ``features`` as a finite float64 array ``(n,)``."""
-    if features is None or name not in features:
-        have = sorted(features) if features is not None else []
-        raise ValueError(f"features: expected a feature {name!r} of shape ({n},), got {have}")
-    f = _to_numpy(features[name], f"features[{name!r}]")
-    if f.shape != (n,):
-        raise ValueError(f"features[{name!r}]: expected shape ({n},), got {f.shape}")
-    if not (np.issubdtype(f.dtype, np.floating) or np.issubdtype(f.dtype, np.integer)):
-        raise ValueError(f"features[{name!r}]: expected real numbers, got dtype {f.dtype}")
-    f = f.astype(np.float64)
-    if not np.isfinite(f).all():
-        raise ValueError(f"features[{name!r}]: expected finite values, got NaN or inf")
-    return f
-
-
-def _steps(features: Mapping[str, Any] | None, n: int) -> np.ndarray:
-    t = _feature(features, STEP_FEATURE, n)
-    if (t < 0).any() or (t != np.round(t)).any():
-        raise ValueError(f"features['t']: expected integer steps >= 0, got min {t.min()}")
-    return t.astype(np.int64)
-
-
+# --------------------------------------------------------------------------- helpers
 def _n_rows(logits: Any) -> int:
-    z = _to_numpy(logits, "logits")
+    z = to_numpy(logits, "logits")
     if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 2:
         raise ValueError(f"logits: expected shape (N, A) with N >= 1 and A >= 2, got {z.shape}")
     return int(z.shape[0])
@@ -135,25 +93,6 @@ def _nll_terms(z: np.ndarray, y: np.ndarray, log_t: np.ndarray) -> np.ndarray:
     """Per-decision NLL ``-log softmax(z_i / T_i)_{y_i}`` ``(N,)``."""
     logp = log_softmax(z * np.exp(-log_t)[:, None], axis=1)
     return -logp[np.arange(len(y)), y]
-
-
-def covariance_features(P: Any, floor: float = 0.0) -> dict[str, Any]:
-    """The uncertainty features of filtered covariances P ``(..., n, n)`` (SPD), as float64
-    tensors ``(...)``: ``logdet_P = Σ_j log max(λ_j, floor)`` over the eigenvalues λ_j of P, and
-    ``trace_P = Σ_j P_jj``. The floor (a DKF's smallest covariance eigenvalue ε) keeps a float32
-    filter's P, which can round to a tiny negative eigenvalue, from failing. Offline evaluation
-    and deployment both compute a DKF's features here, so a calibrator sees the same numbers."""
-    import torch
-
-    if not isinstance(P, torch.Tensor) or P.ndim < 2 or P.shape[-1] != P.shape[-2]:
-        got = tuple(P.shape) if isinstance(P, torch.Tensor) else type(P).__name__
-        raise ValueError(f"P: expected a tensor shaped (..., n, n), got {got}")
-    P = P.double()
-    lam = torch.linalg.eigvalsh(0.5 * (P + P.mT)).clamp(min=float(floor))
-    return {
-        "logdet_P": torch.log(lam).sum(-1),
-        "trace_P": torch.diagonal(P, dim1=-2, dim2=-1).sum(-1),
-    }
 
 
 # --------------------------------------------------------------------------- calibrators
@@ -189,7 +128,7 @@ class Calibrator:
 
     def nll(self, logits: Any, labels: Any, features: Mapping[str, Any] | None = None) -> float:
         """Mean NLL of the calibrated logits against ``labels`` ``(N,)``."""
-        z, y = _check(logits, labels)
+        z, y = check_logits_labels(logits, labels)
         return _scaled_nll(z, y, self.log_temperatures(features, len(y)))
 
     def nll_terms(
@@ -228,7 +167,7 @@ class IdentityCalibrator(Calibrator):
     def fit(
         cls, logits: Any, labels: Any, features: Mapping[str, Any] | None = None
     ) -> IdentityCalibrator:
-        _check(logits, labels)
+        check_logits_labels(logits, labels)
         return cls()
 
     def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
@@ -332,10 +271,10 @@ class PositionCalibrator(Calibrator):
     ) -> PositionCalibrator:
         """Fit on validation logits ``(N, A)``, labels ``(N,)`` and ``features["t"]`` ``(N,)``;
         ``n_positions`` = L (the policy's context length, or a number of buckets)."""
-        z, y = _check(logits, labels)
+        z, y = check_logits_labels(logits, labels)
         L = check_int("n_positions", n_positions, 1)
         min_count = check_int("min_count", min_count, 1)
-        b = np.minimum(_steps(features, len(y)), L)
+        b = np.minimum(step_values(features, len(y)), L)
         t_global = fit_temperature(z, y)
         counts = np.bincount(b, minlength=L + 1)
         temps, fallback = [], []
@@ -346,7 +285,7 @@ class PositionCalibrator(Calibrator):
         return cls(temps, counts.tolist(), fallback, t_global, min_count)
 
     def log_temperatures(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
-        b = np.minimum(_steps(features, n), self.n_positions)
+        b = np.minimum(step_values(features, n), self.n_positions)
         return np.log(np.asarray(self.temperatures_))[b]
 
     def to_dict(self) -> dict[str, Any]:
@@ -435,7 +374,7 @@ class UncertaintyCalibrator(Calibrator):
 
     def standardised(self, features: Mapping[str, Any] | None, n: int) -> np.ndarray:
         """u_i ``(n,)``, clipped to the validation range."""
-        g = self._g(_feature(features, self.feature, n))
+        g = self._g(feature_values(features, self.feature, n))
         return np.clip((g - self.mean) / self.std, self.u_min, self.u_max)
 
     @classmethod
@@ -454,13 +393,13 @@ class UncertaintyCalibrator(Calibrator):
         ∂NLL_i/∂β_i = Σ_k p̃_ik z_ik - z_{i,y_i}, so ∂NLL_i/∂a = -β_i ∂NLL_i/∂β_i and
         ∂NLL_i/∂b = -β_i u_i ∂NLL_i/∂β_i.
         """
-        z, y = _check(logits, labels)
+        z, y = check_logits_labels(logits, labels)
         n = len(y)
         if not isinstance(feature, str):
             raise ValueError(f"feature: expected a feature name, got {feature!r}")
         transform = cls.default_transform(feature) if transform is None else transform
         probe = cls(feature, transform, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0)  # checks, transform
-        g = probe._g(_feature(features, feature, n))
+        g = probe._g(feature_values(features, feature, n))
         mean = float(g.mean())
         std = float(g.std())
         # A constant feature carries no information: b is then unidentifiable; keep b = 0.
@@ -574,7 +513,7 @@ class IsotonicCalibrator(Calibrator):
     ) -> IsotonicCalibrator:
         from scipy.optimize import isotonic_regression
 
-        z, y = _check(logits, labels)
+        z, y = check_logits_labels(logits, labels)
         conf = softmax(z, axis=1).max(1)
         correct = (z.argmax(1) == y).astype(np.float64)
         order = np.argsort(conf, kind="stable")
@@ -608,7 +547,7 @@ class IsotonicCalibrator(Calibrator):
         return self.log_probabilities(np.asarray(logits, dtype=np.float64))
 
     def nll(self, logits: Any, labels: Any, features: Mapping[str, Any] | None = None) -> float:
-        z, y = _check(logits, labels)
+        z, y = check_logits_labels(logits, labels)
         return float(self.nll_terms(z, y).mean())
 
     def nll_terms(
@@ -653,207 +592,3 @@ def calibrator_from_dict(d: Mapping[str, Any]) -> Calibrator:
         return _KINDS[d["kind"]].from_dict(d)  # type: ignore[attr-defined]
     except KeyError as exc:
         raise ValueError(f"calibrator of kind {d['kind']!r}: missing field {exc}") from exc
-
-
-# --------------------------------------------------------------------------- selection
-@dataclass
-class CalibratorSelection:
-    """Result of :func:`select_calibrator`.
-
-    ``calibrators`` maps each candidate's name (``raw``, ``temperature``, ``position``,
-    ``uncertainty:<feature>``) to the calibrator fitted on all validation decisions;
-    ``figures[name]`` holds its in-sample validation ``nll`` and, when cross-validated, its
-    out-of-fold ``cv_nll`` and ``cv_se``, the standard error of its per-decision out-of-fold NLL
-    minus that of the candidate with the lowest ``cv_nll``. ``best``: with ``criterion`` ``nll``,
-    the lowest in-sample NLL; with ``cv_nll``, the first-listed (simplest) candidate whose
-    ``cv_nll`` is within its ``cv_se`` of the lowest (the one-standard-error rule).
-    """
-
-    best: str
-    criterion: str
-    calibrators: dict[str, Calibrator]
-    figures: dict[str, dict[str, float | None]]
-    n_folds: int | None = None
-    n: int = 0
-    notes: list[str] = field(default_factory=list)
-
-    @property
-    def calibrator(self) -> Calibrator:
-        """The chosen calibrator."""
-        return self.calibrators[self.best]
-
-    def to_dict(self) -> dict[str, Any]:
-        return {
-            "best": self.best,
-            "criterion": self.criterion,
-            "n_folds": self.n_folds,
-            "n": self.n,
-            "notes": list(self.notes),
-            "candidates": {
-                name: {**self.figures[name], "calibrator": cal.to_dict()}
-                for name, cal in self.calibrators.items()
-            },
-        }
-
-
-def _fitters(
-    features: Mapping[str, Any] | None, n_positions: int | None, min_count: int
-) -> dict[str, Any]:
-    """The candidate calibrators the features allow, simplest first: name -> fit(z, y, f)."""
-    out: dict[str, Any] = {
-        "raw": IdentityCalibrator.fit,
-        "temperature": TemperatureCalibrator.fit,
-    }
-    have = set(features or {})
-    if n_positions is not None and STEP_FEATURE in have:
-        out["position"] = lambda z, y, f: PositionCalibrator.fit(z, y, f, n_positions, min_count)
-    for name in sorted(have - {STEP_FEATURE}, key=lambda s: (s not in UNCERTAINTY_FEATURES, s)):
-        out[f"uncertainty:{name}"] = lambda z, y, f, name=name: UncertaintyCalibrator.fit(
-            z, y, f, name
-        )
-    out["isotonic"] = IsotonicCalibrator.fit  # the most flexible: listed last
-    return out
-
-
-def _subset(features: Mapping[str, Any] | None, idx: np.ndarray) -> dict[str, np.ndarray]:
-    return {k: _to_numpy(v, f"features[{k!r}]")[idx] for k, v in (features or {}).items()}
-
-
-def select_calibrator(
-    logits: Any,
-    labels: Any,
-    features: Mapping[str, Any] | None = None,
-    *,
-    n_positions: int | None = None,
-    episodes: Any = None,
-    n_folds: int = 3,
-    seed: int = 0,
-    min_count: int = DEFAULT_MIN_COUNT,
-) -> CalibratorSelection:
-    """Fit every applicable calibrator on validation logits ``(N, A)`` and labels ``(N,)``;
-    keep the one with the lowest validation NLL.
-
-    ``features`` maps names to ``(N,)`` arrays: ``"t"`` (step in episode) enables the position
-    calibrator (with ``n_positions`` = L), every other entry an uncertainty calibrator on it.
-    With ``episodes`` ``(N,)`` (the decisions' episode ids) and at least two distinct episodes,
-    the NLL is cross-validated over ``min(n_folds, #episodes)`` folds of whole episodes, assigned
-    by a permutation seeded with ``seed``, and the simplest candidate within one standard error
-    of the lowest out-of-fold NLL is kept (so that a calibrator with more parameters must earn
-    them); otherwise the lowest in-sample NLL decides. Candidates, simplest first: ``raw``,
-    ``temperature``, ``position``, ``uncertainty:<feature>`` (``logdet_P``, ``logdet_S``,
-    ``trace_P``, then the others, by name).
-    """
-    z, y = _check(logits, labels)
-    n = len(y)
-    if n_positions is not None:
-        n_positions = check_int("n_positions", n_positions, 1)
-    n_folds = check_int("n_folds", n_folds, 2)
-    seed = check_int("seed", seed, 0)
-    min_count = check_int("min_count", min_count, 1)
-    if features is not None:
-        if not isinstance(features, Mapping):
-            raise ValueError(
-                f"features: expected a mapping of name to (N,) array, got {type(features).__name__}"
-            )
-        for k in features:
-            if k == STEP_FEATURE:
-                _steps(features, n)
-            else:
-                _feature(features, k, n)
-    notes: list[str] = []
-    if n_positions is not None and STEP_FEATURE not in (features or {}):
-        notes.append("no step feature 't': the position calibrator was not fitted")
-    fitters = _fitters(features, n_positions, min_count)
-    folds = None
-    if episodes is not None:
-        ep = _to_numpy(episodes, "episodes")
-        if ep.shape != (n,):
-            raise ValueError(f"episodes: expected shape ({n},) to match logits, got {ep.shape}")
-        uniq, inv = np.unique(ep, return_inverse=True)
-        if len(uniq) >= 2:
-            k = min(n_folds, len(uniq))
-            perm = np.random.default_rng(seed).permutation(len(uniq))
-            folds = (np.argsort(perm) % k)[inv]  # episode j -> fold (rank of j in perm) mod k
-        else:
-            notes.append("one validation episode: selected by in-sample NLL")
-    if folds is None:
-        # In-sample, the most flexible map always has the lowest NLL: no choice to make.
-        fitters.pop("isotonic")
-        notes.append("no cross-validation: the isotonic calibrator was not a candidate")
-    calibrators: dict[str, Calibrator] = {}
-    figures: dict[str, dict[str, float | None]] = {}
-    oof: dict[str, np.ndarray] = {}  # out-of-fold NLL per decision
-    for name, fit in fitters.items():
-        c = fit(z, y, features)
-        calibrators[name] = c
-        figures[name] = {"nll": c.nll(z, y, features), "cv_nll": None, "cv_se": None}
-        if folds is not None:
-            terms = np.empty(n)
-            for f in range(int(folds.max()) + 1):
-                test = folds == f
-                sub = fit(z[~test], y[~test], _subset(features, ~test))
-                terms[test] = sub.nll_terms(z[test], y[test], _subset(features, test))
-            oof[name] = terms
-            figures[name]["cv_nll"] = float(terms.mean())
-    if folds is None:
-        criterion = "nll"
-        best = min(fitters, key=lambda k: figures[k]["nll"])  # first minimum: the simplest
-    else:
-        criterion = "cv_nll"
-        lowest = min(fitters, key=lambda k: figures[k]["cv_nll"])
-        # One-standard-error rule: the simplest candidate whose out-of-fold NLL is within one
-        # standard error (of its paired per-decision difference) of the lowest.
-        best = lowest
-        for name in fitters:
-            diff = oof[name] - oof[lowest]
-            se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
-            figures[name]["cv_se"] = se
-        for name in fitters:
-            if figures[name]["cv_nll"] - figures[lowest]["cv_nll"] <= figures[name]["cv_se"]:
-                best = name
-                break
-    return CalibratorSelection(
-        best=best,
-        criterion=criterion,
-        calibrators=calibrators,
-        figures=figures,
-        n_folds=None if folds is None else int(folds.max()) + 1,
-        n=n,
-        notes=notes,
-    )
-
-
-# --------------------------------------------------------------------------- files
-def save_calibrator(
-    path: str | os.PathLike[str],
-    calibrator: Calibrator,
-    selection: CalibratorSelection | None = None,
-) -> Path:
-    """Write ``{"format", "format_version", "calibrator", "selection"}`` to ``path``
-    (a run directory's ``calibrator.json``), atomically."""
-    if not isinstance(calibrator, Calibrator):
-        raise ValueError(f"calibrator: expected a Calibrator, got {type(calibrator).__name__}")
-    path = Path(path)
-    atomic_write_json(
-        path,
-        {
-            "format": FILE_FORMAT,
-            "format_version": FILE_FORMAT_VERSION,
-            "calibrator": calibrator.to_dict(),
-            "selection": None if selection is None else selection.to_dict(),
-        },
-    )
-    return path
-
-
-def load_calibrator(path: str | os.PathLike[str]) -> Calibrator:
-    """The calibrator of a file written by :func:`save_calibrator`."""
-    path = Path(path)
-    d = read_json(path, dict, "calibrator file")
-    if d.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path}: expected a {FILE_FORMAT} file, got format {d.get('format')!r}")
-    if d.get("format_version") != FILE_FORMAT_VERSION:
-        got = d.get("format_version")
-        raise ValueError(f"{path}: expected format_version {FILE_FORMAT_VERSION}, got {got!r}")
-    with reading(path, "calibrator file"):
-        return calibrator_from_dict(d.get("calibrator"))
