@@ -23,6 +23,7 @@ from kalmanbc.data.experts import (
     resolve_expert,
     train_until_solved,
 )
+from kalmanbc.data.experts import train as expert_train
 
 # A point mass on a line: state (x, v); actions push left, coast, push right; reward -x^2 per
 # step; 40 steps. The scripted expert is a PD controller on the TRUE state.
@@ -253,7 +254,7 @@ def test_threshold_for_an_env_without_one(
         m = scores[q.seed_marker]  # type: ignore[attr-defined]
         return {"mean_return": m, "std_return": 0.0, "min_return": m, "max_return": m}
 
-    monkeypatch.setattr(ex, "train_dqn", fake_train)
+    monkeypatch.setattr(expert_train, "train_dqn", fake_train)
     hp = {"n_timesteps": 10, "policy": "MlpPolicy", "policy_kwargs": "dict(net_arch=[4])"}
     lines: list[str] = []
     res = train_until_solved(

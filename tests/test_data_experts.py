@@ -23,6 +23,7 @@ from kalmanbc.data.experts import (
     train_dqn,
     train_until_solved,
 )
+from kalmanbc.data.experts import train as expert_train
 
 
 def test_qnetwork_round_trip_and_greedy_action(tmp_path: Path) -> None:
@@ -115,7 +116,7 @@ def _fake_training(monkeypatch: pytest.MonkeyPatch, scores: dict[int, float]) ->
         q.seed_marker = seed  # type: ignore[attr-defined]
         return q, 0.01
 
-    monkeypatch.setattr(ex, "train_dqn", fake_train)
+    monkeypatch.setattr(expert_train, "train_dqn", fake_train)
     return trained
 
 
@@ -178,7 +179,7 @@ def test_seed_search_respects_the_budget(tmp_path: Path, monkeypatch: pytest.Mon
     scores = {0: 20.0, 1: 500.0}
     trained = _fake_training(monkeypatch, scores)
     clock = iter([0.0, 0.0, 10.0, 10.0])  # start, before seed 0, before seed 1 (over budget)
-    monkeypatch.setattr(ex.time, "perf_counter", lambda: next(clock))
+    monkeypatch.setattr(expert_train.time, "perf_counter", lambda: next(clock))
     lines: list[str] = []
     res = train_until_solved(
         "CartPole-v1",

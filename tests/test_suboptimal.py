@@ -4,8 +4,7 @@ import json
 
 import pytest
 
-from kalmanbc.data.experts import load_expert
-from kalmanbc.data.suboptimal import train_to_target
+from kalmanbc.data.experts import load_expert, train_to_target
 
 
 def _scores(values):

@@ -223,7 +223,7 @@ def _json_object(text: str, what: str) -> object:
 
 
 def _run_expert_target(args: argparse.Namespace, cmd: str) -> int:
-    from kalmanbc.data.suboptimal import train_to_target
+    from kalmanbc.data.experts import train_to_target
 
     if args.hyperparams or args.threshold is not None:
         raise ValueError(

@@ -5,7 +5,8 @@ A layer above :mod:`kalmanbc.core`, beside :mod:`kalmanbc.policies` (neither imp
 
 * :mod:`~kalmanbc.data.envs`: ``make_env`` / ``make_vec_env`` by gymnasium id with a
   serialisable wrapper spec (mask, noise, physics); the true state rides in ``info["state"]``.
-* :mod:`~kalmanbc.data.experts`: DQN experts (SB3 training, torch-only loading), epsilon-greedy.
+* :mod:`~kalmanbc.data.experts`: DQN experts (the zoo's hyperparameters, the Q-network, torch-only
+  loading, any policy as the expert, SB3 training, sub-optimal checkpoints), epsilon-greedy.
 * :mod:`~kalmanbc.data.rollout`: ``run_episodes`` (the rollout loop of
   :mod:`kalmanbc.core.rollout` in environments built from an id and wrappers); ``evaluate_policy``.
 * :mod:`~kalmanbc.data.collect`: ``collect`` an expert's dataset.
