@@ -150,3 +150,23 @@ def test_threads_is_honoured_by_collect_and_expert(monkeypatch, tmp_path):
     finally:
         torch.set_num_threads(before)
     assert seen == [2, 2]
+
+
+def test_command_line_is_the_given_words_with_files_named_not_pathed() -> None:
+    import argparse
+
+    from kalmanbc.cli._common import command_line
+
+    given = "--threads 2 collect --env CartPole-v0 --out /a/train.npz --test-out /x/test.npz "
+    given = [*given.split(), "--test-episodes", "2", "--target", "-1", "--json"]
+    args = argparse.Namespace(argv=given)
+    assert command_line(
+        args, {"--out": "train.npz", "--seed": 0}, drop=("--test-out", "--test-episodes")
+    ) == (
+        "kalmanbc --threads 2 collect --env CartPole-v0 --out train.npz --target -1 --json --seed 0"
+    )
+    merged = argparse.Namespace(argv=["dataset", "merge", "/d/a.npz:0.5", "--out=/d/m.npz"])
+    assert (
+        command_line(merged, {"--out": "m.npz"}, positional=lambda w: w.rpartition("/")[2])
+        == "kalmanbc dataset merge a.npz:0.5 --out m.npz"
+    )

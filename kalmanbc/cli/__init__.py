@@ -98,6 +98,7 @@ def _stdout_closed() -> int:
 
 def main(argv: Sequence[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    args.argv = list(sys.argv[1:] if argv is None else argv)  # for provenance (command_line)
     if args.threads < 1:
         print(f"kalmanbc: error: --threads: expected >= 1, got {args.threads}", file=sys.stderr)
         return 2

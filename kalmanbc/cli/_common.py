@@ -6,9 +6,11 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import shlex
+import sys
 import types
 import typing
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any
 
 
@@ -16,6 +18,44 @@ def print_json(obj: object) -> None:
     from kalmanbc._io import _json_default
 
     print(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
+
+
+def command_line(
+    args: argparse.Namespace,
+    set_options: Mapping[str, object] | None = None,
+    drop: Collection[str] = (),
+    positional: Callable[[str], str] | None = None,
+) -> str:
+    """The command that ran, for a file's provenance: ``shlex.join`` of ``kalmanbc`` and the
+    words it was given (``args.argv``, recorded by :func:`kalmanbc.cli.main`).
+
+    ``set_options`` gives options their recorded value (replacing the given one, or added when
+    it was not given: a file's own name instead of the machine's path to it, the episodes and
+    seed of one of two files written); the options in ``drop`` are left out, with their values
+    (options that take one); ``positional`` maps every other word that is not an option (a
+    source file's path to its name; it sees the other options' values too, and the command's
+    own words). An option is matched by its full spelling, ``--opt value`` or ``--opt=value``.
+    """
+    words = list(getattr(args, "argv", None) or sys.argv[1:])
+    settings = {k: str(v) for k, v in (set_options or {}).items()}
+    out: list[str] = []
+    i = 0
+    while i < len(words):
+        word = words[i]
+        name, eq, _ = word.partition("=")
+        if word.startswith("--") and (name in settings or name in drop):
+            if not eq and i + 1 < len(words) and not words[i + 1].startswith("--"):
+                i += 1  # the option's value
+            if name in settings:
+                out += [name, settings.pop(name)]
+        elif word.startswith("-"):
+            out.append(word)
+        else:
+            out.append(positional(word) if positional is not None else word)
+        i += 1
+    for name, value in settings.items():
+        out += [name, value]
+    return shlex.join(["kalmanbc", *out])
 
 
 #: ``--env``'s help: gymnasium ids, the module:Id form, --import.

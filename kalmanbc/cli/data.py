@@ -15,6 +15,7 @@ from kalmanbc.cli._common import (
     add_n_envs_arg,
     add_quiet_arg,
     add_wrapper_args,
+    command_line,
     print_json,
     seed_list,
     wrappers_from_args,
@@ -134,21 +135,10 @@ def _run_expert_train(args: argparse.Namespace) -> int:
             pt, manifest = expert_paths(args.env, args.out)
             check_distinct({"--out's weights": pt, "--out's manifest": manifest},
                            {"--hyperparams": args.hyperparams})  # fmt: skip
-    cmd = (
-        f"kalmanbc expert train --env {args.env} --seeds {','.join(map(str, args.seeds))} "
-        f"--budget {args.budget:g}"
-    )
-    cmd += "".join(f" --import {m}" for m in args.imports)
-    if args.threshold is not None:
-        cmd += f" --threshold {args.threshold:g}"
-    if args.timesteps is not None:
-        cmd += f" --timesteps {args.timesteps}"
-    if args.hyperparams:
-        cmd += f" --hyperparams '{args.hyperparams}'"
-    if args.eval_episodes != 100 or args.eval_seed != 10_000:
-        cmd += f" --eval-episodes {args.eval_episodes} --eval-seed {args.eval_seed}"
     if args.target_return is not None:
-        return _run_expert_target(args, cmd)
+        return _run_expert_target(args)
+    # stored in the manifest beside the network: --out, the machine's folder, is left out
+    cmd = command_line(args, drop=("--out",))
     res = train_until_solved(
         args.env,
         seeds=args.seeds,
@@ -222,7 +212,7 @@ def _json_object(text: str, what: str) -> object:
         raise ValueError(f"{what} is not valid JSON: {exc}") from None
 
 
-def _run_expert_target(args: argparse.Namespace, cmd: str) -> int:
+def _run_expert_target(args: argparse.Namespace) -> int:
     from kalmanbc.data.experts import train_to_target
 
     if args.hyperparams or args.threshold is not None:
@@ -230,11 +220,7 @@ def _run_expert_target(args: argparse.Namespace, cmd: str) -> int:
             "--target-return: uses the zoo's hyperparameters and its own band; drop "
             "--hyperparams and --threshold"
         )
-    cmd = cmd.replace(f" --budget {args.budget:g}", "")
-    cmd += (
-        f" --target-return {args.target_return:g} --tolerance {args.tolerance:g}"
-        f" --eval-every {args.eval_every}" + (f" --name {args.name}" if args.name else "")
-    )
+    cmd = command_line(args, drop=("--out", "--budget"))  # --budget: not used by this search
     res = train_to_target(
         args.env,
         args.target_return,
@@ -363,14 +349,12 @@ def _run_collect(args: argparse.Namespace) -> int:
         jobs.append((args.test_out, args.test_episodes, test_seed))
     report = []
     for path, n, seed in jobs:
-        cmd = (
-            # stored in the dataset: it names its own file, not the machine's path to it
-            f"kalmanbc collect --env {args.env} --episodes {n} --seed {seed} "
-            f"--out {Path(path).name}"
-            f" --wrappers '{json.dumps(wrappers)}' --epsilon {args.epsilon:g}"
-            + "".join(f" --import {m}" for m in args.imports)
-            + (f" --expert {args.expert}" if args.expert else "")
-            + (f" --recipe {args.recipe}" if args.recipe else "")
+        # stored in the dataset: the command of this file alone, which names its own file, not
+        # the machine's path to it
+        cmd = command_line(
+            args,
+            {"--out": Path(path).name, "--episodes": n, "--seed": seed},
+            drop=("--test-out", "--test-episodes", "--test-seed"),
         )
         t0 = time.perf_counter()
         if args.recipe is not None:
@@ -511,10 +495,11 @@ def _run_dataset_merge(args: argparse.Namespace) -> int:
             raise ValueError(f"--out {args.out} is one of the merged files ({path})")
     sources = [(describe_file(p, load_dataset(p)), share, Path(p).name) for p, share in specs]
     ds = merge(sources, n_episodes=args.episodes, seed=args.seed)
-    ds.metadata["command"] = (
-        "kalmanbc dataset merge "
-        + " ".join(f"{Path(p).name}:{share:g}" for p, share in specs)
-        + f" --episodes {ds.n_episodes} --seed {args.seed} --out {out.name}"
+    # the sources and --out by their names, not the machine's paths to them
+    ds.metadata["command"] = command_line(
+        args,
+        {"--episodes": ds.n_episodes, "--seed": args.seed, "--out": out.name},
+        positional=lambda word: Path(word).name,
     )
     ds.save(out)
     summary = {

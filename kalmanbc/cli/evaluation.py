@@ -14,6 +14,7 @@ from kalmanbc.cli._common import (
     add_json_arg,
     add_n_envs_arg,
     add_quiet_arg,
+    command_line,
     dataclass_values,
     name_list,
     print_json,
@@ -453,25 +454,8 @@ def _run_reproduce(args: argparse.Namespace) -> int:
 
     scale = scale_from(args.quick, **dataclass_values(args, Scale, SCALE_OPTIONS))
     out = args.out or ("results/quick" if args.quick else "results/reproduce")
-    flags = {
-        # the command is stored in OUT's results: OUT names itself "." (no machine path)
-        "--out": ".",
-        "--workers": args.workers,
-        "--backend": None if args.backend == "process" else args.backend,
-        "--address": args.address,
-        "--settings": ",".join(args.settings) if args.settings else None,
-        "--models": ",".join(args.models) if args.models else None,
-        "--trials": args.trials,
-        "--train-episodes": args.train_episodes,
-        "--test-episodes": args.test_episodes,
-        "--online-episodes": args.online_episodes,
-        "--epochs": args.max_epochs,
-    }
-    command = (
-        "kalmanbc reproduce"
-        + (" --quick" if args.quick else "")
-        + "".join(f" {k} {v}" for k, v in flags.items() if v is not None)
-    )
+    # the command is stored in OUT's results: OUT names itself "." (no machine path)
+    command = command_line(args, {"--out": "."})
     args.on_interrupt = "run the same command again: finished work is kept"
     results = reproduce(
         out,
