@@ -10,7 +10,7 @@ latent size n = 16 and 64, measured in one run:
   1,000 episodes start together); ``stream_step_desync_ms``: the median over steps 51-99,
   after every other environment was restarted at step 50 (``reset_where``), so episodes are
   at different steps; ``window_step_ms``: one step of the deployment default,
-  ``PolicyRunner(mode="window")`` (the forward pass on the sliding window of the last L=16
+  ``DeployedPolicy(mode="window")`` (the forward pass on the sliding window of the last L=16
   observations), for 1,000 environments, median over steps 3-23 (half restarted at step 12);
 - ``*_over_lstm``: the DKF's figures over the LSTM's at the same n.
 
@@ -41,7 +41,7 @@ import torch
 
 import kalmanbc
 from kalmanbc.filters import torchkf
-from kalmanbc.policies import PolicyRunner, make_policy
+from kalmanbc.policies import DeployedPolicy, make_policy
 
 OBS_DIM, N_ACTIONS, WINDOW, BATCH, ENVS = 4, 2, 16, 256, 1000
 
@@ -129,8 +129,8 @@ def measure(n: int, repeats: int) -> dict[str, dict[str, float]]:
                 wall.append(time.perf_counter() - t0)
                 cpu.append(time.thread_time() - c0)
         mid = stream_obs.shape[0] // 2
-        # The deployment default: a sliding window of the last L observations (PolicyRunner).
-        runner = PolicyRunner(policy, mode="window", window=WINDOW)
+        # The deployment default: a sliding window of the last L observations (DeployedPolicy).
+        runner = DeployedPolicy(policy, mode="window", window=WINDOW)
         runner.reset(ENVS)
         win = []
         for k in range(24):

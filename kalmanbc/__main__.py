@@ -1,3 +1,5 @@
 from kalmanbc.cli import main
 
+__all__: list[str] = []
+
 raise SystemExit(main())

@@ -43,6 +43,32 @@ from typing import IO, Any
 
 import numpy as np
 
+__all__ = [
+    "INTEGRITY_KEY",
+    "LOCK_NAME",
+    "atomic_save",
+    "atomic_write",
+    "atomic_write_bytes",
+    "atomic_write_json",
+    "atomic_write_text",
+    "check_distinct",
+    "check_input_file",
+    "check_writable",
+    "directory_lock",
+    "file_sha256",
+    "json_default",
+    "load_torch",
+    "payload_sha256",
+    "read_json",
+    "reading",
+    "remove_stale_temporaries",
+    "resolved",
+    "safe_load_error",
+    "save_png",
+    "save_torch",
+    "seed_everything",
+]
+
 INTEGRITY_KEY = "payload_sha256"
 LOCK_NAME = ".kalmanbc.lock"
 # A temporary file of atomic_write: ``.NAME.<pid>-<random>.tmp`` (mkstemp's random part is 8
@@ -140,7 +166,7 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> None:
 
 
 def atomic_write_json(path: str | os.PathLike[str], obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=json_default) + "\n")
 
 
 def save_png(fig: Any, path: str | os.PathLike[str], dpi: int = 100) -> None:
@@ -545,7 +571,9 @@ def _same_file(a: Path, b: Path) -> bool:
         return os.path.realpath(a) == os.path.realpath(b)
 
 
-def _json_default(o: Any) -> Any:
+def json_default(o: Any) -> Any:
+    """``json.dumps``' ``default`` for kalmanbc's files: numpy scalars and arrays as Python
+    numbers and lists, paths as strings; a TypeError for anything else."""
     if isinstance(o, np.generic):
         return o.item()
     if isinstance(o, np.ndarray):

@@ -115,7 +115,7 @@ def test_policy_runner_windows_equal_the_training_windows() -> None:
         return torch.zeros(obs.shape[0], 2)
 
     policy.forward = capture  # type: ignore[method-assign]
-    runner = policies.PolicyRunner(policy, mode="window", window=L)
+    runner = policies.DeployedPolicy(policy, mode="window", window=L)
     runner.reset(1)
     for i in range(ds.n_transitions):
         if i in ds.episode_starts.tolist() and i > 0:

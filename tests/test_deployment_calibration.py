@@ -1,4 +1,4 @@
-"""A calibrator in deployment: PolicyRunner's calibrated probabilities equal the offline ones."""
+"""A calibrator in deployment: DeployedPolicy's calibrated probabilities equal the offline ones."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from kalmanbc.calibration import PositionCalibrator, UncertaintyCalibrator
 from kalmanbc.data.dataset import synthetic_dataset
 from kalmanbc.evaluation.confidence import decision_features
 from kalmanbc.evaluation.decisions import policy_decisions
-from kalmanbc.policies import PolicyRunner, make_policy
+from kalmanbc.policies import DeployedPolicy, make_policy
 
 
 def _setup():
@@ -36,7 +36,7 @@ def test_runner_probabilities_are_the_offline_calibrated_ones(mode: str, which: 
     cal = _calibrators()[which]
     d = policy_decisions(policy, ds, mode=mode)
     offline = softmax(cal(d.logits.astype(np.float64), decision_features(d)), axis=1)
-    runner = PolicyRunner(policy, mode=mode, calibrator=cal)
+    runner = DeployedPolicy(policy, mode=mode, calibrator=cal)
     runner.reset(3)
     obs = torch.as_tensor(ds.obs.reshape(3, 7, 3))
     act = torch.as_tensor(ds.action.reshape(3, 7))
@@ -53,7 +53,7 @@ def test_runner_probabilities_are_the_offline_calibrated_ones(mode: str, which: 
 
 def test_act_with_confidence_restart_and_errors() -> None:
     ds, policy = _setup()
-    runner = PolicyRunner(policy, mode="window", calibrator=_calibrators()[0])
+    runner = DeployedPolicy(policy, mode="window", calibrator=_calibrators()[0])
     runner.reset(2)
     with pytest.raises(ValueError, match="features: no decision yet"):
         runner.features()
@@ -68,6 +68,6 @@ def test_act_with_confidence_restart_and_errors() -> None:
     assert runner.features()["t"].tolist() == [0, 2]
     ff = make_policy("ff", 3, 2)
     with pytest.raises(ValueError, match=r"calibrator: needs the features \['logdet_P'\]"):
-        PolicyRunner(ff, calibrator=_calibrators()[1])
+        DeployedPolicy(ff, calibrator=_calibrators()[1])
     with pytest.raises(ValueError, match="calibrator: expected a kalmanbc Calibrator"):
-        PolicyRunner(ff, calibrator="temperature")
+        DeployedPolicy(ff, calibrator="temperature")

@@ -1,5 +1,5 @@
 """Tests of kalmanbc.evaluation.online / evaluate and `kalmanbc evaluate`: batched online
-rollouts through PolicyRunner and run_episodes, the training padding at an episode's start, the
+rollouts through DeployedPolicy and run_episodes, the training padding at an episode's start, the
 per-episode seeds, and the offline report of a tiny trained run."""
 
 from __future__ import annotations
@@ -24,7 +24,7 @@ from kalmanbc.data import (
 )
 from kalmanbc.evaluation.evaluate import evaluate, resolve_target
 from kalmanbc.evaluation.online import environment_of, evaluate_online
-from kalmanbc.policies import RunnerPolicy, load_policy, make_policy
+from kalmanbc.policies import VecDeployedPolicy, load_policy, make_policy
 from kalmanbc.training import TrainConfig, train_bc
 
 MASKED = [{"kind": "mask", "indices": [1, 3]}]
@@ -117,7 +117,7 @@ def test_online_actions_are_the_policy_on_training_windows(name: str, kwargs: di
                 p.zero_()
             elif key.startswith(("net", "head")):
                 p.mul_(20.0)
-    adapter = RunnerPolicy(policy, n_envs=3)
+    adapter = VecDeployedPolicy(policy, n_envs=3)
     r = run_episodes("CartPole-v1", adapter, 5, seed=2, wrappers=MASKED, n_envs=3)
     ds = r.to_dataset({"n_actions": 2})
     windows = WindowDataset(ds, policy.context_length, prev_action=policy.uses_prev_action)
@@ -322,7 +322,7 @@ def test_dkf_hidden_layer_head_streams_like_its_windows_and_round_trips(tmp_path
         for layer in (policy.head[0], policy.head[2]):  # the actions depend on the input
             layer.bias.zero_()
             layer.weight.mul_(20.0)
-    adapter = RunnerPolicy(policy, n_envs=2, mode="stream")
+    adapter = VecDeployedPolicy(policy, n_envs=2, mode="stream")
     r = run_episodes("CartPole-v1", adapter, 3, seed=6, wrappers=MASKED, n_envs=2)
     assert set(r.action.tolist()) == {0, 1}
     ds = r.to_dataset({"n_actions": 2})

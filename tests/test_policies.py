@@ -10,11 +10,11 @@ import torch
 
 import kalmanbc
 from kalmanbc.policies import (
+    DeployedPolicy,
     DKFPolicy,
     FFPolicy,
     LSTMPolicy,
     Policy,
-    PolicyRunner,
     load_policy,
     make_policy,
 )
@@ -179,7 +179,7 @@ def test_runner_window_and_stream_modes(name: str, hp: dict) -> None:
     policy = _build(name, hp)
     L = 4
     obs, prev = _episode(9, seed=5)
-    win, stream = PolicyRunner(policy, "window", window=L), PolicyRunner(policy, "stream")
+    win, stream = DeployedPolicy(policy, "window", window=L), DeployedPolicy(policy, "stream")
     assert win.describe() == {"policy": name, "mode": "window", "window": L}
     assert stream.describe()["mode"] == "stream"
     win.reset(1)
@@ -197,7 +197,7 @@ def test_runner_window_and_stream_modes(name: str, hp: dict) -> None:
 
 def test_runner_act_tracks_the_previous_action() -> None:
     policy = _build("dkf", {"dt": 0.2, "latent_dim": 3, "control": True, "zero_init": False})
-    runner = PolicyRunner(policy, "window", window=3)
+    runner = DeployedPolicy(policy, "window", window=3)
     runner.reset(2)
     obs, _ = _episode(4, seed=6)
     chosen = []
@@ -369,3 +369,25 @@ def test_each_policy_learns_a_toy_task(name: str, hp: dict, lr: float) -> None:
     with torch.no_grad():
         acc = float((policy(vobs, vmask).argmax(-1) == vact).float().mean())
     assert acc > 0.9, (name, chance, acc)
+
+
+def test_the_former_deployment_names_are_aliases_for_one_release() -> None:
+    from kalmanbc import policies
+    from kalmanbc.policies import deployment, dkf
+
+    assert policies.PolicyRunner is deployment.DeployedPolicy is policies.DeployedPolicy
+    assert policies.RunnerPolicy is deployment.VecDeployedPolicy is policies.VecDeployedPolicy
+    assert policies.DKFWindow is dkf.FilteredWindow is policies.FilteredWindow
+
+
+def test_the_registry_checks_each_class_against_its_entry() -> None:
+    from kalmanbc.core.registry import REGISTERED, PolicyName
+    from kalmanbc.policies import POLICIES, registry
+
+    assert tuple(POLICIES) == tuple(p.name for p in REGISTERED)
+    wrong_arg = PolicyName("ff", "FF", "kalmanbc.policies.ff:FFPolicy", "latent_dim", "frame_stack")
+    with pytest.raises(ImportError, match=r"lacks the arguments \['latent_dim'\]"):
+        registry._registered_class(wrong_arg)
+    wrong_kind = PolicyName("lstm", "LSTM", "kalmanbc.policies.ff:FFPolicy", "hidden", "window")
+    with pytest.raises(ImportError, match="has kind 'ff'"):
+        registry._registered_class(wrong_kind)

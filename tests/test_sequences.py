@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from kalmanbc.data import Dataset, EpisodeDataset, WindowDataset, save_dataset
-from kalmanbc.policies import PolicyRunner, load_policy, make_policy
+from kalmanbc.policies import DeployedPolicy, load_policy, make_policy
 from kalmanbc.training import TrainConfig, fit, load_checkpoint, train_bc
 
 POLICIES = [
@@ -208,7 +208,7 @@ def test_train_bc_on_episodes_deploys_streaming(tmp_path: Path) -> None:
     train_bc(path, "dkf", tmp_path / "run", cfg, policy_args=DKF_ARGS, progress=False)
     policy = load_policy(tmp_path / "run" / "best.pt")
     assert policy.metadata["deployment"] == "stream"
-    runner = PolicyRunner(policy)
+    runner = DeployedPolicy(policy)
     assert runner.describe()["mode"] == "stream"
     # Offline decisions in stream mode are what the runner computes step by step online.
     d = policy_decisions(policy, ds, [0, 5])

@@ -17,7 +17,7 @@ from kalmanbc.data import run_episodes
 from kalmanbc.data import vector_envs as ve
 from kalmanbc.data.vector_envs import NumpyVectorEnv, make_rollout_env
 from kalmanbc.evaluation.online import evaluate_online
-from kalmanbc.policies import RunnerPolicy, make_policy
+from kalmanbc.policies import VecDeployedPolicy, make_policy
 
 FIELDS = ("obs", "state", "action", "reward", "next_obs", "next_state", "terminated",
           "truncated", "episode", "returns", "lengths")  # fmt: skip
@@ -102,7 +102,7 @@ def test_learned_policies_see_the_same_episodes(
     cartpole = env_id.startswith("CartPole")
     d, A, n = (4, 2, 5) if cartpole else (6, 3, 2)  # Acrobot's episodes are 500 steps long
     policy = make_policy(name, d, A, seed=1, **kwargs)
-    out = _both(env_id, wrappers, lambda: RunnerPolicy(policy, 2), n_episodes=n, n_envs=2)
+    out = _both(env_id, wrappers, lambda: VecDeployedPolicy(policy, 2), n_episodes=n, n_envs=2)
     _assert_same(out)
     if not cartpole:
         return

@@ -57,7 +57,7 @@ from kalmanbc.evaluation.monitor import (
     roc_curve,
     window_statistic,
 )
-from kalmanbc.policies import RunnerPolicy, load_policy
+from kalmanbc.policies import VecDeployedPolicy, load_policy
 from kalmanbc.training import TrainConfig, train_bc
 from kalmanbc.training.sysid import LinearGaussianModel, fit_dataset
 
@@ -158,7 +158,9 @@ def train(work: Path, sizes: dict[str, int]) -> tuple[Any, Any, LinearGaussianMo
 
 
 def rollout(dkf: Any, wrappers: list[dict[str, Any]], n: int, seed: int) -> Any:
-    r = run_episodes(ENV, RunnerPolicy(dkf, min(n, 100)), n, seed, wrappers=wrappers, n_envs=100)
+    r = run_episodes(
+        ENV, VecDeployedPolicy(dkf, min(n, 100)), n, seed, wrappers=wrappers, n_envs=100
+    )
     return r.to_dataset({"env_id": ENV, "wrappers": wrappers, "n_actions": 2})
 
 

@@ -61,8 +61,8 @@ from kalmanbc.core.checks import check_int, check_logits_labels, check_number, t
 DEFAULT_MIN_COUNT = 50
 # Bounds of the fitted parameters: T within [1e-2, 1e2] as for the global temperature; the slope
 # b of log T in standard deviations of u, so |b| ≤ 5 already spans e^±10 over ±2 σ.
-LOG_T_BOUNDS = (math.log(1e-2), math.log(1e2))
-SLOPE_BOUNDS = (-5.0, 5.0)
+_LOG_T_BOUNDS = (math.log(1e-2), math.log(1e2))
+_SLOPE_BOUNDS = (-5.0, 5.0)
 
 __all__ = [
     "DEFAULT_MIN_COUNT",
@@ -429,7 +429,7 @@ class UncertaintyCalibrator(Calibrator):
             np.array([a0, 0.0]),
             jac=True,
             method="L-BFGS-B",
-            bounds=[LOG_T_BOUNDS, (0.0, 0.0) if constant else SLOPE_BOUNDS],
+            bounds=[_LOG_T_BOUNDS, (0.0, 0.0) if constant else _SLOPE_BOUNDS],
             options={"maxiter": 500, "ftol": 1e-12, "gtol": 1e-9},
         )
         a, b = (float(v) for v in res.x)

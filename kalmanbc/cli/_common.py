@@ -13,11 +13,30 @@ import typing
 from collections.abc import Callable, Collection, Mapping, Sequence
 from typing import Any
 
+__all__ = [
+    "ENV_HELP",
+    "add_backend_args",
+    "add_dataclass_options",
+    "add_import_arg",
+    "add_json_arg",
+    "add_n_envs_arg",
+    "add_quiet_arg",
+    "add_wrapper_args",
+    "command_line",
+    "dataclass_values",
+    "name_list",
+    "policy_arg",
+    "print_json",
+    "seed_list",
+    "shown_value",
+    "wrappers_from_args",
+]
+
 
 def print_json(obj: object) -> None:
-    from kalmanbc._io import _json_default
+    from kalmanbc._io import json_default
 
-    print(json.dumps(obj, indent=2, sort_keys=True, default=_json_default))
+    print(json.dumps(obj, indent=2, sort_keys=True, default=json_default))
 
 
 def command_line(

@@ -21,6 +21,13 @@ from kalmanbc.cli._common import (
     wrappers_from_args,
 )
 
+__all__ = [
+    "EXPERT_HELP",
+    "add_collect",
+    "add_dataset",
+    "add_expert",
+]
+
 EXPERT_HELP = (
     "the expert: a Q-network .pt file or a folder of them (default: the shipped expert), or "
     "MODULE:ATTR naming a function obs (n, d) -> actions (n,) of the true states, an object with "

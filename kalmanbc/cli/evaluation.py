@@ -21,6 +21,14 @@ from kalmanbc.cli._common import (
     shown_value,
 )
 
+__all__ = [
+    "SCALE_OPTIONS",
+    "add_evaluate",
+    "add_reproduce",
+    "add_shift",
+    "add_validate",
+]
+
 
 def add_validate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

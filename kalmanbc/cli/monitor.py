@@ -7,6 +7,10 @@ from typing import Any
 
 from kalmanbc.cli._common import add_json_arg, add_quiet_arg, print_json
 
+__all__ = [
+    "add_monitor",
+]
+
 
 def add_monitor(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(

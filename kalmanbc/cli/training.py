@@ -19,6 +19,17 @@ from kalmanbc.cli._common import (
 )
 from kalmanbc.core.registry import POLICY_NAMES
 
+__all__ = [
+    "ALGO_NAMES",
+    "BC_ONLY",
+    "RL_OPTIONS",
+    "RUN_FILES",
+    "SHARED_OPTIONS",
+    "TRAIN_OPTIONS",
+    "add_train",
+    "add_tune",
+]
+
 ALGO_NAMES = ("bc", "cql", "iql")
 
 #: the TrainConfig fields the command line sets (eval_batch_size is an internal knob)

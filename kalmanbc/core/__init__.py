@@ -17,3 +17,5 @@
 Import the submodules directly (``from kalmanbc.core.windows import window_mask``); this package
 file imports nothing, so using one rule never loads the others.
 """
+
+__all__: list[str] = []

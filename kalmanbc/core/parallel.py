@@ -31,6 +31,17 @@ from typing import Any
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.workers import init_worker
 
+__all__ = [
+    "BACKENDS",
+    "MissingExtraError",
+    "Outcome",
+    "Spec",
+    "check_backend",
+    "import_ray",
+    "ray_session",
+    "run_tasks",
+]
+
 BACKENDS = ("process", "ray")
 
 Spec = Mapping[str, Any]

@@ -21,6 +21,13 @@ import threading
 import time
 from typing import IO, Any
 
+__all__ = [
+    "INTERVAL_S",
+    "PlainProgress",
+    "format_seconds",
+    "progress_bar",
+]
+
 #: Seconds between plain progress lines (unless KALMANBC_PROGRESS_INTERVAL says otherwise).
 INTERVAL_S = 30.0
 

@@ -1,30 +1,43 @@
-"""The policy names, spelled once, with what each policy calls the common hyperparameters.
+"""The policy registry, once: each policy's name, display name, class and what it calls the
+common hyperparameters.
 
-The classes themselves live in :mod:`kalmanbc.policies` (a layer above), whose registry maps
-exactly these names to them; the CLI's choices, the training front end and the reproduction all
-read the names from here.
+The classes live in :mod:`kalmanbc.policies` (a layer above), so an entry names its class by
+``"module:Class"``; :mod:`kalmanbc.policies.registry` imports exactly these classes and checks
+them against their entries (kind, hyperparameter names). The CLI's choices, the training front
+end and the reproduction read the names from here without importing torch.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
 
+__all__ = [
+    "DISPLAY_NAMES",
+    "HIDDEN_ARG",
+    "POLICY_NAMES",
+    "REGISTERED",
+    "SEQ_LEN_ARG",
+    "PolicyName",
+]
+
 
 @dataclass(frozen=True)
 class PolicyName:
-    """One registered policy: ``name`` (files, CLI), ``display`` (tables), and its own names of
-    the common hyperparameters ``hidden`` (width or latent size) and ``seq_len`` (context)."""
+    """One registered policy: ``name`` (files, CLI; the class's ``kind``), ``display``
+    (tables), ``class_path`` (``"module:Class"``), and its own names of the common
+    hyperparameters ``hidden`` (width or latent size) and ``seq_len`` (context)."""
 
     name: str
     display: str
+    class_path: str
     hidden_arg: str
     seq_len_arg: str
 
 
 REGISTERED: tuple[PolicyName, ...] = (
-    PolicyName("ff", "FF", hidden_arg="hidden", seq_len_arg="frame_stack"),
-    PolicyName("lstm", "LSTM", hidden_arg="hidden", seq_len_arg="window"),
-    PolicyName("dkf", "DKF", hidden_arg="latent_dim", seq_len_arg="window"),
+    PolicyName("ff", "FF", "kalmanbc.policies.ff:FFPolicy", "hidden", "frame_stack"),
+    PolicyName("lstm", "LSTM", "kalmanbc.policies.lstm:LSTMPolicy", "hidden", "window"),
+    PolicyName("dkf", "DKF", "kalmanbc.policies.dkf:DKFPolicy", "latent_dim", "window"),
 )
 
 #: ``("ff", "lstm", "dkf")``

@@ -1,7 +1,7 @@
 """The rollout protocol, the one rollout loop, per-episode seeds and episode statistics.
 
 A batched policy (an expert, or a learned policy behind
-:class:`kalmanbc.policies.RunnerPolicy`) implements :class:`VecPolicy`; :func:`rollout_loop`
+:class:`kalmanbc.policies.VecDeployedPolicy`) implements :class:`VecPolicy`; :func:`rollout_loop`
 steps it through a gymnasium vector environment; :func:`kalmanbc.data.run_episodes` builds that
 environment from an id and wrappers and calls it. Episode ``k`` of a run with seed ``S`` resets
 with :func:`episode_seeds` ``(S, n)[k]`` whatever slot of the vector environment runs it, so the
@@ -26,6 +26,18 @@ import numpy as np
 
 from kalmanbc.core.checks import check_nonnegative_int, check_positive_int
 from kalmanbc.core.progress import progress_bar
+
+__all__ = [
+    "OPTIONAL_STEP_FIELDS",
+    "STEP_DTYPES",
+    "STEP_FIELDS",
+    "VecPolicy",
+    "episode_seeds",
+    "episode_statistics",
+    "mean_se",
+    "rollout_loop",
+    "standard_error",
+]
 
 #: the per-step arrays a recorded rollout (and a dataset) holds, in this order, with their dtypes;
 #: ``state`` / ``next_state`` only where the environment exposes its true state

@@ -4,7 +4,7 @@ The window of length ``L`` ending at step ``t`` of an episode (``t = 0`` at its 
 the steps ``t - L + 1, ..., t``; positions before the episode's start (step index < 0) are zeros
 with mask False. So the first ``L - 1`` steps of every episode are left-padded, the last position
 is always real, and a window never crosses an episode boundary.
-:class:`kalmanbc.data.WindowDataset` (training) and :class:`kalmanbc.policies.PolicyRunner`
+:class:`kalmanbc.data.WindowDataset` (training) and :class:`kalmanbc.policies.DeployedPolicy`
 (deployment) both build their masks with :func:`window_mask`, so training sees exactly what
 deployment sees.
 """
@@ -18,6 +18,11 @@ import torch
 from torch import Tensor
 
 from kalmanbc.core.checks import check_positive_int
+
+__all__ = [
+    "shift_real_steps_first",
+    "window_mask",
+]
 
 ArrayT = TypeVar("ArrayT", np.ndarray, Tensor)
 

@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import torch
 
+__all__ = [
+    "init_worker",
+]
+
 
 def init_worker() -> None:
     """Initializer of every process pool in kalmanbc (search, reproduction).

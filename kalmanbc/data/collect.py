@@ -21,6 +21,13 @@ from kalmanbc.data.envs import env_info, validate_wrappers
 from kalmanbc.data.experts import Expert, library_versions, resolve_expert
 from kalmanbc.data.rollout import run_episodes
 
+__all__ = [
+    "CARTPOLE_VELOCITIES",
+    "DEFAULT_TEST_EPISODES",
+    "DEFAULT_TRAIN_EPISODES",
+    "collect",
+]
+
 DEFAULT_TRAIN_EPISODES = 800
 DEFAULT_TEST_EPISODES = 400
 

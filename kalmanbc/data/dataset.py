@@ -34,9 +34,18 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default, atomic_save, check_input_file, safe_load_error
+from kalmanbc._io import atomic_save, check_input_file, json_default, safe_load_error
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.rollout import OPTIONAL_STEP_FIELDS, STEP_DTYPES, episode_statistics
+
+__all__ = [
+    "FORMAT",
+    "SCHEMA_VERSION",
+    "Dataset",
+    "load_dataset",
+    "save_dataset",
+    "synthetic_dataset",
+]
 
 FORMAT = "kalmanbc.dataset"
 SCHEMA_VERSION = 1
@@ -240,7 +249,7 @@ def save_dataset(ds: Dataset, path: str | Path) -> None:
     arrays: dict[str, np.ndarray] = {
         "format": np.array(FORMAT),
         "schema_version": np.array(SCHEMA_VERSION, dtype=np.int64),
-        "metadata": np.array(json.dumps(ds.metadata, sort_keys=True, default=_json_default)),
+        "metadata": np.array(json.dumps(ds.metadata, sort_keys=True, default=json_default)),
     }
     for name in (*_STEP_FIELDS, *_OPTIONAL_FIELDS, "episode_seed"):
         value = getattr(ds, name)

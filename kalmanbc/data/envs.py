@@ -46,6 +46,28 @@ import numpy as np
 
 from kalmanbc.core.checks import check_positive_int
 
+__all__ = [
+    "POSITIVE_PHYSICS",
+    "FreezeObservation",
+    "GaussianObservationNoise",
+    "MaskObservation",
+    "TrueStateInfo",
+    "WrapperSpec",
+    "add_noise",
+    "apply_physics",
+    "env_dt",
+    "env_info",
+    "gym_make",
+    "import_modules",
+    "make_env",
+    "make_vec_env",
+    "mask_entries",
+    "parse_wrapper_args",
+    "qualified_env_id",
+    "shift_wrappers",
+    "validate_wrappers",
+]
+
 WrapperSpec = list[dict[str, Any]]
 
 _KINDS = ("mask", "noise", "physics", "freeze")

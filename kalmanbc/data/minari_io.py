@@ -18,10 +18,15 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import _json_default, check_writable, reading
+from kalmanbc._io import check_writable, json_default, reading
 from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_env
+
+__all__ = [
+    "export_minari",
+    "import_minari",
+]
 
 _META_TAG = "kalmanbc-metadata:"
 
@@ -75,7 +80,7 @@ def export_minari(
     description = (
         f"kalmanbc dataset of {env_id} with wrappers {ds.metadata.get('wrappers')}, expert "
         f"epsilon {expert.get('epsilon')}, seed {ds.metadata.get('seed')}.\n"
-        f"{_META_TAG}{json.dumps(ds.metadata, sort_keys=True, default=_json_default)}"
+        f"{_META_TAG}{json.dumps(ds.metadata, sort_keys=True, default=json_default)}"
     )
     try:
         with warnings.catch_warnings():

@@ -30,6 +30,10 @@ from torch.utils.data import Dataset as TorchDataset
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.windows import episode_ids
 
+__all__ = [
+    "EpisodeDataset",
+]
+
 
 class EpisodeDataset(TorchDataset):
     """Whole episodes of ``ds`` (default all, else the sorted unique ``episodes``).

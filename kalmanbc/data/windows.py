@@ -3,7 +3,7 @@
 The padding rule lives in :func:`kalmanbc.core.windows.window_mask` (the window of length ``L``
 ending at step ``t`` holds steps ``t - L + 1, ..., t``; steps before the episode's start are zeros
 with mask False). :class:`WindowDataset` builds its masks with it, and so does deployment
-(:class:`kalmanbc.policies.PolicyRunner`), so training sees exactly what deployment sees.
+(:class:`kalmanbc.policies.DeployedPolicy`), so training sees exactly what deployment sees.
 """
 
 from __future__ import annotations
@@ -17,6 +17,12 @@ from torch.utils.data import Dataset as TorchDataset
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.windows import window_mask
 from kalmanbc.data.dataset import Dataset
+
+__all__ = [
+    "WindowDataset",
+    "episode_ids",
+    "split_episodes",
+]
 
 
 def split_episodes(

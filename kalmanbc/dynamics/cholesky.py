@@ -25,6 +25,14 @@ from torch import Tensor
 
 from kalmanbc.core.checks import check_positive_int
 
+__all__ = [
+    "cholesky_factor",
+    "covariance",
+    "isotropic_params",
+    "num_params",
+    "params_from_covariance",
+]
+
 
 def num_params(r: int, diagonal: bool = False) -> int:
     """Length p of θ for an r×r covariance: r (diagonal) or r (r + 1) / 2 (full)."""

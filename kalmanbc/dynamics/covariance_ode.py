@@ -57,6 +57,18 @@ from torchdiffeq import odeint
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params, num_params
 
+__all__ = [
+    "ACTIVATIONS",
+    "DIRECT_METHODS",
+    "FIXED_STEP_METHODS",
+    "METHODS",
+    "MODES",
+    "CovarianceODE",
+    "ODEConfig",
+    "fixed_step",
+    "normalised_innovation",
+]
+
 MODES = ("autonomous", "innovation")
 DIRECT_METHODS = ("euler", "rk4")  # advance() steps these itself (see fixed_step)
 ACTIVATIONS: dict[str, Callable[[], nn.Module]] = {

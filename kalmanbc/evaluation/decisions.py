@@ -31,6 +31,11 @@ from kalmanbc.data import Dataset, EpisodeDataset, WindowDataset
 from kalmanbc.policies import DKFPolicy, LSTMPolicy, Policy
 from kalmanbc.policies.deployment import MODES, default_mode
 
+__all__ = [
+    "Decisions",
+    "policy_decisions",
+]
+
 
 @dataclass
 class Decisions:

@@ -59,6 +59,15 @@ from kalmanbc.policies.deployment import default_mode
 from kalmanbc.training.offline_rl.fqe import FQEConfig, fqe
 from kalmanbc.training.rundir import read_run_config
 
+__all__ = [
+    "Target",
+    "critic_values",
+    "evaluate",
+    "evaluate_offline",
+    "resolve_target",
+    "window_logits",
+]
+
 
 @dataclass
 class Target:

@@ -58,6 +58,26 @@ from kalmanbc.filters import torchkf
 from kalmanbc.training.fit import predict
 from kalmanbc.training.sysid import LinearGaussianModel, dataset_sequences
 
+__all__ = [
+    "MonitorReport",
+    "alarm_steps",
+    "calibrate_threshold",
+    "chi2_threshold",
+    "control_gain_scores",
+    "dkf_nis",
+    "first_k_gain",
+    "first_k_mean",
+    "gain_statistic",
+    "model_nis",
+    "monitor_episodes",
+    "monitor_statistic",
+    "per_episode",
+    "policy_confidence",
+    "roc_curve",
+    "running_mean",
+    "window_statistic",
+]
+
 
 # --------------------------------------------------------------------------- per-step scores
 def per_episode(values: np.ndarray, ds: Dataset) -> np.ndarray:

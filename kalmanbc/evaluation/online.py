@@ -3,8 +3,8 @@
 The policy runs in ``n_envs`` vectorised gymnasium environments built with the SAME wrappers as
 its training data (mask, noise, physics: read from the dataset's metadata), through
 :func:`kalmanbc.data.run_episodes`, the library's one rollout loop, with the policy behind
-:class:`kalmanbc.policies.RunnerPolicy`. Inference is batched over the environments by
-:class:`kalmanbc.policies.PolicyRunner`:
+:class:`kalmanbc.policies.VecDeployedPolicy`. Inference is batched over the environments by
+:class:`kalmanbc.policies.DeployedPolicy`:
 
 ``window`` (default)
     the last L observations (L = the policy's training context) are fed to ``policy.forward``
@@ -36,8 +36,15 @@ from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
 from kalmanbc.data.vector_envs import VECTOR_ENVS
-from kalmanbc.policies import Policy, RunnerPolicy
+from kalmanbc.policies import Policy, VecDeployedPolicy
 from kalmanbc.policies.deployment import MODES
+
+__all__ = [
+    "DEFAULT_EPISODES",
+    "DEFAULT_SEED",
+    "environment_of",
+    "evaluate_online",
+]
 
 DEFAULT_EPISODES = 1000
 DEFAULT_SEED = 20_000
@@ -93,7 +100,7 @@ def evaluate_online(
             f"has obs_dim {info['obs_dim']} and {info['n_actions']} actions"
         )
     n_envs = min(n_envs, n_episodes)  # run_episodes uses no more slots than episodes
-    adapter = RunnerPolicy(policy, n_envs, mode=mode, window=window)
+    adapter = VecDeployedPolicy(policy, n_envs, mode=mode, window=window)
     rollout = run_episodes(
         env_id,
         adapter,

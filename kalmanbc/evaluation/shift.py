@@ -24,6 +24,16 @@ from typing import Any
 from kalmanbc._io import atomic_write_json, atomic_write_text, save_png
 from kalmanbc.core.progress import progress_bar
 
+__all__ = [
+    "NOISE_AXIS",
+    "ShiftAxis",
+    "parse_axis",
+    "plot_shift",
+    "render_shift_markdown",
+    "shift_sweep",
+    "write_shift_report",
+]
+
 #: The axis name that varies the observation noise std instead of a simulator constant.
 NOISE_AXIS = "noise"
 

@@ -5,14 +5,23 @@ A layer above :mod:`kalmanbc.core`, the filters and the dynamics.
 ``make_policy(name, obs_dim, n_actions, **hparams)`` with name "ff", "lstm" or "dkf"; each policy
 is a ``torch.nn.Module`` with ``forward(obs (B, L, d), mask (B, L)) -> logits (B, A)``,
 streaming ``reset(batch_size)`` / ``step(obs (B, d))``, ``config``, ``save(path)`` and
-``load(path)``; :func:`load_policy` loads any kind. :class:`PolicyRunner` deploys a policy with a
-sliding window (default) or streaming, and :class:`RunnerPolicy` rolls it out in vectorised
+``load(path)``; :func:`load_policy` loads any kind. :class:`DeployedPolicy` deploys a policy with a
+sliding window (default) or streaming, and :class:`VecDeployedPolicy` rolls it out in vectorised
 environments (:func:`kalmanbc.data.run_episodes`). :mod:`kalmanbc.policies.base` has the contract.
+
+``PolicyRunner``, ``RunnerPolicy`` and ``DKFWindow`` are the former names of
+:class:`DeployedPolicy`, :class:`VecDeployedPolicy` and :class:`FilteredWindow`, kept as aliases
+for one release.
 """
 
 from kalmanbc.policies.base import Policy, read_policy_file
-from kalmanbc.policies.deployment import PolicyRunner, RunnerPolicy
-from kalmanbc.policies.dkf import DKFPolicy, DKFWindow
+from kalmanbc.policies.deployment import (
+    DeployedPolicy,
+    PolicyRunner,
+    RunnerPolicy,
+    VecDeployedPolicy,
+)
+from kalmanbc.policies.dkf import DKFPolicy, DKFWindow, FilteredWindow
 from kalmanbc.policies.ff import FFPolicy
 from kalmanbc.policies.lstm import LSTMPolicy
 from kalmanbc.policies.registry import (
@@ -27,11 +36,14 @@ __all__ = [
     "POLICIES",
     "DKFPolicy",
     "DKFWindow",
+    "DeployedPolicy",
     "FFPolicy",
+    "FilteredWindow",
     "LSTMPolicy",
     "Policy",
     "PolicyRunner",
     "RunnerPolicy",
+    "VecDeployedPolicy",
     "hyperparameters",
     "load_policy",
     "make_policy",

@@ -25,6 +25,11 @@ from kalmanbc.core.checks import check_positive_int
 from kalmanbc.filters import reference
 from kalmanbc.policies.dkf import DKFPolicy
 
+__all__ = [
+    "QUANTITIES",
+    "dkf_regression_check",
+]
+
 QUANTITIES = ("x", "P", "loglik")
 
 

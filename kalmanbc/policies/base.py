@@ -35,6 +35,13 @@ import kalmanbc
 from kalmanbc._io import load_torch, save_torch
 from kalmanbc.core.checks import check_positive_int
 
+__all__ = [
+    "FILE_FORMAT",
+    "FILE_FORMAT_VERSION",
+    "Policy",
+    "read_policy_file",
+]
+
 FILE_FORMAT = "kalmanbc.policy"
 FILE_FORMAT_VERSION = 1
 

@@ -12,14 +12,15 @@ Two modes, for a batch of B environments stepped together:
     first L steps both modes give the same logits; after that, streaming sees more than the
     training context did.
 
-:meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
-With a calibrator (``PolicyRunner(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
-:mod:`kalmanbc.calibration`), :meth:`PolicyRunner.probabilities` and
-:meth:`PolicyRunner.act_with_confidence` give the calibrated action probabilities: the step in
+:meth:`DeployedPolicy.describe` says which mode (and window) was used, for evaluation reports.
+With a calibrator (``DeployedPolicy(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
+:mod:`kalmanbc.calibration`), :meth:`DeployedPolicy.probabilities` and
+:meth:`DeployedPolicy.act_with_confidence` give the calibrated action probabilities: the step in
 the episode and, for a DKF, the uncertainty of the filtered covariance its head acted on are the
 features the calibrator was fitted on offline. The greedy action is the same either way.
-:class:`RunnerPolicy` puts a runner behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol,
-so :func:`kalmanbc.data.run_episodes` rolls a learned policy out exactly as it rolls an expert.
+:class:`VecDeployedPolicy` puts a deployed policy behind the
+:class:`kalmanbc.core.rollout.VecPolicy` protocol, so :func:`kalmanbc.data.run_episodes` rolls a
+learned policy out exactly as it rolls an expert.
 The window's mask is :func:`kalmanbc.core.windows.window_mask` of each environment's step count,
 the rule the training windows use.
 """
@@ -42,6 +43,15 @@ from kalmanbc.policies.dkf import DKFPolicy
 
 MODES = ("window", "stream")
 
+__all__ = [
+    "MODES",
+    "DeployedPolicy",
+    "PolicyRunner",
+    "RunnerPolicy",
+    "VecDeployedPolicy",
+    "default_mode",
+]
+
 
 def default_mode(policy: Policy) -> str:
     """The mode a policy was trained for: ``"stream"`` after training on whole episodes
@@ -50,12 +60,12 @@ def default_mode(policy: Policy) -> str:
     return mode if mode in MODES else "window"
 
 
-class PolicyRunner:
+class DeployedPolicy:
     """Feed observations one environment step at a time; get logits or greedy actions.
 
     Usage::
 
-        runner = PolicyRunner(policy, mode="window")
+        runner = DeployedPolicy(policy, mode="window")
         runner.reset(n_envs)
         while ...:
             actions = runner.act(obs)            # (B,) int64, greedy
@@ -225,8 +235,8 @@ class PolicyRunner:
         return action
 
 
-class RunnerPolicy:
-    """A :class:`PolicyRunner` behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol of
+class VecDeployedPolicy:
+    """A :class:`DeployedPolicy` behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol of
     :func:`kalmanbc.data.run_episodes`.
 
     The runner keeps one window (or recurrent state) per slot of the vector environment, for all
@@ -247,7 +257,7 @@ class RunnerPolicy:
             check_choice("mode", mode, MODES)
         self.n_envs = check_positive_int("n_envs", n_envs)
         policy.eval()
-        self.runner = PolicyRunner(policy, mode=mode, window=window)
+        self.runner = DeployedPolicy(policy, mode=mode, window=window)
         self.runner.reset(self.n_envs)
         dtype = next(policy.parameters()).dtype
         self._obs = torch.zeros(self.n_envs, policy.obs_dim, dtype=dtype)
@@ -264,3 +274,8 @@ class RunnerPolicy:
         self._obs[idx] = torch.as_tensor(np.asarray(x), dtype=self._obs.dtype)
         actions = self.runner.act(self._obs)
         return actions[idx].numpy()
+
+
+#: Former names, kept as aliases for one release.
+PolicyRunner = DeployedPolicy
+RunnerPolicy = VecDeployedPolicy

@@ -56,6 +56,8 @@ from kalmanbc.filters import torchkf
 from kalmanbc.policies.base import Policy
 
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
+
+__all__ = ["HEAD_INPUTS", "DKFPolicy", "DKFWindow", "FilteredWindow"]
 #: the policy's names of the ODEConfig fields whose bare names would be ambiguous in a policy
 _ODE_PREFIXED = {"hidden": "ode_hidden", "depth": "ode_depth", "activation": "ode_activation"}
 
@@ -87,7 +89,7 @@ def _ode_arg(name: str) -> str:
 _ODE_FIELD = {_ode_arg(f.name): f.name for f in fields(ODEConfig)}
 
 
-class DKFWindow(NamedTuple):
+class FilteredWindow(NamedTuple):
     """Result of :meth:`DKFPolicy.filter_window`, aligned with the window (B, L).
 
     At padded steps the state is the prior (x_0, P_0) (untouched) and the log-likelihood is 0.
@@ -484,7 +486,7 @@ class DKFPolicy(Policy):
 
     def filter_window(
         self, obs: Tensor, mask: Tensor, prev_action: Tensor | None = None
-    ) -> DKFWindow:
+    ) -> FilteredWindow:
         """The filtered means, covariances and log-likelihoods at every step of the windows."""
         obs, mask, prev_action = self.check_window(obs, mask, prev_action)
         run = self._run(obs, mask, prev_action)
@@ -501,7 +503,7 @@ class DKFPolicy(Policy):
         x = torch.where(real.unsqueeze(-1), x, self.x0)
         P = torch.where(real[..., None, None], P, self.P0())
         ll = torch.where(real, run.log_likelihoods.gather(1, jj), x.new_zeros(()))
-        return DKFWindow(x, P, ll, x[:, -1], P[:, -1])
+        return FilteredWindow(x, P, ll, x[:, -1], P[:, -1])
 
     def forward_sequence(
         self,
@@ -558,7 +560,7 @@ class DKFPolicy(Policy):
             aux = -self.nll_weight / self.m * res.log_likelihoods
         return logits, new_state, aux
 
-    def filter_sequence(self, obs: Tensor, prev_action: Tensor | None = None) -> DKFWindow:
+    def filter_sequence(self, obs: Tensor, prev_action: Tensor | None = None) -> FilteredWindow:
         """The filtered means ``x (B, T, n)``, covariances ``P (B, T, n, n)`` (a broadcast view:
         shared by the batch in the autonomous mode) and log-likelihoods ``(B, T)`` of B whole
         episodes from their first step (the states :meth:`forward_sequence` acts on)."""
@@ -569,7 +571,7 @@ class DKFPolicy(Policy):
             )
         res = self._filter_from(obs.to(self._dtype()), prev_action, self.x0, self.P0(), 0)
         P = torch.broadcast_to(res.P, (B, T, self.n, self.n))
-        return DKFWindow(res.x, P, res.log_likelihoods, res.x[:, -1], P[:, -1])
+        return FilteredWindow(res.x, P, res.log_likelihoods, res.x[:, -1], P[:, -1])
 
     def _filter_from(
         self, z: Tensor, prev_action: Tensor | None, x: Tensor, P: Tensor, k0: int
@@ -682,3 +684,6 @@ def _dkf_signature() -> inspect.Signature:
 
 
 DKFPolicy.__init__.__signature__ = _dkf_signature()  # type: ignore[attr-defined]
+
+#: The former name of :class:`FilteredWindow`, kept as an alias for one release.
+DKFWindow = FilteredWindow

@@ -18,6 +18,10 @@ from torch import Tensor, nn
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.policies.base import Policy
 
+__all__ = [
+    "FFPolicy",
+]
+
 
 class FFPolicy(Policy):
     """MLP on the last ``frame_stack`` observations.

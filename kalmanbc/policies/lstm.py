@@ -17,6 +17,10 @@ from kalmanbc.core.checks import check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
 from kalmanbc.policies.base import Policy
 
+__all__ = [
+    "LSTMPolicy",
+]
+
 
 class LSTMPolicy(Policy):
     """LSTM encoder + linear head.

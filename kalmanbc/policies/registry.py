@@ -1,26 +1,47 @@
 """The policy registry: ``make_policy(name, obs_dim, n_actions, **hparams)`` and ``load_policy``.
 
-The names are :data:`kalmanbc.core.registry.POLICY_NAMES`; this module maps them to the classes.
+The registry is :data:`kalmanbc.core.registry.REGISTERED`; this module imports the class each
+entry names and checks it against the entry (its ``kind`` is the name, it takes the entry's
+hyperparameter names), so the two cannot drift apart.
 """
 
 from __future__ import annotations
 
+import importlib
 import inspect
 import os
 from typing import Any
 
-from kalmanbc.core.registry import POLICY_NAMES
+from kalmanbc.core.registry import REGISTERED, PolicyName
 from kalmanbc.policies.base import Policy, read_policy_file
-from kalmanbc.policies.dkf import DKFPolicy
-from kalmanbc.policies.ff import FFPolicy
-from kalmanbc.policies.lstm import LSTMPolicy
+
+__all__ = [
+    "POLICIES",
+    "hyperparameters",
+    "load_policy",
+    "make_policy",
+    "policy_class",
+]
+
+
+def _registered_class(entry: PolicyName) -> type[Policy]:
+    """The class of a registry entry, checked against it (ImportError when they disagree)."""
+    module, _, attr = entry.class_path.partition(":")
+    cls = getattr(importlib.import_module(module), attr, None)
+    if not (isinstance(cls, type) and issubclass(cls, Policy)):
+        raise ImportError(f"policy {entry.name!r}: {entry.class_path} is not a Policy class")
+    params = inspect.signature(cls.__init__).parameters
+    missing = [a for a in (entry.hidden_arg, entry.seq_len_arg) if a not in params]
+    if cls.kind != entry.name or missing:
+        raise ImportError(
+            f"policy {entry.name!r}: {entry.class_path} has kind {cls.kind!r} and lacks the "
+            f"arguments {missing} its registry entry names"
+        )
+    return cls
+
 
 #: the registered names (:data:`kalmanbc.core.registry.POLICY_NAMES`) and their classes
-POLICIES: dict[str, type[Policy]] = {
-    cls.kind: cls for cls in (FFPolicy, LSTMPolicy, DKFPolicy) if cls.kind in POLICY_NAMES
-}
-if tuple(POLICIES) != POLICY_NAMES:  # a class was renamed or a name added without its class
-    raise ImportError(f"policy classes {tuple(POLICIES)} do not match the names {POLICY_NAMES}")
+POLICIES: dict[str, type[Policy]] = {p.name: _registered_class(p) for p in REGISTERED}
 
 
 def policy_class(name: str) -> type[Policy]:

@@ -24,9 +24,9 @@ from torch import nn
 from kalmanbc import __version__
 from kalmanbc._io import (
     LOCK_NAME,
-    _json_default,
     atomic_write_text,
     check_writable,
+    json_default,
     load_torch,
     read_json,
     save_torch,
@@ -104,7 +104,7 @@ def check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_dir
 
     # Compare through JSON so that tuples/lists and numpy scalars compare as they were written.
     def norm(x: Any) -> Any:
-        return json.loads(json.dumps(x, sort_keys=True, default=_json_default))
+        return json.loads(json.dumps(x, sort_keys=True, default=json_default))
 
     diffs = []
     for section in ("train", "policy", "data"):
@@ -120,7 +120,7 @@ def check_same_config(stored: Mapping[str, Any], new: Mapping[str, Any], run_dir
 
 def write_metrics(run_dir: Path, history: list[dict[str, Any]]) -> None:
     """``run_dir/metrics.jsonl``: one JSON object per record of ``history``, atomically."""
-    text = "".join(json.dumps(r, sort_keys=True, default=_json_default) + "\n" for r in history)
+    text = "".join(json.dumps(r, sort_keys=True, default=json_default) + "\n" for r in history)
     atomic_write_text(run_dir / "metrics.jsonl", text)
 
 

@@ -41,6 +41,17 @@ from kalmanbc.core.checks import check_positive_int
 from kalmanbc.dynamics.cholesky import covariance, params_from_covariance
 from kalmanbc.filters import torchkf
 
+__all__ = [
+    "MODEL_FORMAT",
+    "LinearGaussianModel",
+    "SysIdResult",
+    "dataset_sequences",
+    "fit_dataset",
+    "fit_lgssm",
+    "initial_model",
+    "observed_channels",
+]
+
 MODEL_FORMAT = "kalmanbc.lgssm"
 
 

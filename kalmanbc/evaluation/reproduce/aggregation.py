@@ -31,6 +31,13 @@ from kalmanbc.evaluation.reproduce.settings import (
     run_paths,
 )
 
+__all__ = [
+    "build_results",
+    "check_targets",
+    "drop_returns",
+    "pool_bins",
+]
+
 
 def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
     """Reliability bins of several trials pooled into one set (count-weighted means per bin)."""

@@ -60,6 +60,11 @@ from kalmanbc.policies import load_policy
 from kalmanbc.training import TrainConfig, train_bc
 from kalmanbc.training.fit import read_run_config
 
+__all__ = [
+    "marker_problem",
+    "reproduce",
+]
+
 
 # --------------------------------------------------------------------------- configuration
 def _train_config(model_cfg: Mapping[str, Any], seed: int, scale: Scale) -> dict[str, Any]:

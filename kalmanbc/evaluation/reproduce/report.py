@@ -25,6 +25,14 @@ from kalmanbc.calibration.selective import plot_risk_coverage
 from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
 
+__all__ = [
+    "TABLE_44",
+    "render_markdown",
+    "results_summary",
+    "template_blocks",
+    "write_plots",
+]
+
 #: the settings whose rows make up the thesis's Table 4.4
 TABLE_44 = ("cartpole-v0", "acrobot-v1")
 

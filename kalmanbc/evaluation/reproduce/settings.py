@@ -16,6 +16,23 @@ from typing import Any
 from kalmanbc.core.checks import check_optional_positive_int, check_positive_int
 from kalmanbc.core.registry import DISPLAY_NAMES, POLICY_NAMES
 
+__all__ = [
+    "ALL_SETTINGS",
+    "FULL",
+    "HARD_SETTING",
+    "LUNAR_SETTING",
+    "MODELS",
+    "MODEL_NAMES",
+    "OPTIONAL_SETTINGS",
+    "QUICK",
+    "SETTINGS",
+    "STAGES",
+    "Scale",
+    "load_setting",
+    "run_paths",
+    "scale_from",
+]
+
 SETTINGS = (
     "cartpole-v0",
     "acrobot-v1",
