@@ -288,3 +288,26 @@ def test_streams_on_the_grid_keep_step_counts_not_covariances() -> None:
             ref, P_ref = alone(i)
             torch.testing.assert_close(out[-1][i : i + 1], ref, rtol=1e-10, atol=1e-10)
             torch.testing.assert_close(P[i], P_ref, rtol=1e-10, atol=1e-12)
+
+
+def test_the_ode_config_given_whole_or_by_flat_names_builds_the_same_policy(tmp_path) -> None:
+    from kalmanbc.dynamics import ODEConfig
+    from kalmanbc.policies import load_policy
+    from kalmanbc.policies.dkf_modes import AutonomousMode, InnovationMode
+
+    cfg = ODEConfig(mode="innovation", hidden=8, depth=2, q_init=0.05)
+    whole = DKFPolicy(3, 2, dt=0.02, latent_dim=4, ode=cfg)
+    flat = make_policy("dkf", 3, 2, dt=0.02, latent_dim=4, mode="innovation", ode_hidden=8,
+                       ode_depth=2, q_init=0.05)  # fmt: skip
+    assert whole.ode.config == flat.ode.config == cfg and whole.config == flat.config
+    assert isinstance(whole.ode_mode, InnovationMode)
+    assert isinstance(DKFPolicy(3, 2, dt=0.02).ode_mode, AutonomousMode)
+    # flat names apply over ``ode``; the stored config is flat, and loads
+    over = DKFPolicy(3, 2, dt=0.02, latent_dim=4, ode=cfg, ode_depth=1)
+    assert over.ode.config == ODEConfig(mode="innovation", hidden=8, depth=1, q_init=0.05)
+    assert "ode" not in whole.config and whole.config["ode_hidden"] == 8
+    whole.save(tmp_path / "p.pt")
+    again = load_policy(tmp_path / "p.pt")
+    assert again.config == whole.config and again.ode.config == cfg
+    with pytest.raises(TypeError, match="ode: expected an ODEConfig"):
+        DKFPolicy(3, 2, dt=0.02, ode={"mode": "innovation"})

@@ -146,7 +146,7 @@ def _stream_pass(
 ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
     """(logits (B, T, A), latent (B, T, k) | None, P (B, T, n, n) | None) of whole episodes."""
     z, _ = policy.forward_sequence(obs, prev)
-    if isinstance(policy, DKFPolicy) and policy.ode.mode == "autonomous":
+    if isinstance(policy, DKFPolicy) and policy.ode_mode.shared_covariances:
         w = policy.filter_sequence(obs, prev)
         return z, w.x, w.P
     if isinstance(policy, LSTMPolicy):

@@ -95,7 +95,7 @@ def dkf_filter_trace(policy: Any, obs: Any, prev_action: Any = None) -> FilterTr
 
     if not isinstance(policy, DKFPolicy):
         raise ValueError(f"policy: expected a DKFPolicy, got {type(policy).__name__}")
-    if policy.ode.mode != "autonomous":
+    if not policy.ode_mode.shared_covariances:
         raise ValueError(
             f"policy: expected a DKF with ode mode 'autonomous', got {policy.ode.mode!r}"
         )

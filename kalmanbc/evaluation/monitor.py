@@ -196,7 +196,7 @@ def dkf_nis(policy: Any, ds: Dataset, batch_size: int = 4096) -> np.ndarray:
     """
     if getattr(policy, "kind", None) != "dkf":
         raise ValueError(f"policy: expected a DKF policy, got {getattr(policy, 'kind', policy)!r}")
-    if policy.ode.mode != "autonomous":
+    if not policy.ode_mode.shared_covariances:
         raise ValueError(f"policy: expected the DKF's autonomous mode, got {policy.ode.mode!r}")
     if ds.obs_dim != policy.obs_dim:
         raise ValueError(

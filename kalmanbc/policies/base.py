@@ -25,6 +25,7 @@ on a damaged file or a file of another kind.
 
 from __future__ import annotations
 
+import inspect
 import os
 from typing import Any, ClassVar
 
@@ -71,6 +72,18 @@ class Policy(nn.Module):
         self.metadata: dict[str, Any] = {}
 
     # ------------------------------------------------------------------ properties
+    @classmethod
+    def hyperparameters(cls) -> dict[str, Any]:
+        """The constructor's keyword arguments and their defaults (``inspect.Parameter.empty``
+        for none), beyond ``obs_dim`` and ``n_actions``."""
+        sig = inspect.signature(cls.__init__)
+        return {
+            k: p.default
+            for k, p in sig.parameters.items()
+            if k not in ("self", "obs_dim", "n_actions")
+            and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
+        }
+
     @property
     def config(self) -> dict[str, Any]:
         """The constructor's arguments (JSON-able): ``type(self)(**config)`` rebuilds it."""

@@ -38,7 +38,6 @@ this module implements the filter it describes in words.
 
 from __future__ import annotations
 
-import inspect
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, fields
@@ -50,10 +49,11 @@ from torch import Tensor, nn
 
 from kalmanbc.core.checks import check_nonnegative_int, check_number, check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
-from kalmanbc.dynamics import CovarianceODE, ODEConfig, normalised_innovation
+from kalmanbc.dynamics import CovarianceODE, ODEConfig
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params
 from kalmanbc.filters import torchkf
 from kalmanbc.policies.base import Policy
+from kalmanbc.policies.dkf_modes import ODE_MODES
 
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 
@@ -118,11 +118,14 @@ class DKFPolicy(Policy):
         dt: the environment's time step in seconds (dataset ``metadata["dt"]``: 0.02 CartPole,
             0.2 Acrobot). Required.
         latent_dim: n. window: the training context L (for deployment's sliding window).
-        mode, diagonal, ode_hidden, ode_depth, ode_activation, time_input, method, step_size,
-            rtol, atol, min_eigenvalue, q_init, r_init, relaxation, zero_init: the fields of
-            :class:`~kalmanbc.dynamics.ODEConfig`, defaults included (``ode_*`` are its
-            ``hidden``, ``depth`` and ``activation``), for the
-            :class:`~kalmanbc.dynamics.CovarianceODE`.
+        ode: the :class:`~kalmanbc.dynamics.ODEConfig` of the
+            :class:`~kalmanbc.dynamics.CovarianceODE` (default: its defaults). Its mode's object
+            (:mod:`kalmanbc.policies.dkf_modes`) is ``policy.ode_mode``.
+        **ode_fields: ODEConfig's fields by their flat names, applied over ``ode``: mode,
+            diagonal, ode_hidden, ode_depth, ode_activation, time_input, method, step_size,
+            rtol, atol, min_eigenvalue, q_init, r_init, relaxation, zero_init (``ode_*`` are
+            its ``hidden``, ``depth`` and ``activation``). The policy's ``config`` (and so its
+            file) stores these flat names, and ``--policy-arg ode_hidden=32`` gives one.
         p0_init: P_0 = p0_init·I at initialisation.
         control: use u_k = one-hot(previous action) with a learned B (zero-initialised).
         head_inputs: which of ``("mean", "logvar", "prediction", "obs")`` feed the head (x_L,
@@ -166,7 +169,8 @@ class DKFPolicy(Policy):
         nll_weight: float = 0.0,
         memory_weight: float = 0.0,
         seed: int = 0,
-        **ode_settings: Any,
+        ode: ODEConfig | None = None,
+        **ode_fields: Any,
     ) -> None:
         finite = isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt)
         if not finite or dt <= 0:  # inf or NaN would surface later as a bad innovation covariance
@@ -194,15 +198,18 @@ class DKFPolicy(Policy):
                 "linear head), got head_hidden=0"
             )
         check_number("f_init_scale", f_init_scale, strict=False)
-        unknown = sorted(set(ode_settings) - set(_ODE_FIELD))
+        unknown = sorted(set(ode_fields) - set(_ODE_FIELD))
         if unknown:
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
-        ode_cfg = ODEConfig.from_kwargs(**{_ODE_FIELD[k]: v for k, v in ode_settings.items()})
+        if ode is not None and not isinstance(ode, ODEConfig):
+            raise TypeError(f"ode: expected an ODEConfig, got {type(ode).__name__}")
+        ode_cfg = ODEConfig.from_kwargs(ode, **{_ODE_FIELD[k]: v for k, v in ode_fields.items()})
         min_eigenvalue = ode_cfg.min_eigenvalue
+        ode_mode = ODE_MODES[ode_cfg.mode]
         # Both terms read the covariance pass that only the autonomous mode shares.
         for name, weight in (("nll_weight", nll_weight), ("memory_weight", memory_weight)):
             check_number(name, weight, strict=False)
-            if weight > 0 and ode_cfg.mode != "autonomous":
+            if weight > 0 and not ode_mode.shared_covariances:
                 raise ValueError(f"{name}: needs mode='autonomous', got mode={ode_cfg.mode!r}")
         super().__init__(
             obs_dim,
@@ -239,6 +246,8 @@ class DKFPolicy(Policy):
         # The ODE has its own seeded initialisation; derive its seed so that it differs from
         # ours but is fixed by ours.
         self.ode = CovarianceODE(n, obs_dim, ode_cfg, seed=seed + 1)
+        #: the ODE mode's object (:mod:`kalmanbc.policies.dkf_modes`)
+        self.ode_mode = ode_mode
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             # Eigenvalues in the disc of centre 1 - s, radius ≈ s: near the identity and
@@ -393,12 +402,12 @@ class DKFPolicy(Policy):
         """Whether every stream's P is known to be the grid's P of its step count: the
         autonomous mode, and P either read from the grid or still the batch's one shared
         recursion (a step under autograd writes each stream's own P)."""
-        return self.ode.mode == "autonomous" and ("P" not in state or state["P"].stride(0) == 0)
+        return self.ode_mode.shared_covariances and ("P" not in state or state["P"].stride(0) == 0)
 
     # ------------------------------------------------------------------ window filtering
     def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
         """Filter the real steps of each (checked) window, shifted to the front."""
-        B, L = mask.shape
+        L = mask.shape[1]
         lengths = mask.sum(1)
         padded = not bool(mask.all())
         T = int(lengths.max()) if padded else L
@@ -406,40 +415,8 @@ class DKFPolicy(Policy):
         u = self._controls(prev_action)
         if u is not None and padded:
             u = shift_real_steps_first(u, lengths)[:, :T]
-        F, H, x0, P0 = self.F, self.H, self.x0, self.P0()
-        if self.ode.mode == "autonomous":
-            Q, R = self._covariance_grid(T)
-            # Outside autograd (deployment) the covariance pass is read from the grid: it is
-            # the same for every window, and was most of a deployed step's cost.
-            cov = None if torch.is_grad_enabled() else self._window_covariances(T)
-            # Steps past a row's length are filtered padding: finite, and never read.
-            res = torchkf.kalman_filter(
-                z, F, H, Q[:T], R[:T], x0, P0, B=self.B, us=u, validate=False, covariances=cov
-            )
-            if self.memory_weight > 0 and self.training and torch.is_grad_enabled():
-                self._penalty = self.memory_weight * self._window_memory(
-                    res.P_prior[(0,) * (res.P_prior.dim() - 3) + (T - 1,)], R[T - 1]
-                )
-            return _Run(res.x, res.P, res.log_likelihoods, lengths)
-        # Innovation-driven: θ depends on the filter's innovations, so integrate step by step.
-        x, P = x0.expand(B, self.n), P0
-        theta = self.ode.theta0.expand(B, self.ode.p)
-        c = None
-        xs, Ps, lls = [], [], []
-        for j in range(T):
-            if j > 0:
-                theta = self.ode.advance(theta, self.dt, c=c, t=(j - 1) * self.dt)
-            Q, R = self.ode.covariances(theta)
-            x, P = torchkf.predict(
-                x, P, F, Q, self.B, None if u is None else u[:, j], validate=False
-            )
-            up = torchkf.update(x, P, z[:, j], H, R, validate=False)
-            x, P = up.x, up.P
-            c = normalised_innovation(up.y, up.S)
-            xs.append(x)
-            Ps.append(P)
-            lls.append(up.log_likelihood)
-        return _Run(torch.stack(xs, 1), torch.stack(Ps, 1), torch.stack(lls, 1), lengths)
+        x, P, log_likelihoods = self.ode_mode.filter_window(self, z, u, T)
+        return _Run(x, P, log_likelihoods, lengths)
 
     def _window_memory(self, P_prior: Tensor, R: Tensor) -> Tensor:
         """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹ the filter's gain at P⁻
@@ -543,7 +520,7 @@ class DKFPolicy(Policy):
             if not (P_state.stride(0) == 0 and bool((k == k[0]).all())):
                 return (*super().forward_sequence(obs, prev_action, state), None)
             x, P, k0 = state["x"], P_state[0], int(k[0])
-        if self.ode.mode != "autonomous":
+        if not self.ode_mode.shared_covariances:
             return (*super().forward_sequence(obs, prev_action, state), None)
         z = obs.to(self._dtype())
         res = self._filter_from(z, prev_action, x, P, k0)
@@ -565,7 +542,7 @@ class DKFPolicy(Policy):
         shared by the batch in the autonomous mode) and log-likelihoods ``(B, T)`` of B whole
         episodes from their first step (the states :meth:`forward_sequence` acts on)."""
         B, T = self._check_sequence(obs, prev_action)
-        if self.ode.mode != "autonomous":
+        if not self.ode_mode.shared_covariances:
             raise ValueError(
                 f"filter_sequence: implemented for mode='autonomous', got {self.ode.mode!r}"
             )
@@ -602,9 +579,7 @@ class DKFPolicy(Policy):
             "x": self.x0.detach().expand(batch_size, self.n),
             "P": P0.expand(batch_size, self.n, self.n),
         }
-        if self.ode.mode == "innovation":
-            state["theta"] = self.ode.theta0.detach().expand(batch_size, self.ode.p)
-            state["c"] = torch.zeros(batch_size, self.m, dtype=P0.dtype, device=P0.device)
+        self.ode_mode.initial_state(self, state, batch_size)
         return state
 
     def reset(self, batch_size: int) -> None:
@@ -623,67 +598,18 @@ class DKFPolicy(Policy):
     def step(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """One filter step per episode from the kept (x, P, t[, θ, c]); O(1) per step."""
         obs = self.check_step(obs, prev_action)
-        s = self._state
-        assert s is not None
-        k = s["steps"]
-        u = self._controls(prev_action)
-        if self.ode.mode == "autonomous":
-            together = bool((k == k[0]).all())
-            if not together and self._on_grid(s) and not torch.is_grad_enabled():
-                x = self._step_by_count(obs, u, k)
-                s.pop("P", None)
-                s["x"], s["steps"] = x, k + 1
-                P_k = self._state_covariance(s) if "logvar" in self.head_inputs else None
-                return self._head(x, P_k, obs)
-            Qg, Rg = self._covariance_grid(int(k.max()) + 1)
-            P = self._state_covariance(s)
-            synchronised = together and P.stride(0) == 0
-            if synchronised:
-                k0 = int(k[0])  # in step: one shared covariance recursion
-                Q, R, P = Qg[k0], Rg[k0], P[0]
-            else:
-                Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
-            res = torchkf.kalman_filter(
-                obs[:, None],
-                self.F,
-                self.H,
-                Q,
-                R,
-                s["x"],
-                P,
-                B=self.B,
-                us=None if u is None else u[:, None],
-                validate=False,
-            )
-            x, P = res.x[:, 0], res.P[:, 0]
-        else:
-            adv = self.ode.advance(
-                s["theta"], self.dt, c=s["c"], t=(k - 1).clamp(min=0).to(s["c"].dtype) * self.dt
-            )
-            theta = torch.where((k > 0).unsqueeze(-1), adv, s["theta"])
-            Q, R = self.ode.covariances(theta)
-            x, P = torchkf.predict(s["x"], s["P"], self.F, Q, self.B, u, validate=False)
-            up = torchkf.update(x, P, obs, self.H, R, validate=False)
-            x, P = up.x, up.P
-            s["theta"] = theta
-            s["c"] = normalised_innovation(up.y, up.S)
-        s["x"], s["P"], s["steps"] = x, P, k + 1
-        return self._head(x, P, obs)
+        assert self._state is not None
+        return self.ode_mode.step(self, obs, self._controls(prev_action))
 
+    @classmethod
+    def hyperparameters(cls) -> dict[str, Any]:
+        """The constructor's keyword arguments and their defaults, ODEConfig's fields by their
+        flat names among them (``ode`` itself defaults to None: ODEConfig's defaults)."""
+        return {
+            **super().hyperparameters(),
+            **{_ode_arg(f.name): f.default for f in fields(ODEConfig)},
+        }
 
-def _dkf_signature() -> inspect.Signature:
-    """DKFPolicy's constructor signature with the ODEConfig fields spelled out (defaults from
-    ODEConfig), so that :func:`kalmanbc.policies.hyperparameters` and ``help()`` list them."""
-    sig = inspect.signature(DKFPolicy.__init__)
-    params = [p for p in sig.parameters.values() if p.kind is not p.VAR_KEYWORD]
-    params += [
-        inspect.Parameter(_ode_arg(f.name), inspect.Parameter.KEYWORD_ONLY, default=f.default)
-        for f in fields(ODEConfig)
-    ]
-    return sig.replace(parameters=params)
-
-
-DKFPolicy.__init__.__signature__ = _dkf_signature()  # type: ignore[attr-defined]
 
 #: The former name of :class:`FilteredWindow`, kept as an alias for one release.
 DKFWindow = FilteredWindow

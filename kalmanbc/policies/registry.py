@@ -55,10 +55,7 @@ def policy_class(name: str) -> type[Policy]:
 def hyperparameters(name: str) -> dict[str, Any]:
     """The hyperparameters of policy ``name`` and their defaults (``inspect.Parameter.empty``
     for none)."""
-    sig = inspect.signature(policy_class(name).__init__)
-    return {
-        k: p.default for k, p in sig.parameters.items() if k not in ("self", "obs_dim", "n_actions")
-    }
+    return policy_class(name).hyperparameters()
 
 
 def make_policy(name: str, obs_dim: int, n_actions: int, **hparams: Any) -> Policy:
