@@ -21,7 +21,7 @@ module computes
   all. A learned or fitted model of a non-linear system is never exact, so the calibrated
   threshold is the one that keeps its stated false-alarm rate;
 * the AUROC of telling shifted from nominal episodes by the mean score over their first k steps
-  (:func:`kalmanbc.core.metrics.auroc`, :func:`first_k_mean`).
+  (:func:`kalmanbc.calibration.metrics.auroc`, :func:`first_k_mean`).
 
 The NIS is blind in one direction: it tests the size of the innovations, not whether they
 point where a particular model error would push them. A change of what an action does (a heavier
@@ -57,6 +57,26 @@ from kalmanbc.data import Dataset, WindowDataset
 from kalmanbc.filters import torchkf
 from kalmanbc.training.fit import predict
 from kalmanbc.training.sysid import LinearGaussianModel, dataset_sequences
+
+__all__ = [
+    "MonitorReport",
+    "alarm_steps",
+    "calibrate_threshold",
+    "chi2_threshold",
+    "control_gain_scores",
+    "dkf_nis",
+    "first_k_gain",
+    "first_k_mean",
+    "gain_statistic",
+    "model_nis",
+    "monitor_episodes",
+    "monitor_statistic",
+    "per_episode",
+    "policy_confidence",
+    "roc_curve",
+    "running_mean",
+    "window_statistic",
+]
 
 
 # --------------------------------------------------------------------------- per-step scores
@@ -176,7 +196,7 @@ def dkf_nis(policy: Any, ds: Dataset, batch_size: int = 4096) -> np.ndarray:
     """
     if getattr(policy, "kind", None) != "dkf":
         raise ValueError(f"policy: expected a DKF policy, got {getattr(policy, 'kind', policy)!r}")
-    if policy.ode.mode != "autonomous":
+    if not policy.ode_mode.shared_covariances:
         raise ValueError(f"policy: expected the DKF's autonomous mode, got {policy.ode.mode!r}")
     if ds.obs_dim != policy.obs_dim:
         raise ValueError(

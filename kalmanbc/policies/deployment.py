@@ -12,14 +12,15 @@ Two modes, for a batch of B environments stepped together:
     first L steps both modes give the same logits; after that, streaming sees more than the
     training context did.
 
-:meth:`PolicyRunner.describe` says which mode (and window) was used, for evaluation reports.
-With a calibrator (``PolicyRunner(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
-:mod:`kalmanbc.core.calibration`), :meth:`PolicyRunner.probabilities` and
-:meth:`PolicyRunner.act_with_confidence` give the calibrated action probabilities: the step in
+:meth:`DeployedPolicy.describe` says which mode (and window) was used, for evaluation reports.
+With a calibrator (``DeployedPolicy(policy, calibrator=load_calibrator(run / "calibrator.json"))``,
+:mod:`kalmanbc.calibration`), :meth:`DeployedPolicy.probabilities` and
+:meth:`DeployedPolicy.act_with_confidence` give the calibrated action probabilities: the step in
 the episode and, for a DKF, the uncertainty of the filtered covariance its head acted on are the
 features the calibrator was fitted on offline. The greedy action is the same either way.
-:class:`RunnerPolicy` puts a runner behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol,
-so :func:`kalmanbc.data.run_episodes` rolls a learned policy out exactly as it rolls an expert.
+:class:`VecDeployedPolicy` puts a deployed policy behind the
+:class:`kalmanbc.core.rollout.VecPolicy` protocol, so :func:`kalmanbc.data.run_episodes` rolls a
+learned policy out exactly as it rolls an expert.
 The window's mask is :func:`kalmanbc.core.windows.window_mask` of each environment's step count,
 the rule the training windows use.
 """
@@ -33,18 +34,23 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from kalmanbc.core.calibration import (
-    FEATURES_OF_P,
-    STEP_FEATURE,
-    Calibrator,
-    covariance_features,
-)
+from kalmanbc.calibration.calibrators import Calibrator
+from kalmanbc.calibration.features import FEATURES_OF_P, STEP_FEATURE, covariance_features
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.windows import window_mask
 from kalmanbc.policies.base import Policy
 from kalmanbc.policies.dkf import DKFPolicy
 
 MODES = ("window", "stream")
+
+__all__ = [
+    "MODES",
+    "DeployedPolicy",
+    "PolicyRunner",
+    "RunnerPolicy",
+    "VecDeployedPolicy",
+    "default_mode",
+]
 
 
 def default_mode(policy: Policy) -> str:
@@ -54,12 +60,12 @@ def default_mode(policy: Policy) -> str:
     return mode if mode in MODES else "window"
 
 
-class PolicyRunner:
+class DeployedPolicy:
     """Feed observations one environment step at a time; get logits or greedy actions.
 
     Usage::
 
-        runner = PolicyRunner(policy, mode="window")
+        runner = DeployedPolicy(policy, mode="window")
         runner.reset(n_envs)
         while ...:
             actions = runner.act(obs)            # (B,) int64, greedy
@@ -188,7 +194,7 @@ class PolicyRunner:
     def features(self) -> dict[str, Tensor]:
         """The calibrator's features of the last decision: ``"t"`` (B,) (its step in the
         episode) and, for a DKF, ``logdet_P`` and ``trace_P`` (B,) of the filtered covariance
-        its head acted on (:func:`kalmanbc.core.calibration.covariance_features`)."""
+        its head acted on (:func:`kalmanbc.calibration.covariance_features`)."""
         if self._decision_t is None:
             raise ValueError("features: no decision yet; call logits, probabilities or act first")
         out = {STEP_FEATURE: self._decision_t}
@@ -229,8 +235,8 @@ class PolicyRunner:
         return action
 
 
-class RunnerPolicy:
-    """A :class:`PolicyRunner` behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol of
+class VecDeployedPolicy:
+    """A :class:`DeployedPolicy` behind the :class:`kalmanbc.core.rollout.VecPolicy` protocol of
     :func:`kalmanbc.data.run_episodes`.
 
     The runner keeps one window (or recurrent state) per slot of the vector environment, for all
@@ -251,7 +257,7 @@ class RunnerPolicy:
             check_choice("mode", mode, MODES)
         self.n_envs = check_positive_int("n_envs", n_envs)
         policy.eval()
-        self.runner = PolicyRunner(policy, mode=mode, window=window)
+        self.runner = DeployedPolicy(policy, mode=mode, window=window)
         self.runner.reset(self.n_envs)
         dtype = next(policy.parameters()).dtype
         self._obs = torch.zeros(self.n_envs, policy.obs_dim, dtype=dtype)
@@ -268,3 +274,8 @@ class RunnerPolicy:
         self._obs[idx] = torch.as_tensor(np.asarray(x), dtype=self._obs.dtype)
         actions = self.runner.act(self._obs)
         return actions[idx].numpy()
+
+
+#: Former names, kept as aliases for one release.
+PolicyRunner = DeployedPolicy
+RunnerPolicy = VecDeployedPolicy

@@ -20,10 +20,18 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import save_png
-from kalmanbc.core.metrics import plot_reliability_diagram
-from kalmanbc.core.selective import plot_risk_coverage
+from kalmanbc.calibration.metrics import plot_reliability_diagram
+from kalmanbc.calibration.selective import plot_risk_coverage
 from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
+
+__all__ = [
+    "TABLE_44",
+    "render_markdown",
+    "results_summary",
+    "template_blocks",
+    "write_plots",
+]
 
 #: the settings whose rows make up the thesis's Table 4.4
 TABLE_44 = ("cartpole-v0", "acrobot-v1")
