@@ -22,6 +22,7 @@ cell names), so two processes can share the cells; ``--report`` writes ``results
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import math
 import time
@@ -51,6 +52,9 @@ ENCODERS: dict[str, dict[str, Any]] = {
     "ff": {"hidden": 64, "hidden_layers": 2},
     "lstm": {"hidden": 32, "window": 8},
     "dkf": {},
+    # the BC-DKF of the same cell and seed, its filter fixed: the learners train heads on its
+    # belief (kalmanbc train --init RUN --freeze-encoder)
+    "dkf-bc": {},
 }
 #: cloning: the FF as on Acrobot, the LSTM and the DKF as on masked CartPole (kalmanbc/configs)
 BC_TRAIN: dict[str, dict[str, Any]] = {
@@ -61,7 +65,7 @@ BC_TRAIN: dict[str, dict[str, Any]] = {
 RL_TRAIN = {"batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 1_000}
 RL_ALGO = {"cql": {"alpha": 0.5}, "iql": {"expectile": 0.8, "beta": 3.0}}
 #: steps for the recurrent encoders (a DKF step costs about ten FF steps)
-RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000}
+RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000, "dkf-bc": 8_000}
 FQE = {"steps": 3_000, "n_fits": 2}
 
 #: (env, dataset, observation, algo, encoder), in the order they run
@@ -75,6 +79,11 @@ CELLS: list[tuple[str, str, str, str, str]] = [
         for env in ("acrobot", "cartpole")
         for a in ("bc", "iql", "cql")
         for e in ("dkf", "lstm")
+    ],
+    *[
+        (env, "medium", "masked", a, "dkf-bc")
+        for env in ("cartpole", "acrobot")
+        for a in ("iql", "cql")
     ],
 ]
 
@@ -180,6 +189,12 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
         )
         if (run / "checkpoint.pt").is_file():
             result = resume_offline(run, progress=False)
+        elif enc == "dkf-bc":  # on the belief of the cell's BC-DKF (trained first if need be)
+            bc = (*cell[:3], "bc", "dkf")
+            run_cell(work, bc, seed, data, quick)
+            cfg = dataclasses.replace(cfg, freeze_encoder=True)
+            result = train_offline(train_path, algo, None, run, cfg, progress=False,
+                                   init=work / "runs" / cell_name(bc) / f"seed{seed}")  # fmt: skip
         else:
             result = train_offline(train_path, algo, enc, run, cfg, policy_args=args,
                                    progress=False)  # fmt: skip
@@ -243,6 +258,8 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
             "obs": obs,
             "algo": cell[3],
             "encoder": cell[4],
+            # the clone it is paired with: of the same encoder (the frozen belief's own BC-DKF)
+            "bc_cell": cell_name((*cell[:3], "bc", cell[4].removesuffix("-bc"))),
             "seeds": [r["seed"] for r in runs],
             "per_seed": means,
             "return": mean_se(means),
@@ -271,7 +288,7 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
     for row in cells.values():
         if row["algo"] == "bc":
             continue
-        bc = cells.get(row["cell"].replace(f"-{row['algo']}-", "-bc-"))
+        bc = cells.get(row["bc_cell"])
         if bc is not None:
             common = [s for s in row["seeds"] if s in bc["seeds"]]
             d = [
