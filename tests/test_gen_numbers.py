@@ -29,3 +29,13 @@ def test_lowest_and_highest_of_an_entry_or_a_list() -> None:
     data = {"ret": {"mean": 480.0, "se": 11.8, "values": [500.0, 400.0, 419.5]}, "xs": [3, 1, 2]}
     assert gen_numbers.render("{ret!l:.1f} to {ret!h:.1f}", data) == "400.0 to 500.0"
     assert gen_numbers.render("{xs!l:.0f}/{xs!h:.0f}", data) == "1/3"
+
+
+def test_counts_name_the_deployed_calibrator_as_the_reproduction_report_does() -> None:
+    from kalmanbc.evaluation.confidence import chosen_label
+
+    for chosen in ({"isotonic": 10}, {"temperature": 1, "position": 9}, {"b": 5, "a": 5}):
+        assert gen_numbers.render("{c!k}", {"c": chosen}) == chosen_label(chosen)
+    assert gen_numbers.render("{c!k}", {"c": {"temperature": 1, "position": 9}}) == (
+        "position 9, temperature 1"
+    )

@@ -12,6 +12,7 @@ import pytest
 
 from kalmanbc.calibration.metrics import calibration_bins
 from kalmanbc.cli import main
+from kalmanbc.evaluation.confidence import chosen_label
 from kalmanbc.evaluation.reproduce import (
     ALL_SETTINGS,
     MODELS,
@@ -22,7 +23,12 @@ from kalmanbc.evaluation.reproduce import (
     scale_from,
 )
 from kalmanbc.evaluation.reproduce.aggregation import check_targets, mean_se, pool_bins
-from kalmanbc.evaluation.reproduce.report import render_markdown
+from kalmanbc.evaluation.reproduce.report import (
+    NOT_RECORDED,
+    deployed_calibrator,
+    render_markdown,
+    results_summary,
+)
 from kalmanbc.evaluation.reproduce.settings import HARD_SETTING
 from kalmanbc.policies import make_policy
 
@@ -75,6 +81,14 @@ def test_tiny_run_writes_every_output(tiny: Path) -> None:
     assert "| CartPole-v0 | FF | 0.9516 ± 00 |" in md
     assert "| CartPole-v0 | LSTM | 0.9392 ± 00 |" in md
     assert "Acrobot-v1 DKF >= -100 per episode | n/a | -100 | not run |" in md
+    # the headline table and the closing summary give the deployed calibrator's ECE, named
+    assert "| ECE raw (ours) | ECE deployed (ours) | Deployed calibrator (ours) |" in md
+    dkf = models["dkf"]
+    name, ece = deployed_calibrator(dkf)
+    assert name == chosen_label(dkf["offline"]["confidence"]["chosen"])
+    assert f"| {_fmt(ece)} | {name} |" in md
+    summary = results_summary(res)
+    assert f"deployed {_fmt(ece)} ({name})" in summary and " -> " not in summary
 
 
 @pytest.mark.slow
@@ -158,6 +172,43 @@ def test_a_different_scale_in_the_same_directory_is_refused(
     assert main(["reproduce", "--out", str(tiny), "--workers", "1", *argv]) == 2
     err = capsys.readouterr().err
     assert "cartpole-v0_train.npz" in err and "another --out" in err
+
+
+def _fmt(ms: dict) -> str:
+    """A mean ± SE as the report writes it."""
+    return f"{ms['mean']:.4f} ± {ms['se']:.4f}"
+
+
+COMMITTED = Path(__file__).resolve().parents[1] / "validation" / "reproduce" / "results.json"
+
+
+def test_headline_ece_is_the_deployed_calibrators_or_says_it_is_not_recorded() -> None:
+    """The committed reproduction: the masked CartPole DKF deploys isotonic, whose test ECE is far
+    below the temperature-scaled one; the closing summary and Table 4.4 give that one, named,
+    and an evaluation without a calibrator selection says so instead of substituting another
+    figure."""
+    res = json.loads(COMMITTED.read_text())
+    dkf = res["settings"]["cartpole-v1-masked"]["models"]["dkf"]
+    chosen, scaled = dkf["offline"]["confidence"]["chosen_ece"], dkf["offline"]["scaled"]["ece"]
+    assert chosen["mean"] < scaled["mean"] / 5
+    line = next(ln for ln in results_summary(res).splitlines() if "masked " in ln and "DKF" in ln)
+    assert f"deployed {_fmt(chosen)} (isotonic)" in line and _fmt(scaled) not in line
+    v0 = res["settings"]["cartpole-v0"]["models"]["dkf"]
+    md = render_markdown(res)
+    assert f"| {_fmt(v0['offline']['confidence']['chosen_ece'])} | isotonic |" in md
+    v0["offline"]["confidence"] = None  # an evaluation that recorded no calibrator selection
+    assert deployed_calibrator(v0) == (NOT_RECORDED, None)
+    row = next(
+        ln for ln in render_markdown(res).splitlines() if ln.startswith("| CartPole-v0 | DKF")
+    )
+    assert f"| {NOT_RECORDED} | {NOT_RECORDED} |" in row
+    assert _fmt(v0["offline"]["scaled"]["ece"]) not in row
+    line = next(
+        ln
+        for ln in results_summary(res).splitlines()
+        if ln.startswith("cartpole-v0 ") and "DKF" in ln
+    )
+    assert f"deployed {NOT_RECORDED}" in line
 
 
 def test_bad_arguments() -> None:
@@ -285,7 +336,7 @@ def test_markdown_rows_follow_the_results(tiny: Path) -> None:
     row = next(line for line in md.splitlines() if line.startswith("| CartPole-v0 | FF |"))
     cells = [c.strip() for c in row.strip("|").split("|")]
     assert cells[2:4] == ["0.9516 ± 00", "0.9877 ± 0.0012"]
-    assert cells[7:] == ["196460", "199500 ± 250", "196.46 ± 0.135", "199.50 ± 0.25"]
+    assert cells[8:] == ["196460", "199500 ± 250", "196.46 ± 0.135", "199.50 ± 0.25"]
     assert "CartPole-v0 FF: online 199.50 per episode against the thesis's 196.46 (+3.04)" in md
     assert "## Table 4.4, the thesis beside ours" in md
     # A run without a setting of the thesis's table has no Table 4.4 section.

@@ -21,7 +21,10 @@ indices), then an optional conversion and a ``format()`` spec:
 * ``!m``: a ``{"mean", "se"}`` entry as ``mean ± se`` in the format given (``± se`` left out when
   the standard error is 0);
 * ``!l``, ``!h``: the lowest / highest of a list, or of an entry's ``values`` (the worst and best
-  seed of a ``{"mean", "se", "values"}`` entry).
+  seed of a ``{"mean", "se", "values"}`` entry);
+* ``!k``: a ``{name: count}`` entry (how many trials chose each calibrator) as its one name, or
+  each name with its count, most counted first (``isotonic``, ``position 9, temperature 1``),
+  the words of :func:`kalmanbc.evaluation.confidence.chosen_label`.
 
 ``python tools/gen_numbers.py`` rewrites every region; ``--check`` changes nothing and exits 1,
 naming each region whose text differs from what its JSON gives (CI runs it: the documents cannot
@@ -126,6 +129,11 @@ class _Formatter(string.Formatter):
             return _MeanSE(value)
         if conversion == "e":
             return _Exponent(float(value))
+        if conversion == "k":
+            if len(value) == 1:
+                return next(iter(value))
+            ranked = sorted(value.items(), key=lambda kv: (-kv[1], kv[0]))
+            return ", ".join(f"{name} {count}" for name, count in ranked)
         if conversion in ("l", "h"):
             values = value["values"] if isinstance(value, dict) else value
             return (min if conversion == "l" else max)(float(v) for v in values)

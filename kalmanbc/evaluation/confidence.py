@@ -54,6 +54,7 @@ STATE_NAMES: dict[str, list[str]] = {
 __all__ = [
     "STATE_NAMES",
     "calibrator_rows",
+    "chosen_label",
     "confidence_report",
     "decision_features",
     "probe_rows",
@@ -242,6 +243,19 @@ def summarise_confidence(reports: Sequence[Mapping[str, Any] | None]) -> dict[st
         comps = list(dict.fromkeys(c for p in probes for c in p["r2"]))
         out["probe_r2"] = {c: mean_se([p["r2"].get(c) for p in probes]) for c in comps}
     return out
+
+
+def chosen_label(chosen: Mapping[str, int]) -> str:
+    """The calibrator a model deploys, from :func:`summarise_confidence`'s ``chosen`` counts (a
+    name: trials that chose it): the name where every trial chose the same, else each name with
+    its count, most chosen first (``"position 9, temperature 1"``): trials of one model may
+    deploy different calibrators."""
+    if not chosen:
+        raise ValueError("chosen: expected at least one calibrator's count, got none")
+    if len(chosen) == 1:
+        return next(iter(chosen))
+    ranked = sorted(chosen.items(), key=lambda kv: (-kv[1], kv[0]))
+    return ", ".join(f"{name} {count}" for name, count in ranked)
 
 
 def _mean_curves(reps: Sequence[Mapping[str, Any]]) -> dict[str, Any] | None:

@@ -22,11 +22,13 @@ import numpy as np
 from kalmanbc._io import save_png
 from kalmanbc.calibration.metrics import plot_reliability_diagram
 from kalmanbc.calibration.selective import plot_risk_coverage
-from kalmanbc.evaluation.confidence import calibrator_rows, probe_rows
+from kalmanbc.evaluation.confidence import calibrator_rows, chosen_label, probe_rows
 from kalmanbc.evaluation.reproduce.settings import MODEL_NAMES, STAGES
 
 __all__ = [
+    "NOT_RECORDED",
     "TABLE_44",
+    "deployed_calibrator",
     "render_markdown",
     "results_summary",
     "template_blocks",
@@ -205,6 +207,23 @@ def _row(cells: list[str]) -> str:
     return "| " + " | ".join(cells) + " |"
 
 
+#: what the headline figures say where a trial's evaluation recorded no calibrator selection
+#: (an eval.json older than the calibrators): the deployed calibrator is then unknown, and the
+#: temperature-scaled figure is not a stand-in for it
+NOT_RECORDED = "not recorded"
+
+
+def deployed_calibrator(mres: Mapping[str, Any]) -> tuple[str, Mapping[str, Any] | None]:
+    """The calibrator a model deploys (the one chosen on each trial's validation split and
+    written into its run as ``calibrator.json``), named, and its test ECE's mean ± SE over the
+    trials; ``(NOT_RECORDED, None)`` where the evaluations recorded no selection."""
+    conf = mres["offline"].get("confidence") or {}
+    ece = conf.get("chosen_ece")
+    if not conf.get("chosen") or not ece or ece.get("mean") is None:
+        return NOT_RECORDED, None
+    return chosen_label(conf["chosen"]), ece
+
+
 def _table44_rows(st: Mapping[str, Any]) -> list[str]:
     rows = []
     for s in TABLE_44:
@@ -215,6 +234,7 @@ def _table44_rows(st: Mapping[str, Any]) -> list[str]:
             th = thesis.get(m)
             on = mres["online"][mres["primary_mode"]]
             off = mres["offline"]
+            calibrator, deployed = deployed_calibrator(mres)
             rows.append(
                 _row(
                     [
@@ -224,7 +244,8 @@ def _table44_rows(st: Mapping[str, Any]) -> list[str]:
                         _fmt(off["raw"]["accuracy"]),
                         f"{th['ece']:.4f} ± 00" if th else "n/a",
                         _fmt(off["raw"]["ece"]),
-                        _fmt(off["scaled"]["ece"]),
+                        _fmt(deployed) if deployed else NOT_RECORDED,
+                        calibrator,
                         f"{th['cumulative_reward']:.0f}" if th else "n/a",
                         _fmt_reward(on["cumulative_reward"]),
                         f"{th['per_episode']:.2f} ± {th['per_episode_se']}" if th else "n/a",
@@ -265,18 +286,35 @@ def _comparison_rows(st: Mapping[str, Any]) -> list[str]:
 
 
 def _ece_range(st: Mapping[str, Any]) -> str:
-    """Our raw and temperature-scaled ECE ranges over the Table 4.4 rows ('' if none ran)."""
-    raw, scaled = [], []
+    """Our raw ECE range over the Table 4.4 rows, the deployed calibrators' (over the rows that
+    recorded one) and the temperature-scaled one ('' if no row ran)."""
+    raw, deployed, scaled, missing = [], [], [], 0
     for s in TABLE_44:
         for mres in st.get(s, {}).get("models", {}).values():
             raw.append(mres["offline"]["raw"]["ece"]["mean"])
             scaled.append(mres["offline"]["scaled"]["ece"]["mean"])
+            ece = deployed_calibrator(mres)[1]
+            if ece is None:
+                missing += 1
+            else:
+                deployed.append(ece["mean"])
     if not raw:
         return ""
+    if deployed:
+        # the rows without a recorded calibrator are counted, not filled in from another one
+        deployed_text = _fill(
+            "ece_deployed",
+            lo=f"{min(deployed):.4f}",
+            hi=f"{max(deployed):.4f}",
+            missing=_fill("ece_deployed_missing", n=missing) if missing else "",
+        )
+    else:
+        deployed_text = _fill("ece_deployed_none")
     return _fill(
         "ece_range",
         raw_lo=f"{min(raw):.4f}",
         raw_hi=f"{max(raw):.4f}",
+        deployed=deployed_text,
         scaled_lo=f"{min(scaled):.4f}",
         scaled_hi=f"{max(scaled):.4f}",
     )
@@ -460,15 +498,22 @@ def render_markdown(results: Mapping[str, Any]) -> str:
 
 
 def results_summary(results: Mapping[str, Any]) -> str:
-    """A few lines for the terminal: each model's headline figures and the targets."""
+    """A few lines for the terminal: each model's headline figures and the targets. The ECE
+    beside the raw one is the deployed calibrator's, named (the temperature-scaled one is in
+    results.md's detailed tables)."""
     lines = []
     for s, sres in results["settings"].items():
         for m, mres in sres["models"].items():
             on = mres["online"][mres["primary_mode"]]["per_episode"]
+            calibrator, deployed = deployed_calibrator(mres)
+            cal = (
+                f"deployed {_fmt(deployed)} ({calibrator})"
+                if deployed
+                else f"deployed {NOT_RECORDED}"
+            )
             lines.append(
                 f"{s:<26} {MODEL_NAMES[m]:<5} acc {_fmt(mres['offline']['raw']['accuracy'])}  "
-                f"ECE {_fmt(mres['offline']['raw']['ece'])} -> "
-                f"{_fmt(mres['offline']['scaled']['ece'])}  online {_fmt(on, 2)}"
+                f"ECE raw {_fmt(mres['offline']['raw']['ece'])}, {cal}  online {_fmt(on, 2)}"
             )
     met = sum(1 for t in results["targets"] if t["met"])
     run = sum(1 for t in results["targets"] if t["met"] is not None)
