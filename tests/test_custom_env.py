@@ -12,6 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
+from kalmanbc.core.rollout import ONLINE_SEED
 from kalmanbc.data import collect, envs, load_dataset
 from kalmanbc.data import experts as ex
 from kalmanbc.data.envs import gym_make, import_modules, make_env, qualified_env_id
@@ -294,10 +295,11 @@ def test_custom_env_and_scripted_expert_to_a_dkf_evaluated_under_shift(
     meta = load_dataset(tmp_path / "train.npz").metadata
     assert meta["env_id"] == env and meta["expert"]["name"] == f"{pointmass}:heuristic"
     assert meta["wrappers"] == [{"kind": "mask", "indices": [1]}] and meta["dt"] == 0.1
-    for policy, hidden in (("dkf", "2"), ("ff", "8")):
+    # the DKF on whole episodes (deployed streaming), the FF on windows
+    for policy, hidden, unit in (("dkf", "2", "episode"), ("ff", "8", "window")):
         assert main(["train", "train.npz", "--policy", policy, "--seq-len", "4", "--hidden",
-                     hidden, "--epochs", "1", "--batch-size", "64", "--out", policy,
-                     "--quiet"]) == 0  # fmt: skip
+                     hidden, "--epochs", "1", "--batch-size", "64", "--unit", unit, "--out",
+                     policy, "--quiet"]) == 0  # fmt: skip
     capsys.readouterr()
     assert main(["evaluate", "dkf", "--test", "test.npz", "--episodes", "6", "--n-envs", "6",
                  "--physics", "mass=2.0", "--json", "--quiet"]) == 0  # fmt: skip
@@ -322,11 +324,17 @@ def test_custom_env_and_scripted_expert_to_a_dkf_evaluated_under_shift(
         {"kind": "noise", "std": 0.2},
         {"kind": "mask", "indices": [1]},
     ]
-    # common random numbers: at the training value the sweep replays evaluate's episodes
+    # by default each policy is deployed as trained, as evaluate deploys it
+    assert shift["mode"] is None
+    assert {k: p["mode"] for k, p in shift["policies"].items()} == {"DKF": "stream", "FF": "window"}
+    assert "each policy deployed as trained: DKF stream, FF window" in out
+    # common random numbers: at the training value the sweep replays evaluate's episodes, with
+    # both commands' defaults (one seed, the policy deployed as trained)
     assert main(["evaluate", "dkf", "--online-only", "--episodes", "4", "--n-envs", "4",
-                 "--seed", "30000", "--json", "--quiet"]) == 0  # fmt: skip
+                 "--json", "--quiet"]) == 0  # fmt: skip
     nominal = json.loads(capsys.readouterr().out)["online"]
-    assert nominal["shifted"] is False
+    assert nominal["shifted"] is False and nominal["runner"]["mode"] == "stream"
+    assert nominal["seed"] == shift["seed"] == ONLINE_SEED
     assert mass["results"]["DKF"][1]["mean_return"] == pytest.approx(nominal["mean_return"])
     assert (tmp_path / "shift" / "shift.png").stat().st_size > 10_000
     # a constant the simulator lacks is an error before any work

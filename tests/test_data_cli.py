@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from kalmanbc.cli import main
+from kalmanbc.core.rollout import ONLINE_SEED
 from kalmanbc.data.dataset import load_dataset
 
 
@@ -114,6 +115,8 @@ def test_expert_eval_and_a_tiny_unsolved_training(
     assert main(["expert", "eval", "--env", "CartPole-v1", "--episodes", "3", "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert ev["mean_return"] == 500.0 and ev["episodes"] == 3
+    # the online episodes' one default seed: the expert meets the episodes evaluate plays
+    assert ev["seed"] == ONLINE_SEED
     rc = main(
         [
             "expert",

@@ -20,6 +20,7 @@ __all__ = [
     "add_import_arg",
     "add_json_arg",
     "add_n_envs_arg",
+    "add_online_seed_arg",
     "add_quiet_arg",
     "add_wrapper_args",
     "command_line",
@@ -139,6 +140,21 @@ def add_n_envs_arg(p: argparse.ArgumentParser, default: int) -> None:
     """``--n-envs``: how many environments a rollout steps at once (one vectorised batch)."""
     p.add_argument(
         "--n-envs", type=int, default=default, help=f"environments stepped at once ({default})"
+    )
+
+
+def add_online_seed_arg(p: argparse.ArgumentParser) -> None:
+    """``--seed`` of online episodes, the same default for ``evaluate``, ``shift`` and ``expert
+    eval`` (:data:`kalmanbc.core.rollout.ONLINE_SEED`), so an expert and its clones meet the
+    same episodes unless told otherwise."""
+    from kalmanbc.core.rollout import ONLINE_SEED
+
+    p.add_argument(
+        "--seed",
+        type=int,
+        default=ONLINE_SEED,
+        help=f"seed of the online episodes (default {ONLINE_SEED}, the same for evaluate, shift "
+        "and expert eval: an expert and the policies cloned from it play the same episodes)",
     )
 
 

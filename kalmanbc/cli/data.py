@@ -13,6 +13,7 @@ from kalmanbc.cli._common import (
     add_import_arg,
     add_json_arg,
     add_n_envs_arg,
+    add_online_seed_arg,
     add_quiet_arg,
     add_wrapper_args,
     command_line,
@@ -88,7 +89,13 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
         "a file may hold the whole {env: entry} mapping",
     )
     t.add_argument("--eval-episodes", type=int, default=100, help="default 100")
-    t.add_argument("--eval-seed", type=int, default=10_000, help="default 10000")
+    t.add_argument(
+        "--eval-seed",
+        type=int,
+        default=10_000,
+        help="seed of the episodes the checkpoints are judged on (default 10000: apart from "
+        "the online episodes of evaluate and expert eval, so the expert is not chosen on them)",
+    )
     g = t.add_argument_group(
         "a sub-optimal expert: the first checkpoint whose greedy mean return over "
         "--eval-episodes lies within --tolerance of --target-return (written as "
@@ -115,7 +122,7 @@ def add_expert(sub: argparse._SubParsersAction) -> None:
     )
     e.add_argument("--env", required=True, help=ENV_HELP)
     e.add_argument("--episodes", type=int, default=100, help="default 100")
-    e.add_argument("--seed", type=int, default=10_000, help="default 10000")
+    add_online_seed_arg(e)
     e.add_argument("--epsilon", type=float, default=0.0, help="random-action probability")
     e.add_argument("--expert", help=EXPERT_HELP)
     add_n_envs_arg(e, 16)
@@ -281,13 +288,21 @@ def _run_expert_eval(args: argparse.Namespace) -> int:
         progress=not (args.quiet or args.json),
     )
     if args.json:
-        print_json({"env_id": args.env, "epsilon": args.epsilon, "wrappers": wrappers, **ev})
+        print_json(
+            {
+                "env_id": args.env,
+                "epsilon": args.epsilon,
+                "wrappers": wrappers,
+                "seed": args.seed,
+                **ev,
+            }
+        )
     else:
         print(
             f"{args.env} (epsilon {args.epsilon}): return {ev['mean_return']:.2f} ± "
             f"{ev['std_return']:.2f} (standard deviation; min {ev['min_return']:.0f}, "
             f"max {ev['max_return']:.0f}) "
-            f"over {args.episodes} episodes in {ev['seconds']:.1f} s"
+            f"over {args.episodes} episodes (seed {args.seed}) in {ev['seconds']:.1f} s"
         )
     return 0
 

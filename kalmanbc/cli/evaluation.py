@@ -13,6 +13,7 @@ from kalmanbc.cli._common import (
     add_import_arg,
     add_json_arg,
     add_n_envs_arg,
+    add_online_seed_arg,
     add_quiet_arg,
     command_line,
     dataclass_values,
@@ -84,7 +85,7 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     which.add_argument("--offline-only", action="store_true", help="skip the online episodes")
     which.add_argument("--online-only", action="store_true", help="skip the offline metrics")
     p.add_argument("--episodes", type=int, default=1000, help="online episodes (1000)")
-    p.add_argument("--seed", type=int, default=20_000, help="seed of the online episodes (20000)")
+    add_online_seed_arg(p)
     p.add_argument(
         "--mode",
         choices=MODES,
@@ -292,10 +293,16 @@ def add_shift(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--out", default="results/shift", help="output directory (results/shift)")
     p.add_argument("--episodes", type=int, default=200, help="episodes per point (200)")
-    p.add_argument("--seed", type=int, default=30_000, help="seed of the episodes (30000)")
+    add_online_seed_arg(p)
     from kalmanbc.policies.deployment import MODES
 
-    p.add_argument("--mode", choices=MODES, default=MODES[0], help="as in evaluate (window)")
+    p.add_argument(
+        "--mode",
+        choices=MODES,
+        default=None,
+        help="as in evaluate: one mode for every policy (default: each policy as it was "
+        "trained, a DKF trained on whole episodes streamed, the others windowed)",
+    )
     add_n_envs_arg(p, 100)
     add_json_arg(p, "shift.json's content")
     add_import_arg(p)

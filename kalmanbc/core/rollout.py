@@ -28,6 +28,7 @@ from kalmanbc.core.checks import check_nonnegative_int, check_positive_int
 from kalmanbc.core.progress import progress_bar
 
 __all__ = [
+    "ONLINE_SEED",
     "OPTIONAL_STEP_FIELDS",
     "STEP_DTYPES",
     "STEP_FIELDS",
@@ -70,6 +71,17 @@ class VecPolicy(Protocol):
     def reset_env(self, env_index: int, episode_seed: int) -> None: ...
 
     def act(self, x: np.ndarray, env_indices: Sequence[int]) -> np.ndarray: ...
+
+
+#: The default seed of online episodes, the one seed of ``kalmanbc evaluate``, ``shift`` and
+#: ``expert eval`` (and of :func:`kalmanbc.data.evaluate_policy` and
+#: :func:`kalmanbc.evaluation.evaluate_online`): by default an expert and the policies cloned
+#: from it play the same episodes (:func:`episode_seeds` of it), so their returns compare on
+#: common random numbers. It is apart from the data's seeds (``collect`` 0 and 1) and from the
+#: episodes ``expert train`` chooses its checkpoint on (10000), so neither training nor model
+#: selection has seen them. 20000 was ``evaluate``'s default before there was one convention,
+#: so every recorded ``evaluate`` command keeps its meaning.
+ONLINE_SEED = 20_000
 
 
 def episode_seeds(seed: int, n_episodes: int) -> np.ndarray:

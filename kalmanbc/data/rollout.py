@@ -19,6 +19,7 @@ import numpy as np
 
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import (
+    ONLINE_SEED,
     VecPolicy,
     episode_seeds,
     episode_statistics,
@@ -122,7 +123,7 @@ def evaluate_policy(
     policy: VecPolicy,
     env_id: str,
     n_episodes: int = 100,
-    seed: int = 10_000,
+    seed: int = ONLINE_SEED,
     wrappers: Sequence[dict[str, Any]] | None = None,
     n_envs: int = 16,
     progress: bool = False,

@@ -35,6 +35,7 @@ from kalmanbc._io import check_input_file
 from kalmanbc.calibration.calibrators import Calibrator
 from kalmanbc.calibration.metrics import negative_log_likelihood, offline_report
 from kalmanbc.calibration.selection import CALIBRATOR_FILE, load_calibrator
+from kalmanbc.core.rollout import ONLINE_SEED
 from kalmanbc.data import Dataset, load_dataset
 from kalmanbc.evaluation.confidence import (
     confidence_report,
@@ -50,7 +51,6 @@ from kalmanbc.evaluation.filter_diagnostics import (
 )
 from kalmanbc.evaluation.online import (
     DEFAULT_EPISODES,
-    DEFAULT_SEED,
     environment_of,
     evaluate_online,
 )
@@ -224,7 +224,7 @@ def evaluate(
     offline: bool = True,
     online: bool = True,
     n_episodes: int = DEFAULT_EPISODES,
-    seed: int = DEFAULT_SEED,
+    seed: int = ONLINE_SEED,
     mode: str | None = None,
     n_envs: int = 100,
     reliability_png: str | Path | None = None,

@@ -33,7 +33,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc.core.checks import check_choice, check_positive_int
-from kalmanbc.core.rollout import episode_statistics
+from kalmanbc.core.rollout import ONLINE_SEED, episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
 from kalmanbc.data.vector_envs import VECTOR_ENVS
 from kalmanbc.policies import Policy, VecDeployedPolicy
@@ -41,13 +41,11 @@ from kalmanbc.policies.deployment import MODES
 
 __all__ = [
     "DEFAULT_EPISODES",
-    "DEFAULT_SEED",
     "environment_of",
     "evaluate_online",
 ]
 
 DEFAULT_EPISODES = 1000
-DEFAULT_SEED = 20_000
 
 
 def environment_of(metadata: Mapping[str, Any]) -> tuple[str, list[dict[str, Any]]]:
@@ -65,7 +63,7 @@ def evaluate_online(
     env_id: str,
     wrappers: Sequence[dict[str, Any]] | None = None,
     n_episodes: int = DEFAULT_EPISODES,
-    seed: int = DEFAULT_SEED,
+    seed: int = ONLINE_SEED,
     mode: str | None = None,
     n_envs: int = 100,
     window: int | None = None,

@@ -22,7 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from kalmanbc._io import atomic_write_json, atomic_write_text, save_png
+from kalmanbc.core.checks import check_choice
 from kalmanbc.core.progress import progress_bar
+from kalmanbc.core.rollout import ONLINE_SEED
 
 __all__ = [
     "NOISE_AXIS",
@@ -102,24 +104,31 @@ def shift_sweep(
     targets: Mapping[str, str | Path],
     axes: Sequence[ShiftAxis],
     n_episodes: int = 200,
-    seed: int = 30_000,
-    mode: str = "window",
+    seed: int = ONLINE_SEED,
+    mode: str | None = None,
     n_envs: int = 100,
     progress: bool = False,
 ) -> dict[str, Any]:
     """Play every policy of ``targets`` (label -> run directory or policy file) at every value of
-    every axis; the environment and wrappers are each policy's training data's.
+    every axis; the environment and wrappers are each policy's training data's. ``mode``:
+    ``None`` deploys each policy as it was trained
+    (:func:`kalmanbc.policies.deployment.default_mode`: a DKF trained on whole episodes streams),
+    as ``kalmanbc evaluate`` does, so the sweep's training value replays ``evaluate``'s episodes;
+    ``"window"`` or ``"stream"`` imposes one mode on every policy.
 
-    Returns ``{"env_id", "n_episodes", "seed", "mode", "policies": {label: {target, kind,
-    wrappers}}, "axes": [{"name", "kind", "nominal", "values", "results": {label: [{value,
-    mean_return, stderr_return, min_return, max_return, wrappers}]}}]}``.
+    Returns ``{"env_id", "n_episodes", "seed", "mode" (None: as trained), "policies": {label:
+    {target, kind, wrappers, mode}}, "axes": [{"name", "kind", "nominal", "values", "results":
+    {label: [{value, mean_return, stderr_return, min_return, max_return, wrappers}]}}]}``.
     """
     from kalmanbc.data import load_dataset
     from kalmanbc.data.envs import env_info, shift_wrappers
     from kalmanbc.evaluation.evaluate import resolve_target
     from kalmanbc.evaluation.online import environment_of, evaluate_online
     from kalmanbc.policies import load_policy
+    from kalmanbc.policies.deployment import MODES, default_mode
 
+    if mode is not None:  # None: each policy as it was trained
+        check_choice("mode", mode, MODES)
     if not targets:
         raise ValueError("targets: expected at least one run directory or policy file")
     if not axes:
@@ -157,7 +166,12 @@ def shift_sweep(
         "seed": int(seed),
         "mode": mode,
         "policies": {
-            label: {"target": str(targets[label]), "kind": p.kind, "wrappers": w}
+            label: {
+                "target": str(targets[label]),
+                "kind": p.kind,
+                "wrappers": w,
+                "mode": default_mode(p) if mode is None else mode,
+            }
             for label, (p, _, w) in loaded.items()
         },
         "axes": [
@@ -203,11 +217,17 @@ def shift_sweep(
 def render_shift_markdown(results: Mapping[str, Any]) -> str:
     """One table per axis: a row per value, a column per policy (mean ± s.e. per episode)."""
     labels = list(results["policies"])
+    if results["mode"] is not None:
+        modes = f"{results['mode']} mode"
+    else:
+        modes = "each policy deployed as trained: " + ", ".join(
+            f"{label} {p.get('mode', 'window')}" for label, p in results["policies"].items()
+        )
     lines = [
         f"# Return under distribution shift: `{results['env_id']}`",
         "",
         f"Each cell: mean return per episode ± standard error over {results['n_episodes']} "
-        f"episodes (seed {results['seed']}, {results['mode']} mode; every policy and value plays "
+        f"episodes (seed {results['seed']}, {modes}; every policy and value plays "
         "the same reset seeds). One thing changes per axis; the rest is the training setting.",
         "",
     ]
