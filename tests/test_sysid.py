@@ -108,6 +108,21 @@ def test_steady_state_is_a_fixed_point_of_the_riccati_recursion():
     np.testing.assert_allclose(m.H @ S_last.numpy() @ m.H.T + m.R, S, atol=1e-8)
 
 
+def test_the_progress_lines_and_the_result_give_one_log_likelihood_figure():
+    """The fit runs on per-channel standardised observations; the per-observation figure of its
+    progress lines once differed from the final one by Σ log s_i (1.414 against 2.716 on a
+    dataset). Both are now in data units: the last line's figure is the result's."""
+    true = _true_model()
+    us = _controls(6, 60, seed=4)
+    _, zs = true.simulate(60, 6, seed=5, us=us)
+    zs = zs * np.array([10.0, 0.05])  # channels of very different scales
+    lines: list[str] = []
+    res = fit_lgssm(zs, 2, us, seed=0, iterations=8, log=lines.append)
+    last = float(lines[-1].rsplit(" ", 1)[1])
+    assert last == pytest.approx(res.per_observation, abs=1e-5)
+    assert res.history[-1] == pytest.approx(res.per_observation, rel=1e-9, abs=1e-9)
+
+
 def test_adam_and_padding():
     true = _true_model(control=False)
     _, zs = true.simulate(40, 6, seed=3)

@@ -303,7 +303,9 @@ class SysIdResult:
 
     ``log_likelihood``: Σ log p(z_k | z_<k) of the fitted model on the training sequences (data
     units); ``per_observation``: the same divided by the number of observed vectors;
-    ``history``: the per-observation log-likelihood (scaled units) after every optimiser step.
+    ``history``: the per-observation log-likelihood after every optimiser step, in the same data
+    units (its last value is ``per_observation`` up to round-off), as are the progress lines and
+    ``restarts``, each restart's final value.
     """
 
     model: LinearGaussianModel
@@ -415,6 +417,11 @@ def fit_lgssm(
         )
     zs_scaled = z / torch.as_tensor(scale)
     n_obs = float(z.shape[0] * z.shape[1] if mask is None else int(mask.sum()))
+    # The optimiser sees the scaled observations z / s, whose density per observed vector is
+    # that of z times Π s_i: log p(z) = log p(z / s) - Σ log s_i. Every figure reported (the
+    # history, the progress lines, the result) is in data units, so a user sees one figure,
+    # not a scaled one during the fit and a data-units one at its end.
+    to_data_units = -float(np.log(scale).sum())
     Dinv = np.diag(1.0 / scale)
 
     t_start = time.perf_counter()
@@ -434,7 +441,9 @@ def fit_lgssm(
         else:
             start = initial_model(m, state_dim, k, seed=seed + r)
         params = _Params(start, min_eigenvalue)
-        history = _optimise(params, zs_scaled, u, mask, n_obs, method, iterations, lr, tol, log, r)
+        history = _optimise(
+            params, zs_scaled, u, mask, n_obs, method, iterations, lr, tol, log, r, to_data_units
+        )
         steps = len(history)
         finals.append(history[-1] if history else -math.inf)
         if best is None or finals[-1] > best[0]:
@@ -466,8 +475,10 @@ def _optimise(
     tol: float,
     log: Callable[[str], None] | None,
     restart: int,
+    offset: float = 0.0,
 ) -> list[float]:
-    """Maximise the mean log-likelihood per observation; its value after every step."""
+    """Maximise the mean log-likelihood per observation; its value after every step, plus
+    ``offset`` (what turns the scaled observations' figure into the data's)."""
 
     def objective() -> Tensor:
         return -params.log_likelihood(zs, us, mask) / n_obs
@@ -503,9 +514,9 @@ def _optimise(
         else:
             value = float(closure().detach())
             opt.step()
-        history.append(-value)
+        history.append(offset - value)
         if log is not None:
-            log(f"restart {restart} step {step}: log-likelihood per observation {-value:.6f}")
+            log(f"restart {restart} step {step}: log-likelihood per observation {history[-1]:.6f}")
         if not math.isfinite(value) or (method == "lbfgs" and prev - value < tol):
             break
         prev = value
