@@ -102,7 +102,11 @@ def test_tune_on_ray_scores_as_the_process_backend(
 @pytest.mark.slow
 @pytest.mark.parametrize("backend", ["process", "ray"])
 def test_a_failed_configuration_is_recorded_the_rest_go_on_and_a_rerun_retries_it(
-    backend: str, dataset: Path, tmp_path: Path, request: pytest.FixtureRequest
+    backend: str,
+    dataset: Path,
+    tmp_path: Path,
+    request: pytest.FixtureRequest,
+    capsys: pytest.CaptureFixture[str],
 ) -> None:
     # process: in this process, one after the other (a spawned pool costs seconds to start)
     workers = 1 if backend == "process" else 2
@@ -111,9 +115,11 @@ def test_a_failed_configuration_is_recorded_the_rest_go_on_and_a_rerun_retries_i
     out = tmp_path / "search"
     (out / "trials").mkdir(parents=True)
     (out / "trials" / "lr0.01_h2_L2").write_text("not a run directory")  # its training fails
-    with pytest.raises(RuntimeError, match="1 of 2 configurations failed") as info:
-        _tune(dataset, out, backend, workers)
-    assert "lr0.01_h2_L2" in str(info.value)
+    capsys.readouterr()
+    assert _tune(dataset, out, backend, workers) == 2  # one line, no traceback
+    err = capsys.readouterr().err.strip()
+    assert "\n" not in err and "1 of 2 configurations failed" in err
+    assert "configuration lr0.01_h2_L2 (lr 0.01, hidden 2, seq_len 2) failed" in err
     state = json.loads((out / "tune.json").read_text())
     assert set(state["trials"]) == {"lr0.01_h4_L2"} and set(state["failed"]) == {"lr0.01_h2_L2"}
     assert state["best"]["key"] == "lr0.01_h4_L2"

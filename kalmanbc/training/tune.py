@@ -10,10 +10,11 @@ optional extra ``kalmanbc[ray]``; :mod:`kalmanbc.core.parallel`), with the same 
 The search directory ``out_dir`` holds ``tune.json`` (every configuration's score, the ranking
 and the best, and ``failed``: key -> error of the configurations whose training raised; rewritten
 atomically as each configuration ends) and ``trials/<key>/``, one training run directory per
-configuration. A failed configuration does not stop the others; the search raises at the end,
-naming every failure. Running the same search again skips the configurations already scored,
-retries the failed ones and resumes the interrupted ones from their checkpoints; a grid may be
-extended between runs.
+configuration. A failed configuration does not stop the others; the search ends with one
+``ValueError`` (one line: the first failed configuration and its cause, how many failed; every
+error is kept in ``tune.json``'s ``failed``). Running the same search again skips the
+configurations already scored, retries the failed ones and resumes the interrupted ones from
+their checkpoints; a grid may be extended between runs.
 """
 
 from __future__ import annotations
@@ -315,15 +316,21 @@ def tune(
             else:  # recorded at once; the other configurations go on
                 message = f"{type(error).__name__}: {error}"
                 state["failed"][key] = message
-                failures.append(f"{key}: {message}")
+                failures.append(
+                    f"configuration {key} (lr {spec['train']['lr']:g}, hidden {spec['hidden']}, "
+                    f"seq_len {spec['seq_len']}) failed: " + " ".join(message.split())
+                )
             write()
             bar.update(1)
     finally:
         bar.close()
     if failures:
-        raise RuntimeError(
-            f"{len(failures)} of {len(specs)} configurations failed (the others' scores are in "
-            f"{results_path}; run the search again to retry):\n" + "\n".join(failures)
+        # One line, as every expected fault ends (exit 2, no traceback): the first failure with
+        # its configuration and cause; the rest are in tune.json, whose path it names.
+        more = f" (and {len(failures) - 1} more)" if len(failures) > 1 else ""
+        raise ValueError(
+            f"{failures[0]}{more}; {len(failures)} of {len(specs)} configurations failed, every "
+            f"error and the others' scores are in {results_path}; run the search again to retry"
         )
     if not state["trials"]:
         raise ValueError("the grid is empty")

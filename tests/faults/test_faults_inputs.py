@@ -111,6 +111,27 @@ def test_tbptt_without_whole_episodes_is_refused(cartpole, tmp_path, run_cli, fa
         assert not out.exists()
 
 
+def test_a_failed_tune_configuration_is_one_line_naming_it_and_its_cause(
+    cartpole, tmp_path, run_cli, fault
+) -> None:
+    """A grid point whose training diverges (lr 1e30): the other configuration is scored, and
+    the search ends with one line naming the failed configuration, the cause and tune.json."""
+    import json
+
+    out = tmp_path / "tune"
+    with fault("input", "tune: a grid point that diverges (lr 1e30)"):
+        o = run_cli("tune", cartpole["train"], "--policy", "ff", "--lr", "1e30,0.001", "--hidden",
+                    8, "--seq-len", 1, "--epochs", 1, "--out", out, "--quiet")  # fmt: skip
+        assert o.rc == 2
+        line = assert_one_line_error(o, "lr1e+30_h8_L1", "lr 1e+30, hidden 8, seq_len 1",
+                                     "diverged", out / "tune.json")  # fmt: skip
+        assert "1 of 2 configurations failed" in line
+        state = json.loads((out / "tune.json").read_text())
+        assert set(state["failed"]) == {"lr1e+30_h8_L1"} and set(state["trials"]) == {
+            "lr0.001_h8_L1"
+        }
+
+
 # --------------------------------------------------------------------------- the filters' inputs
 def _lgssm(T: int = 5):
     n = 2
