@@ -593,8 +593,9 @@ def _run_dataset_export_minari(args: argparse.Namespace) -> int:
     from kalmanbc.data.dataset import load_dataset
 
     try:
-        from kalmanbc.data.minari_io import export_minari
+        from kalmanbc.data.minari_io import check_export_destination, export_minari
 
+        check_export_destination(args.dataset_id, args.file)  # before the dataset is read
         mds = export_minari(load_dataset(args.file), args.dataset_id, author=args.author)
     except ImportError as exc:
         return _minari_missing(exc, "export-minari")
@@ -610,8 +611,9 @@ def _run_dataset_import_minari(args: argparse.Namespace) -> int:
 
     check_writable(args.out, "--out")
     try:
-        from kalmanbc.data.minari_io import import_minari
+        from kalmanbc.data.minari_io import check_import_destination, import_minari
 
+        check_import_destination(args.dataset_id, args.out)  # before the dataset is read
         ds = import_minari(args.dataset_id)
     except ImportError as exc:
         return _minari_missing(exc, "import-minari")

@@ -18,14 +18,17 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import check_writable, json_default, reading
+from kalmanbc._io import check_distinct, check_writable, json_default, reading
 from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.envs import make_env
 
 __all__ = [
+    "check_export_destination",
+    "check_import_destination",
     "export_minari",
     "import_minari",
+    "minari_dataset_dir",
 ]
 
 _META_TAG = "kalmanbc-metadata:"
@@ -41,6 +44,50 @@ def _require_minari() -> Any:
     return minari
 
 
+def minari_dataset_dir(dataset_id: str) -> Path:
+    """The folder of the local Minari dataset ``dataset_id`` (``MINARI_DATASETS_PATH``, default
+    ``~/.minari/datasets``, then the id), where Minari writes and reads it; unlike Minari's own
+    ``get_dataset_path`` it creates nothing, so a check can call it before any work."""
+    return _datasets_root() / dataset_id
+
+
+def _datasets_root() -> Path:
+    return Path(os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets")
+
+
+def check_export_destination(dataset_id: str, source: str | os.PathLike[str]) -> None:
+    """Before any work: refuse an export whose destination folder exists (Minari never
+    overwrites a dataset; it would refuse only after the episodes were converted), naming the
+    source where that folder holds it, or is it (writing there would destroy what the export
+    reads). Raises ``ValueError``."""
+    dest = minari_dataset_dir(dataset_id)
+    if not (dest.exists() or dest.is_symlink()):
+        return
+    src = Path(source)
+    inside = Path(os.path.realpath(src)).is_relative_to(os.path.realpath(dest))
+    if inside:
+        raise ValueError(
+            f"--dataset-id {dataset_id}: its folder {dest} holds the dataset file {src}: writing "
+            "it would destroy what the command reads; choose another dataset id"
+        )
+    raise ValueError(
+        f"--dataset-id {dataset_id}: a Minari dataset already exists at {dest} (Minari never "
+        "overwrites one); choose another dataset id"
+    )
+
+
+def check_import_destination(dataset_id: str, out: str | os.PathLike[str]) -> None:
+    """Before any work: refuse an ``--out`` that is one of the files of the Minari dataset read
+    (its ``data/main_data.hdf5``, ``data/metadata.json``, ...; through links too,
+    :func:`kalmanbc._io.check_distinct`). Raises ``ValueError``."""
+    folder = minari_dataset_dir(dataset_id)
+    files = sorted(p for p in folder.rglob("*") if p.is_file()) if folder.is_dir() else []
+    check_distinct(
+        {"--out": out},
+        {f"the Minari dataset {dataset_id}'s {p.relative_to(folder)}": p for p in files},
+    )
+
+
 def export_minari(
     ds: Dataset, dataset_id: str, author: str | None = None, data_format: str = "hdf5"
 ) -> Any:
@@ -50,8 +97,9 @@ def export_minari(
     from minari.data_collector import EpisodeBuffer
 
     # Before any work: Minari writes under its datasets folder (and creates it).
-    root = os.environ.get("MINARI_DATASETS_PATH") or Path.home() / ".minari" / "datasets"
-    check_writable(root, "the Minari datasets folder (MINARI_DATASETS_PATH)", directory=True)
+    check_writable(
+        _datasets_root(), "the Minari datasets folder (MINARI_DATASETS_PATH)", directory=True
+    )
     env_id = ds.metadata.get("env_id")
     if not isinstance(env_id, str):
         raise ValueError("ds.metadata must name the 'env_id' the dataset was collected in")

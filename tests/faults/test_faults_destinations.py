@@ -8,6 +8,7 @@ import os
 import shutil
 from pathlib import Path
 
+import pytest
 from faults_helpers import assert_one_line_error
 
 from kalmanbc.data.experts import EXPERTS_DIR
@@ -95,4 +96,46 @@ def test_no_destination_overwrites_an_input(cartpole, tmp_path, run_cli, fault, 
         with fault("destination", f"an output onto an input: {name}"):
             line = assert_one_line_error(run_cli(*args), says)
             assert "destroy" in line or "the same file" in line, line
+    assert _snapshot(tmp_path) == before
+
+
+def test_minari_export_and_import_refuse_a_destination_that_is_a_source_before_any_work(
+    cartpole, tmp_path, run_cli, fault, monkeypatch
+) -> None:
+    """export-minari FILE where FILE lies in the dataset's own folder, and import-minari --out one
+    of the Minari dataset's files (directly or through a symbolic link): each refused in one line
+    before the conversion starts, every file as it was."""
+    pytest.importorskip("minari")
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    assert run_cli("dataset", "export-minari", cartpole["test"], "--dataset-id", "kb/t-v0").rc == 0
+    folder = root / "kb" / "t-v0"
+    hdf5 = next(folder.rglob("main_data.hdf5"))
+    inside = folder / "mine.npz"  # a dataset kept in the Minari dataset's own folder
+    shutil.copy(cartpole["test"], inside)
+    (tmp_path / "link.hdf5").symlink_to(hdf5)
+    monkeypatch.setattr("kalmanbc.data.minari_io.make_env", _no_work)
+    monkeypatch.setattr("kalmanbc.data.minari_io._require_minari", _no_work)
+    before = _snapshot(tmp_path)
+    cases = {
+        "dataset export-minari FILE --dataset-id ID where ID's folder holds FILE": (
+            ["dataset", "export-minari", inside, "--dataset-id", "kb/t-v0"],
+            ("kb/t-v0", inside, "destroy"),
+        ),
+        "dataset export-minari --dataset-id ID where ID exists": (
+            ["dataset", "export-minari", cartpole["train"], "--dataset-id", "kb/t-v0"],
+            ("kb/t-v0", "already exists"),
+        ),
+        "dataset import-minari ID --out ID's main_data.hdf5": (
+            ["dataset", "import-minari", "kb/t-v0", "--out", hdf5],
+            ("--out", "main_data.hdf5", "destroy"),
+        ),
+        "dataset import-minari ID --out (a symbolic link to ID's main_data.hdf5)": (
+            ["dataset", "import-minari", "kb/t-v0", "--out", tmp_path / "link.hdf5"],
+            ("--out", "main_data.hdf5", "destroy"),
+        ),
+    }
+    for name, (args, says) in cases.items():
+        with fault("destination", f"an output onto an input: {name}"):
+            assert_one_line_error(run_cli(*args), *says)
     assert _snapshot(tmp_path) == before
