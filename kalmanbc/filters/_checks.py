@@ -313,10 +313,84 @@ def check_filter_inputs(
     return Dims(n=n, m=m, T=T, k=k, batch=batch)
 
 
-def not_positive_definite(step: int, batch_index: tuple[int, ...] | None = None) -> ValueError:
-    """The error for an innovation covariance S that cannot be Cholesky-factorised."""
+def not_positive_definite(
+    step: int, batch_index: tuple[int, ...] | None = None, formula: str = "H P⁻ Hᵀ + R"
+) -> ValueError:
+    """The error for an innovation covariance S that cannot be Cholesky-factorised; ``formula``
+    is how S was formed (the sigma-point filters form it from their points)."""
     where = f" (batch index {batch_index})" if batch_index else ""
     return ValueError(
-        f"innovation covariance S = H P⁻ Hᵀ + R is not positive definite at step {step}{where}; "
+        f"innovation covariance S = {formula} is not positive definite at step {step}{where}; "
         "check that R is positive definite or that H P⁻ Hᵀ is"
     )
+
+
+def check_nonlinear_inputs(
+    zs: Any,
+    Q: Any,
+    R: Any,
+    x0: Any,
+    P0: Any,
+    us: Any = None,
+    mask: Any = None,
+    *,
+    dtype_eps: float = float(np.finfo(np.float64).eps),
+    values: bool = True,
+) -> Dims:
+    """The array arguments of a non-linear filter (EKF, UKF, CKF): the shapes of
+    :func:`check_filter_inputs` without F, H and B (the model is f and h), and ``us (..., T, k)``
+    as f's second argument. Returns the resolved sizes."""
+    zshape = _shape(zs)
+    if len(zshape) < 2 or zshape[-2] < 1 or zshape[-1] < 1:
+        raise ValueError(f"zs: expected shape (..., T, m) with T, m >= 1, got {zshape}")
+    T, m = zshape[-2:]
+    xshape = _shape(x0)
+    if len(xshape) < 1 or xshape[-1] < 1:
+        raise ValueError(f"x0: expected shape (..., n), got {xshape}")
+    n = xshape[-1]
+    pshape = _shape(P0)
+    if len(pshape) < 2 or pshape[-2:] != (n, n):
+        raise ValueError(f"P0: expected shape (..., {n}, {n}) with n={n} from x0, got {pshape}")
+    batches: dict[str, tuple[int, ...]] = {"zs": zshape[:-2], "x0": xshape[:-1], "P0": pshape[:-2]}
+    batches["Q"] = check_matrix_shape("Q", Q, n, n, T)
+    batches["R"] = check_matrix_shape("R", R, m, m, T)
+    k = None
+    if us is not None:
+        ushape = _shape(us)
+        if len(ushape) < 2 or ushape[-2] != T:
+            raise ValueError(f"us: expected shape (..., T={T}, k), got {ushape}")
+        k = ushape[-1]
+        batches["us"] = ushape[:-2]
+    if mask is not None:
+        mshape = _shape(mask)
+        if len(mshape) < 1 or mshape[-1] != T:
+            raise ValueError(f"mask: expected shape (..., T={T}), got {mshape}")
+        check_mask("mask", mask)
+        batches["mask"] = mshape[:-1]
+    batch = broadcast_batch(batches)
+    if values:
+        check_finite("zs", zs, allow_nan=True)
+        check_finite("x0", x0)
+        if us is not None:
+            check_finite("us", us)
+        for name, a in (("Q", Q), ("R", R), ("P0", P0)):
+            check_covariance(name, a, dtype_eps)
+    return Dims(n=n, m=m, T=T, k=k, batch=batch)
+
+
+def check_model_output(name: str, value: Any, expected: tuple[int, ...], what: str) -> None:
+    """A user model function's output (f, h or a Jacobian): the expected shape, finite.
+
+    ``what`` says which call it was (say ``"f(x0)"``), so that the message names the function,
+    the call, the expected and the given shape.
+    """
+    shape = _shape(value) if hasattr(value, "shape") else None
+    if shape != tuple(expected):
+        got = shape if shape is not None else _type_name(value)
+        raise ValueError(f"{name}: {what} should return shape {tuple(expected)}, got {got}")
+    v = to_numpy(value)
+    if not np.isfinite(v).all():
+        idx = tuple(int(i) for i in np.argwhere(~np.isfinite(v))[0])
+        raise ValueError(
+            f"{name}: {what} returned a non-finite value {v[idx]} at {idx}; expected finite entries"
+        )

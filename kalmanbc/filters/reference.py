@@ -160,21 +160,30 @@ def _gain(P, H, R, observed, step: int):
     """
     HP = H @ P
     S = _innovation_covariance(HP, H, R)
-    try:
-        L = np.linalg.cholesky(S)
-    except np.linalg.LinAlgError:
-        # Only the observed steps need a factorisation; the failing element is then found by
-        # factorising one at a time (eigenvalues can be positive where Cholesky still fails).
-        if observed is not None:
-            S = np.where(observed[..., None, None], S, np.eye(S.shape[-1]))
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:
-            raise not_positive_definite(step, failing_cholesky_index(S)) from None
+    S, L = _cholesky_S(S, observed, step)
     # K = P Hᵀ S⁻¹, i.e. Kᵀ = L⁻ᵀ L⁻¹ H P: two triangular solves (numpy's batched solve).
     K = _mT(np.linalg.solve(_mT(L), np.linalg.solve(L, HP)))
     I_KH = np.eye(P.shape[-1]) - K @ H
     return S, L, K, _sym(I_KH @ P @ _mT(I_KH) + K @ R @ _mT(K))
+
+
+def _cholesky_S(S, observed, step: int, formula: str = "H P⁻ Hᵀ + R"):
+    """(S, L): the Cholesky factor L of an innovation covariance S (..., m, m), S = L Lᵀ.
+
+    ``observed`` is None (all observed) or a bool array of S's batch shape; only the observed
+    steps need a factorisation, so where one fails the unobserved ones are set to I and it is
+    tried again (and that S is returned). The failing element is then found by factorising one
+    at a time (eigenvalues can be positive where Cholesky still fails) and named in the error.
+    """
+    try:
+        return S, np.linalg.cholesky(S)
+    except np.linalg.LinAlgError:
+        if observed is not None:
+            S = np.where(observed[..., None, None], S, np.eye(S.shape[-1]))
+        try:
+            return S, np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:
+            raise not_positive_definite(step, failing_cholesky_index(S), formula) from None
 
 
 def _select(H, R, seen):
