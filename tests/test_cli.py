@@ -47,21 +47,25 @@ def test_python_dash_m_kalmanbc():
 @pytest.mark.slow
 def test_validate_json_and_exit_codes(capsys, monkeypatch):
     args = ["validate", "--json", "--cases", "6", "--max-length", "30", "--quiet"]
-    assert cli.main(args) == 0
+    assert cli.main([*args, "--nonlinear-cases", "2"]) == 0
     report = json.loads(capsys.readouterr().out)
     assert report["cases"] == 6 and report["passed"] is True
     assert "dkf_vs_reference" in report["comparisons"]
+    assert report["nonlinear"]["cases"] == 5  # filterpy's radar, two more examples, 2 random
+    assert report["comparisons"]["ukf_merwe_vs_filterpy"]["passed"]
     assert report["comparisons"]["filter_vs_filterpy"]["worst"] < validate.TOL_FILTERPY_WELL
     # An impossible tolerance must turn into a failing row and a non-zero exit.
     monkeypatch.setattr(validate, "TOL_TORCH64", 1e-300)
-    assert cli.main(["validate", "--cases", "6", "--max-length", "30", "--quiet"]) == 1
+    args = ["validate", "--cases", "6", "--max-length", "30", "--quiet", "--nonlinear-cases", "0"]
+    assert cli.main(args) == 1
     assert "FAIL" in capsys.readouterr().out
 
 
 @pytest.mark.slow
 def test_validate_off_a_terminal_prints_plain_progress_lines(capsys):
     # stderr is captured here, so not a terminal: plain lines, never a redrawn tqdm bar
-    assert cli.main(["validate", "--json", "--cases", "4", "--max-length", "10"]) == 0
+    args = ["validate", "--json", "--cases", "4", "--max-length", "10", "--nonlinear-cases", "0"]
+    assert cli.main(args) == 0
     err = capsys.readouterr().err
     assert "validate" in err and "4/4" in err and "\r" not in err
 

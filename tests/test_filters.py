@@ -40,7 +40,9 @@ def _t(*arrays, dtype=torch.float64):
 @pytest.mark.slow
 def test_validation_against_filterpy_small():
     """A smaller version of `kalmanbc validate`: every comparison within its tolerance."""
-    report = run_validation(n_cases=40, max_length=200, seed=1, progress=False, dkf_cases=0)
+    report = run_validation(
+        n_cases=40, max_length=200, seed=1, progress=False, dkf_cases=0, nonlinear_cases=0
+    )  # (the non-linear rows: tests/test_nonlinear_filters.py)
     rows = report["comparisons"]
     for name in ("filter_vs_filterpy", "smoother_vs_filterpy", "torch64_vs_reference",
                  "torch32_vs_reference", "torch64_smoother_vs_reference"):  # fmt: skip

@@ -24,13 +24,21 @@ from kalmanbc.cli._common import (
 def add_validate(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "validate",
-        help="compare the numpy and torch Kalman filters (and the DKF) with filterpy",
+        help="compare the numpy and torch Kalman filters (linear, EKF, UKF, CKF; and the DKF) "
+        "with filterpy",
         description="Compare the reference and torch Kalman filters with filterpy on random "
         "linear-Gaussian systems; exit non-zero on any failure.",
     )
     p.add_argument("--cases", type=int, default=500, help="number of random systems (default 500)")
     p.add_argument("--max-length", type=int, default=1000, help="longest sequence (default 1000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random systems")
+    p.add_argument(
+        "--nonlinear-cases",
+        type=int,
+        default=200,
+        help="random non-linear systems for the EKF/UKF/CKF rows, beside filterpy's examples "
+        "(default 200; 0 skips the non-linear rows)",
+    )
     add_json_arg(p, "the maxima")
     add_quiet_arg(p)
     p.set_defaults(func=_run_validate)
@@ -40,7 +48,11 @@ def _run_validate(args: argparse.Namespace) -> int:
     from kalmanbc.evaluation.validate import format_table, run_validation
 
     report = run_validation(
-        n_cases=args.cases, max_length=args.max_length, seed=args.seed, progress=not args.quiet
+        n_cases=args.cases,
+        max_length=args.max_length,
+        seed=args.seed,
+        progress=not args.quiet,
+        nonlinear_cases=args.nonlinear_cases,
     )
     if args.json:
         print_json(report)

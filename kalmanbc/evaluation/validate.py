@@ -28,6 +28,8 @@ held to the reference as above. Without statsmodels installed that row reports n
 
 from __future__ import annotations
 
+import contextlib
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -35,7 +37,7 @@ import numpy as np
 import torch
 
 from kalmanbc.core.progress import progress_bar
-from kalmanbc.filters import reference, torchkf
+from kalmanbc.filters import nonlinear, reference, torchkf
 
 TOL_FILTERPY_WELL = 1e-9
 TOL_FILTERPY_ILL = 1e-6
@@ -461,12 +463,23 @@ def run_validation(
     progress: bool = True,
     gradcheck_cases: int = 3,
     dkf_cases: int = 20,
+    nonlinear_cases: int = 200,
 ) -> dict[str, Any]:
-    """Run every comparison; return one JSON-ready dict (``passed`` is the overall verdict)."""
+    """Run every comparison; return one JSON-ready dict (``passed`` is the overall verdict).
+
+    ``nonlinear_cases`` random non-linear systems (lengths up to ``min(max_length, 100)``)
+    follow filterpy's radar, a range-bearing tracker and a pendulum in the non-linear rows
+    (:func:`run_nonlinear_validation`); 0 skips those rows."""
     if n_cases < 4:
         raise ValueError(f"n_cases: expected at least 4 (3 filterpy scenarios + 1), got {n_cases}")
     if max_length < 2:
         raise ValueError(f"max_length: expected at least 2, got {max_length}")
+    if (
+        isinstance(nonlinear_cases, bool)
+        or not isinstance(nonlinear_cases, int)
+        or nonlinear_cases < 0
+    ):
+        raise ValueError(f"nonlinear_cases: expected an int >= 0, got {nonlinear_cases!r}")
     rng = np.random.default_rng(seed)
     systems = filterpy_scenarios(rng, max_length)
     systems += [random_system(rng, max_length, i) for i in range(n_cases - len(systems))]
@@ -563,6 +576,10 @@ def run_validation(
     comparisons["gradcheck"] = gradcheck_filter(gradcheck_cases, seed)
     if dkf_cases > 0:
         comparisons["dkf_vs_reference"] = _dkf_row(dkf_cases, seed)
+    nl = None
+    if nonlinear_cases > 0:
+        nl = run_nonlinear_validation(nonlinear_cases, max_length, seed, systems, progress)
+        comparisons |= nl.pop("comparisons")
     return {
         "cases": len(systems),
         "seed": seed,
@@ -570,6 +587,7 @@ def run_validation(
         "tags": tags,
         "max_cond_S": worst_cond,
         "smoother_skipped_cond_over_1e8": skipped_smoother,
+        "nonlinear": nl,
         "comparisons": comparisons,
         "passed": all(c["passed"] for c in comparisons.values()),
     }
@@ -598,6 +616,14 @@ def format_table(report: dict[str, Any]) -> str:
         f"kalmanbc validate: {report['cases']} systems (seed {report['seed']}, lengths up to "
         f"{report['max_length']}; largest cond(S) {report['max_cond_S']:.3g})",
         "tags: " + ", ".join(f"{k} {v}" for k, v in sorted(report["tags"].items())),
+    ]
+    nl = report.get("nonlinear")
+    if nl:
+        lines.append(
+            f"non-linear: {nl['cases']} systems; tags: "
+            + ", ".join(f"{k} {v}" for k, v in sorted(nl["tags"].items()))
+        )
+    lines += [
         "",
         f"{'comparison':<70} {'cases':>5} {'max error':>10} {'tolerance':>10}  result",
     ]
@@ -614,3 +640,672 @@ def format_table(report: dict[str, Any]) -> str:
     lines.append("")
     lines.append("PASSED" if report["passed"] else "FAILED")
     return "\n".join(lines)
+
+
+# ------------------------------------------------------------------------ non-linear filters
+#
+# The non-linear filters (kalmanbc.filters.nonlinear and its torch twin) against filterpy's
+# ExtendedKalmanFilter, UnscentedKalmanFilter (Merwe and Julier points), CubatureKalmanFilter
+# and the unscented RTS smoother, on filterpy's radar example, a pendulum and random non-linear
+# systems; the torch twin against the reference; linear f and h against the linear filter.
+
+TOL_NONLINEAR = 1e-10  # reference vs filterpy, float64
+TOL_LINEAR_EQUAL = 1e-12  # a linear f and h through the EKF, UKF and CKF vs the linear filter
+TOL_FINITE_DIFFERENCE = 1e-6  # the EKF with finite-difference Jacobians vs analytic ones
+NONLINEAR_MAX_LENGTH = 100
+
+
+def _ops(x: Any) -> tuple[Any, Callable[[np.ndarray], Any]]:
+    """(numpy or torch, a converter of constants to x's kind): the models below run on both."""
+    if isinstance(x, torch.Tensor):
+        return torch, lambda a: torch.as_tensor(a, dtype=x.dtype, device=x.device)
+    return np, np.asarray
+
+
+class RadarModel:
+    """filterpy's test_ukf.py ``test_radar``: x = (position, velocity, altitude), a constant
+    velocity f = A x with dt = 0.05, and the slant range h = sqrt(x_0² + x_2²)."""
+
+    n, m, dt = 3, 1, 0.05
+
+    def __init__(self) -> None:
+        self.A = np.eye(3) + self.dt * np.array([[0.0, 1, 0], [0, 0, 0], [0, 0, 0]])
+
+    def f(self, x, u=None):
+        _, c = _ops(x)
+        return x @ c(self.A).mT if isinstance(x, torch.Tensor) else x @ self.A.T
+
+    def F_jac(self, x, u=None):
+        lib, c = _ops(x)
+        return lib.broadcast_to(c(self.A), (*x.shape[:-1], 3, 3))
+
+    def h(self, x):
+        lib, _ = _ops(x)
+        return lib.sqrt(x[..., 0:1] ** 2 + x[..., 2:3] ** 2)
+
+    def H_jac(self, x):
+        lib, _ = _ops(x)
+        r = lib.sqrt(x[..., 0] ** 2 + x[..., 2] ** 2)
+        row = lib.stack([x[..., 0] / r, 0.0 * r, x[..., 2] / r], -1)
+        return row[..., None, :]
+
+
+class RangeBearingModel:
+    """A radar at the origin tracking x = (px, vx, py, vy) at constant velocity (dt = 0.1)
+    by range and bearing: h = (sqrt(px² + py²), atan2(py, px))."""
+
+    n, m, dt = 4, 2, 0.1
+
+    def __init__(self) -> None:
+        F1 = np.array([[1.0, self.dt], [0.0, 1.0]])
+        self.A = np.kron(np.eye(2), F1)
+
+    f = RadarModel.f
+
+    def F_jac(self, x, u=None):
+        lib, c = _ops(x)
+        return lib.broadcast_to(c(self.A), (*x.shape[:-1], 4, 4))
+
+    def h(self, x):
+        lib, _ = _ops(x)
+        px, py = x[..., 0], x[..., 2]
+        atan2 = torch.atan2 if lib is torch else np.arctan2
+        return lib.stack([lib.sqrt(px**2 + py**2), atan2(py, px)], -1)
+
+    def H_jac(self, x):
+        lib, _ = _ops(x)
+        px, py = x[..., 0], x[..., 2]
+        r2 = px**2 + py**2
+        r = lib.sqrt(r2)
+        z = 0.0 * r
+        return lib.stack(
+            [lib.stack([px / r, z, py / r, z], -1), lib.stack([-py / r2, z, px / r2, z], -1)], -2
+        )
+
+
+class PendulumModel:
+    """The pendulum of Särkkä's *Bayesian Filtering and Smoothing* (example 3.7):
+    x = (θ, ω), f = (θ + ω dt, ω - g sin(θ) dt) with dt = 0.01, z = sin θ."""
+
+    n, m, dt, g = 2, 1, 0.01, 9.81
+
+    def f(self, x, u=None):
+        lib, _ = _ops(x)
+        th, om = x[..., 0], x[..., 1]
+        return lib.stack([th + om * self.dt, om - self.g * lib.sin(th) * self.dt], -1)
+
+    def F_jac(self, x, u=None):
+        lib, _ = _ops(x)
+        th = x[..., 0]
+        one, zero = 1.0 + 0.0 * th, 0.0 * th
+        return lib.stack(
+            [
+                lib.stack([one, zero + self.dt], -1),
+                lib.stack([-self.g * lib.cos(th) * self.dt, one], -1),
+            ],
+            -2,
+        )
+
+    def h(self, x):
+        lib, _ = _ops(x)
+        return lib.sin(x[..., 0:1])
+
+    def H_jac(self, x):
+        lib, _ = _ops(x)
+        return lib.stack([lib.cos(x[..., 0]), 0.0 * x[..., 0]], -1)[..., None, :]
+
+
+class RandomModel:
+    """f(x, u) = A x + a ⊙ sin(B x) (+ G u),  h(x) = C x + c ⊙ tanh(D x), with Jacobians
+    A + diag(a ⊙ cos(B x)) B and C + diag(c ⊙ (1 - tanh²(D x))) D."""
+
+    def __init__(self, A, a, B, C, c, D, G=None) -> None:
+        self.A, self.a, self.B, self.C, self.c, self.D, self.G = A, a, B, C, c, D, G
+        self.n, self.m = A.shape[0], C.shape[0]
+
+    def f(self, x, u=None):
+        lib, c = _ops(x)
+        out = x @ c(self.A).T + c(self.a) * lib.sin(x @ c(self.B).T)
+        return out if u is None else out + u @ c(self.G).T
+
+    def F_jac(self, x, u=None):
+        lib, c = _ops(x)
+        return c(self.A) + (c(self.a) * lib.cos(x @ c(self.B).T))[..., :, None] * c(self.B)
+
+    def h(self, x):
+        lib, c = _ops(x)
+        return x @ c(self.C).T + c(self.c) * lib.tanh(x @ c(self.D).T)
+
+    def H_jac(self, x):
+        lib, c = _ops(x)
+        t = lib.tanh(x @ c(self.D).T)
+        return c(self.C) + (c(self.c) * (1.0 - t * t))[..., :, None] * c(self.D)
+
+
+@dataclass
+class NonlinearSystem:
+    """One non-linear test system with its observations; Q and R constant or per step."""
+
+    name: str
+    model: Any  # f, h, F_jac, H_jac on numpy arrays and torch tensors
+    Q: np.ndarray
+    R: np.ndarray
+    x0: np.ndarray
+    P0: np.ndarray
+    zs: np.ndarray  # (T, m), NaN where missing
+    us: np.ndarray | None = None
+    merwe: tuple[float, float, float] = (0.5, 2.0, 0.0)  # alpha, beta, kappa
+    julier_kappa: float = 0.0
+    tags: list[str] = field(default_factory=list)
+
+    @property
+    def T(self) -> int:
+        return self.zs.shape[0]
+
+
+def _simulate(model, Q, R, x0, P0, us, T, rng) -> np.ndarray:
+    """Observations of the model itself, from a state drawn from the prior."""
+    n = x0.shape[0]
+    x = x0 + np.linalg.cholesky(P0) @ rng.standard_normal(n)
+    zs = []
+    for t in range(T):
+        u = None if us is None else us[t]
+        Qt, Rt = (Q[t] if Q.ndim == 3 else Q), (R[t] if R.ndim == 3 else R)
+        x = model.f(x, u) + rng.multivariate_normal(np.zeros(n), Qt, method="eigh")
+        zs.append(model.h(x) + rng.multivariate_normal(np.zeros(Rt.shape[0]), Rt, method="eigh"))
+    return np.array(zs)
+
+
+def nonlinear_scenarios(rng: np.random.Generator, max_length: int) -> list[NonlinearSystem]:
+    """filterpy's radar (test_ukf.py's ``test_radar``, its simulation with its seed), a
+    range-bearing tracker and the pendulum."""
+    out = []
+    # test_radar: RadarSim(dt) after random.seed(200): velocity 100 + 5 randn, altitude
+    # 1000 + 10 randn, range noise x·0.05 randn; Q = 0.01 I, R = 10, x = (0, 90, 1100), P = 100 I.
+    T = min(401, max_length)
+    legacy = np.random.RandomState(200)
+    pos, zs = 0.0, []
+    for _ in range(T):
+        vel = 100 + 5 * legacy.randn()
+        alt = 1000 + 10 * legacy.randn()
+        pos += vel * RadarModel.dt
+        zs.append((pos**2 + alt**2) ** 0.5 + pos * 0.05 * legacy.randn())
+    out.append(
+        NonlinearSystem(
+            "filterpy test_ukf radar", RadarModel(), 0.01 * np.eye(3), 10.0 * np.eye(1),
+            np.array([0.0, 90.0, 1100.0]), 100.0 * np.eye(3), np.array(zs)[:, None],
+            merwe=(0.1, 2.0, 0.0), julier_kappa=0.0, tags=["filterpy"],
+        )
+    )  # fmt: skip
+    from filterpy.common import Q_discrete_white_noise
+
+    m = RangeBearingModel()
+    Q = np.kron(np.eye(2), Q_discrete_white_noise(2, m.dt, 0.1)) + 1e-6 * np.eye(4)
+    R = np.diag([0.5**2, 0.01**2])
+    x0, P0 = np.array([50.0, 5.0, 30.0, -2.0]), np.diag([4.0, 1.0, 4.0, 1.0])
+    T = min(200, max_length)
+    zs = _simulate(m, Q, R, x0, P0, None, T, rng)
+    out.append(
+        NonlinearSystem(
+            "range-bearing tracker", m, Q, R, x0, P0, zs, merwe=(0.3, 2.0, 0.0),
+            julier_kappa=1.0, tags=["filterpy-style"],
+        )
+    )  # fmt: skip
+    p = PendulumModel()
+    q = 0.1
+    Q = q * np.array([[p.dt**3 / 3, p.dt**2 / 2], [p.dt**2 / 2, p.dt]])
+    T = min(500, max_length)
+    x0, P0 = np.array([1.5, 0.0]), 0.1 * np.eye(2)
+    zs = _simulate(p, Q, 0.1 * np.eye(1), x0, P0, None, T, rng)
+    out.append(
+        NonlinearSystem(
+            "pendulum", p, Q, 0.1 * np.eye(1), x0, P0, zs, merwe=(1.0, 2.0, 1.0),
+            julier_kappa=1.0, tags=["pendulum"],
+        )
+    )  # fmt: skip
+    return out
+
+
+def random_nonlinear_system(
+    rng: np.random.Generator, max_length: int, index: int
+) -> NonlinearSystem:
+    """A random non-linear system (:class:`RandomModel`): n from 1 to 5, m from 1 to n + 1
+    (at most 4), control, per-step Q and R, and missing steps drawn from ``rng``."""
+    n = int(rng.integers(1, 6))
+    m = int(rng.integers(1, min(n + 1, 4) + 1))
+    T = int(np.exp(rng.uniform(np.log(5), np.log(max(max_length, 6)))))
+    tags = []
+    A = _transition(rng, n)
+    a = rng.uniform(-0.5, 0.5, n)
+    B = rng.standard_normal((n, n)) / np.sqrt(n)
+    C = rng.standard_normal((m, n))
+    c = rng.uniform(-1.0, 1.0, m)
+    D = rng.standard_normal((m, n)) / np.sqrt(n)
+    G = us = None
+    if rng.random() < 0.3:
+        tags.append("control")
+        k = int(rng.integers(1, 3))
+        G = rng.standard_normal((n, k))
+        us = rng.standard_normal((T, k))
+    scale_q, scale_r = 10 ** rng.uniform(-3, -1), 10 ** rng.uniform(-2, 0)
+    if rng.random() < 0.2:
+        tags.append("time-varying Q, R")
+        Q = np.stack([scale_q * _spd(rng, n, 10.0) for _ in range(T)])
+        R = np.stack([scale_r * _spd(rng, m, 100.0) for _ in range(T)])
+    else:
+        Q, R = scale_q * _spd(rng, n, 10.0), scale_r * _spd(rng, m, 100.0)
+    x0, P0 = rng.standard_normal(n), _spd(rng, n, 10.0)
+    model = RandomModel(A, a, B, C, c, D, G)
+    zs = _simulate(model, Q, R, x0, P0, us, T, rng)
+    if rng.random() < 0.3:
+        tags.append("missing")
+        zs[rng.random(T) < 0.1] = np.nan
+    merwe = (float(rng.uniform(0.2, 1.0)), 2.0, float(rng.choice([0.0, 3.0 - n])))
+    return NonlinearSystem(
+        f"nonlinear-{index}", model, Q, R, x0, P0, zs, us, merwe,
+        float(rng.choice([0.0, 1.0, 2.0])), tags,
+    )  # fmt: skip
+
+
+def _step_args(s: NonlinearSystem, t: int) -> tuple[np.ndarray, np.ndarray, Any]:
+    Q = s.Q[t] if s.Q.ndim == 3 else s.Q
+    R = s.R[t] if s.R.ndim == 3 else s.R
+    return Q, R, None if s.us is None else s.us[t]
+
+
+def _filterpy_ekf(s: NonlinearSystem) -> dict[str, np.ndarray]:
+    """filterpy's ExtendedKalmanFilter, predicting with f (its ``predict_x``, overridden as its
+    documentation suggests) and the Jacobian F at the current estimate."""
+    from filterpy.kalman import ExtendedKalmanFilter
+
+    md, n, m = s.model, s.x0.shape[0], s.zs.shape[1]
+    kf = ExtendedKalmanFilter(dim_x=n, dim_z=m)
+    kf.x, kf.P = s.x0[:, None].copy(), s.P0.copy()
+
+    def predict_x(u=None):
+        kf.x = md.f(kf.x[:, 0], u)[:, None]
+
+    kf.predict_x = predict_x
+    out = {k: [] for k in ("x_prior", "P_prior", "x", "P", "log_likelihoods", "nis")}
+    for t in range(s.T):
+        Q, R, u = _step_args(s, t)
+        kf.F, kf.Q = md.F_jac(kf.x[:, 0], u), Q
+        kf.predict(u=u)
+        out["x_prior"].append(kf.x[:, 0].copy())
+        out["P_prior"].append(kf.P.copy())
+        z = s.zs[t]
+        HJ = lambda x: md.H_jac(x[:, 0])  # noqa: E731
+        Hx = lambda x: md.h(x[:, 0])[:, None]  # noqa: E731
+        if np.isnan(z).any():
+            kf.update(None, HJ, Hx)
+            out["log_likelihoods"].append(0.0)
+            out["nis"].append(np.nan)
+        else:
+            kf.update(z[:, None], HJ, Hx, R=R)
+            out["log_likelihoods"].append(float(kf.log_likelihood))
+            out["nis"].append(float(kf.mahalanobis) ** 2)
+        out["x"].append(kf.x[:, 0].copy())
+        out["P"].append(kf.P.copy())
+    return {k: np.array(v) for k, v in out.items()}
+
+
+class _FilterpyCubaturePoints:
+    """filterpy's cubature points (``spherical_radial_sigmas``, weights 1/(2n)) in the form of
+    its sigma-point classes, for its UnscentedKalmanFilter: the CKF with the update's points
+    drawn from (x⁻, P⁻)."""
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.Wm = self.Wc = np.full(2 * n, 0.5 / n)
+
+    def num_sigmas(self) -> int:
+        return 2 * self.n
+
+    def sigma_points(self, x: np.ndarray, P: np.ndarray) -> np.ndarray:
+        from filterpy.kalman.CubatureKalmanFilter import spherical_radial_sigmas
+
+        return spherical_radial_sigmas(np.asarray(x, dtype=float), np.atleast_2d(P))
+
+
+@contextlib.contextmanager
+def _filterpy_ckf_moments_by_unscented_transform() -> Iterator[None]:
+    """filterpy's CubatureKalmanFilter forms its moments as Σ X Xᵀ / 2n - x̄ x̄ᵀ
+    (``ckf_transform``), whose round-off is about eps·|x̄|² (absolute): 7.8e-9 on the radar,
+    where |x̄| is 2,000. Within this context it uses filterpy's own ``unscented_transform``
+    (deviations from the mean, the formula of our filters) with the same weights 1/(2n), so
+    that the comparison tests the rest of its filter (its points, its update from the
+    propagated points, its gain) at full precision."""
+    import sys
+
+    from filterpy.kalman import unscented_transform
+
+    mod = sys.modules["filterpy.kalman.CubatureKalmanFilter"]
+
+    def moments(Xs: np.ndarray, Q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = np.full(Xs.shape[0], 1.0 / Xs.shape[0])
+        x, P = unscented_transform(Xs, w, w, Q)
+        return x[:, None], P
+
+    original = mod.ckf_transform
+    mod.ckf_transform = moments
+    try:
+        yield
+    finally:
+        mod.ckf_transform = original
+
+
+def _filterpy_sigma(s: NonlinearSystem, kind: str) -> dict[str, np.ndarray]:
+    """filterpy's UnscentedKalmanFilter (``kind`` "merwe" or "julier", with its RTS smoother
+    where Q is constant and there is no control; "cubature": with cubature points) or its
+    CubatureKalmanFilter ("ckf")."""
+    from filterpy import kalman as fk
+
+    md, n, m = s.model, s.x0.shape[0], s.zs.shape[1]
+    hx = lambda x: md.h(x)  # noqa: E731
+    if kind == "ckf":
+        kf = fk.CubatureKalmanFilter(n, m, 1.0, hx=hx, fx=lambda x, dt, u=None: md.f(x, u))
+    else:
+        pts = {
+            "merwe": lambda: fk.MerweScaledSigmaPoints(n, *s.merwe),
+            "julier": lambda: fk.JulierSigmaPoints(n, s.julier_kappa),
+            "cubature": lambda: _FilterpyCubaturePoints(n),
+        }[kind]()
+        kf = fk.UnscentedKalmanFilter(n, m, 1.0, hx, lambda x, dt, u=None: md.f(x, u), pts)
+    kf.x, kf.P = s.x0.copy(), s.P0.copy()
+    out = {k: [] for k in ("x_prior", "P_prior", "x", "P", "log_likelihoods", "nis")}
+    for t in range(s.T):
+        Q, R, u = _step_args(s, t)
+        kf.Q = Q
+        if kind == "ckf":
+            kf.predict(fx_args=() if u is None else (u,))
+        else:
+            kf.predict(**({} if u is None else {"u": u}))
+        out["x_prior"].append(np.ravel(kf.x).copy())
+        out["P_prior"].append(kf.P.copy())
+        z = s.zs[t]
+        if np.isnan(z).any():
+            kf.update(None)
+            out["log_likelihoods"].append(0.0)
+            out["nis"].append(np.nan)
+        else:
+            # the cubature filter's column mean needs a column z (a flat one would broadcast)
+            kf.update(z[:, None] if kind == "ckf" else z, R=R)
+            out["log_likelihoods"].append(float(kf.log_likelihood))
+            out["nis"].append(float(kf.mahalanobis) ** 2)
+        out["x"].append(np.ravel(kf.x).copy())
+        out["P"].append(kf.P.copy())
+    res = {k: np.array(v) for k, v in out.items()}
+    if kind in ("merwe", "julier") and s.us is None and s.Q.ndim == 2:
+        xs, Ps, _ = kf.rts_smoother(res["x"], res["P"])
+        res["smoothed_x"], res["smoothed_P"] = xs, Ps
+    return res
+
+
+def _points(s: NonlinearSystem, kind: str):
+    n = s.x0.shape[0]
+    if kind == "merwe":
+        return nonlinear.MerweScaledSigmaPoints(n, *s.merwe)
+    if kind == "julier":
+        return nonlinear.JulierSigmaPoints(n, s.julier_kappa)
+    return nonlinear.CubatureSigmaPoints(n)  # "ckf" (as filterpy's) and "ckf_redraw"
+
+
+def _run_nonlinear(s: NonlinearSystem, kind: str, lib: Any = None, dtype=None) -> dict:
+    """One of our filters ("ekf", "ekf_fd", "ekf_autodiff" (torch), "merwe", "julier", "ckf",
+    "ckf_redraw") on ``s``, with its
+    smoother; ``lib`` None for the numpy reference, else ``torchkf.nonlinear`` in ``dtype``."""
+    md = s.model
+    if lib is None:
+        args = (s.zs, md.f, md.h, s.Q, s.R, s.x0, s.P0)
+        us, Q = s.us, s.Q
+        mod = nonlinear
+    else:
+
+        def t(a):
+            return None if a is None else torch.as_tensor(np.ascontiguousarray(a), dtype=dtype)
+
+        args = (t(s.zs), md.f, md.h, t(s.Q), t(s.R), t(s.x0), t(s.P0))
+        us, Q = t(s.us), t(s.Q)
+        mod = lib
+    if kind in ("ekf", "ekf_fd", "ekf_autodiff"):
+        if kind == "ekf":
+            r = mod.extended_kalman_filter(*args, md.F_jac, md.H_jac, us=us)
+        elif kind == "ekf_fd":
+            r = mod.extended_kalman_filter(*args, us=us, jacobian="finite-difference")
+        else:
+            r = mod.extended_kalman_filter(*args, us=us)
+        sm = mod.extended_rts_smoother(r)
+    else:
+        pts = _points(s, kind)
+        redraw = kind != "ckf"  # filterpy's cubature filter reuses the propagated points
+        r = mod.unscented_kalman_filter(*args, pts, us=us, redraw=redraw)
+        sm = mod.unscented_rts_smoother(r, md.f, Q, pts, us=us)
+    out = {k: v for k, v in r._asdict().items() if k not in ("F", "H")}
+    out |= {"smoothed_x": sm.x, "smoothed_P": sm.P}
+    return {k: (v.detach().numpy() if isinstance(v, torch.Tensor) else v) for k, v in out.items()}
+
+
+_FILTERPY_ROWS = (
+    ("ekf", "ekf_vs_filterpy"),
+    ("merwe", "ukf_merwe_vs_filterpy"),
+    ("julier", "ukf_julier_vs_filterpy"),
+    ("ckf", "ckf_vs_filterpy"),
+    ("ckf_redraw", "ckf_redraw_vs_filterpy"),
+)
+_NL_KEYS = ("x_prior", "P_prior", "x", "P", "log_likelihoods", "nis")
+
+
+def _linear_as_nonlinear(s: System) -> dict[str, float] | None:
+    """A linear system's f = F x + B u and h = H x through the EKF, the UKF (Merwe α = 1,
+    Julier κ = 1) and the CKF, against the linear filter: the largest error of each. Constant
+    matrices, positive definite P0 and Q (the sigma points need a Cholesky factor of P)."""
+    if s.F.ndim != 2 or min(np.linalg.eigvalsh(s.P0)[0], np.linalg.eigvalsh(s.Q)[0]) <= 1e-10:
+        return None
+    F, H, B = s.F, s.H, s.B
+    n = F.shape[0]
+
+    def f(x, u=None):
+        return x @ F.T if u is None else x @ F.T + u @ B.T
+
+    def h(x):
+        return x @ H.T
+
+    lin = reference.kalman_filter(s.zs, F, H, s.Q, s.R, s.x0, s.P0, B, s.us)
+    ref = {k: getattr(lin, k) for k in _NL_KEYS}
+    args = (s.zs, f, h, s.Q, s.R, s.x0, s.P0)
+    Fj = lambda x, u=None: np.broadcast_to(F, (*x.shape[:-1], *F.shape))  # noqa: E731
+    Hj = lambda x: np.broadcast_to(H, (*x.shape[:-1], *H.shape))  # noqa: E731
+    runs = {
+        "ekf": nonlinear.extended_kalman_filter(*args, Fj, Hj, us=s.us),
+        "ukf_merwe": nonlinear.unscented_kalman_filter(
+            *args, nonlinear.MerweScaledSigmaPoints(n, 1.0, 2.0, 0.0), us=s.us
+        ),
+        "ukf_julier": nonlinear.unscented_kalman_filter(
+            *args, nonlinear.JulierSigmaPoints(n, 1.0), us=s.us
+        ),
+        "ckf": nonlinear.cubature_kalman_filter(*args, us=s.us),
+    }
+    return {name: max(_rel(getattr(r, k), ref[k]) for k in _NL_KEYS) for name, r in runs.items()}
+
+
+def gradcheck_nonlinear(seed: int = 0) -> dict[str, Any]:
+    """``torch.autograd.gradcheck`` (float64) of the torch EKF (Jacobians by torch.func) and
+    UKF: log-likelihood, x_T and P_T with respect to zs, Q, R, x0, P0 and the parameters of
+    an ``nn.Module`` f."""
+    from kalmanbc.filters.torchkf import nonlinear as tnl
+
+    rng = np.random.default_rng(seed)
+    n, m, T = 2, 2, 5
+    md = random_nonlinear_system(rng, 8, 0)
+    while md.x0.shape[0] != n or md.zs.shape[1] != m:
+        md = random_nonlinear_system(rng, 8, 0)
+    zs = torch.as_tensor(np.nan_to_num(md.zs[:T]))
+    Q = torch.as_tensor((md.Q if md.Q.ndim == 2 else md.Q[0]) + 0.1 * np.eye(n))
+    R = torch.as_tensor((md.R if md.R.ndim == 2 else md.R[0]) + 0.1 * np.eye(m))
+    x0, P0 = torch.as_tensor(md.x0), torch.as_tensor(md.P0 + np.eye(n))
+    torch.manual_seed(seed)
+    net = torch.nn.Sequential(torch.nn.Linear(n, 4), torch.nn.Tanh(), torch.nn.Linear(4, n))
+    net = net.double()
+    params = list(net.parameters())
+    inputs = tuple(a.clone().requires_grad_(True) for a in (zs, Q, R, x0, P0, *params))
+    ok = True
+    points = nonlinear.MerweScaledSigmaPoints(n, 0.5, 2.0, 0.0)
+    for kind in ("ekf", "ukf"):
+
+        def fn(zs, Q, R, x0, P0, *ps, kind=kind):
+            f = lambda x: torch.func.functional_call(  # noqa: E731
+                net, dict(zip([k for k, _ in net.named_parameters()], ps, strict=True)), (x,)
+            )
+            sym = _symmetric_part
+            args = (zs, f, md.model.h, sym(Q), sym(R), x0, sym(P0))
+            if kind == "ekf":
+                r = tnl.extended_kalman_filter(*args, validate=False)
+            else:
+                r = tnl.unscented_kalman_filter(*args, points, validate=False)
+            return r.log_likelihood, r.x[..., -1, :], r.P[..., -1, :, :]
+
+        ok &= bool(torch.autograd.gradcheck(fn, inputs, eps=1e-6, atol=1e-5, rtol=1e-4))
+    return {
+        "what": "gradcheck (float64) of the torch EKF and UKF: log-lik., x_T, P_T",
+        "cases": 2, "wrt": ["zs", "Q", "R", "x0", "P0", "parameters of an nn.Module f"],
+        "passed": ok,
+    }  # fmt: skip
+
+
+def run_nonlinear_validation(
+    n_cases: int, max_length: int, seed: int, linear_systems: list[System], progress: bool
+) -> dict[str, Any]:
+    """The non-linear rows (module docstring): a dict with the number of systems, their tags
+    and the rows' reports. torch runs with one intra-op thread here (restored after): its
+    matrices are 5×5 at most, and a second thread only adds synchronisation (a 3×3 Cholesky
+    factorisation took 12 ms with two threads on a loaded two-core machine, 9 µs with one)."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _nonlinear_rows(n_cases, max_length, seed, linear_systems, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _nonlinear_rows(
+    n_cases: int, max_length: int, seed: int, linear_systems: list[System], progress: bool
+) -> dict[str, Any]:
+    from kalmanbc.filters.torchkf import nonlinear as tnl
+
+    rng = np.random.default_rng(seed + 2)
+    length = min(max_length, NONLINEAR_MAX_LENGTH)
+    systems = nonlinear_scenarios(rng, max_length)
+    systems += [random_nonlinear_system(rng, length, i) for i in range(n_cases)]
+    C = _Comparison
+    rows = {
+        "ekf_vs_filterpy": C(TOL_NONLINEAR, "EKF: reference vs filterpy ExtendedKalmanFilter"),
+        "ukf_merwe_vs_filterpy": C(
+            TOL_NONLINEAR, "UKF Merwe points: reference vs filterpy UnscentedKalmanFilter"
+        ),
+        "ukf_julier_vs_filterpy": C(
+            TOL_NONLINEAR, "UKF Julier points: reference vs filterpy UnscentedKalmanFilter"
+        ),
+        "ckf_vs_filterpy": C(
+            TOL_NONLINEAR, "CKF: reference vs filterpy CubatureKalmanFilter (its moments by UT)"
+        ),
+        "ckf_vs_filterpy_as_is": C(
+            TOL_NONLINEAR,
+            "CKF: reference vs filterpy CubatureKalmanFilter as is, tol·max(1, x̄²/1e4)",
+        ),
+        "ckf_redraw_vs_filterpy": C(
+            TOL_NONLINEAR, "CKF, points redrawn: reference vs filterpy UKF with its cubature points"
+        ),
+        "urts_vs_filterpy": C(
+            TOL_NONLINEAR, "unscented RTS smoother: reference vs filterpy (Merwe, Julier)"
+        ),
+        "ekf_finite_difference": C(
+            TOL_FINITE_DIFFERENCE, "EKF finite-difference vs analytic Jacobians (reference)"
+        ),
+        "torch64_ekf_vs_reference": C(
+            TOL_TORCH64, "EKF + smoother: torch float64 (torch.func Jacobians) vs reference"
+        ),
+        "torch64_sigma_vs_reference": C(
+            TOL_TORCH64, "UKF (Merwe, Julier), CKF + smoothers: torch float64 vs reference"
+        ),
+        "torch32_nonlinear_vs_reference": C(
+            TOL_TORCH32, "EKF, UKF Julier, CKF: torch float32 vs reference, tol·max(1, D/100)"
+        ),
+        "linear_through_nonlinear": C(
+            TOL_LINEAR_EQUAL, "linear f, h through EKF/UKF/CKF vs the linear filter, cond(S)<1e4"
+        ),
+        "linear_through_nonlinear_ill": C(
+            TOL_FILTERPY_ILL, "linear f, h through EKF/UKF/CKF vs the linear filter, cond(S)>=1e4"
+        ),
+    }
+    tags: dict[str, int] = {}
+    keys = (*_NL_KEYS, *_SMOOTHER_KEYS)
+    bar = progress_bar(len(systems), "validate non-linear", unit="system", enabled=progress)
+    for s in systems:
+        for tag in s.tags:
+            tags[tag] = tags.get(tag, 0) + 1
+        kinds = ("ekf", "ekf_fd", "merwe", "julier", "ckf", "ckf_redraw")
+        ours = {k: _run_nonlinear(s, k) for k in kinds}
+        fp = {"ekf": _filterpy_ekf(s), "ckf_as_is": _filterpy_sigma(s, "ckf")}
+        fp |= {k: _filterpy_sigma(s, k) for k in ("merwe", "julier")}
+        fp["ckf_redraw"] = _filterpy_sigma(s, "cubature")
+        with _filterpy_ckf_moments_by_unscented_transform():
+            fp["ckf"] = _filterpy_sigma(s, "ckf")
+        for kind, row in _FILTERPY_ROWS:
+            rows[row].add(s.name, {k: _rel(ours[kind][k], fp[kind][k]) for k in _NL_KEYS})
+        errs = {k: _rel(ours["ckf"][k], fp["ckf_as_is"][k]) for k in _NL_KEYS}
+        x2 = float(np.max(fp["ckf_as_is"]["x_prior"] ** 2))
+        rows["ckf_vs_filterpy_as_is"].add(s.name, errs, max(1.0, x2 / 1e4))
+        if "smoothed_x" in fp["merwe"]:
+            errs = {
+                f"{kind}_{k}": _rel(ours[kind][k], fp[kind][k])
+                for kind in ("merwe", "julier")
+                for k in _SMOOTHER_KEYS
+            }
+            rows["urts_vs_filterpy"].add(s.name, errs)
+        rows["ekf_finite_difference"].add(
+            s.name, {k: _rel(ours["ekf_fd"][k], ours["ekf"][k]) for k in _NL_KEYS}
+        )
+        tor = _run_nonlinear(s, "ekf_autodiff", tnl, torch.float64)
+        errs = {k: _rel(tor[k], ours["ekf"][k]) for k in keys}
+        rows["torch64_ekf_vs_reference"].add(s.name, errs)
+        errs = {}
+        for kind in ("merwe", "julier", "ckf", "ckf_redraw"):
+            tor = _run_nonlinear(s, kind, tnl, torch.float64)
+            errs |= {f"{kind}_{k}": _rel(tor[k], ours[kind][k]) for k in keys}
+        rows["torch64_sigma_vs_reference"].add(s.name, errs)
+        # float32: the points with positive weights (Merwe's weights grow as 1/α², and
+        # float32 cannot hold their cancellation at the radar's |x| = 2,000).
+        errs = {}
+        for kind in ("ekf_autodiff", "julier", "ckf"):
+            tor = _run_nonlinear(s, kind, tnl, torch.float32)
+            ref = ours["ekf" if kind == "ekf_autodiff" else kind]
+            errs |= {f"{kind}_{k}": _rel(tor[k], ref[k]) for k in _NL_KEYS}
+        scale = max(1.0, _nonlinear_dynamic_range(s, ours["julier"]) / 100)
+        rows["torch32_nonlinear_vs_reference"].add(s.name, errs, scale)
+        bar.update(1)
+    bar.close()
+    n_linear = 0
+    for s in linear_systems:
+        if n_linear >= n_cases:
+            break
+        errs = _linear_as_nonlinear(s)
+        if errs is not None:
+            well = max_cond_S(s, _run_ours(s)) < WELL_CONDITIONED
+            rows["linear_through_nonlinear" if well else "linear_through_nonlinear_ill"].add(
+                s.name, errs
+            )
+            n_linear += 1
+    reports = {name: c.report() for name, c in rows.items()}
+    reports["gradcheck_nonlinear"] = gradcheck_nonlinear(seed)
+    return {"cases": len(systems), "tags": tags, "comparisons": reports}
+
+
+def _nonlinear_dynamic_range(s: NonlinearSystem, ours: dict[str, np.ndarray]) -> float:
+    """D, as :func:`dynamic_range`, for the observations (max|z| / sqrt(λmin(R)), R bounding S
+    from below) and for the state (max|x⁻| / sqrt(λmin(P⁻))): float32 must resolve a
+    deviation of size sqrt(P⁻) on numbers of size |x⁻| to form the sigma points' moments."""
+    lam_r = float(np.linalg.eigvalsh(s.R)[..., 0].min())
+    lam_p = float(np.linalg.eigvalsh(ours["P_prior"])[..., 0].min())
+    d_z = float(np.nanmax(np.abs(s.zs), initial=0.0)) / np.sqrt(max(lam_r, 1e-300))
+    d_x = float(np.abs(ours["x_prior"]).max()) / np.sqrt(max(lam_p, 1e-300))
+    return max(d_z, d_x)
