@@ -29,6 +29,10 @@ row has the ratio of every figure to filterpy's, and of ours to each peer's in t
 missing); and torch float64 forward + backward over the whole sequence (nothing missing), with
 its peak resident memory, in a fresh process.
 
+``nonlinear``: the torch UKF, CKF and EKF batched at B=1024, T=200, n=4, m=2 (a range-bearing
+radar tracker) against filterpy's UnscentedKalmanFilter run one sequence at a time
+(``--no-nonlinear`` to skip; ``--tiny``: B=16, T=20).
+
 ``torch32_shared_covariance_pass`` is the rate of the shared case's covariance pass alone, as
 ``kalman_filter`` runs it without autograd (the prefix scan of its head, then the steady state),
 ``torch32_shared_covariance_loop`` that of the step-by-step loop it replaces (the path under
@@ -295,6 +299,65 @@ def _long(tiny: bool, repeats: int) -> dict[str, Any]:
     return out
 
 
+def _nonlinear(tiny: bool, repeats: int, filterpy_sequences: int) -> dict[str, Any]:
+    """The non-linear filters at B=1024, T=200, n=4, m=2 (``--tiny``: B=16, T=20): a radar
+    tracking (px, vx, py, vy) at constant velocity by range and bearing (validate's
+    ``RangeBearingModel``). Ours: the torch UKF (Merwe points α=0.5, β=2, κ=0), CKF and EKF
+    (Jacobians by torch.func) batched over the sequences, float32 and float64, and the numpy
+    reference UKF batched; filterpy's UnscentedKalmanFilter one sequence at a time (timed on
+    at most ``--filterpy-sequences`` of them: its cost is linear in B)."""
+    from filterpy.kalman import MerweScaledSigmaPoints as FilterpyMerwe
+    from filterpy.kalman import UnscentedKalmanFilter
+
+    from kalmanbc.evaluation.validate import RangeBearingModel
+    from kalmanbc.filters import nonlinear
+    from kalmanbc.filters.torchkf import nonlinear as tnl
+
+    B, T = (16, 20) if tiny else (1024, 200)
+    n, m = 4, 2
+    rng = np.random.default_rng(2)
+    md = RangeBearingModel()
+    Q = 0.01 * np.eye(n)
+    R = np.diag([0.5**2, 0.01**2])
+    x0, P0 = np.array([50.0, 5.0, 30.0, -2.0]), np.diag([4.0, 1.0, 4.0, 1.0])
+    # B trajectories of the model itself, from states drawn from the prior
+    x = x0 + rng.standard_normal((B, n)) @ np.sqrt(P0)
+    zs = np.empty((B, T, m))
+    for t in range(T):
+        x = md.f(x) + rng.standard_normal((B, n)) @ np.sqrt(Q)
+        zs[:, t] = md.h(x) + rng.standard_normal((B, m)) @ np.sqrt(R)
+    steps = B * T
+    out: dict[str, Any] = {"B": B, "T": T, "n": n, "m": m, "model": "range-bearing"}
+
+    def filterpy_run(k: int = min(B, filterpy_sequences)) -> None:
+        for seq in zs[:k]:
+            pts = FilterpyMerwe(n, 0.5, 2.0, 0.0)
+            kf = UnscentedKalmanFilter(n, m, 1.0, md.h, lambda x, dt: md.f(x), pts)
+            kf.x, kf.P, kf.Q, kf.R = x0.copy(), P0.copy(), Q, R
+            for z in seq:
+                kf.predict()
+                kf.update(z)
+
+    nfp = min(B, filterpy_sequences)
+    out["filterpy_ukf"] = nfp * T / _best(filterpy_run, 1)
+    pts = nonlinear.MerweScaledSigmaPoints(n, 0.5, 2.0, 0.0)
+    ref = lambda: nonlinear.unscented_kalman_filter(zs, md.f, md.h, Q, R, x0, P0, pts)  # noqa: E731
+    out["reference_ukf"] = steps / _best(ref, max(1, repeats - 2))
+    for dtype, tag in ((torch.float32, "32"), (torch.float64, "64")):
+        a = [torch.as_tensor(v, dtype=dtype) for v in (zs, Q, R, x0, P0)]
+        args = (a[0], md.f, md.h, *a[1:])
+        cases = {
+            "ukf": lambda args=args: tnl.unscented_kalman_filter(*args, pts, validate=False),
+            "ckf": lambda args=args: tnl.cubature_kalman_filter(*args, validate=False),
+            "ekf": lambda args=args: tnl.extended_kalman_filter(*args, validate=False),
+        }
+        for case, fn in cases.items():
+            out[f"torch{tag}_{case}"] = steps / _best(fn, repeats)
+    for k in [k for k in out if k.startswith(("torch", "reference"))]:
+        out[f"{k}_vs_filterpy_ukf"] = out[k] / out["filterpy_ukf"]
+    return out
+
+
 def _forward_backward_memory(sys_: dict[str, np.ndarray], z: np.ndarray) -> dict[str, float]:
     """Seconds and peak resident memory (MB above the resident memory before it) of one torch
     float64 forward + backward pass over z (T, m)."""
@@ -352,6 +415,7 @@ def main() -> None:
     p.add_argument("--no-pin", action="store_true", help="do not pin the process to one core")
     p.add_argument("--no-long", action="store_true", help="skip the long-sequence rows")
     p.add_argument("--no-peers", action="store_true", help="kalmanbc and filterpy only")
+    p.add_argument("--no-nonlinear", action="store_true", help="skip the non-linear filters' row")
     args = p.parse_args()
     if args.threads == 1:
         os.environ.setdefault(
@@ -407,6 +471,8 @@ def main() -> None:
     }
     if not args.no_long:
         out["long"] = _long(args.tiny, args.repeats)
+    if not args.no_nonlinear:
+        out["nonlinear"] = _nonlinear(args.tiny, repeats, args.filterpy_sequences)
     out["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     if args.json:
         print(json.dumps(out, indent=2))
@@ -422,8 +488,9 @@ def main() -> None:
             for k, v in r.items():
                 if "_vs_" in k and not k.endswith("_vs_filterpy"):
                     print(f"  {k:<50} {v:6.2f}")
-        if "long" in out:
-            print(json.dumps(out["long"], indent=2))
+        for key in ("long", "nonlinear"):
+            if key in out:
+                print(json.dumps(out[key], indent=2))
 
 
 def _versions() -> dict[str, str]:

@@ -1080,7 +1080,7 @@ def _run_nonlinear(s: NonlinearSystem, kind: str, lib: Any = None, dtype=None) -
         redraw = kind != "ckf"  # filterpy's cubature filter reuses the propagated points
         r = mod.unscented_kalman_filter(*args, pts, us=us, redraw=redraw)
         sm = mod.unscented_rts_smoother(r, md.f, Q, pts, us=us)
-    out = {k: v for k, v in r._asdict().items() if k not in ("F", "H")}
+    out = {k: v for k, v in r._asdict().items() if k != "F"}  # (H: the EKF's, for cond(S))
     out |= {"smoothed_x": sm.x, "smoothed_P": sm.P}
     return {k: (v.detach().numpy() if isinstance(v, torch.Tensor) else v) for k, v in out.items()}
 
@@ -1228,7 +1228,8 @@ def _nonlinear_rows(
             TOL_TORCH64, "UKF (Merwe, Julier), CKF + smoothers: torch float64 vs reference"
         ),
         "torch32_nonlinear_vs_reference": C(
-            TOL_TORCH32, "EKF, UKF Julier, CKF: torch float32 vs reference, tol·max(1, D/100)"
+            TOL_TORCH32,
+            "EKF, UKF Julier, CKF: torch float32 vs reference, tol·max(1,D/100)·(1+2ε·cond S/tol)",
         ),
         "linear_through_nonlinear": C(
             TOL_LINEAR_EQUAL, "linear f, h through EKF/UKF/CKF vs the linear filter, cond(S)<1e4"
@@ -1281,6 +1282,10 @@ def _nonlinear_rows(
             ref = ours["ekf" if kind == "ekf_autodiff" else kind]
             errs |= {f"{kind}_{k}": _rel(tor[k], ref[k]) for k in _NL_KEYS}
         scale = max(1.0, _nonlinear_dynamic_range(s, ours["julier"]) / 100)
+        # float32 also loses about eps·cond(S) in each solve against S (2 eps cond(S) to first
+        # order): 1.3e-4 on a system of cond(S) = 1.3e3 (random 101 of seed 0)
+        cond_S = _nonlinear_cond_S(s, ours["ekf"])
+        scale *= 1.0 + 2 * float(np.finfo(np.float32).eps) * cond_S / TOL_TORCH32
         rows["torch32_nonlinear_vs_reference"].add(s.name, errs, scale)
         bar.update(1)
     bar.close()
@@ -1309,3 +1314,9 @@ def _nonlinear_dynamic_range(s: NonlinearSystem, ours: dict[str, np.ndarray]) ->
     d_z = float(np.nanmax(np.abs(s.zs), initial=0.0)) / np.sqrt(max(lam_r, 1e-300))
     d_x = float(np.abs(ours["x_prior"]).max()) / np.sqrt(max(lam_p, 1e-300))
     return max(d_z, d_x)
+
+
+def _nonlinear_cond_S(s: NonlinearSystem, ekf: dict[str, np.ndarray]) -> float:
+    """The largest cond(S_k) of the EKF's S_k = H_k P⁻_k H_kᵀ + R_k (with its Jacobians H_k)."""
+    S = reference.innovation_covariance(ekf["P_prior"], ekf["H"], s.R)
+    return float(np.linalg.cond(S).max())
