@@ -295,6 +295,9 @@ def test_bad_model_functions_are_named_before_any_work():
     assert f.calls == 1
     with pytest.raises(ValueError, match=r"h: h\(x0\) should return shape \(2,\), got \(3,\)"):
         nl.unscented_kalman_filter(f=good_f, h=good_f, points=nl.JulierSigmaPoints(3), **a)
+    with pytest.raises(ValueError, match=r"f: f\(x0\), per vector, should return shape \(3,\)"):
+        pts = nl.JulierSigmaPoints(3)
+        nl.unscented_kalman_filter(f=lambda x: x[:2], h=good_h, points=pts, vectorized=False, **a)
     nan_jac = lambda x: np.full((*x.shape[:-1], 2, 3), np.nan)  # noqa: E731
     with pytest.raises(ValueError, match=r"H_jac: H_jac\(x0\) returned a non-finite value nan"):
         nl.extended_kalman_filter(f=good_f, h=good_h, F_jac=F_jac, H_jac=nan_jac, **a)

@@ -277,7 +277,7 @@ class _Model:
         self.name, self.fn, self.dim, self.vectorized = name, fn, dim, vectorized
         self.jac, self.jac_name, self.fd_step = jac, jac_name, fd_step
 
-    def _apply(self, fn: Callable[..., Any], x: np.ndarray, u: np.ndarray | None, tail) -> Any:
+    def _apply(self, fn, x: np.ndarray, u: np.ndarray | None, tail, name: str, what: str) -> Any:
         args = () if u is None else (u,)
         if self.vectorized:
             return fn(x, *args)
@@ -285,18 +285,21 @@ class _Model:
         out = np.empty((*batch, *tail))
         ub = None if u is None else np.broadcast_to(u, (*batch, u.shape[-1]))
         for idx in np.ndindex(*batch):
-            out[idx] = np.reshape(fn(x[idx], *(() if ub is None else (ub[idx],))), tail)
+            o = np.asarray(fn(x[idx], *(() if ub is None else (ub[idx],))), dtype=np.float64)
+            if o.size != int(np.prod(tail)):  # (a (1,) h of a scalar z is accepted as (1,))
+                check_model_output(name, o, tail, f"{what}, per vector,")
+            out[idx] = o.reshape(tail)
         return out
 
     def __call__(self, x: np.ndarray, u: np.ndarray | None = None, what: str = "") -> np.ndarray:
-        out = self._apply(self.fn, x, u, (self.dim,))
+        out = self._apply(self.fn, x, u, (self.dim,), self.name, what or self.name)
         check_model_output(self.name, out, (*x.shape[:-1], self.dim), what or self.name)
         return np.asarray(out, dtype=np.float64)
 
     def jacobian(self, x: np.ndarray, u: np.ndarray | None = None, what: str = "") -> np.ndarray:
         n = x.shape[-1]
         if self.jac is not None:
-            J = self._apply(self.jac, x, u, (self.dim, n))
+            J = self._apply(self.jac, x, u, (self.dim, n), self.jac_name, what)
             check_model_output(self.jac_name, J, (*x.shape[:-1], self.dim, n), what)
             return np.asarray(J, dtype=np.float64)
         # Central differences, a step per coordinate relative to its size: point j of the

@@ -122,7 +122,7 @@ def value_and_jacobian(
     (n,) at a time. ``"forward"`` (the default): one ``torch.func.jvp`` of fn on the batch
     repeated along a new axis of n copies, copy j with tangent e_j, so that the tangent's row j
     is J e_j; it needs fn to act on the last axis of any batch (this module's convention for f
-    and h) and gives the same numbers, 3-9x faster on the CPU (0.7 against 6 ms a call at
+    and h) and gives the same numbers, 2-9x faster on the CPU (0.7 against 6 ms a call at
     B = 1, 1.0 against 2.0 ms at B = 1024, n = 3, m = 1), vmap's per-call overhead being gone.
     """
     from torch.func import jacfwd, jvp, vmap
