@@ -15,7 +15,7 @@ a radar at the origin measures its range and bearing::
 3. The drag c learned by gradient ascent on the log-likelihood of the torch UKF, batched over
    eight sequences (and the torch EKF's, whose Jacobians come from torch.func).
 
-Runs in about ten seconds:
+Runs in about 25 seconds on two shared CPU cores (load average 6.8), most of it part 3:
 
     python examples/nonlinear_tracking.py [--steps 150] [--seed 0]
 """
@@ -131,14 +131,14 @@ def main() -> int:
 
     # 3. Learning the drag through the differentiable filters (eight sequences at once)
     torch.manual_seed(args.seed)
-    _, zs8 = simulate(rng, 60, 8)
+    _, zs8 = simulate(rng, 40, 8)
     t = {
         k: torch.as_tensor(a) for k, a in (("zs", zs8), ("Q", Q), ("R", R), ("x0", x0), ("P0", P0))
     }
     for name in ("UKF", "EKF"):
         drag = torch.zeros((), dtype=torch.float64, requires_grad=True)
-        opt = torch.optim.Adam([drag], lr=0.005)
-        for _ in range(40):
+        opt = torch.optim.Adam([drag], lr=0.01)
+        for _ in range(25):
             model = lambda x, drag=drag: f(x, drag)  # noqa: E731
             if name == "UKF":
                 res = tnl.unscented_kalman_filter(
