@@ -163,6 +163,20 @@ def test_finite_differences_and_per_vector_functions():
     assert _err(one._asdict(), exact._asdict()) == 0.0
 
 
+def test_a_constant_jacobian_serves_a_batch():
+    F, H, _, Q, R, x0, P0, _, zs = _linear(T=10)
+    zs2, x02 = np.stack([zs, zs + 1.0]), np.stack([x0, -x0])
+    args = (zs2, lambda x: x @ F.T, lambda x: x @ H.T, Q, R, x02, P0)
+    r = nl.extended_kalman_filter(*args, lambda x: F, lambda x: H)
+    lin = reference.kalman_filter(zs2, F, H, Q, R, x02, P0)
+    assert _err(r._asdict(), lin._asdict()) < v.TOL_LINEAR_EQUAL and r.F.shape == (2, 10, 3, 3)
+    targs = (_t(zs2), lambda x: x @ _t(F).T, lambda x: x @ _t(H).T, _t(Q), _t(R), _t(x02), _t(P0))
+    rt = tnl.extended_kalman_filter(*targs, lambda x: _t(F), lambda x: _t(H))
+    assert _err({k: getattr(rt, k).numpy() for k in KEYS}, lin._asdict()) < v.TOL_LINEAR_EQUAL
+    with pytest.raises(ValueError, match=r"F_jac: F_jac\(x0\) should return shape \(2, 3, 3\)"):
+        nl.extended_kalman_filter(*args, lambda x: np.zeros((4, 3, 3)), lambda x: H)
+
+
 def test_batched_equals_one_sequence_at_a_time():
     s = _random_systems(1, seed=11)[0]
     md, rng = s.model, np.random.default_rng(0)

@@ -40,16 +40,18 @@ exact gain and, as the Joseph form does, differs from it only to second order in
 Shapes: zs (..., T, m); x0 (..., n); P0 (..., n, n); Q (n, n) or (..., T, n, n); R (m, m) or
 (..., T, m, m); us (..., T, k); mask (..., T). The model functions take a batch of states:
 f(x (..., n)[, u (..., k)]) -> (..., n), h(x (..., n)) -> (..., m), F_jac(x[, u]) -> (..., n, n),
-H_jac(x) -> (..., m, n), acting on the last axis (``vectorized=True``, the default); with
-``vectorized=False`` they take one vector (n,) and are called once per state (filterpy's
-``fx``, ``hx``). Each is called once on x0 before any filtering, and a wrong shape or a
-non-finite value is a ``ValueError`` naming the function.
+H_jac(x) -> (..., m, n), acting on the last axis (``vectorized=True``, the default; a constant
+Jacobian may return (n, n) or (m, n) for the whole batch); with ``vectorized=False`` they take
+one vector (n,) and are called once per state (filterpy's ``fx``, ``hx``). Each is called once
+on x0 before any filtering, and a wrong shape or a non-finite value is a ``ValueError`` naming
+the function.
 
 :mod:`kalmanbc.filters.torchkf.nonlinear` implements the same equations on tensors.
 """
 
 from __future__ import annotations
 
+import contextlib
 import math
 from collections.abc import Callable
 from typing import Any, NamedTuple
@@ -300,7 +302,12 @@ class _Model:
         n = x.shape[-1]
         if self.jac is not None:
             J = self._apply(self.jac, x, u, (self.dim, n), self.jac_name, what)
-            check_model_output(self.jac_name, J, (*x.shape[:-1], self.dim, n), what)
+            want = (*x.shape[:-1], self.dim, n)
+            # a constant Jacobian may be given once, (d, n), for the whole batch
+            if hasattr(J, "shape") and tuple(J.shape[-2:]) == (self.dim, n):
+                with contextlib.suppress(ValueError):  # not broadcastable: reported below
+                    J = np.broadcast_to(np.asarray(J, dtype=np.float64), want)
+            check_model_output(self.jac_name, J, want, what)
             return np.asarray(J, dtype=np.float64)
         # Central differences, a step per coordinate relative to its size: point j of the
         # 2n is x ± h_j e_j.

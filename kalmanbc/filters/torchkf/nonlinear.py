@@ -19,6 +19,7 @@ not positive definite) are raised after it, naming the first step (one host sync
 
 from __future__ import annotations
 
+import contextlib
 from collections.abc import Callable
 from typing import Any, NamedTuple
 
@@ -163,10 +164,15 @@ def _model(name, fn, jac, jac_name, x, u, dim, what, method="forward"):
             check_model_output(name, v, (*x.shape[:-1], dim), f"{name}{what}")
     else:
         v = _call(name, fn, x, u, dim, f"{name}{what}")
-        J = jac(x) if u is None else jac(x, u)
-        if not isinstance(J, Tensor) or tuple(J.shape[-2:]) != (dim, n):
-            check_model_output(jac_name, J, (*x.shape[:-1], dim, n), f"{jac_name}{what}")
-        J = J.expand(*x.shape[:-1], dim, n)
+        given = jac(x) if u is None else jac(x, u)
+        want = (*x.shape[:-1], dim, n)
+        J = None
+        if isinstance(given, Tensor) and tuple(given.shape[-2:]) == (dim, n):
+            # a constant Jacobian may be given once, (d, n), for the whole batch
+            with contextlib.suppress(RuntimeError):  # not broadcastable: reported below
+                J = given.expand(*want)
+        if J is None:
+            check_model_output(jac_name, given, want, f"{jac_name}{what}")
     return v, J
 
 
