@@ -42,7 +42,11 @@ def main() -> int:
         args.out = HERE / "results"
     torch.set_num_threads(1)
     t0 = time.perf_counter()
-    report = run_validation(args.cases, args.max_length, args.seed, progress=True)
+    # The non-linear rows' 200 random systems cost minutes; a smoke run checks that they run.
+    nonlinear = 8 if args.quick else 200
+    report = run_validation(
+        args.cases, args.max_length, args.seed, progress=True, nonlinear_cases=nonlinear
+    )
     report["wall_seconds"] = round(time.perf_counter() - t0, 1)
     table = format_table(report) + f"\n(wall time {report['wall_seconds']} s, 1 torch thread)\n"
     if args.out is not None:
