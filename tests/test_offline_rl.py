@@ -670,3 +670,22 @@ def test_initial_policies_that_do_not_fit_are_refused_before_any_work(tmp_path) 
     with pytest.raises(ValueError, match="freeze_encoder: needs an initial policy"):
         train_offline(path, "cql", "ff", tmp_path / "e", cfg)
     assert not any((tmp_path / n).exists() for n in "abcde")
+
+
+def test_cli_trains_on_a_frozen_belief_and_refuses_init_for_cloning(tmp_path, capsys) -> None:
+    path = _chain_file(tmp_path)
+    bc = tmp_path / "bc"
+    code, _ = _cli(["train", str(path), "--policy", "ff", "--hidden", "8", "--epochs", "1",
+                    "--out", str(bc), "--quiet"], capsys)  # fmt: skip
+    assert code == 0
+    run = tmp_path / "q"
+    code, _ = _cli(["train", str(path), "--algo", "cql", "--init", str(bc), "--freeze-encoder",
+                    "--steps", "10", "--eval-every", "5", "--out", str(run), "--quiet"],
+                   capsys)  # fmt: skip
+    assert code == 0
+    cfg = json.loads((run / "config.json").read_text())
+    assert cfg["train"]["freeze_encoder"] is True and cfg["data"]["policy"] == "ff"
+    assert cfg["data"]["init"]["policy"] == "../bc/best.pt"
+    code, err = _cli(["train", str(path), "--policy", "ff", "--init", str(bc), "--out",
+                      str(tmp_path / "x"), "--quiet"], capsys)  # fmt: skip
+    assert code != 0 and "--init" in err and len(err.strip().splitlines()) == 1
