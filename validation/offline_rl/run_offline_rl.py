@@ -307,6 +307,15 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
             ),
             "coverage": float(np.mean([r["covered"] for r in fqe_rows])),
             "runs": len(fqe_rows),
+            # Pooled over environments, the ranking is mostly Acrobot's negative returns below
+            # CartPole's positive ones; within one environment is the test that matters.
+            "spearman_within_env": {
+                env_id: spearman(
+                    [r["estimate"] for r in rows], [r["online_discounted"] for r in rows]
+                )
+                for env_id in sorted({cells[r["cell"]]["env"] for r in fqe_rows})
+                if len(rows := [r for r in fqe_rows if cells[r["cell"]]["env"] == env_id]) >= 3
+            },
         }
     results = {"cells": cells, "ope": ope, "fqe_runs": fqe_rows, "seeds": seeds,
                "settings": {"n_train": N_TRAIN, "n_test": N_TEST, "n_online": N_ONLINE,
@@ -325,6 +334,16 @@ def _fmt(x: dict[str, Any] | None, digits: int = 1, sign: str = "+") -> str:
         return ""
     se = "" if x["se"] is None else f" ± {x['se']:.{digits}f}"
     return f"{x['mean']:{sign}.{digits}f}{se}"
+
+
+def _spreads(runs: list[dict[str, Any]], cells: dict[str, Any]) -> dict[str, tuple]:
+    """Per environment: the FQE estimates and the online discounted returns of its runs."""
+    out: dict[str, tuple[list[float], list[float]]] = {}
+    for r in runs:
+        e, d = out.setdefault(cells[r["cell"]]["env"], ([], []))
+        e.append(r["estimate"])
+        d.append(r["online_discounted"])
+    return dict(sorted(out.items()))
 
 
 def markdown(res: dict[str, Any]) -> str:
@@ -361,7 +380,16 @@ def markdown(res: dict[str, Any]) -> str:
             f"Over {o['runs']} trained policies: Spearman rank correlation of the FQE estimate "
             f"with the online discounted return {o['spearman_discounted']:.2f}, with the online "
             f"return {o['spearman_return']:.2f}; the 90 % interval covers the online discounted "
-            f"return in {o['coverage']:.0%} of the runs.",
+            f"return in {o['coverage']:.0%} of the runs. Within one environment the Spearman "
+            "correlation with the online discounted return is "
+            + ", ".join(f"{v:.2f} ({k})" for k, v in o.get("spearman_within_env", {}).items())
+            + ". The estimates spread far less than the online values do ("
+            + "; ".join(
+                f"{k}: FQE {min(e):.1f} to {max(e):.1f}, online {min(d):.1f} to {max(d):.1f}"
+                for k, (e, d) in _spreads(res["fqe_runs"], res["cells"]).items()
+            )
+            + "): they stay near the data's own value, and the interval (a bootstrap over "
+            "episodes and fits) holds the sampling spread only, not that bias.",
         ]
     lines += ["", "![returns](returns.png)", "", "![fqe](fqe.png)", ""]
     return "\n".join(lines)
