@@ -417,3 +417,37 @@ def test_a_deployed_dkf_reads_its_window_covariances_from_the_grid(
     assert torch.equal(fast, plain)
     for a, b in zip(window, plain_window, strict=True):
         assert torch.equal(a, b)
+
+
+def test_cli_evaluate_records_the_online_episodes_for_the_monitor(
+    tiny_run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from kalmanbc.data import load_dataset
+
+    rec = tmp_path / "played.npz"
+    argv = ["evaluate", str(tiny_run["run"]), "--online-only", "--episodes", "5", "--n-envs", "2",
+            "--quiet"]  # fmt: skip
+    assert main([*argv, "--record", str(rec), "--json"]) == 0
+    rep = json.loads(capsys.readouterr().out)["online"]
+    assert rep["recorded"] == str(rec)
+    ds = load_dataset(rec)
+    # The file holds exactly the episodes the report scored, in order, with the true states
+    # the mask hides, and names what acted (the policy, as deployed) and the command.
+    assert ds.n_episodes == 5 and ds.episode_returns().tolist() == rep["returns"]
+    assert ds.metadata["seed"] == rep["seed"] and ds.metadata["wrappers"] == MASKED
+    assert ds.state is not None and ds.state.shape == (ds.n_transitions, 4)
+    assert ds.metadata["expert"]["kind"] == "policy" and ds.metadata["expert"]["policy"] == "ff"
+    assert (
+        "--record played.npz" in ds.metadata["command"]
+        and str(tmp_path) not in (ds.metadata["command"])
+    )
+    # The monitor reads it like a collected dataset.
+    model = tmp_path / "model.json"
+    assert main(["monitor", "fit", str(rec), "--out", str(model), "--iterations", "2",
+                 "--quiet"]) == 0  # fmt: skip
+    assert model.is_file()
+    # A destination that is one of evaluate's inputs is refused before any work.
+    best = tiny_run["run"] / "best.pt"
+    before = best.read_bytes()
+    assert main([*argv, "--record", str(best)]) == 2
+    assert "--record" in capsys.readouterr().err and best.read_bytes() == before

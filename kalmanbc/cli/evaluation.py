@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from kalmanbc.cli._common import (
     ENV_HELP,
@@ -126,6 +127,12 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         "episodes, beside the online discounted return at the same discount",
     )
     p.add_argument("--ope-steps", type=int, help="FQE gradient steps of each fit (4000)")
+    p.add_argument(
+        "--record",
+        metavar="FILE",
+        help="also write the online episodes as a dataset (.npz, the format of collect, the "
+        "policy as its expert), e.g. for `kalmanbc monitor fit|run`",
+    )
     add_json_arg(p, "the full report")
     _add_shift_args(p)
     add_import_arg(p)
@@ -192,7 +199,8 @@ def _check_evaluate_destinations(args: argparse.Namespace) -> None:
     from kalmanbc.calibration.selection import CALIBRATOR_FILE
     from kalmanbc.evaluation.evaluate import resolve_target
 
-    plots = {"--plot": args.plot, "--risk-plot": args.risk_plot, "--filter-plot": args.filter_plot}
+    plots = {"--plot": args.plot, "--risk-plot": args.risk_plot, "--filter-plot": args.filter_plot,
+             "--record": args.record}  # fmt: skip
     for flag, path in plots.items():
         if path is not None:
             check_writable(path, flag)
@@ -235,6 +243,10 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         filter_png=args.filter_plot,
         progress=not args.quiet,
         ope=ope,
+        record=args.record,
+        command=None
+        if args.record is None
+        else command_line(args, set_options={"--record": Path(args.record).name}),
         **_shift_from_args(args),
     )
     if args.json:

@@ -26,6 +26,7 @@ __all__ = [
     "DEFAULT_TEST_EPISODES",
     "DEFAULT_TRAIN_EPISODES",
     "collect",
+    "rollout_dataset",
 ]
 
 DEFAULT_TRAIN_EPISODES = 800
@@ -73,10 +74,27 @@ def collect(
         record_state=record_state,
         progress=progress,
     )
+    return rollout_dataset(r, info, spec, policy.describe(), seed, n_episodes, n_envs, command)
+
+
+def rollout_dataset(
+    rollout: Any,
+    info: dict[str, Any],
+    wrappers: list[dict[str, Any]],
+    expert: dict[str, Any],
+    seed: int,
+    n_episodes: int,
+    n_envs: int,
+    command: str | None,
+) -> Dataset:
+    """The :class:`Dataset` of a recorded rollout (``run_episodes(record=True)``), with the
+    metadata every collected file carries: the environment (``info``), ``wrappers``, what acted
+    (``expert``), the seed and sizes, the command, the library versions, and the behaviour
+    policy's mean return on these episodes (what an offline learner must beat)."""
     metadata = {
         **info,
-        "wrappers": spec,
-        "expert": policy.describe(),
+        "wrappers": wrappers,
+        "expert": expert,
         "seed": int(seed),
         "n_episodes": int(n_episodes),
         "n_envs": int(n_envs),
@@ -84,7 +102,6 @@ def collect(
         "command": command,
         "versions": library_versions(),
     }
-    ds = r.to_dataset(metadata)
-    # What an offline learner must beat: the behaviour policy's own mean return on these episodes.
+    ds = rollout.to_dataset(metadata)
     ds.metadata["behaviour_return"] = float(ds.episode_returns().mean())
     return ds

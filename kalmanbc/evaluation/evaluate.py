@@ -237,8 +237,13 @@ def evaluate(
     risk_coverage_png: str | Path | None = None,
     filter_png: str | Path | None = None,
     ope: FQEConfig | None = None,
+    record: str | Path | None = None,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    ``record``: the online episodes are also written there as a dataset file
+    (:func:`~kalmanbc.evaluation.online.evaluate_online`), for ``kalmanbc monitor``.
 
     With ``ope`` (a :class:`~kalmanbc.training.offline_rl.fqe.FQEConfig`), also fitted Q
     evaluation of the policy (``out["ope"]``) on held-out episodes: the test dataset's, else the
@@ -262,6 +267,8 @@ def evaluate(
         wrappers = validate_wrappers(wrappers)  # bad input fails before any work
     if not (offline or online):
         raise ValueError("offline and online are both off: nothing to evaluate")
+    if record is not None and not online:
+        raise ValueError("record: the episodes recorded are the online ones (online is off)")
     if offline and test_dataset is None:
         raise ValueError("test_dataset: offline evaluation needs a test dataset (--test FILE)")
     tgt = resolve_target(target)
@@ -356,6 +363,8 @@ def evaluate(
             n_envs=n_envs,
             progress=progress,
             discount=None if ope is None else ope.gamma,
+            record=record,
+            command=command,
         )
         out["online"]["trained_on"] = (
             None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}

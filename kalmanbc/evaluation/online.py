@@ -28,6 +28,7 @@ standard deviation, ``ddof = 1``), from :func:`kalmanbc.core.rollout.episode_sta
 from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -35,6 +36,7 @@ import numpy as np
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import ONLINE_SEED, episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
+from kalmanbc.data.collect import rollout_dataset
 from kalmanbc.data.vector_envs import VECTOR_ENVS
 from kalmanbc.policies import Policy, VecDeployedPolicy
 from kalmanbc.policies.deployment import MODES
@@ -70,6 +72,8 @@ def evaluate_online(
     progress: bool = False,
     discount: float | None = None,
     vector_env: str = "auto",
+    record: str | Path | None = None,
+    command: str | None = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
@@ -82,6 +86,11 @@ def evaluate_online(
     arrays where they apply (``"auto"``: CartPole, Acrobot), or always gymnasium's per-environment
     ``SyncVectorEnv`` (``"gymnasium"``); the episodes are the same bit for bit
     (:mod:`kalmanbc.data.vector_envs`).
+
+    ``record``: also write the episodes as a dataset file there (the format of
+    ``kalmanbc collect``, with the true states where a mask or noise hides them, the policy as
+    the ``expert`` of its metadata and ``command`` as its command), so that ``kalmanbc monitor``,
+    ``dataset info`` or a learner can read what the policy did; ``out["recorded"]`` names it.
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -106,10 +115,15 @@ def evaluate_online(
         seed,
         wrappers=spec,
         n_envs=n_envs,
-        record=discount is not None,
+        record=discount is not None or record is not None,
+        record_state=record is not None and any(w["kind"] in ("mask", "noise") for w in spec),
         progress=progress,
         vector_env=vector_env,
     )
+    if record is not None:
+        source = {"kind": "policy", "policy": policy.kind, **adapter.runner.describe()}
+        ds = rollout_dataset(rollout, info, spec, source, seed, n_episodes, n_envs, command)
+        ds.save(record)
     returns = rollout.returns.astype(np.float64)
     stats = episode_statistics(returns, rollout.lengths)
     extra: dict[str, Any] = {}
@@ -140,4 +154,5 @@ def evaluate_online(
         "lengths": rollout.lengths.astype(int).tolist(),
         "episode_seeds": [int(s) for s in rollout.seeds],
         **extra,
+        **({} if record is None else {"recorded": str(record)}),
     }
