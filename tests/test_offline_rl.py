@@ -636,6 +636,23 @@ def test_training_from_an_initial_policy_keeps_a_frozen_encoder_and_resumes(tmp_
     config = json.loads((tmp_path / "q" / "config.json").read_text())
     assert config["data"]["init"]["policy"] == "../bc/best.pt"
 
+    # The head's own arguments may differ (a wider head, the covariance as a feature); the
+    # encoder's weights stay the initial policy's.
+    head_args = {"head_hidden": 8, "head_inputs": ["mean", "logvar"]}
+    train_offline(path, "cql", None, tmp_path / "w", cfg, policy_args=head_args,
+                  init=tmp_path / "bc", progress=False)  # fmt: skip
+    wide = load_policy(tmp_path / "w" / "best.pt")
+    assert wide.config["head_hidden"] == 8 and list(wide.config["head_inputs"]) == [
+        "mean",
+        "logvar",
+    ]
+    for k, v in source.state_dict().items():
+        if not k.startswith("head."):
+            assert torch.equal(v, wide.state_dict()[k]), k
+    with pytest.raises(ValueError, match="init: the dkf policy's encoder does not fit"):
+        train_offline(path, "cql", None, tmp_path / "v", cfg, policy_args={"latent_dim": 6},
+                      init=tmp_path / "bc", progress=False)  # fmt: skip
+
     # Unfrozen (fine-tuning), the encoder moves too; resumed from its checkpoint, exactly.
     cfg = IQLConfig(steps=4, batch_size=4, eval_every=2, checkpoint_every=2)
     train_offline(path, "iql", "dkf", tmp_path / "f", cfg, init=tmp_path / "bc", progress=False)

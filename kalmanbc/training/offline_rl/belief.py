@@ -81,7 +81,14 @@ def init_network(net: Policy, source: Policy, freeze: bool) -> Policy:
             # the spare one, for an action that never occurs, as initialised.
             v = torch.cat([v, own[k][:, v.shape[1] :]], 1)
         state[k] = v
-    result = net.load_state_dict(state, strict=False)
+    try:
+        result = net.load_state_dict(state, strict=False)
+    except RuntimeError as exc:  # a shape that differs: an argument changed the encoder
+        first = str(exc).strip().splitlines()[-1].strip()
+        raise ValueError(
+            f"init: the {source.kind} policy's encoder does not fit the learner's network "
+            f"(only the head's arguments may differ): {first}"
+        ) from None
     if result.unexpected_keys or set(result.missing_keys) != head:
         raise ValueError(
             f"init: the {source.kind} policy's weights do not fit the learner's network "

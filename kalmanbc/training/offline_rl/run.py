@@ -109,8 +109,9 @@ def train_offline(
     dataset file ``dataset``; the arguments are :func:`kalmanbc.training.train_bc`'s.
 
     ``init``: a trained run directory (its ``best.pt``) or policy file whose encoder every
-    network starts from; the architecture is then that policy's (``policy`` may be None, and
-    ``hidden``, ``seq_len`` and ``policy_args`` are refused). ``config.freeze_encoder`` keeps
+    network starts from; the architecture is then that policy's (``policy`` may be None,
+    ``hidden`` and ``seq_len`` are refused, and ``policy_args`` may change the head only:
+    ``head_hidden``, ``head_inputs``). ``config.freeze_encoder`` keeps
     it fixed and trains the heads only, on its features computed once."""
     source: Policy | None = None
     init_path: Path | None = None
@@ -122,8 +123,6 @@ def train_offline(
         kwargs = policy_kwargs(policy, hidden, seq_len, policy_args)
     else:
         given = [n for n, v in (("hidden", hidden), ("seq_len", seq_len)) if v is not None]
-        if policy_args and not resume:
-            given.append("policy_args")
         if given:
             raise ValueError(f"init: the architecture is the initial policy's; drop {given}")
         init_path = init_file(init)
@@ -142,6 +141,9 @@ def train_offline(
     if source is not None:
         check_init(source, init_path, ds.obs_dim, ds.n_actions)
         kwargs = {k: v for k, v in source.config.items() if k not in ("obs_dim", "n_actions")}
+        # Arguments that change the head only (head_hidden, head_inputs) apply; any that would
+        # change the encoder's weights are refused by init_network, naming the file.
+        kwargs.update(policy_args or {})
         kwargs["seed"] = config.seed
     learner = make_learner(algo, policy, ds, kwargs, config, init=source)
     # The stored arguments rebuild the deployable policy; the filled-in defaults are in them.
@@ -156,8 +158,10 @@ def train_offline(
         train_items = TransitionWindows(ds, length, train_eps, prev_action=control)
         val_items = TransitionWindows(ds, length, val_eps, prev_action=control)
     if source is not None and config.freeze_encoder:  # the features, once
-        train_items = BeliefTransitions(source, train_items)
-        val_items = BeliefTransitions(source, val_items)
+        # The learner's own network reads the features: its head's inputs may differ
+        # from the initial policy's; its encoder's weights are the initial policy's.
+        train_items = BeliefTransitions(learner.policy, train_items)
+        val_items = BeliefTransitions(learner.policy, val_items)
     metadata = run_metadata(
         path, ds, run_dir, policy, kwargs, length, val_fraction, split_seed, train_eps, val_eps
     )
@@ -204,7 +208,7 @@ def resume_offline(run_dir: str | Path, progress: bool = True) -> OfflineResult:
         data["policy"],
         run_dir,
         cfg,
-        policy_args=None if init is not None else data["policy_args"],
+        policy_args=data["policy_args"],
         val_fraction=data["val_fraction"],
         split_seed=data["split_seed"],
         resume=True,
