@@ -55,7 +55,7 @@ def test_validate_json_and_exit_codes(capsys, monkeypatch):
     assert report["comparisons"]["ukf_merwe_vs_filterpy"]["passed"]
     assert report["comparisons"]["filter_vs_filterpy"]["worst"] < validate.TOL_FILTERPY_WELL
     # An impossible tolerance must turn into a failing row and a non-zero exit.
-    monkeypatch.setattr(validate, "TOL_TORCH64", 1e-300)
+    monkeypatch.setattr(validate.run, "TOL_TORCH64", 1e-300)
     args = ["validate", "--cases", "6", "--max-length", "30", "--quiet", "--nonlinear-cases", "0"]
     assert cli.main(args) == 1
     assert "FAIL" in capsys.readouterr().out
