@@ -90,12 +90,23 @@ def kill9(child: subprocess.Popen) -> None:
     assert child.returncode == -signal.SIGKILL
 
 
+def _default_sigint() -> None:
+    import signal
+
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def popen_kalmanbc(*args: object) -> subprocess.Popen:
+    """``python -m kalmanbc ARGS`` with SIGINT at its default disposition: a shell runs a
+    background job (``.ci/run &``, nohup) with SIGINT ignored, the child would inherit that,
+    and Python then installs no KeyboardInterrupt handler, so a Ctrl-C test would see the
+    command run to its end."""
     return subprocess.Popen(
         [sys.executable, "-m", "kalmanbc", *map(str, args)],
         stdout=subprocess.DEVNULL,
         stderr=subprocess.PIPE,
         env=env_one_thread(),
+        preexec_fn=_default_sigint,
     )
 
 
