@@ -208,6 +208,15 @@ def check_mask(name: str, a: Any) -> None:
     )
 
 
+def _mask_batch(mask: Any, T: int) -> tuple[int, ...]:
+    """The batch shape of a ``mask`` (..., T) of bools, checked (its shape, then its values)."""
+    mshape = _shape(mask)
+    if len(mshape) < 1 or mshape[-1] != T:
+        raise ValueError(f"mask: expected shape (..., T={T}), got {mshape}")
+    check_mask("mask", mask)
+    return mshape[:-1]
+
+
 def check_covariance(name: str, a: Any, dtype_eps: float) -> None:
     """Check that ``a`` (..., r, r) is finite, symmetric and positive semi-definite.
 
@@ -294,11 +303,7 @@ def check_filter_inputs(
             raise ValueError(f"us: expected shape (..., T={T}, k={k}), got {ushape}")
         batches["us"] = ushape[:-2]
     if mask is not None:
-        mshape = _shape(mask)
-        if len(mshape) < 1 or mshape[-1] != T:
-            raise ValueError(f"mask: expected shape (..., T={T}), got {mshape}")
-        check_mask("mask", mask)
-        batches["mask"] = mshape[:-1]
+        batches["mask"] = _mask_batch(mask, T)
     batch = broadcast_batch(batches)
     if values:
         check_finite("zs", zs, allow_nan=True)
@@ -362,11 +367,7 @@ def check_nonlinear_inputs(
         k = ushape[-1]
         batches["us"] = ushape[:-2]
     if mask is not None:
-        mshape = _shape(mask)
-        if len(mshape) < 1 or mshape[-1] != T:
-            raise ValueError(f"mask: expected shape (..., T={T}), got {mshape}")
-        check_mask("mask", mask)
-        batches["mask"] = mshape[:-1]
+        batches["mask"] = _mask_batch(mask, T)
     batch = broadcast_batch(batches)
     if values:
         check_finite("zs", zs, allow_nan=True)
