@@ -26,6 +26,7 @@ __all__ = [
     "DEFAULT_TEST_EPISODES",
     "DEFAULT_TRAIN_EPISODES",
     "collect",
+    "hides_state",
     "rollout_dataset",
 ]
 
@@ -62,7 +63,7 @@ def collect(
         raise ValueError(f"epsilon must be in [0, 1], got {epsilon!r}")
     policy = resolve_expert(expert, env_id, info["obs_dim"], info["n_actions"], epsilon=epsilon)
     if record_state is None:
-        record_state = any(w["kind"] in ("mask", "noise") for w in spec)
+        record_state = hides_state(spec)
     r = run_episodes(
         env_id,
         policy,
@@ -75,6 +76,12 @@ def collect(
         progress=progress,
     )
     return rollout_dataset(r, info, spec, policy.describe(), seed, n_episodes, n_envs, command)
+
+
+def hides_state(wrappers: Sequence[dict[str, Any]]) -> bool:
+    """Whether ``wrappers`` (validated) change what is observed (a mask or noise), so that a
+    recorded dataset should also store the true states."""
+    return any(w["kind"] in ("mask", "noise") for w in wrappers)
 
 
 def rollout_dataset(

@@ -36,7 +36,7 @@ import numpy as np
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import ONLINE_SEED, episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
-from kalmanbc.data.collect import rollout_dataset
+from kalmanbc.data.collect import hides_state, rollout_dataset
 from kalmanbc.data.vector_envs import VECTOR_ENVS
 from kalmanbc.policies import Policy, VecDeployedPolicy
 from kalmanbc.policies.deployment import MODES
@@ -116,7 +116,7 @@ def evaluate_online(
         wrappers=spec,
         n_envs=n_envs,
         record=discount is not None or record is not None,
-        record_state=record is not None and any(w["kind"] in ("mask", "noise") for w in spec),
+        record_state=record is not None and hides_state(spec),
         progress=progress,
         vector_env=vector_env,
     )
