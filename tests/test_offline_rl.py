@@ -11,7 +11,7 @@ import torch
 from torch import nn
 
 from kalmanbc.data import Dataset, WindowDataset, load_dataset, save_dataset, synthetic_dataset
-from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
+from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows, iter_batches
 from kalmanbc.policies import FFPolicy, make_policy
 from kalmanbc.training.offline_rl import (
     CQLConfig,
@@ -197,6 +197,23 @@ def test_transition_windows_are_the_policy_windows_at_t_and_t_plus_one() -> None
     torch.testing.assert_close(b.obs[ends, -1], torch.from_numpy(ds.next_obs[ends]))
     assert torch.equal(b.prev_action[ends, -1], torch.from_numpy(ds.action[ends]))
     assert torch.equal(b.terminated, torch.from_numpy(ds.terminated))
+
+
+def test_iter_batches_gives_every_item_once_in_order_sized_by_transitions() -> None:
+    ds = synthetic_dataset([5, 3, 7, 2, 4], obs_dim=2, n_actions=3, seed=4)
+    tw = TransitionWindows(ds, 3)
+    windows = list(iter_batches(tw, 6))
+    assert [b.action.shape[0] for b in windows] == [6, 6, 6, 3]
+    assert torch.equal(torch.cat([b.action for b in windows]), torch.from_numpy(ds.action))
+    et = EpisodeTransitions(ds)
+    # 300 transitions' worth of windows is two whole episodes a batch
+    episodes = list(iter_batches(et, 300))
+    assert [b.obs.shape[0] for b in episodes] == [2, 2, 1]
+    assert [b.obs.shape[0] for b in iter_batches(et, 1)] == [1] * 5
+    flat = torch.cat([b.action[b.valid] for b in episodes])
+    assert torch.equal(flat, torch.from_numpy(ds.action))
+    with pytest.raises(ValueError, match="size: expected a positive"):
+        next(iter_batches(tw, 0))
 
 
 def test_episode_transitions_flatten_to_the_window_transitions_and_stream_like_step() -> None:

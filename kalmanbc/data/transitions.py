@@ -28,8 +28,8 @@ bootstraps from h_{t+1}, as every step's does except a terminal one.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Iterator, Sequence
+from typing import Any, NamedTuple
 
 import numpy as np
 import torch
@@ -38,7 +38,11 @@ from torch import Tensor
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.windows import WindowDataset, episode_ids
 
-__all__ = ["EpisodeTransitions", "TransitionBatch", "TransitionWindows"]
+__all__ = ["EpisodeTransitions", "TransitionBatch", "TransitionWindows", "iter_batches"]
+
+# An episode item holds a whole episode (up to a few hundred transitions): a batch of episodes
+# holds about as many transitions as one of this many times as many windows.
+_EPISODE_SHARE = 128
 
 
 class TransitionBatch(NamedTuple):
@@ -163,3 +167,17 @@ class EpisodeTransitions:
             prev = torch.where(has_prev, before, -1)
             prev = torch.where(final, self._action[pos], prev)  # a_{T-1} before next_obs
         return TransitionBatch(obs, mask_t, action, reward, terminated, prev, valid_t)
+
+
+def iter_batches(items: Any, size: int = 2048) -> Iterator[TransitionBatch]:
+    """Every item of ``items`` once, in order, in batches of about ``size`` transitions.
+
+    ``items`` is any layout with ``len``, ``n_transitions`` and ``get_batch``: a layout of one
+    transition per item (windows) is cut into batches of ``size`` items, one of whole episodes
+    into batches of ``max(1, size // 128)`` episodes, so that either batch fits in memory alike.
+    """
+    if size < 1:
+        raise ValueError(f"size: expected a positive batch size, got {size}")
+    step = size if items.n_transitions == len(items) else max(1, size // _EPISODE_SHARE)
+    for start in range(0, len(items), step):
+        yield items.get_batch(np.arange(start, min(start + step, len(items))))

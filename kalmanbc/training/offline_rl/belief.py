@@ -31,7 +31,7 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from kalmanbc.data.transitions import TransitionBatch
+from kalmanbc.data.transitions import TransitionBatch, iter_batches
 from kalmanbc.policies import Policy
 from kalmanbc.training.offline_rl import _passes
 
@@ -116,11 +116,9 @@ class BeliefTransitions:
         enc = copy.deepcopy(encoder)
         enc.replace_head(nn.Identity())
         enc.eval()
-        step = chunk if items.n_transitions == len(items) else max(1, chunk // 128)
         parts: list[tuple[Tensor, ...]] = []
         with torch.no_grad():
-            for start in range(0, len(items), step):
-                batch = items.get_batch(np.arange(start, min(start + step, len(items))))
+            for batch in iter_batches(items, chunk):
                 now, after, _ = _passes.outputs(enc, batch)
                 assert now is not None and after is not None
                 parts.append((torch.stack([now, after], 1), *_passes.flat(batch)))

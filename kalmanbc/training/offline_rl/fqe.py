@@ -37,7 +37,7 @@ from torch import nn
 
 from kalmanbc.core.checks import check_number, check_positive_int
 from kalmanbc.data import Dataset
-from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows
+from kalmanbc.data.transitions import EpisodeTransitions, TransitionWindows, iter_batches
 from kalmanbc.data.windows import episode_ids
 from kalmanbc.policies import FFPolicy, Policy
 from kalmanbc.policies.deployment import MODES, default_mode
@@ -100,12 +100,9 @@ def policy_actions(
     try:
         if mode == "window":
             items: Any = TransitionWindows(ds, policy.context_length, episodes, control)
-            step = 2048
         else:
             items = EpisodeTransitions(ds, episodes, control)
-            step = 16
-        for start in range(0, len(items), step):
-            batch = items.get_batch(np.arange(start, min(start + step, len(items))))
+        for batch in iter_batches(items):
             z_now, z_after, _ = _passes.outputs(policy, batch)
             now.append(z_now.argmax(-1))
             after.append(z_after.argmax(-1))

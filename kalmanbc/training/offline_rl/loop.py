@@ -30,7 +30,7 @@ from torch import nn
 
 from kalmanbc._io import atomic_write_json, directory_lock, seed_everything
 from kalmanbc.core.progress import progress_bar
-from kalmanbc.data.transitions import TransitionBatch
+from kalmanbc.data.transitions import TransitionBatch, iter_batches
 from kalmanbc.policies import Policy
 from kalmanbc.training.offline_rl.config import OfflineRLConfig
 from kalmanbc.training.rundir import (
@@ -115,10 +115,8 @@ def _validate(learner: Learner, items: Transitions, cfg: OfflineRLConfig) -> dic
         m.eval()
     try:
         total: dict[str, float] = {}
-        step = cfg.eval_batch_size if items.n_transitions == len(items) else 16
-        for start in range(0, len(items), step):
-            idx = torch.arange(start, min(start + step, len(items)))
-            for k, v in learner.validate(items.get_batch(idx.numpy())).items():
+        for batch in iter_batches(items, cfg.eval_batch_size):
+            for k, v in learner.validate(batch).items():
                 total[k] = total.get(k, 0.0) + float(v)
     finally:
         for k, m in modules.items():
