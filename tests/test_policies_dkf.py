@@ -8,8 +8,7 @@ import torch
 
 from kalmanbc.dynamics import CovarianceODE
 from kalmanbc.filters import reference
-from kalmanbc.policies import DKFPolicy, make_policy
-from kalmanbc.policies._regression import dkf_regression_check
+from kalmanbc.policies import DKFPolicy, dkf_regression_check, make_policy
 
 
 def test_zeroed_field_dkf_equals_reference_and_filterpy() -> None:

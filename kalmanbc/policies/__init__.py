@@ -11,8 +11,11 @@ environments (:func:`kalmanbc.data.run_episodes`). :mod:`kalmanbc.policies.base`
 
 ``PolicyRunner``, ``RunnerPolicy`` and ``DKFWindow`` are the former names of
 :class:`DeployedPolicy`, :class:`VecDeployedPolicy` and :class:`FilteredWindow`, kept as aliases
-for one release.
+for one release. :func:`dkf_regression_check` checks the DKF against the classical filter (it
+loads filterpy, so it is imported on first use).
 """
+
+from typing import Any
 
 from kalmanbc.policies.base import Policy, read_policy_file
 from kalmanbc.policies.deployment import (
@@ -44,9 +47,19 @@ __all__ = [
     "PolicyRunner",
     "RunnerPolicy",
     "VecDeployedPolicy",
+    "dkf_regression_check",
     "hyperparameters",
     "load_policy",
     "make_policy",
     "policy_class",
     "read_policy_file",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    # filterpy loads only for the regression check, not with every policy import (PEP 562).
+    if name == "dkf_regression_check":
+        from kalmanbc.policies._regression import dkf_regression_check
+
+        return dkf_regression_check
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -29,7 +29,7 @@ per step for the batch (only the means are batched).
 
 Zeroed vector field (``zero_init=True``, the default, or ``policy.ode.zero_vector_field_()``):
 Q(t) ≡ Q(0), R(t) ≡ R(0) and the DKF is exactly the classical Kalman filter with (F, H, Q(0),
-R(0), x_0, P_0); :func:`kalmanbc.policies._regression.dkf_regression_check` checks this against
+R(0), x_0, P_0); :func:`kalmanbc.policies.dkf_regression_check` checks this against
 the numpy reference filter and filterpy.
 
 The thesis's Algorithm 9 is a sketch (it adds ODE outputs to the weights, not a Kalman filter);

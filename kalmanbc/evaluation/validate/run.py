@@ -200,7 +200,7 @@ def run_validation(
 
 def _dkf_row(n_cases: int, seed: int) -> dict[str, Any]:
     """The DKF with its vector field zeroed against the reference filter and filterpy."""
-    from kalmanbc.policies._regression import dkf_regression_check
+    from kalmanbc.policies import dkf_regression_check
 
     r = dkf_regression_check(n_cases=n_cases, seed=seed)
     errs = {k.removeprefix("max_err_"): float(v) for k, v in r.items() if k.startswith("max_err_")}
