@@ -119,6 +119,50 @@ def _subset(features: Mapping[str, Any] | None, idx: np.ndarray) -> dict[str, np
     return {k: to_numpy(v, f"features[{k!r}]")[idx] for k, v in (features or {}).items()}
 
 
+def _episode_folds(
+    episodes: Any, n: int, n_folds: int, seed: int, against: str, notes: list[str]
+) -> np.ndarray | None:
+    """The fold ``(N,)`` of each validation decision, whole episodes per fold, or ``None``.
+
+    ``episodes`` ``(N,)`` holds the decisions' episode ids (its shape is checked against
+    ``against``'s N). With at least two distinct episodes, ``min(n_folds, #episodes)`` folds are
+    assigned by a permutation of the episodes seeded with ``seed``; with none or one, ``None``
+    (and a note for one episode).
+    """
+    if episodes is None:
+        return None
+    ep = to_numpy(episodes, "episodes")
+    if ep.shape != (n,):
+        raise ValueError(f"episodes: expected shape ({n},) to match {against}, got {ep.shape}")
+    uniq, inv = np.unique(ep, return_inverse=True)
+    if len(uniq) < 2:
+        notes.append("one validation episode: selected by in-sample NLL")
+        return None
+    k = min(n_folds, len(uniq))
+    perm = np.random.default_rng(seed).permutation(len(uniq))
+    return (np.argsort(perm) % k)[inv]  # episode j -> fold (rank of j in perm) mod k
+
+
+def _one_standard_error_choice(
+    oof: Mapping[str, np.ndarray], figures: Mapping[str, dict[str, Any]]
+) -> str:
+    """The simplest (first-listed) candidate whose out-of-fold NLL is within one standard error
+    (of its paired per-decision difference) of the lowest; sets each ``figures[name]["cv_se"]``.
+
+    ``oof[name]`` ``(N,)``: the candidate's per-decision out-of-fold NLL, ``figures[name]
+    ["cv_nll"]`` its mean, in the candidates' order, simplest first.
+    """
+    lowest = min(oof, key=lambda k: figures[k]["cv_nll"])
+    for name in oof:
+        diff = oof[name] - oof[lowest]
+        n = len(diff)
+        figures[name]["cv_se"] = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
+    for name in oof:
+        if figures[name]["cv_nll"] - figures[lowest]["cv_nll"] <= figures[name]["cv_se"]:
+            return name
+    return lowest
+
+
 def select_calibrator(
     logits: Any,
     labels: Any,
@@ -164,18 +208,7 @@ def select_calibrator(
     if n_positions is not None and STEP_FEATURE not in (features or {}):
         notes.append("no step feature 't': the position calibrator was not fitted")
     fitters = _fitters(features, n_positions, min_count)
-    folds = None
-    if episodes is not None:
-        ep = to_numpy(episodes, "episodes")
-        if ep.shape != (n,):
-            raise ValueError(f"episodes: expected shape ({n},) to match logits, got {ep.shape}")
-        uniq, inv = np.unique(ep, return_inverse=True)
-        if len(uniq) >= 2:
-            k = min(n_folds, len(uniq))
-            perm = np.random.default_rng(seed).permutation(len(uniq))
-            folds = (np.argsort(perm) % k)[inv]  # episode j -> fold (rank of j in perm) mod k
-        else:
-            notes.append("one validation episode: selected by in-sample NLL")
+    folds = _episode_folds(episodes, n, n_folds, seed, "logits", notes)
     if folds is None:
         # In-sample, the most flexible map always has the lowest NLL: no choice to make.
         fitters.pop("isotonic")
@@ -200,18 +233,7 @@ def select_calibrator(
         best = min(fitters, key=lambda k: figures[k]["nll"])  # first minimum: the simplest
     else:
         criterion = "cv_nll"
-        lowest = min(fitters, key=lambda k: figures[k]["cv_nll"])
-        # One-standard-error rule: the simplest candidate whose out-of-fold NLL is within one
-        # standard error (of its paired per-decision difference) of the lowest.
-        best = lowest
-        for name in fitters:
-            diff = oof[name] - oof[lowest]
-            se = float(diff.std(ddof=1) / math.sqrt(n)) if n > 1 else 0.0
-            figures[name]["cv_se"] = se
-        for name in fitters:
-            if figures[name]["cv_nll"] - figures[lowest]["cv_nll"] <= figures[name]["cv_se"]:
-                best = name
-                break
+        best = _one_standard_error_choice(oof, figures)
     return CalibratorSelection(
         best=best,
         criterion=criterion,
