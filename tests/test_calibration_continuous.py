@@ -182,10 +182,46 @@ def test_isotonic_recalibration_fixes_what_one_scale_cannot() -> None:
         assert (iso.nll(*test, lo, hi) < v.nll(*test, lo, hi)).all()
 
 
+def test_a_two_knot_isotonic_map_is_a_shifted_scaled_gaussian() -> None:
+    # r(z) = (z - b)/c through the knots z = ±1 and beyond them: the calibrated distribution is
+    # N(μ + bσ, (cσ)²), so PIT, density, quantile and the CRPS (quadrature here, the closed form
+    # for the Gaussian) must all equal that Gaussian's.
+    b, c = 0.4, 1.7
+    iso = cc.PITIsotonicCalibrator([[-1.0, 1.0]], [[(-1 - b) / c, (1 - b) / c]])
+    mu, sigma, a = (x[:, :1] for x in _sample(200, scale=1.5, seed=20))
+    raw = cc.GaussianIdentityCalibrator(1)
+    shifted = (mu + b * sigma, c * sigma)
+    np.testing.assert_allclose(iso.pit(mu, sigma, a), raw.pit(*shifted, a), rtol=1e-12)
+    np.testing.assert_allclose(iso.nll_terms(mu, sigma, a), raw.nll_terms(*shifted, a), rtol=1e-12)
+    np.testing.assert_allclose(iso.quantile(mu, sigma, 0.8), raw.quantile(*shifted, 0.8))
+    np.testing.assert_allclose(iso.crps_terms(mu, sigma, a), raw.crps_terms(*shifted, a), rtol=2e-5)
+    # And squashed: the same Gaussian in u.
+    ab = cc.squash(a, LOW[:1], HIGH[:1])
+    np.testing.assert_allclose(
+        iso.nll_terms(mu, sigma, ab, LOW[:1], HIGH[:1]),
+        raw.nll_terms(*shifted, ab, LOW[:1], HIGH[:1]),
+        rtol=1e-12,
+    )
+
+
+def test_isotonic_follows_heavy_tails_a_scale_cannot() -> None:
+    rng = np.random.default_rng(21)
+
+    def split(n: int) -> tuple[np.ndarray, ...]:
+        mu, sigma = rng.normal(0, 0.7, (n, 1)), rng.uniform(0.2, 0.8, (n, 1))
+        return mu, sigma, mu + sigma * rng.standard_t(3, (n, 1))
+
+    val, test = split(10_000), split(10_000)
+    iso, v = cc.PITIsotonicCalibrator.fit(*val), cc.VarianceCalibrator.fit(*val)
+    assert iso.nll(*test)[0] < v.nll(*test)[0] - 0.1
+    assert cc.pit_calibration_error(iso.pit(*test))[0] < 0.01
+    assert cc.pit_calibration_error(v.pit(*test))[0] > 0.03
+
+
 def test_isotonic_density_quantile_and_pit_agree() -> None:
     val = _sample(2000, scale=0.6, shift=0.5, bounded=True, seed=7)
     iso = cc.PITIsotonicCalibrator.fit(*val, LOW, HIGH, n_knots=10)
-    assert [x.size for x in iso.x] == [11, 11]
+    assert [z.size for z in iso.z] == [10, 10]
     m, s = [[0.2, -0.3]], [[0.5, 0.4]]
     # The recalibrated density integrates to 1 and its integral up to a is the calibrated PIT.
     for d, (lo, hi) in enumerate(zip(LOW, HIGH, strict=True)):
@@ -195,7 +231,7 @@ def test_isotonic_density_quantile_and_pit_agree() -> None:
             a[0, d] = y
             return float(np.exp(iso.log_density(m, s, a, LOW, HIGH))[0, d])
 
-        knots = cc.squash(m[0][d] + s[0][d] * norm.ppf(iso.x[d][1:-1]), lo, hi)
+        knots = cc.squash(m[0][d] + s[0][d] * iso.z[d], lo, hi)
         total = integrate.quad(dens, lo, hi, points=knots, limit=400)[0]
         assert total == pytest.approx(1.0, abs=1e-5)
         a_mid = lo + 0.6 * (hi - lo)
@@ -281,7 +317,7 @@ def test_calibrated_crps_against_the_integral() -> None:
                 return float(calib.pit(m, s, a)[0, d])
 
             md, sd = m[0][d], s[0][d]
-            kinks = md + sd * norm.ppf(iso.x[d][1:-1]) if calib is iso else ()
+            kinks = md + sd * iso.z[d] if calib is iso else ()
             ref = _crps_integral(cdf, y[0][d], md - 15 * sd, md + 15 * sd, kinks)
             assert got[d] == pytest.approx(ref, rel=1e-4), (calib.kind, d)
 
@@ -419,8 +455,8 @@ def test_argument_errors_name_the_argument() -> None:
         cc.VarianceCalibrator([1.0, 2.0]).nll(np.zeros((4, 3)), np.ones((4, 3)), np.zeros((4, 3)))
     with pytest.raises(ValueError, match="scale: expected a list of k >= 1 finite numbers > 0"):
         cc.VarianceCalibrator([1.0, 0.0])
-    with pytest.raises(ValueError, match=r"x\[0\]: expected knots strictly increasing from 0 to 1"):
-        cc.PITIsotonicCalibrator([[0.0, 0.5, 0.5, 1.0]], [[0.0, 0.2, 0.4, 1.0]])
+    with pytest.raises(ValueError, match=r"z\[0\], w\[0\]: expected strictly increasing knots"):
+        cc.PITIsotonicCalibrator([[-1.0, 0.5, 0.5, 1.0]], [[-1.0, 0.2, 0.4, 1.0]])
     with pytest.raises(
         ValueError, match=r"episodes: expected shape \(4,\) to match mu, got \(3,\)"
     ):

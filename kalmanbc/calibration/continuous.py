@@ -12,15 +12,15 @@ of shape ``(k,)`` (both or neither; without them a = u, a plain Gaussian). A pol
 marginals (tanh acts on each dimension alone, so the marginal of a squashed joint Gaussian is the
 squashed marginal).
 
-Inverse and density. With z = (a - l) / (h - l) ∈ (0, 1), u = g⁻¹(a) = logit(z) / 2 and
-g'(u) = 2 (h - l) z (1 - z), so
+Inverse and density. With v = (a - l) / (h - l) ∈ (0, 1), u = g⁻¹(a) = logit(v) / 2 and
+g'(u) = 2 (h - l) v (1 - v), so
 
     log p(a) = log N(u; μ, σ²) - log g'(u)             (the log-det term of the change of variables)
     F(a)     = Φ((u - μ) / σ)                            (g is increasing: the PIT is the same in u)
     Q(p)     = g(μ + σ Φ⁻¹(p))                           (the quantile function)
 
 An action exactly at a bound has u = ±∞ and density 0 or ∞. It is therefore clipped inside first:
-z is clipped to ``[BOUND_EPS, 1 - BOUND_EPS]`` (``BOUND_EPS`` = 1e-6 of the width h - l), which
+v is clipped to ``[BOUND_EPS, 1 - BOUND_EPS]`` (``BOUND_EPS`` = 1e-6 of the width h - l), which
 caps |u| at logit(1 - 10⁻⁶) / 2 ≈ 6.91 and the log-det term at log(2 (h - l) 10⁻⁶ (1 - 10⁻⁶)).
 An action outside [l, h], a NaN or an infinity is an error, not clipped.
 
@@ -61,27 +61,39 @@ Metrics (per dimension d, means over i = 1..N; each returns a ``(k,)`` array):
     at p = F(a) where the integrand has its kink (tested against scipy's adaptive quadrature of
     the defining integral and against Monte Carlo).
 
-Calibrators (fitted on validation decisions; each is applied through its own CDF, density and
-quantile function, so every metric above is available after it):
+Calibrators (fitted on validation decisions). Each is a strictly increasing map r of the
+standardised residual z = (u - μ)/σ: the calibrated distribution says r(z) ~ N(0, 1), so
+
+    F̃(a) = Φ(r(z)),    log p̃(a) = log φ(r(z)) + log r'(z) - log σ - log g'(u),
+    Q̃(p) = g(μ + σ r⁻¹(Φ⁻¹(p))),
+
+and every metric above (PIT, coverage, NLL, CRPS by the quantile form) is available after it:
 
 ``raw`` (:class:`GaussianIdentityCalibrator`)
-    The policy's own distribution.
+    r(z) = z: the policy's own distribution.
 ``variance`` (:class:`VarianceCalibrator`)
-    σ_id → s_d σ_id, one s_d > 0 per dimension, minimising the validation NLL_d. The log-det term
-    depends on u only, not on σ, so the squashed NLL has the Gaussian's minimiser in u: the
-    closed form s_d² = (1/N) Σ_i ((u_id - μ_id)/σ_id)², clipped to [10⁻², 10²] (tested against a
-    bounded 1-D minimisation of the squashed NLL).
+    r(z) = z / s_d, i.e. σ_id → s_d σ_id, one s_d > 0 per dimension, minimising the validation
+    NLL_d. The log-det term depends on u only, not on σ, so the squashed NLL has the Gaussian's
+    minimiser in u: the closed form s_d² = (1/N) Σ_i z_id², clipped to [10⁻², 10²] (tested
+    against a bounded 1-D minimisation of the squashed NLL).
 ``isotonic`` (:class:`PITIsotonicCalibrator`)
-    The recalibrated CDF R_d(F_id(a)) (Kuleshov et al., 2018), R_d non-decreasing, fitted on the
-    validation PITs: the isotonic regression of the empirical CDF Ĝ_d(p_id) on p_id, which is Ĝ_d
-    itself (already non-decreasing in p). Ĝ_d is a step function and has no density, so R_d is
-    its piecewise-linear interpolation at K + 1 knots: (0, 0), the PIT's empirical quantiles at
-    the levels j/K (j = 1..K-1) and (1, 1), K = min(``n_knots``, N // ``MIN_PER_KNOT``), each
-    segment holding about N/K ≥ 20 validation actions; tied quantiles are merged into one knot (a
-    jump of Ĝ becomes a steep segment). R_d is then continuous and strictly increasing, with the
-    density R_d'(F(a)) p(a) (the slope of the segment that holds F(a); on a knot, the segment to
-    its right), the quantile Q(R_d⁻¹(p)) and the NLL -log R_d'(F(a)) - log p(a). It changes the
-    PIT, the intervals and the NLL, never the median's order of two actions of one decision.
+    The recalibrated CDF R_d(F_id(a)) of Kuleshov et al. (2018), R_d non-decreasing and fitted
+    on the validation PITs: the isotonic regression of the empirical CDF Ĝ_d(p_id) on p_id, which
+    is Ĝ_d itself (already non-decreasing in p). Ĝ_d is a step function without a density, so R_d
+    is its interpolation at K knots, piecewise linear in probit coordinates:
+    R_d(p) = Φ(r_d(Φ⁻¹(p))), r_d piecewise linear through the knots (z_dj, Φ⁻¹(τ_j)), z_dj the
+    validation residuals' empirical τ_j-quantile, τ_j = j/(K + 1) (j = 1..K), and linear beyond
+    the end knots with the end segments' slopes. K = min(``n_knots``, N // ``MIN_PER_KNOT`` - 1)
+    (99: τ = 0.01, …, 0.99), so each of the K + 1 intervals holds about N/(K + 1) ≥ 20
+    validation actions; tied quantiles are merged into one knot (a jump of Ĝ becomes a steep
+    segment). R_d is continuous and strictly increasing, so it has a density (r_d' is the slope
+    of the segment that holds z; on a knot, the segment to its right) and an inverse. Why
+    probit and not p itself: a map linear in p multiplies a whole tail by one constant and
+    cannot make it heavier or lighter, and it cannot be extrapolated; in probit coordinates a
+    single segment is a shift and a scale of the Gaussian, and the tails extend as the end
+    segments'. On Student-t₃ actions (``docs/continuous_calibration_check.py``) the map linear
+    in p had a test NLL of 0.910 against the variance calibrator's 0.755; the probit map has
+    0.601.
 
 :func:`select_continuous_calibrator` fits the three on validation decisions and keeps one by NLL
 (summed over the dimensions), cross-validated over folds of whole episodes with the one-standard-
@@ -114,7 +126,7 @@ BOUND_EPS = 1e-6
 INTERVAL_LEVELS = (0.5, 0.9, 0.95)
 PIT_BINS = 20
 CRPS_NODES = 64
-DEFAULT_N_KNOTS = 100
+DEFAULT_N_KNOTS = 99
 MIN_PER_KNOT = 20
 FILE_FORMAT = "kalmanbc.continuous_calibrator"
 FILE_FORMAT_VERSION = 1
@@ -123,6 +135,7 @@ _SCALE_BOUNDS = (1e-2, 1e2)
 _LOG_SQRT_2PI = 0.5 * math.log(2 * math.pi)
 # Rows per block of the CRPS quadrature: (block, k, 2 * CRPS_NODES) float64 temporaries.
 _CRPS_BLOCK = 4096
+_TINY, _EPSNEG = float(np.finfo(np.float64).tiny), float(np.finfo(np.float64).epsneg)
 
 __all__ = [
     "BOUND_EPS",
@@ -276,11 +289,11 @@ def squash(u: Any, low: Any, high: Any) -> np.ndarray:
 
 
 def unsquash(a: Any, low: Any, high: Any) -> tuple[np.ndarray, np.ndarray]:
-    """u = g⁻¹(a) = logit(z)/2 and log g'(u) = log(2 (h - l) z (1 - z)), z = (a - l)/(h - l)
+    """u = g⁻¹(a) = logit(v)/2 and log g'(u) = log(2 (h - l) v (1 - v)), v = (a - l)/(h - l)
     clipped to ``[BOUND_EPS, 1 - BOUND_EPS]`` (module docstring); shapes ``(..., k)``."""
     lo, hi = np.asarray(low, dtype=np.float64), np.asarray(high, dtype=np.float64)
-    z = np.clip((np.asarray(a, dtype=np.float64) - lo) / (hi - lo), BOUND_EPS, 1.0 - BOUND_EPS)
-    return 0.5 * logit(z), np.log(2.0 * (hi - lo)) + np.log(z) + np.log1p(-z)
+    v = np.clip((np.asarray(a, dtype=np.float64) - lo) / (hi - lo), BOUND_EPS, 1.0 - BOUND_EPS)
+    return 0.5 * logit(v), np.log(2.0 * (hi - lo)) + np.log(v) + np.log1p(-v)
 
 
 def _latent(x: _Inputs) -> tuple[np.ndarray, np.ndarray | float]:
@@ -291,30 +304,20 @@ def _latent(x: _Inputs) -> tuple[np.ndarray, np.ndarray | float]:
     return unsquash(x.actions, x.low, x.high)
 
 
-def _quantile(
-    mu: np.ndarray, sigma: np.ndarray, p: np.ndarray, low: np.ndarray | None, high: Any
-) -> np.ndarray:
-    """Q(p) = g(μ + σ Φ⁻¹(p)); ``mu``, ``sigma`` broadcast against ``p``, bounds along axis 1."""
-    u = mu + sigma * ndtri(p)
-    if low is None:
-        return u
-    # The bounds act on axis 1 (the dimension) of arrays of shape (N, k) or (N, k, n).
-    shape = (1, -1) + (1,) * (u.ndim - 2)
-    return squash(u, low.reshape(shape), np.asarray(high).reshape(shape))
-
-
 # --------------------------------------------------------------------------- calibrators
 class ContinuousCalibrator:
-    """Base class: a Gaussian with σ scaled by ``s`` ``(k,)`` (1 unless fitted), then its CDF F
-    through a strictly increasing map R of [0, 1] (the identity unless fitted).
+    """Base class: the calibrated distribution of a Gaussian (optionally squashed) through a
+    strictly increasing map r of the standardised residual z = (u - μ)/σ (module docstring)::
 
-    Every method takes ``mu``, ``sigma`` ``(N, k)``, ``actions`` ``(N, k)`` where it needs them and
-    the optional bounds ``low``, ``high`` ``(k,)``, and returns float64 arrays.
+        F̃(a) = Φ(r(z)),   log p̃(a) = log φ(r(z)) + log r'(z) - log σ - log g'(u),
+        Q̃(p) = g(μ + σ r⁻¹(Φ⁻¹(p)))
+
+    r = identity for ``raw``, z/s for ``variance``, piecewise linear for ``isotonic``. Every
+    method takes ``mu``, ``sigma`` ``(N, k)``, ``actions`` ``(N, k)`` where it needs them and the
+    optional bounds ``low``, ``high`` ``(k,)``, and returns float64 arrays.
     """
 
     kind: ClassVar[str] = ""
-    #: True where R is the identity (the CRPS then has the Gaussian closed form without bounds).
-    identity_map: ClassVar[bool] = True
 
     def __init__(self, n_dims: int) -> None:
         self.n_dims = check_int("n_dims", n_dims, 1)
@@ -324,18 +327,20 @@ class ContinuousCalibrator:
         """The number of fitted parameters."""
         raise NotImplementedError
 
-    # The calibrated distribution, on checked arrays.
-    def _scale(self) -> np.ndarray:
-        return np.ones(self.n_dims)
+    def gaussian_scale(self) -> np.ndarray | None:
+        """s ``(k,)`` where r(z) = z/s (the calibrated distribution is N(μ, (sσ)²) before the
+        squashing), ``None`` where r is not a scale."""
+        return None
 
-    def _map(self, p: np.ndarray) -> np.ndarray:
-        return p
+    # r, r⁻¹ and log r' on arrays whose axis 1 is the action dimension: (N, k) or (N, k, n).
+    def _r(self, z: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
 
-    def _map_inverse(self, q: np.ndarray) -> np.ndarray:
-        return q
+    def _r_inverse(self, w: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
 
-    def _map_log_slope(self, p: np.ndarray) -> np.ndarray:
-        return np.zeros_like(p)
+    def _log_dr(self, z: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
 
     def _inputs(self, mu: Any, sigma: Any, actions: Any, low: Any, high: Any) -> _Inputs:
         x = _check_inputs(mu, sigma, actions, low, high)
@@ -344,40 +349,50 @@ class ContinuousCalibrator:
                 f"mu: expected {self.n_dims} action dimensions (the calibrator's), got shape "
                 f"{x.mu.shape}"
             )
-        return _Inputs(x.mu, x.sigma * self._scale(), x.actions, x.low, x.high)
+        return x
+
+    def _residual(self, x: _Inputs) -> tuple[np.ndarray, np.ndarray | float]:
+        """z = (u - μ)/σ and log g'(u)."""
+        u, log_det = _latent(x)
+        return (u - x.mu) / x.sigma, log_det
+
+    def _quantile(self, x: _Inputs, p: np.ndarray) -> np.ndarray:
+        """Q̃(p) for levels p of shape (N, k) or (N, k, n)."""
+        extra = (slice(None), slice(None)) + (None,) * (p.ndim - 2)
+        u = x.mu[extra] + x.sigma[extra] * self._r_inverse(ndtri(p))
+        if x.low is None:
+            return u
+        shape = (1, -1) + (1,) * (p.ndim - 2)
+        return squash(u, x.low.reshape(shape), np.asarray(x.high).reshape(shape))
 
     # Public methods.
     def scale_sigma(self, sigma: Any) -> Any:
-        """σ · s ``(N, k)``: a float64 array for numpy input, a tensor of the input's dtype and
-        device for torch input (deployment samples from N(μ, (sσ)²) before the squashing).
-        Only for calibrators whose map R is the identity."""
-        if not self.identity_map:
+        """σ · s ``(N, k)`` for a calibrator whose r is a scale (``raw``, ``variance``): a float64
+        array for numpy input, a tensor of the input's dtype and device for torch input
+        (deployment samples N(μ, (sσ)²) before the squashing)."""
+        s = self.gaussian_scale()
+        if s is None:
             raise ValueError(f"{self.kind}: not a variance calibrator; use quantile() or sample()")
-        s = _real(sigma, "sigma")
-        if s.ndim != 2 or s.shape[1] != self.n_dims:
-            raise ValueError(f"sigma: expected shape (N, {self.n_dims}), got {s.shape}")
+        sig = _real(sigma, "sigma")
+        if sig.ndim != 2 or sig.shape[1] != self.n_dims:
+            raise ValueError(f"sigma: expected shape (N, {self.n_dims}), got {sig.shape}")
         if hasattr(sigma, "detach") and hasattr(sigma, "new_tensor"):  # torch, not imported
-            return sigma * sigma.new_tensor(self._scale())
-        return s * self._scale()
+            return sigma * sigma.new_tensor(s)
+        return sig * s
 
     def pit(self, mu: Any, sigma: Any, actions: Any, low: Any = None, high: Any = None) -> Any:
-        """The calibrated PIT R(F(a)) ``(N, k)``, in [0, 1]."""
-        x = self._inputs(mu, sigma, actions, low, high)
-        u, _ = _latent(x)
-        return self._map(ndtr((u - x.mu) / x.sigma))
+        """The calibrated PIT F̃(a) = Φ(r(z)) ``(N, k)``, in [0, 1]."""
+        z, _ = self._residual(self._inputs(mu, sigma, actions, low, high))
+        return ndtr(self._r(z))
 
     def log_density(
         self, mu: Any, sigma: Any, actions: Any, low: Any = None, high: Any = None
     ) -> np.ndarray:
-        """log of the calibrated density at the actions ``(N, k)``:
-        log R'(F(a)) + log N(u; μ, (sσ)²) - log g'(u)."""
+        """log p̃(a) = -r(z)²/2 - log √(2π) + log r'(z) - log σ - log g'(u) ``(N, k)``."""
         x = self._inputs(mu, sigma, actions, low, high)
-        u, log_det = _latent(x)
-        z = (u - x.mu) / x.sigma
-        log_p = -0.5 * z * z - np.log(x.sigma) - _LOG_SQRT_2PI - log_det
-        if self.identity_map:
-            return log_p
-        return log_p + self._map_log_slope(ndtr(z))
+        z, log_det = self._residual(x)
+        w = self._r(z)
+        return -0.5 * w * w - _LOG_SQRT_2PI + self._log_dr(z) - np.log(x.sigma) - log_det
 
     def nll_terms(
         self, mu: Any, sigma: Any, actions: Any, low: Any = None, high: Any = None
@@ -390,7 +405,7 @@ class ContinuousCalibrator:
         return self.nll_terms(mu, sigma, actions, low, high).mean(axis=0)
 
     def quantile(self, mu: Any, sigma: Any, p: Any, low: Any = None, high: Any = None) -> Any:
-        """The calibrated quantile Q(R⁻¹(p)) ``(N, k)`` of level ``p`` (a number in [0, 1] or an
+        """The calibrated quantile Q̃(p) ``(N, k)`` of level ``p`` (a number in [0, 1] or an
         ``(N, k)`` array of them); ±∞ (the bounds, when given) at p = 0 and 1."""
         x = self._inputs(mu, sigma, None, low, high)
         q = _real(p, "p")
@@ -398,8 +413,7 @@ class ContinuousCalibrator:
             raise ValueError(f"p: expected a number or shape {x.mu.shape}, got {q.shape}")
         if np.isnan(q).any() or q.min() < 0.0 or q.max() > 1.0:
             raise ValueError("p: expected levels in [0, 1] without NaN")
-        q = np.broadcast_to(q, x.mu.shape)
-        return _quantile(x.mu, x.sigma, self._map_inverse(q), x.low, x.high)
+        return self._quantile(x, np.broadcast_to(q, x.mu.shape))
 
     def interval(
         self, mu: Any, sigma: Any, level: float, low: Any = None, high: Any = None
@@ -416,8 +430,7 @@ class ContinuousCalibrator:
         drawn with ``numpy.random.default_rng(seed)``."""
         x = self._inputs(mu, sigma, None, low, high)
         rng = np.random.default_rng(check_int("seed", seed, 0))
-        v = rng.random(x.mu.shape)
-        return _quantile(x.mu, x.sigma, self._map_inverse(v), x.low, x.high)
+        return self._quantile(x, rng.random(x.mu.shape))
 
     def crps_terms(
         self, mu: Any, sigma: Any, actions: Any, low: Any = None, high: Any = None
@@ -426,27 +439,29 @@ class ContinuousCalibrator:
         docstring: the closed form for an unbounded Gaussian, else the quantile quadrature)."""
         x = self._inputs(mu, sigma, actions, low, high)
         assert x.actions is not None
-        if self.identity_map and x.low is None:
-            z = (x.actions - x.mu) / x.sigma
+        s = self.gaussian_scale()
+        if s is not None and x.low is None:
+            sig = x.sigma * s
+            z = (x.actions - x.mu) / sig
             pdf = np.exp(-0.5 * z * z - _LOG_SQRT_2PI)
-            return x.sigma * (z * (2.0 * ndtr(z) - 1.0) + 2.0 * pdf - 1.0 / math.sqrt(math.pi))
-        u, _ = _latent(x)
-        P = self._map(ndtr((u - x.mu) / x.sigma))
+            return sig * (z * (2.0 * ndtr(z) - 1.0) + 2.0 * pdf - 1.0 / math.sqrt(math.pi))
+        z, _ = self._residual(x)
+        P = ndtr(self._r(z))
         # The action as the distribution sees it: clipped inside the bounds like u.
-        a = x.actions if x.low is None else squash(u, x.low, x.high)
+        a = x.actions if x.low is None else squash(x.mu + x.sigma * z, x.low, x.high)
         t, w = np.polynomial.legendre.leggauss(CRPS_NODES)
         t, w = (t + 1.0) / 2.0, w / 2.0  # nodes and weights on [0, 1]
         out = np.empty_like(a)
-        tiny = np.finfo(np.float64).tiny
+        n = CRPS_NODES
         for start in range(0, len(a), _CRPS_BLOCK):
             b = slice(start, start + _CRPS_BLOCK)
             Pb, ab = P[b][..., None], a[b][..., None]
             below, above = Pb * t, Pb + (1.0 - Pb) * t  # the nodes of [0, F(a)] and [F(a), 1]
-            p = np.concatenate([below, above], axis=-1)
-            # Φ⁻¹ at exactly 0 or 1 (a knot of R at 0 or 1) is infinite: keep the node inside.
-            q = np.clip(self._map_inverse(p), tiny, 1.0 - np.finfo(np.float64).epsneg)
-            Q = _quantile(x.mu[b][..., None], x.sigma[b][..., None], q, x.low, x.high)
-            n = CRPS_NODES
+            xb = _Inputs(x.mu[b], x.sigma[b], None, x.low, x.high)
+            # An F(a) of exactly 0 or 1 puts nodes on 0 or 1, where Φ⁻¹ is infinite (their
+            # weight is 0): keep every node inside.
+            p = np.clip(np.concatenate([below, above], axis=-1), _TINY, 1.0 - _EPSNEG)
+            Q = self._quantile(xb, p)
             left = (below * (ab - Q[..., :n]) * w).sum(-1) * Pb[..., 0]
             right = ((1.0 - above) * (Q[..., n:] - ab) * w).sum(-1) * (1.0 - Pb[..., 0])
             out[b] = 2.0 * (left + right)
@@ -474,14 +489,31 @@ class ContinuousCalibrator:
     __hash__ = None  # type: ignore[assignment]
 
 
+def _per_dim(s: np.ndarray, z: np.ndarray) -> np.ndarray:
+    """``s`` ``(k,)`` shaped to broadcast along axis 1 of ``z`` ``(N, k, ...)``."""
+    return s.reshape((1, -1) + (1,) * (z.ndim - 2))
+
+
 class GaussianIdentityCalibrator(ContinuousCalibrator):
-    """``raw``: the policy's own N(μ, σ²) (squashed where bounds are given)."""
+    """``raw``: r(z) = z, the policy's own N(μ, σ²) (squashed where bounds are given)."""
 
     kind = "gaussian_raw"
 
     @property
     def n_parameters(self) -> int:
         return 0
+
+    def gaussian_scale(self) -> np.ndarray:
+        return np.ones(self.n_dims)
+
+    def _r(self, z: np.ndarray) -> np.ndarray:
+        return z
+
+    def _r_inverse(self, w: np.ndarray) -> np.ndarray:
+        return w
+
+    def _log_dr(self, z: np.ndarray) -> np.ndarray:
+        return np.zeros_like(z)
 
     @classmethod
     def fit(
@@ -502,7 +534,8 @@ class GaussianIdentityCalibrator(ContinuousCalibrator):
 
 
 class VarianceCalibrator(ContinuousCalibrator):
-    """``variance``: σ_id → s_d σ_id, one scale per dimension (module docstring).
+    """``variance``: r(z) = z/s_d, i.e. σ_id → s_d σ_id, one scale per dimension (module
+    docstring).
 
     Args:
         scale: s ``(k,)``, each a finite number > 0.
@@ -523,14 +556,23 @@ class VarianceCalibrator(ContinuousCalibrator):
     def n_parameters(self) -> int:
         return self.n_dims
 
-    def _scale(self) -> np.ndarray:
+    def gaussian_scale(self) -> np.ndarray:
         return self.scale
+
+    def _r(self, z: np.ndarray) -> np.ndarray:
+        return z / _per_dim(self.scale, z)
+
+    def _r_inverse(self, w: np.ndarray) -> np.ndarray:
+        return w * _per_dim(self.scale, w)
+
+    def _log_dr(self, z: np.ndarray) -> np.ndarray:
+        return np.broadcast_to(-np.log(_per_dim(self.scale, z)), z.shape)
 
     @classmethod
     def fit(
         cls, mu: Any, sigma: Any, actions: Any, low: Any = None, high: Any = None
     ) -> VarianceCalibrator:
-        """s_d = sqrt((1/N) Σ_i ((u_id - μ_id)/σ_id)²), the NLL's minimiser (module docstring),
+        """s_d = sqrt((1/N) Σ_i z_id²), z = (u - μ)/σ, the NLL's minimiser (module docstring),
         clipped to [10⁻², 10²]."""
         x = _check_inputs(mu, sigma, actions, low, high)
         u, _ = _latent(x)
@@ -549,46 +591,47 @@ class VarianceCalibrator(ContinuousCalibrator):
 
 
 class PITIsotonicCalibrator(ContinuousCalibrator):
-    """``isotonic``: the PIT through a piecewise-linear, strictly increasing R_d per dimension
-    (module docstring).
+    """``isotonic``: r_d piecewise linear through the knots (z_dj, w_dj) and linear beyond the
+    end knots with the end segments' slopes (slope 1 with a single knot); the recalibrated PIT
+    is R_d(p) = Φ(r_d(Φ⁻¹(p))) (module docstring).
 
     Args:
-        x, y: per dimension, R_d's knots: ``x[d]`` strictly increasing from 0 to 1, ``y[d]``
-            strictly increasing in [0, 1] and ending at 1.
+        z, w: per dimension, the knots: ``z[d]`` (standardised residuals) and ``w[d]`` (their
+            calibrated values Φ⁻¹(level)), each strictly increasing and finite.
     """
 
     kind = "gaussian_isotonic"
-    identity_map = False
 
-    def __init__(self, x: Sequence[Sequence[float]], y: Sequence[Sequence[float]]) -> None:
-        if len(x) != len(y) or len(x) < 1:
+    def __init__(self, z: Sequence[Sequence[float]], w: Sequence[Sequence[float]]) -> None:
+        if len(z) != len(w) or len(z) < 1:
             raise ValueError(
-                f"x, y: expected one list of knots per dimension each (k >= 1), got {len(x)} "
-                f"and {len(y)}"
+                f"z, w: expected one list of knots per dimension each (k >= 1), got {len(z)} "
+                f"and {len(w)}"
             )
-        xs, ys = [], []
-        for d, (xd, yd) in enumerate(zip(x, y, strict=True)):
-            a, b = np.asarray(xd, dtype=np.float64), np.asarray(yd, dtype=np.float64)
-            if a.ndim != 1 or a.shape != b.shape or a.size < 2:
+        zs, ws, slopes = [], [], []
+        for d, (zd, wd) in enumerate(zip(z, w, strict=True)):
+            a, b = np.asarray(zd, dtype=np.float64), np.asarray(wd, dtype=np.float64)
+            if a.ndim != 1 or a.shape != b.shape or a.size < 1:
                 raise ValueError(
-                    f"x[{d}], y[{d}]: expected two 1-d lists of the same length >= 2, got "
+                    f"z[{d}], w[{d}]: expected two 1-d lists of the same length >= 1, got "
                     f"{a.shape}, {b.shape}"
                 )
             if not (np.isfinite(a).all() and np.isfinite(b).all()):
-                raise ValueError(f"x[{d}], y[{d}]: expected finite knots")
-            if a[0] != 0.0 or a[-1] != 1.0 or (np.diff(a) <= 0).any():
-                raise ValueError(f"x[{d}]: expected knots strictly increasing from 0 to 1")
-            if b[0] < 0.0 or b[-1] != 1.0 or (np.diff(b) <= 0).any():
-                raise ValueError(f"y[{d}]: expected values strictly increasing in [0, 1] to 1")
-            xs.append(a)
-            ys.append(b)
-        super().__init__(len(xs))
-        self.x, self.y = xs, ys
-        self._log_slopes = [np.log(np.diff(b) / np.diff(a)) for a, b in zip(xs, ys, strict=True)]
+                raise ValueError(f"z[{d}], w[{d}]: expected finite knots")
+            if (np.diff(a) <= 0).any() or (np.diff(b) <= 0).any():
+                raise ValueError(f"z[{d}], w[{d}]: expected strictly increasing knots")
+            inner = np.diff(b) / np.diff(a)
+            end = inner if inner.size else np.ones(1)
+            zs.append(a)
+            ws.append(b)
+            slopes.append(np.concatenate([end[:1], inner, end[-1:]]))  # below, inside, above
+        super().__init__(len(zs))
+        self.z, self.w = zs, ws
+        self._slopes = slopes
 
     @property
     def n_parameters(self) -> int:
-        return int(sum(2 * (a.size - 2) for a in self.x))
+        return int(sum(2 * a.size for a in self.z))
 
     @classmethod
     def fit(
@@ -600,61 +643,71 @@ class PITIsotonicCalibrator(ContinuousCalibrator):
         high: Any = None,
         n_knots: int = DEFAULT_N_KNOTS,
     ) -> PITIsotonicCalibrator:
-        """R_d through the validation PITs' empirical quantiles at the levels j/K (module
-        docstring), K = min(``n_knots``, N // ``MIN_PER_KNOT``), at least 1 (R_d = identity)."""
+        """Knots at the validation residuals' empirical quantiles z_dj of the levels
+        τ_j = j/(K + 1), w_dj = Φ⁻¹(τ_j), j = 1..K, K = min(``n_knots``, N // ``MIN_PER_KNOT``
+        - 1), at least 1; tied quantiles merged into the tie's top knot (module docstring)."""
         n_knots = check_int("n_knots", n_knots, 1)
-        pit = GaussianIdentityCalibrator.fit(mu, sigma, actions, low, high).pit(
-            mu, sigma, actions, low, high
-        )
-        K = max(1, min(n_knots, len(pit) // MIN_PER_KNOT))
-        levels = np.arange(1, K) / K
-        xs, ys = [], []
-        for d in range(pit.shape[1]):
-            x = np.concatenate([[0.0], np.quantile(pit[:, d], levels), [1.0]])
-            y = np.concatenate([[0.0], levels, [1.0]])
-            kx, ky = [x[0]], [y[0]]
-            for xj, yj in zip(x[1:], y[1:], strict=True):
-                if xj > kx[-1]:
-                    kx.append(float(xj))
-                    ky.append(float(yj))
+        x = _check_inputs(mu, sigma, actions, low, high)
+        u, _ = _latent(x)
+        res = (u - x.mu) / x.sigma
+        K = max(1, min(n_knots, len(res) // MIN_PER_KNOT - 1))
+        levels = np.arange(1, K + 1) / (K + 1)
+        w_all = ndtri(levels)
+        zs, ws = [], []
+        for d in range(res.shape[1]):
+            q = np.quantile(res[:, d], levels)
+            kz, kw = [float(q[0])], [float(w_all[0])]
+            for zj, wj in zip(q[1:], w_all[1:], strict=True):
+                if zj > kz[-1]:
+                    kz.append(float(zj))
+                    kw.append(float(wj))
                 else:  # a tie (a jump of the empirical CDF): one knot at its top
-                    ky[-1] = float(yj)
-            xs.append(kx)
-            ys.append(ky)
-        return cls(xs, ys)
+                    kw[-1] = float(wj)
+            zs.append(kz)
+            ws.append(kw)
+        return cls(zs, ws)
 
-    def _per_dim(self, p: np.ndarray, xs: list[np.ndarray], ys: list[np.ndarray]) -> np.ndarray:
-        out = np.empty_like(p)
+    def _apply(self, v: np.ndarray, xs: list[np.ndarray], ys: list[np.ndarray], inv: bool) -> Any:
+        out = np.empty_like(v)
         for d in range(self.n_dims):
-            out[:, d] = np.interp(p[:, d], xs[d], ys[d])
+            s = self._slopes[d]
+            lo, hi = (1.0 / s[0], 1.0 / s[-1]) if inv else (s[0], s[-1])
+            vd = v[:, d]
+            y = np.interp(vd, xs[d], ys[d])
+            with np.errstate(invalid="ignore"):  # ±inf beyond the ends stays ±inf
+                y = np.where(vd < xs[d][0], ys[d][0] + lo * (vd - xs[d][0]), y)
+                y = np.where(vd > xs[d][-1], ys[d][-1] + hi * (vd - xs[d][-1]), y)
+            out[:, d] = y
         return out
 
-    def _map(self, p: np.ndarray) -> np.ndarray:
-        return self._per_dim(p, self.x, self.y)
+    def _r(self, z: np.ndarray) -> np.ndarray:
+        return self._apply(z, self.z, self.w, inv=False)
 
-    def _map_inverse(self, q: np.ndarray) -> np.ndarray:
-        return self._per_dim(q, self.y, self.x)
+    def _r_inverse(self, w: np.ndarray) -> np.ndarray:
+        return self._apply(w, self.w, self.z, inv=True)
 
-    def _map_log_slope(self, p: np.ndarray) -> np.ndarray:
-        out = np.empty_like(p)
+    def _log_dr(self, z: np.ndarray) -> np.ndarray:
+        out = np.empty_like(z)
         for d in range(self.n_dims):
-            seg = np.searchsorted(self.x[d], p[:, d], side="right") - 1
-            out[:, d] = self._log_slopes[d][np.clip(seg, 0, self.x[d].size - 2)]
+            # Segment 0 is below the first knot, segment K above the last; on a knot, the
+            # segment to its right.
+            seg = np.searchsorted(self.z[d], z[:, d], side="right")
+            out[:, d] = np.log(self._slopes[d])[seg]
         return out
 
     def to_dict(self) -> dict[str, Any]:
         return {
             "kind": self.kind,
-            "x": [a.tolist() for a in self.x],
-            "y": [b.tolist() for b in self.y],
+            "z": [a.tolist() for a in self.z],
+            "w": [b.tolist() for b in self.w],
         }
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> PITIsotonicCalibrator:
-        return cls(d["x"], d["y"])
+        return cls(d["z"], d["w"])
 
     def describe(self) -> str:
-        return "isotonic PIT (" + ", ".join(str(a.size) for a in self.x) + " knots)"
+        return "isotonic PIT (" + ", ".join(str(a.size) for a in self.z) + " knots)"
 
 
 _KINDS: dict[str, type[ContinuousCalibrator]] = {
