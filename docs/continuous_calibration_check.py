@@ -6,7 +6,7 @@ N(μ, σ²) before the squashing, the true action is squashed from N(μ + b σ, 
 b = 0, c = 1; over-confident: c = 1.6; biased and under-confident: b = 0.5, c = 0.6; heavy
 tails: the truth is μ + σ t₃ (Student's t, 3 degrees of freedom, variance 3). Each case selects a
 calibrator on validation (three folds of whole episodes, one-standard-error rule) and reports the
-test split's figures before and after it.
+test split's figures for each candidate, the chosen one starred.
 
 Run: ``python docs/continuous_calibration_check.py`` (about 10 s on 2 cores).
 """
@@ -33,27 +33,30 @@ def _split(case: str, seed: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return mu, sigma, cc.squash(mu + sigma * noise, LOW, HIGH)
 
 
-def _row(name: str, calib: cc.ContinuousCalibrator, test: tuple[np.ndarray, ...]) -> str:
+def _row(case: str, name: str, calib: cc.ContinuousCalibrator, test: tuple) -> str:
     pit = calib.pit(*test, LOW, HIGH)
     cov = cc.interval_coverage(pit)[:, 0]
     pce = cc.pit_calibration_error(pit)[0]
     nll = calib.nll(*test, LOW, HIGH)[0]
     crps = calib.crps(*test, LOW, HIGH)[0]
     return (
-        f"  {name:<22} {cov[0]:.3f} {cov[1]:.3f} {cov[2]:.3f}   {pce:.4f}   {nll:+.4f}  {crps:.4f}"
+        f"{case:<15} {name:<16} {cov[0]:.3f}  {cov[1]:.3f}  {cov[2]:.3f}  {pce:.4f}  {nll:+.4f}"
+        f"  {crps:.4f}"
     )
 
 
 def main() -> None:
     episodes = np.arange(N) // EPISODE
-    print("  calibrator (test split)  cov50 cov90 cov95  PIT err   NLL      CRPS")
+    print("case            calibrator       cov50  cov90  cov95  PIT err   NLL     CRPS")
     for i, case in enumerate(("calibrated", "over-confident", "biased", "heavy tails")):
         val, test = _split(case, 2 * i), _split(case, 2 * i + 1)
         sel = cc.select_continuous_calibrator(*val, LOW, HIGH, episodes=episodes)
-        print(f"{case}: chosen {sel.best}")
-        for name, calib in sel.calibrators.items():
+        for j, (name, calib) in enumerate(sel.calibrators.items()):
             star = "*" if name == sel.best else " "
-            print(_row(f"{star}{name} ({calib.describe()})"[:22], calib, test))
+            label = star + name
+            if isinstance(calib, cc.VarianceCalibrator):
+                label += f" {calib.scale[0]:.3f}"
+            print(_row(case if j == 0 else "", label, calib, test))
 
 
 if __name__ == "__main__":

@@ -48,7 +48,8 @@ Metrics (per dimension d, means over i = 1..N; each returns a ``(k,)`` array):
     Ĝ_d(j/M) is the histogram's cumulative share up to bin j, so the histogram determines the
     error. |Ĝ(τ) - τ| is also the miscoverage of the one-sided interval (-∞, Q(τ)], so PCE is the
     mean miscoverage over the one-sided levels 0.05, 0.10, …, 0.95. A calibrated sample of N
-    actions has E PCE ≈ (1/(M-1)) Σ_j sqrt(2 τ_j (1 - τ_j) / (π N)), 0.011 for N = 1000.
+    actions has E PCE ≈ (1/(M-1)) Σ_j sqrt(2 τ_j (1 - τ_j) / (π N)): 0.010 for N = 1000, 0.0023
+    for N = 20 000 (the means of 300 simulated uniform samples: 0.0103, 0.0022).
 ``gaussian_crps``
     CRPS(F, a) = ∫ (F(y) - 1{y ≥ a})² dy, in the action's units (lower is better). For the
     Gaussian, with z = (a - μ)/σ, the closed form σ [z (2Φ(z) - 1) + 2φ(z) - 1/√π] (Gneiting and
@@ -91,9 +92,9 @@ and every metric above (PIT, coverage, NLL, CRPS by the quantile form) is availa
     probit and not p itself: a map linear in p multiplies a whole tail by one constant and
     cannot make it heavier or lighter, and it cannot be extrapolated; in probit coordinates a
     single segment is a shift and a scale of the Gaussian, and the tails extend as the end
-    segments'. On Student-t₃ actions (``docs/continuous_calibration_check.py``) the map linear
-    in p had a test NLL of 0.910 against the variance calibrator's 0.755; the probit map has
-    0.601.
+    segments'. On Student-t₃ actions (``docs/continuous_calibration_check.py``) the knots
+    interpolated linearly in p give a test NLL of 0.910, the variance calibrator 0.755, the
+    probit map 0.601.
 
 :func:`select_continuous_calibrator` fits the three on validation decisions and keeps one by NLL
 (summed over the dimensions), cross-validated over folds of whole episodes with the one-standard-
