@@ -25,6 +25,7 @@ NOT_REFERENCES = {
     "kalmanbc.train-checkpoint",
     "kalmanbc.offline-rl-checkpoint",
     "kalmanbc.calibrator",
+    "kalmanbc.continuous_calibrator",
     "kalmanbc.monitor",
     "kalmanbc.lock",
     "kalmanbc.lgssm",
