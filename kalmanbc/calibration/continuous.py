@@ -88,7 +88,7 @@ and every metric above (PIT, coverage, NLL, CRPS by the quantile form) is availa
     (99: τ = 0.01, …, 0.99), so each of the K + 1 intervals holds about N/(K + 1) ≥ 20
     validation actions; tied quantiles are merged into one knot (a jump of Ĝ becomes a steep
     segment). R_d is continuous and strictly increasing, so it has a density (r_d' is the slope
-    of the segment that holds z; on a knot, the segment to its right) and an inverse. Why
+    of the segment that holds z; on a knot, the segment to its left) and an inverse. Why
     probit and not p itself: a map linear in p multiplies a whole tail by one constant and
     cannot make it heavier or lighter, and it cannot be extrapolated; in probit coordinates a
     single segment is a shift and a scale of the Gaussian, and the tails extend as the end
@@ -691,8 +691,8 @@ class PITIsotonicCalibrator(ContinuousCalibrator):
         out = np.empty_like(z)
         for d in range(self.n_dims):
             # Segment 0 is below the first knot, segment K above the last; on a knot, the
-            # segment to its right.
-            seg = np.searchsorted(self.z[d], z[:, d], side="right")
+            # segment to its left, which holds the mass of a tie merged into that knot.
+            seg = np.searchsorted(self.z[d], z[:, d], side="left")
             out[:, d] = np.log(self._slopes[d])[seg]
         return out
 
