@@ -341,10 +341,39 @@ def test_selection_picks_by_cross_validated_nll() -> None:
     sel = cc.select_continuous_calibrator(*wide, LOW, HIGH)
     assert sel.criterion == "nll" and "isotonic" not in sel.calibrators
     assert sel.best == "variance" and any("isotonic" in note for note in sel.notes)
-    # The folds hold whole episodes: the same seed gives the same figures.
+    # The same seed gives the same figures.
     again = cc.select_continuous_calibrator(*skewed, LOW, HIGH, episodes=episodes)
     sel2 = cc.select_continuous_calibrator(*skewed, LOW, HIGH, episodes=episodes)
     assert again.to_dict() == sel2.to_dict()
+
+
+def test_cross_validation_fits_on_whole_episodes(monkeypatch: pytest.MonkeyPatch) -> None:
+    # Interleaved episodes of unequal lengths with ids that are not 0..E-1; mu's second column
+    # names the row, so a spy on the variance fit sees which rows each fit got.
+    rng = np.random.default_rng(22)
+    ids = rng.choice(1000, 7, replace=False)
+    ep = rng.permutation(np.repeat(ids, rng.integers(5, 40, 7)))
+    n = len(ep)
+    mu = np.stack([np.zeros(n), np.arange(n, dtype=float)], axis=1)
+    sigma, a = np.ones((n, 2)), mu + rng.standard_normal((n, 2))
+    fitted_on: list[np.ndarray] = []
+    real = cc.VarianceCalibrator.fit
+
+    def spy(m: np.ndarray, *args: object) -> cc.VarianceCalibrator:
+        fitted_on.append(np.asarray(m)[:, 1].astype(int))
+        return real(m, *args)
+
+    monkeypatch.setattr(cc.VarianceCalibrator, "fit", spy)
+    sel = cc.select_continuous_calibrator(mu, sigma, a, episodes=ep, n_folds=3)
+    assert sel.n_folds == 3 and len(fitted_on) == 4  # the refit on everything and 3 folds
+    assert fitted_on[0].tolist() == list(range(n))
+    held_out = []
+    for rows in fitted_on[1:]:
+        train = np.isin(np.arange(n), rows)
+        for e in ids:  # each episode wholly in the fit or wholly held out
+            assert len(set(train[ep == e])) == 1
+        held_out.append(np.flatnonzero(~train))
+    assert sorted(np.concatenate(held_out).tolist()) == list(range(n))
 
 
 def test_save_load_round_trip_and_wrong_files(tmp_path) -> None:
