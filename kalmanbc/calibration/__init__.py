@@ -13,9 +13,10 @@ A layer just above :mod:`kalmanbc.core` (it imports only ``core.checks`` and the
   episodes) and the run directory's ``calibrator.json``.
 * :mod:`~kalmanbc.calibration.selective`: selective prediction, the risk-coverage curve and its
   area (AURC).
-* :mod:`~kalmanbc.calibration.continuous`: continuous actions (per-dimension Gaussians, optionally
-  tanh-squashed): NLL, interval coverage, the PIT and its calibration error, CRPS, the variance
-  and isotonic-PIT calibrators, their selection and JSON file, PIT and coverage plots.
+* :mod:`~kalmanbc.calibration.continuous` (a package of five modules): continuous actions
+  (per-dimension Gaussians, optionally tanh-squashed): NLL, interval coverage, the PIT and its
+  calibration error, CRPS, the variance and isotonic-PIT calibrators, their selection and JSON
+  file, PIT and coverage plots.
 
 The names below are re-exported from those submodules.
 """
