@@ -22,7 +22,7 @@ from kalmanbc.evaluation.reproduce import (
     load_setting,
     scale_from,
 )
-from kalmanbc.evaluation.reproduce.aggregation import check_targets, mean_se, pool_bins
+from kalmanbc.evaluation.reproduce.aggregation import check_targets, decided, mean_se, pool_bins
 from kalmanbc.evaluation.reproduce.report import (
     NOT_RECORDED,
     deployed_calibrator,
@@ -323,6 +323,31 @@ def test_targets_of_the_masked_dkf_and_its_deployments() -> None:
     masked["dkf"]["online"]["stream"]["per_episode"]["mean"] = 493.5
     t = {x["target"]: x for x in check_targets(res)}
     assert t["cartpole-v1-masked DKF streamed within one SE of (or above) its window mode"]["met"]
+
+
+def test_a_target_within_two_standard_errors_of_its_bound_is_undecided() -> None:
+    res = _fake_results({("cartpole-v1-masked", "dkf"): 480.0}, 0.01)
+    masked = res["settings"]["cartpole-v1-masked"]["models"]
+    masked["dkf"]["online"]["window"]["per_episode"] |= {"se": 6.0, "values": [474.0, 486.0]}
+    masked["dkf"]["online"]["stream"] = {"per_episode": {"mean": 470.0, "se": 3.0}}
+    t = {x["target"]: x for x in check_targets(res)}
+    at490 = t["masked CartPole-v1: DKF >= 490 per episode"]
+    # 480 is 10 below 490 with SE 6: within 2 SE, so the two trials cannot decide it
+    assert at490["met"] is False and at490["se"] == pytest.approx(6.0)
+    assert at490["decided"] is False
+    # 80 above 400 is 13 SE: decided
+    assert t["masked CartPole-v1 DKF >= 400 per episode"]["decided"] is True
+    stream = t["cartpole-v1-masked DKF streamed within one SE of (or above) its window mode"]
+    # 470 against 480 - 3: the difference's SE is hypot(3, 6)
+    assert stream["se"] == pytest.approx(np.hypot(3.0, 6.0))
+    assert stream["met"] is False and stream["decided"] is False
+    masked["dkf"]["online"]["window"]["per_episode"] |= {"mean": 500.0, "se": 1.0}
+    stream = {x["target"]: x for x in check_targets(res)}[stream["target"]]
+    assert stream["met"] is False and stream["decided"] is True  # 27 below, SE 3.2
+    # a worst seed or a count has no standard error: its verdict is decided
+    assert t["masked CartPole-v1: DKF worst seed >= 450"]["se"] is None
+    assert t["masked CartPole-v1: DKF worst seed >= 450"]["decided"] is True
+    assert decided(None, 1.0, 0.5) is None and decided(1.0, 1.0, 0.0) is True
 
 
 @pytest.mark.slow

@@ -32,11 +32,18 @@ from kalmanbc.evaluation.reproduce.settings import (
 )
 
 __all__ = [
+    "DECIDED_SE",
     "build_results",
     "check_targets",
+    "decided",
     "drop_returns",
     "pool_bins",
 ]
+
+# A target's verdict is decided when its value lies more than this many standard errors (over
+# the trials) from its bound: closer, another run of the same trials (another CPU's kernels, a
+# last-bit difference grown by training) may land on the other side.
+DECIDED_SE = 2.0
 
 
 def pool_bins(bins: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
@@ -235,13 +242,45 @@ def _per_episode(results: Mapping[str, Any], setting: str, model: str) -> float 
     return None if on is None else on["mean"]
 
 
+def _se(*parts: tuple[float, Mapping[str, Any] | None]) -> float | None:
+    """The standard error of ``sum(c * estimate)`` for independent estimates (None if any has
+    none): the uncertainty of a target's value minus its bound."""
+    ses = [abs(c) * e["se"] for c, e in parts if e is not None and e.get("se") is not None]
+    return float(np.sqrt(np.sum(np.square(ses)))) if len(ses) == len(parts) else None
+
+
+def decided(value: float | None, bound: float | None, se: float | None) -> bool | None:
+    """Whether a target's verdict stands clear of the trials' noise: its value more than two
+    standard errors (``se``, of value minus bound) from its bound. None where it was not run;
+    True where no standard error applies (a count, a worst seed) or the trials agree (se 0)."""
+    if value is None or bound is None:
+        return None
+    return se is None or se == 0 or abs(value - bound) > DECIDED_SE * se
+
+
 def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
-    """The reproduction's targets, each with the measured value and whether it is met (None: not
-    run)."""
+    """The reproduction's targets, each with the measured value, its bound, whether it is met
+    (None: not run), the standard error of value minus bound over the trials (``se``; None where
+    none applies) and whether the verdict is :func:`decided` beyond two of them."""
     t: list[dict[str, Any]] = []
 
-    def add(name: str, value: float | None, bound: float | None, met: bool | None) -> None:
-        t.append({"target": name, "value": value, "bound": bound, "met": met})
+    def add(
+        name: str,
+        value: float | None,
+        bound: float | None,
+        met: bool | None,
+        se: float | None = None,
+    ) -> None:
+        t.append(
+            {
+                "target": name,
+                "value": value,
+                "bound": bound,
+                "met": met,
+                "se": se,
+                "decided": decided(value, bound, se),
+            }
+        )
 
     def ran(*onlines: Mapping[str, Any] | None) -> bool:
         return all(o is not None and o["mean"] is not None for o in onlines)
@@ -249,29 +288,39 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     def no_worse(name: str, a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
         """a's mean no worse than b's beyond their combined standard errors."""
         bound = b["mean"] - (b["se"] + a["se"])
-        add(name, a["mean"], bound, a["mean"] >= bound)
+        add(name, a["mean"], bound, a["mean"] >= bound, _se((1, a), (-1, b)))
 
     def above(name: str, a: Mapping[str, Any], b: Mapping[str, Any]) -> None:
         """a's mean above b's by more than two standard errors of the difference of two
         independent means."""
         bound = b["mean"] + 2.0 * float(np.hypot(a["se"] or 0.0, b["se"] or 0.0))
-        add(name, a["mean"], bound, a["mean"] > bound)
+        add(name, a["mean"], bound, a["mean"] > bound, _se((1, a), (-1, b)))
 
     for m in MODELS:
+        on = _online(results, "cartpole-v0", m)
         v = _per_episode(results, "cartpole-v0", m)
         add(
             f"CartPole-v0 {MODEL_NAMES[m]} >= 199 per episode",
             v,
             199.0,
             None if v is None else v >= 199.0,
+            _se((1, on)),
         )
+    dkf_on, ff_on = _online(results, "acrobot-v1", "dkf"), _online(results, "acrobot-v1", "ff")
     dkf, ff = _per_episode(results, "acrobot-v1", "dkf"), _per_episode(results, "acrobot-v1", "ff")
-    add("Acrobot-v1 DKF >= -100 per episode", dkf, -100.0, None if dkf is None else dkf >= -100)
+    add(
+        "Acrobot-v1 DKF >= -100 per episode",
+        dkf,
+        -100.0,
+        None if dkf is None else dkf >= -100,
+        _se((1, dkf_on)),
+    )
     add(
         "Acrobot-v1 DKF >= FF per episode",
         dkf,
         ff,
         None if dkf is None or ff is None else dkf >= ff,
+        _se((1, dkf_on), (-1, ff_on)),
     )
     for s, sres in results["settings"].items():
         for m, mres in sres["models"].items():
@@ -279,27 +328,38 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
             # reports no calibrators.
             conf = mres["offline"].get("confidence")
             if conf:
-                e, how = conf["chosen_ece"]["mean"], "its calibrator"
+                est, how = conf["chosen_ece"], "its calibrator"
             else:
-                e, how = mres["offline"]["scaled"]["ece"]["mean"], "temperature scaling"
+                est, how = mres["offline"]["scaled"]["ece"], "temperature scaling"
+            e = est["mean"]
             add(
                 f"{s} {MODEL_NAMES[m]} ECE after {how} < 0.02",
                 e,
                 0.02,
                 None if e is None else e < 0.02,
+                _se((1, est)),
             )
         cals = _confidence(results, s, "dkf").get("calibrators") or {}
-        filt = [c["nll"]["mean"] for n, c in cals.items() if n.startswith("uncertainty:")]
+        filt = [c["nll"] for n, c in cals.items() if n.startswith("uncertainty:")]
         if "temperature" in cals and filt:
-            best, temp = min(filt), cals["temperature"]["nll"]["mean"]
+            best_est = min(filt, key=lambda e: e["mean"])
+            temp_est = cals["temperature"]["nll"]
+            best, temp = best_est["mean"], temp_est["mean"]
             add(
                 f"{s} DKF filter-based calibrator NLL <= the global temperature's",
                 best,
                 temp,
                 best <= temp,
+                _se((1, best_est), (-1, temp_est)),
             )
     v = _per_episode(results, "cartpole-v1-masked", "dkf")
-    add("masked CartPole-v1 DKF >= 400 per episode", v, 400.0, None if v is None else v >= 400)
+    add(
+        "masked CartPole-v1 DKF >= 400 per episode",
+        v,
+        400.0,
+        None if v is None else v >= 400,
+        _se((1, _online(results, "cartpole-v1-masked", "dkf"))),
+    )
     for s, label in (
         ("cartpole-v1-masked", "masked CartPole-v1"),
         ("cartpole-v1-masked-noise", "masked CartPole-v1, noise 0.005"),
@@ -307,7 +367,13 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
         dkf, lstm = _online(results, s, "dkf"), _online(results, s, "lstm")
         if dkf is None or dkf["mean"] is None:
             continue
-        add(f"{label}: DKF >= 490 per episode", dkf["mean"], 490.0, dkf["mean"] >= 490.0)
+        add(
+            f"{label}: DKF >= 490 per episode",
+            dkf["mean"],
+            490.0,
+            dkf["mean"] >= 490.0,
+            _se((1, dkf)),
+        )
         add(f"{label}: DKF standard error <= 5", dkf["se"], 5.0, dkf["se"] <= 5.0)
         worst = min(dkf["values"])
         add(f"{label}: DKF worst seed >= 450", worst, 450.0, worst >= 450.0)
@@ -329,13 +395,15 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
     r2s = _confidence(results, "cartpole-v1-masked", "dkf").get("probe_r2") or {}
     for comp, name in (("s1", "cart velocity"), ("s3", "pole angular velocity")):
         # the probe names CartPole's state components; unnamed ones are s0, s1, ...
-        r2 = (r2s.get(name) or r2s.get(comp) or {}).get("mean")
+        est = r2s.get(name) or r2s.get(comp) or {}
+        r2 = est.get("mean")
         if r2 is not None:
             add(
                 f"masked CartPole-v1 DKF probe R² of the {name} ({comp}) >= 0.9",
                 r2,
                 0.9,
                 r2 >= 0.9,
+                _se((1, est)),
             )
     dkf, ff = _online(results, "acrobot-v1", "dkf"), _online(results, "acrobot-v1", "ff")
     if ran(dkf, ff):
@@ -349,7 +417,10 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
                 st["mean"],
                 w["mean"] - st["se"],
                 st["mean"] >= w["mean"] - st["se"],
+                _se((1, st), (-1, w)),
             )
+    dkf_on = _online(results, "cartpole-v1-masked-noise", "dkf")
+    ff_on = _online(results, "cartpole-v1-masked-noise", "ff")
     dkf = _per_episode(results, "cartpole-v1-masked-noise", "dkf")
     ff = _per_episode(results, "cartpole-v1-masked-noise", "ff")
     add(
@@ -357,5 +428,6 @@ def check_targets(results: Mapping[str, Any]) -> list[dict[str, Any]]:
         dkf,
         None if ff is None else 3 * ff,
         None if dkf is None or ff is None else dkf >= 3 * ff,
+        _se((1, dkf_on), (-3, ff_on)),
     )
     return t

@@ -394,6 +394,8 @@ def _target_rows(targets: list[Mapping[str, Any]]) -> list[str]:
         v = "n/a" if t["value"] is None else f"{t['value']:.4g}"
         b = "n/a" if t["bound"] is None else f"{t['bound']:.4g}"
         met = {True: "yes", False: "**no**", None: "not run"}[t["met"]]
+        if t.get("decided") is False:
+            met += " (within 2 SE)"
         rows.append(_row([t["target"], v, b, met]))
     return rows
 
@@ -518,4 +520,10 @@ def results_summary(results: Mapping[str, Any]) -> str:
     met = sum(1 for t in results["targets"] if t["met"])
     run = sum(1 for t in results["targets"] if t["met"] is not None)
     lines.append(f"targets met: {met} of {run} that apply to this run")
+    close = [t for t in results["targets"] if t.get("decided") is False]
+    if close:
+        lines.append(
+            f"  {len(close)} of the {run} lie within 2 standard errors of their bound, too close "
+            "for this run's trials to decide; another CPU may flip them (marked in results.md)"
+        )
     return "\n".join(lines)
