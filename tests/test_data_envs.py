@@ -148,8 +148,15 @@ def test_wrapper_spec_normalises_and_parses_cli_strings() -> None:
 
 
 def test_unsupported_spaces_and_ids_raise() -> None:
-    with pytest.raises(ValueError, match="Discrete"):
-        make_env("Pendulum-v1")
+    from kalmanbc.data.envs import _check_spaces
+
+    env = make_env("Pendulum-v1")  # a bounded 1-d Box of actions is accepted
+    env.action_space = gym.spaces.MultiDiscrete([2, 3])
+    with pytest.raises(ValueError, match="Discrete or a 1-d Box action space"):
+        _check_spaces("Pendulum-v1", env)
+    env.action_space = gym.spaces.Box(-np.inf, np.inf, (2,))
+    with pytest.raises(ValueError, match="finite bounds"):
+        _check_spaces("Pendulum-v1", env)
     with pytest.raises(ValueError, match="env_id"):
         make_env("NoSuchEnv-v9")
 

@@ -151,6 +151,8 @@ def _run_expert_train(args: argparse.Namespace) -> int:
                            {"--hyperparams": args.hyperparams})  # fmt: skip
     if args.target_return is not None:
         return _run_expert_target(args)
+    if _is_continuous(args.env):
+        return _run_expert_sac(args, hp)
     # stored in the manifest beside the network: --out, the machine's folder, is left out
     cmd = command_line(args, drop=("--out",))
     res = train_until_solved(
@@ -182,6 +184,37 @@ def _run_expert_train(args: argparse.Namespace) -> int:
             f"{res.weights_path}, manifest {res.manifest_path}"
         )
     return 0 if res.solved else 1
+
+
+def _is_continuous(env_id: str) -> bool:
+    from kalmanbc.data.envs import env_info
+
+    return env_info(env_id)["n_actions"] is None
+
+
+def _run_expert_sac(args: argparse.Namespace, hp: dict | None) -> int:
+    """``expert train`` for a Box action space: one SAC (the first of --seeds), no threshold
+    search (the zoo's return is the reference; the manifest records the measured one)."""
+    from kalmanbc.data.experts.gaussian import train_sac_expert
+
+    if args.threshold is not None:
+        raise ValueError("--threshold: a continuous expert trains once (SAC); drop --threshold")
+    weights, manifest, ev = train_sac_expert(
+        args.env,
+        seed=args.seeds[0],
+        out_dir=args.out,
+        eval_episodes=args.eval_episodes,
+        eval_seed=args.eval_seed,
+        total_timesteps=args.timesteps,
+        hyperparams=hp,
+        command=command_line(args, drop=("--out",)),
+        log=(lambda s: None) if args.json else print,
+    )
+    if args.json:
+        print_json({"seed": args.seeds[0], "eval": ev, "weights": weights, "manifest": manifest})
+    else:
+        print(f"TRAINED: seed {args.seeds[0]}, weights {weights}, manifest {manifest}")
+    return 0
 
 
 def _load_hyperparams(text: str, env_id: str) -> dict:
@@ -571,7 +604,15 @@ def _run_dataset_info(args: argparse.Namespace) -> int:
         f"  behaviour    the data's mean return {r['mean_return']:.2f} ± {r['stderr_return']:.2f} "
         "(standard error): what an offline learner must beat"
     )
-    print(f"  actions      {s['action_counts']}   true state stored: {s['has_state']}")
+    if "action_counts" in s:
+        print(f"  actions      {s['action_counts']}   true state stored: {s['has_state']}")
+    else:
+        box, st = s["action_space"], s["action_stats"]
+        print(
+            f"  actions      continuous {box['shape']} in [{box['low']}, {box['high']}]: mean "
+            f"{_rounded(st['mean'])}, std {_rounded(st['std'])}, min {_rounded(st['min'])}, max "
+            f"{_rounded(st['max'])}   true state stored: {s['has_state']}"
+        )
     print("  metadata")
     for key in sorted(meta):
         value = meta[key]
@@ -582,6 +623,10 @@ def _run_dataset_info(args: argparse.Namespace) -> int:
             continue
         print(f"    {key}: {json.dumps(value, sort_keys=True)}")
     return 0
+
+
+def _rounded(values: list[float]) -> list[float]:
+    return [round(float(v), 3) for v in values]
 
 
 def _minari_missing(exc: ImportError, command: str) -> int:

@@ -138,6 +138,25 @@ def episode_statistics(
     return out
 
 
+def _box_shape(vec: Any) -> tuple[int, ...] | None:
+    """The shape ``(k,)`` of one action when ``vec``'s action space is a Box, else None."""
+    space = getattr(vec, "single_action_space", None)
+    if space is None or type(space).__name__ != "Box":
+        return None
+    return tuple(int(n) for n in space.shape)
+
+
+def _box_actions(raw: Any, shape: tuple[int, ...]) -> np.ndarray:
+    """A policy's continuous actions as float32 of ``shape (n, k)``, refused when not so."""
+    a = np.asarray(raw, dtype=np.float32)
+    if a.shape != shape or not np.all(np.isfinite(a)):
+        raise ValueError(
+            f"policy: expected finite continuous actions of shape {shape}, got shape {a.shape}"
+            + ("" if a.shape != shape else " with non-finite entries")
+        )
+    return a
+
+
 def rollout_loop(
     vec: Any,
     policy: VecPolicy,
@@ -172,12 +191,19 @@ def rollout_loop(
         for i in range(n_envs):
             policy.reset_env(i, int(seeds[i]))
         next_episode = n_envs
-        actions = np.zeros(n_envs, dtype=np.int64)
+        box = _box_shape(vec)
+        if box is None:
+            actions = np.zeros(n_envs, dtype=np.int64)
+        else:
+            actions = np.zeros((n_envs, *box), dtype=np.float32)
         while active.any():
             idx = np.flatnonzero(active)
             x = state if policy.uses_state else obs
             actions[:] = 0  # idle slots take action 0; their steps are discarded
-            actions[idx] = np.asarray(policy.act(x[idx], idx), dtype=np.int64)
+            if box is None:
+                actions[idx] = np.asarray(policy.act(x[idx], idx), dtype=np.int64)
+            else:
+                actions[idx] = _box_actions(policy.act(x[idx], idx), (idx.size, *box))
             next_obs, reward, terminated, truncated, info = vec.step(actions)
             next_state = info["state"]
             ep = slot_episode[idx]

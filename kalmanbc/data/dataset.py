@@ -11,6 +11,7 @@ member             shape        dtype      meaning
 ``metadata``       ()           str        JSON: env id, wrappers, dt, expert, seed, versions...
 ``obs``            (N, d)       float32    observation ``o_t`` as the agent sees it (wrapped)
 ``action``         (N,)         int64      ``a_t`` taken by the expert (from the TRUE state)
+                   (N, k)       float32    ... for a Box action space (continuous actions)
 ``reward``         (N,)         float32    ``r_{t+1}``
 ``next_obs``       (N, d)       float32    ``o_{t+1}`` (the true final observation at the end)
 ``terminated``     (N,)         bool       the episode ended in a terminal state after ``a_t``
@@ -22,6 +23,13 @@ member             shape        dtype      meaning
 =================  ===========  =========  ===================================================
 
 Steps are stored episode-major, in time order within each episode.
+
+Continuous actions. A dataset of a Box action space holds ``action (N, k)`` float32 and records
+the space in its metadata, ``"action_space": {"kind": "box", "shape": [k], "low": [...],
+"high": [...]}`` (:func:`kalmanbc.data.envs.action_space_info`); every action must be finite
+and inside ``[low, high]``. A discrete dataset has no ``action_space`` entry (``n_actions``
+says all of it) and is stored exactly as before. :meth:`Dataset.require_discrete` is the one
+refusal of a continuous dataset by what works on discrete actions only.
 """
 
 from __future__ import annotations
@@ -73,14 +81,18 @@ class Dataset:
 
     def __post_init__(self) -> None:
         action = np.asarray(self.action)
-        if action.size and not np.issubdtype(action.dtype, np.integer):
+        box = _box_space(self.metadata)
+        if box is None and action.size and not np.issubdtype(action.dtype, np.integer):
             # A cast would turn 0.5 into 0 and 1.5 into 1 without a word.
             raise ValueError(
                 f"action: expected integer actions (int64), got dtype {action.dtype}; "
-                "non-integer actions are not cast"
+                "non-integer actions are not cast (continuous actions (N, k) need metadata "
+                "'action_space': {'kind': 'box', 'shape': [k], 'low': [...], 'high': [...]})"
             )
         for name, dtype in {**_STEP_FIELDS, **_OPTIONAL_FIELDS}.items():
             value = getattr(self, name)
+            if name == "action" and box is not None:
+                dtype = np.float32
             if value is not None:
                 setattr(self, name, np.ascontiguousarray(value, dtype=dtype))
         if self.episode_seed is not None:
@@ -99,10 +111,12 @@ class Dataset:
             value = getattr(self, name)
             if value is not None and value.shape != (n, d):
                 raise ValueError(f"{name} must have shape ({n}, {d}), got {value.shape}")
+        box = _box_space(self.metadata)
         for name in ("action", "reward", "terminated", "truncated", "episode"):
             value = getattr(self, name)
-            if value.shape != (n,):
-                raise ValueError(f"{name} must have shape ({n},), got {value.shape}")
+            want = (n, *box["shape"]) if name == "action" and box is not None else (n,)
+            if value.shape != want:
+                raise ValueError(f"{name} must have shape {want}, got {value.shape}")
         ep = self.episode
         if ep[0] != 0 or np.any(np.diff(ep) < 0) or np.any(np.diff(ep) > 1):
             raise ValueError(
@@ -123,6 +137,45 @@ class Dataset:
                 f"metadata: expected a JSON object (env id, wrappers...), got "
                 f"{type(self.metadata).__name__}"
             )
+        if box is not None:
+            self._validate_box_actions(box)
+        else:
+            self._validate_discrete_actions()
+        for name in ("obs", "next_obs", "reward", "state", "next_state"):
+            value = getattr(self, name)
+            if value is None:
+                continue
+            finite = np.isfinite(value)
+            bad = ~finite if value.ndim == 1 else ~finite.all(axis=1)
+            if np.any(bad):
+                i = int(np.argmax(bad))
+                raise ValueError(
+                    f"{name}: expected finite values, got {value[i].tolist()} at "
+                    f"{self._where(i)} ({int(bad.sum())} bad step(s) in all)"
+                )
+
+    def _validate_box_actions(self, box: dict[str, Any]) -> None:
+        """Finite actions inside ``[low, high]`` (compared in float32, the actions' dtype)."""
+        a = self.action
+        low = np.asarray(box["low"], dtype=np.float32)
+        high = np.asarray(box["high"], dtype=np.float32)
+        finite = np.isfinite(a).all(axis=1)
+        if not finite.all():
+            i = int(np.argmax(~finite))
+            raise ValueError(
+                f"action: expected finite values, got {a[i].tolist()} at {self._where(i)} "
+                f"({int((~finite).sum())} bad step(s) in all)"
+            )
+        bad = ((a < low) | (a > high)).any(axis=1)
+        if bad.any():
+            i = int(np.argmax(bad))
+            raise ValueError(
+                f"action: expected values in the action space's bounds [{low.tolist()}, "
+                f"{high.tolist()}], got {a[i].tolist()} at {self._where(i)} "
+                f"({int(bad.sum())} bad step(s) in all)"
+            )
+
+    def _validate_discrete_actions(self) -> None:
         n_actions = self.metadata.get("n_actions")
         if n_actions is not None:
             check_positive_int("metadata n_actions", n_actions)
@@ -136,18 +189,6 @@ class Dataset:
                 f"action: expected integers in {expected}, got {int(self.action[i])} at "
                 f"{self._where(i)} ({int(bad.sum())} bad step(s) in all)"
             )
-        for name in ("obs", "next_obs", "reward", "state", "next_state"):
-            value = getattr(self, name)
-            if value is None:
-                continue
-            finite = np.isfinite(value)
-            bad = ~finite if value.ndim == 1 else ~finite.all(axis=1)
-            if np.any(bad):
-                i = int(np.argmax(bad))
-                raise ValueError(
-                    f"{name}: expected finite values, got {value[i].tolist()} at "
-                    f"{self._where(i)} ({int(bad.sum())} bad step(s) in all)"
-                )
 
     def _where(self, i: int) -> str:
         """``step i (episode e, step t of it)`` for error messages (before the boundaries)."""
@@ -170,8 +211,39 @@ class Dataset:
         return int(self.obs.shape[1])
 
     @property
+    def continuous(self) -> bool:
+        """Whether the actions are continuous (a Box action space, ``action (N, k)``)."""
+        return _box_space(self.metadata) is not None
+
+    @property
+    def action_space(self) -> dict[str, Any]:
+        """``{"kind": "box", "shape", "low", "high"}`` or ``{"kind": "discrete", "n"}``."""
+        box = _box_space(self.metadata)
+        return dict(box) if box is not None else {"kind": "discrete", "n": self.n_actions}
+
+    @property
+    def action_dim(self) -> int:
+        """``k`` of continuous actions ``(N, k)``; 1 for discrete ones (one index a step)."""
+        return int(self.action.shape[1]) if self.action.ndim == 2 else 1
+
+    @property
     def n_actions(self) -> int:
+        if self.continuous:
+            raise ValueError(
+                "dataset: n_actions is undefined for continuous actions "
+                f"(Box {self.action_space['shape']}); this needs a discrete-action dataset"
+            )
         return int(self.metadata.get("n_actions", int(self.action.max()) + 1))
+
+    def require_discrete(self, what: str, needs: str) -> None:
+        """The one-line refusal of a continuous dataset: ``what`` (the argument or file) and
+        ``needs`` (the command or method that works on discrete actions only)."""
+        if self.continuous:
+            box = self.action_space
+            raise ValueError(
+                f"{what}: {needs} needs discrete actions, got a continuous dataset (Box action "
+                f"space of shape {box['shape']}, bounds [{box['low']}, {box['high']}])"
+            )
 
     @property
     def episode_starts(self) -> np.ndarray:
@@ -207,9 +279,24 @@ class Dataset:
             },
             "terminated_episodes": int(self.terminated.sum()),
             "truncated_episodes": int(self.truncated.sum()),
-            "action_counts": np.bincount(self.action, minlength=self.n_actions).tolist(),
+            **self._action_summary(),
             "has_state": self.state is not None,
             "metadata": self.metadata,
+        }
+
+    def _action_summary(self) -> dict[str, Any]:
+        """Discrete: ``action_counts``; continuous: per dimension mean, std, min and max."""
+        if not self.continuous:
+            return {"action_counts": np.bincount(self.action, minlength=self.n_actions).tolist()}
+        a = self.action.astype(np.float64)
+        return {
+            "action_space": self.action_space,
+            "action_stats": {
+                "mean": a.mean(axis=0).tolist(),
+                "std": a.std(axis=0).tolist(),
+                "min": a.min(axis=0).tolist(),
+                "max": a.max(axis=0).tolist(),
+            },
         }
 
     def subset(self, episodes: np.ndarray | list[int]) -> Dataset:
@@ -242,6 +329,33 @@ class Dataset:
     # ----------------------------------------------------------------------- file
     def save(self, path: str | Path) -> None:
         save_dataset(self, path)
+
+
+def _box_space(metadata: Any) -> dict[str, Any] | None:
+    """The metadata's Box action space, checked, or None for a discrete dataset."""
+    if not isinstance(metadata, dict) or metadata.get("action_space") is None:
+        return None
+    box = metadata["action_space"]
+    ok = isinstance(box, dict) and box.get("kind") == "box"
+    if ok:
+        shape, low, high = box.get("shape"), box.get("low"), box.get("high")
+        ok = (
+            isinstance(shape, list)
+            and len(shape) == 1
+            and isinstance(shape[0], int)
+            and shape[0] >= 1
+            and np.shape(low) == (shape[0],)
+            and np.shape(high) == (shape[0],)
+            and np.all(np.isfinite(np.asarray(low, dtype=np.float64)))
+            and np.all(np.isfinite(np.asarray(high, dtype=np.float64)))
+            and np.all(np.asarray(low, dtype=np.float64) < np.asarray(high, dtype=np.float64))
+        )
+    if not ok:
+        raise ValueError(
+            "metadata action_space: expected {'kind': 'box', 'shape': [k], 'low': [k finite], "
+            f"'high': [k finite]}} with low < high, got {box!r}"
+        )
+    return box
 
 
 def save_dataset(ds: Dataset, path: str | Path) -> None:
@@ -312,12 +426,14 @@ def synthetic_dataset(
     n_actions: int = 2,
     seed: int = 0,
     done: str = "terminated",
+    action_dim: int | None = None,
 ) -> Dataset:
     """A small dataset with episodes of the given ``lengths``, for tests and examples.
 
     Every step says where it is: ``obs[:, 0] = 1000 e + t + 1`` (episode ``e``, step ``t``), the
     other entries are standard normal; actions are uniform; rewards 1; the last step of each
-    episode is flagged ``done`` (``"terminated"`` or ``"truncated"``).
+    episode is flagged ``done`` (``"terminated"`` or ``"truncated"``). With ``action_dim`` k the
+    actions are continuous, ``(N, k)`` uniform in the Box ``[-2, 2]^k`` (``n_actions`` unused).
     """
     if not lengths or min(lengths) < 1 or obs_dim < 1 or done not in ("terminated", "truncated"):
         raise ValueError(
@@ -334,13 +450,21 @@ def synthetic_dataset(
     last = np.r_[ep[1:] != ep[:-1], True]
     flags = {"terminated": np.zeros(ep.size, bool), "truncated": np.zeros(ep.size, bool)}
     flags[done][last] = True
+    meta: dict[str, Any] = {"env_id": "Synthetic", "n_actions": n_actions, "wrappers": []}
+    if action_dim is None:
+        action = rng.integers(0, n_actions, ep.size)
+    else:
+        k = check_positive_int("action_dim", action_dim)
+        action = rng.uniform(-2.0, 2.0, (ep.size, k))
+        meta["n_actions"] = None
+        meta["action_space"] = {"kind": "box", "shape": [k], "low": [-2.0] * k, "high": [2.0] * k}
     return Dataset(
         obs=obs,
-        action=rng.integers(0, n_actions, ep.size),
+        action=action,
         reward=np.ones(ep.size),
         next_obs=next_obs,
         episode=ep,
-        metadata={"env_id": "Synthetic", "n_actions": n_actions, "wrappers": []},
+        metadata=meta,
         episode_seed=np.arange(len(lengths)) + 100,
         **flags,
     )

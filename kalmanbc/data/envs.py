@@ -53,6 +53,7 @@ __all__ = [
     "MaskObservation",
     "TrueStateInfo",
     "WrapperSpec",
+    "action_space_info",
     "add_noise",
     "apply_physics",
     "env_dt",
@@ -368,9 +369,20 @@ def apply_physics(env: gym.Env, params: dict[str, float]) -> None:
 
 
 def _check_spaces(env_id: str, env: gym.Env) -> None:
-    if not isinstance(env.action_space, gym.spaces.Discrete):
+    space = env.action_space
+    if isinstance(space, gym.spaces.Box):
+        if (
+            len(space.shape) != 1
+            or not np.all(np.isfinite(space.low))
+            or not np.all(np.isfinite(space.high))
+        ):
+            raise ValueError(
+                f"env_id {env_id!r}: kalmanbc needs a 1-d Box action space with finite bounds "
+                f"(the Gaussian head squashes onto them), got {space}"
+            )
+    elif not isinstance(space, gym.spaces.Discrete):
         raise ValueError(
-            f"env_id {env_id!r}: kalmanbc needs a Discrete action space, got {env.action_space}"
+            f"env_id {env_id!r}: kalmanbc needs a Discrete or a 1-d Box action space, got {space}"
         )
     if (
         not isinstance(env.observation_space, gym.spaces.Box)
@@ -528,16 +540,33 @@ def env_dt(env: gym.Env) -> float | None:
     return None
 
 
+def action_space_info(space: gym.Space) -> dict[str, Any] | None:
+    """What a dataset's metadata records of a Box action space: ``{"kind": "box", "shape": [k],
+    "low": [...], "high": [...]}``; None for a Discrete one (``n_actions`` says all of it)."""
+    if not isinstance(space, gym.spaces.Box):
+        return None
+    return {
+        "kind": "box",
+        "shape": [int(n) for n in space.shape],
+        "low": np.asarray(space.low, dtype=np.float64).tolist(),
+        "high": np.asarray(space.high, dtype=np.float64).tolist(),
+    }
+
+
 def env_info(env_id: str, wrappers: Sequence[dict[str, Any]] | None = None) -> dict[str, Any]:
     """``{env_id, obs_dim, n_actions, max_episode_steps, reward_threshold, dt}`` of ``env_id``;
-    ``env_id`` as :func:`qualified_env_id` gives it."""
+    ``env_id`` as :func:`qualified_env_id` gives it. For a Box action space ``n_actions`` is
+    None and ``action_space`` (:func:`action_space_info`) holds its shape and bounds."""
     env = make_env(env_id, wrappers)
     try:
         spec = env.spec
+        box = action_space_info(env.action_space)
+        extra = {} if box is None else {"action_space": box}
         return {
             "env_id": qualified_env_id(env_id),
             "obs_dim": int(env.observation_space.shape[0]),
-            "n_actions": int(env.action_space.n),
+            "n_actions": None if box is not None else int(env.action_space.n),
+            **extra,
             "max_episode_steps": None if spec is None else spec.max_episode_steps,
             "reward_threshold": None if spec is None else spec.reward_threshold,
             "dt": env_dt(env),

@@ -281,6 +281,16 @@ def evaluate(
     else:
         val_ds, val_eps = train_ds, tgt.val_episodes
     test_ds = load_dataset(test_dataset) if test_dataset is not None else None
+    if offline or ope is not None:
+        # Accuracy, ECE, the calibrators and the critics score discrete actions.
+        needs = "offline evaluation (accuracy, NLL, ECE, calibrators, off-policy evaluation)"
+        val_file = val_dataset if val_dataset is not None else tgt.train_dataset
+        for what, d in (
+            (f"test_dataset {test_dataset}", test_ds),
+            (f"val_dataset {val_file}", val_ds),
+        ):
+            if d is not None:
+                d.require_discrete(what, needs)
     if ope is not None and test_ds is None and (val_ds is None or val_eps is None):
         raise ValueError(
             f"off-policy evaluation needs held-out episodes: {target} has no reachable training "

@@ -551,9 +551,10 @@ def dataset_sequences(
     if T < 2:
         raise ValueError(f"max_steps: expected >= 2, got {T}")
     E = len(lengths)
-    A = int(ds.n_actions)
+    if control:
+        ds.require_discrete("dataset", "the control input u = one-hot(a) (drop it: --no-control)")
     zs = np.full((E, T, len(chans)), np.nan)
-    us = np.zeros((E, T, A)) if control else None
+    us = np.zeros((E, T, int(ds.n_actions))) if control else None
     used = np.minimum(lengths, T)
     for e in range(E):
         s, L = int(starts[e]), int(used[e])

@@ -17,12 +17,21 @@ a function ``f(s (n, d)) -> actions (n,)`` of the true states, or an object with
 * :mod:`~kalmanbc.data.experts.zoo`: the rl-baselines3-zoo hyperparameters and the aliases.
 * :mod:`~kalmanbc.data.experts.qnetwork`: :class:`QNetwork`, :class:`Expert` and their files.
 * :mod:`~kalmanbc.data.experts.resolve`: :class:`PolicyExpert` and :func:`resolve_expert`.
+* :mod:`~kalmanbc.data.experts.gaussian`: continuous actions: SAC's actor, its files and
+  training (the mean action ``tanh(mu(s))`` scaled to the Box bounds).
 * :mod:`~kalmanbc.data.experts.train`: SB3 training, until solved (:func:`train_until_solved`)
   or to a chosen sub-optimal return (:func:`train_to_target`).
 
 The names below are re-exported from those submodules.
 """
 
+from kalmanbc.data.experts.gaussian import (
+    ZOO_SAC_HYPERPARAMS,
+    GaussianActor,
+    GaussianExpert,
+    load_gaussian_expert,
+    train_sac_expert,
+)
 from kalmanbc.data.experts.qnetwork import (
     EXPERTS_DIR,
     Expert,
@@ -59,7 +68,10 @@ __all__ = [
     "EXTRA_MESSAGE",
     "USER_EXPERTS_DIR",
     "ZOO_DQN_HYPERPARAMS",
+    "ZOO_SAC_HYPERPARAMS",
     "Expert",
+    "GaussianActor",
+    "GaussianExpert",
     "PolicyExpert",
     "QNetwork",
     "TargetResult",
@@ -71,11 +83,13 @@ __all__ = [
     "import_object",
     "library_versions",
     "load_expert",
+    "load_gaussian_expert",
     "load_qnetwork",
     "require_stable_baselines3",
     "resolve_expert",
     "save_qnetwork",
     "train_dqn",
+    "train_sac_expert",
     "train_to_target",
     "train_until_solved",
     "zoo_hyperparams",

@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc.data.experts.gaussian import GaussianExpert, load_gaussian_expert
 from kalmanbc.data.experts.qnetwork import Expert, _EpsilonGreedy, load_expert
 
 __all__ = ["PolicyExpert", "import_object", "resolve_expert"]
@@ -50,11 +51,17 @@ class PolicyExpert(_EpsilonGreedy):
                 "expert: expected a callable obs (n, d) -> actions (n,) or an object with "
                 f"act(x, env_indices), got {type(policy).__name__}"
             )
-        if not isinstance(n_actions, numbers.Integral) or n_actions < 1:
+        if n_actions is None:  # a Box action space: continuous actions, no exploration
+            if epsilon:
+                raise ValueError(
+                    f"epsilon: epsilon-greedy exploration needs discrete actions; {env_id} has a "
+                    f"Box action space (got epsilon {epsilon})"
+                )
+        elif not isinstance(n_actions, numbers.Integral) or n_actions < 1:
             raise ValueError(f"n_actions must be an int >= 1, got {n_actions!r}")
         self.policy = policy
         self.env_id = env_id
-        self.n_actions = int(n_actions)
+        self.n_actions = None if n_actions is None else int(n_actions)  # type: ignore[assignment]
         self.epsilon = float(epsilon)
         self.name = name or _qualname(policy)
         self._check_epsilon()
@@ -73,6 +80,9 @@ class PolicyExpert(_EpsilonGreedy):
             raw = self._act(x, idx)
         else:
             raw = self._act(x)
+        if self.n_actions is None:
+            # Continuous: the rollout checks the shape (n, k), the dataset the bounds.
+            return np.asarray(raw, dtype=np.float32)
         a = np.asarray(raw)
         if a.shape != (n,) or not (
             np.issubdtype(a.dtype, np.integer)
@@ -113,6 +123,11 @@ def _qualname(obj: Any) -> str:
 _SPEC = re.compile(r"^[A-Za-z_][\w.]*:[A-Za-z_][\w.]*$")
 
 
+def _is_spec(expert: str) -> bool:
+    """``"module:attr"`` rather than a file or folder."""
+    return not Path(expert).exists() and bool(_SPEC.match(expert))
+
+
 def import_object(spec: str, what: str = "expert") -> Any:
     """The object ``attr`` of ``"module:attr"`` (``attr`` may be dotted), importing ``module``
     as :func:`kalmanbc.data.envs.import_modules` does; a ``ValueError`` naming ``what`` if the
@@ -135,16 +150,35 @@ def resolve_expert(
     expert: Any,
     env_id: str,
     obs_dim: int,
-    n_actions: int,
+    n_actions: int | None,
     epsilon: float = 0.0,
-) -> Expert | PolicyExpert:
+) -> Expert | PolicyExpert | GaussianExpert:
     """The expert that ``collect`` and ``expert eval`` roll out for ``env_id``.
 
     ``expert``: ``None`` (the shipped expert), an :class:`Expert`, a path to a Q-network ``.pt``
     or a folder, ``"module:attr"`` naming a callable, a :class:`VecPolicy` object or a class of
     one (instantiated without arguments), or such a callable or object itself. A Q-network must
-    map ``obs_dim -> n_actions``.
+    map ``obs_dim -> n_actions``. ``n_actions=None`` is a Box action space: files are SAC
+    actors (:func:`~kalmanbc.data.experts.gaussian.load_gaussian_expert`), acting on ``obs_dim``.
     """
+    if n_actions is None and not (isinstance(expert, str) and _is_spec(expert)):
+        if isinstance(expert, GaussianExpert):
+            gauss = expert
+        elif expert is None or isinstance(expert, (str, Path)):
+            gauss = load_gaussian_expert(env_id, path=expert)
+        else:
+            return PolicyExpert(expert, env_id, None, epsilon=epsilon)  # type: ignore[arg-type]
+        if epsilon:
+            raise ValueError(
+                f"epsilon: epsilon-greedy exploration needs discrete actions; {env_id} has a "
+                f"Box action space (got epsilon {epsilon})"
+            )
+        if gauss.actor.config["obs_dim"] != obs_dim:
+            raise ValueError(
+                f"expert: the SAC actor reads obs_dim {gauss.actor.config['obs_dim']}, but "
+                f"{env_id} has obs_dim {obs_dim}"
+            )
+        return GaussianExpert(gauss.actor, env_id=env_id, manifest=gauss.manifest)
     if isinstance(expert, Expert):
         policy: Expert | PolicyExpert = Expert(
             expert.qnet, env_id=env_id, epsilon=epsilon, manifest=expert.manifest
@@ -163,9 +197,15 @@ def resolve_expert(
                     raise ValueError(
                         f"expert {expert}: a class is instantiated without arguments ({exc})"
                     ) from None
-            return PolicyExpert(obj, env_id, n_actions, epsilon=epsilon, name=expert)
+            return PolicyExpert(
+                obj,
+                env_id,
+                n_actions,  # type: ignore[arg-type]
+                epsilon=epsilon,
+                name=expert,
+            )
     else:
-        return PolicyExpert(expert, env_id, n_actions, epsilon=epsilon)
+        return PolicyExpert(expert, env_id, n_actions, epsilon=epsilon)  # type: ignore[arg-type]
     q = policy.qnet.config
     if (q["obs_dim"], q["n_actions"]) != (obs_dim, n_actions):
         raise ValueError(

@@ -51,7 +51,9 @@ def check_rl_inputs(ds: Any, path: str | Path) -> None:
     """Refuse a dataset a TD learner cannot use, naming the file and the first bad step: a step
     flagged both terminated and truncated (its target would either bootstrap or not), and
     rewards that are all zero with no terminal step (nothing to learn a value from: a dataset
-    written without rewards). Missing or non-finite rewards are refused when it is read."""
+    written without rewards). Missing or non-finite rewards are refused when it is read. The
+    learners' critics score discrete actions: a continuous dataset is refused."""
+    ds.require_discrete(f"dataset {path}", "offline RL (cql, iql and their critics)")
     both = ds.terminated & ds.truncated
     if np.any(both):
         i = int(np.argmax(both))
