@@ -202,10 +202,19 @@ def _print_fit(result: object, as_json: bool) -> None:
         print_json(summary)
         return
     best = summary["best"]
+    if "val_accuracy" in best:
+        figures = (
+            f"validation accuracy {best['val_accuracy']:.4f}, loss {best['val_loss']:.4f}, "
+            f"ECE {best['val_ece']:.4f}"
+        )
+    else:  # continuous actions: the Gaussian head's NLL and its mean action's error
+        figures = (
+            f"validation NLL {best['val_loss']:.4f}, mean-action MSE {best['val_mse']:.4f}, "
+            f"MAE {best['val_mae']:.4f}"
+        )
     print(
         f"{summary['run_dir']}: best epoch {summary['best_epoch']} of {summary['epochs_run']}"
-        f"{' (stopped early)' if summary['stopped_early'] else ''}: validation accuracy "
-        f"{best['val_accuracy']:.4f}, loss {best['val_loss']:.4f}, ECE {best['val_ece']:.4f}; "
+        f"{' (stopped early)' if summary['stopped_early'] else ''}: {figures}; "
         f"{summary['wall_s']:.1f} s"
     )
     if summary["best_epoch"] == summary["epochs_run"] - 1 and summary["epochs_run"] > 1:

@@ -84,7 +84,9 @@ class EpisodeDataset(TorchDataset):
         pos = torch.from_numpy(np.where(mask, starts[:, None] + j, starts[:, None]))
         mask_t = torch.from_numpy(mask)
         obs = self._obs[pos] * mask_t.unsqueeze(-1)
-        action = torch.where(mask_t, self._action[pos], 0)
+        # Continuous actions (B, T, k) are padded with zeros per entry too.
+        real = mask_t if self._action.dim() == 1 else mask_t[..., None]
+        action = torch.where(real, self._action[pos], 0)
         out: tuple[torch.Tensor, ...] = (obs, mask_t, action)
         if self.prev_action:
             prev = self._action[(pos - 1).clamp(min=0)]

@@ -74,6 +74,8 @@ def evaluate_online(
     vector_env: str = "auto",
     record: str | Path | None = None,
     command: str | None = None,
+    sample: bool = False,
+    sample_seed: int = 0,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
@@ -91,6 +93,9 @@ def evaluate_online(
     ``kalmanbc collect``, with the true states where a mask or noise hides them, the policy as
     the ``expert`` of its metadata and ``command`` as its command), so that ``kalmanbc monitor``,
     ``dataset info`` or a learner can read what the policy did; ``out["recorded"]`` names it.
+
+    A continuous policy (a Box action space) acts with its squashed mean action, or with
+    ``sample`` with a draw from its Gaussian, seeded by each episode's seed and ``sample_seed``.
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -101,13 +106,25 @@ def evaluate_online(
     check_choice("vector_env", vector_env, VECTOR_ENVS)
     spec = validate_wrappers(wrappers)
     info = env_info(env_id, spec)
-    if (info["obs_dim"], info["n_actions"]) != (policy.obs_dim, policy.n_actions):
+    if policy.continuous or info["n_actions"] is None:
+        box = info.get("action_space")
+        mine = policy.config.get("action_space")
+        if info["obs_dim"] != policy.obs_dim or box != mine:
+            theirs = box if box is not None else f"{info['n_actions']} actions"
+            ours = mine if mine is not None else f"{policy.n_actions} actions"
+            raise ValueError(
+                f"policy maps obs_dim {policy.obs_dim} -> {ours}, but {env_id} has obs_dim "
+                f"{info['obs_dim']} and {theirs}"
+            )
+    elif (info["obs_dim"], info["n_actions"]) != (policy.obs_dim, policy.n_actions):
         raise ValueError(
             f"policy maps obs_dim {policy.obs_dim} -> {policy.n_actions} actions, but {env_id} "
             f"has obs_dim {info['obs_dim']} and {info['n_actions']} actions"
         )
     n_envs = min(n_envs, n_episodes)  # run_episodes uses no more slots than episodes
-    adapter = VecDeployedPolicy(policy, n_envs, mode=mode, window=window)
+    adapter = VecDeployedPolicy(
+        policy, n_envs, mode=mode, window=window, sample=sample, seed=sample_seed
+    )
     rollout = run_episodes(
         env_id,
         adapter,

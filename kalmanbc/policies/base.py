@@ -4,6 +4,10 @@ A policy is a ``torch.nn.Module`` mapping a window of observations to action log
 
     forward(obs (B, L, d) float, mask (B, L) bool, prev_action (B, L) int64 | None) -> (B, A)
 
+or, for a Box action space of ``k`` dimensions (``action_space`` given: continuous actions), to
+the ``2k`` parameters of its squashed-Gaussian head, ``(B, 2k)`` = mean and log-std
+(:mod:`kalmanbc.policies.gaussian`; :meth:`Policy.actions` turns either into actions).
+
 ``mask`` is True at real steps; padding is at the FRONT only (a window from the first L-1 steps
 of an episode is left-padded) and the last step is always real. ``prev_action[:, k]`` is the
 action taken just before observation k (-1 where there is none: the first step of an episode,
@@ -35,6 +39,7 @@ from torch import Tensor, nn
 import kalmanbc
 from kalmanbc._io import load_torch, save_torch
 from kalmanbc.core.checks import check_positive_int
+from kalmanbc.policies.gaussian import SquashedGaussian, check_box
 
 __all__ = [
     "FILE_FORMAT",
@@ -61,11 +66,27 @@ class Policy(nn.Module):
         if cls.kind:
             Policy._kinds[cls.kind] = cls
 
-    def __init__(self, obs_dim: int, n_actions: int, **config: Any) -> None:
+    def __init__(
+        self,
+        obs_dim: int,
+        n_actions: int,
+        action_space: dict[str, Any] | None = None,
+        **config: Any,
+    ) -> None:
         super().__init__()
         self.obs_dim = check_positive_int("obs_dim", obs_dim)
         self.n_actions = check_positive_int("n_actions", n_actions)
-        if n_actions < 2:
+        #: the squashed-Gaussian head of a Box action space, None for discrete actions
+        self.gaussian: SquashedGaussian | None = None
+        if action_space is not None:
+            self.gaussian = SquashedGaussian(action_space)
+            if self.gaussian.k != n_actions:
+                raise ValueError(
+                    f"n_actions: with a Box action space it is the action dimension "
+                    f"{self.gaussian.k}, got {n_actions}"
+                )
+            config = {"action_space": check_box(action_space), **config}
+        elif n_actions < 2:
             raise ValueError(f"n_actions: expected at least 2 discrete actions, got {n_actions}")
         self._config: dict[str, Any] = {"obs_dim": obs_dim, "n_actions": n_actions, **config}
         self._state: dict[str, Tensor] | None = None
@@ -80,7 +101,7 @@ class Policy(nn.Module):
         return {
             k: p.default
             for k, p in sig.parameters.items()
-            if k not in ("self", "obs_dim", "n_actions")
+            if k not in ("self", "obs_dim", "n_actions", "action_space")
             and p.kind not in (p.VAR_POSITIONAL, p.VAR_KEYWORD)
         }
 
@@ -88,6 +109,29 @@ class Policy(nn.Module):
     def config(self) -> dict[str, Any]:
         """The constructor's arguments (JSON-able): ``type(self)(**config)`` rebuilds it."""
         return dict(self._config)
+
+    @property
+    def continuous(self) -> bool:
+        """Whether the actions are continuous (the squashed-Gaussian head)."""
+        return self.gaussian is not None
+
+    @property
+    def out_dim(self) -> int:
+        """The last layer's width: ``n_actions`` logits, or ``2k`` (mean and log-std) for a
+        Box of ``k`` dimensions."""
+        return self.n_actions if self.gaussian is None else self.gaussian.out_dim
+
+    def actions(
+        self, out: Tensor, sample: bool = False, generator: torch.Generator | None = None
+    ) -> Tensor:
+        """The actions of outputs ``out (..., out_dim)``: the greedy ``argmax`` (discrete,
+        int64 ``(...,)``) or the squashed mean (continuous, ``(..., k)``); with ``sample`` a draw
+        from the Gaussian (``generator`` seeds it; continuous only)."""
+        if self.gaussian is None:
+            if sample:
+                raise ValueError("sample: drawing actions is for continuous policies")
+            return out.argmax(-1)
+        return self.gaussian.sample(out, generator) if sample else self.gaussian.mean_action(out)
 
     @property
     def context_length(self) -> int:

@@ -82,6 +82,8 @@ class DeployedPolicy:
         mode: str | None = None,
         window: int | None = None,
         calibrator: Calibrator | None = None,
+        sample: bool = False,
+        seed: int = 0,
     ) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -97,6 +99,12 @@ class DeployedPolicy:
                     f"calibrator: needs the features {sorted(missing)}, which a {policy.kind} "
                     f"policy does not provide (it provides {sorted(have)})"
                 )
+        if sample and not policy.continuous:
+            raise ValueError(
+                "sample: drawing actions is for continuous policies; a discrete one acts greedily"
+            )
+        if calibrator is not None and policy.continuous:
+            raise ValueError("calibrator: the discrete calibrators need a discrete policy")
         if mode is None:  # deploy as trained (training records it in the policy's metadata)
             mode = default_mode(policy)
         check_choice("mode", mode, MODES)
@@ -113,14 +121,46 @@ class DeployedPolicy:
         self._steps: Tensor | None = None  # (B,) decisions since each episode began, unclamped
         self._decision_t: Tensor | None = None  # t of the last decision
         self._last_window: tuple[Tensor, Tensor, Tensor | None] | None = None
+        #: continuous policies: draw the action (True) or take the squashed mean (False)
+        self.sample = bool(sample)
+        self.seed = int(seed)
+        self._generator = torch.Generator().manual_seed(self.seed)
+        self._row_generators: dict[int, torch.Generator] = {}
+
+    def seed_row(self, row: int, episode_seed: int) -> None:
+        """Draw row ``row``'s sampled actions from a generator seeded with ``(episode_seed,
+        seed)`` from now on, so an episode's draws depend on its own seed only."""
+        seq = np.random.SeedSequence([int(episode_seed), self.seed])
+        self._row_generators[int(row)] = torch.Generator().manual_seed(
+            int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1))
+        )
+
+    def _continuous_actions(self, out: Tensor) -> Tensor:
+        """The squashed mean, or with ``sample`` a draw (per row from its generator where
+        :meth:`seed_row` set one, else from the runner's own)."""
+        if not self.sample:
+            return self.policy.actions(out)
+        k = self.policy.n_actions
+        eps = torch.stack(
+            [
+                torch.randn(k, generator=self._row_generators.get(i, self._generator))
+                for i in range(out.shape[0])
+            ]
+        )
+        gaussian = self.policy.gaussian
+        assert gaussian is not None
+        return gaussian.sample(out, eps=eps.to(out.dtype))
 
     def describe(self) -> dict[str, Any]:
         """{"policy": kind, "mode": "window"|"stream", "window": L or None}."""
-        return {
+        out: dict[str, Any] = {
             "policy": self.policy.kind,
             "mode": self.mode,
             "window": self.window if self.mode == "window" else None,
         }
+        if self.policy.continuous:
+            out["action"] = f"sample (seed {self.seed})" if self.sample else "mean"
+        return out
 
     @property
     def batch_size(self) -> int:
@@ -229,7 +269,11 @@ class DeployedPolicy:
         return action, conf
 
     def act(self, obs: Tensor) -> Tensor:
-        """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action."""
+        """Greedy actions (B,) int64 for obs (B, d); remembers them as the next previous action.
+        A continuous policy's are ``(B, k)``: the squashed mean, or a draw with ``sample``."""
+        if self.policy.continuous:
+            with torch.inference_mode():
+                return self._continuous_actions(self.logits(obs, None))
         action = self.logits(obs, self._last_action).argmax(-1)
         self._last_action = action
         return action
@@ -251,13 +295,19 @@ class VecDeployedPolicy:
     uses_state = False
 
     def __init__(
-        self, policy: Policy, n_envs: int, mode: str | None = None, window: int | None = None
+        self,
+        policy: Policy,
+        n_envs: int,
+        mode: str | None = None,
+        window: int | None = None,
+        sample: bool = False,
+        seed: int = 0,
     ) -> None:
         if mode is not None:
             check_choice("mode", mode, MODES)
         self.n_envs = check_positive_int("n_envs", n_envs)
         policy.eval()
-        self.runner = DeployedPolicy(policy, mode=mode, window=window)
+        self.runner = DeployedPolicy(policy, mode=mode, window=window, sample=sample, seed=seed)
         self.runner.reset(self.n_envs)
         dtype = next(policy.parameters()).dtype
         self._obs = torch.zeros(self.n_envs, policy.obs_dim, dtype=dtype)
@@ -265,6 +315,8 @@ class VecDeployedPolicy:
 
     def reset_env(self, env_index: int, episode_seed: int) -> None:
         self._restart[env_index] = True
+        if self.runner.sample:
+            self.runner.seed_row(env_index, episode_seed)
 
     def act(self, x: np.ndarray, env_indices: Sequence[int]) -> np.ndarray:
         if self._restart.any():

@@ -148,6 +148,9 @@ class DKFPolicy(Policy):
             nothing it could use, and it makes the streamed filter (which starts at the
             episode's start) forget as fast as a window does, so the two deployments agree.
         seed: seed of the initialisation.
+        action_space: a Box (continuous actions): the head gives the 2k parameters of the
+            squashed Gaussian (:mod:`kalmanbc.policies.gaussian`), from the same inputs as
+            the logits (``"logvar"`` brings the filter's covariance to the action's spread).
     """
 
     kind = "dkf"
@@ -170,6 +173,7 @@ class DKFPolicy(Policy):
         memory_weight: float = 0.0,
         seed: int = 0,
         ode: ODEConfig | None = None,
+        action_space: dict[str, Any] | None = None,
         **ode_fields: Any,
     ) -> None:
         finite = isinstance(dt, (int, float)) and not isinstance(dt, bool) and math.isfinite(dt)
@@ -211,9 +215,15 @@ class DKFPolicy(Policy):
             check_number(name, weight, strict=False)
             if weight > 0 and not ode_mode.shared_covariances:
                 raise ValueError(f"{name}: needs mode='autonomous', got mode={ode_cfg.mode!r}")
+        if action_space is not None and control:
+            raise ValueError(
+                "control: the control input u_k = one-hot(a_{k-1}) needs discrete actions; "
+                "a Box action space takes control=False"
+            )
         super().__init__(
             obs_dim,
             n_actions,
+            action_space=action_space,
             dt=float(dt),
             latent_dim=latent_dim,
             window=window,
@@ -263,12 +273,14 @@ class DKFPolicy(Policy):
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
             features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
             self.head: nn.Module
+            # n_actions logits, or the Gaussian's 2k (mean, log-std) for a Box action space.
+            out = self.out_dim
             if head_hidden == 0:
-                self.head = nn.Linear(features, n_actions)
+                self.head = nn.Linear(features, out)
             elif head_residual:
-                self.head = _ResidualHead(features, head_hidden, n_actions)
+                self.head = _ResidualHead(features, head_hidden, out)
             else:
-                self.head = _mlp_head(features, head_hidden, n_actions)
+                self.head = _mlp_head(features, head_hidden, out)
         self._grid_cache: dict[str, Any] | None = None
         self._gain_cache: dict[str, Any] | None = None
 

@@ -27,11 +27,12 @@ class FFPolicy(Policy):
     """MLP on the last ``frame_stack`` observations.
 
     Args:
-        obs_dim: d. n_actions: A.
+        obs_dim: d. n_actions: A (the action dimension k with ``action_space``).
         hidden: width of each hidden layer (64).
         hidden_layers: number of hidden ReLU layers (2).
         frame_stack: number of most recent observations fed in (1 = the current one).
         seed: seed of the weight initialisation (the global RNG is not touched).
+        action_space: a Box (continuous actions): the squashed-Gaussian head, 2k outputs.
     """
 
     kind = "ff"
@@ -45,10 +46,12 @@ class FFPolicy(Policy):
         hidden_layers: int = 2,
         frame_stack: int = 1,
         seed: int = 0,
+        action_space: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(
             obs_dim,
             n_actions,
+            action_space=action_space,
             hidden=hidden,
             hidden_layers=hidden_layers,
             frame_stack=frame_stack,
@@ -64,7 +67,7 @@ class FFPolicy(Policy):
             for _ in range(hidden_layers):
                 layers += [nn.Linear(width, hidden), nn.ReLU()]
                 width = hidden
-            layers.append(nn.Linear(width, n_actions))
+            layers.append(nn.Linear(width, self.out_dim))
             self.net = nn.Sequential(*layers)
 
     @property

@@ -9,6 +9,8 @@ steps come first and the batch is run as a packed sequence, one LSTM call over t
 
 from __future__ import annotations
 
+from typing import Any
+
 import torch
 from torch import Tensor, nn
 from torch.nn.utils.rnn import pack_padded_sequence
@@ -32,6 +34,7 @@ class LSTMPolicy(Policy):
         window: the training context L (used by deployment's sliding window; the thesis's
             LSTM used 4).
         seed: seed of the weight initialisation.
+        action_space: a Box (continuous actions): the squashed-Gaussian head, 2k outputs.
     """
 
     kind = "lstm"
@@ -45,9 +48,16 @@ class LSTMPolicy(Policy):
         num_layers: int = 1,
         window: int = 16,
         seed: int = 0,
+        action_space: dict[str, Any] | None = None,
     ) -> None:
         super().__init__(
-            obs_dim, n_actions, hidden=hidden, num_layers=num_layers, window=window, seed=seed
+            obs_dim,
+            n_actions,
+            action_space=action_space,
+            hidden=hidden,
+            num_layers=num_layers,
+            window=window,
+            seed=seed,
         )
         self.hidden = check_positive_int("hidden", hidden)
         self.num_layers = check_positive_int("num_layers", num_layers)
@@ -55,7 +65,7 @@ class LSTMPolicy(Policy):
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
             self.encoder = nn.LSTM(obs_dim, hidden, num_layers, batch_first=True)
-            self.head = nn.Linear(hidden, n_actions)
+            self.head = nn.Linear(hidden, self.out_dim)
 
     @property
     def context_length(self) -> int:

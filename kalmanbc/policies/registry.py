@@ -58,13 +58,24 @@ def hyperparameters(name: str) -> dict[str, Any]:
     return policy_class(name).hyperparameters()
 
 
-def make_policy(name: str, obs_dim: int, n_actions: int, **hparams: Any) -> Policy:
+def make_policy(
+    name: str,
+    obs_dim: int,
+    n_actions: int,
+    action_space: dict[str, Any] | None = None,
+    **hparams: Any,
+) -> Policy:
     """Build policy ``name`` for observations of dimension ``obs_dim`` and ``n_actions`` actions.
 
-    Unknown hyperparameters are a ValueError listing the accepted ones.
+    ``action_space`` (a Box, ``{"kind": "box", "shape": [k], "low", "high"}``) gives the
+    squashed-Gaussian head of continuous actions (:mod:`kalmanbc.policies.gaussian`);
+    ``n_actions`` is then ``k``. Unknown hyperparameters are a ValueError listing the accepted
+    ones.
     """
     cls = policy_class(name)
-    accepted = hyperparameters(name)
+    if action_space is not None:
+        hparams["action_space"] = action_space
+    accepted = {**hyperparameters(name), "action_space": None}
     unknown = sorted(set(hparams) - set(accepted))
     if unknown:
         raise ValueError(

@@ -7,6 +7,7 @@ in :func:`_train_epoch`, its validation in :func:`_end_epoch`)::
         order = permutation of the training windows drawn from seed (cfg.seed, e)
         for batch b in order:                    # skipped up to the saved position on resume
             loss = CE(policy(obs, mask), action) = -(1/B) Σ_i log softmax(z_i)_{a_i}
+                   (continuous actions: the squashed Gaussian's NLL -(1/B) Σ_i log p(a_i))
             g = ∇loss, clipped to ‖g‖₂ ≤ grad_clip;  Adam step
             with cfg.ema = d:  θ̄ ← d_t θ̄ + (1 - d_t) θ,  d_t = min(d, (1 + t) / (10 + t))
             every checkpoint_every batches: checkpoint.pt   (mid-epoch position)
@@ -158,12 +159,23 @@ def _check_windows(
             f"{name}: mask must be bool of shape {tuple(obs.shape[1:2])}, got "
             f"{tuple(mask.shape[1:])} {mask.dtype}"
         )
-    if action.shape not in ((1,), tuple(mask.shape)) or action.dtype != torch.int64:
+    gaussian = getattr(policy, "gaussian", None)
+    if gaussian is not None:  # continuous actions: (k,) float32 per window, (T, k) per episode
+        k = gaussian.k
+        if tuple(action.shape[1:]) not in ((k,), (int(mask.shape[1]), k)) or (
+            action.dtype != torch.float32
+        ):
+            raise ValueError(
+                f"{name}: the policy's actions are continuous: action must be float32 of "
+                f"shape ({k},) per window (or ({k},) per step of an episode), got "
+                f"{tuple(action.shape[1:])} {action.dtype}"
+            )
+    elif action.shape not in ((1,), tuple(mask.shape)) or action.dtype != torch.int64:
         raise ValueError(
             f"{name}: action must be an int64 scalar per window (or one per step of an "
             f"episode), got {tuple(action.shape[1:])} {action.dtype}"
         )
-    if action.dim() == 2:  # whole episodes: lengths differ, only the feature size must agree
+    if _episode_actions(action):  # whole episodes: lengths differ, only the feature size agrees
         return (-1, int(obs.shape[-1]))
     if obs_shape is not None and tuple(obs.shape[1:]) != obs_shape:
         raise ValueError(
@@ -205,7 +217,41 @@ def predict(
 
 def _is_episodes(items: Dataset) -> bool:
     """Whether ``items`` yields whole episodes (a label per step) rather than windows."""
-    return _fetch(items, torch.tensor([0]))[2].dim() == 2
+    return _episode_actions(_fetch(items, torch.tensor([0]))[2])
+
+
+def _episode_actions(action: torch.Tensor) -> bool:
+    """Whether a batch of labels holds one per step: ``(B, T)`` discrete, ``(B, T, k)``
+    continuous (a window's are ``(B,)`` and ``(B, k)``)."""
+    return action.dim() == (3 if action.is_floating_point() else 2)
+
+
+def _bc_loss(
+    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor
+) -> tuple[torch.Tensor, int]:
+    """The behavioural-cloning loss of the policy's outputs on the expert's actions, and the
+    number of greedy hits: the one place the action kind decides the loss.
+
+    Discrete: the cross-entropy ``-(1/B) Σ_i log softmax(z_i)_{a_i}`` and the argmax hits.
+    Continuous (a policy with a squashed-Gaussian head): its NLL ``-(1/B) Σ_i log p(a_i)``
+    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`); no hits (0).
+    """
+    gaussian = getattr(policy, "gaussian", None)
+    if gaussian is None:
+        return F.cross_entropy(out, labels), int((out.argmax(1) == labels).sum())
+    return gaussian.nll(out, labels), 0
+
+
+def _continuous_report(policy: nn.Module, out: torch.Tensor, labels: torch.Tensor) -> dict:
+    """Validation figures of a continuous policy: ``nll`` (the training loss), and the mean
+    squared and absolute error of its mean action ``mse``, ``mae`` (per action entry)."""
+    gaussian = policy.gaussian  # type: ignore[union-attr]
+    err = gaussian.mean_action(out.double()) - labels.double()
+    return {
+        "nll": float(gaussian.nll(out.double(), labels)),
+        "mse": float((err**2).mean()),
+        "mae": float(err.abs().mean()),
+    }
 
 
 def _chunks(T: int, tbptt: int | None) -> list[slice]:
@@ -221,7 +267,10 @@ def _epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
 
 
 def _score(metrics: Mapping[str, Any], select: str) -> tuple[float, float]:
-    """Larger is better: (accuracy, -loss) or (-loss, accuracy)."""
+    """Larger is better: (accuracy, -loss) or (-loss, accuracy); for continuous actions (no
+    accuracy) always (-loss, -mse), whatever ``select`` says."""
+    if "val_accuracy" not in metrics:
+        return (-float(metrics["val_loss"]), -float(metrics["val_mse"]))
     acc, loss = float(metrics["val_accuracy"]), float(metrics["val_loss"])
     return (acc, -loss) if select == "accuracy" else (-loss, acc)
 
@@ -367,8 +416,9 @@ def _fit_locked(
         state["stopped_early"] = stop and epoch < cfg.epochs
         checkpoint(epoch, 0, None)
         epochs_bar.update(1)
+        shown = ("val_acc", "val_accuracy") if "val_accuracy" in record else ("val_mse",) * 2
         epochs_bar.set_postfix(
-            val_acc=f"{record['val_accuracy']:.4f}",
+            **{shown[0]: f"{record[shown[1]]:.4f}"},
             val_loss=f"{record['val_loss']:.4f}",
             refresh=False,
         )
@@ -477,7 +527,7 @@ def _train_epoch(
                 z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
                 seq_state = {k: v.detach() for k, v in seq_state.items()}
                 logits, labels = z[real], action[:, piece][real]
-            ce = F.cross_entropy(logits, labels)
+            ce, hits = _bc_loss(policy, logits, labels)
             # The policy's own per-step term (the DKF's observation likelihood) and its own
             # regulariser (the DKF's window memory); the logged train_loss stays the
             # cross-entropy.
@@ -498,7 +548,7 @@ def _train_epoch(
                 average.update()
             bsz = len(labels)
             run["loss_sum"] += ce.item() * bsz
-            run["correct"] += int((logits.argmax(1) == labels).sum())
+            run["correct"] += hits
             run["count"] += bsz
             run["grad_norm_sum"] += float(grad_norm)
             run["updates"] = run.get("updates", 0) + 1
@@ -523,16 +573,23 @@ def _end_epoch(
     """The epoch's record (training sums, validation metrics) appended to ``state["history"]``;
     the best model so far updated by ``cfg.select`` (``best.pt`` rewritten when it improves)."""
     val_logits, val_labels = predict(policy, val_windows, cfg.eval_batch_size)
-    val = offline_report(val_logits, val_labels)["raw"]
     record: dict[str, Any] = {
         "epoch": epoch,
         "train_loss": run["loss_sum"] / run["count"],
         "train_accuracy": run["correct"] / run["count"],
         "grad_norm_mean": run["grad_norm_sum"] / max(1, run["updates"]),
-        "val_loss": val["nll"],
-        "val_accuracy": val["accuracy"],
-        **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
     }
+    if getattr(policy, "gaussian", None) is not None:  # no accuracy: the NLL, then the MSE
+        cont = _continuous_report(policy, val_logits, val_labels)
+        del record["train_accuracy"]
+        record.update(val_loss=cont["nll"], val_mse=cont["mse"], val_mae=cont["mae"])
+    else:
+        val = offline_report(val_logits, val_labels)["raw"]
+        record.update(
+            val_loss=val["nll"],
+            val_accuracy=val["accuracy"],
+            **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
+        )
     best = state["best"]
     improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
     record["best"] = improved

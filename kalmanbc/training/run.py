@@ -79,7 +79,8 @@ def dataset_defaults(policy: str, ds: Any, dt: float | None = None) -> dict[str,
       linear model of a non-linear system needs (16 for CartPole, 24 for Acrobot);
     * ``window`` L = clip(T̃ // 4, 2, 16): the 16 steps of the tuned configurations, shorter
       only where episodes are short;
-    * ``control=True``: the previous action enters the latent dynamics as B u_k;
+    * ``control=True``: the previous action enters the latent dynamics as B u_k (discrete
+      actions; off for continuous ones);
     * a residual head on [x_L, F x_L, z_L] (the filtered state, its one-step prediction and
       the current observation): a linear feedback of the estimated state plus a hidden layer
       of 64 ReLU units whose output starts at zero (``head_hidden=64, head_residual=True``).
@@ -103,7 +104,8 @@ def dataset_defaults(policy: str, ds: Any, dt: float | None = None) -> dict[str,
         "dt": float(dt),
         "latent_dim": int(np.clip(4 * ds.obs_dim, 8, 32)),
         "window": int(np.clip(median_length // 4, 2, 16)),
-        "control": True,
+        # u_k = one-hot(a_{k-1}) is defined for discrete actions only.
+        "control": not getattr(ds, "continuous", False),
         "head_inputs": ["mean", "prediction", "obs"],
         "head_hidden": 64,
         "head_residual": True,
@@ -128,8 +130,16 @@ def build_policy(policy: str, ds: Any, kwargs: dict[str, Any], n_outputs: int | 
         rule.pop("head_residual", None)
     for key, value in rule.items():
         kwargs.setdefault(key, value)
+    if getattr(ds, "continuous", False):
+        if n_outputs is not None:
+            ds.require_discrete("dataset", "a value network (the offline RL learners)")
+        # The Gaussian head: n_actions is the number of action dimensions k.
+        kwargs = {**kwargs, "action_space": ds.action_space}
+        n_actions = ds.action_dim
+    else:
+        n_actions = n_outputs or ds.n_actions
     try:
-        return make_policy(policy, ds.obs_dim, n_outputs or ds.n_actions, **kwargs)
+        return make_policy(policy, ds.obs_dim, n_actions, **kwargs)
     except TypeError as exc:  # an unknown keyword: bad input, not a bug
         raise ValueError(
             f"policy arguments {sorted(kwargs)} do not fit {policy!r}: {exc}"

@@ -197,6 +197,7 @@ def _check_specs(dataset: Path, policy: str, specs: Sequence[Mapping[str, Any]])
     if not specs:
         return
     ds = load_dataset(dataset)
+    ds.require_discrete(f"dataset {dataset}", "tune (it ranks by validation accuracy)")
     for spec in specs:
         kwargs = policy_kwargs(policy, spec["hidden"], spec["seq_len"], spec["policy_args"])
         try:

@@ -1,0 +1,138 @@
+"""The squashed-Gaussian action head of continuous-action policies (a Box action space).
+
+A policy's last layer gives ``2k`` numbers per decision, ``out = [mu | s]``, read as a Gaussian
+over the pre-squash action ``u ∈ R^k`` with a diagonal covariance::
+
+    log σ = clamp(s, LOG_STD_MIN, LOG_STD_MAX),   u ~ N(mu, diag(σ²))
+    a = c + h ⊙ tanh(u),   c = (high + low) / 2,   h = (high - low) / 2
+
+so every action lies inside the bounds. Its density (change of variables, ``y = (a - c) / h``)::
+
+    log p(a) = Σ_j [ log N(u_j; mu_j, σ_j²) - log h_j - log(1 - y_j²) ],   u = atanh(y)
+
+Behavioural cloning minimises the mean of ``-log p(a)`` over the expert's actions
+(:meth:`SquashedGaussian.nll`). An expert that saturates (a = high exactly, as Pendulum's does)
+has ``y = ±1`` and ``u = ±inf``; ``y`` is clipped to ``±(1 - EPS)`` first, so such an action
+counts as ``atanh(1 - EPS)`` (about 7.25) with a finite density.
+
+Deployment: the mean action ``c + h ⊙ tanh(mu)`` by default (the squashed mean, which is what
+SAC's deterministic policy acts with), or a draw ``u = mu + σ ⊙ ε`` from a seeded generator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+from torch import Tensor
+
+__all__ = ["EPS", "LOG_STD_MAX", "LOG_STD_MIN", "SquashedGaussian", "check_box"]
+
+#: the clamp of the log standard deviation (σ from 0.0067 to 7.4 in the pre-squash space)
+LOG_STD_MIN = -5.0
+LOG_STD_MAX = 2.0
+#: ``y = (a - c) / h`` is clipped to ``±(1 - EPS)`` before ``atanh`` (saturated actions)
+EPS = 1e-6
+
+
+def check_box(action_space: Any) -> dict[str, Any]:
+    """``action_space`` as ``{"kind": "box", "shape": [k], "low": [k], "high": [k]}``,
+    checked (finite bounds, low < high); a ValueError naming it otherwise."""
+    ok = isinstance(action_space, Mapping) and action_space.get("kind") == "box"
+    if ok:
+        shape, low, high = (action_space.get(k) for k in ("shape", "low", "high"))
+        ok = (
+            isinstance(shape, Sequence)
+            and len(shape) == 1
+            and isinstance(shape[0], int)
+            and shape[0] >= 1
+            and isinstance(low, Sequence)
+            and isinstance(high, Sequence)
+            and len(low) == shape[0]
+            and len(high) == shape[0]
+            and all(math.isfinite(float(v)) for v in (*low, *high))
+            and all(float(lo) < float(hi) for lo, hi in zip(low, high, strict=True))
+        )
+    if not ok:
+        raise ValueError(
+            "action_space: expected {'kind': 'box', 'shape': [k], 'low': [k finite], "
+            f"'high': [k finite]}} with low < high, got {action_space!r}"
+        )
+    assert isinstance(action_space, Mapping)
+    return {
+        "kind": "box",
+        "shape": [int(action_space["shape"][0])],
+        "low": [float(v) for v in action_space["low"]],
+        "high": [float(v) for v in action_space["high"]],
+    }
+
+
+class SquashedGaussian:
+    """The head's distribution over a Box ``[low, high]`` of ``k`` dimensions (module
+    docstring); ``out (..., 2k)`` is the policy's output."""
+
+    def __init__(self, action_space: Mapping[str, Any]) -> None:
+        box = check_box(action_space)
+        self.k = box["shape"][0]
+        self.low = torch.tensor(box["low"], dtype=torch.float64)
+        self.high = torch.tensor(box["high"], dtype=torch.float64)
+
+    @property
+    def out_dim(self) -> int:
+        """The number of outputs of the policy's last layer, ``2k``."""
+        return 2 * self.k
+
+    def _centre_half(self, like: Tensor) -> tuple[Tensor, Tensor]:
+        low = self.low.to(like.device, like.dtype)
+        high = self.high.to(like.device, like.dtype)
+        return (high + low) / 2, (high - low) / 2
+
+    def split(self, out: Tensor) -> tuple[Tensor, Tensor]:
+        """``(mu (..., k), log σ (..., k))`` of ``out (..., 2k)``, log σ clamped."""
+        if out.shape[-1] != 2 * self.k:
+            raise ValueError(
+                f"out: expected a last dimension of {2 * self.k} (mean and log-std of "
+                f"{self.k} action dimensions), got shape {tuple(out.shape)}"
+            )
+        mu, s = out[..., : self.k], out[..., self.k :]
+        return mu, s.clamp(LOG_STD_MIN, LOG_STD_MAX)
+
+    def log_prob(self, out: Tensor, action: Tensor) -> Tensor:
+        """``log p(a) (...,)`` of actions ``(..., k)`` inside the bounds (module docstring)."""
+        mu, log_std = self.split(out)
+        a = action.to(out.dtype)
+        if a.shape != mu.shape:
+            raise ValueError(f"action: expected shape {tuple(mu.shape)}, got {tuple(action.shape)}")
+        c, h = self._centre_half(out)
+        y = ((a - c) / h).clamp(-1.0 + EPS, 1.0 - EPS)
+        u = torch.atanh(y)
+        z = (u - mu) * torch.exp(-log_std)
+        log_normal = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
+        log_det = torch.log(h) + torch.log1p(-(y**2))
+        return (log_normal - log_det).sum(-1)
+
+    def nll(self, out: Tensor, action: Tensor) -> Tensor:
+        """The training loss: the mean ``-log p(a)`` over the batch, a scalar."""
+        return -self.log_prob(out, action).mean()
+
+    def mean_action(self, out: Tensor) -> Tensor:
+        """The squashed mean ``c + h ⊙ tanh(mu)`` ``(..., k)``."""
+        mu, _ = self.split(out)
+        c, h = self._centre_half(out)
+        return c + h * torch.tanh(mu)
+
+    def sample(
+        self, out: Tensor, generator: torch.Generator | None = None, eps: Tensor | None = None
+    ) -> Tensor:
+        """A draw ``c + h ⊙ tanh(mu + σ ⊙ ε)``, ``ε ~ N(0, I)`` from ``generator`` (or the
+        standard normal draws ``eps (..., k)`` given)."""
+        mu, log_std = self.split(out)
+        if eps is None:
+            eps = torch.randn(mu.shape, generator=generator, dtype=mu.dtype, device=mu.device)
+        elif eps.shape != mu.shape:
+            raise ValueError(f"eps: expected shape {tuple(mu.shape)}, got {tuple(eps.shape)}")
+        eps = eps.to(mu.dtype)
+        c, h = self._centre_half(out)
+        return c + h * torch.tanh(mu + torch.exp(log_std) * eps)
