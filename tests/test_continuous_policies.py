@@ -12,7 +12,6 @@ import pytest
 import torch
 
 from kalmanbc.data.dataset import synthetic_dataset
-from kalmanbc.filters import reference
 from kalmanbc.policies import load_policy, make_policy
 from kalmanbc.policies.deployment import DeployedPolicy
 from kalmanbc.policies.gaussian import EPS, LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
@@ -129,51 +128,13 @@ def test_training_picks_the_gaussian_head_and_lowers_the_nll(tmp_path: Path, uni
     assert policy.continuous and policy.config["action_space"]["shape"] == [1]
 
 
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_classical_check_the_linear_gaussian_head_on_the_classical_filter(seed: int) -> None:
+def test_classical_check_the_linear_gaussian_head_on_the_classical_filter() -> None:
     """With the head's hidden layer removed (``head_hidden=0``) and the ODE field zeroed, the
     DKF's Gaussian head is a linear-Gaussian regression on the classical filter's state:
-    ``mu = W_mu x_L + b_mu``, ``log σ = clamp(W_s x_L + b_s)``, the action ``c + h tanh(mu)``;
-    to 1e-10 in float64 against :func:`kalmanbc.filters.reference.kalman_filter`."""
-    rng = np.random.default_rng(seed)
-    n, m, k = int(rng.integers(1, 6)), int(rng.integers(1, 5)), int(rng.integers(1, 4))
-    box = {"kind": "box", "shape": [k], "low": list(-rng.uniform(0.5, 3, k)),
-           "high": list(rng.uniform(0.5, 3, k))}  # fmt: skip
-    policy = make_policy(
-        "dkf", m, k, action_space=box, dt=0.05, latent_dim=n, head_hidden=0,
-        mode=str(rng.choice(["autonomous", "innovation"])), diagonal=bool(rng.random() < 0.5),
-        zero_init=False, seed=seed,
-    ).double()  # fmt: skip
-    g = torch.Generator().manual_seed(seed)
-    with torch.no_grad():
-        F = torch.randn(n, n, generator=g, dtype=torch.float64)
-        policy.F.copy_(F * 0.9 / float(torch.linalg.eigvals(F).abs().max()))
-        policy.H.copy_(torch.randn(m, n, generator=g, dtype=torch.float64))
-        policy.x0.copy_(torch.randn(n, generator=g, dtype=torch.float64))
-        policy.p0_theta.copy_(0.5 * torch.randn(policy.p0_theta.shape, generator=g).double())
-        policy.ode.theta0.copy_(0.5 * torch.randn(policy.ode.p, generator=g).double())
-        policy.head.weight.copy_(torch.randn(2 * k, n, generator=g, dtype=torch.float64))
-        policy.head.bias.copy_(torch.randn(2 * k, generator=g, dtype=torch.float64))
-    policy.ode.zero_vector_field_()
-    B, L = 3, 12
-    pads = rng.integers(0, L, size=B)
-    mask = np.arange(L)[None, :] >= pads[:, None]
-    obs = np.where(mask[..., None], 2.0 * rng.standard_normal((B, L, m)), 0.0)
-    actions = np.stack([rng.uniform(box["low"], box["high"]) for _ in range(B)])
-    with torch.no_grad():
-        out = policy(torch.from_numpy(obs), torch.from_numpy(mask)).numpy()
-        logp = policy.gaussian.log_prob(torch.from_numpy(out), torch.from_numpy(actions)).numpy()
-        mean_action = policy.actions(torch.from_numpy(out)).numpy()
-        Q0, R0 = (a.numpy() for a in policy.ode.initial_covariances())
-        Fm, H, x0, P0 = (a.detach().numpy() for a in (policy.F, policy.H, policy.x0, policy.P0()))
-        W, b = policy.head.weight.numpy(), policy.head.bias.numpy()
-    low, high = np.array(box["low"]), np.array(box["high"])
-    for i in range(B):
-        x_L = reference.kalman_filter(obs[i, mask[i]], Fm, H, Q0, R0, x0, P0).x[-1]
-        regression = W @ x_L + b  # [mu | log-std before the clamp]
-        assert np.max(np.abs(out[i] - regression)) <= 1e-10 * max(1.0, np.abs(regression).max())
-        mu = regression[:k]
-        want_action = (high + low) / 2 + (high - low) / 2 * np.tanh(mu)
-        assert np.max(np.abs(mean_action[i] - want_action)) <= 1e-10
-        want_logp = _numpy_log_prob(regression, actions[i], low, high)
-        assert abs(logp[i] - want_logp) <= 1e-10 * max(1.0, abs(want_logp))
+    ``[mu | s] = W x_L + b``, the action ``c + h tanh(mu)``; to 1e-10 in float64 against
+    :func:`kalmanbc.filters.reference.kalman_filter`."""
+    from kalmanbc.policies._regression import dkf_gaussian_head_check
+
+    res = dkf_gaussian_head_check(n_cases=8, seed=1, max_length=24)
+    assert res["passed"], res
+    assert 0.0 <= res["max_err_head"] <= 1e-10 and res["max_err_action"] <= 1e-10

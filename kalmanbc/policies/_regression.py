@@ -27,6 +27,7 @@ from kalmanbc.policies.dkf import DKFPolicy
 
 __all__ = [
     "QUANTITIES",
+    "dkf_gaussian_head_check",
     "dkf_regression_check",
 ]
 
@@ -146,6 +147,88 @@ def dkf_regression_check(
             )
     return {
         "check": "dkf_zeroed_vector_field",
+        "cases": n_cases,
+        "seed": seed,
+        "tolerance": tolerance,
+        **errs,
+        "passed": all(v <= tolerance for v in errs.values()),
+    }
+
+
+def dkf_gaussian_head_check(
+    n_cases: int = 50, seed: int = 0, max_length: int = 64, tolerance: float = 1e-10
+) -> dict[str, Any]:
+    """The continuous twin of :func:`dkf_regression_check`: with the head's hidden layer
+    removed (``head_hidden=0``) and the vector field zeroed, a DKF with a Box action space of
+    ``k`` dimensions is a linear-Gaussian regression on the classical filter's state,
+
+        [mu | s] = W x_L + b,   a = c + h ⊙ tanh(mu)     (log σ = clamp(s))
+
+    with x_L the last filtered mean of :func:`kalmanbc.filters.reference.kalman_filter` on the
+    window's real steps (Q = Q(0), R = R(0)). Random systems (both ODE modes, full and diagonal
+    covariances), random heads and bounds, random front padding, float64.
+
+    Keys: ``check``, ``cases``, ``seed``, ``tolerance``, ``max_err_head`` (the outputs ``[mu |
+    s]``, relative as in :func:`dkf_regression_check`), ``max_err_action`` (the mean action,
+    absolute) and ``passed``.
+    """
+    n_cases = check_positive_int("n_cases", n_cases)
+    max_length = check_positive_int("max_length", max_length)
+    rng = np.random.default_rng(seed)
+    errs = {"max_err_head": 0.0, "max_err_action": 0.0}
+    for case in range(n_cases):
+        n, m, k = int(rng.integers(1, 7)), int(rng.integers(1, 6)), int(rng.integers(1, 4))
+        low, high = -rng.uniform(0.5, 3.0, k), rng.uniform(0.5, 3.0, k)
+        box = {"kind": "box", "shape": [k], "low": low.tolist(), "high": high.tolist()}
+        policy = DKFPolicy(
+            m,
+            k,
+            action_space=box,
+            dt=float(rng.choice([0.02, 0.05, 0.2])),
+            latent_dim=n,
+            head_hidden=0,
+            mode=str(rng.choice(["autonomous", "innovation"])),
+            diagonal=bool(rng.random() < 0.3),
+            zero_init=False,
+            seed=seed * 100_003 + case,
+        ).double()
+        g = torch.Generator().manual_seed(seed * 100_003 + case)
+        with torch.no_grad():
+            F = torch.randn(n, n, generator=g, dtype=torch.float64)
+            F *= float(rng.uniform(0.5, 1.0)) / float(torch.linalg.eigvals(F).abs().max())
+            policy.F.copy_(F)
+            policy.H.copy_(torch.randn(m, n, generator=g, dtype=torch.float64))
+            policy.x0.copy_(torch.randn(n, generator=g, dtype=torch.float64))
+            shape = policy.p0_theta.shape
+            policy.p0_theta.copy_(0.5 * torch.randn(shape, generator=g, dtype=torch.float64))
+            theta0 = 0.5 * torch.randn(policy.ode.p, generator=g, dtype=torch.float64)
+            policy.ode.theta0.copy_(theta0)
+            policy.head.weight.copy_(torch.randn(2 * k, n, generator=g, dtype=torch.float64))
+            policy.head.bias.copy_(torch.randn(2 * k, generator=g, dtype=torch.float64))
+        policy.ode.zero_vector_field_()
+        Bsz, L = int(rng.integers(1, 4)), int(rng.integers(1, max_length + 1))
+        pads = rng.integers(0, L, size=Bsz)
+        mask = np.arange(L)[None, :] >= pads[:, None]
+        obs = np.where(mask[..., None], 2.0 * rng.standard_normal((Bsz, L, m)), 0.0)
+        with torch.no_grad():
+            out = policy(torch.from_numpy(obs), torch.from_numpy(mask))
+            action = policy.actions(out).numpy()
+            out_np = out.numpy()
+            Q0, R0 = (a.numpy() for a in policy.ode.initial_covariances())
+            Fm, H, x0, P0 = (
+                a.detach().numpy() for a in (policy.F, policy.H, policy.x0, policy.P0())
+            )
+            W, b = (a.detach().numpy() for a in (policy.head.weight, policy.head.bias))
+        for i in range(Bsz):
+            x_L = reference.kalman_filter(obs[i, mask[i]], Fm, H, Q0, R0, x0, P0).x[-1]
+            head = W @ x_L + b
+            want = (high + low) / 2 + (high - low) / 2 * np.tanh(head[:k])
+            errs["max_err_head"] = max(errs["max_err_head"], _err(out_np[i], head))
+            errs["max_err_action"] = max(
+                errs["max_err_action"], float(np.max(np.abs(action[i] - want)))
+            )
+    return {
+        "check": "dkf_gaussian_head_zeroed_vector_field",
         "cases": n_cases,
         "seed": seed,
         "tolerance": tolerance,
