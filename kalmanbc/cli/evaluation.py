@@ -106,6 +106,13 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
         help="window: the last L observations through forward(), left-padded as in training; "
         "stream: the recurrent state carried with step() (default: as the policy was trained)",
     )
+    p.add_argument(
+        "--sample-actions",
+        type=int,
+        metavar="SEED",
+        help="a continuous policy acts with draws from its Gaussian head, seeded by each "
+        "episode's seed and SEED (default: its mean action)",
+    )
     add_n_envs_arg(p, 100)
     p.add_argument(
         "--plot", metavar="PNG", help="write the reliability diagram (one panel per calibrator)"
@@ -244,6 +251,7 @@ def _run_evaluate(args: argparse.Namespace) -> int:
         progress=not args.quiet,
         ope=ope,
         record=args.record,
+        sample_seed=args.sample_actions,
         command=None
         if args.record is None
         else command_line(args, set_options={"--record": Path(args.record).name}),

@@ -239,8 +239,12 @@ def evaluate(
     ope: FQEConfig | None = None,
     record: str | Path | None = None,
     command: str | None = None,
+    sample_seed: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    ``sample_seed``: a continuous policy acts online with draws from its Gaussian, seeded by
+    each episode's seed and this one, instead of its mean action (None, the default).
 
     ``record``: the online episodes are also written there as a dataset file
     (:func:`~kalmanbc.evaluation.online.evaluate_online`), for ``kalmanbc monitor``.
@@ -375,6 +379,8 @@ def evaluate(
             discount=None if ope is None else ope.gamma,
             record=record,
             command=command,
+            sample=sample_seed is not None,
+            sample_seed=0 if sample_seed is None else sample_seed,
         )
         out["online"]["trained_on"] = (
             None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}
