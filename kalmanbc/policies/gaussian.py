@@ -11,7 +11,7 @@ so every action lies inside the bounds. Its density (change of variables, ``y = 
     log p(a) = Σ_j [ log N(u_j; mu_j, σ_j²) - log h_j - log(1 - y_j²) ],   u = atanh(y)
 
 Behavioural cloning minimises the mean of ``-log p(a)`` over the expert's actions
-(:meth:`SquashedGaussian.nll`). An expert that saturates (a = high exactly, as Pendulum's does)
+(:meth:`SquashedGaussian.nll`). An action on a bound (a = high exactly, a clipped controller's)
 has ``y = ±1`` and ``u = ±inf``; ``y`` is clipped to ``±(1 - EPS)`` first, so such an action
 counts as ``atanh(1 - EPS)`` (about 7.25) with a finite density.
 
