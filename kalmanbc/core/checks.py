@@ -18,6 +18,7 @@ import numpy as np
 T = TypeVar("T")
 
 __all__ = [
+    "check_box_space",
     "check_choice",
     "check_int",
     "check_logits_labels",
@@ -100,6 +101,38 @@ def check_choice(name: str, value: T, choices: Iterable[T]) -> T:
     if not ok:
         raise ValueError(f"{name}: expected one of {options}, got {value!r}")
     return value
+
+
+def check_box_space(name: str, value: object) -> dict[str, Any]:
+    """A Box action space as the data and the policies record it, ``{"kind": "box", "shape":
+    [k], "low": [k], "high": [k]}`` with finite bounds and ``low < high``, in canonical form
+    (int shape, float bounds); a ValueError naming ``name`` otherwise."""
+    ok = isinstance(value, dict) and value.get("kind") == "box"
+    if ok:
+        assert isinstance(value, dict)
+        shape, low, high = value.get("shape"), value.get("low"), value.get("high")
+        ok = isinstance(shape, (list, tuple)) and len(shape) == 1 and _is_int(shape[0])
+        ok = ok and int(shape[0]) >= 1  # type: ignore[index]
+        if ok:
+            k = int(shape[0])  # type: ignore[index]
+            try:
+                lo = np.asarray(low, dtype=np.float64)
+                hi = np.asarray(high, dtype=np.float64)
+            except (TypeError, ValueError):
+                ok = False
+            else:
+                ok = (
+                    lo.shape == (k,)
+                    and hi.shape == (k,)
+                    and bool(np.all(np.isfinite(lo)) and np.all(np.isfinite(hi)))
+                    and bool(np.all(lo < hi))
+                )
+    if not ok:
+        raise ValueError(
+            f"{name}: expected {{'kind': 'box', 'shape': [k], 'low': [k finite], 'high': "
+            f"[k finite]}} with low < high, got {value!r}"
+        )
+    return {"kind": "box", "shape": [k], "low": lo.tolist(), "high": hi.tolist()}
 
 
 def check_names(name: str, values: object, choices: Iterable[str]) -> tuple[str, ...]:

@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import atomic_save, check_input_file, json_default, safe_load_error
-from kalmanbc.core.checks import check_positive_int
+from kalmanbc.core.checks import check_box_space, check_positive_int
 from kalmanbc.core.rollout import OPTIONAL_STEP_FIELDS, STEP_DTYPES, episode_statistics
 
 __all__ = [
@@ -335,27 +335,7 @@ def _box_space(metadata: Any) -> dict[str, Any] | None:
     """The metadata's Box action space, checked, or None for a discrete dataset."""
     if not isinstance(metadata, dict) or metadata.get("action_space") is None:
         return None
-    box = metadata["action_space"]
-    ok = isinstance(box, dict) and box.get("kind") == "box"
-    if ok:
-        shape, low, high = box.get("shape"), box.get("low"), box.get("high")
-        ok = (
-            isinstance(shape, list)
-            and len(shape) == 1
-            and isinstance(shape[0], int)
-            and shape[0] >= 1
-            and np.shape(low) == (shape[0],)
-            and np.shape(high) == (shape[0],)
-            and np.all(np.isfinite(np.asarray(low, dtype=np.float64)))
-            and np.all(np.isfinite(np.asarray(high, dtype=np.float64)))
-            and np.all(np.asarray(low, dtype=np.float64) < np.asarray(high, dtype=np.float64))
-        )
-    if not ok:
-        raise ValueError(
-            "metadata action_space: expected {'kind': 'box', 'shape': [k], 'low': [k finite], "
-            f"'high': [k finite]}} with low < high, got {box!r}"
-        )
-    return box
+    return check_box_space("metadata action_space", metadata["action_space"])
 
 
 def save_dataset(ds: Dataset, path: str | Path) -> None:

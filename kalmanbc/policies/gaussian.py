@@ -22,11 +22,13 @@ SAC's deterministic policy acts with), or a draw ``u = mu + σ ⊙ ε`` from a s
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from typing import Any
 
 import torch
 from torch import Tensor
+
+from kalmanbc.core.checks import check_box_space
 
 __all__ = ["EPS", "LOG_STD_MAX", "LOG_STD_MIN", "SquashedGaussian", "check_box"]
 
@@ -39,34 +41,8 @@ EPS = 1e-6
 
 def check_box(action_space: Any) -> dict[str, Any]:
     """``action_space`` as ``{"kind": "box", "shape": [k], "low": [k], "high": [k]}``,
-    checked (finite bounds, low < high); a ValueError naming it otherwise."""
-    ok = isinstance(action_space, Mapping) and action_space.get("kind") == "box"
-    if ok:
-        shape, low, high = (action_space.get(k) for k in ("shape", "low", "high"))
-        ok = (
-            isinstance(shape, Sequence)
-            and len(shape) == 1
-            and isinstance(shape[0], int)
-            and shape[0] >= 1
-            and isinstance(low, Sequence)
-            and isinstance(high, Sequence)
-            and len(low) == shape[0]
-            and len(high) == shape[0]
-            and all(math.isfinite(float(v)) for v in (*low, *high))
-            and all(float(lo) < float(hi) for lo, hi in zip(low, high, strict=True))
-        )
-    if not ok:
-        raise ValueError(
-            "action_space: expected {'kind': 'box', 'shape': [k], 'low': [k finite], "
-            f"'high': [k finite]}} with low < high, got {action_space!r}"
-        )
-    assert isinstance(action_space, Mapping)
-    return {
-        "kind": "box",
-        "shape": [int(action_space["shape"][0])],
-        "low": [float(v) for v in action_space["low"]],
-        "high": [float(v) for v in action_space["high"]],
-    }
+    checked (:func:`kalmanbc.core.checks.check_box_space`)."""
+    return check_box_space("action_space", action_space)
 
 
 class SquashedGaussian:

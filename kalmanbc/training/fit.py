@@ -242,7 +242,9 @@ def _bc_loss(
     return gaussian.nll(out, labels), 0
 
 
-def _continuous_report(policy: nn.Module, out: torch.Tensor, labels: torch.Tensor) -> dict:
+def _continuous_report(
+    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor
+) -> dict[str, float]:
     """Validation figures of a continuous policy: ``nll`` (the training loss), and the mean
     squared and absolute error of its mean action ``mse``, ``mae`` (per action entry)."""
     gaussian = policy.gaussian  # type: ignore[union-attr]
@@ -530,7 +532,7 @@ def _train_epoch(
             ce, hits = _bc_loss(policy, logits, labels)
             # The policy's own per-step term (the DKF's observation likelihood) and its own
             # regulariser (the DKF's window memory); the logged train_loss stays the
-            # cross-entropy.
+            # cross-entropy (the NLL for continuous actions).
             loss = ce if aux is None else ce + aux[real].mean()
             penalty = policy.training_penalty() if hasattr(policy, "training_penalty") else None
             if penalty is not None:
