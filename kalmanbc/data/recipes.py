@@ -160,10 +160,13 @@ def merge(
     return out
 
 
-_SAME_KEYS = ("env_id", "obs_dim", "n_actions", "wrappers", "dt")
+# action_space: a continuous dataset's Box (absent, so equal, for discrete ones).
+_SAME_KEYS = ("env_id", "obs_dim", "n_actions", "action_space", "wrappers", "dt")
 
 
 def _value(ds: Dataset, key: str) -> Any:
+    if key == "n_actions" and ds.continuous:
+        return None
     return getattr(ds, key) if key in ("obs_dim", "n_actions") else ds.metadata.get(key)
 
 
@@ -174,7 +177,7 @@ def _concatenate(parts: Sequence[tuple[Dataset, str]]) -> Dataset:
     for ds, label in parts[1:]:
         diffs = [k for k in _SAME_KEYS if ds.metadata.get(k) != first.get(k)]
         for name in ("obs_dim", "n_actions"):  # the arrays' own, whatever the metadata says
-            if getattr(ds, name) != getattr(ref, name) and name not in diffs:
+            if _value(ds, name) != _value(ref, name) and name not in diffs:
                 diffs.append(name)
         if diffs:
             raise ValueError(
