@@ -96,6 +96,10 @@ def test_deployment_takes_the_mean_or_a_seeded_sample() -> None:
     a, b, c = run(sample=True, seed=5), run(sample=True, seed=5), run(sample=True, seed=6)
     torch.testing.assert_close(a, b)
     assert not torch.allclose(a, c) and not torch.allclose(a, mean)
+    runner = DeployedPolicy(policy)
+    runner.reset(4)
+    with pytest.raises(ValueError, match="probabilities: a continuous policy has a density"):
+        runner.act_with_confidence(obs)
     with pytest.raises(ValueError, match="sample: drawing actions is for continuous"):
         DeployedPolicy(make_policy("ff", 3, 2), sample=True)
 

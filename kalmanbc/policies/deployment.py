@@ -255,6 +255,11 @@ class DeployedPolicy:
     def probabilities(self, obs: Tensor, prev_action: Tensor | None = None) -> Tensor:
         """Action probabilities (B, A) after observing obs (B, d): ``softmax`` of the logits
         divided by the calibrator's temperatures (the raw softmax without a calibrator)."""
+        if self.policy.continuous:
+            raise ValueError(
+                "probabilities: a continuous policy has a density, not action probabilities; "
+                "use act (its mean action or a draw)"
+            )
         z = self.logits(obs, prev_action)
         if self.calibrator is not None:
             z = self.calibrator(z, self.features())
