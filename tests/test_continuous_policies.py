@@ -142,3 +142,54 @@ def test_classical_check_the_linear_gaussian_head_on_the_classical_filter() -> N
     res = dkf_gaussian_head_check(n_cases=8, seed=1, max_length=24)
     assert res["passed"], res
     assert 0.0 <= res["max_err_head"] <= 1e-10 and res["max_err_action"] <= 1e-10
+
+
+class _CrashAfter(torch.utils.data.Dataset):
+    """Windows that raise after ``n_items`` fetched ones: a crash inside an epoch."""
+
+    class Crash(Exception):
+        pass
+
+    def __init__(self, inner: torch.utils.data.Dataset, n_items: int) -> None:
+        self.inner, self.left = inner, n_items
+
+    def __len__(self) -> int:
+        return len(self.inner)  # type: ignore[arg-type]
+
+    def __getitem__(self, i: int) -> tuple[torch.Tensor, ...]:
+        self.left -= 1
+        if self.left < 0:
+            raise _CrashAfter.Crash
+        return self.inner[i]
+
+
+def test_a_continuous_run_resumes_after_a_crash_to_the_same_weights(tmp_path: Path) -> None:
+    from kalmanbc.data import WindowDataset, split_episodes
+    from kalmanbc.training import TrainConfig, fit
+
+    torch.set_num_threads(1)
+    ds = synthetic_dataset([30] * 6, obs_dim=3, action_dim=2, seed=1)
+    ds.obs[:, 0] = 0.0
+    tr_eps, va_eps = split_episodes(ds, 0.25, seed=0)
+    tr, va = WindowDataset(ds, 4, episodes=tr_eps), WindowDataset(ds, 4, episodes=va_eps)
+    cfg = TrainConfig(lr=1e-2, batch_size=32, epochs=2, patience=None, checkpoint_every=2)
+    box = ds.action_space
+
+    def policy() -> torch.nn.Module:
+        return make_policy("lstm", 3, 2, action_space=box, hidden=8, window=4)
+
+    ref = policy()
+    ref_res = fit(ref, tr, va, cfg, tmp_path / "ref", progress=False)
+    with pytest.raises(_CrashAfter.Crash):
+        fit(policy(), _CrashAfter(tr, len(tr) + 3 * 32 + 5), va, cfg, tmp_path / "run",
+            progress=False)  # fmt: skip
+    resumed = policy()
+    with torch.no_grad():  # other weights: everything must come from the checkpoint
+        for p in resumed.parameters():
+            p.add_(1.0)
+    res = fit(resumed, tr, va, cfg, tmp_path / "run", resume=True, progress=False)
+    for k, v in ref.state_dict().items():
+        assert torch.equal(resumed.state_dict()[k], v), k
+    strip = [{k: v for k, v in r.items() if not k.endswith("wall_s")} for r in res.history]
+    assert strip == [{k: v for k, v in r.items() if not k.endswith("wall_s")}
+                     for r in ref_res.history]  # fmt: skip
