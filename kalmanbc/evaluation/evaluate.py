@@ -239,8 +239,12 @@ def evaluate(
     ope: FQEConfig | None = None,
     record: str | Path | None = None,
     command: str | None = None,
+    sample_seed: int | None = None,
 ) -> dict[str, Any]:
     """Evaluate the run directory or policy file ``target`` (module docstring).
+
+    ``sample_seed``: a continuous policy acts online with draws from its Gaussian, seeded by
+    each episode's seed and this one, instead of its mean action (None, the default).
 
     ``record``: the online episodes are also written there as a dataset file
     (:func:`~kalmanbc.evaluation.online.evaluate_online`), for ``kalmanbc monitor``.
@@ -281,6 +285,16 @@ def evaluate(
     else:
         val_ds, val_eps = train_ds, tgt.val_episodes
     test_ds = load_dataset(test_dataset) if test_dataset is not None else None
+    if offline or ope is not None:
+        # Accuracy, ECE, the calibrators and the critics score discrete actions.
+        needs = "offline evaluation (accuracy, NLL, ECE, calibrators, off-policy evaluation)"
+        val_file = val_dataset if val_dataset is not None else tgt.train_dataset
+        for what, d in (
+            (f"test_dataset {test_dataset}", test_ds),
+            (f"val_dataset {val_file}", val_ds),
+        ):
+            if d is not None:
+                d.require_discrete(what, needs)
     if ope is not None and test_ds is None and (val_ds is None or val_eps is None):
         raise ValueError(
             f"off-policy evaluation needs held-out episodes: {target} has no reachable training "
@@ -365,6 +379,8 @@ def evaluate(
             discount=None if ope is None else ope.gamma,
             record=record,
             command=command,
+            sample=sample_seed is not None,
+            sample_seed=0 if sample_seed is None else sample_seed,
         )
         out["online"]["trained_on"] = (
             None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}
