@@ -25,7 +25,8 @@ def _numpy_log_prob(out: np.ndarray, a: np.ndarray, low: np.ndarray, high: np.nd
     k = a.size
     mu, log_std = out[:k], np.clip(out[k:], LOG_STD_MIN, LOG_STD_MAX)
     c, h = (high + low) / 2, (high - low) / 2
-    y = np.clip((a - c) / h, -1 + EPS, 1 - EPS)
+    # The clip is on v = (a - low) / (high - low) = (y + 1) / 2 (the calibration's BOUND_EPS).
+    y = 2 * np.clip((a - low) / (high - low), EPS, 1 - EPS) - 1
     u = np.arctanh(y)
     sigma = np.exp(log_std)
     log_n = -0.5 * ((u - mu) / sigma) ** 2 - log_std - 0.5 * math.log(2 * math.pi)

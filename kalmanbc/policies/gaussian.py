@@ -11,9 +11,17 @@ so every action lies inside the bounds. Its density (change of variables, ``y = 
     log p(a) = Σ_j [ log N(u_j; mu_j, σ_j²) - log h_j - log(1 - y_j²) ],   u = atanh(y)
 
 Behavioural cloning minimises the mean of ``-log p(a)`` over the expert's actions
-(:meth:`SquashedGaussian.nll`). An action on a bound (a = high exactly, a clipped controller's)
-has ``y = ±1`` and ``u = ±inf``; ``y`` is clipped to ``±(1 - EPS)`` first, so such an action
-counts as ``atanh(1 - EPS)`` (about 7.25) with a finite density.
+(:meth:`SquashedGaussian.nll`). The map and its clip are those of
+:mod:`kalmanbc.calibration.continuous` (one home: its ``BOUND_EPS``, re-exported here as
+``EPS``), computed in the same form, so the head's NLL is ``gaussian_nll`` of the calibration
+metrics: with ``v = (a - low) / (high - low) = (y + 1) / 2``,
+
+    a = low + (high - low) expit(2u),   u = logit(v) / 2,
+    log h + log(1 - y²) = log(2 (high - low)) + log v + log(1 - v),
+
+and an action on a bound (a = high exactly, a clipped controller's: ``v = 1``, ``u = inf``) has
+``v`` clipped to ``[EPS, 1 - EPS]`` first, so it counts as ``logit(1 - EPS) / 2`` (about 6.91)
+with a finite density.
 
 Deployment: the mean action ``c + h ⊙ tanh(mu)`` by default (the squashed mean, which is what
 SAC's deterministic policy acts with), or a draw ``u = mu + σ ⊙ ε`` from a seeded generator.
@@ -28,6 +36,7 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from kalmanbc.calibration.continuous.distribution import BOUND_EPS
 from kalmanbc.core.checks import check_box_space
 
 __all__ = ["EPS", "LOG_STD_MAX", "LOG_STD_MIN", "SquashedGaussian", "check_box"]
@@ -35,8 +44,9 @@ __all__ = ["EPS", "LOG_STD_MAX", "LOG_STD_MIN", "SquashedGaussian", "check_box"]
 #: the clamp of the log standard deviation (σ from 0.0067 to 7.4 in the pre-squash space)
 LOG_STD_MIN = -5.0
 LOG_STD_MAX = 2.0
-#: ``y = (a - c) / h`` is clipped to ``±(1 - EPS)`` before ``atanh`` (saturated actions)
-EPS = 1e-6
+#: ``v = (a - low) / (high - low)`` is clipped to ``[EPS, 1 - EPS]`` before the inverse map
+#: (saturated actions): the calibration's constant, not a copy of it
+EPS = BOUND_EPS
 
 
 def check_box(action_space: Any) -> dict[str, Any]:
@@ -60,10 +70,16 @@ class SquashedGaussian:
         """The number of outputs of the policy's last layer, ``2k``."""
         return 2 * self.k
 
-    def _centre_half(self, like: Tensor) -> tuple[Tensor, Tensor]:
+    def _low_width(self, like: Tensor) -> tuple[Tensor, Tensor]:
         low = self.low.to(like.device, like.dtype)
         high = self.high.to(like.device, like.dtype)
-        return (high + low) / 2, (high - low) / 2
+        return low, high - low
+
+    def _squash(self, u: Tensor) -> Tensor:
+        """``a = low + (high - low) expit(2u) = c + h tanh(u)`` (the expit form of
+        :func:`kalmanbc.calibration.continuous.squash`: no cancellation for u ≪ 0)."""
+        low, width = self._low_width(u)
+        return low + width * torch.sigmoid(2.0 * u)
 
     def split(self, out: Tensor) -> tuple[Tensor, Tensor]:
         """``(mu (..., k), log σ (..., k))`` of ``out (..., 2k)``, log σ clamped."""
@@ -81,12 +97,13 @@ class SquashedGaussian:
         a = action.to(out.dtype)
         if a.shape != mu.shape:
             raise ValueError(f"action: expected shape {tuple(mu.shape)}, got {tuple(action.shape)}")
-        c, h = self._centre_half(out)
-        y = ((a - c) / h).clamp(-1.0 + EPS, 1.0 - EPS)
-        u = torch.atanh(y)
+        low, width = self._low_width(out)
+        v = ((a - low) / width).clamp(EPS, 1.0 - EPS)
+        log_v, log_1mv = torch.log(v), torch.log1p(-v)
+        u = 0.5 * (log_v - log_1mv)  # logit(v) / 2 = atanh(2v - 1)
         z = (u - mu) * torch.exp(-log_std)
         log_normal = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
-        log_det = torch.log(h) + torch.log1p(-(y**2))
+        log_det = torch.log(2.0 * width) + log_v + log_1mv
         return (log_normal - log_det).sum(-1)
 
     def nll(self, out: Tensor, action: Tensor) -> Tensor:
@@ -96,8 +113,7 @@ class SquashedGaussian:
     def mean_action(self, out: Tensor) -> Tensor:
         """The squashed mean ``c + h ⊙ tanh(mu)`` ``(..., k)``."""
         mu, _ = self.split(out)
-        c, h = self._centre_half(out)
-        return c + h * torch.tanh(mu)
+        return self._squash(mu)
 
     def sample(
         self, out: Tensor, generator: torch.Generator | None = None, eps: Tensor | None = None
@@ -110,5 +126,4 @@ class SquashedGaussian:
         elif eps.shape != mu.shape:
             raise ValueError(f"eps: expected shape {tuple(mu.shape)}, got {tuple(eps.shape)}")
         eps = eps.to(mu.dtype)
-        c, h = self._centre_half(out)
-        return c + h * torch.tanh(mu + torch.exp(log_std) * eps)
+        return self._squash(mu + torch.exp(log_std) * eps)
