@@ -24,7 +24,7 @@ def _numpy_log_prob(out: np.ndarray, a: np.ndarray, low: np.ndarray, high: np.nd
     """log p(a) of the squashed Gaussian, written out in float64 numpy (one decision)."""
     k = a.size
     mu, log_std = out[:k], np.clip(out[k:], LOG_STD_MIN, LOG_STD_MAX)
-    c, h = (high + low) / 2, (high - low) / 2
+    h = (high - low) / 2
     # The clip is on v = (a - low) / (high - low) = (y + 1) / 2 (the calibration's BOUND_EPS).
     y = 2 * np.clip((a - low) / (high - low), EPS, 1 - EPS) - 1
     u = np.arctanh(y)
