@@ -76,6 +76,7 @@ def evaluate_online(
     command: str | None = None,
     sample: bool = False,
     sample_seed: int = 0,
+    calibrator: Any = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
@@ -95,7 +96,10 @@ def evaluate_online(
     ``dataset info`` or a learner can read what the policy did; ``out["recorded"]`` names it.
 
     A continuous policy (a Box action space) acts with its squashed mean action, or with
-    ``sample`` with a draw from its Gaussian, seeded by each episode's seed and ``sample_seed``.
+    ``sample`` with a draw from its Gaussian, seeded by each episode's seed and ``sample_seed``;
+    with a continuous ``calibrator`` (the run's ``calibrator.json``) the draws and the median come
+    from the calibrated distribution (:class:`kalmanbc.policies.DeployedPolicy`), and
+    ``runner`` names it.
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -123,7 +127,13 @@ def evaluate_online(
         )
     n_envs = min(n_envs, n_episodes)  # run_episodes uses no more slots than episodes
     adapter = VecDeployedPolicy(
-        policy, n_envs, mode=mode, window=window, sample=sample, seed=sample_seed
+        policy,
+        n_envs,
+        mode=mode,
+        window=window,
+        sample=sample,
+        seed=sample_seed,
+        calibrator=calibrator,
     )
     rollout = run_episodes(
         env_id,

@@ -23,6 +23,15 @@ features the calibrator was fitted on offline. The greedy action is the same eit
 learned policy out exactly as it rolls an expert.
 The window's mask is :func:`kalmanbc.core.windows.window_mask` of each environment's step count,
 the rule the training windows use.
+
+A continuous policy takes a continuous calibrator
+(``DeployedPolicy(policy, calibrator=load_continuous_calibrator(run / "calibrator.json"))``, the
+file ``kalmanbc train`` writes for a Box action space): its draws (``sample=True``) and its
+intervals (:meth:`DeployedPolicy.act_with_interval`) come from the calibrated distribution. The
+default action is the distribution's median, ``c + h tanh(mu)`` raw (the squashed mean, the
+median since the squashing is increasing); a variance calibrator scales σ only, so it leaves
+that action unchanged; the isotonic map moves the median to ``g(mu + σ r⁻¹(0))`` (its
+calibrated quantile at 1/2), which is the action deployed then.
 """
 
 from __future__ import annotations
@@ -35,6 +44,7 @@ import torch
 from torch import Tensor
 
 from kalmanbc.calibration.calibrators import Calibrator
+from kalmanbc.calibration.continuous import ContinuousCalibrator, GaussianIdentityCalibrator
 from kalmanbc.calibration.features import FEATURES_OF_P, STEP_FEATURE, covariance_features
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.windows import window_mask
@@ -81,13 +91,24 @@ class DeployedPolicy:
         policy: Policy,
         mode: str | None = None,
         window: int | None = None,
-        calibrator: Calibrator | None = None,
+        calibrator: Calibrator | ContinuousCalibrator | None = None,
         sample: bool = False,
         seed: int = 0,
     ) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
-        if calibrator is not None:
+        if isinstance(calibrator, ContinuousCalibrator):
+            if not policy.continuous:
+                raise ValueError(
+                    "calibrator: a continuous calibrator needs a continuous policy, got a "
+                    f"discrete {policy.kind} policy"
+                )
+            if calibrator.n_dims != policy.n_actions:
+                raise ValueError(
+                    f"calibrator: expected {policy.n_actions} action dimensions (the policy's), "
+                    f"got a calibrator of {calibrator.n_dims}"
+                )
+        elif calibrator is not None:
             if not isinstance(calibrator, Calibrator):
                 got = type(calibrator).__name__
                 raise ValueError(f"calibrator: expected a kalmanbc Calibrator or None, got {got}")
@@ -103,7 +124,7 @@ class DeployedPolicy:
             raise ValueError(
                 "sample: drawing actions is for continuous policies; a discrete one acts greedily"
             )
-        if calibrator is not None and policy.continuous:
+        if calibrator is not None and policy.continuous and isinstance(calibrator, Calibrator):
             raise ValueError("calibrator: the discrete calibrators need a discrete policy")
         if mode is None:  # deploy as trained (training records it in the policy's metadata)
             mode = default_mode(policy)
@@ -135,21 +156,67 @@ class DeployedPolicy:
             int(seq.generate_state(1, np.uint64)[0] >> np.uint64(1))
         )
 
+    def _continuous_calibrator(self) -> ContinuousCalibrator | None:
+        cal = self.calibrator
+        return cal if isinstance(cal, ContinuousCalibrator) else None
+
+    def _mu_sigma_bounds(self, out: Tensor) -> tuple[np.ndarray, ...]:
+        """``mu``, ``σ`` ``(B, k)`` and the bounds ``(k,)`` of the head's outputs, float64."""
+        gaussian = self.policy.gaussian
+        assert gaussian is not None
+        mu, log_std = gaussian.split(out.double())
+        return (
+            mu.cpu().numpy(),
+            log_std.exp().cpu().numpy(),
+            gaussian.low.numpy(),
+            gaussian.high.numpy(),
+        )
+
     def _continuous_actions(self, out: Tensor) -> Tensor:
-        """The squashed mean, or with ``sample`` a draw (per row from its generator where
-        :meth:`seed_row` set one, else from the runner's own)."""
+        """The median (module docstring), or with ``sample`` a draw (per row from its generator
+        where :meth:`seed_row` set one, else from the runner's own), through the calibrator."""
+        cal = self._continuous_calibrator()
+        scale = None if cal is None else cal.gaussian_scale()
         if not self.sample:
-            return self.policy.actions(out)
+            if cal is None or scale is not None:  # σ's scale leaves the median unchanged
+                return self.policy.actions(out)
+            mu, sigma, low, high = self._mu_sigma_bounds(out)
+            return torch.from_numpy(cal.quantile(mu, sigma, 0.5, low, high)).to(out)
         k = self.policy.n_actions
         eps = torch.stack(
             [
                 torch.randn(k, generator=self._row_generators.get(i, self._generator))
                 for i in range(out.shape[0])
             ]
-        )
+        ).to(out.dtype)
         gaussian = self.policy.gaussian
         assert gaussian is not None
-        return gaussian.sample(out, eps=eps.to(out.dtype))
+        if cal is None:
+            return gaussian.sample(out, eps=eps)
+        if scale is not None:  # u = mu + (s σ) ε: the same draws ε, a scaled spread
+            eps = eps * torch.as_tensor(scale, dtype=out.dtype)
+            return gaussian.sample(out, eps=eps)
+        # The calibrated quantile at Φ(ε): u = mu + σ r⁻¹(ε), r(z) ~ N(0, 1) by construction.
+        mu, sigma, low, high = self._mu_sigma_bounds(out)
+        p = torch.special.ndtr(eps.double()).numpy()
+        return torch.from_numpy(cal.quantile(mu, sigma, p, low, high)).to(out)
+
+    def act_with_interval(self, obs: Tensor, level: float = 0.9) -> tuple[Tensor, Tensor, Tensor]:
+        """A continuous policy's actions (as :meth:`act`) and the central interval of ``level``
+        of each action dimension, ``(lower, upper)`` each ``(B, k)``, of the calibrated
+        distribution (the raw one without a calibrator)."""
+        if not self.policy.continuous:
+            raise ValueError(
+                "act_with_interval: intervals are for continuous policies; a discrete one has "
+                "act_with_confidence"
+            )
+        with torch.inference_mode():
+            out = self.logits(obs, None)
+            action = self._continuous_actions(out)
+        cal = self._continuous_calibrator() or GaussianIdentityCalibrator(self.policy.n_actions)
+        mu, sigma, low, high = self._mu_sigma_bounds(out)
+        lower, upper = cal.interval(mu, sigma, level, low, high)
+        return action, torch.from_numpy(lower).to(out), torch.from_numpy(upper).to(out)
 
     def describe(self) -> dict[str, Any]:
         """{"policy": kind, "mode": "window"|"stream", "window": L or None}."""
@@ -160,6 +227,11 @@ class DeployedPolicy:
         }
         if self.policy.continuous:
             out["action"] = f"sample (seed {self.seed})" if self.sample else "mean"
+            cal = self._continuous_calibrator()
+            if cal is not None:
+                out["calibrator"] = cal.describe()
+                if not self.sample and cal.gaussian_scale() is None:
+                    out["action"] = "median of the calibrated distribution"
         return out
 
     @property
@@ -307,12 +379,15 @@ class VecDeployedPolicy:
         window: int | None = None,
         sample: bool = False,
         seed: int = 0,
+        calibrator: ContinuousCalibrator | None = None,
     ) -> None:
         if mode is not None:
             check_choice("mode", mode, MODES)
         self.n_envs = check_positive_int("n_envs", n_envs)
         policy.eval()
-        self.runner = DeployedPolicy(policy, mode=mode, window=window, sample=sample, seed=seed)
+        self.runner = DeployedPolicy(
+            policy, mode=mode, window=window, sample=sample, seed=seed, calibrator=calibrator
+        )
         self.runner.reset(self.n_envs)
         dtype = next(policy.parameters()).dtype
         self._obs = torch.zeros(self.n_envs, policy.obs_dim, dtype=dtype)

@@ -6,6 +6,13 @@ training and validation (:func:`kalmanbc.data.split_episodes`), builds the polic
 (:class:`kalmanbc.data.WindowDataset`) and calls :func:`kalmanbc.training.fit`. Everything needed
 to redo this is stored in the run's ``config.json`` (section ``data``), so :func:`resume_bc`
 continues a run from its directory alone.
+
+A continuous policy (a Box action space) is calibrated at the end of training, as evaluation
+calibrates a discrete one: :func:`calibrate_continuous` fits the continuous calibrators
+(``raw``, ``variance``, ``isotonic``) on the policy's validation decisions, chooses one by NLL
+cross-validated over folds of whole validation episodes
+(:func:`kalmanbc.calibration.continuous.select_continuous_calibrator`) and writes it beside the
+policy as ``calibrator.json``, which deployment and ``kalmanbc evaluate`` apply.
 """
 
 from __future__ import annotations
@@ -18,6 +25,12 @@ from typing import Any
 import numpy as np
 
 from kalmanbc._io import file_sha256, reading, resolved
+from kalmanbc.calibration.continuous import (
+    ContinuousCalibratorSelection,
+    save_continuous_calibrator,
+    select_continuous_calibrator,
+)
+from kalmanbc.calibration.selection import CALIBRATOR_FILE
 from kalmanbc.core.checks import check_choice, check_nonnegative_int, check_number
 
 # The constructor argument behind the common names "hidden" (the thesis's hidden nodes) and
@@ -26,7 +39,7 @@ from kalmanbc.core.registry import HIDDEN_ARG, POLICY_NAMES, SEQ_LEN_ARG
 from kalmanbc.data import EpisodeDataset, WindowDataset, load_dataset, split_episodes
 from kalmanbc.policies import make_policy
 from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
-from kalmanbc.training.fit import fit
+from kalmanbc.training.fit import fit, predict
 from kalmanbc.training.rundir import check_run_dir, read_run_config
 
 __all__ = [
@@ -34,6 +47,7 @@ __all__ = [
     "POLICY_NAMES",
     "SEQ_LEN_ARG",
     "build_policy",
+    "calibrate_continuous",
     "file_sha256",
     "policy_kwargs",
     "resume_bc",
@@ -188,7 +202,7 @@ def train_bc(
     )
     metadata.update(train_windows=len(train_windows), val_windows=len(val_windows))
     model.metadata = policy_provenance(metadata, train.unit)
-    return fit(
+    result = fit(
         model,
         train_windows,
         val_windows,
@@ -198,6 +212,39 @@ def train_bc(
         progress=progress,
         metadata=metadata,
     )
+    if getattr(ds, "continuous", False):
+        # fit leaves the model holding the best weights, those of best.pt.
+        calibrate_continuous(model, val_windows, ds, val_eps, Path(run_dir) / CALIBRATOR_FILE)
+    return result
+
+
+def calibrate_continuous(
+    policy: Any, val_windows: Any, ds: Any, val_eps: np.ndarray, path: str | Path
+) -> ContinuousCalibratorSelection:
+    """Choose the continuous calibrator of a Gaussian-head ``policy`` on its validation
+    decisions and write it to ``path`` (module docstring).
+
+    The decisions are the policy's outputs on ``val_windows`` (windows or whole episodes, as
+    trained), ``[mu | log σ]`` ``(N, 2k)`` with log σ clamped as in the head, and the expert's
+    actions ``(N, k)`` inside the dataset's bounds; each decision's episode id makes the
+    cross-validation's folds hold whole episodes (both kinds of items list the steps of the
+    episodes ``val_eps`` in the dataset's order).
+    """
+    gaussian = policy.gaussian
+    out, actions = predict(policy, val_windows)
+    mu, log_std = gaussian.split(out.double())
+    episodes = ds.episode[np.isin(ds.episode, val_eps)]
+    if len(episodes) != len(actions):  # the contract above, checked: a silent mismatch is worse
+        raise ValueError(
+            f"val_windows: expected one decision per validation step ({len(episodes)}), got "
+            f"{len(actions)}"
+        )
+    low, high = gaussian.low.numpy(), gaussian.high.numpy()
+    selection = select_continuous_calibrator(
+        mu.numpy(), log_std.exp().numpy(), actions.double().numpy(), low, high, episodes=episodes
+    )
+    save_continuous_calibrator(path, selection.calibrator, selection)
+    return selection
 
 
 def run_metadata(
