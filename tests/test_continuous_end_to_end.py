@@ -1,15 +1,18 @@
 """Continuous actions end to end through the command line: collect masked Pendulum-v1 with the
-shipped SAC expert, train an FF clone for one epoch, evaluate it online; and the one-line
-refusals of the discrete-only commands."""
+shipped SAC expert, train an FF clone for one epoch (which writes its continuous calibrator),
+evaluate it offline (the continuous report, raw and calibrated, with its plots) and online; and
+the one-line refusals of the discrete-only commands."""
 
 from __future__ import annotations
 
 import json
+import math
 from pathlib import Path
 
 import pytest
 
 from kalmanbc import cli
+from kalmanbc.calibration.continuous import INTERVAL_LEVELS, load_continuous_calibrator
 from kalmanbc.data.dataset import load_dataset
 
 
@@ -31,6 +34,10 @@ def test_collect_train_evaluate_pendulum(
         cli.main(["train", data, "--policy", "ff", "--out", run, "--epochs", "1", "--quiet"]) == 0
     )
     assert "validation NLL" in capsys.readouterr().out
+    # Training chose the continuous calibrator on the validation episode and saved it.
+    cal = load_continuous_calibrator(Path(run) / "calibrator.json")
+    assert cal.n_dims == 1
+    _check_offline_report(run, data, cal.describe(), tmp_path, capsys)
     args = ["evaluate", run, "--online-only", "--episodes", "2", "--json", "--quiet"]
     assert cli.main(args) == 0
     online = json.loads(capsys.readouterr().out)["online"]
@@ -43,8 +50,40 @@ def test_collect_train_evaluate_pendulum(
     # Discrete-only commands refuse the continuous file in one line, naming it.
     for argv in (
         ["train", data, "--policy", "ff", "--algo", "iql", "--out", str(tmp_path / "iql")],
-        ["evaluate", run, "--test", data, "--offline-only"],
+        ["evaluate", run, "--test", data, "--offline-only", "--ope"],
     ):
         assert cli.main(argv) == 2
         err = capsys.readouterr().err.strip()
         assert "needs discrete actions" in err and data in err and "\n" not in err
+
+
+def _check_offline_report(
+    run: str, data: str, calibrator: str, tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """``evaluate RUN --test DATA`` of a continuous run: the report's keys, finite values,
+    coverages in [0, 1], both plots written, and the printed table."""
+    pit_png = tmp_path / "pit.png"
+    args = ["evaluate", run, "--test", data, "--offline-only", "--plot", str(pit_png)]
+    assert cli.main([*args, "--json", "--quiet"]) == 0
+    off = json.loads(capsys.readouterr().out)["offline"]
+    assert off["kind"] == "continuous" and off["n"] == 800 and off["n_dims"] == 1
+    assert off["calibrator"] == calibrator
+    assert off["calibrator_source"] == "the run's calibrator.json"
+    for part in ("raw", "calibrated"):
+        r = off[part]
+        for key in ("nll", "pit_error"):
+            assert math.isfinite(r[key])
+        for key in ("nll_per_dim", "pit_error_per_dim", "crps_per_dim", "mse"):
+            assert len(r[key]) == 1 and all(math.isfinite(v) for v in r[key])
+        assert sorted(r["coverage"]) == sorted(f"{a:g}" for a in INTERVAL_LEVELS)
+        for cov in r["coverage"].values():
+            assert all(0.0 <= c <= 1.0 for c in cov)
+        assert 0.0 <= r["pit_error"] < 1.0 and r["crps_per_dim"][0] >= 0.0
+        assert sum(r["pit_histogram"]["count"][0]) == 800
+    # The deployed action of a variance calibrator is the raw median: the same squared error.
+    if off["calibrator_params"]["kind"] != "gaussian_isotonic":
+        assert off["calibrated"]["mse"] == off["raw"]["mse"]
+    assert pit_png.stat().st_size > 0 and (tmp_path / "pit_coverage.png").stat().st_size > 0
+    assert cli.main([*args, "--quiet"]) == 0
+    printed = capsys.readouterr().out
+    assert "cov 0.9" in printed and "calibrated" in printed and "PIT err" in printed

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import statistics
 from pathlib import Path
 
 from kalmanbc.cli._common import (
@@ -115,7 +116,10 @@ def add_evaluate(sub: argparse._SubParsersAction) -> None:
     )
     add_n_envs_arg(p, 100)
     p.add_argument(
-        "--plot", metavar="PNG", help="write the reliability diagram (one panel per calibrator)"
+        "--plot",
+        metavar="PNG",
+        help="write the reliability diagram (one panel per calibrator); for a continuous "
+        "policy the PIT diagram, and the coverage plot beside it as NAME_coverage.png",
     )
     p.add_argument(
         "--risk-plot", metavar="PNG", help="write the risk-coverage curves (one per calibrator)"
@@ -396,7 +400,38 @@ def _check_shift_destinations(args: argparse.Namespace) -> None:
     )
 
 
+def _print_offline_continuous(off: dict) -> None:
+    """The continuous report, raw and calibrated: one row each, dimensions averaged, then per
+    dimension where there are several."""
+    print(
+        f"offline on {off['test_dataset']} ({off['n']} steps, {off['n_dims']} action "
+        f"dimension(s), {off['mode']} mode); calibrator: {off['calibrator']} "
+        f"({off['calibrator_source']})"
+    )
+    levels = list(off["raw"]["coverage"])
+    cov_head = " ".join(f"{'cov ' + lv:>8}" for lv in levels)
+    print(f"  {'':<12} {'NLL':>9} {cov_head} {'PIT err':>8} {'CRPS':>8} {'MSE':>8}")
+    for name in ("raw", "calibrated"):
+        r = off[name]
+        cov = " ".join(f"{statistics.fmean(r['coverage'][lv]):>8.3f}" for lv in levels)
+        print(
+            f"  {name:<12} {r['nll']:>9.4f} {cov} {r['pit_error']:>8.4f} "
+            f"{statistics.fmean(r['crps_per_dim']):>8.4f} {statistics.fmean(r['mse']):>8.4f}"
+        )
+    if off["n_dims"] > 1:
+        print("  per dimension (calibrated): NLL, 90 % coverage")
+        r = off["calibrated"]
+        for d in range(off["n_dims"]):
+            print(f"    a{d}: {r['nll_per_dim'][d]:.4f}, {r['coverage']['0.9'][d]:.3f}")
+    for key in ("pit_png", "coverage_png"):
+        if off.get(key):
+            print(f"  wrote {off[key]}")
+
+
 def _print_offline(off: dict) -> None:
+    if off.get("kind") == "continuous":
+        _print_offline_continuous(off)
+        return
     conf = off["confidence"]
     if off["validation"] is not None:
         fitted = f"calibrators fitted on {off['validation']['n']} validation steps"

@@ -76,7 +76,12 @@ def policy_decisions(
         raise ValueError(
             f"ds: the dataset has obs_dim {ds.obs_dim}, the policy expects {policy.obs_dim}"
         )
-    if ds.n_actions > policy.n_actions:
+    if ds.continuous or policy.continuous:
+        theirs = ds.action_space
+        ours = policy.config.get("action_space") or {"kind": "discrete", "n": policy.n_actions}
+        if theirs != ours:
+            raise ValueError(f"ds: the dataset's action space is {theirs}, the policy's {ours}")
+    elif ds.n_actions > policy.n_actions:
         raise ValueError(
             f"ds: the dataset has {ds.n_actions} actions, the policy {policy.n_actions}"
         )

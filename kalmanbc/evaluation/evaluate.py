@@ -9,6 +9,11 @@ NLL, Brier score and the AUROC of the top-1 confidence, raw and after temperatur
 temperature ``T* = argmin_T NLL(z / T)`` fitted on the run's VALIDATION episodes (the training
 dataset's episodes that training held out), never on the test set.
 
+A continuous policy (a Box action space) gets the continuous report instead
+(:mod:`kalmanbc.evaluation.continuous`: NLL, interval coverage, PIT calibration error, CRPS and
+the squared error, raw and after the run's continuous calibrator), and acts online through that
+calibrator.
+
 Online. :func:`kalmanbc.evaluation.online.evaluate_online` in the environment and wrappers of the
 training data (read from the dataset's metadata), or under a distribution shift: ``env_id``
 replaces the environment, ``wrappers`` the whole wrapper spec, and ``physics``, ``noise`` and
@@ -33,6 +38,7 @@ import numpy as np
 
 from kalmanbc._io import check_input_file
 from kalmanbc.calibration.calibrators import Calibrator
+from kalmanbc.calibration.continuous import ContinuousCalibrator, load_continuous_calibrator
 from kalmanbc.calibration.metrics import negative_log_likelihood, offline_report
 from kalmanbc.calibration.selection import CALIBRATOR_FILE, load_calibrator
 from kalmanbc.core.rollout import ONLINE_SEED
@@ -43,6 +49,7 @@ from kalmanbc.evaluation.confidence import (
     stored_calibrator_report,
     write_confidence_artifacts,
 )
+from kalmanbc.evaluation.continuous import evaluate_offline_continuous
 from kalmanbc.evaluation.decisions import policy_decisions
 from kalmanbc.evaluation.filter_diagnostics import (
     dataset_filter_traces,
@@ -285,9 +292,12 @@ def evaluate(
     else:
         val_ds, val_eps = train_ds, tgt.val_episodes
     test_ds = load_dataset(test_dataset) if test_dataset is not None else None
-    if offline or ope is not None:
-        # Accuracy, ECE, the calibrators and the critics score discrete actions.
+    if (offline and not policy.continuous) or ope is not None:
+        # Accuracy, ECE, the calibrators and the critics score discrete actions (a continuous
+        # policy's offline report is the continuous one, evaluation.continuous).
         needs = "offline evaluation (accuracy, NLL, ECE, calibrators, off-policy evaluation)"
+        if ope is not None:
+            needs = "off-policy evaluation (fitted Q evaluation)"
         val_file = val_dataset if val_dataset is not None else tgt.train_dataset
         for what, d in (
             (f"test_dataset {test_dataset}", test_ds),
@@ -333,7 +343,39 @@ def evaluate(
             wrappers if wrappers is not None else base_wrappers, physics, noise, mask
         )
         env_info(online_env, online_wrappers)
-    if offline:
+    # A continuous run's calibrator (kalmanbc train writes it): for the offline report and the
+    # online actions (the calibrated draws and median).
+    cont_cal = _stored_continuous_calibrator(tgt) if policy.continuous else None
+    if offline and policy.continuous:
+        assert test_ds is not None
+        if train_meta is not None:
+            env_train, env_test = environment_of(train_meta), environment_of(test_ds.metadata)
+            if env_train != env_test:
+                out["warnings"].append(
+                    f"the test data come from {env_test}, the training data from {env_train}"
+                )
+        if cont_cal is None and val_ds is None:
+            raise ValueError(
+                f"no validation data for the continuous calibrator: {target} has no reachable "
+                f"run directory with its training dataset and no {CALIBRATOR_FILE}; pass "
+                "val_dataset (--val FILE)"
+            )
+        refit = val_dataset is not None or cont_cal is None
+        out["offline"] = evaluate_offline_continuous(
+            policy,
+            test_ds,
+            val_ds if refit else None,
+            val_eps,
+            calibrator=None if refit else cont_cal,
+            run_dir=tgt.run_dir,
+            pit_png=reliability_png,
+            title=f"{policy.kind} on {test_dataset}",
+            mode=mode,
+        )
+        out["offline"]["test_dataset"] = str(test_dataset)
+        if refit and tgt.run_dir is not None:
+            cont_cal = _stored_continuous_calibrator(tgt)
+    elif offline:
         assert test_ds is not None
         stored = None
         if val_ds is None:
@@ -381,6 +423,7 @@ def evaluate(
             command=command,
             sample=sample_seed is not None,
             sample_seed=0 if sample_seed is None else sample_seed,
+            calibrator=cont_cal,
         )
         out["online"]["trained_on"] = (
             None if trained_on is None else {"env_id": base_env, "wrappers": base_wrappers}
@@ -401,6 +444,14 @@ def evaluate(
             eps = None if test_ds is not None else val_eps
             out["critic"] = critic_values(load_policy(critic_path), policy, held_out, eps, mode)
     return out
+
+
+def _stored_continuous_calibrator(tgt: Target) -> ContinuousCalibrator | None:
+    """The continuous calibrator of the run (its ``calibrator.json``, or one beside the policy
+    file), None where there is none."""
+    where = [d / CALIBRATOR_FILE for d in (tgt.run_dir, tgt.policy_path.parent) if d]
+    found = next((p for p in where if p.is_file() or p.is_symlink()), None)
+    return None if found is None else load_continuous_calibrator(found)
 
 
 def critic_values(
