@@ -97,10 +97,11 @@ def test_import_of_a_foreign_dataset_without_infos(minari_root: Path) -> None:
     assert ds.n_episodes == 1 and ds.state is None and ds.metadata["env_id"] is None
 
 
-def test_import_refuses_non_integer_actions_rather_than_cast_them(minari_root: Path) -> None:
+def test_import_keeps_box_actions_as_floats_rather_than_cast_them(minari_root: Path) -> None:
     import gymnasium as gym
 
     actions = np.array([[0.5], [1.0], [0.0]], np.float32)
     _buffer_dataset("other/float-v0", actions, gym.spaces.Box(-1, 1, (1,)))
-    with pytest.raises(ValueError, match="action: expected integer actions"):
-        import_minari("other/float-v0")
+    ds = import_minari("other/float-v0")  # a continuous dataset (tests/test_continuous_minari)
+    assert ds.continuous and ds.action.dtype == np.float32
+    np.testing.assert_array_equal(ds.action, actions)

@@ -6,6 +6,11 @@ with its HDF5 backend). Minari stores per episode ``T + 1`` observations (``o_0 
 The kalmanbc metadata travels as JSON in the Minari dataset's ``description`` (after the line
 :data:`_META_TAG`), the true states (when stored) in each episode's ``infos["state"]`` and the
 reset seed in the episode's ``seed``, so an import gives back the same arrays.
+
+Both action kinds travel: discrete actions as Minari's ``(T,)`` integers, continuous ones (a Box
+action space) as its ``(T, k)`` floats. A continuous dataset from elsewhere gets its
+``action_space`` (shape and bounds) from the Minari dataset's own Box, so it trains as one
+collected here.
 """
 
 from __future__ import annotations
@@ -21,7 +26,7 @@ import numpy as np
 from kalmanbc._io import check_distinct, check_writable, json_default, reading
 from kalmanbc.core.rollout import STEP_FIELDS
 from kalmanbc.data.dataset import Dataset
-from kalmanbc.data.envs import make_env
+from kalmanbc.data.envs import action_space_info, make_env
 
 __all__ = [
     "check_export_destination",
@@ -125,6 +130,14 @@ def export_minari(
             )
         )
     expert = ds.metadata.get("expert", {})
+    if ds.continuous and action_space_info(env.action_space) != ds.action_space:
+        env.close()
+        raise ValueError(
+            f"ds: its action space {ds.action_space} is not {env_id}'s "
+            f"{action_space_info(env.action_space) or env.action_space}"
+        )
+    # The continuous experts are SAC policies; the discrete ones DQN (as before).
+    algorithm = "kalmanbc SAC expert" if ds.continuous else "kalmanbc DQN expert"
     description = (
         f"kalmanbc dataset of {env_id} with wrappers {ds.metadata.get('wrappers')}, expert "
         f"epsilon {expert.get('epsilon')}, seed {ds.metadata.get('seed')}.\n"
@@ -138,7 +151,7 @@ def export_minari(
                 dataset_id=dataset_id,
                 buffer=buffers,
                 env=env_id,
-                algorithm_name="kalmanbc DQN expert",
+                algorithm_name=algorithm,
                 author=author,
                 observation_space=env.observation_space,
                 action_space=env.action_space,
@@ -150,8 +163,9 @@ def export_minari(
 
 
 def import_minari(dataset_id: str) -> Dataset:
-    """Read the local Minari dataset ``dataset_id`` (any discrete-action, Box-observation one)
-    as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from us."""
+    """Read the local Minari dataset ``dataset_id`` (any Box-observation one, with Discrete or
+    Box actions) as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from
+    us, and a Box action space is recorded as the metadata's ``action_space`` otherwise."""
     minari = _require_minari()
     from minari.storage import get_dataset_path
 
@@ -160,6 +174,7 @@ def import_minari(dataset_id: str) -> Dataset:
     with reading(meta_path, f"Minari dataset metadata of {dataset_id!r}"):
         mds = minari.load_dataset(dataset_id)
         description = mds.storage.metadata.get("description") or ""
+        box = action_space_info(mds.action_space)
     cols: dict[str, list[np.ndarray]] = {k: [] for k in STEP_FIELDS}
     seeds: list[int] = []
     for k, ep in enumerate(mds.iterate_episodes()):
@@ -171,8 +186,11 @@ def import_minari(dataset_id: str) -> Dataset:
             )
         cols["obs"].append(obs[:-1])
         cols["next_obs"].append(obs[1:])
-        # the stored dtype is kept: Dataset refuses non-integer actions rather than cast them
-        cols["action"].append(np.asarray(ep.actions).reshape(-1))
+        if box is None:
+            # the stored dtype is kept: Dataset refuses non-integer actions rather than cast them
+            cols["action"].append(np.asarray(ep.actions).reshape(-1))
+        else:  # (T, k) float32, the dataset's continuous actions (checked in the bounds there)
+            cols["action"].append(np.asarray(ep.actions, dtype=np.float32).reshape(len(ep), -1))
         cols["reward"].append(np.asarray(ep.rewards, dtype=np.float32))
         cols["terminated"].append(np.asarray(ep.terminations, dtype=bool))
         cols["truncated"].append(np.asarray(ep.truncations, dtype=bool))
@@ -199,6 +217,8 @@ def import_minari(dataset_id: str) -> Dataset:
     else:
         spec = mds.env_spec
         metadata["env_id"] = None if spec is None else spec.id
+        if box is not None:
+            metadata["action_space"] = box
     has_state = len(cols["state"]) == len(cols["obs"]) and cols["state"]
     return Dataset(
         obs=np.concatenate(cols["obs"]),
