@@ -215,6 +215,10 @@ def _check_evaluate_destinations(args: argparse.Namespace) -> None:
     for flag, path in plots.items():
         if path is not None:
             check_writable(path, flag)
+    if args.plot is not None:  # a continuous policy's coverage plot goes beside the PIT diagram
+        from kalmanbc.evaluation.continuous import coverage_png_of
+
+        plots["--plot's coverage plot"] = coverage_png_of(args.plot)
     tgt = resolve_target(args.target)
     inputs = {"the policy file": tgt.policy_path, "--test": args.test, "--val": args.val,
               "the training dataset": tgt.train_dataset}  # fmt: skip

@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc.calibration.continuous import ContinuousCalibrator
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import ONLINE_SEED, episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
@@ -76,7 +77,7 @@ def evaluate_online(
     command: str | None = None,
     sample: bool = False,
     sample_seed: int = 0,
-    calibrator: Any = None,
+    calibrator: ContinuousCalibrator | None = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
