@@ -1,6 +1,6 @@
 """Continuous calibrators in use: chosen at the end of training on the validation episodes
 (whole-episode folds) and written beside the policy; deployment draws, acts and gives intervals
-through them (a variance scaling keeps the median action, the isotonic map deploys its median)."""
+through them (the policy's median action by default; the isotonic map's median on request)."""
 
 from __future__ import annotations
 
@@ -66,15 +66,19 @@ def test_the_isotonic_map_deploys_its_median_and_draws_its_quantiles() -> None:
     acts = squash(m + s * z, LOW, HIGH)
     cal = PITIsotonicCalibrator.fit(m, s, acts, LOW, HIGH)
     mu, sigma = _head(policy, obs)
-    median = _run(policy, obs, calibrator=cal).numpy()
+    # By default the policy's own median; its calibrated median on request.
+    raw = _run(policy, obs).numpy()
+    np.testing.assert_array_equal(_run(policy, obs, calibrator=cal).numpy(), raw)
+    median = _run(policy, obs, calibrator=cal, calibrated_median=True).numpy()
     np.testing.assert_allclose(median, cal.quantile(mu, sigma, 0.5, LOW, HIGH), atol=1e-12)
-    assert not np.allclose(median, _run(policy, obs).numpy())  # the shift moved the median
+    assert not np.allclose(median, raw)  # the shift moved the median
     draw = _run(policy, obs, sample=True, seed=3, calibrator=cal).numpy()
     eps = torch.stack([torch.randn(2, generator=torch.Generator().manual_seed(3))])  # row 0
     p = torch.special.ndtr(eps.double()).numpy()
     np.testing.assert_allclose(draw[:1], cal.quantile(mu[:1], sigma[:1], p, LOW, HIGH), atol=1e-12)
-    r = DeployedPolicy(policy, calibrator=cal)
+    r = DeployedPolicy(policy, calibrator=cal, calibrated_median=True)
     assert r.describe()["action"] == "median of the calibrated distribution"
+    assert DeployedPolicy(policy, calibrator=cal).describe()["action"] == "mean"
 
 
 def test_intervals_come_from_the_calibrated_distribution() -> None:

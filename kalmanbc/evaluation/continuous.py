@@ -6,8 +6,10 @@ mean ``mu`` and standard deviation ``σ = exp(clamp(s))`` ``(N, k)``; the report
 :func:`kalmanbc.calibration.continuous.continuous_report` of the squashed Gaussian on the
 expert's actions, raw and after the run's continuous calibrator: per-dimension NLL, the coverage
 of the central 50/90/95 % intervals, the PIT calibration error, the CRPS and the PIT histogram,
-with the squared error of the deployed action (its median: ``c + h tanh(mu)`` raw and after a
-variance calibrator, the calibrated quantile at 1/2 after the isotonic map) beside them.
+with the mean squared error of each distribution's median beside them (``mse``, per dimension):
+raw, ``c + h tanh(mu)``, the action deployed by default; calibrated, the same after a variance
+calibrator and the isotonic map's quantile at 1/2 after it (what ``calibrated_median=True``
+deploys, :class:`kalmanbc.policies.DeployedPolicy`).
 
 The calibrator is the run's ``calibrator.json`` (written by ``kalmanbc train``); with validation
 data given explicitly (``--val``), or for a run without the file, it is chosen afresh on the
@@ -76,7 +78,7 @@ def gaussian_decisions(
 def _median_mse(
     cal: ContinuousCalibrator | None, g: dict[str, Any], scale_keeps_median: bool
 ) -> list[float]:
-    """Per-dimension mean squared error of the deployed action (the median) ``(k,)``."""
+    """Per-dimension mean squared error of the distribution's median ``(k,)``."""
     if cal is None or scale_keeps_median:
         median = squash(g["mu"], g["low"], g["high"])
     else:

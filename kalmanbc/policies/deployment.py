@@ -28,10 +28,13 @@ A continuous policy takes a continuous calibrator
 (``DeployedPolicy(policy, calibrator=load_continuous_calibrator(run / "calibrator.json"))``, the
 file ``kalmanbc train`` writes for a Box action space): its draws (``sample=True``) and its
 intervals (:meth:`DeployedPolicy.act_with_interval`) come from the calibrated distribution. The
-default action is the distribution's median, ``c + h tanh(mu)`` raw (the squashed mean, the
-median since the squashing is increasing); a variance calibrator scales σ only, so it leaves
-that action unchanged; the isotonic map moves the median to ``g(mu + σ r⁻¹(0))`` (its
-calibrated quantile at 1/2), which is the action deployed then.
+default action is the policy's own median ``c + h tanh(mu)`` (the squashed mean; the median,
+since the squashing is increasing) with or without a calibrator. A variance calibrator scales σ
+only and leaves the median where it is; the isotonic map moves it to ``g(mu + σ r⁻¹(0))`` (its
+quantile at 1/2, one shift ``σ r⁻¹(0)`` of every decision's pre-squash mean, fitted on the pooled
+validation residuals), which ``calibrated_median=True`` deploys instead. It is not the default:
+on masked Pendulum it raised the test MSE of the LSTM's and the DKF's action
+(validation/continuous/README.md).
 """
 
 from __future__ import annotations
@@ -94,6 +97,7 @@ class DeployedPolicy:
         calibrator: Calibrator | ContinuousCalibrator | None = None,
         sample: bool = False,
         seed: int = 0,
+        calibrated_median: bool = False,
     ) -> None:
         if not isinstance(policy, Policy):
             raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -144,6 +148,8 @@ class DeployedPolicy:
         self._last_window: tuple[Tensor, Tensor, Tensor | None] | None = None
         #: continuous policies: draw the action (True) or take the squashed mean (False)
         self.sample = bool(sample)
+        #: continuous policies with a calibrator: act with its median instead of the policy's
+        self.calibrated_median = bool(calibrated_median)
         self.seed = int(seed)
         self._generator = torch.Generator().manual_seed(self.seed)
         self._row_generators: dict[int, torch.Generator] = {}
@@ -173,12 +179,14 @@ class DeployedPolicy:
         )
 
     def _continuous_actions(self, out: Tensor) -> Tensor:
-        """The median (module docstring), or with ``sample`` a draw (per row from its generator
+        """The policy's median (or the calibrator's with ``calibrated_median``; module
+        docstring), or with ``sample`` a draw (per row from its generator
         where :meth:`seed_row` set one, else from the runner's own), through the calibrator."""
         cal = self._continuous_calibrator()
         scale = None if cal is None else cal.gaussian_scale()
         if not self.sample:
-            if cal is None or scale is not None:  # σ's scale leaves the median unchanged
+            # σ's scale leaves the median unchanged; the isotonic median only on request.
+            if cal is None or scale is not None or not self.calibrated_median:
                 return self.policy.actions(out)
             mu, sigma, low, high = self._mu_sigma_bounds(out)
             return torch.from_numpy(cal.quantile(mu, sigma, 0.5, low, high)).to(out)
@@ -230,7 +238,7 @@ class DeployedPolicy:
             cal = self._continuous_calibrator()
             if cal is not None:
                 out["calibrator"] = cal.describe()
-                if not self.sample and cal.gaussian_scale() is None:
+                if not self.sample and cal.gaussian_scale() is None and self.calibrated_median:
                     out["action"] = "median of the calibrated distribution"
         return out
 
