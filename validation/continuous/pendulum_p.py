@@ -7,7 +7,7 @@ calibrator ``kalmanbc train`` chose on the validation episodes) and online (the 
 median action, the default deployment). Writes ``results.json`` here; ``--table`` prints
 ``README.md``'s table of it.
 
-    OMP_NUM_THREADS=1 nice -n 10 python validation/continuous/pendulum_p.py --work /tmp/pp
+    OMP_NUM_THREADS=1 nice -n 10 python validation/continuous/pendulum_p.py --work pp-work
     python validation/continuous/pendulum_p.py --table     # README.md's table of results.json
 
 One seed, quick settings: a first look, not the issue's 10-seed measurement. Each step runs
