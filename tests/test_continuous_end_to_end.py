@@ -33,7 +33,8 @@ def test_collect_train_evaluate_pendulum(
     assert (
         cli.main(["train", data, "--policy", "ff", "--out", run, "--epochs", "1", "--quiet"]) == 0
     )
-    assert "validation NLL" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "validation NLL" in printed and "calibrator chosen on the validation episodes" in printed
     # Training chose the continuous calibrator on the validation episode and saved it.
     cal = load_continuous_calibrator(Path(run) / "calibrator.json")
     assert cal.n_dims == 1

@@ -217,6 +217,16 @@ def _print_fit(result: object, as_json: bool) -> None:
         f"{' (stopped early)' if summary['stopped_early'] else ''}: {figures}; "
         f"{summary['wall_s']:.1f} s"
     )
+    if "val_accuracy" not in best:  # a continuous run: the calibrator training chose
+        from pathlib import Path
+
+        from kalmanbc.calibration.continuous import load_continuous_calibrator
+        from kalmanbc.calibration.selection import CALIBRATOR_FILE
+
+        path = Path(summary["run_dir"]) / CALIBRATOR_FILE
+        if path.is_file():
+            cal = load_continuous_calibrator(path).describe()
+            print(f"calibrator chosen on the validation episodes: {cal}, written to {path}")
     if summary["best_epoch"] == summary["epochs_run"] - 1 and summary["epochs_run"] > 1:
         print(
             "note: the best epoch was the last one: validation was still improving, so more "
