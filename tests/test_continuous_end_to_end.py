@@ -88,3 +88,12 @@ def _check_offline_report(
     assert cli.main([*args, "--quiet"]) == 0
     printed = capsys.readouterr().out
     assert "cov 0.9" in printed and "calibrated" in printed and "PIT err" in printed
+    # Without the run's file the calibrator is chosen afresh on its validation episodes (the
+    # same decisions training used: the same choice) and written back.
+    stored = (Path(run) / "calibrator.json").read_text()
+    (Path(run) / "calibrator.json").unlink()
+    assert cli.main([*args, "--json", "--quiet"]) == 0
+    again = json.loads(capsys.readouterr().out)["offline"]
+    assert again["calibrator_source"] == "chosen on the validation decisions"
+    assert again["validation"]["n"] == 200 and again["calibrated"] == off["calibrated"]
+    assert json.loads((Path(run) / "calibrator.json").read_text()) == json.loads(stored)
