@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from kalmanbc.calibration.continuous import ContinuousCalibrator
 from kalmanbc.core.checks import check_choice, check_positive_int
 from kalmanbc.core.rollout import ONLINE_SEED, episode_statistics
 from kalmanbc.data import env_info, run_episodes, validate_wrappers
@@ -76,6 +77,7 @@ def evaluate_online(
     command: str | None = None,
     sample: bool = False,
     sample_seed: int = 0,
+    calibrator: ContinuousCalibrator | None = None,
 ) -> dict[str, Any]:
     """Roll ``policy`` out greedily for ``n_episodes`` episodes of ``env_id`` + ``wrappers``.
 
@@ -95,7 +97,10 @@ def evaluate_online(
     ``dataset info`` or a learner can read what the policy did; ``out["recorded"]`` names it.
 
     A continuous policy (a Box action space) acts with its squashed mean action, or with
-    ``sample`` with a draw from its Gaussian, seeded by each episode's seed and ``sample_seed``.
+    ``sample`` with a draw from its Gaussian, seeded by each episode's seed and ``sample_seed``;
+    with a continuous ``calibrator`` (the run's ``calibrator.json``) the draws and the median come
+    from the calibrated distribution (:class:`kalmanbc.policies.DeployedPolicy`), and
+    ``runner`` names it.
     """
     if not isinstance(policy, Policy):
         raise ValueError(f"policy: expected a kalmanbc Policy, got {type(policy).__name__}")
@@ -123,7 +128,13 @@ def evaluate_online(
         )
     n_envs = min(n_envs, n_episodes)  # run_episodes uses no more slots than episodes
     adapter = VecDeployedPolicy(
-        policy, n_envs, mode=mode, window=window, sample=sample, seed=sample_seed
+        policy,
+        n_envs,
+        mode=mode,
+        window=window,
+        sample=sample,
+        seed=sample_seed,
+        calibrator=calibrator,
     )
     rollout = run_episodes(
         env_id,
