@@ -26,6 +26,7 @@ NOT_REFERENCES = {
     "kalmanbc.offline-rl-checkpoint",
     "kalmanbc.calibrator",
     "kalmanbc.continuous_calibrator",
+    "kalmanbc.sac_actor",
     "kalmanbc.monitor",
     "kalmanbc.lock",
     "kalmanbc.lgssm",
