@@ -330,6 +330,16 @@ def test_messages_name_what_was_given(tmp_path) -> None:
     p.write_text(json.dumps({"format": "kalmanbc.calibrator", "format_version": 99}))
     with pytest.raises(ValueError, match=r"calibrator\.json: expected format_version 1, got 99$"):
         cal.load_calibrator(p)
+    with pytest.raises(ValueError, match=r"^logits must be an array, got list$"):  # ragged
+        c([[0.0, 1.0], [2.0]])
+
+
+def test_calibrators_equal_by_their_fields_only() -> None:
+    """Two calibrators are equal when their dicts are; a calibrator never equals another type."""
+    assert cal.TemperatureCalibrator(2.0) == cal.TemperatureCalibrator(2.0)
+    assert cal.TemperatureCalibrator(2.0) != cal.TemperatureCalibrator(3.0)
+    assert cal.TemperatureCalibrator(1.0) != cal.IdentityCalibrator()
+    assert cal.TemperatureCalibrator(2.0) != {"kind": "temperature", "temperature": 2.0}
 
 
 def test_the_file_holds_the_selection(tmp_path) -> None:
@@ -374,6 +384,12 @@ def test_covariance_features() -> None:
     f32 = cal.covariance_features(torch.stack([A, 3 * A]).float())
     assert f32["logdet_P"].dtype == f32["trace_P"].dtype == torch.float64
     torch.testing.assert_close(f32["logdet_P"], f["logdet_P"], rtol=1e-6, atol=0)
+    # Any batch shape: (2, 3, 4, 4), the last two dimensions square, the others not.
+    B = torch.eye(4, dtype=torch.float64).expand(2, 3, 4, 4) * torch.arange(1.0, 4.0)[:, None, None]
+    f = cal.covariance_features(B)
+    assert f["trace_P"].shape == (2, 3)
+    torch.testing.assert_close(f["trace_P"][1], torch.tensor([4.0, 8.0, 12.0], dtype=torch.float64))
+    torch.testing.assert_close(f["logdet_P"][0], 4 * torch.log(torch.arange(1.0, 4.0).double()))
 
 
 def test_zero_probabilities_are_finite_where_the_label_has_mass() -> None:

@@ -78,5 +78,7 @@ def test_isotonic_checks_its_arguments() -> None:
     cal = IsotonicCalibrator([0.5, 1.0], [0.5, 1.0], 3)
     with pytest.raises(ValueError, match=r"logits: expected shape \(N, 3\)"):
         cal(np.zeros((4, 2)))
-    with pytest.raises(ValueError, match="not a temperature"):
+    with pytest.raises(
+        ValueError, match=r"^isotonic: not a temperature calibrator; call it on the logits$"
+    ):
         cal.temperatures(None, 4)
