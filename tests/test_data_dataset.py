@@ -89,8 +89,10 @@ def test_foreign_npz_and_missing_members_are_refused(tmp_path: Path) -> None:
     path.write_bytes(buf.getvalue())
     with pytest.raises(ValueError, match="action"):
         load_dataset(path)
-    with pytest.raises(FileNotFoundError):
+    with pytest.raises(FileNotFoundError, match=r"absent\.npz: no such dataset file$"):
         load_dataset(tmp_path / "absent.npz")
+    with pytest.raises(ValueError, match=r": expected a dataset file, it is a directory$"):
+        load_dataset(tmp_path)
 
 
 def test_inconsistent_arrays_are_refused() -> None:
@@ -264,7 +266,8 @@ def test_out_of_range_and_float_actions_are_refused(tmp_path: Path) -> None:
     action[[4, 6]] = 7
     # Without a stated n_actions any non-negative int is an action.
     assert _with(ds, action=action, metadata={}).n_actions == 8
-    with pytest.raises(ValueError, match=r"expected integer actions .* got dtype float64"):
+    with pytest.raises(ValueError, match=r"^action: expected integer actions \(int64\), got dtype "
+                       r"float64; non-integer actions are not cast$"):  # fmt: skip
         _with(ds, action=ds.action + 0.5)
     # The same checks on a file: the error names it.
     path = tmp_path / "bad.npz"
@@ -299,3 +302,75 @@ def test_pickled_objects_in_a_dataset_file_are_refused_without_unsafe_advice(
     with pytest.raises(ValueError, match=r"evil\.npz.*refused") as info:
         load_dataset(path)
     assert "allow_pickle" not in str(info.value)
+
+
+def test_the_synthetic_dataset_is_what_its_docstring_says() -> None:
+    """Its defaults, its metadata, ``next_obs`` the next step's ``obs`` within an episode, the
+    other entries distinct normal draws, every action drawn, the same seed the same data."""
+    ds = synthetic_dataset([60, 40])
+    assert ds.metadata == {"env_id": "Synthetic", "n_actions": 2, "wrappers": []}
+    assert ds.obs.shape == (100, 3) and ds.terminated.sum() == 2 and not ds.truncated.any()
+    inner = np.flatnonzero(ds.episode[1:] == ds.episode[:-1])  # steps that are not an end
+    np.testing.assert_array_equal(ds.next_obs[inner], ds.obs[inner + 1])
+    assert np.unique(ds.obs[:, 1:]).size == ds.obs[:, 1:].size
+    assert set(ds.action.tolist()) == {0, 1}
+    assert set(synthetic_dataset([60], n_actions=3).action.tolist()) == {0, 1, 2}
+    for name in ("obs", "action"):
+        same, other = synthetic_dataset([60, 40], seed=0), synthetic_dataset([60, 40], seed=1)
+        np.testing.assert_array_equal(getattr(same, name), getattr(ds, name))
+        assert not np.array_equal(getattr(other, name), getattr(ds, name)), name
+    one = synthetic_dataset([2], obs_dim=1, done="truncated")  # the smallest it accepts
+    assert one.obs[:, 0].tolist() == [1, 2] and one.truncated.tolist() == [False, True]
+    for kw in ({"lengths": []}, {"lengths": [2, 0]}, {"lengths": [2], "obs_dim": 0},
+               {"lengths": [2], "done": "ended"}):  # fmt: skip
+        with pytest.raises(ValueError, match=r"^need lengths >= 1, obs_dim >= 1 and done in "
+                           r"\(terminated, truncated\), got lengths="):  # fmt: skip
+            synthetic_dataset(**kw)
+
+
+def test_a_step_marked_done_is_checked_in_every_episode() -> None:
+    ds = synthetic_dataset([2, 2, 2])
+    early = ds.terminated.copy()
+    early[2] = True  # the first step of episode 1
+    with pytest.raises(ValueError, match=r"^terminated/truncated is set on a step that is not"):
+        _with(ds, terminated=early)
+
+
+def test_summary_names_every_figure() -> None:
+    ds = synthetic_dataset([2, 3], n_actions=3)
+    ds = _with(ds, action=np.array([0, 1, 1, 0, 0]), truncated=np.array([0, 0, 0, 0, 1], bool),
+               terminated=np.array([0, 1, 0, 0, 0], bool))  # fmt: skip
+    s = ds.summary()
+    assert s.pop("returns")["mean_return"] == 2.5
+    assert s == {
+        "episodes": 2,
+        "transitions": 5,
+        "obs_dim": 3,
+        "length": {"mean": 2.5, "min": 2, "max": 3},
+        "terminated_episodes": 1,
+        "truncated_episodes": 1,
+        "action_counts": [3, 2, 0],  # an action never taken counts 0
+        "has_state": False,
+        "metadata": {"env_id": "Synthetic", "n_actions": 3, "wrappers": []},
+    }
+    assert _with(ds, state=ds.obs, next_state=ds.next_obs).summary()["has_state"] is True
+
+
+def test_subset_of_a_dataset_without_seeds_and_its_message_at_ten_ids() -> None:
+    ds = _with(synthetic_dataset([2, 3]), episode_seed=None)
+    assert ds.subset([1]).episode_seed is None
+    with pytest.raises(ValueError, match=r"got \[0 0 0 0 0 0 0 0 2\]$"):  # 9 ids: the ids
+        ds.subset([0] * 8 + [2])
+    with pytest.raises(ValueError, match=r"got \(10,\)$"):  # 10: their shape
+        ds.subset([0] * 9 + [2])
+
+
+def test_the_metadata_is_stored_sorted_as_json(tmp_path: Path) -> None:
+    """Sorted keys: the same dataset gives the same file whatever order its metadata was built
+    in; numpy values are stored as JSON numbers."""
+    ds = synthetic_dataset([2])
+    ds.metadata = {"seed": np.int64(3), "dt": np.float32(0.5), "env_id": "Synthetic"}
+    path = tmp_path / "d.npz"
+    ds.save(path)
+    with np.load(path, allow_pickle=False) as z:
+        assert str(z["metadata"]) == '{"dt": 0.5, "env_id": "Synthetic", "seed": 3}'
