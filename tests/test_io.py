@@ -1,5 +1,6 @@
 """Atomic writes: all or nothing, ordinary permissions, no temporary files left behind; the
-directory lock taken, released and taken again in one process."""
+directory lock taken, released and taken again in one process, and the holder it names; the
+writability probe's refusals; the loaders' one-line refusals, word for word."""
 
 from __future__ import annotations
 
@@ -7,6 +8,8 @@ import fcntl
 import json
 import os
 import random
+import subprocess
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,7 +20,10 @@ from kalmanbc._io import (
     atomic_write,
     atomic_write_json,
     atomic_write_text,
+    check_writable,
     directory_lock,
+    remove_stale_temporaries,
+    safe_load_error,
     seed_everything,
 )
 
@@ -41,6 +47,36 @@ def test_interrupted_write_keeps_the_old_file(tmp_path):
         raise RuntimeError("killed mid-write")
     assert p.read_text().strip().startswith('{\n  "a": 1')
     assert [q.name for q in tmp_path.iterdir()] == ["f.json"]
+
+
+def test_json_files_are_sorted_indented_and_take_numpy_values(tmp_path):
+    p = tmp_path / "f.json"
+    atomic_write_json(p, {"b": np.float32(1.5), "a": np.arange(2), "c": Path("x")})
+    assert p.read_text() == '{\n  "a": [\n    0,\n    1\n  ],\n  "b": 1.5,\n  "c": "x"\n}\n'
+
+
+def test_a_temporary_file_is_stale_only_when_its_writer_is_gone(tmp_path, monkeypatch):
+    """A writer's temporary file stays while its pid runs (asking sends it no signal) and goes
+    once it has ended; a pid of another user (the kernel refuses the probe) counts as alive."""
+    p = tmp_path / "f.json"
+    child = subprocess.Popen(["sleep", "30"])
+    tmp = tmp_path / f".f.json.{child.pid}-abcd1234.tmp"
+    tmp.write_text("")
+    try:
+        assert remove_stale_temporaries(p) == [] and tmp.exists()
+        with pytest.raises(subprocess.TimeoutExpired):  # still running: not signalled
+            child.wait(timeout=0.2)
+    finally:
+        child.kill()
+        child.wait()
+    assert remove_stale_temporaries(p) == [tmp] and not tmp.exists()
+
+    def denied(pid: int, sig: int) -> None:
+        raise PermissionError(1, "Operation not permitted")
+
+    tmp.write_text("")
+    monkeypatch.setattr(os, "kill", denied)
+    assert remove_stale_temporaries(p) == [] and tmp.exists()
 
 
 def test_bad_mode_is_refused(tmp_path):
@@ -77,6 +113,97 @@ def test_a_released_directory_lock_is_taken_again_for_real(tmp_path):
                 assert json.loads(path.read_text())["purpose"] == purpose
             assert _locked_by_someone(path)
         assert not path.exists() and not d.exists()  # the lock and the folder it made are gone
+
+
+@pytest.mark.parametrize(
+    ("content", "holder"),
+    [
+        (
+            '{"pid": 42, "host": "h", "purpose": "train", "started": "t0"}',
+            "pid 42 on h, train since t0",
+        ),
+        ("[1, 2]", "pid ? on ?, a run since ?"),  # JSON, but not an object
+        ("", "pid ? on ?, a run since ?"),
+        ('{"pid": 4', "pid ? on ?, a run since ?"),  # cut short while written
+    ],
+)
+def test_a_held_lock_names_its_holder_as_far_as_its_file_says(tmp_path, content, holder):
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / LOCK_NAME).write_text(content)
+    fd = os.open(d / LOCK_NAME, os.O_RDWR)  # another open file description: another holder
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX)
+        with pytest.raises(ValueError) as info, directory_lock(d, "second"):
+            pass
+    finally:
+        os.close(fd)
+    assert str(info.value) == (
+        f"{d} is in use by another kalmanbc process ({holder}); wait for it to end or choose "
+        "another directory"
+    )
+
+
+def test_check_writable_refuses_each_kind_of_destination_naming_it(tmp_path):
+    f = tmp_path / "file.txt"
+    f.write_text("")
+    assert check_writable(tmp_path / "new" / "out.json", "--out") == tmp_path / "new" / "out.json"
+    assert check_writable(tmp_path / "new", "--out", directory=True) == tmp_path / "new"
+    assert [q.name for q in tmp_path.iterdir()] == ["file.txt"]  # no probe left, nothing made
+    with pytest.raises(ValueError) as info:
+        check_writable(tmp_path, "--out")
+    assert str(info.value) == f"--out {tmp_path}: expected a file name, it is a directory"
+    with pytest.raises(ValueError) as info:
+        check_writable(f, "--run", directory=True)
+    assert str(info.value) == f"--run {f}: expected a directory, it is a file"
+    with pytest.raises(ValueError) as info:
+        check_writable(f / "sub" / "out.json", "--out")
+    assert str(info.value) == f"--out {f / 'sub' / 'out.json'}: {f} is a file, not a folder"
+    # A folder that takes no new file, even for root: the probe is made in it, not elsewhere.
+    if Path("/proc/self").is_dir():
+        with pytest.raises(ValueError, match=r"^--out /proc/x\.json: cannot write in /proc: \w"):
+            check_writable("/proc/x.json", "--out")
+
+
+def test_safe_load_error_word_for_word():
+    """The loaders' refusals: what the file holds, never the advice to load it unsafely, and
+    otherwise the error's type and first line."""
+
+    class UnpicklingError(Exception):
+        pass
+
+    cases = [
+        (
+            Exception(
+                "Weights only load failed ... Unsupported GLOBAL builtins.print was not an "
+                "allowed global by default"
+            ),
+            "refused: it holds a pickled Python object (builtins.print), not only tensors and "
+            "plain data; loading it could run code, and kalmanbc files never hold one",
+        ),
+        *(
+            (
+                exc,
+                "refused: it holds pickled data other than tensors and plain values, which "
+                "kalmanbc files never hold",
+            )
+            for exc in (
+                RuntimeError("Weights only load failed"),
+                RuntimeError("pass weights_only=False to load it"),
+                UnpicklingError("invalid load key, 'x'."),
+            )
+        ),
+        (
+            ValueError("Object arrays cannot be loaded when allow_pickle=False"),
+            "refused: it holds pickled Python objects (object arrays), which kalmanbc files "
+            "never hold; loading them could run code",
+        ),
+        (EOFError("Ran out of input\nmore detail"), "EOFError: Ran out of input"),
+        (OSError(""), "OSError"),
+        (ValueError("  \n "), "ValueError"),
+    ]
+    for exc, text in cases:
+        assert safe_load_error(exc) == text, exc
 
 
 def test_seed_everything_seeds_python_numpy_and_torch():
