@@ -995,3 +995,23 @@ def test_an_ill_conditioned_update_keeps_its_posterior_variance(module):
     np.testing.assert_allclose(P[:, 0, 0], 1 / (1e-8 + np.arange(1, 4) * 1e8), rtol=1e-12)
     np.testing.assert_allclose(P[:, 1, 1], 1.0, rtol=1e-12)
     assert np.isfinite(np.asarray(r.log_likelihood)).all()
+
+
+def test_the_reference_predict_adds_the_control_input():
+    """x⁻ = F x + B u and P⁻ = F P Fᵀ + Q by hand, through the step function and the wrapper;
+    a control input given without its matrix (or the matrix without it) is refused."""
+    F, _H, Q, _R, x0, P0, _zs = _system()
+    B, u = np.array([[0.5], [0.0], [1.0], [-2.0]]), np.array([3.0])
+    x, P = reference.predict(x0, P0, F, Q, B, u)
+    np.testing.assert_allclose(x, F @ x0 + B @ u, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(P, F @ P0 @ F.T + Q, rtol=1e-14, atol=1e-14)
+    kf = KalmanFilter(4, 2, dim_u=1)
+    assert kf.B.shape == (4, 1) and KalmanFilter(4, 2).B is None
+    kf.F, kf.Q, kf.B, kf.x, kf.P = F, Q, B, x0.copy(), P0.copy()
+    kf.predict(u)
+    np.testing.assert_allclose(kf.x, x, rtol=1e-14, atol=1e-14)
+    kf.predict()  # no input this step: x⁻ = F x
+    np.testing.assert_allclose(kf.x, F @ x, rtol=1e-14, atol=1e-14)
+    for b, v in ((B, None), (None, u)):
+        with pytest.raises(ValueError, match=r"^B and u: expected both or neither$"):
+            reference.predict(x0, P0, F, Q, b, v)
