@@ -1015,3 +1015,20 @@ def test_the_reference_predict_adds_the_control_input():
     for b, v in ((B, None), (None, u)):
         with pytest.raises(ValueError, match=r"^B and u: expected both or neither$"):
             reference.predict(x0, P0, F, Q, b, v)
+
+
+def test_the_wrappers_filter_is_the_step_functions_from_its_state():
+    """KalmanFilter.filter runs kalman_filter from its own x, P and matrices: with controls
+    (its B), without them, and with B set but no inputs (then no B u term)."""
+    F, H, Q, R, x0, P0, zs = _system(3)
+    B, us = np.array([[0.5], [0.0], [1.0], [-2.0]]), np.linspace(-1.0, 1.0, 30)[:, None]
+    kf = KalmanFilter(4, 2, dim_u=1)
+    kf.F, kf.H, kf.Q, kf.R, kf.x, kf.P, kf.B = F, H, Q, R, x0.copy(), 2.0 * P0, B
+    for got, want in (
+        (kf.filter(zs, us), reference.kalman_filter(zs, F, H, Q, R, x0, 2.0 * P0, B, us)),
+        (kf.filter(zs), reference.kalman_filter(zs, F, H, Q, R, x0, 2.0 * P0)),
+    ):
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+    with_u = kf.filter(zs, us).x
+    assert not np.allclose(with_u, kf.filter(zs).x)  # the inputs move the state
