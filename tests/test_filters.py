@@ -1032,3 +1032,21 @@ def test_the_wrappers_filter_is_the_step_functions_from_its_state():
             np.testing.assert_array_equal(a, b)
     with_u = kf.filter(zs, us).x
     assert not np.allclose(with_u, kf.filter(zs).x)  # the inputs move the state
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_a_missing_step_may_have_a_singular_innovation_covariance(module):
+    """A step without an observation is not updated, so its H_k and R_k do not matter: zeros
+    there (S_k = 0, no Cholesky factor) give the filter of any other H_k and R_k."""
+    conv = _t if module is torchkf else (lambda *a: a)
+    F, H, Q, R, x0, P0, zs = _system(T=6)
+    zs = zs.copy()
+    zs[3] = np.nan
+    Hs, Rs = np.repeat(H[None], 6, axis=0), np.repeat(R[None], 6, axis=0)
+    Hs[3], Rs[3] = 0.0, 0.0
+    got = module.kalman_filter(*conv(zs, F, Hs, Q, Rs, x0, P0))
+    want = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0))
+    for name in ("x", "P", "log_likelihood"):
+        np.testing.assert_allclose(
+            np.asarray(getattr(got, name)), np.asarray(getattr(want, name)), rtol=1e-12, atol=0
+        )
