@@ -95,8 +95,12 @@ def test_innovation_covariance_not_pd_names_the_step(module):
     H[6] = 0.0
     R = np.tile(np.eye(m), (T, 1, 1))
     R[6] = 0.0
-    with pytest.raises(ValueError, match="not positive definite at step 6"):
+    with pytest.raises(ValueError) as info:
         _call(module, **_good() | {"H": H, "R": R})
+    assert str(info.value) == (
+        "innovation covariance S = H P⁻ Hᵀ + R is not positive definite at step 6; check that R "
+        "is positive definite or that H P⁻ Hᵀ is"
+    )
 
 
 def test_step_functions_check_shapes():

@@ -1044,9 +1044,10 @@ def test_a_missing_step_may_have_a_singular_innovation_covariance(module):
     zs[3] = np.nan
     Hs, Rs = np.repeat(H[None], 6, axis=0), np.repeat(R[None], 6, axis=0)
     Hs[3], Rs[3] = 0.0, 0.0
-    got = module.kalman_filter(*conv(zs, F, Hs, Q, Rs, x0, P0))
-    want = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0))
-    for name in ("x", "P", "log_likelihood"):
-        np.testing.assert_allclose(
-            np.asarray(getattr(got, name)), np.asarray(getattr(want, name)), rtol=1e-12, atol=0
-        )
+    for P0b in (P0, np.broadcast_to(P0, (2, 3, 4, 4))):  # and in a batch of two dimensions
+        got = module.kalman_filter(*conv(zs, F, Hs, Q, Rs, x0, P0b))
+        want = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0b))
+        for name in ("x", "P", "log_likelihood"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(got, name)), np.asarray(getattr(want, name)), rtol=1e-12
+            )
