@@ -7,7 +7,7 @@ import pytest
 import torch
 from filterpy.common import Q_discrete_white_noise
 
-from kalmanbc.filters import reference, torchkf
+from kalmanbc.filters import KalmanFilter, reference, torchkf
 
 n, m, T = 3, 2, 10
 
@@ -167,3 +167,57 @@ def test_complex_input_is_refused_not_cast() -> None:
     good["R"] = good["R"] + 0j
     with pytest.raises(ValueError, match=r"R: expected real values, got complex128"):
         reference.kalman_filter(**good)
+
+
+def test_the_reference_step_functions_name_each_bad_argument() -> None:
+    """predict and update refuse each argument by its name, and compute in float64 whatever
+    the input's dtype."""
+    x, P, z = np.zeros(2), np.eye(2), np.zeros(1)
+    steps = {
+        reference.predict: {"x": x, "P": P, "F": np.eye(2), "Q": np.eye(2),
+                            "B": np.ones((2, 1)), "u": np.ones(1)},
+        reference.update: {"x": x, "P": P, "z": z, "H": np.ones((1, 2)), "R": np.eye(1)},
+    }  # fmt: skip
+    for step, good in steps.items():
+        for name, value in good.items():
+            with pytest.raises(ValueError, match=rf"^{name}: expected real values, got complex"):
+                step(**good | {name: value + 0j})
+        matrices = [k for k in ("F", "Q", "H", "R") if k in good]
+        for name in matrices:
+            with pytest.raises(ValueError, match=rf"^{name}: expected shape \(\.\.\., "):
+                step(**good | {name: np.eye(3)})
+            bad = good[name].copy()
+            bad[0, -1] = np.inf
+            with pytest.raises(ValueError, match=rf"^{name}: "):
+                step(**good | {name: bad})
+        if "Q" in good:
+            with pytest.raises(ValueError, match=r"^Q: expected a symmetric matrix"):
+                step(**good | {"Q": np.array([[1.0, 0.5], [0.0, 1.0]])})
+        if "R" in good:
+            with pytest.raises(ValueError, match=r"^R: "):
+                step(**good | {"R": -np.eye(1)})
+            with pytest.raises(ValueError, match=r"^z: "):
+                step(**good | {"z": np.array([np.inf])})
+    for dtype in (np.int64, np.float32):
+        xp, Pp = reference.predict(np.array([1, 2], dtype), np.eye(2, dtype=dtype),
+                                   np.eye(2, dtype=dtype), np.eye(2, dtype=dtype))  # fmt: skip
+        u = reference.update(np.array([1, 2], dtype), np.eye(2, dtype=dtype), np.array([1], dtype),
+                             np.ones((1, 2), dtype), np.eye(1, dtype=dtype))  # fmt: skip
+        assert {a.dtype for a in (xp, Pp, u.x, u.P, u.y, u.S, u.K)} == {np.dtype(np.float64)}
+
+
+def test_the_wrapper_starts_from_textbook_defaults_and_checks_its_dimensions() -> None:
+    kf = KalmanFilter(3, 2)
+    start = {"x": np.zeros(3), "P": np.eye(3), "F": np.eye(3), "H": np.zeros((2, 3)),
+             "Q": np.eye(3), "R": np.eye(2), "y": np.zeros(2), "S": np.zeros((2, 2)),
+             "K": np.zeros((3, 2))}  # fmt: skip
+    for name, value in start.items():
+        np.testing.assert_array_equal(getattr(kf, name), value, err_msg=name, strict=True)
+    assert kf.log_likelihood == 0.0 and np.isnan(kf.nis) and kf.B is None
+    assert KalmanFilter(1, 1).P.shape == (1, 1)  # the smallest
+    for dims in ((0, 1), (1, 0), (1, 1, -1)):
+        got = ", ".join(map(str, (*dims, 0)[:3]))
+        with pytest.raises(
+            ValueError, match=rf"^dim_x, dim_z >= 1 and dim_u >= 0 expected, got {got}$"
+        ):
+            KalmanFilter(*dims)
