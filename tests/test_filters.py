@@ -1051,3 +1051,20 @@ def test_a_missing_step_may_have_a_singular_innovation_covariance(module):
             np.testing.assert_allclose(
                 np.asarray(getattr(got, name)), np.asarray(getattr(want, name)), rtol=1e-12
             )
+
+
+def test_a_batch_with_a_missing_pattern_per_sequence_equals_each_filtered_alone():
+    """Sequences missing different steps (or entries) keep their own patterns; a batch of one
+    is its sequence."""
+    F, H, Q, R, x0, P0, zs = _system(4, T=8)
+    batch = np.stack([zs, zs + 1.0])
+    batch[0, 2] = np.nan
+    batch[1, 4] = np.nan
+    batch[1, 6, 0] = np.nan  # one entry only: a partial update
+    r = reference.kalman_filter(batch, F, H, Q, R, x0, P0)
+    for i in range(2):
+        one = reference.kalman_filter(batch[i], F, H, Q, R, x0, P0)
+        for name in ("x", "P", "log_likelihoods", "nis"):
+            np.testing.assert_allclose(getattr(r, name)[i], getattr(one, name), rtol=1e-12)
+        first = reference.kalman_filter(batch[i : i + 1], F, H, Q, R, x0, P0)
+        np.testing.assert_allclose(first.x[0], one.x, rtol=1e-12)
