@@ -1068,3 +1068,22 @@ def test_a_batch_with_a_missing_pattern_per_sequence_equals_each_filtered_alone(
             np.testing.assert_allclose(getattr(r, name)[i], getattr(one, name), rtol=1e-12)
         first = reference.kalman_filter(batch[i : i + 1], F, H, Q, R, x0, P0)
         np.testing.assert_allclose(first.x[0], one.x, rtol=1e-12)
+
+
+def test_the_reference_update_with_a_mask_skips_the_masked_elements():
+    """mask False: x and P unchanged, log-likelihood 0, NIS NaN; mask True: the plain update;
+    per batch element; a mask not bool or 0/1 is refused by name."""
+    _F, H, _Q, R, x0, P0, zs = _system(5)
+    plain = reference.update(x0, P0, zs[0], H, R)
+    both = reference.update(np.stack([x0, x0]), P0, np.stack([zs[0], zs[0]]), H, R,
+                            mask=np.array([True, False]))  # fmt: skip
+    np.testing.assert_allclose(both.x[0], plain.x, rtol=1e-14)
+    np.testing.assert_allclose(both.P[0], plain.P, rtol=1e-14)
+    assert both.log_likelihood[0] == pytest.approx(float(plain.log_likelihood), rel=1e-14)
+    np.testing.assert_array_equal(both.x[1], x0)
+    np.testing.assert_array_equal(both.P[1], P0)
+    assert both.log_likelihood[1] == 0.0 and np.isnan(both.nis[1])
+    skipped = reference.update(x0, P0, zs[0], H, R, mask=np.array(False))
+    np.testing.assert_array_equal(skipped.x, x0)
+    with pytest.raises(ValueError, match=r"^mask: "):
+        reference.update(x0, P0, zs[0], H, R, mask=np.array([0.5]))
