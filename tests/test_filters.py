@@ -1087,3 +1087,16 @@ def test_the_reference_update_with_a_mask_skips_the_masked_elements():
     np.testing.assert_array_equal(skipped.x, x0)
     with pytest.raises(ValueError, match=r"^mask: "):
         reference.update(x0, P0, zs[0], H, R, mask=np.array([0.5]))
+
+
+def test_the_reference_update_takes_its_batch_from_x_p_and_the_mask():
+    """The batch shape is that of x, P and the mask together; a masked element needs no
+    positive-definite S (H = 0 and R = 0 there)."""
+    _F, H, _Q, R, x0, P0, zs = _system(6)
+    u = reference.update(np.stack([x0, x0]), P0, zs[0], H, R)
+    assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
+    u = reference.update(x0, np.stack([P0, 2 * P0]), zs[0], H, R)
+    assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
+    skipped = reference.update(x0, P0, zs[0], 0 * H, 0 * R, mask=np.array(False))
+    np.testing.assert_array_equal(skipped.x, x0)
+    np.testing.assert_array_equal(skipped.P, P0)
