@@ -1097,6 +1097,8 @@ def test_the_reference_update_takes_its_batch_from_x_p_and_the_mask():
     assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
     u = reference.update(x0, np.stack([P0, 2 * P0]), zs[0], H, R)
     assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
+    u = reference.update(x0, P0, zs[0], H, R, mask=np.array([True, False, True]))
+    assert (u.x.shape, u.P.shape, u.S.shape, u.K.shape) == ((3, 4), (3, 4, 4), (3, 2, 2), (3, 4, 2))
     skipped = reference.update(x0, P0, zs[0], 0 * H, 0 * R, mask=np.array(False))
     np.testing.assert_array_equal(skipped.x, x0)
     np.testing.assert_array_equal(skipped.P, P0)
