@@ -995,3 +995,110 @@ def test_an_ill_conditioned_update_keeps_its_posterior_variance(module):
     np.testing.assert_allclose(P[:, 0, 0], 1 / (1e-8 + np.arange(1, 4) * 1e8), rtol=1e-12)
     np.testing.assert_allclose(P[:, 1, 1], 1.0, rtol=1e-12)
     assert np.isfinite(np.asarray(r.log_likelihood)).all()
+
+
+def test_the_reference_predict_adds_the_control_input():
+    """x⁻ = F x + B u and P⁻ = F P Fᵀ + Q by hand, through the step function and the wrapper;
+    a control input given without its matrix (or the matrix without it) is refused."""
+    F, _H, Q, _R, x0, P0, _zs = _system()
+    B, u = np.array([[0.5], [0.0], [1.0], [-2.0]]), np.array([3.0])
+    x, P = reference.predict(x0, P0, F, Q, B, u)
+    np.testing.assert_allclose(x, F @ x0 + B @ u, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(P, F @ P0 @ F.T + Q, rtol=1e-14, atol=1e-14)
+    kf = KalmanFilter(4, 2, dim_u=1)
+    assert kf.B.shape == (4, 1) and KalmanFilter(4, 2).B is None
+    kf.F, kf.Q, kf.B, kf.x, kf.P = F, Q, B, x0.copy(), P0.copy()
+    kf.predict(u)
+    np.testing.assert_allclose(kf.x, x, rtol=1e-14, atol=1e-14)
+    kf.predict()  # no input this step: x⁻ = F x
+    np.testing.assert_allclose(kf.x, F @ x, rtol=1e-14, atol=1e-14)
+    for b, v in ((B, None), (None, u)):
+        with pytest.raises(ValueError, match=r"^B and u: expected both or neither$"):
+            reference.predict(x0, P0, F, Q, b, v)
+
+
+def test_the_wrappers_filter_is_the_step_functions_from_its_state():
+    """KalmanFilter.filter runs kalman_filter from its own x, P and matrices: with controls
+    (its B), without them, and with B set but no inputs (then no B u term)."""
+    F, H, Q, R, x0, P0, zs = _system(3)
+    B, us = np.array([[0.5], [0.0], [1.0], [-2.0]]), np.linspace(-1.0, 1.0, 30)[:, None]
+    kf = KalmanFilter(4, 2, dim_u=1)
+    kf.F, kf.H, kf.Q, kf.R, kf.x, kf.P, kf.B = F, H, Q, R, x0.copy(), 2.0 * P0, B
+    for got, want in (
+        (kf.filter(zs, us), reference.kalman_filter(zs, F, H, Q, R, x0, 2.0 * P0, B, us)),
+        (kf.filter(zs), reference.kalman_filter(zs, F, H, Q, R, x0, 2.0 * P0)),
+    ):
+        for a, b in zip(got, want, strict=True):
+            np.testing.assert_array_equal(a, b)
+    with_u = kf.filter(zs, us).x
+    assert not np.allclose(with_u, kf.filter(zs).x)  # the inputs move the state
+
+
+@pytest.mark.parametrize("module", [reference, torchkf], ids=["numpy", "torch"])
+def test_a_missing_step_may_have_a_singular_innovation_covariance(module):
+    """A step without an observation is not updated, so its H_k and R_k do not matter: zeros
+    there (S_k = 0, no Cholesky factor) give the filter of any other H_k and R_k."""
+    conv = _t if module is torchkf else (lambda *a: a)
+    F, H, Q, R, x0, P0, zs = _system(T=6)
+    zs = zs.copy()
+    zs[3] = np.nan
+    Hs, Rs = np.repeat(H[None], 6, axis=0), np.repeat(R[None], 6, axis=0)
+    Hs[3], Rs[3] = 0.0, 0.0
+    for P0b in (P0, np.broadcast_to(P0, (2, 3, 4, 4))):  # and in a batch of two dimensions
+        got = module.kalman_filter(*conv(zs, F, Hs, Q, Rs, x0, P0b))
+        want = module.kalman_filter(*conv(zs, F, H, Q, R, x0, P0b))
+        for name in ("x", "P", "log_likelihood"):
+            np.testing.assert_allclose(
+                np.asarray(getattr(got, name)), np.asarray(getattr(want, name)), rtol=1e-12
+            )
+
+
+def test_a_batch_with_a_missing_pattern_per_sequence_equals_each_filtered_alone():
+    """Sequences missing different steps (or entries) keep their own patterns; a batch of one
+    is its sequence."""
+    F, H, Q, R, x0, P0, zs = _system(4, T=8)
+    batch = np.stack([zs, zs + 1.0])
+    batch[0, 2] = np.nan
+    batch[1, 4] = np.nan
+    batch[1, 6, 0] = np.nan  # one entry only: a partial update
+    r = reference.kalman_filter(batch, F, H, Q, R, x0, P0)
+    for i in range(2):
+        one = reference.kalman_filter(batch[i], F, H, Q, R, x0, P0)
+        for name in ("x", "P", "log_likelihoods", "nis"):
+            np.testing.assert_allclose(getattr(r, name)[i], getattr(one, name), rtol=1e-12)
+        first = reference.kalman_filter(batch[i : i + 1], F, H, Q, R, x0, P0)
+        np.testing.assert_allclose(first.x[0], one.x, rtol=1e-12)
+
+
+def test_the_reference_update_with_a_mask_skips_the_masked_elements():
+    """mask False: x and P unchanged, log-likelihood 0, NIS NaN; mask True: the plain update;
+    per batch element; a mask not bool or 0/1 is refused by name."""
+    _F, H, _Q, R, x0, P0, zs = _system(5)
+    plain = reference.update(x0, P0, zs[0], H, R)
+    both = reference.update(np.stack([x0, x0]), P0, np.stack([zs[0], zs[0]]), H, R,
+                            mask=np.array([True, False]))  # fmt: skip
+    np.testing.assert_allclose(both.x[0], plain.x, rtol=1e-14)
+    np.testing.assert_allclose(both.P[0], plain.P, rtol=1e-14)
+    assert both.log_likelihood[0] == pytest.approx(float(plain.log_likelihood), rel=1e-14)
+    np.testing.assert_array_equal(both.x[1], x0)
+    np.testing.assert_array_equal(both.P[1], P0)
+    assert both.log_likelihood[1] == 0.0 and np.isnan(both.nis[1])
+    skipped = reference.update(x0, P0, zs[0], H, R, mask=np.array(False))
+    np.testing.assert_array_equal(skipped.x, x0)
+    with pytest.raises(ValueError, match=r"^mask: "):
+        reference.update(x0, P0, zs[0], H, R, mask=np.array([0.5]))
+
+
+def test_the_reference_update_takes_its_batch_from_x_p_and_the_mask():
+    """The batch shape is that of x, P and the mask together; a masked element needs no
+    positive-definite S (H = 0 and R = 0 there)."""
+    _F, H, _Q, R, x0, P0, zs = _system(6)
+    u = reference.update(np.stack([x0, x0]), P0, zs[0], H, R)
+    assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
+    u = reference.update(x0, np.stack([P0, 2 * P0]), zs[0], H, R)
+    assert u.x.shape == (2, 4) and u.P.shape == (2, 4, 4)
+    u = reference.update(x0, P0, zs[0], H, R, mask=np.array([True, False, True]))
+    assert (u.x.shape, u.P.shape, u.S.shape, u.K.shape) == ((3, 4), (3, 4, 4), (3, 2, 2), (3, 4, 2))
+    skipped = reference.update(x0, P0, zs[0], 0 * H, 0 * R, mask=np.array(False))
+    np.testing.assert_array_equal(skipped.x, x0)
+    np.testing.assert_array_equal(skipped.P, P0)
