@@ -28,6 +28,67 @@ def test_regression_check_detects_a_non_zero_field(monkeypatch) -> None:
     assert report["max_err_P_reference"] > 1e-6
 
 
+def _linear_and_nonlinear_dkf(filt: str, seed: int, control: bool) -> tuple[DKFPolicy, DKFPolicy]:
+    """A random linear DKF (random F, H, B, x0, P0 and a non-zero covariance ODE, so Q(t), R(t)
+    vary) and the same model with dynamics='mlp': random hidden layers, last layer zeroed."""
+    kw = {"dt": 0.2, "latent_dim": 4, "window": 6, "control": control, "zero_init": False}
+    kw["head_inputs"] = ["mean", "logvar", "prediction", "obs"]
+    linear = DKFPolicy(3, 3, seed=seed, **kw).double()
+    nonlinear = DKFPolicy(3, 3, seed=seed, dynamics="mlp", filter=filt, **kw).double()
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        F = torch.randn(4, 4, generator=g, dtype=torch.float64)
+        linear.F.copy_(0.9 * F / torch.linalg.eigvals(F).abs().max())
+        linear.H.copy_(torch.randn(3, 4, generator=g, dtype=torch.float64))
+        linear.x0.copy_(torch.randn(4, generator=g, dtype=torch.float64))
+        linear.ode.theta0.copy_(0.5 * torch.randn(linear.ode.p, generator=g, dtype=torch.float64))
+        if control:
+            linear.B.copy_(torch.randn(4, 3, generator=g, dtype=torch.float64))
+        for p in nonlinear.drift.parameters():
+            p.copy_(torch.randn(p.shape, generator=g, dtype=torch.float64))
+    nonlinear.load_state_dict({**nonlinear.state_dict(), **linear.state_dict()})
+    nonlinear.drift.zero_last_layer_()
+    return linear, nonlinear
+
+
+@pytest.mark.parametrize("filt", ["ekf", "ukf"])
+@pytest.mark.parametrize("control", [False, True])
+def test_zeroed_drift_nonlinear_dkf_equals_the_linear_dkf(filt: str, control: bool) -> None:
+    """The classical check, extended: with g_θ's last layer zeroed, the non-linear DKF (EKF and
+    UKF) is the linear DKF to 1e-10 in float64 (and so, by the check above, the classical
+    filter), in windows with padding, on whole episodes and streamed; with g_θ ≠ 0 it is not."""
+    linear, nonlinear = _linear_and_nonlinear_dkf(filt, 5, control)
+    obs, mask, _ = _random_window(5, 6, 3, seed=2)
+    g = torch.Generator().manual_seed(3)
+    prev = torch.randint(-1, 3, (5, 6), generator=g)
+    episodes = torch.randn(2, 9, 3, generator=g, dtype=torch.float64)
+    prev_ep = torch.randint(0, 3, (2, 9), generator=g)
+
+    def outputs(policy: DKFPolicy) -> list[torch.Tensor]:
+        with torch.no_grad():
+            window = policy.filter_window(obs, mask, prev)
+            whole = policy.filter_sequence(episodes, prev_ep)
+            policy.reset(2)
+            streamed = [policy.step(episodes[:, t], prev_ep[:, t]) for t in range(9)]
+            return [
+                *window,
+                policy(obs, mask, prev),
+                whole.x,
+                whole.P,
+                whole.log_likelihoods,
+                policy.forward_sequence(episodes, prev_ep)[0],
+                torch.stack(streamed, 1),
+            ]
+
+    want = outputs(linear)
+    for got, ref in zip(outputs(nonlinear), want, strict=True):
+        assert got.shape == ref.shape
+        assert float((got - ref).abs().max()) <= 1e-10 * max(1.0, float(ref.abs().max()))
+    with torch.no_grad():
+        nonlinear.drift.last.weight.normal_(generator=g)
+    assert float((outputs(nonlinear)[0] - want[0]).abs().max()) > 1e-3
+
+
 def _random_window(B: int, L: int, m: int, seed: int):
     g = torch.Generator().manual_seed(seed)
     pads = torch.randint(0, L, (B,), generator=g)

@@ -198,6 +198,11 @@ def dkf_nis(policy: Any, ds: Dataset, batch_size: int = 4096) -> np.ndarray:
         raise ValueError(f"policy: expected a DKF policy, got {getattr(policy, 'kind', policy)!r}")
     if not policy.ode_mode.shared_covariances:
         raise ValueError(f"policy: expected the DKF's autonomous mode, got {policy.ode.mode!r}")
+    if getattr(policy, "drift", None) is not None:
+        raise ValueError(
+            "policy: expected a DKF with linear dynamics (this NIS is the linear filter's), got "
+            f"dynamics={policy.dynamics!r}"
+        )
     if ds.obs_dim != policy.obs_dim:
         raise ValueError(
             f"ds: expected observations of dimension {policy.obs_dim}, got {ds.obs_dim}"

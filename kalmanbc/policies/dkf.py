@@ -32,6 +32,13 @@ Q(t) ≡ Q(0), R(t) ≡ R(0) and the DKF is exactly the classical Kalman filter 
 R(0), x_0, P_0); :func:`kalmanbc.policies._regression.dkf_regression_check` checks this against
 the numpy reference filter and filterpy.
 
+Non-linear dynamics (``dynamics="mlp"``, :mod:`kalmanbc.policies.dkf_nonlinear`): the transition
+mean gains a learned drift, x⁻_k = F x_{k-1} + B u_k + dt · g_θ(x_{k-1}, u_k), propagated by the
+torch EKF or UKF (``filter``) of :mod:`kalmanbc.filters.torchkf.nonlinear`, with the same Q(t),
+R(t), padding and streaming; P then depends on the means, so it is per window and per stream
+(no shared covariance pass). g_θ's last layer starts at zero, and with it zeroed the model is
+the linear DKF above.
+
 The thesis's Algorithm 9 is a sketch (it adds ODE outputs to the weights, not a Kalman filter);
 this module implements the filter it describes in words.
 """
@@ -54,6 +61,8 @@ from kalmanbc.dynamics.cholesky import covariance, isotropic_params
 from kalmanbc.filters import torchkf
 from kalmanbc.policies.base import Policy
 from kalmanbc.policies.dkf_modes import ODE_MODES
+from kalmanbc.policies.dkf_nonlinear import DYNAMICS, FILTERS, LatentDrift, nonlinear_filter
+from kalmanbc.policies.dkf_nonlinear import transition as _transition
 
 HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 
@@ -147,6 +156,12 @@ class DKFPolicy(Policy):
             survives a window. A window policy never sees older information, so this costs it
             nothing it could use, and it makes the streamed filter (which starts at the
             episode's start) forget as fast as a window does, so the two deployments agree.
+        dynamics: ``"linear"`` (x⁻ = F x + B u, filtered exactly) or ``"mlp"``
+            (x⁻ = F x + B u + dt · g_θ(x, u), g_θ a one-hidden-layer tanh MLP whose last layer
+            starts at zero: :mod:`kalmanbc.policies.dkf_nonlinear`), with mode='autonomous'.
+        filter: with ``dynamics="mlp"``, ``"ekf"`` or ``"ukf"``: the torch extended or unscented
+            Kalman filter of :mod:`kalmanbc.filters.torchkf.nonlinear` that propagates it.
+        dynamics_hidden: the hidden width of g_θ (``dynamics="mlp"``).
         seed: seed of the initialisation.
     """
 
@@ -168,6 +183,9 @@ class DKFPolicy(Policy):
         f_init_scale: float = 0.01,
         nll_weight: float = 0.0,
         memory_weight: float = 0.0,
+        dynamics: str = "linear",
+        filter: str = "ekf",
+        dynamics_hidden: int = 32,
         seed: int = 0,
         ode: ODEConfig | None = None,
         **ode_fields: Any,
@@ -198,6 +216,16 @@ class DKFPolicy(Policy):
                 "linear head), got head_hidden=0"
             )
         check_number("f_init_scale", f_init_scale, strict=False)
+        if dynamics not in DYNAMICS:
+            raise ValueError(f"dynamics: expected one of {DYNAMICS}, got {dynamics!r}")
+        if filter not in FILTERS:
+            raise ValueError(f"filter: expected one of {FILTERS}, got {filter!r}")
+        check_positive_int("dynamics_hidden", dynamics_hidden)
+        if dynamics == "linear" and filter != "ekf":
+            raise ValueError(
+                f"filter: applies with dynamics='mlp' (linear dynamics are filtered exactly), "
+                f"got filter={filter!r} with dynamics='linear'"
+            )
         unknown = sorted(set(ode_fields) - set(_ODE_FIELD))
         if unknown:
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
@@ -211,6 +239,15 @@ class DKFPolicy(Policy):
             check_number(name, weight, strict=False)
             if weight > 0 and not ode_mode.shared_covariances:
                 raise ValueError(f"{name}: needs mode='autonomous', got mode={ode_cfg.mode!r}")
+        if dynamics != "linear" and not ode_mode.shared_covariances:
+            raise ValueError(
+                f"dynamics: {dynamics!r} needs mode='autonomous', got mode={ode_cfg.mode!r}"
+            )
+        if dynamics != "linear" and memory_weight > 0:
+            raise ValueError(
+                "memory_weight: needs dynamics='linear' (its closed-loop matrix (I - K H) F is "
+                f"the linear filter's), got dynamics={dynamics!r}"
+            )
         super().__init__(
             obs_dim,
             n_actions,
@@ -225,6 +262,9 @@ class DKFPolicy(Policy):
             f_init_scale=f_init_scale,
             nll_weight=float(nll_weight),
             memory_weight=float(memory_weight),
+            dynamics=dynamics,
+            filter=filter,
+            dynamics_hidden=dynamics_hidden,
             seed=seed,
             **{_ode_arg(k): v for k, v in asdict(ode_cfg).items()},
         )
@@ -238,6 +278,8 @@ class DKFPolicy(Policy):
         self.min_eigenvalue = float(min_eigenvalue)
         self.nll_weight = float(nll_weight)
         self.memory_weight = float(memory_weight)
+        self.dynamics = dynamics
+        self.filter = filter
         self._penalty: Tensor | None = None
         if not (isinstance(p0_init, (int, float)) and p0_init > min_eigenvalue):
             raise ValueError(
@@ -269,6 +311,13 @@ class DKFPolicy(Policy):
                 self.head = _ResidualHead(features, head_hidden, n_actions)
             else:
                 self.head = _mlp_head(features, head_hidden, n_actions)
+            # Drawn after every linear DKF parameter, so that a seed gives the non-linear DKF
+            # the linear one's F, H, B, head and ODE.
+            self.drift = (
+                LatentDrift(n, n_actions if self.control else 0, dynamics_hidden)
+                if dynamics != "linear"
+                else None
+            )
         self._grid_cache: dict[str, Any] | None = None
         self._gain_cache: dict[str, Any] | None = None
 
@@ -402,7 +451,11 @@ class DKFPolicy(Policy):
         """Whether every stream's P is known to be the grid's P of its step count: the
         autonomous mode, and P either read from the grid or still the batch's one shared
         recursion (a step under autograd writes each stream's own P)."""
-        return self.ode_mode.shared_covariances and ("P" not in state or state["P"].stride(0) == 0)
+        return (
+            self.drift is None
+            and self.ode_mode.shared_covariances
+            and ("P" not in state or state["P"].stride(0) == 0)
+        )
 
     # ------------------------------------------------------------------ window filtering
     def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
@@ -415,8 +468,16 @@ class DKFPolicy(Policy):
         u = self._controls(prev_action)
         if u is not None and padded:
             u = shift_real_steps_first(u, lengths)[:, :T]
-        x, P, log_likelihoods = self.ode_mode.filter_window(self, z, u, T)
-        return _Run(x, P, log_likelihoods, lengths)
+        if self.drift is None:
+            x, P, log_likelihoods = self.ode_mode.filter_window(self, z, u, T)
+            return _Run(x, P, log_likelihoods, lengths)
+        # Non-linear dynamics: P depends on the means, so it is per window. Steps past a row's
+        # length are predicted but not updated, and never read.
+        Q, R = self._covariance_grid(T)
+        steps = torch.arange(T, device=z.device)
+        real = steps < lengths.unsqueeze(-1) if padded else None
+        res = nonlinear_filter(self, z, u, Q[:T], R[:T], self.x0, self.P0(), real)
+        return _Run(res.x, res.P, res.log_likelihoods, lengths)
 
     def _window_memory(self, P_prior: Tensor, R: Tensor) -> Tensor:
         """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹ the filter's gain at P⁻
@@ -442,8 +503,8 @@ class DKFPolicy(Policy):
                 assert P is not None
                 # A covariance shared by the batch broadcasts against the batched means.
                 parts.append(torch.log(torch.diagonal(P, dim1=-2, dim2=-1)).expand(x.shape))
-            elif name == "prediction":  # one-step prediction F x
-                parts.append(x @ self.F.mT)
+            elif name == "prediction":  # one-step prediction F x (+ dt g_θ(x, 0))
+                parts.append(x @ self.F.mT if self.drift is None else _transition(self, x, None))
             else:  # the current observation z_L
                 parts.append(z.to(x.dtype))
         return self.head(parts[0] if len(parts) == 1 else torch.cat(parts, -1))
@@ -514,6 +575,11 @@ class DKFPolicy(Policy):
         B, T = self._check_sequence(obs, prev_action)
         if state is None:
             x, P, k0 = self.x0.expand(B, self.n), self.P0(), 0
+        elif self.drift is not None:  # P per stream: the streams need only share a step count
+            k = state["steps"]
+            if not bool((k == k[0]).all()):
+                return (*super().forward_sequence(obs, prev_action, state), None)
+            x, P, k0 = state["x"], state["P"], int(k[0])
         else:
             k = state["steps"]
             P_state = self._state_covariance(state)
@@ -526,10 +592,10 @@ class DKFPolicy(Policy):
         res = self._filter_from(z, prev_action, x, P, k0)
         P_all = res.P if "logvar" in self.head_inputs else None
         logits = self._head(res.x, P_all, z)
-        P_last = torch.broadcast_to(res.P, (B, T, self.n, self.n))[0, -1]
+        P_all = torch.broadcast_to(res.P, (B, T, self.n, self.n))
         new_state = {
             "x": res.x[:, -1],
-            "P": P_last.expand(B, self.n, self.n),
+            "P": P_all[:, -1] if self.drift is not None else P_all[0, -1].expand(B, self.n, self.n),
             "steps": torch.full((B,), k0 + T, dtype=torch.long, device=z.device),
         }
         aux = None
@@ -553,9 +619,13 @@ class DKFPolicy(Policy):
     def _filter_from(
         self, z: Tensor, prev_action: Tensor | None, x: Tensor, P: Tensor, k0: int
     ) -> Any:
-        """Autonomous mode: filter z (B, T, m) from (x, P) shared at in-episode step k0."""
+        """Autonomous mode: filter z (B, T, m) from (x, P) at in-episode step k0 (P shared by
+        the batch with linear dynamics; per stream, (B, n, n), or shared with non-linear ones)."""
         T = z.shape[1]
         Q, R = self._covariance_grid(k0 + T)
+        if self.drift is not None:
+            u = self._controls(prev_action)
+            return nonlinear_filter(self, z, u, Q[k0 : k0 + T], R[k0 : k0 + T], x, P)
         return torchkf.kalman_filter(
             z,
             self.F,
@@ -599,7 +669,27 @@ class DKFPolicy(Policy):
         """One filter step per episode from the kept (x, P, t[, θ, c]); O(1) per step."""
         obs = self.check_step(obs, prev_action)
         assert self._state is not None
+        if self.drift is not None:
+            return self._nonlinear_step(obs, self._controls(prev_action))
         return self.ode_mode.step(self, obs, self._controls(prev_action))
+
+    def _nonlinear_step(self, obs: Tensor, u: Tensor | None) -> Tensor:
+        """One step of the non-linear filter for every stream, at its own step count k (B,):
+        Q(t_k), R(t_k) gathered per stream unless every stream is at one step."""
+        s = self._state
+        assert s is not None
+        k = s["steps"]
+        Qg, Rg = self._covariance_grid(int(k.max()) + 1)
+        if bool((k == k[0]).all()):
+            Q, R = Qg[int(k[0])], Rg[int(k[0])]
+        else:
+            Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
+        res = nonlinear_filter(
+            self, obs[:, None], None if u is None else u[:, None], Q, R, s["x"], s["P"]
+        )
+        x, P = res.x[:, 0], res.P[:, 0]
+        s["x"], s["P"], s["steps"] = x, P, k + 1
+        return self._head(x, P, obs)
 
     @classmethod
     def hyperparameters(cls) -> dict[str, Any]:
