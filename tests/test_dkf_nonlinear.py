@@ -115,6 +115,21 @@ def test_gradient_reaches_the_drift_and_the_linear_part(filt: str) -> None:
     assert float(fresh.drift.last.weight.grad.abs().max()) > 0
 
 
+def test_closed_form_jacobian_equals_torch_func() -> None:
+    """The EKF's ∂f/∂x = F + dt ∂g/∂x in closed form equals torch.func's forward mode."""
+    from kalmanbc.filters.torchkf.nonlinear import value_and_jacobian
+    from kalmanbc.policies.dkf_nonlinear import transition, transition_jacobian
+
+    for control in (False, True):
+        policy = _policy("ekf", control=control)
+        x = torch.randn(3, 2, 4, dtype=torch.float64)
+        u = torch.eye(2, dtype=torch.float64)[torch.tensor([[0, 1], [1, 1], [0, 0]])]
+        u = u if control else None
+        value, J = value_and_jacobian(lambda a, b=None, p=policy: transition(p, a, b), x, u)
+        torch.testing.assert_close(value, transition(policy, x, u), rtol=0, atol=1e-13)
+        torch.testing.assert_close(transition_jacobian(policy, x, u), J, rtol=0, atol=1e-13)
+
+
 def test_float32_ukf_and_ekf_stay_finite_over_long_streams() -> None:
     for filt in FILTERS:
         policy = DKFPolicy(3, 2, dt=0.2, latent_dim=8, dynamics="mlp", filter=filt, seed=1)

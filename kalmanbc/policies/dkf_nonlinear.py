@@ -8,11 +8,12 @@ The latent transition mean gains a learned drift g_θ over the step::
     z_k = H x_k + v_k                                  (the observation stays linear)
 
 with Q(t_k), R(t_k) from the covariance ODE as in the linear DKF, and the mean and covariance
-propagated by the torch EKF (``filter="ekf"``: F_k = ∂f/∂x at x_{k-1} by ``torch.func``) or UKF
-(``filter="ukf"``: Van der Merwe's sigma points with α = 1, β = 2, κ = 0, so every weight is
-positive and P⁻ stays SPD in float32) of :mod:`kalmanbc.filters.torchkf.nonlinear`; the Kalman
-step itself lives there. With W₂ = 0 and b₂ = 0, f is linear and both filters are the linear
-DKF's filter (to rounding; ``tests/test_dkf_nonlinear.py`` checks 1e-10 in float64).
+propagated by the torch EKF (``filter="ekf"``: F_k = ∂f/∂x at x_{k-1}, in closed form, as
+``torch.func`` gives it at a twentieth of the cost) or UKF (``filter="ukf"``: Van der Merwe's
+sigma points with α = 1, β = 2, κ = 0, so every weight is positive and P⁻ stays SPD in float32)
+of :mod:`kalmanbc.filters.torchkf.nonlinear`; the Kalman step itself lives there. With W₂ = 0
+and b₂ = 0, f is linear and both filters are the linear DKF's filter (to rounding;
+``tests/test_policies_dkf.py`` checks 1e-10 in float64).
 """
 
 from __future__ import annotations
@@ -25,7 +26,14 @@ from torch import Tensor, nn
 from kalmanbc.filters.nonlinear import MerweScaledSigmaPoints
 from kalmanbc.filters.torchkf import nonlinear as torch_nonlinear
 
-__all__ = ["DYNAMICS", "FILTERS", "LatentDrift", "nonlinear_filter", "transition"]
+__all__ = [
+    "DYNAMICS",
+    "FILTERS",
+    "LatentDrift",
+    "nonlinear_filter",
+    "transition",
+    "transition_jacobian",
+]
 
 #: the DKF's latent dynamics: the linear model, or the linear model plus an MLP drift
 DYNAMICS = ("linear", "mlp")
@@ -55,12 +63,22 @@ class LatentDrift(nn.Module):
             self.last.weight.zero_()
             self.last.bias.zero_()
 
+    def _input(self, x: Tensor, u: Tensor | None) -> Tensor:
+        if not self.k:
+            return x
+        if u is None:
+            u = x.new_zeros(self.k)
+        return torch.cat([x, u.expand(*x.shape[:-1], self.k)], -1)
+
     def forward(self, x: Tensor, u: Tensor | None = None) -> Tensor:
-        if self.k:
-            if u is None:
-                u = x.new_zeros(self.k)
-            x = torch.cat([x, u.expand(*x.shape[:-1], self.k)], -1)
-        return self.net(x)
+        return self.net(self._input(x, u))
+
+    def jacobian(self, x: Tensor, u: Tensor | None = None) -> Tensor:
+        """∂g/∂x (..., n, n) = W₂ diag(1 - tanh²(W₁ [x | u] + b₁)) W₁ₓ, W₁ₓ the columns of W₁
+        that read x: in closed form, since torch.func's forward mode costs ~20x more here."""
+        first = self.net[0]
+        s = 1.0 - torch.tanh(first(self._input(x, u))).square()  # (..., h)
+        return (self.last.weight * s.unsqueeze(-2)) @ first.weight[:, : x.shape[-1]]
 
 
 def transition(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
@@ -69,6 +87,11 @@ def transition(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
     if u is not None and policy.B is not None:
         xp = xp + u @ policy.B.mT
     return xp + policy.dt * policy.drift(x, u)
+
+
+def transition_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
+    """∂f/∂x (..., n, n) = F + dt · ∂g_θ/∂x at x (..., n)."""
+    return policy.F + policy.dt * policy.drift.jacobian(x, u)
 
 
 def nonlinear_filter(
@@ -94,7 +117,18 @@ def nonlinear_filter(
     us = u if policy.control else None
     if policy.filter == "ekf":
         return torch_nonlinear.extended_kalman_filter(
-            z, f, h, Q, R, x, P, H_jac=lambda xs: policy.H, us=us, mask=mask, validate=False
+            z,
+            f,
+            h,
+            Q,
+            R,
+            x,
+            P,
+            F_jac=lambda xs, us=None: transition_jacobian(policy, xs, us),
+            H_jac=lambda xs: policy.H,
+            us=us,
+            mask=mask,
+            validate=False,
         )
     points = MerweScaledSigmaPoints(policy.n, alpha=1.0, beta=2.0, kappa=0.0)
     return torch_nonlinear.unscented_kalman_filter(
