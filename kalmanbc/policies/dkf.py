@@ -592,10 +592,10 @@ class DKFPolicy(Policy):
         res = self._filter_from(z, prev_action, x, P, k0)
         P_all = res.P if "logvar" in self.head_inputs else None
         logits = self._head(res.x, P_all, z)
-        P_all = torch.broadcast_to(res.P, (B, T, self.n, self.n))
+        P_seq = torch.broadcast_to(res.P, (B, T, self.n, self.n))
         new_state = {
             "x": res.x[:, -1],
-            "P": P_all[:, -1] if self.drift is not None else P_all[0, -1].expand(B, self.n, self.n),
+            "P": P_seq[:, -1] if self.drift is not None else P_seq[0, -1].expand(B, self.n, self.n),
             "steps": torch.full((B,), k0 + T, dtype=torch.long, device=z.device),
         }
         aux = None
