@@ -157,14 +157,17 @@ def test_bad_nonlinear_arguments_name_the_argument(kwargs, message) -> None:
     assert str(info.value).startswith(message), str(info.value)
 
 
-def test_the_linear_nis_monitor_refuses_the_nonlinear_dkf(tmp_path) -> None:
+def test_the_linear_nis_monitor_and_filter_trace_refuse_the_nonlinear_dkf(tmp_path) -> None:
     from kalmanbc.data import load_dataset
+    from kalmanbc.evaluation.filter_diagnostics import dkf_filter_trace
     from kalmanbc.evaluation.monitor import dkf_nis
 
     ds = load_dataset(_tiny_dataset(tmp_path / "d.npz"))
     policy = DKFPolicy(3, 2, dt=0.02, latent_dim=2, window=3, dynamics="mlp")
     with pytest.raises(ValueError, match="policy: expected a DKF with linear dynamics"):
         dkf_nis(policy, ds)
+    with pytest.raises(ValueError, match="policy: expected a DKF with linear dynamics"):
+        dkf_filter_trace(policy, ds.obs[:5])
     assert np.isfinite(dkf_nis(DKFPolicy(3, 2, dt=0.02, latent_dim=2, window=3), ds)).all()
 
 

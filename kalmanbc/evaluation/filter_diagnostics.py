@@ -99,6 +99,11 @@ def dkf_filter_trace(policy: Any, obs: Any, prev_action: Any = None) -> FilterTr
         raise ValueError(
             f"policy: expected a DKF with ode mode 'autonomous', got {policy.ode.mode!r}"
         )
+    if policy.drift is not None:
+        raise ValueError(
+            "policy: expected a DKF with linear dynamics (this trace runs the linear filter), "
+            f"got dynamics={policy.dynamics!r}"
+        )
     z = torch.as_tensor(np.asarray(obs, dtype=np.float64))
     if z.ndim != 2 or z.shape[1] != policy.obs_dim or z.shape[0] < 1:
         raise ValueError(

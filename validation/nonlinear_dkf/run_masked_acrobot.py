@@ -28,6 +28,7 @@ HERE = Path(__file__).resolve().parent
 VARIANTS = {
     "linear": [],
     "mlp-ekf": ["--policy-arg", "dynamics=mlp", "--policy-arg", "filter=ekf"],
+    "mlp-ukf": ["--policy-arg", "dynamics=mlp", "--policy-arg", "filter=ukf"],
 }
 TRAIN = ["--epochs", "8", "--batch-size", "128", "--lr", "3e-3", "--patience", "5"]
 
