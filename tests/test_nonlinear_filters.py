@@ -401,3 +401,32 @@ def test_validate_nonlinear_rows_pass_and_can_fail(monkeypatch):
     monkeypatch.setattr(v.run, "TOL_NONLINEAR", 1e-300)
     report = v.run_nonlinear_validation(1, 10, 0, [], progress=False)
     assert not report["comparisons"]["ekf_vs_filterpy"]["passed"]
+
+
+def test_torch_ukf_with_a_linear_h_given_as_a_matrix():
+    """h = H (a matrix): the linear, Joseph-form update, equal to h = x ↦ H x through the sigma
+    points to 1e-10 in float64, with missing steps and entries; a wrong shape is named."""
+    g = torch.Generator().manual_seed(3)
+    B, T, n, m = 3, 12, 4, 2
+    A = 0.3 * torch.randn(n, n, generator=g, dtype=torch.float64)
+    H = torch.randn(m, n, generator=g, dtype=torch.float64)
+
+    def f(x, u=None):
+        return 0.9 * x + torch.sin(x) @ A.mT
+
+    zs = torch.randn(B, T, m, generator=g, dtype=torch.float64)
+    zs[0, 3] = float("nan")
+    zs[1, 5, 0] = float("nan")
+    mask = torch.ones(B, T, dtype=torch.bool)
+    mask[2, 7:9] = False
+    Q = 0.1 * torch.eye(n, dtype=torch.float64)
+    R = 0.5 * torch.eye(m, dtype=torch.float64)
+    x0 = torch.randn(B, n, generator=g, dtype=torch.float64)
+    P0 = torch.eye(n, dtype=torch.float64)
+    pts = nl.MerweScaledSigmaPoints(n, 1.0, 2.0, 0.0)
+    a = tnl.unscented_kalman_filter(zs, f, H, Q, R, x0, P0, pts, mask=mask)
+    b = tnl.unscented_kalman_filter(zs, f, lambda x: x @ H.mT, Q, R, x0, P0, pts, mask=mask)
+    for k in ("x_prior", "P_prior", "x", "P", "log_likelihoods", "nis"):
+        torch.testing.assert_close(getattr(a, k), getattr(b, k), rtol=0, atol=1e-10, equal_nan=True)
+    with pytest.raises(ValueError, match=r"h: expected a callable or a matrix H shaped \(m, n\)"):
+        tnl.unscented_kalman_filter(zs, f, H.mT, Q, R, x0, P0, pts)

@@ -131,6 +131,8 @@ def nonlinear_filter(
             validate=False,
         )
     points = MerweScaledSigmaPoints(policy.n, alpha=1.0, beta=2.0, kappa=0.0)
+    # h is linear: given as the matrix H, the UKF's update is the linear one (Joseph form),
+    # which keeps P positive definite in float32 where P⁻ - K S Kᵀ lost it in training.
     return torch_nonlinear.unscented_kalman_filter(
-        z, f, h, Q, R, x, P, points, us=us, mask=mask, validate=False
+        z, f, policy.H, Q, R, x, P, points, us=us, mask=mask, validate=False
     )

@@ -323,7 +323,7 @@ def _transform(w: _Weights, X: Tensor, noise: Tensor) -> tuple[Tensor, Tensor, T
 def unscented_kalman_filter(
     zs: Tensor,
     f: Callable[..., Any],
-    h: Callable[..., Any],
+    h: Callable[..., Any] | Tensor,
     Q: Tensor,
     R: Tensor,
     x0: Tensor,
@@ -335,13 +335,31 @@ def unscented_kalman_filter(
     validate: bool = True,
 ) -> NonlinearFilterResult:
     """The UKF, as :func:`kalmanbc.filters.nonlinear.unscented_kalman_filter` (the same sigma
-    point objects). Shapes as in :func:`extended_kalman_filter`."""
+    point objects). Shapes as in :func:`extended_kalman_filter`.
+
+    ``h`` may be a matrix H (m, n): a linear observation z = H x + v. The sigma points
+    transform a linear h exactly (ẑ = H x⁻, S = H P⁻ Hᵀ + R, Pxz = P⁻ Hᵀ), so the update is then
+    the linear filter's, Joseph form, and no sigma points are redrawn for it: the same numbers
+    as h = lambda x: x @ H.mT to rounding, and P stays positive definite in float32 where
+    P⁻ - K S Kᵀ can lose it (a learned f with n = 24 latent states, the DKF's ``filter="ukf"``).
+    """
     p = _prepare(zs, Q, R, x0, P0, us, mask, validate)
     points = _check_points(points, p.n)
     x, P = p.x, p.P
     u0 = None if p.us is None else p.us[..., 0, :]
     check_model_output("f", _call("f", f, x, u0, p.n, "f(x0)"), (*p.batch, p.n), "f(x0)")
-    check_model_output("h", _call("h", h, x, None, p.m, "h(x0)"), (*p.batch, p.m), "h(x0)")
+    H_lin = None
+    if isinstance(h, Tensor):
+        if tuple(h.shape) != (p.m, p.n):
+            raise ValueError(
+                f"h: expected a callable or a matrix H shaped (m, n) = ({p.m}, {p.n}), got "
+                f"shape {tuple(h.shape)}"
+            )
+        H_lin = _as(h, x.dtype, x.device)
+        eye = torch.eye(p.n, dtype=x.dtype, device=x.device)
+        redraw = False  # h is not evaluated at sigma points
+    else:
+        check_model_output("h", _call("h", h, x, None, p.m, "h(x0)"), (*p.batch, p.m), "h(x0)")
     w = _weights(points, x)
     xps, Pps, xs, Ps, ys, Ls, infos, sig_infos = ([] for _ in range(8))
     for k in range(p.T):
@@ -351,6 +369,18 @@ def unscented_kalman_filter(
         X = _call("f", f, chi, u, p.n, f"f(sigma points) at step {k}")
         xp, _, Pp = _transform(w, X, _at(p.Q, k))
         Pp = _sym(Pp)
+        use = None if p.use is None else p.use[..., k, :]
+        if H_lin is not None:
+            H_sel, R_sel = _select(H_lin, _at(p.R, k), use)
+            g = _gain(Pp, H_sel, R_sel, eye)
+            infos.append(g.info)
+            y = p.zs[..., k, :] - xp @ H_lin.mT
+            if use is not None:
+                y = torch.where(use, y, torch.zeros_like(y))
+            x, P = xp + _mv(g.K, y), g.P
+            for seq, v in zip((xps, Pps, xs, Ps, ys, Ls), (xp, Pp, x, P, y, g.L), strict=True):
+                seq.append(v)
+            continue
         if redraw:
             Xh, info = sigma_points(points, xp, Pp)
             sig_infos.append(info)
@@ -359,7 +389,6 @@ def unscented_kalman_filter(
         Z = _call("h", h, Xh, None, p.m, f"h(sigma points) at step {k}")
         zp, dZ, S = _transform(w, Z, _at(p.R, k))
         Pxz = (Xh - xp.unsqueeze(-2)).mT @ (w.Wc * dZ)
-        use = None if p.use is None else p.use[..., k, :]
         PxzT, S = _select(Pxz.mT, S, use)
         L, info = torch.linalg.cholesky_ex(S)
         infos.append(info)
@@ -381,7 +410,8 @@ def unscented_kalman_filter(
             "definite: the sigma points need its Cholesky factor"
         ),
     )
-    _raise_first(infos, lambda k: not_positive_definite(k, None, _UKF_S))
+    formula = "H P⁻ Hᵀ + R" if H_lin is not None else _UKF_S
+    _raise_first(infos, lambda k: not_positive_definite(k, None, formula))
     return _finish(p, xps, Pps, xs, Ps, ys, Ls)
 
 
