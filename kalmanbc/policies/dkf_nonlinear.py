@@ -10,7 +10,8 @@ The latent transition mean gains a learned drift g_θ over the step::
 with Q(t_k), R(t_k) from the covariance ODE as in the linear DKF, and the mean and covariance
 propagated by the torch EKF (``filter="ekf"``: F_k = ∂f/∂x at x_{k-1}, in closed form, as
 ``torch.func`` gives it at a twentieth of the cost) or UKF (``filter="ukf"``: Van der Merwe's
-sigma points with α = 1, β = 2, κ = 0, so every weight is positive and P⁻ stays SPD in float32)
+sigma points with α = 1, β = 2, κ = 0, so every weight is positive and P⁻ stays SPD in float32,
+and h = H given as its matrix, so the update is the linear Joseph form)
 of :mod:`kalmanbc.filters.torchkf.nonlinear`; the Kalman step itself lives there. With W₂ = 0
 and b₂ = 0, f is linear and both filters are the linear DKF's filter (to rounding;
 ``tests/test_policies_dkf.py`` checks 1e-10 in float64).
