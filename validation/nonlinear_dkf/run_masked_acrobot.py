@@ -1,5 +1,6 @@
 """A first measurement of the non-linear DKF on masked Acrobot (both angular velocities hidden):
-the linear DKF against ``dynamics=mlp filter=ekf``, the same data, budget and seeds.
+the linear DKF against ``dynamics=mlp`` with ``filter=ekf`` and ``filter=ukf``, the same data,
+budget and seeds.
 
 Protocol (the quick scale: 200 training, 50 test, 100 online episodes): collect with the
 packaged expert, then per seed train each DKF with the dataset-derived defaults (n = 24, window
@@ -10,7 +11,7 @@ deployment's window mode). One process at a time, one thread. Results: results.j
 mean ± SE over seeds (SE = sample std / √seeds).
 
     OMP_NUM_THREADS=1 nice -n 10 python validation/nonlinear_dkf/run_masked_acrobot.py \
-        --work /tmp/nldkf --seeds 0,1,2
+        --work WORKDIR --seeds 0,1,2 --variants linear,mlp-ekf,mlp-ukf
 """
 
 from __future__ import annotations
@@ -50,6 +51,9 @@ def main() -> None:
     parser.add_argument("--work", type=Path, required=True)
     parser.add_argument("--seeds", default="0,1,2")
     parser.add_argument("--variants", default=",".join(VARIANTS))
+    parser.add_argument(
+        "--summarise-only", action="store_true", help="no training: summarise the finished runs"
+    )
     args = parser.parse_args()
     seeds = [int(s) for s in args.seeds.split(",")]
     work = args.work
@@ -77,6 +81,8 @@ def main() -> None:
         for name in args.variants.split(","):
             run = work / f"{name}-{seed}"
             report = run / "evaluate.json"
+            if args.summarise_only and not report.exists():
+                continue
             if not report.exists():
                 t0 = time.time()
                 if not (run / "best.pt").exists():
@@ -110,37 +116,43 @@ def main() -> None:
                 report.write_text(json.dumps(rep))
             runs[(name, seed)] = json.loads(report.read_text())
             print(name, seed, "done", flush=True)
-    (HERE / "results.json").write_text(json.dumps(_summary(runs, seeds), indent=1) + "\n")
+    (HERE / "results.json").write_text(json.dumps(_summary(runs), indent=1) + "\n")
 
 
-def _summary(runs: dict, seeds: list[int]) -> dict:
-    """Per variant and seed: online return, test accuracy, probe R² of the masked velocities,
-    seconds; over seeds mean ± SE, and the paired difference of each variant from the linear."""
-    per: dict[str, dict[str, list[float]]] = {}
-    for (name, _seed), rep in sorted(runs.items(), key=lambda kv: (kv[0][0], kv[0][1])):
-        r2 = rep["offline"]["confidence"]["probe"]["r2"]
-        row = per.setdefault(name, {})
-        for key, value in (
-            ("online_return", rep["online"]["mean_return"]),
-            ("test_accuracy", rep["offline"]["raw"]["accuracy"]),
-            ("probe_r2_theta1_velocity", r2["θ1 velocity"]),
-            ("probe_r2_theta2_velocity", r2["θ2 velocity"]),
-            ("train_seconds", rep["_seconds"]["train"]),
-        ):
-            row.setdefault(key, []).append(value)
-    out = {
+def _figures(rep: dict) -> dict[str, float]:
+    r2 = rep["offline"]["confidence"]["probe"]["r2"]
+    return {
+        "online_return": rep["online"]["mean_return"],
+        "test_accuracy": rep["offline"]["raw"]["accuracy"],
+        "probe_r2_theta1_velocity": r2["θ1 velocity"],
+        "probe_r2_theta2_velocity": r2["θ2 velocity"],
+        "train_seconds": rep["_seconds"]["train"],
+    }
+
+
+def _summary(runs: dict) -> dict:
+    """Per variant: its seeds, and over them mean ± SE of the online return, test accuracy,
+    probe R² of the masked velocities and training seconds; and the paired difference of each
+    variant from the linear DKF over the seeds both have."""
+    figs = {key: _figures(rep) for key, rep in runs.items()}
+    names = sorted({name for name, _ in figs}, key=list(VARIANTS).index)
+    out: dict = {
         "setting": "Acrobot-v1, angular velocities masked (--mask 4,5); 200 train, 50 test, "
         "100 online episodes (window mode, seed 20000)",
         "train": " ".join(TRAIN),
-        "seeds": seeds,
-        "variants": {name: {k: _mean_se(v) for k, v in row.items()} for name, row in per.items()},
+        "variants": {},
     }
-    base = per.get("linear")
-    for name, row in per.items():
-        if name != "linear" and base is not None:
-            out["variants"][name]["minus_linear"] = {
-                k: _mean_se([a - b for a, b in zip(row[k], base[k], strict=True)]) for k in row
+    for name in names:
+        seeds = sorted(s for n, s in figs if n == name)
+        row = {"seeds": seeds}
+        row |= {k: _mean_se([figs[name, s][k] for s in seeds]) for k in figs[name, seeds[0]]}
+        both = [s for s in seeds if ("linear", s) in figs]
+        if name != "linear" and both:
+            row["minus_linear"] = {
+                k: _mean_se([figs[name, s][k] - figs["linear", s][k] for s in both])
+                for k in figs[name, both[0]]
             }
+        out["variants"][name] = row
     return out
 
 
