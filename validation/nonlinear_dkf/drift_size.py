@@ -2,7 +2,7 @@
 means x (whole episodes, as streamed), the RMS of the drift dt·g_θ(x, u) against the RMS of
 F x + B u and of the linear part's step F x + B u - x, per trained run.
 
-    python validation/nonlinear_dkf/drift_size.py /tmp/nldkf/mlp-ekf-{0,1,2}
+    python validation/nonlinear_dkf/drift_size.py WORKDIR/mlp-ekf-{0,1,2}
 """
 
 from __future__ import annotations
