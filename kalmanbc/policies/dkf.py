@@ -41,6 +41,13 @@ the linear DKF above.
 
 The thesis's Algorithm 9 is a sketch (it adds ODE outputs to the weights, not a Kalman filter);
 this module implements the filter it describes in words.
+
+This module holds the policy class and the linear DKF's window, sequence and streaming passes;
+beside it, private modules hold the pieces it delegates to: the heads
+(:mod:`kalmanbc.policies.dkf_heads`), the autonomous mode's cached Q/R and covariance grids
+(:mod:`kalmanbc.policies.dkf_grids`), the ODE modes (:mod:`kalmanbc.policies.dkf_modes`) and the
+non-linear variant's transition, checks, window pass and streaming step
+(:mod:`kalmanbc.policies.dkf_nonlinear`).
 """
 
 from __future__ import annotations
@@ -54,39 +61,21 @@ import torch
 import torch.nn.functional as nnf
 from torch import Tensor, nn
 
-from kalmanbc.core.checks import check_nonnegative_int, check_number, check_positive_int
+from kalmanbc.core.checks import check_number, check_positive_int
 from kalmanbc.core.windows import shift_real_steps_first
 from kalmanbc.dynamics import CovarianceODE, ODEConfig
 from kalmanbc.dynamics.cholesky import covariance, isotropic_params
 from kalmanbc.filters import torchkf
+from kalmanbc.policies import dkf_grids, dkf_nonlinear
 from kalmanbc.policies.base import Policy
+from kalmanbc.policies.dkf_heads import HEAD_INPUTS, check_head, make_head
 from kalmanbc.policies.dkf_modes import ODE_MODES
-from kalmanbc.policies.dkf_nonlinear import DYNAMICS, FILTERS, LatentDrift, nonlinear_filter
+from kalmanbc.policies.dkf_nonlinear import LatentDrift
 from kalmanbc.policies.dkf_nonlinear import transition as _transition
-
-HEAD_INPUTS = ("mean", "logvar", "prediction", "obs")
 
 __all__ = ["HEAD_INPUTS", "DKFPolicy", "DKFWindow", "FilteredWindow"]
 #: the policy's names of the ODEConfig fields whose bare names would be ambiguous in a policy
 _ODE_PREFIXED = {"hidden": "ode_hidden", "depth": "ode_depth", "activation": "ode_activation"}
-
-
-def _mlp_head(features: int, hidden: int, n_actions: int) -> nn.Sequential:
-    return nn.Sequential(nn.Linear(features, hidden), nn.ReLU(), nn.Linear(hidden, n_actions))
-
-
-class _ResidualHead(nn.Module):
-    """W h + b + W₂ ReLU(W₁ h + b₁) + b₂ for h (..., features), W₂ = 0 and b₂ = 0 at the start."""
-
-    def __init__(self, features: int, hidden: int, n_actions: int) -> None:
-        super().__init__()
-        self.linear = nn.Linear(features, n_actions)
-        self.correction = _mlp_head(features, hidden, n_actions)
-        nn.init.zeros_(self.correction[2].weight)
-        nn.init.zeros_(self.correction[2].bias)
-
-    def forward(self, h: Tensor) -> Tensor:
-        return self.linear(h) + self.correction(h)
 
 
 def _ode_arg(name: str) -> str:
@@ -200,36 +189,9 @@ class DKFPolicy(Policy):
                 "dt: expected the environment's time step in seconds (finite, > 0; the "
                 f"dataset's metadata['dt'], 0.02 for CartPole), got {dt!r}"
             )
-        if isinstance(head_inputs, str):
-            head_inputs = (head_inputs,)
-        head_inputs = list(head_inputs)
-        if (
-            not head_inputs
-            or len(set(head_inputs)) != len(head_inputs)
-            or any(h not in HEAD_INPUTS for h in head_inputs)
-        ):
-            raise ValueError(
-                f"head_inputs: expected distinct names from {HEAD_INPUTS}, got {head_inputs!r}"
-            )
-        check_nonnegative_int("head_hidden", head_hidden)
-        if not isinstance(head_residual, bool):
-            raise TypeError(f"head_residual: expected True or False, got {head_residual!r}")
-        if head_residual and head_hidden == 0:
-            raise ValueError(
-                "head_residual: needs head_hidden > 0 (the hidden layer it adds to the "
-                "linear head), got head_hidden=0"
-            )
+        head_inputs = check_head(head_inputs, head_hidden, head_residual)
         check_number("f_init_scale", f_init_scale, strict=False)
-        if dynamics not in DYNAMICS:
-            raise ValueError(f"dynamics: expected one of {DYNAMICS}, got {dynamics!r}")
-        if filter not in FILTERS:
-            raise ValueError(f"filter: expected one of {FILTERS}, got {filter!r}")
-        check_positive_int("dynamics_hidden", dynamics_hidden)
-        if dynamics == "linear" and filter != "ekf":
-            raise ValueError(
-                f"filter: applies with dynamics='mlp' (linear dynamics are filtered exactly), "
-                f"got filter={filter!r} with dynamics='linear'"
-            )
+        dkf_nonlinear.check_dynamics(dynamics, filter, dynamics_hidden)
         unknown = sorted(set(ode_fields) - set(_ODE_FIELD))
         if unknown:
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
@@ -248,15 +210,7 @@ class DKFPolicy(Policy):
                 "control: the control input u_k = one-hot(a_{k-1}) needs discrete actions; "
                 "a Box action space takes control=False"
             )
-        if dynamics != "linear" and not ode_mode.shared_covariances:
-            raise ValueError(
-                f"dynamics: {dynamics!r} needs mode='autonomous', got mode={ode_cfg.mode!r}"
-            )
-        if dynamics != "linear" and memory_weight > 0:
-            raise ValueError(
-                "memory_weight: needs dynamics='linear' (its closed-loop matrix (I - K H) F is "
-                f"the linear filter's), got dynamics={dynamics!r}"
-            )
+        dkf_nonlinear.check_dynamics_with(dynamics, ode_mode, ode_cfg.mode, memory_weight)
         super().__init__(
             obs_dim,
             n_actions,
@@ -314,15 +268,9 @@ class DKFPolicy(Policy):
             )
             self.B = nn.Parameter(torch.zeros(n, n_actions)) if self.control else None
             features = sum(obs_dim if h == "obs" else n for h in self.head_inputs)
-            self.head: nn.Module
             # n_actions logits, or the Gaussian's 2k (mean, log-std) for a Box action space.
             out = self.out_dim
-            if head_hidden == 0:
-                self.head = nn.Linear(features, out)
-            elif head_residual:
-                self.head = _ResidualHead(features, head_hidden, out)
-            else:
-                self.head = _mlp_head(features, head_hidden, out)
+            self.head: nn.Module = make_head(features, head_hidden, head_residual, out)
             # Drawn after every linear DKF parameter, so that a seed gives the non-linear DKF
             # the linear one's F, H, B, head and ODE.
             self.drift = (
@@ -350,124 +298,31 @@ class DKFPolicy(Policy):
         u = nnf.one_hot(prev_action.clamp(min=0), self.n_actions).to(self._dtype())
         return u * (prev_action >= 0).unsqueeze(-1).to(u.dtype)
 
+    # The autonomous mode's cached grids (:mod:`kalmanbc.policies.dkf_grids`); methods, so that
+    # the ODE modes, deployment and benchmarks reach them through the policy.
     def _covariance_grid(self, T: int) -> tuple[Tensor, Tensor]:
-        """Autonomous mode: (Q (≥T, n, n), R (≥T, m, m)) at t_j = j·dt, j = 0, 1, ….
-
-        With autograd on, computed afresh (training: the weights change every step). Without it
-        (evaluation, streaming), the grid is cached, extended by doubling, and recomputed when
-        any ODE weight changes (tracked by tensor versions) or the dtype or device does; this
-        makes a streaming step O(1) and the extended grid equals the one-shot grid exactly.
-        """
-        if torch.is_grad_enabled():
-            theta = self.ode.trajectory(T, self.dt)
-            return self.ode.covariances(theta)
-        params = list(self.ode.parameters())
-        key = (
-            tuple(p._version for p in params),
-            tuple(id(p) for p in params),
-            params[0].dtype,
-            params[0].device,
-            torch.is_inference_mode_enabled(),
-        )
-        cache = self._grid_cache
-        if cache is None or cache["key"] != key:
-            theta = self.ode.trajectory(max(T, 64), self.dt)
-            Q, R = self.ode.covariances(theta)
-            cache = self._grid_cache = {"key": key, "theta": theta, "Q": Q, "R": R}
-        K = cache["theta"].shape[0]
-        if K < T:
-            K_new = max(T, 2 * K)
-            more = self.ode.trajectory(
-                K_new - K + 1, self.dt, theta_start=cache["theta"][-1], start_step=K - 1
-            )[1:]
-            Q, R = self.ode.covariances(more)
-            cache["theta"] = torch.cat([cache["theta"], more])
-            cache["Q"] = torch.cat([cache["Q"], Q])
-            cache["R"] = torch.cat([cache["R"], R])
-        return cache["Q"], cache["R"]
+        """(Q (≥T, n, n), R (≥T, m, m)) at t_j = j·dt: :func:`~.dkf_grids.covariance_grid`."""
+        return dkf_grids.covariance_grid(self, T)
 
     def _gain_grid(self, T: int) -> tuple[Tensor, Tensor]:
-        """Autonomous mode, outside autograd: (P (≥T, n, n), K (≥T, n, m)) after real step j.
-
-        The covariances of an episode depend on its step count only (every episode starts
-        from P_0 and sees Q(t_j), R(t_j) at its j-th step), so streams that are at different
-        steps (after ``reset_where``) read them from one covariance pass instead of each
-        carrying its own. Cached like :meth:`_covariance_grid` (extended by continuing the same
-        recursion, so the extended grid equals the one-shot one) and recomputed when a weight
-        changes.
-        """
-        Qg, Rg = self._covariance_grid(T)
-        params = (self.F, self.H, self.p0_theta, *self.ode.parameters())
-        key = (tuple(p._version for p in params), tuple(id(p) for p in params), Qg.shape[0])
-        cache = self._gain_cache
-        if cache is None or cache["key"][:2] != key[:2] or cache["P"].shape[0] < T:
-            start = 0 if cache is None or cache["key"][:2] != key[:2] else cache["P"].shape[0]
-            stop = max(T, 2 * start, 64)
-            Qg, Rg = self._covariance_grid(stop)
-            P = self.P0() if start == 0 else cache["P"][-1]
-            # The step loop: continuing it from the last P gives the one-shot grid bit for bit
-            # (a scan of the pass would agree with it to rounding only).
-            with torchkf.forced(covariance="loop"):
-                cov = torchkf.covariances(
-                    self.F, self.H, Qg[start:stop], Rg[start:stop], P, stop - start, validate=False
-                )
-            if start:
-                cov = torchkf.Covariances(
-                    *(torch.cat([a, b]) for a, b in zip(cache["cov"], cov, strict=True))
-                )
-            cache = self._gain_cache = {"key": key, "P": cov.P, "K": cov.K, "cov": cov}
-        return cache["P"], cache["K"]
+        """(P (≥T, n, n), K (≥T, n, m)) after real step j: :func:`~.dkf_grids.gain_grid`."""
+        return dkf_grids.gain_grid(self, T)
 
     def _window_covariances(self, T: int) -> torchkf.Covariances:
-        """Autonomous mode, outside autograd: the covariance pass of a window of T real steps,
-        the first T steps of :meth:`_gain_grid`'s (every window starts from P_0 at t = 0 and
-        sees Q(t_j), R(t_j) at its j-th step, so the pass is the same for every window and
-        every call; the same loop, so the same bits as filtering the window afresh)."""
-        self._gain_grid(T)
-        assert self._gain_cache is not None
-        return torchkf.Covariances(*(a[:T] for a in self._gain_cache["cov"]))
+        """A window's covariance pass from the grid: :func:`~.dkf_grids.window_covariances`."""
+        return dkf_grids.window_covariances(self, T)
 
     def _step_by_count(self, obs: Tensor, u: Tensor | None, k: Tensor) -> Tensor:
-        """One autonomous step for streams at steps k (B,): x_k = x⁻ + K_k (z − H x⁻) with the
-        gain of step count k from :meth:`_gain_grid` (the filter's mean update, batched gains).
-        Only the gain is gathered: the state keeps the step counts, from which
-        :meth:`_state_covariance` reads P when it is asked for."""
-        s = self._state
-        assert s is not None
-        K = self._gain_grid(int(k.max()) + 1)[1][k]  # (B, n, m), m ≪ n, not P's (B, n, n)
-        xp = s["x"] @ self.F.mT
-        if u is not None:
-            xp = xp + u @ self.B.mT
-        return torchkf.mean_update(xp, obs, self.H, K)
+        """The mean step of streams at steps k (B,): :func:`~.dkf_grids.step_by_count`."""
+        return dkf_grids.step_by_count(self, obs, u, k)
 
     def _state_covariance(self, state: dict[str, Tensor]) -> Tensor:
-        """The filtered P (B, n, n) of a stream state. A state without "P" (autonomous mode,
-        every stream on the covariance grid: P depends on its step count c only) reads it
-        from the grid, P_0 at c = 0 and the grid's P after real step c − 1 otherwise; a
-        broadcast view when all streams are at one step."""
-        if "P" in state:
-            return state["P"]
-        k = state["steps"]
-        B, n = k.shape[0], self.n
-        c, together = int(k.max()), bool((k == k[0]).all())
-        if together and c > 0:
-            return self._gain_grid(c)[0][c - 1].expand(B, n, n)
-        with torch.no_grad():
-            P0 = self.P0()
-        if together:
-            return P0.expand(B, n, n)
-        P_grid = self._gain_grid(c)[0]
-        return torch.where((k == 0).view(B, 1, 1), P0, P_grid[(k - 1).clamp(min=0)])
+        """The filtered P (B, n, n) of a stream state: :func:`~.dkf_grids.state_covariance`."""
+        return dkf_grids.state_covariance(self, state)
 
     def _on_grid(self, state: dict[str, Tensor]) -> bool:
-        """Whether every stream's P is known to be the grid's P of its step count: the
-        autonomous mode, and P either read from the grid or still the batch's one shared
-        recursion (a step under autograd writes each stream's own P)."""
-        return (
-            self.drift is None
-            and self.ode_mode.shared_covariances
-            and ("P" not in state or state["P"].stride(0) == 0)
-        )
+        """Whether every stream's P is the grid's: :func:`~.dkf_grids.on_grid`."""
+        return dkf_grids.on_grid(self, state)
 
     # ------------------------------------------------------------------ window filtering
     def _run(self, obs: Tensor, mask: Tensor, prev_action: Tensor | None) -> _Run:
@@ -482,14 +337,9 @@ class DKFPolicy(Policy):
             u = shift_real_steps_first(u, lengths)[:, :T]
         if self.drift is None:
             x, P, log_likelihoods = self.ode_mode.filter_window(self, z, u, T)
-            return _Run(x, P, log_likelihoods, lengths)
-        # Non-linear dynamics: P depends on the means, so it is per window. Steps past a row's
-        # length are predicted but not updated, and never read.
-        Q, R = self._covariance_grid(T)
-        steps = torch.arange(T, device=z.device)
-        real = steps < lengths.unsqueeze(-1) if padded else None
-        res = nonlinear_filter(self, z, u, Q[:T], R[:T], self.x0, self.P0(), real)
-        return _Run(res.x, res.P, res.log_likelihoods, lengths)
+        else:  # P depends on the means: per window
+            x, P, log_likelihoods = dkf_nonlinear.filter_window(self, z, u, lengths, padded)
+        return _Run(x, P, log_likelihoods, lengths)
 
     def _window_memory(self, P_prior: Tensor, R: Tensor) -> Tensor:
         """‖A^L‖_F² with A = (I − K H) F, K = P⁻ Hᵀ S⁻¹ the filter's gain at P⁻
@@ -637,7 +487,7 @@ class DKFPolicy(Policy):
         Q, R = self._covariance_grid(k0 + T)
         if self.drift is not None:
             u = self._controls(prev_action)
-            return nonlinear_filter(self, z, u, Q[k0 : k0 + T], R[k0 : k0 + T], x, P)
+            return dkf_nonlinear.nonlinear_filter(self, z, u, Q[k0 : k0 + T], R[k0 : k0 + T], x, P)
         return torchkf.kalman_filter(
             z,
             self.F,
@@ -682,26 +532,8 @@ class DKFPolicy(Policy):
         obs = self.check_step(obs, prev_action)
         assert self._state is not None
         if self.drift is not None:
-            return self._nonlinear_step(obs, self._controls(prev_action))
+            return dkf_nonlinear.step(self, obs, self._controls(prev_action))
         return self.ode_mode.step(self, obs, self._controls(prev_action))
-
-    def _nonlinear_step(self, obs: Tensor, u: Tensor | None) -> Tensor:
-        """One step of the non-linear filter for every stream, at its own step count k (B,):
-        Q(t_k), R(t_k) gathered per stream unless every stream is at one step."""
-        s = self._state
-        assert s is not None
-        k = s["steps"]
-        Qg, Rg = self._covariance_grid(int(k.max()) + 1)
-        if bool((k == k[0]).all()):
-            Q, R = Qg[int(k[0])], Rg[int(k[0])]
-        else:
-            Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
-        res = nonlinear_filter(
-            self, obs[:, None], None if u is None else u[:, None], Q, R, s["x"], s["P"]
-        )
-        x, P = res.x[:, 0], res.P[:, 0]
-        s["x"], s["P"], s["steps"] = x, P, k + 1
-        return self._head(x, P, obs)
 
     @classmethod
     def hyperparameters(cls) -> dict[str, Any]:

@@ -1,5 +1,5 @@
-"""The non-linear DKF's latent transition and its filter (``dynamics="mlp"`` of
-:class:`kalmanbc.policies.dkf.DKFPolicy`).
+"""The non-linear DKF (``dynamics="mlp"`` of :class:`kalmanbc.policies.dkf.DKFPolicy`): its
+latent transition and filter, the checks of its arguments, its window pass and streaming step.
 
 The latent transition mean gains a learned drift g_θ over the step::
 
@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import Tensor, nn
 
+from kalmanbc.core.checks import check_positive_int
 from kalmanbc.filters.nonlinear import MerweScaledSigmaPoints
 from kalmanbc.filters.torchkf import nonlinear as torch_nonlinear
 
@@ -31,7 +32,11 @@ __all__ = [
     "DYNAMICS",
     "FILTERS",
     "LatentDrift",
+    "check_dynamics",
+    "check_dynamics_with",
+    "filter_window",
     "nonlinear_filter",
+    "step",
     "transition",
     "transition_jacobian",
 ]
@@ -137,3 +142,67 @@ def nonlinear_filter(
     return torch_nonlinear.unscented_kalman_filter(
         z, f, policy.H, Q, R, x, P, points, us=us, mask=mask, validate=False
     )
+
+
+def check_dynamics(dynamics: str, filter: str, dynamics_hidden: int) -> None:
+    """ValueError unless ``dynamics`` is one of :data:`DYNAMICS`, ``filter`` one of
+    :data:`FILTERS` (``"ekf"``, the default, with linear dynamics) and ``dynamics_hidden`` a
+    positive int: the DKFPolicy arguments of this module."""
+    if dynamics not in DYNAMICS:
+        raise ValueError(f"dynamics: expected one of {DYNAMICS}, got {dynamics!r}")
+    if filter not in FILTERS:
+        raise ValueError(f"filter: expected one of {FILTERS}, got {filter!r}")
+    check_positive_int("dynamics_hidden", dynamics_hidden)
+    if dynamics == "linear" and filter != "ekf":
+        raise ValueError(
+            f"filter: applies with dynamics='mlp' (linear dynamics are filtered exactly), "
+            f"got filter={filter!r} with dynamics='linear'"
+        )
+
+
+def check_dynamics_with(dynamics: str, ode_mode: Any, mode: str, memory_weight: float) -> None:
+    """ValueError where non-linear dynamics meet what needs the linear ones: an ODE mode
+    without shared covariances (``mode`` other than 'autonomous'), or ``memory_weight`` > 0
+    (the linear filter's closed-loop matrix)."""
+    if dynamics != "linear" and not ode_mode.shared_covariances:
+        raise ValueError(f"dynamics: {dynamics!r} needs mode='autonomous', got mode={mode!r}")
+    if dynamics != "linear" and memory_weight > 0:
+        raise ValueError(
+            "memory_weight: needs dynamics='linear' (its closed-loop matrix (I - K H) F is "
+            f"the linear filter's), got dynamics={dynamics!r}"
+        )
+
+
+def filter_window(
+    policy: Any, z: Tensor, u: Tensor | None, lengths: Tensor, padded: bool
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Filter windows' real steps z (B, T, m), shifted to the front (row b has ``lengths[b]``
+    real steps), from the prior (x_0, P_0): ``(x (B, T, n), P (B, T, n, n), log-likelihoods
+    (B, T))``. P depends on the means, so it is per window; steps past a row's length are
+    predicted but not updated, and never read."""
+    T = z.shape[1]
+    Q, R = policy._covariance_grid(T)
+    steps = torch.arange(T, device=z.device)
+    real = steps < lengths.unsqueeze(-1) if padded else None
+    res = nonlinear_filter(policy, z, u, Q[:T], R[:T], policy.x0, policy.P0(), real)
+    return res.x, res.P, res.log_likelihoods
+
+
+def step(policy: Any, obs: Tensor, u: Tensor | None) -> Tensor:
+    """One streaming step of the non-linear filter for every stream of ``policy._state``
+    (updated in place), at its own step count k (B,): Q(t_k), R(t_k) gathered per stream
+    unless every stream is at one step. The logits (B, A)."""
+    s = policy._state
+    assert s is not None
+    k = s["steps"]
+    Qg, Rg = policy._covariance_grid(int(k.max()) + 1)
+    if bool((k == k[0]).all()):
+        Q, R = Qg[int(k[0])], Rg[int(k[0])]
+    else:
+        Q, R = Qg[k].unsqueeze(-3), Rg[k].unsqueeze(-3)  # (B, T=1, ., .)
+    res = nonlinear_filter(
+        policy, obs[:, None], None if u is None else u[:, None], Q, R, s["x"], s["P"]
+    )
+    x, P = res.x[:, 0], res.P[:, 0]
+    s["x"], s["P"], s["steps"] = x, P, k + 1
+    return policy._head(x, P, obs)
