@@ -2,6 +2,8 @@
 
 * :mod:`~kalmanbc.training.fit`: :func:`fit`, the behavioural-cloning loop with a resumable run
   directory; :class:`TrainConfig`; :func:`predict` (logits of a policy over windows).
+  Its batches and window contract are :mod:`~kalmanbc.training.batches` (:func:`predict` is
+  defined there), its loss and validation figures :mod:`~kalmanbc.training.losses`.
 * :mod:`~kalmanbc.training.run`: :func:`train_bc` (dataset file -> split by episode -> policy
   -> windows -> fit) and :func:`resume_bc` (continue a run from its directory alone).
 * :mod:`~kalmanbc.training.tune`: grid search over learning rate × hidden size × sequence length

@@ -51,15 +51,22 @@ from pathlib import Path
 from typing import Any
 
 import torch
-import torch.nn.functional as F
 from torch import nn
-from torch.utils.data import Dataset, default_collate
+from torch.utils.data import Dataset
 
 from kalmanbc._io import atomic_write_json, directory_lock, seed_everything
 from kalmanbc.calibration.metrics import offline_report
 from kalmanbc.core.progress import progress_bar
 from kalmanbc.training.averaging import WeightAverage, clone_state
+from kalmanbc.training.batches import (
+    check_windows,
+    fetch_batch,
+    is_episodes,
+    policy_outputs,
+    predict,
+)
 from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
+from kalmanbc.training.losses import VAL_KEYS, bc_loss, continuous_report, score
 from kalmanbc.training.rundir import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -87,9 +94,6 @@ __all__ = [
     "read_run_config",
 ]
 
-# The validation figures logged each epoch (from offline_report's "raw" part).
-_VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
-
 
 # --------------------------------------------------------------------------- helpers
 def _check_policy(policy: Any) -> None:
@@ -105,157 +109,6 @@ def _check_policy(policy: Any) -> None:
         raise ValueError(f"policy {type(policy).__name__} has no trainable parameters")
 
 
-Batch = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]
-
-
-def _fetch(windows: Dataset, idx: torch.Tensor) -> Batch:
-    """``(obs (B, L, d), mask (B, L), action (B,), prev_action (B, L) | None)`` at ``idx``.
-
-    Windows are ``(obs, mask, action)`` or, for policies with a control input,
-    ``(obs, mask, action, prev_action)``.
-    """
-    get_batch = getattr(windows, "get_batch", None)
-    if callable(get_batch):  # WindowDataset: one vectorised gather
-        items = get_batch(idx.numpy())
-    else:
-        items = default_collate([windows[int(i)] for i in idx])
-    if len(items) not in (3, 4):
-        raise ValueError(
-            f"a window must be (obs, mask, action[, prev_action]), got {len(items)} entries"
-        )
-    return items[0], items[1], items[2], (items[3] if len(items) == 4 else None)
-
-
-def _logits(
-    policy: nn.Module, obs: torch.Tensor, mask: torch.Tensor, prev_action: torch.Tensor | None
-) -> torch.Tensor:
-    # Only policies with a control input take prev_action (the policy interface).
-    if prev_action is None:
-        return policy(obs, mask)
-    return policy(obs, mask, prev_action)
-
-
-def _check_windows(
-    windows: Any, name: str, policy: nn.Module, obs_shape: tuple[int, ...] | None = None
-) -> tuple[int, ...]:
-    """Check the window contract on the first item; return its ``obs`` shape ``(L, d)``."""
-    if not hasattr(windows, "__len__") or not hasattr(windows, "__getitem__"):
-        raise ValueError(f"{name} must be a torch Dataset of windows, got {type(windows).__name__}")
-    if len(windows) < 1:
-        raise ValueError(f"{name} is empty")
-    obs, mask, action, prev_action = _fetch(windows, torch.tensor([0]))
-    if getattr(policy, "uses_prev_action", False) and prev_action is None:
-        raise ValueError(
-            f"{name}: the policy uses the previous action, so windows must be "
-            f"(obs, mask, action, prev_action); they have no prev_action"
-        )
-    if obs.ndim != 3 or obs.dtype != torch.float32:
-        raise ValueError(
-            f"{name}: obs must be float32 of shape (L, d) per window, got "
-            f"{tuple(obs.shape[1:])} {obs.dtype}"
-        )
-    if mask.shape != obs.shape[:2] or mask.dtype != torch.bool:
-        raise ValueError(
-            f"{name}: mask must be bool of shape {tuple(obs.shape[1:2])}, got "
-            f"{tuple(mask.shape[1:])} {mask.dtype}"
-        )
-    gaussian = getattr(policy, "gaussian", None)
-    if gaussian is not None:  # continuous actions: (k,) float32 per window, (T, k) per episode
-        k = gaussian.k
-        if tuple(action.shape[1:]) not in ((k,), (int(mask.shape[1]), k)) or (
-            action.dtype != torch.float32
-        ):
-            raise ValueError(
-                f"{name}: the policy's actions are continuous: action must be float32 of "
-                f"shape ({k},) per window (or ({k},) per step of an episode), got "
-                f"{tuple(action.shape[1:])} {action.dtype}"
-            )
-    elif action.shape not in ((1,), tuple(mask.shape)) or action.dtype != torch.int64:
-        raise ValueError(
-            f"{name}: action must be an int64 scalar per window (or one per step of an "
-            f"episode), got {tuple(action.shape[1:])} {action.dtype}"
-        )
-    if _episode_actions(action):  # whole episodes: lengths differ, only the feature size agrees
-        return (-1, int(obs.shape[-1]))
-    if obs_shape is not None and tuple(obs.shape[1:]) != obs_shape:
-        raise ValueError(
-            f"{name}: windows of shape {tuple(obs.shape[1:])} do not match the "
-            f"training windows' {obs_shape}"
-        )
-    return tuple(obs.shape[1:])
-
-
-@torch.no_grad()
-def predict(
-    policy: nn.Module, windows: Dataset, batch_size: int = 4096
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Logits ``(N, A)`` of ``policy`` on every window, in order, and the labels ``(N,)``.
-
-    The policy is put in eval mode for the pass and returned to the mode it was in.
-    """
-    was_training = policy.training
-    policy.eval()
-    try:
-        logits, labels = [], []
-        episodes = _is_episodes(windows)
-        # An item of an episode dataset holds up to hundreds of decisions.
-        step = max(1, batch_size // 64) if episodes else batch_size
-        for start in range(0, len(windows), step):
-            idx = torch.arange(start, min(start + step, len(windows)))
-            obs, mask, action, prev_action = _fetch(windows, idx)
-            if episodes:
-                z, _ = policy.forward_sequence(obs, prev_action)
-                logits.append(z[mask].float())
-                labels.append(action[mask])
-            else:
-                logits.append(_logits(policy, obs, mask, prev_action).float())
-                labels.append(action)
-    finally:
-        policy.train(was_training)
-    return torch.cat(logits), torch.cat(labels)
-
-
-def _is_episodes(items: Dataset) -> bool:
-    """Whether ``items`` yields whole episodes (a label per step) rather than windows."""
-    return _episode_actions(_fetch(items, torch.tensor([0]))[2])
-
-
-def _episode_actions(action: torch.Tensor) -> bool:
-    """Whether a batch of labels holds one per step: ``(B, T)`` discrete, ``(B, T, k)``
-    continuous (a window's are ``(B,)`` and ``(B, k)``)."""
-    return action.dim() == (3 if action.is_floating_point() else 2)
-
-
-def _bc_loss(
-    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor
-) -> tuple[torch.Tensor, int]:
-    """The behavioural-cloning loss of the policy's outputs on the expert's actions, and the
-    number of greedy hits: the one place the action kind decides the loss.
-
-    Discrete: the cross-entropy ``-(1/B) Σ_i log softmax(z_i)_{a_i}`` and the argmax hits.
-    Continuous (a policy with a squashed-Gaussian head): its NLL ``-(1/B) Σ_i log p(a_i)``
-    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`); no hits (0).
-    """
-    gaussian = getattr(policy, "gaussian", None)
-    if gaussian is None:
-        return F.cross_entropy(out, labels), int((out.argmax(1) == labels).sum())
-    return gaussian.nll(out, labels), 0
-
-
-def _continuous_report(
-    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor
-) -> dict[str, float]:
-    """Validation figures of a continuous policy: ``nll`` (the training loss), and the mean
-    squared and absolute error of its mean action ``mse``, ``mae`` (per action entry)."""
-    gaussian = policy.gaussian  # type: ignore[union-attr]
-    err = gaussian.mean_action(out.double()) - labels.double()
-    return {
-        "nll": float(gaussian.nll(out.double(), labels)),
-        "mse": float((err**2).mean()),
-        "mae": float(err.abs().mean()),
-    }
-
-
 def _chunks(T: int, tbptt: int | None) -> list[slice]:
     """The truncated-backpropagation chunks of T steps (one chunk when ``tbptt`` is None)."""
     K = T if tbptt is None else tbptt
@@ -266,15 +119,6 @@ def _epoch_order(seed: int, epoch: int, n: int) -> torch.Tensor:
     """The epoch's window order: a permutation of ``n`` that depends on (seed, epoch) only."""
     g = torch.Generator().manual_seed(seed * 1_000_003 + epoch)
     return torch.randperm(n, generator=g)
-
-
-def _score(metrics: Mapping[str, Any], select: str) -> tuple[float, float]:
-    """Larger is better: (accuracy, -loss) or (-loss, accuracy); for continuous actions (no
-    accuracy) always (-loss, -mse), whatever ``select`` says."""
-    if "val_accuracy" not in metrics:
-        return (-float(metrics["val_loss"]), -float(metrics["val_mse"]))
-    acc, loss = float(metrics["val_accuracy"]), float(metrics["val_loss"])
-    return (acc, -loss) if select == "accuracy" else (-loss, acc)
 
 
 class TrainingDiverged(ValueError):
@@ -355,14 +199,14 @@ def _fit_locked(
     docstring, one epoch's batches in :func:`_train_epoch`, its validation in :func:`_end_epoch`."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
-    obs_shape = _check_windows(train_windows, "train_windows", policy)
-    _check_windows(val_windows, "val_windows", policy, obs_shape)
+    obs_shape = check_windows(train_windows, "train_windows", policy)
+    check_windows(val_windows, "val_windows", policy, obs_shape)
     run_dir = Path(run_dir)
     ckpt_path = run_dir / "checkpoint.pt"
     params = [p for p in policy.parameters() if p.requires_grad]
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     state = _start_or_resume(policy, optimizer, cfg, run_dir, resume, metadata)
-    episodes = _is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
+    episodes = is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
     average = None if cfg.ema is None else WeightAverage(policy, cfg.ema, state.get("ema"))
 
     t_session = time.perf_counter()
@@ -513,14 +357,14 @@ def _train_epoch(
     )
     for b in range(state["batch"], n_batches):
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
-        obs, mask, action, prev_action = _fetch(train_windows, idx)
+        obs, mask, action, prev_action = fetch_batch(train_windows, idx)
         # A window batch is one optimizer step; an episode batch one per TBPTT chunk, the
         # recurrent state carried (detached) from chunk to chunk.
         seq_state = None
         for piece in _chunks(obs.shape[1], cfg.tbptt) if episodes else [None]:
             aux = None
             if piece is None:
-                logits, labels = _logits(policy, obs, mask, prev_action), action
+                logits, labels = policy_outputs(policy, obs, mask, prev_action), action
             else:
                 real = mask[:, piece]
                 if not bool(real.any()):
@@ -529,7 +373,7 @@ def _train_epoch(
                 z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
                 seq_state = {k: v.detach() for k, v in seq_state.items()}
                 logits, labels = z[real], action[:, piece][real]
-            ce, hits = _bc_loss(policy, logits, labels)
+            ce, hits = bc_loss(policy, logits, labels)
             # The policy's own per-step term (the DKF's observation likelihood) and its own
             # regulariser (the DKF's window memory); the logged train_loss stays the
             # cross-entropy (the NLL for continuous actions).
@@ -582,7 +426,7 @@ def _end_epoch(
         "grad_norm_mean": run["grad_norm_sum"] / max(1, run["updates"]),
     }
     if getattr(policy, "gaussian", None) is not None:  # no accuracy: the NLL, then the MSE
-        cont = _continuous_report(policy, val_logits, val_labels)
+        cont = continuous_report(policy, val_logits, val_labels)
         del record["train_accuracy"]
         record.update(val_loss=cont["nll"], val_mse=cont["mse"], val_mae=cont["mae"])
     else:
@@ -590,10 +434,10 @@ def _end_epoch(
         record.update(
             val_loss=val["nll"],
             val_accuracy=val["accuracy"],
-            **{f"val_{k}": val[k] for k in _VAL_KEYS if k not in ("accuracy", "nll")},
+            **{f"val_{k}": val[k] for k in VAL_KEYS if k not in ("accuracy", "nll")},
         )
     best = state["best"]
-    improved = best is None or _score(record, cfg.select) > _score(best["metrics"], cfg.select)
+    improved = best is None or score(record, cfg.select) > score(best["metrics"], cfg.select)
     record["best"] = improved
     if improved:
         state["best"] = {"epoch": epoch, "metrics": record, "model": clone_state(policy)}
