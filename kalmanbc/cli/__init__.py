@@ -1,8 +1,8 @@
 """The ``kalmanbc`` command.
 
-One module per group of subcommands (:mod:`.data`: expert, collect, dataset; :mod:`.training`:
-train, tune; :mod:`.evaluation`: validate, evaluate, shift, reproduce), each with an
-``add_<name>(sub)`` function that declares a subcommand's arguments and sets ``func``; the
+One module per group of subcommands (:mod:`.data`: expert, collect; :mod:`.dataset`: dataset;
+:mod:`.training`: train, tune; :mod:`.evaluation`: validate, evaluate, shift, reproduce), each
+with an ``add_<name>(sub)`` function that declares a subcommand's arguments and sets ``func``; the
 library does the work, these modules only parse and print. Imports of the heavy layers happen
 inside the handlers so that ``kalmanbc --help`` is instant.
 
@@ -23,7 +23,8 @@ import sys
 from collections.abc import Sequence
 
 from kalmanbc import __version__
-from kalmanbc.cli.data import add_collect, add_dataset, add_expert
+from kalmanbc.cli.data import add_collect, add_expert
+from kalmanbc.cli.dataset import add_dataset
 from kalmanbc.cli.evaluation import add_evaluate, add_reproduce, add_shift, add_validate
 from kalmanbc.cli.monitor import add_monitor
 from kalmanbc.cli.training import add_train, add_tune
