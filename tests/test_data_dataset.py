@@ -267,7 +267,9 @@ def test_out_of_range_and_float_actions_are_refused(tmp_path: Path) -> None:
     # Without a stated n_actions any non-negative int is an action.
     assert _with(ds, action=action, metadata={}).n_actions == 8
     with pytest.raises(ValueError, match=r"^action: expected integer actions \(int64\), got dtype "
-                       r"float64; non-integer actions are not cast$"):  # fmt: skip
+                       r"float64; non-integer actions are not cast \(continuous actions \(N, k\) "
+                       r"need metadata 'action_space': \{'kind': 'box', 'shape': \[k\], "
+                       r"'low': \[\.\.\.\], 'high': \[\.\.\.\]\}\)$"):  # fmt: skip
         _with(ds, action=ds.action + 0.5)
     # The same checks on a file: the error names it.
     path = tmp_path / "bad.npz"
