@@ -214,7 +214,10 @@ def test_the_wrapper_starts_from_textbook_defaults_and_checks_its_dimensions() -
              "Q": np.eye(3), "R": np.eye(2), "y": np.zeros(2), "S": np.zeros((2, 2)),
              "K": np.zeros((3, 2))}  # fmt: skip
     for name, value in start.items():
-        np.testing.assert_array_equal(getattr(kf, name), value, err_msg=name, strict=True)
+        got = getattr(kf, name)
+        # shape and dtype as well as values (numpy's strict=True, which numpy < 1.24 lacks)
+        assert (got.shape, got.dtype) == (value.shape, value.dtype), name
+        np.testing.assert_array_equal(got, value, err_msg=name)
     assert kf.log_likelihood == 0.0 and np.isnan(kf.nis) and kf.B is None
     assert KalmanFilter(1, 1).P.shape == (1, 1)  # the smallest
     for dims in ((0, 1), (1, 0), (1, 1, -1)):

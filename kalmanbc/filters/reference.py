@@ -127,6 +127,10 @@ def _mv(A: np.ndarray, v: np.ndarray, op=np.matmul) -> np.ndarray:
         cols = np.moveaxis(v.reshape(-1, *v.shape[extra:]), 0, -1)  # (*A batch, c, B)
         out = np.moveaxis(op(A, cols), -1, 0)
         return out.reshape(*v.shape[:-1], out.shape[-1])
+    if op is not np.matmul and A.ndim > v.ndim + 1:
+        # numpy < 2 reads a right-hand side of one dimension fewer than A as a stack of vectors,
+        # not as a matrix to broadcast: give it A's batch so every version solves the same.
+        v = np.broadcast_to(v, (*A.shape[:-2], v.shape[-1]))
     return op(A, v[..., None])[..., 0]
 
 
