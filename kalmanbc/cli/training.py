@@ -44,6 +44,7 @@ TRAIN_OPTIONS = (
     "unit",
     "tbptt",
     "ema",
+    "nll_beta",
 )
 
 

@@ -11,7 +11,15 @@ so every action lies inside the bounds. Its density (change of variables, ``y = 
     log p(a) = Σ_j [ log N(u_j; mu_j, σ_j²) - log h_j - log(1 - y_j²) ],   u = atanh(y)
 
 Behavioural cloning minimises the mean of ``-log p(a)`` over the expert's actions
-(:meth:`SquashedGaussian.nll`). The map and its clip are those of
+(:meth:`SquashedGaussian.nll`), or its β-weighted form (Seitzer et al. 2022, "On the pitfalls
+of heteroscedastic uncertainty estimation with probabilistic neural networks")::
+
+    L_β = -(1/B) Σ_i Σ_j sg(σ_ij^{2β}) log p_j(a_ij),   sg = stop-gradient,
+
+β = 0 the NLL itself. With β = 0 the gradient on a mean is (mu - u) / σ², so decisions the head
+finds hard (a large σ) barely move the mean: on Pendulum, where 3 of 4 expert actions are one
+balancing torque, the NLL-trained mean never learns the swing-up. β = 1 gives each mean the
+squared-error gradient; β = 0.5 is the paper's default. The map and its clip are those of
 :mod:`kalmanbc.calibration.continuous` (one home: its ``BOUND_EPS``, re-exported here as
 ``EPS``), computed in the same form, so the head's NLL is ``gaussian_nll`` of the calibration
 metrics: with ``v = (a - low) / (high - low) = (y + 1) / 2``,
@@ -93,6 +101,10 @@ class SquashedGaussian:
 
     def log_prob(self, out: Tensor, action: Tensor) -> Tensor:
         """``log p(a) (...,)`` of actions ``(..., k)`` inside the bounds (module docstring)."""
+        return self._log_prob_dims(out, action).sum(-1)
+
+    def _log_prob_dims(self, out: Tensor, action: Tensor) -> Tensor:
+        """The per-dimension terms ``log p_j(a_j) (..., k)`` whose sum is :meth:`log_prob`."""
         mu, log_std = self.split(out)
         a = action.to(out.dtype)
         if a.shape != mu.shape:
@@ -104,11 +116,20 @@ class SquashedGaussian:
         z = (u - mu) * torch.exp(-log_std)
         log_normal = -0.5 * z**2 - log_std - 0.5 * math.log(2 * math.pi)
         log_det = torch.log(2.0 * width) + log_v + log_1mv
-        return (log_normal - log_det).sum(-1)
+        return log_normal - log_det
 
-    def nll(self, out: Tensor, action: Tensor) -> Tensor:
-        """The training loss: the mean ``-log p(a)`` over the batch, a scalar."""
-        return -self.log_prob(out, action).mean()
+    def nll(self, out: Tensor, action: Tensor, beta: float = 0.0) -> Tensor:
+        """The training loss, a scalar: the mean ``-log p(a)`` over the batch (``beta = 0``),
+        or the β-NLL ``-(1/B) Σ_i Σ_j sg(σ_ij^{2β}) log p_j(a_ij)`` (module docstring), β in
+        ``[0, 1]``: the same minimiser, a mean gradient ``(mu - u) / σ^{2 - 2β}``."""
+        if not 0.0 <= beta <= 1.0:
+            raise ValueError(f"beta: expected a number in [0, 1], got {beta!r}")
+        terms = self._log_prob_dims(out, action)
+        if beta == 0.0:
+            return -terms.sum(-1).mean()
+        _, log_std = self.split(out)
+        weight = torch.exp(2.0 * beta * log_std.detach())  # sg(σ^{2β})
+        return -(weight * terms).sum(-1).mean()
 
     def mean_action(self, out: Tensor) -> Tensor:
         """The squashed mean ``c + h ⊙ tanh(mu)`` ``(..., k)``."""

@@ -56,6 +56,9 @@ class TrainConfig:
     keeps stepping the raw ones. ``None``: off. Averaging removes most of the iterate noise of a
     high learning rate, which is what makes the online return differ between seeds of the same
     validation accuracy.
+    ``nll_beta``: continuous actions only: β of the β-NLL training loss
+    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`), in ``[0, 1]``; 0 is the plain
+    NLL. Validation, early stopping and selection still use the plain NLL.
     """
 
     # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
@@ -100,6 +103,14 @@ class TrainConfig:
         },
     )
 
+    nll_beta: float = field(
+        default=0.0,
+        metadata={
+            "help": "continuous actions: beta of the beta-NLL loss, weighting each step by its "
+            "detached sigma^(2 beta), in [0, 1]; 0 = the plain NLL"
+        },
+    )
+
     def __post_init__(self) -> None:
         check_number("lr", self.lr)
         for name in ("batch_size", "epochs", "eval_batch_size"):
@@ -119,6 +130,8 @@ class TrainConfig:
             )
         if self.ema is not None:
             check_number("ema", self.ema, below=1.0)
+        if not (isinstance(self.nll_beta, int | float) and 0.0 <= self.nll_beta <= 1.0):
+            raise ValueError(f"nll_beta: expected a number in [0, 1], got {self.nll_beta!r}")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:

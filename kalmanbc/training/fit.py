@@ -227,19 +227,20 @@ def _episode_actions(action: torch.Tensor) -> bool:
 
 
 def _bc_loss(
-    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor
+    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor, nll_beta: float = 0.0
 ) -> tuple[torch.Tensor, int]:
     """The behavioural-cloning loss of the policy's outputs on the expert's actions, and the
     number of greedy hits: the one place the action kind decides the loss.
 
     Discrete: the cross-entropy ``-(1/B) Σ_i log softmax(z_i)_{a_i}`` and the argmax hits.
     Continuous (a policy with a squashed-Gaussian head): its NLL ``-(1/B) Σ_i log p(a_i)``
-    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`); no hits (0).
+    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`), β-weighted with ``nll_beta``;
+    no hits (0).
     """
     gaussian = getattr(policy, "gaussian", None)
     if gaussian is None:
         return F.cross_entropy(out, labels), int((out.argmax(1) == labels).sum())
-    return gaussian.nll(out, labels), 0
+    return gaussian.nll(out, labels, nll_beta), 0
 
 
 def _continuous_report(
@@ -355,6 +356,11 @@ def _fit_locked(
     docstring, one epoch's batches in :func:`_train_epoch`, its validation in :func:`_end_epoch`."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
+    if cfg.nll_beta != 0.0 and getattr(policy, "gaussian", None) is None:
+        raise ValueError(
+            f"nll_beta={cfg.nll_beta}: weights the NLL of continuous actions; this policy's "
+            "actions are discrete (cross-entropy), so it needs nll_beta=0"
+        )
     obs_shape = _check_windows(train_windows, "train_windows", policy)
     _check_windows(val_windows, "val_windows", policy, obs_shape)
     run_dir = Path(run_dir)
@@ -529,7 +535,7 @@ def _train_epoch(
                 z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
                 seq_state = {k: v.detach() for k, v in seq_state.items()}
                 logits, labels = z[real], action[:, piece][real]
-            ce, hits = _bc_loss(policy, logits, labels)
+            ce, hits = _bc_loss(policy, logits, labels, cfg.nll_beta)
             # The policy's own per-step term (the DKF's observation likelihood) and its own
             # regulariser (the DKF's window memory); the logged train_loss stays the
             # cross-entropy (the NLL for continuous actions).
