@@ -21,7 +21,14 @@ from kalmanbc.core.checks import (
     check_positive_int,
 )
 
-__all__ = ["MAX_ABS_INPUT", "SELECT_METRICS", "UNITS", "FitResult", "TrainConfig"]
+__all__ = [
+    "DEFAULT_NLL_BETA",
+    "MAX_ABS_INPUT",
+    "SELECT_METRICS",
+    "UNITS",
+    "FitResult",
+    "TrainConfig",
+]
 
 SELECT_METRICS = ("accuracy", "loss")
 UNITS = ("window", "episode")
@@ -29,6 +36,8 @@ UNITS = ("window", "episode")
 #: :func:`kalmanbc.training.run.check_training_inputs`): float32 training on them overflows
 #: or learns nothing.
 MAX_ABS_INPUT = 1e6
+#: β of the β-NLL loss of continuous actions when ``TrainConfig.nll_beta`` is None.
+DEFAULT_NLL_BETA = 0.5
 
 # The validation figures logged each epoch (from offline_report's "raw" part).
 _VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
@@ -56,6 +65,11 @@ class TrainConfig:
     keeps stepping the raw ones. ``None``: off. Averaging removes most of the iterate noise of a
     high learning rate, which is what makes the online return differ between seeds of the same
     validation accuracy.
+    ``nll_beta``: continuous actions only: β of the β-NLL training loss
+    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`), in ``[0, 1]``; 0 is the plain
+    NLL; None (the default) is :data:`DEFAULT_NLL_BETA`, 0.5, because the plain NLL fits the
+    frequent actions with a small σ and leaves the rare ones' means unfitted (on Pendulum it
+    never clones the swing-up). Validation, early stopping and selection use the plain NLL.
     """
 
     # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
@@ -100,6 +114,14 @@ class TrainConfig:
         },
     )
 
+    nll_beta: float | None = field(
+        default=None,
+        metadata={
+            "help": "continuous actions: beta of the beta-NLL loss, weighting each step by its "
+            "detached sigma^(2 beta), in [0, 1]; 0 = the plain NLL",
+        },
+    )
+
     def __post_init__(self) -> None:
         check_number("lr", self.lr)
         for name in ("batch_size", "epochs", "eval_batch_size"):
@@ -119,6 +141,11 @@ class TrainConfig:
             )
         if self.ema is not None:
             check_number("ema", self.ema, below=1.0)
+        beta = self.nll_beta
+        if beta is not None and not (
+            isinstance(beta, int | float) and not isinstance(beta, bool) and 0.0 <= beta <= 1.0
+        ):
+            raise ValueError(f"nll_beta: expected a number in [0, 1] or None, got {beta!r}")
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> TrainConfig:

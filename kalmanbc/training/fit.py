@@ -66,7 +66,13 @@ from kalmanbc.training.batches import (
     predict,
 )
 from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
-from kalmanbc.training.losses import VAL_KEYS, bc_loss, continuous_report, score
+from kalmanbc.training.losses import (
+    VAL_KEYS,
+    bc_loss,
+    continuous_report,
+    resolve_nll_beta,
+    score,
+)
 from kalmanbc.training.rundir import (
     CHECKPOINT_FORMAT,
     CHECKPOINT_VERSION,
@@ -199,6 +205,7 @@ def _fit_locked(
     docstring, one epoch's batches in :func:`_train_epoch`, its validation in :func:`_end_epoch`."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
     _check_policy(policy)
+    resolve_nll_beta(policy, cfg.nll_beta)  # a discrete policy takes none: refuse before work
     obs_shape = check_windows(train_windows, "train_windows", policy)
     check_windows(val_windows, "val_windows", policy, obs_shape)
     run_dir = Path(run_dir)
@@ -373,7 +380,7 @@ def _train_epoch(
                 z, seq_state, aux = policy.forward_sequence_aux(obs[:, piece], pa, seq_state)
                 seq_state = {k: v.detach() for k, v in seq_state.items()}
                 logits, labels = z[real], action[:, piece][real]
-            ce, hits = bc_loss(policy, logits, labels)
+            ce, hits = bc_loss(policy, logits, labels, resolve_nll_beta(policy, cfg.nll_beta))
             # The policy's own per-step term (the DKF's observation likelihood) and its own
             # regulariser (the DKF's window memory); the logged train_loss stays the
             # cross-entropy (the NLL for continuous actions).

@@ -16,24 +16,42 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from kalmanbc.training.config import DEFAULT_NLL_BETA
+
 __all__ = ["VAL_KEYS", "bc_loss", "continuous_report", "score"]
 
 #: The validation figures logged each epoch (from offline_report's "raw" part).
 VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
 
 
-def bc_loss(policy: nn.Module, out: torch.Tensor, labels: torch.Tensor) -> tuple[torch.Tensor, int]:
+def bc_loss(
+    policy: nn.Module, out: torch.Tensor, labels: torch.Tensor, nll_beta: float = 0.0
+) -> tuple[torch.Tensor, int]:
     """The behavioural-cloning loss of the policy's outputs on the expert's actions, and the
     number of greedy hits: the one place the action kind decides the loss.
 
     Discrete: the cross-entropy ``-(1/B) Σ_i log softmax(z_i)_{a_i}`` and the argmax hits.
     Continuous (a policy with a squashed-Gaussian head): its NLL ``-(1/B) Σ_i log p(a_i)``
-    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`); no hits (0).
+    (:meth:`kalmanbc.policies.gaussian.SquashedGaussian.nll`), β-weighted with ``nll_beta``;
+    no hits (0).
     """
     gaussian = getattr(policy, "gaussian", None)
     if gaussian is None:
         return F.cross_entropy(out, labels), int((out.argmax(1) == labels).sum())
-    return gaussian.nll(out, labels), 0
+    return gaussian.nll(out, labels, nll_beta), 0
+
+
+def resolve_nll_beta(policy: nn.Module, nll_beta: float | None) -> float:
+    """The β of ``policy``'s training loss: ``nll_beta``, or :data:`DEFAULT_NLL_BETA` for a
+    continuous policy when it is None; a discrete policy takes none (ValueError)."""
+    if getattr(policy, "gaussian", None) is None:
+        if nll_beta not in (None, 0, 0.0):
+            raise ValueError(
+                f"nll_beta={nll_beta}: weights the NLL of continuous actions; this policy's "
+                "actions are discrete (cross-entropy), so it takes no nll_beta"
+            )
+        return 0.0
+    return DEFAULT_NLL_BETA if nll_beta is None else float(nll_beta)
 
 
 def continuous_report(
