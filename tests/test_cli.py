@@ -105,7 +105,9 @@ def test_train_tune_and_reproduce_options_come_from_the_dataclasses():
             assert opts[name].default is None  # absent: the dataclass's default applies
             assert opts[name].help.startswith(f.metadata["help"])
         default = TrainConfig().__getattribute__(name)
-        shown = cli._common.shown_value(f.metadata.get("cli_none") if default is None else default)
+        shown = f.metadata.get("shown") or cli._common.shown_value(
+            f.metadata.get("cli_none") if default is None else default
+        )
         assert train[name].help.endswith(f"({shown})"), name
     assert tune["epochs"].help.endswith(f"({TUNE_TRAIN_DEFAULTS['epochs']})")
     assert tune["patience"].help.endswith("(0)")  # None on the command line is 0

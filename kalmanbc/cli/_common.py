@@ -266,8 +266,9 @@ def add_dataclass_options(
 ) -> None:
     """One ``--name`` option per field ``names`` of the dataclass ``cls``: its type and help text
     from the field (``metadata["help"]``, ``metadata["choices"]``), the default in the help taken
-    from the field (or ``defaults``, or the text ``shown``). The parsed value is None when the
-    option is absent, so the dataclass's own default applies; :func:`dataclass_values` reads them.
+    from the field (or ``defaults``, or the text ``shown`` or the field's ``metadata["shown"]``).
+    The parsed value is None when the option is absent, so the dataclass's own default applies;
+    :func:`dataclass_values` reads them.
     """
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls)}
@@ -276,7 +277,8 @@ def add_dataclass_options(
         default = (defaults or {}).get(name, f.default)
         if default is None and "cli_none" in f.metadata:
             default = f.metadata["cli_none"]
-        text = (shown or {}).get(name, shown_value(default))
+        # a field whose default depends on the data names it in words (metadata["shown"])
+        text = (shown or {}).get(name, f.metadata.get("shown", shown_value(default)))
         flag = (flags or {}).get(name, "--" + name.replace("_", "-"))
         kwargs: dict[str, Any] = {
             "dest": name,

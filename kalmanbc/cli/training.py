@@ -56,13 +56,7 @@ def _add_training_args(p: argparse.ArgumentParser, defaults: dict[str, object] |
     g = p.add_argument_group("training (kalmanbc.training.TrainConfig)")
     if defaults is None:  # train: one learning rate; tune: a grid of them
         add_dataclass_options(g, TrainConfig, ("lr",))
-    add_dataclass_options(
-        g,
-        TrainConfig,
-        TRAIN_OPTIONS,
-        defaults=defaults,
-        shown={"nll_beta": "0.5 for continuous actions"},
-    )
+    add_dataclass_options(g, TrainConfig, TRAIN_OPTIONS, defaults=defaults)
     split = inspect.signature(train_bc).parameters
     g.add_argument(
         "--val-fraction",

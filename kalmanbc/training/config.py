@@ -119,6 +119,7 @@ class TrainConfig:
         metadata={
             "help": "continuous actions: beta of the beta-NLL loss, weighting each step by its "
             "detached sigma^(2 beta), in [0, 1]; 0 = the plain NLL",
+            "shown": "0.5 for continuous actions",
         },
     )
 
