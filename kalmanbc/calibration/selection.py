@@ -228,12 +228,7 @@ def select_calibrator(
                 terms[test] = sub.nll_terms(z[test], y[test], _subset(features, test))
             oof[name] = terms
             figures[name]["cv_nll"] = float(terms.mean())
-    if folds is None:
-        criterion = "nll"
-        best = min(fitters, key=lambda k: figures[k]["nll"])  # first minimum: the simplest
-    else:
-        criterion = "cv_nll"
-        best = _one_standard_error_choice(oof, figures)
+    criterion, best = _choose(fitters, figures, oof, folds)
     return CalibratorSelection(
         best=best,
         criterion=criterion,
@@ -255,12 +250,38 @@ def save_calibrator(
     (a run directory's ``calibrator.json``), atomically."""
     if not isinstance(calibrator, Calibrator):
         raise ValueError(f"calibrator: expected a Calibrator, got {type(calibrator).__name__}")
+    return _write_file(path, FILE_FORMAT, FILE_FORMAT_VERSION, calibrator, selection)
+
+
+def load_calibrator(path: str | os.PathLike[str]) -> Calibrator:
+    """The calibrator of a file written by :func:`save_calibrator`."""
+    return _read_file(
+        path, FILE_FORMAT, FILE_FORMAT_VERSION, "calibrator file", calibrator_from_dict
+    )
+
+
+def _choose(
+    fitters: Any, figures: dict[str, dict[str, Any]], oof: dict[str, np.ndarray], folds: Any
+) -> tuple[str, str]:
+    """The criterion and the chosen candidate: the lowest in-sample NLL (the first minimum, the
+    simplest) without folds, else the one-standard-error rule over the out-of-fold NLL terms.
+    Shared by the discrete and the continuous selection."""
+    if folds is None:
+        return "nll", min(fitters, key=lambda k: figures[k]["nll"])
+    return "cv_nll", _one_standard_error_choice(oof, figures)
+
+
+def _write_file(
+    path: str | os.PathLike[str], fmt: str, version: int, calibrator: Any, selection: Any
+) -> Path:
+    """``{"format", "format_version", "calibrator", "selection"}`` to ``path``, atomically: the
+    layout of both calibrator files."""
     path = Path(path)
     atomic_write_json(
         path,
         {
-            "format": FILE_FORMAT,
-            "format_version": FILE_FORMAT_VERSION,
+            "format": fmt,
+            "format_version": version,
             "calibrator": calibrator.to_dict(),
             "selection": None if selection is None else selection.to_dict(),
         },
@@ -268,14 +289,16 @@ def save_calibrator(
     return path
 
 
-def load_calibrator(path: str | os.PathLike[str]) -> Calibrator:
-    """The calibrator of a file written by :func:`save_calibrator`."""
+def _read_file(
+    path: str | os.PathLike[str], fmt: str, version: int, what: str, from_dict: Any
+) -> Any:
+    """The calibrator of a file of format ``fmt`` (``what`` names it in errors)."""
     path = Path(path)
-    d = read_json(path, dict, "calibrator file")
-    if d.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path}: expected a {FILE_FORMAT} file, got format {d.get('format')!r}")
-    if d.get("format_version") != FILE_FORMAT_VERSION:
+    d = read_json(path, dict, what)
+    if d.get("format") != fmt:
+        raise ValueError(f"{path}: expected a {fmt} file, got format {d.get('format')!r}")
+    if d.get("format_version") != version:
         got = d.get("format_version")
-        raise ValueError(f"{path}: expected format_version {FILE_FORMAT_VERSION}, got {got!r}")
-    with reading(path, "calibrator file"):
-        return calibrator_from_dict(d.get("calibrator"))
+        raise ValueError(f"{path}: expected format_version {version}, got {got!r}")
+    with reading(path, what):
+        return from_dict(d.get("calibrator"))

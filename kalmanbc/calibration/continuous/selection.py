@@ -16,7 +16,6 @@ from typing import Any
 
 import numpy as np
 
-from kalmanbc._io import atomic_write_json, read_json, reading
 from kalmanbc.calibration.continuous.calibrators import (
     DEFAULT_N_KNOTS,
     GaussianIdentityCalibrator,
@@ -25,7 +24,7 @@ from kalmanbc.calibration.continuous.calibrators import (
     continuous_calibrator_from_dict,
 )
 from kalmanbc.calibration.continuous.distribution import ContinuousCalibrator, _check_inputs
-from kalmanbc.calibration.selection import _episode_folds, _one_standard_error_choice
+from kalmanbc.calibration.selection import _choose, _episode_folds, _read_file, _write_file
 from kalmanbc.core.checks import check_int
 
 FILE_FORMAT = "kalmanbc.continuous_calibrator"
@@ -139,12 +138,7 @@ def select_continuous_calibrator(
                 ).sum(axis=1)
             oof[name] = terms
             figures[name]["cv_nll"] = float(terms.mean())
-    if folds is None:
-        criterion = "nll"
-        best = min(fitters, key=lambda k: figures[k]["nll"])  # first minimum: the simplest
-    else:
-        criterion = "cv_nll"
-        best = _one_standard_error_choice(oof, figures)
+    criterion, best = _choose(fitters, figures, oof, folds)
     return ContinuousCalibratorSelection(
         best=best,
         criterion=criterion,
@@ -168,27 +162,15 @@ def save_continuous_calibrator(
         raise ValueError(
             f"calibrator: expected a ContinuousCalibrator, got {type(calibrator).__name__}"
         )
-    path = Path(path)
-    atomic_write_json(
-        path,
-        {
-            "format": FILE_FORMAT,
-            "format_version": FILE_FORMAT_VERSION,
-            "calibrator": calibrator.to_dict(),
-            "selection": None if selection is None else selection.to_dict(),
-        },
-    )
-    return path
+    return _write_file(path, FILE_FORMAT, FILE_FORMAT_VERSION, calibrator, selection)
 
 
 def load_continuous_calibrator(path: str | os.PathLike[str]) -> ContinuousCalibrator:
     """The calibrator of a file written by :func:`save_continuous_calibrator`."""
-    path = Path(path)
-    d = read_json(path, dict, "continuous calibrator file")
-    if d.get("format") != FILE_FORMAT:
-        raise ValueError(f"{path}: expected a {FILE_FORMAT} file, got format {d.get('format')!r}")
-    if d.get("format_version") != FILE_FORMAT_VERSION:
-        got = d.get("format_version")
-        raise ValueError(f"{path}: expected format_version {FILE_FORMAT_VERSION}, got {got!r}")
-    with reading(path, "continuous calibrator file"):
-        return continuous_calibrator_from_dict(d.get("calibrator"))
+    return _read_file(
+        path,
+        FILE_FORMAT,
+        FILE_FORMAT_VERSION,
+        "continuous calibrator file",
+        continuous_calibrator_from_dict,
+    )
