@@ -27,6 +27,7 @@ import torch
 from torch import nn
 
 from kalmanbc._io import atomic_write_json, load_torch, read_json, save_torch
+from kalmanbc.data.experts.qnetwork import build_module, manifest_record
 
 __all__ = [
     "ZOO_SAC_HYPERPARAMS",
@@ -142,11 +143,7 @@ class GaussianExpert:
             "actor": dict(self.actor.config),
         }
         if self.manifest is not None:
-            out["manifest"] = {
-                k: self.manifest[k]
-                for k in ("seed", "eval", "command", "file")
-                if k in self.manifest
-            }
+            out["manifest"] = manifest_record(self.manifest)
         return out
 
 
@@ -171,12 +168,7 @@ def load_gaussian_actor(path: str | Path) -> GaussianActor:
             f"{path} is not a kalmanbc SAC actor file (format {payload.get('format')!r}); "
             "kalmanbc expert train --env <continuous env> writes them"
         )
-    try:
-        actor = GaussianActor(**payload["config"])
-        actor.load_state_dict(payload["state_dict"])
-    except Exception as exc:
-        raise ValueError(f"{path} is not a kalmanbc SAC actor file ({exc})") from None
-    return actor
+    return build_module(GaussianActor, payload, path, "kalmanbc SAC actor")
 
 
 def gaussian_expert_paths(env_id: str, directory: str | Path | None = None) -> tuple[Path, Path]:

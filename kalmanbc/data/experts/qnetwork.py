@@ -27,10 +27,12 @@ __all__ = [
     "EXPERTS_DIR",
     "Expert",
     "QNetwork",
+    "build_module",
     "expert_file_stem",
     "expert_paths",
     "load_expert",
     "load_qnetwork",
+    "manifest_record",
     "save_qnetwork",
 ]
 
@@ -145,12 +147,24 @@ class Expert(_EpsilonGreedy):
             "qnet": dict(self.qnet.config),
         }
         if self.manifest is not None:
-            out["manifest"] = {
-                k: self.manifest[k]
-                for k in ("seed", "eval", "command", "file")
-                if k in self.manifest
-            }
+            out["manifest"] = manifest_record(self.manifest)
         return out
+
+
+def manifest_record(manifest: dict[str, Any]) -> dict[str, Any]:
+    """The part of an expert's manifest a dataset's metadata records (seed, eval, command, file)."""
+    return {k: manifest[k] for k in ("seed", "eval", "command", "file") if k in manifest}
+
+
+def build_module(cls: Any, payload: dict[str, Any], path: Path, what: str) -> Any:
+    """``cls(**payload["config"])`` with ``payload["state_dict"]`` loaded; a foreign file is one
+    ValueError naming ``path`` as not a ``what`` file."""
+    try:
+        module = cls(**payload["config"])
+        module.load_state_dict(payload["state_dict"])
+    except Exception as exc:  # a foreign file: say which file
+        raise ValueError(f"{path} is not a {what} file ({exc})") from None
+    return module
 
 
 # --------------------------------------------------------------------------- saving and loading
@@ -171,12 +185,7 @@ def load_qnetwork(path: str | Path) -> QNetwork:
             f"{path} is a kalmanbc policy file, not an expert: --expert takes a Q-network "
             "(kalmanbc expert train writes them) or MODULE:ATTR"
         )
-    try:
-        qnet = QNetwork(**payload["config"])
-        qnet.load_state_dict(payload["state_dict"])
-    except Exception as exc:  # a foreign file: say which file
-        raise ValueError(f"{path} is not a kalmanbc Q-network file ({exc})") from None
-    return qnet
+    return build_module(QNetwork, payload, path, "kalmanbc Q-network")
 
 
 def expert_paths(env_id: str, directory: str | Path | None = None) -> tuple[Path, Path]:
