@@ -27,13 +27,18 @@ def test_regression_check_detects_a_non_zero_field(monkeypatch) -> None:
     assert report["max_err_P_reference"] > 1e-6
 
 
-def _linear_and_nonlinear_dkf(filt: str, seed: int, control: bool) -> tuple[DKFPolicy, DKFPolicy]:
+def _linear_and_nonlinear_dkf(
+    filt: str, seed: int, control: bool, dynamics: str = "mlp"
+) -> tuple[DKFPolicy, DKFPolicy]:
     """A random linear DKF (random F, H, B, x0, P0 and a non-zero covariance ODE, so Q(t), R(t)
-    vary) and the same model with dynamics='mlp': random hidden layers, last layer zeroed."""
+    vary) and the same model with non-linear ``dynamics``: random hidden layers, last layer
+    zeroed (the Neural ODE over the step by RK4 in two steps)."""
     kw = {"dt": 0.2, "latent_dim": 4, "window": 6, "control": control, "zero_init": False}
     kw["head_inputs"] = ["mean", "logvar", "prediction", "obs"]
     linear = DKFPolicy(3, 3, seed=seed, **kw).double()
-    nonlinear = DKFPolicy(3, 3, seed=seed, dynamics="mlp", filter=filt, **kw).double()
+    solver = {"dynamics_solver": "rk4", "dynamics_steps": 2} if dynamics == "ode" else {}
+    nonlinear = DKFPolicy(3, 3, seed=seed, dynamics=dynamics, filter=filt, **kw, **solver)
+    nonlinear = nonlinear.double()
     g = torch.Generator().manual_seed(seed)
     with torch.no_grad():
         F = torch.randn(4, 4, generator=g, dtype=torch.float64)
@@ -50,13 +55,16 @@ def _linear_and_nonlinear_dkf(filt: str, seed: int, control: bool) -> tuple[DKFP
     return linear, nonlinear
 
 
+@pytest.mark.parametrize("dynamics", ["mlp", "ode"])
 @pytest.mark.parametrize("filt", ["ekf", "ukf"])
 @pytest.mark.parametrize("control", [False, True])
-def test_zeroed_drift_nonlinear_dkf_equals_the_linear_dkf(filt: str, control: bool) -> None:
+def test_zeroed_drift_nonlinear_dkf_equals_the_linear_dkf(
+    filt: str, control: bool, dynamics: str
+) -> None:
     """The classical check, extended: with g_θ's last layer zeroed, the non-linear DKF (EKF and
     UKF) is the linear DKF to 1e-10 in float64 (and so, by the check above, the classical
     filter), in windows with padding, on whole episodes and streamed; with g_θ ≠ 0 it is not."""
-    linear, nonlinear = _linear_and_nonlinear_dkf(filt, 5, control)
+    linear, nonlinear = _linear_and_nonlinear_dkf(filt, 5, control, dynamics)
     obs, mask, _ = _random_window(5, 6, 3, seed=2)
     g = torch.Generator().manual_seed(3)
     prev = torch.randint(-1, 3, (5, 6), generator=g)

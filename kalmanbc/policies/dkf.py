@@ -32,8 +32,10 @@ Q(t) ≡ Q(0), R(t) ≡ R(0) and the DKF is exactly the classical Kalman filter 
 R(0), x_0, P_0); :func:`kalmanbc.policies.dkf_regression_check` checks this against
 the numpy reference filter and filterpy.
 
-Non-linear dynamics (``dynamics="mlp"``, :mod:`kalmanbc.policies.dkf_nonlinear`): the transition
-mean gains a learned drift, x⁻_k = F x_{k-1} + B u_k + dt · g_θ(x_{k-1}, u_k), propagated by the
+Non-linear dynamics (``dynamics="mlp"`` or ``"ode"``, :mod:`kalmanbc.policies.dkf_nonlinear`): the
+transition mean gains a learned drift, x⁻_k = F x_{k-1} + B u_k + Δ_θ(x_{k-1}, u_k) with
+Δ_θ = dt · g_θ (one Euler step) or the Neural ODE dy/ds = g_θ(y, u) integrated over the step,
+propagated by the
 torch EKF or UKF (``filter``) of :mod:`kalmanbc.filters.torchkf.nonlinear`, with the same Q(t),
 R(t), padding and streaming; P then depends on the means, so it is per window and per stream
 (no shared covariance pass). g_θ's last layer starts at zero, and with it zeroed the model is
@@ -70,7 +72,6 @@ from kalmanbc.policies import dkf_grids, dkf_nonlinear
 from kalmanbc.policies.base import Policy
 from kalmanbc.policies.dkf_heads import HEAD_INPUTS, check_head, make_head
 from kalmanbc.policies.dkf_modes import ODE_MODES
-from kalmanbc.policies.dkf_nonlinear import LatentDrift
 from kalmanbc.policies.dkf_nonlinear import transition as _transition
 
 __all__ = ["HEAD_INPUTS", "DKFPolicy", "DKFWindow", "FilteredWindow"]
@@ -145,12 +146,18 @@ class DKFPolicy(Policy):
             survives a window. A window policy never sees older information, so this costs it
             nothing it could use, and it makes the streamed filter (which starts at the
             episode's start) forget as fast as a window does, so the two deployments agree.
-        dynamics: ``"linear"`` (x⁻ = F x + B u, filtered exactly) or ``"mlp"``
+        dynamics: ``"linear"`` (x⁻ = F x + B u, filtered exactly), ``"mlp"``
             (x⁻ = F x + B u + dt · g_θ(x, u), g_θ a one-hidden-layer tanh MLP whose last layer
-            starts at zero: :mod:`kalmanbc.policies.dkf_nonlinear`), with mode='autonomous'.
-        filter: with ``dynamics="mlp"``, ``"ekf"`` or ``"ukf"``: the torch extended or unscented
-            Kalman filter of :mod:`kalmanbc.filters.torchkf.nonlinear` that propagates it.
-        dynamics_hidden: the hidden width of g_θ (``dynamics="mlp"``).
+            starts at zero: :mod:`kalmanbc.policies.dkf_nonlinear`) or ``"ode"`` (x⁻ = F x + B u
+            + φ_dt(x) − x, φ the flow of the Neural ODE dy/ds = g_θ(y, u) over the step), with
+            mode='autonomous'.
+        filter: with non-linear dynamics, ``"ekf"`` or ``"ukf"``: the torch extended or
+            unscented Kalman filter of :mod:`kalmanbc.filters.torchkf.nonlinear` that
+            propagates it.
+        dynamics_hidden: the hidden width of g_θ (non-linear dynamics).
+        dynamics_solver: ``dynamics="ode"``: torchdiffeq's fixed-grid solver, ``"euler"``,
+            ``"midpoint"`` or ``"rk4"`` (the default).
+        dynamics_steps: ``dynamics="ode"``: the solver's equal steps over one time step dt.
         seed: seed of the initialisation.
         action_space: a Box (continuous actions): the head gives the 2k parameters of the
             squashed Gaussian (:mod:`kalmanbc.policies.gaussian`), from the same inputs as
@@ -178,6 +185,8 @@ class DKFPolicy(Policy):
         dynamics: str = "linear",
         filter: str = "ekf",
         dynamics_hidden: int = 32,
+        dynamics_solver: str = "rk4",
+        dynamics_steps: int = 1,
         seed: int = 0,
         ode: ODEConfig | None = None,
         action_space: dict[str, Any] | None = None,
@@ -191,7 +200,9 @@ class DKFPolicy(Policy):
             )
         head_inputs = check_head(head_inputs, head_hidden, head_residual)
         check_number("f_init_scale", f_init_scale, strict=False)
-        dkf_nonlinear.check_dynamics(dynamics, filter, dynamics_hidden)
+        dkf_nonlinear.check_dynamics(
+            dynamics, filter, dynamics_hidden, dynamics_solver, dynamics_steps
+        )
         unknown = sorted(set(ode_fields) - set(_ODE_FIELD))
         if unknown:
             raise TypeError(f"DKFPolicy() got unexpected keyword arguments {unknown}")
@@ -229,6 +240,8 @@ class DKFPolicy(Policy):
             dynamics=dynamics,
             filter=filter,
             dynamics_hidden=dynamics_hidden,
+            dynamics_solver=dynamics_solver,
+            dynamics_steps=dynamics_steps,
             seed=seed,
             **{_ode_arg(k): v for k, v in asdict(ode_cfg).items()},
         )
@@ -273,10 +286,13 @@ class DKFPolicy(Policy):
             self.head: nn.Module = make_head(features, head_hidden, head_residual, out)
             # Drawn after every linear DKF parameter, so that a seed gives the non-linear DKF
             # the linear one's F, H, B, head and ODE.
-            self.drift = (
-                LatentDrift(n, n_actions if self.control else 0, dynamics_hidden)
-                if dynamics != "linear"
-                else None
+            self.drift = dkf_nonlinear.make_drift(
+                dynamics,
+                n,
+                n_actions if self.control else 0,
+                dynamics_hidden,
+                dynamics_solver,
+                dynamics_steps,
             )
         self._grid_cache: dict[str, Any] | None = None
         self._gain_cache: dict[str, Any] | None = None

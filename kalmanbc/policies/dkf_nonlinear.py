@@ -1,11 +1,21 @@
-"""The non-linear DKF (``dynamics="mlp"`` of :class:`kalmanbc.policies.dkf.DKFPolicy`): its
-latent transition and filter, the checks of its arguments, its window pass and streaming step.
+"""The non-linear DKF (``dynamics="mlp"`` or ``"ode"`` of
+:class:`kalmanbc.policies.dkf.DKFPolicy`): its latent transition and filter, the checks of its
+arguments, its window pass and streaming step.
 
-The latent transition mean gains a learned drift g_θ over the step::
+The latent transition mean gains a learned increment Δ_θ over the step::
 
-    x⁻_k = f(x_{k-1}, u_k) = F x_{k-1} + B u_k + dt · g_θ(x_{k-1}, u_k)
+    x⁻_k = f(x_{k-1}, u_k) = F x_{k-1} + B u_k + Δ_θ(x_{k-1}, u_k)
     g_θ(x, u) = W₂ tanh(W₁ [x | u] + b₁) + b₂          (W₂ = 0, b₂ = 0 at initialisation)
     z_k = H x_k + v_k                                  (the observation stays linear)
+
+with Δ_θ(x, u) = dt · g_θ(x, u) for ``dynamics="mlp"`` (one Euler step of the drift), or, for
+``dynamics="ode"``, Δ_θ(x, u) = φ_dt(x; u) − x, where φ_s solves the Neural ODE
+dy/ds = g_θ(y, u), y(0) = x, over the step (u held, s in [0, dt]) by torchdiffeq's fixed-grid
+``dynamics_solver`` (Euler, midpoint or RK4) in ``dynamics_steps`` equal steps. Its Jacobian
+∂φ_dt/∂x comes from the variational equation dJ/ds = ∂g_θ/∂y(y(s)) J, J(0) = I, integrated with
+the same solver on the same grid as y: for an explicit Runge-Kutta method that is the exact
+Jacobian of the discrete map, not an approximation of it (tested against ``torch.func``). With
+one Euler step, "ode" is "mlp" (to rounding, tested).
 
 with Q(t_k), R(t_k) from the covariance ODE as in the linear DKF, and the mean and covariance
 propagated by the torch EKF (``filter="ekf"``: F_k = ∂f/∂x at x_{k-1}, in closed form, as
@@ -23,6 +33,7 @@ from typing import Any
 
 import torch
 from torch import Tensor, nn
+from torchdiffeq import odeint
 
 from kalmanbc.core.checks import check_positive_int
 from kalmanbc.filters.nonlinear import MerweScaledSigmaPoints
@@ -31,18 +42,25 @@ from kalmanbc.filters.torchkf import nonlinear as torch_nonlinear
 __all__ = [
     "DYNAMICS",
     "FILTERS",
+    "SOLVERS",
     "LatentDrift",
+    "LatentFlow",
     "check_dynamics",
     "check_dynamics_with",
     "filter_window",
+    "make_drift",
     "nonlinear_filter",
     "step",
     "transition",
+    "transition_and_jacobian",
     "transition_jacobian",
 ]
 
-#: the DKF's latent dynamics: the linear model, or the linear model plus an MLP drift
-DYNAMICS = ("linear", "mlp")
+#: the DKF's latent dynamics: the linear model, or the linear model plus an MLP drift taken as
+#: one Euler step ("mlp") or integrated as a Neural ODE over the step ("ode")
+DYNAMICS = ("linear", "mlp", "ode")
+#: torchdiffeq's fixed-grid solvers for ``dynamics="ode"``
+SOLVERS = ("euler", "midpoint", "rk4")
 #: the filters of the non-linear dynamics
 FILTERS = ("ekf", "ukf")
 
@@ -86,18 +104,77 @@ class LatentDrift(nn.Module):
         s = 1.0 - torch.tanh(first(self._input(x, u))).square()  # (..., h)
         return (self.last.weight * s.unsqueeze(-2)) @ first.weight[:, : x.shape[-1]]
 
+    def increment(self, x: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        """Δ(x, u) (..., n) = dt · g_θ(x, u): the drift's share of the step."""
+        return dt * self(x, u)
+
+    def increment_jacobian(self, x: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        """∂Δ/∂x (..., n, n) = dt · ∂g_θ/∂x."""
+        return dt * self.jacobian(x, u)
+
+    def increment_and_jacobian(
+        self, x: Tensor, u: Tensor | None, dt: float
+    ) -> tuple[Tensor, Tensor]:
+        """(Δ, ∂Δ/∂x) at once: what the EKF needs at every step."""
+        return self.increment(x, u, dt), self.increment_jacobian(x, u, dt)
+
+
+class LatentFlow(LatentDrift):
+    """The drift as a Neural ODE over the step: Δ(x, u) = φ_dt(x; u) − x with dy/ds = g_θ(y, u),
+    y(0) = x, solved by torchdiffeq's ``solver`` on ``steps`` equal steps of [0, dt]."""
+
+    def __init__(self, n: int, k: int, hidden: int, solver: str, steps: int) -> None:
+        super().__init__(n, k, hidden)
+        self.solver = solver
+        self.steps = steps
+
+    def _grid(self, x: Tensor, dt: float) -> Tensor:
+        return torch.linspace(0.0, dt, self.steps + 1, dtype=x.dtype, device=x.device)
+
+    def increment(self, x: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        """Δ(x, u) (..., n) = φ_dt(x; u) − x."""
+        y = odeint(lambda s, y: self(y, u), x, self._grid(x, dt), method=self.solver)
+        return y[-1] - x
+
+    def increment_jacobian(self, x: Tensor, u: Tensor | None, dt: float) -> Tensor:
+        """∂Δ/∂x (..., n, n) = J(dt) − I: see :meth:`increment_and_jacobian`."""
+        return self.increment_and_jacobian(x, u, dt)[1]
+
+    def increment_and_jacobian(
+        self, x: Tensor, u: Tensor | None, dt: float
+    ) -> tuple[Tensor, Tensor]:
+        """(Δ, ∂Δ/∂x) in one solve: J from the variational equation dJ/ds = ∂g/∂y · J,
+        J(0) = I, stepped beside y by the same solver (the discrete map's exact Jacobian)."""
+        eye = torch.eye(x.shape[-1], dtype=x.dtype, device=x.device).expand(*x.shape, x.shape[-1])
+
+        def field(s: Tensor, state: tuple[Tensor, Tensor]) -> tuple[Tensor, Tensor]:
+            y, J = state
+            return self(y, u), self.jacobian(y, u) @ J
+
+        y, J = odeint(field, (x, eye.clone()), self._grid(x, dt), method=self.solver)
+        return y[-1] - x, J[-1] - eye
+
 
 def transition(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
-    """f(x, u) = F x + B u + dt · g_θ(x, u) for x (..., n), u (..., A) (None: no control)."""
+    """f(x, u) = F x + B u + Δ_θ(x, u) for x (..., n), u (..., A) (None: no control)."""
     xp = x @ policy.F.mT
     if u is not None and policy.B is not None:
         xp = xp + u @ policy.B.mT
-    return xp + policy.dt * policy.drift(x, u)
+    return xp + policy.drift.increment(x, u, policy.dt)
 
 
 def transition_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
-    """∂f/∂x (..., n, n) = F + dt · ∂g_θ/∂x at x (..., n)."""
-    return policy.F + policy.dt * policy.drift.jacobian(x, u)
+    """∂f/∂x (..., n, n) = F + ∂Δ_θ/∂x at x (..., n)."""
+    return policy.F + policy.drift.increment_jacobian(x, u, policy.dt)
+
+
+def transition_and_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> tuple[Tensor, Tensor]:
+    """(f(x, u), ∂f/∂x) in one pass of the drift (one ODE solve for ``dynamics="ode"``)."""
+    xp = x @ policy.F.mT
+    if u is not None and policy.B is not None:
+        xp = xp + u @ policy.B.mT
+    d, J = policy.drift.increment_and_jacobian(x, u, policy.dt)
+    return xp + d, policy.F + J
 
 
 def nonlinear_filter(
@@ -122,15 +199,30 @@ def nonlinear_filter(
 
     us = u if policy.control else None
     if policy.filter == "ekf":
+        # The EKF asks for f(x, u) and then ∂f/∂x at the same (x, u): both come from one pass of
+        # the drift, the Jacobian kept for the call that follows (one ODE solve, not two).
+        last: dict[str, Any] = {}
+
+        def f_keep(xs: Tensor, us: Tensor | None = None) -> Tensor:
+            value, last["J"] = transition_and_jacobian(policy, xs, us)
+            last["at"] = (xs, us)
+            return value
+
+        def F_jac(xs: Tensor, us: Tensor | None = None) -> Tensor:
+            at = last.pop("at", None)
+            if at is not None and at[0] is xs and at[1] is us:
+                return last.pop("J")
+            return transition_jacobian(policy, xs, us)
+
         return torch_nonlinear.extended_kalman_filter(
             z,
-            f,
+            f_keep,
             h,
             Q,
             R,
             x,
             P,
-            F_jac=lambda xs, us=None: transition_jacobian(policy, xs, us),
+            F_jac=F_jac,
             H_jac=lambda xs: policy.H,
             us=us,
             mask=mask,
@@ -144,20 +236,42 @@ def nonlinear_filter(
     )
 
 
-def check_dynamics(dynamics: str, filter: str, dynamics_hidden: int) -> None:
+def check_dynamics(
+    dynamics: str,
+    filter: str,
+    dynamics_hidden: int,
+    dynamics_solver: str = "rk4",
+    dynamics_steps: int = 1,
+) -> None:
     """ValueError unless ``dynamics`` is one of :data:`DYNAMICS`, ``filter`` one of
-    :data:`FILTERS` (``"ekf"``, the default, with linear dynamics) and ``dynamics_hidden`` a
-    positive int: the DKFPolicy arguments of this module."""
+    :data:`FILTERS` (``"ekf"``, the default, with linear dynamics), ``dynamics_hidden`` and
+    ``dynamics_steps`` positive ints and ``dynamics_solver`` one of :data:`SOLVERS`: the
+    DKFPolicy arguments of this module."""
     if dynamics not in DYNAMICS:
         raise ValueError(f"dynamics: expected one of {DYNAMICS}, got {dynamics!r}")
     if filter not in FILTERS:
         raise ValueError(f"filter: expected one of {FILTERS}, got {filter!r}")
     check_positive_int("dynamics_hidden", dynamics_hidden)
+    if dynamics_solver not in SOLVERS:
+        raise ValueError(f"dynamics_solver: expected one of {SOLVERS}, got {dynamics_solver!r}")
+    check_positive_int("dynamics_steps", dynamics_steps)
     if dynamics == "linear" and filter != "ekf":
         raise ValueError(
-            f"filter: applies with dynamics='mlp' (linear dynamics are filtered exactly), "
-            f"got filter={filter!r} with dynamics='linear'"
+            f"filter: applies with dynamics='mlp' or 'ode' (linear dynamics are filtered "
+            f"exactly), got filter={filter!r} with dynamics='linear'"
         )
+
+
+def make_drift(
+    dynamics: str, n: int, k: int, hidden: int, solver: str, steps: int
+) -> LatentDrift | None:
+    """The increment Δ_θ of ``dynamics``: None for linear dynamics, a :class:`LatentDrift`
+    (one Euler step) for "mlp", a :class:`LatentFlow` (the Neural ODE over the step) for "ode"."""
+    if dynamics == "linear":
+        return None
+    if dynamics == "mlp":
+        return LatentDrift(n, k, hidden)
+    return LatentFlow(n, k, hidden, solver, steps)
 
 
 def check_dynamics_with(dynamics: str, ode_mode: Any, mode: str, memory_weight: float) -> None:

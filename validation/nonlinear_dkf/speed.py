@@ -1,5 +1,6 @@
 """Seconds per training step (forward + backward) and per deployed window (no autograd) of the
-linear and the non-linear DKF (EKF, UKF) at the masked-Acrobot defaults (d = 6, n = 24, window
+linear and the non-linear DKF (the drift as one Euler step or as a Neural ODE by RK4 over the
+step; EKF, UKF) at the masked-Acrobot defaults (d = 6, n = 24, window
 16, control, residual head on [x_L, F x_L, z_L]), one thread, float32; median of repeats.
 
     OMP_NUM_THREADS=1 python validation/nonlinear_dkf/speed.py > validation/nonlinear_dkf/speed.json
@@ -43,6 +44,8 @@ def main() -> None:
             ("linear", {}),
             ("mlp-ekf", {"dynamics": "mlp", "filter": "ekf"}),
             ("mlp-ukf", {"dynamics": "mlp", "filter": "ukf"}),
+            ("ode-ekf", {"dynamics": "ode", "filter": "ekf"}),
+            ("ode-ukf", {"dynamics": "ode", "filter": "ukf"}),
         ):
             policy = DKFPolicy(d, A, **args, **extra)
 
