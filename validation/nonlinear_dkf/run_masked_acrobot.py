@@ -30,6 +30,7 @@ VARIANTS = {
     "linear": [],
     "mlp-ekf": ["--policy-arg", "dynamics=mlp", "--policy-arg", "filter=ekf"],
     "mlp-ukf": ["--policy-arg", "dynamics=mlp", "--policy-arg", "filter=ukf"],
+    "ode-ekf": ["--policy-arg", "dynamics=ode", "--policy-arg", "filter=ekf"],
 }
 TRAIN = ["--epochs", "8", "--batch-size", "128", "--lr", "3e-3", "--patience", "5"]
 
