@@ -30,7 +30,8 @@ missing); and torch float64 forward + backward over the whole sequence (nothing 
 its peak resident memory, in a fresh process.
 
 ``nonlinear``: the torch UKF, CKF and EKF batched at B=1024, T=200, n=4, m=2 (a range-bearing
-radar tracker) against filterpy's UnscentedKalmanFilter run one sequence at a time
+radar tracker) against filterpy's UnscentedKalmanFilter run one sequence at a time and, unless
+``--no-peers``, dynamax's UKF and EKF (jit, vmapped over the sequences)
 (``--no-nonlinear`` to skip; ``--tiny``: B=16, T=20).
 
 ``torch32_shared_covariance_pass`` is the rate of the shared case's covariance pass alone, as
@@ -299,13 +300,66 @@ def _long(tiny: bool, repeats: int) -> dict[str, Any]:
     return out
 
 
-def _nonlinear(tiny: bool, repeats: int, filterpy_sequences: int) -> dict[str, Any]:
+def _dynamax_nonlinear(
+    zs: np.ndarray, Q: np.ndarray, R: np.ndarray, x0: np.ndarray, P0: np.ndarray, repeats: int
+) -> dict[str, float]:
+    """dynamax's UKF (the same Merwe points, α=0.5, β=2, κ=0) and EKF (Jacobians by JAX's
+    forward mode) on the range-bearing model, float32, jit-compiled and vmapped over the B
+    sequences: steps per second, best of ``repeats`` after a compiling call."""
+    try:
+        import jax
+        import jax.numpy as jnp
+        from dynamax.nonlinear_gaussian_ssm.inference_ekf import extended_kalman_filter
+        from dynamax.nonlinear_gaussian_ssm.inference_ukf import (
+            UKFHyperParams,
+            unscented_kalman_filter,
+        )
+        from dynamax.nonlinear_gaussian_ssm.models import ParamsNLGSSM
+    except ImportError:
+        return {}
+    f32 = jnp.float32
+    A = jnp.kron(jnp.eye(2, dtype=f32), jnp.array([[1.0, 0.1], [0.0, 1.0]], dtype=f32))
+
+    def f(x):
+        return A @ x
+
+    def h(x):
+        return jnp.stack([jnp.sqrt(x[0] ** 2 + x[2] ** 2), jnp.arctan2(x[2], x[0])])
+
+    Qj, Rj = jnp.asarray(Q, f32), jnp.asarray(R, f32)
+    # dynamax's initial distribution is the prior of the first observation: x⁻_1, P⁻_1.
+    params = ParamsNLGSSM(
+        initial_mean=A @ jnp.asarray(x0, f32),
+        initial_covariance=A @ jnp.asarray(P0, f32) @ A.T + Qj,
+        dynamics_function=f,
+        dynamics_covariance=Qj,
+        emission_function=h,
+        emission_covariance=Rj,
+    )
+    fields = ["filtered_means", "filtered_covariances"]
+    hyper = UKFHyperParams(alpha=0.5, beta=2.0, kappa=0.0)
+    ukf = jax.jit(
+        jax.vmap(lambda z: unscented_kalman_filter(params, z, hyper, output_fields=fields))
+    )
+    ekf = jax.jit(jax.vmap(lambda z: extended_kalman_filter(params, z, output_fields=fields)))
+    z = jnp.asarray(zs, f32)
+    B, T, _ = zs.shape
+    out = {}
+    for name, fn in (("dynamax32_ukf", ukf), ("dynamax32_ekf", ekf)):
+        out[name] = B * T / _best(lambda fn=fn: jax.block_until_ready(fn(z)), repeats)
+    return out
+
+
+def _nonlinear(
+    tiny: bool, repeats: int, filterpy_sequences: int, peers: bool = True
+) -> dict[str, Any]:
     """The non-linear filters at B=1024, T=200, n=4, m=2 (``--tiny``: B=16, T=20): a radar
     tracking (px, vx, py, vy) at constant velocity by range and bearing (validate's
     ``RangeBearingModel``). Ours: the torch UKF (Merwe points α=0.5, β=2, κ=0), CKF and EKF
     (Jacobians by torch.func) batched over the sequences, float32 and float64, and the numpy
     reference UKF batched; filterpy's UnscentedKalmanFilter one sequence at a time (timed on
-    at most ``--filterpy-sequences`` of them: its cost is linear in B)."""
+    at most ``--filterpy-sequences`` of them: its cost is linear in B); with ``peers``, dynamax's
+    UKF and EKF (:func:`_dynamax_nonlinear`) and our float32 UKF and EKF as multiples of them."""
     from filterpy.kalman import MerweScaledSigmaPoints as FilterpyMerwe
     from filterpy.kalman import UnscentedKalmanFilter
 
@@ -355,6 +409,13 @@ def _nonlinear(tiny: bool, repeats: int, filterpy_sequences: int) -> dict[str, A
             out[f"torch{tag}_{case}"] = steps / _best(fn, repeats)
     for k in [k for k in out if k.startswith(("torch", "reference"))]:
         out[f"{k}_vs_filterpy_ukf"] = out[k] / out["filterpy_ukf"]
+    if peers:
+        out |= _dynamax_nonlinear(zs, Q, R, x0, P0, repeats)
+        for case in ("ukf", "ekf"):
+            if f"dynamax32_{case}" in out:
+                out[f"torch32_{case}_vs_dynamax32"] = (
+                    out[f"torch32_{case}"] / out[f"dynamax32_{case}"]
+                )
     return out
 
 
@@ -472,7 +533,9 @@ def main() -> None:
     if not args.no_long:
         out["long"] = _long(args.tiny, args.repeats)
     if not args.no_nonlinear:
-        out["nonlinear"] = _nonlinear(args.tiny, repeats, args.filterpy_sequences)
+        out["nonlinear"] = _nonlinear(
+            args.tiny, repeats, args.filterpy_sequences, peers=not args.no_peers
+        )
     out["load_average_at_end"] = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     if args.json:
         print(json.dumps(out, indent=2))
