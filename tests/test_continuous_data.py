@@ -129,11 +129,11 @@ def test_a_continuous_dataset_is_refused_by_discrete_only_learners(tmp_path: Pat
 
 
 def test_continuous_datasets_merge_and_a_discrete_one_does_not_join_them() -> None:
-    from kalmanbc.data.recipes import _concatenate
+    from kalmanbc.data.recipes import concatenate
 
     a, b = synthetic_dataset([3, 4], action_dim=1, seed=0), synthetic_dataset([2], action_dim=1)
-    merged = _concatenate([(a, "a"), (b, "b")])
+    merged = concatenate([(a, "a"), (b, "b")])
     assert merged.continuous and merged.n_episodes == 3
     np.testing.assert_array_equal(merged.action, np.concatenate([a.action, b.action]))
     with pytest.raises(ValueError, match=r"^c: cannot merge datasets that differ in n_actions, ac"):
-        _concatenate([(a, "a"), (synthetic_dataset([2]), "c")])
+        concatenate([(a, "a"), (synthetic_dataset([2]), "c")])

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 import torch
 
-from kalmanbc._io import read_json
 from kalmanbc.data.experts import EXPERTS_DIR
 from kalmanbc.data.experts.gaussian import (
     GaussianActor,
@@ -21,6 +20,7 @@ from kalmanbc.data.experts.gaussian import (
     train_sac,
 )
 from kalmanbc.data.experts.resolve import resolve_expert
+from kalmanbc.files import read_json
 
 
 def test_the_mean_action_is_the_squashed_actor_mean(tmp_path: Path) -> None:

@@ -138,7 +138,7 @@ def test_classical_check_the_linear_gaussian_head_on_the_classical_filter() -> N
     DKF's Gaussian head is a linear-Gaussian regression on the classical filter's state:
     ``[mu | s] = W x_L + b``, the action ``c + h tanh(mu)``; to 1e-10 in float64 against
     :func:`kalmanbc.filters.reference.kalman_filter`."""
-    from kalmanbc.policies._regression import dkf_gaussian_head_check
+    from kalmanbc.policies import dkf_gaussian_head_check
 
     res = dkf_gaussian_head_check(n_cases=8, seed=1, max_length=24)
     assert res["passed"], res

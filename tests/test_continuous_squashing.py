@@ -7,8 +7,12 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from kalmanbc.calibration.continuous import BOUND_EPS, gaussian_nll, squash
-from kalmanbc.calibration.continuous.metrics import _raw
+from kalmanbc.calibration.continuous import (
+    BOUND_EPS,
+    GaussianIdentityCalibrator,
+    gaussian_nll,
+    squash,
+)
 from kalmanbc.policies.gaussian import EPS, LOG_STD_MAX, LOG_STD_MIN, SquashedGaussian
 
 BOX = {"kind": "box", "shape": [3], "low": [-2.0, 0.0, -1.0], "high": [2.0, 1.0, 5.0]}
@@ -35,7 +39,7 @@ def test_the_head_nll_is_the_calibration_nll_in_float64() -> None:
     want = gaussian_nll(mu, np.exp(log_std), a, low, high)
     assert abs(float(got) - float(want.sum())) <= 1e-10
     # Per decision, too: log p(a) (N,) against the calibration's terms (N, k) summed.
-    terms = _raw(k).nll_terms(mu, np.exp(log_std), a, low, high).sum(axis=1)
+    terms = GaussianIdentityCalibrator(k).nll_terms(mu, np.exp(log_std), a, low, high).sum(axis=1)
     np.testing.assert_allclose(-head.log_prob(out, torch.from_numpy(a)).numpy(), terms, atol=1e-10)
     # The same map forwards: the mean action is squash(mu).
     np.testing.assert_allclose(head.mean_action(out).numpy(), squash(mu, low, high), atol=1e-12)

@@ -8,7 +8,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -97,8 +96,7 @@ def pointmass(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
     yield name
     sys.modules.pop(name, None)
-    gym.registry.pop("PointMass1D-v0", None)
-    envs._REGISTERED_BY.pop("PointMass1D-v0", None)
+    envs.unregister_env("PointMass1D-v0")
 
 
 def test_module_id_form_imports_the_module_from_the_working_directory(pointmass: str) -> None:

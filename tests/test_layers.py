@@ -27,6 +27,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("kalmanbc.evaluation",),
     ("kalmanbc.cli",),
     ("kalmanbc.__main__",),  # python -m kalmanbc
+    ("kalmanbc.files",),  # _io's public names, for scripts and tests; nothing inside imports it
 )
 
 

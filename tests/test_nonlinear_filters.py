@@ -27,7 +27,7 @@ def _one_thread():
 
 
 def _err(ours: dict, theirs: dict, keys=KEYS) -> float:
-    return max(v.compare._rel(ours[k], theirs[k]) for k in keys)
+    return max(v.compare.relative_error(ours[k], theirs[k]) for k in keys)
 
 
 def _radar(T: int = 60) -> v.NonlinearSystem:
@@ -48,22 +48,22 @@ def test_reference_matches_filterpy(kind):
     systems += _random_systems(4)
     fp_kind = {"ekf": None, "ckf_redraw": "cubature"}.get(kind, kind)
     for s in systems:
-        ours = v.oracles._run_nonlinear(s, kind)
-        fp = v.oracles._filterpy_ekf(s) if kind == "ekf" else v.oracles._filterpy_sigma(s, fp_kind)
+        ours = v.oracles.run_nonlinear(s, kind)
+        fp = v.oracles.filterpy_ekf(s) if kind == "ekf" else v.oracles.filterpy_sigma(s, fp_kind)
         assert _err(ours, fp) < v.TOL_NONLINEAR, s.name
         if kind in ("merwe", "julier") and "smoothed_x" in fp:
-            assert _err(ours, fp, v.compare._SMOOTHER_KEYS) < v.TOL_NONLINEAR, s.name
+            assert _err(ours, fp, v.compare.SMOOTHER_KEYS) < v.TOL_NONLINEAR, s.name
 
 
 def test_cubature_filter_matches_filterpy():
     for s in [_radar(), *_random_systems(3)]:
-        ours = v.oracles._run_nonlinear(s, "ckf")
-        with v.oracles._filterpy_ckf_moments_by_unscented_transform():
-            fp = v.oracles._filterpy_sigma(s, "ckf")
+        ours = v.oracles.run_nonlinear(s, "ckf")
+        with v.oracles.filterpy_ckf_moments_by_unscented_transform():
+            fp = v.oracles.filterpy_sigma(s, "ckf")
         assert _err(ours, fp) < v.TOL_NONLINEAR, s.name
     # as is, filterpy's Σ X Xᵀ/2n - x̄ x̄ᵀ loses digits in proportion to |x̄|² (the radar's 2,000)
-    fp = v.oracles._filterpy_sigma(_radar(200), "ckf")
-    err = _err(v.oracles._run_nonlinear(_radar(200), "ckf"), fp)
+    fp = v.oracles.filterpy_sigma(_radar(200), "ckf")
+    err = _err(v.oracles.run_nonlinear(_radar(200), "ckf"), fp)
     x2 = float(np.max(fp["x_prior"] ** 2))
     assert err < v.TOL_NONLINEAR * max(1.0, x2 / 1e4)
 
@@ -81,12 +81,12 @@ class _ScaledJacobian:
 
 def test_wrong_jacobian_or_weights_fail_the_comparison():
     s = _random_systems(1, seed=5)[0]
-    fp = v.oracles._filterpy_ekf(s)
-    assert _err(v.oracles._run_nonlinear(s, "ekf"), fp) < v.TOL_NONLINEAR
+    fp = v.oracles.filterpy_ekf(s)
+    assert _err(v.oracles.run_nonlinear(s, "ekf"), fp) < v.TOL_NONLINEAR
     bad = v.NonlinearSystem(**{**s.__dict__, "model": _ScaledJacobian(s.model, 1.01)})
-    assert _err(v.oracles._run_nonlinear(bad, "ekf"), fp) > 1e-6
+    assert _err(v.oracles.run_nonlinear(bad, "ekf"), fp) > 1e-6
     # wrong sigma weights: Wc_0 of Merwe's points moved by 0.01
-    fp = v.oracles._filterpy_sigma(s, "merwe")
+    fp = v.oracles.filterpy_sigma(s, "merwe")
     pts = nl.MerweScaledSigmaPoints(s.x0.shape[0], *s.merwe)
     md = s.model
     args = (s.zs, md.f, md.h, s.Q, s.R, s.x0, s.P0)
@@ -104,10 +104,14 @@ def test_wrong_jacobian_or_weights_fail_the_comparison():
 def _linear(seed: int = 0, T: int = 30):
     rng = np.random.default_rng(seed)
     n, m, k = 3, 2, 1
-    F = v.systems._transition(rng, n)
+    F = v.systems.random_transition(rng, n)
     H = rng.standard_normal((m, n))
     B = rng.standard_normal((n, k))
-    Q, R, P0 = 0.1 * v.systems._spd(rng, n), v.systems._spd(rng, m), v.systems._spd(rng, n)
+    Q, R, P0 = (
+        0.1 * v.systems.random_spd(rng, n),
+        v.systems.random_spd(rng, m),
+        v.systems.random_spd(rng, n),
+    )
     x0, us = rng.standard_normal(n), rng.standard_normal((T, k))
     zs = rng.standard_normal((T, m))
     zs[4] = np.nan  # a missing step
@@ -144,7 +148,10 @@ def test_linear_f_and_h_give_the_linear_filter():
         assert np.array_equal(r.x[4], r.x_prior[4]) and np.array_equal(r.P[4], r.P_prior[4])
     sm = nl.extended_rts_smoother(runs["ekf"])
     ref = reference.rts_smoother(reference.kalman_filter(zs, F, H, Q, R, x0, P0, B, us), F)
-    assert v.compare._rel(sm.x, ref.x) < 1e-12 and v.compare._rel(sm.P, ref.P) < 1e-12
+    assert (
+        v.compare.relative_error(sm.x, ref.x) < 1e-12
+        and v.compare.relative_error(sm.P, ref.P) < 1e-12
+    )
     # the test can fail: an f that is off by 1e-6 does
     off = nl.extended_kalman_filter(zs, lambda x, u: f(x, u) + 1e-6, h, Q, R, x0, P0, F_jac,
                                     lambda x: H, us=us)  # fmt: skip
@@ -206,9 +213,9 @@ def test_torch_matches_reference(dtype, tol):
         for kind in ("ekf_autodiff", "merwe", "julier", "ckf", "ckf_redraw"):
             if dtype == torch.float32 and kind == "merwe":
                 continue  # its 1/α² weights cancel in float32 (validate's row leaves it out)
-            ref = v.oracles._run_nonlinear(s, "ekf" if kind == "ekf_autodiff" else kind)
-            tor = v.oracles._run_nonlinear(s, kind, tnl, dtype)
-            assert _err(tor, ref, (*KEYS, *v.compare._SMOOTHER_KEYS)) < tol, (s.name, kind)
+            ref = v.oracles.run_nonlinear(s, "ekf" if kind == "ekf_autodiff" else kind)
+            tor = v.oracles.run_nonlinear(s, kind, tnl, dtype)
+            assert _err(tor, ref, (*KEYS, *v.compare.SMOOTHER_KEYS)) < tol, (s.name, kind)
 
 
 def test_torch_jacobians_forward_vmap_and_given_agree():
@@ -370,14 +377,14 @@ def test_sigma_points_and_weights_are_filterpys():
     from filterpy import kalman as fk
 
     rng = np.random.default_rng(0)
-    x, P = rng.standard_normal(4), v.systems._spd(rng, 4)
+    x, P = rng.standard_normal(4), v.systems.random_spd(rng, 4)
     for ours, theirs in (
         (
             nl.MerweScaledSigmaPoints(4, 0.3, 2.0, -1.0),
             fk.MerweScaledSigmaPoints(4, 0.3, 2.0, -1.0),
         ),
         (nl.JulierSigmaPoints(4, 2.0), fk.JulierSigmaPoints(4, 2.0)),
-        (nl.CubatureSigmaPoints(4), v.oracles._FilterpyCubaturePoints(4)),
+        (nl.CubatureSigmaPoints(4), v.oracles.FilterpyCubaturePoints(4)),
     ):
         np.testing.assert_allclose(ours.sigma_points(x, P), theirs.sigma_points(x, P), rtol=1e-14)
         np.testing.assert_array_equal(ours.Wm, theirs.Wm)

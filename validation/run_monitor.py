@@ -39,7 +39,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from kalmanbc._io import atomic_write_json, atomic_write_text
 from kalmanbc.calibration.metrics import auroc
 from kalmanbc.data import collect, load_dataset, run_episodes
 from kalmanbc.data.experts import library_versions
@@ -57,6 +56,7 @@ from kalmanbc.evaluation.monitor import (
     roc_curve,
     window_statistic,
 )
+from kalmanbc.files import atomic_write_json, atomic_write_text
 from kalmanbc.policies import VecDeployedPolicy, load_policy
 from kalmanbc.training import TrainConfig, train_bc
 from kalmanbc.training.sysid import LinearGaussianModel, fit_dataset
@@ -334,7 +334,7 @@ def plot(data: dict[str, dict[str, Any]], test: dict[str, Any], out: Path) -> No
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from kalmanbc._io import atomic_save
+    from kalmanbc.files import atomic_save
 
     k = max(KS)
     names = list(SHIFTS)

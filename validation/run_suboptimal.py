@@ -27,11 +27,11 @@ from typing import Any
 import numpy as np
 import torch
 
-from kalmanbc._io import atomic_save, atomic_write_json, atomic_write_text
 from kalmanbc.data import collect, evaluate_policy, load_expert
 from kalmanbc.data.experts import EXPERTS_DIR, library_versions
 from kalmanbc.evaluation.online import evaluate_online
 from kalmanbc.evaluation.reproduce.settings import load_setting
+from kalmanbc.files import atomic_save, atomic_write_json, atomic_write_text
 from kalmanbc.policies import load_policy
 from kalmanbc.training import TrainConfig, train_bc
 

@@ -16,8 +16,8 @@ from pathlib import Path
 
 import torch
 
-from kalmanbc._io import atomic_write_json, atomic_write_text
 from kalmanbc.evaluation.validate import format_table, run_validation
+from kalmanbc.files import atomic_write_json, atomic_write_text
 
 HERE = Path(__file__).resolve().parent
 

@@ -66,6 +66,7 @@ __all__ = [
     "parse_wrapper_args",
     "qualified_env_id",
     "shift_wrappers",
+    "unregister_env",
     "validate_wrappers",
 ]
 
@@ -478,6 +479,14 @@ def qualified_env_id(env_id: str) -> str:
     if not module or module == "__main__" or module.split(".")[0] == "gymnasium":
         return env_id
     return f"{module}:{env_id}"
+
+
+def unregister_env(env_id: str) -> None:
+    """Removes ``env_id`` from gymnasium's registry and from the record of the module whose
+    import registered it (:func:`qualified_env_id`), so that a later registration of the same id
+    starts afresh (a test's, or a session's that reloads its module). An unknown id is ignored."""
+    gym.registry.pop(env_id, None)
+    _REGISTERED_BY.pop(env_id, None)
 
 
 def make_env(

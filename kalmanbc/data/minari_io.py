@@ -34,12 +34,14 @@ __all__ = [
     "export_minari",
     "import_minari",
     "minari_dataset_dir",
+    "require_minari",
 ]
 
 _META_TAG = "kalmanbc-metadata:"
 
 
-def _require_minari() -> Any:
+def require_minari() -> Any:
+    """The ``minari`` module; ``ImportError`` naming the optional extra where it is missing."""
     try:
         import minari
     except ImportError as exc:  # the extra is optional
@@ -98,7 +100,7 @@ def export_minari(
 ) -> Any:
     """Write ``ds`` as the local Minari dataset ``dataset_id`` (under ``MINARI_DATASETS_PATH``,
     default ``~/.minari/datasets``); returns the ``MinariDataset``."""
-    minari = _require_minari()
+    minari = require_minari()
     from minari.data_collector import EpisodeBuffer
 
     # Before any work: Minari writes under its datasets folder (and creates it).
@@ -166,7 +168,7 @@ def import_minari(dataset_id: str) -> Dataset:
     """Read the local Minari dataset ``dataset_id`` (any Box-observation one, with Discrete or
     Box actions) as a :class:`Dataset`; kalmanbc metadata is restored when the dataset came from
     us, and a Box action space is recorded as the metadata's ``action_space`` otherwise."""
-    minari = _require_minari()
+    minari = require_minari()
     from minari.storage import get_dataset_path
 
     # Minari reads DATASET/data/metadata.json; a damaged one would fail without naming it.

@@ -34,7 +34,7 @@ from kalmanbc.data.collect import collect
 from kalmanbc.data.dataset import Dataset
 from kalmanbc.data.experts import EXPERTS_DIR
 
-__all__ = ["RECIPES", "collect_recipe", "describe_file", "merge", "recipe_parts"]
+__all__ = ["RECIPES", "collect_recipe", "concatenate", "describe_file", "merge", "recipe_parts"]
 
 #: recipe -> parts (label, share of the episodes, behaviour policy, epsilon); the policy is
 #: "expert" (the shipped one) or "early" (the shipped early checkpoint)
@@ -117,7 +117,7 @@ def collect_recipe(
             progress=progress,
         )
         collected.append((ds, part["label"]))
-    out = _concatenate(collected)
+    out = concatenate(collected)
     out.metadata.update(recipe=recipe, seed=int(seed), n_episodes=n_episodes, command=command)
     return out
 
@@ -155,7 +155,7 @@ def merge(
         sub = ds.subset(eps)
         sub.metadata["source_episode_ids"] = eps.tolist()
         picked.append((sub, label))
-    out = _concatenate(picked)
+    out = concatenate(picked)
     out.metadata.update(recipe="merge", seed=int(seed), n_episodes=n_episodes)
     return out
 
@@ -170,7 +170,7 @@ def _value(ds: Dataset, key: str) -> Any:
     return getattr(ds, key) if key in ("obs_dim", "n_actions") else ds.metadata.get(key)
 
 
-def _concatenate(parts: Sequence[tuple[Dataset, str]]) -> Dataset:
+def concatenate(parts: Sequence[tuple[Dataset, str]]) -> Dataset:
     """One dataset of the parts' episodes in order, with ``sources`` and ``episode_source``."""
     first = parts[0][0].metadata
     ref = parts[0][0]

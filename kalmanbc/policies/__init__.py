@@ -11,8 +11,9 @@ environments (:func:`kalmanbc.data.run_episodes`). :mod:`kalmanbc.policies.base`
 
 ``PolicyRunner``, ``RunnerPolicy`` and ``DKFWindow`` are the former names of
 :class:`DeployedPolicy`, :class:`VecDeployedPolicy` and :class:`FilteredWindow`, kept as aliases
-for one release. :func:`dkf_regression_check` checks the DKF against the classical filter (it
-loads filterpy, so it is imported on first use).
+for one release. :func:`dkf_regression_check` checks the DKF against the classical filter, and
+:func:`dkf_gaussian_head_check` its Gaussian head (they load filterpy, so they are imported on
+first use).
 """
 
 from typing import Any
@@ -47,6 +48,7 @@ __all__ = [
     "PolicyRunner",
     "RunnerPolicy",
     "VecDeployedPolicy",
+    "dkf_gaussian_head_check",
     "dkf_regression_check",
     "hyperparameters",
     "load_policy",
@@ -62,4 +64,8 @@ def __getattr__(name: str) -> Any:
         from kalmanbc.policies._regression import dkf_regression_check
 
         return dkf_regression_check
+    if name == "dkf_gaussian_head_check":
+        from kalmanbc.policies._regression import dkf_gaussian_head_check
+
+        return dkf_gaussian_head_check
     raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

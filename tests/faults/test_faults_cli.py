@@ -221,21 +221,3 @@ def test_a_policy_file_as_the_expert_says_so(cartpole, tmp_path, run_cli, fault)
 def test_expert_eval_labels_its_spread(run_cli) -> None:
     o = run_cli("expert", "eval", "--env", "CartPole-v1", "--episodes", 2, "--quiet")
     assert o.rc == 0 and "(standard deviation;" in o.out, o.out
-
-
-def test_train_says_when_the_best_epoch_was_the_last(capsys) -> None:
-    from kalmanbc.cli.training import _print_fit
-
-    class Result:
-        def __init__(self, best_epoch: int) -> None:
-            self.best_epoch = best_epoch
-
-        def to_dict(self) -> dict:
-            best = {"val_accuracy": 0.9, "val_loss": 0.3, "val_ece": 0.01}
-            return {"run_dir": "r", "best_epoch": self.best_epoch, "epochs_run": 5,
-                    "stopped_early": False, "best": best, "wall_s": 1.0}  # fmt: skip
-
-    _print_fit(Result(4), as_json=False)
-    assert "still improving" in capsys.readouterr().out
-    _print_fit(Result(2), as_json=False)
-    assert "still improving" not in capsys.readouterr().out

@@ -115,7 +115,7 @@ def test_minari_export_and_import_refuse_a_destination_that_is_a_source_before_a
     shutil.copy(cartpole["test"], inside)
     (tmp_path / "link.hdf5").symlink_to(hdf5)
     monkeypatch.setattr("kalmanbc.data.minari_io.make_env", _no_work)
-    monkeypatch.setattr("kalmanbc.data.minari_io._require_minari", _no_work)
+    monkeypatch.setattr("kalmanbc.data.minari_io.require_minari", _no_work)
     before = _snapshot(tmp_path)
     cases = {
         "dataset export-minari FILE --dataset-id ID where ID's folder holds FILE": (

@@ -19,8 +19,8 @@ from faults_helpers import (
     tensor_data_offset,
 )
 
-from kalmanbc._io import load_torch, remove_stale_temporaries, save_torch
 from kalmanbc.data.experts import EXPERTS_DIR, load_qnetwork
+from kalmanbc.files import load_torch, remove_stale_temporaries, save_torch
 from kalmanbc.policies import load_policy
 from kalmanbc.training.fit import load_checkpoint
 

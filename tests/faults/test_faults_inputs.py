@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from faults_helpers import HOLD_LOCK, assert_one_line_error, env_one_thread
 
-from kalmanbc._io import LOCK_NAME, directory_lock
+from kalmanbc.files import LOCK_NAME, directory_lock
 
 
 def _rewrite(src: Path, dst: Path, **changes: object) -> Path:

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from faults_helpers import assert_one_line_error
 
-from kalmanbc._io import read_json
+from kalmanbc.files import read_json
 
 
 def _with_metadata(src: Path, dst: Path, text: str) -> Path:

@@ -26,8 +26,8 @@ from faults_helpers import (
     wait_for,
 )
 
-from kalmanbc._io import LOCK_NAME
 from kalmanbc.data.dataset import load_dataset
+from kalmanbc.files import LOCK_NAME
 from kalmanbc.policies import load_policy
 from kalmanbc.training.fit import load_checkpoint
 

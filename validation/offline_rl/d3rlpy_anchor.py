@@ -40,12 +40,12 @@ from typing import Any
 import numpy as np
 import torch
 
-from kalmanbc._io import atomic_write_json, check_writable, file_sha256
 from kalmanbc.core.checks import check_names, check_nonnegative_int, check_positive_int
 from kalmanbc.core.rollout import episode_statistics, mean_se
 from kalmanbc.data import load_dataset, run_episodes
 from kalmanbc.data.experts import library_versions
 from kalmanbc.evaluation.online import environment_of
+from kalmanbc.files import atomic_write_json, check_writable, file_sha256
 
 HERE = Path(__file__).resolve().parent
 ROOT = HERE.parents[1]

@@ -32,10 +32,10 @@ from typing import Any
 import numpy as np
 import torch
 
-from kalmanbc._io import atomic_write_json, atomic_write_text, save_png
 from kalmanbc.data import load_dataset, load_expert, run_episodes
 from kalmanbc.data.recipes import collect_recipe, describe_file, merge
 from kalmanbc.evaluation.evaluate import evaluate
+from kalmanbc.files import atomic_write_json, atomic_write_text, save_png
 from kalmanbc.training import TrainConfig, train_bc
 from kalmanbc.training.offline_rl import OfflineRLConfig, resume_offline, train_offline
 from kalmanbc.training.offline_rl.fqe import FQEConfig

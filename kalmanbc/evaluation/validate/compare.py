@@ -19,6 +19,7 @@ from kalmanbc.filters import nonlinear, reference, torchkf
 
 __all__ = [
     "ILL_SMOOTHER_LIMIT",
+    "SMOOTHER_KEYS",
     "TOL_FILTERPY_ILL",
     "TOL_FILTERPY_WELL",
     "TOL_FINITE_DIFFERENCE",
@@ -31,6 +32,7 @@ __all__ = [
     "gradcheck_filter",
     "gradcheck_nonlinear",
     "max_cond_S",
+    "relative_error",
 ]
 
 
@@ -48,7 +50,7 @@ TOL_LINEAR_EQUAL = 1e-12  # a linear f and h through the EKF, UKF and CKF vs the
 TOL_FINITE_DIFFERENCE = 1e-6  # the EKF with finite-difference Jacobians vs analytic ones
 
 
-def _rel(ours: np.ndarray, theirs: np.ndarray) -> float:
+def relative_error(ours: np.ndarray, theirs: np.ndarray) -> float:
     """max |ours - theirs| / (1 + |theirs|), ignoring entries that are NaN in both."""
     ours, theirs = np.asarray(ours, dtype=np.float64), np.asarray(theirs, dtype=np.float64)
     both_nan = np.isnan(ours) & np.isnan(theirs)
@@ -77,7 +79,7 @@ def max_cond_S(s: System, ours: dict[str, np.ndarray]) -> float:
 
 
 _FILTER_KEYS = ("x", "P", "x_prior", "P_prior", "log_likelihoods")
-_SMOOTHER_KEYS = ("smoothed_x", "smoothed_P")
+SMOOTHER_KEYS = ("smoothed_x", "smoothed_P")
 _TORCH_FILTER_KEYS = (*_FILTER_KEYS, "nis", "log_likelihood")
 
 
@@ -191,7 +193,10 @@ def _linear_as_nonlinear(s: System) -> dict[str, float] | None:
         ),
         "ckf": nonlinear.cubature_kalman_filter(*args, us=s.us),
     }
-    return {name: max(_rel(getattr(r, k), ref[k]) for k in _NL_KEYS) for name, r in runs.items()}
+    return {
+        name: max(relative_error(getattr(r, k), ref[k]) for k in _NL_KEYS)
+        for name, r in runs.items()
+    }
 
 
 def gradcheck_nonlinear(seed: int = 0) -> dict[str, Any]:

@@ -14,7 +14,12 @@ from kalmanbc.evaluation.validate.systems import NonlinearSystem, System
 from kalmanbc.filters import nonlinear, reference, torchkf
 
 __all__ = [
+    "FilterpyCubaturePoints",
+    "filterpy_ckf_moments_by_unscented_transform",
+    "filterpy_ekf",
+    "filterpy_sigma",
     "run_filterpy",
+    "run_nonlinear",
     "run_statsmodels",
 ]
 
@@ -165,7 +170,7 @@ def _step_args(s: NonlinearSystem, t: int) -> tuple[np.ndarray, np.ndarray, Any]
     return Q, R, None if s.us is None else s.us[t]
 
 
-def _filterpy_ekf(s: NonlinearSystem) -> dict[str, np.ndarray]:
+def filterpy_ekf(s: NonlinearSystem) -> dict[str, np.ndarray]:
     """filterpy's ExtendedKalmanFilter, predicting with f (its ``predict_x``, overridden as its
     documentation suggests) and the Jacobian F at the current estimate."""
     from filterpy.kalman import ExtendedKalmanFilter
@@ -201,7 +206,7 @@ def _filterpy_ekf(s: NonlinearSystem) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
-class _FilterpyCubaturePoints:
+class FilterpyCubaturePoints:
     """filterpy's cubature points (``spherical_radial_sigmas``, weights 1/(2n)) in the form of
     its sigma-point classes, for its UnscentedKalmanFilter: the CKF with the update's points
     drawn from (x⁻, P⁻)."""
@@ -220,7 +225,7 @@ class _FilterpyCubaturePoints:
 
 
 @contextlib.contextmanager
-def _filterpy_ckf_moments_by_unscented_transform() -> Iterator[None]:
+def filterpy_ckf_moments_by_unscented_transform() -> Iterator[None]:
     """filterpy's CubatureKalmanFilter forms its moments as Σ X Xᵀ / 2n - x̄ x̄ᵀ
     (``ckf_transform``), whose round-off is about eps·|x̄|² (absolute): 7.8e-9 on the radar,
     where |x̄| is 2,000. Within this context it uses filterpy's own ``unscented_transform``
@@ -246,7 +251,7 @@ def _filterpy_ckf_moments_by_unscented_transform() -> Iterator[None]:
         mod.ckf_transform = original
 
 
-def _filterpy_sigma(s: NonlinearSystem, kind: str) -> dict[str, np.ndarray]:
+def filterpy_sigma(s: NonlinearSystem, kind: str) -> dict[str, np.ndarray]:
     """filterpy's UnscentedKalmanFilter (``kind`` "merwe" or "julier", with its RTS smoother
     where Q is constant and there is no control; "cubature": with cubature points) or its
     CubatureKalmanFilter ("ckf")."""
@@ -260,7 +265,7 @@ def _filterpy_sigma(s: NonlinearSystem, kind: str) -> dict[str, np.ndarray]:
         pts = {
             "merwe": lambda: fk.MerweScaledSigmaPoints(n, *s.merwe),
             "julier": lambda: fk.JulierSigmaPoints(n, s.julier_kappa),
-            "cubature": lambda: _FilterpyCubaturePoints(n),
+            "cubature": lambda: FilterpyCubaturePoints(n),
         }[kind]()
         kf = fk.UnscentedKalmanFilter(n, m, 1.0, hx, lambda x, dt, u=None: md.f(x, u), pts)
     kf.x, kf.P = s.x0.copy(), s.P0.copy()
@@ -302,7 +307,7 @@ def _points(s: NonlinearSystem, kind: str):
     return nonlinear.CubatureSigmaPoints(n)  # "ckf" (as filterpy's) and "ckf_redraw"
 
 
-def _run_nonlinear(s: NonlinearSystem, kind: str, lib: Any = None, dtype=None) -> dict:
+def run_nonlinear(s: NonlinearSystem, kind: str, lib: Any = None, dtype=None) -> dict:
     """One of our filters ("ekf", "ekf_fd", "ekf_autodiff" (torch), "merwe", "julier", "ckf",
     "ckf_redraw") on ``s``, with its
     smoother; ``lib`` None for the numpy reference, else ``torchkf.nonlinear`` in ``dtype``."""

@@ -13,9 +13,9 @@ from kalmanbc.core.progress import progress_bar
 from kalmanbc.evaluation.validate.compare import (
     _FILTER_KEYS,
     _NL_KEYS,
-    _SMOOTHER_KEYS,
     _TORCH_FILTER_KEYS,
     ILL_SMOOTHER_LIMIT,
+    SMOOTHER_KEYS,
     TOL_FILTERPY_ILL,
     TOL_FILTERPY_WELL,
     TOL_FINITE_DIFFERENCE,
@@ -28,20 +28,20 @@ from kalmanbc.evaluation.validate.compare import (
     _linear_as_nonlinear,
     _nonlinear_cond_S,
     _nonlinear_dynamic_range,
-    _rel,
     dynamic_range,
     gradcheck_filter,
     gradcheck_nonlinear,
     max_cond_S,
+    relative_error,
 )
 from kalmanbc.evaluation.validate.oracles import (
-    _filterpy_ckf_moments_by_unscented_transform,
-    _filterpy_ekf,
-    _filterpy_sigma,
-    _run_nonlinear,
     _run_ours,
     _run_torch,
+    filterpy_ckf_moments_by_unscented_transform,
+    filterpy_ekf,
+    filterpy_sigma,
     run_filterpy,
+    run_nonlinear,
     run_statsmodels,
 )
 from kalmanbc.evaluation.validate.systems import (
@@ -137,11 +137,11 @@ def run_validation(
         fp = run_filterpy(s, smoother=cond_Pp < ILL_SMOOTHER_LIMIT)
         worst_cond = max(worst_cond, cond_S)
         well_S, well_Pp = cond_S < WELL_CONDITIONED, cond_Pp < WELL_CONDITIONED
-        errs = {k: _rel(ours[k], fp[k]) for k in _FILTER_KEYS}
-        errs |= {f"batch_filter_{k}": _rel(ours[k], fp[f"batch_{k}"]) for k in ("x", "P")}
+        errs = {k: relative_error(ours[k], fp[k]) for k in _FILTER_KEYS}
+        errs |= {f"batch_filter_{k}": relative_error(ours[k], fp[f"batch_{k}"]) for k in ("x", "P")}
         rows["filter_vs_filterpy" if well_S else "filter_vs_filterpy_ill"].add(s.name, errs)
         if cond_Pp < ILL_SMOOTHER_LIMIT:
-            errs = {k: _rel(ours[k], fp[k]) for k in _SMOOTHER_KEYS}
+            errs = {k: relative_error(ours[k], fp[k]) for k in SMOOTHER_KEYS}
             rows["smoother_vs_filterpy" if well_Pp else "smoother_vs_filterpy_ill"].add(
                 s.name, errs
             )
@@ -149,17 +149,17 @@ def run_validation(
             skipped_smoother += 1
         tor = _run_torch(s, torch.float64)
         rows["torch64_vs_reference" if well_S else "torch64_vs_reference_ill"].add(
-            s.name, {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
+            s.name, {k: relative_error(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
         )
         if well_Pp:
-            errs = {k: _rel(tor[k], ours[k]) for k in _SMOOTHER_KEYS}
+            errs = {k: relative_error(tor[k], ours[k]) for k in SMOOTHER_KEYS}
             rows["torch64_smoother_vs_reference"].add(s.name, errs)
         if well_S:
             tor = _run_torch(s, torch.float32)
-            errs = {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
+            errs = {k: relative_error(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
             rows["torch32_vs_reference"].add(s.name, errs, max(1.0, dynamic_range(s, ours) / 100))
             if well_Pp:
-                errs = {k: _rel(tor[k], ours[k]) for k in _SMOOTHER_KEYS}
+                errs = {k: relative_error(tor[k], ours[k]) for k in SMOOTHER_KEYS}
                 rows["torch32_smoother_vs_reference"].add(s.name, errs)
         sp = partial_system(s, partial_rng)
         if sp is not None:
@@ -168,12 +168,12 @@ def run_validation(
             sm = run_statsmodels(sp)
             if sm is not None:
                 rows["partial_vs_statsmodels" if well_S else "partial_vs_statsmodels_ill"].add(
-                    sp.name, {k: _rel(ours[k], sm[k]) for k in _FILTER_KEYS}
+                    sp.name, {k: relative_error(ours[k], sm[k]) for k in _FILTER_KEYS}
                 )
             if well_S:
                 tor = _run_torch(sp, torch.float64)
                 rows["torch64_partial_vs_reference"].add(
-                    sp.name, {k: _rel(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
+                    sp.name, {k: relative_error(tor[k], ours[k]) for k in _TORCH_FILTER_KEYS}
                 )
         bar.update(1)
     bar.close()
@@ -323,48 +323,48 @@ def _nonlinear_rows(
         ),
     }
     tags: dict[str, int] = {}
-    keys = (*_NL_KEYS, *_SMOOTHER_KEYS)
+    keys = (*_NL_KEYS, *SMOOTHER_KEYS)
     bar = progress_bar(len(systems), "validate non-linear", unit="system", enabled=progress)
     for s in systems:
         for tag in s.tags:
             tags[tag] = tags.get(tag, 0) + 1
         kinds = ("ekf", "ekf_fd", "merwe", "julier", "ckf", "ckf_redraw")
-        ours = {k: _run_nonlinear(s, k) for k in kinds}
-        fp = {"ekf": _filterpy_ekf(s), "ckf_as_is": _filterpy_sigma(s, "ckf")}
-        fp |= {k: _filterpy_sigma(s, k) for k in ("merwe", "julier")}
-        fp["ckf_redraw"] = _filterpy_sigma(s, "cubature")
-        with _filterpy_ckf_moments_by_unscented_transform():
-            fp["ckf"] = _filterpy_sigma(s, "ckf")
+        ours = {k: run_nonlinear(s, k) for k in kinds}
+        fp = {"ekf": filterpy_ekf(s), "ckf_as_is": filterpy_sigma(s, "ckf")}
+        fp |= {k: filterpy_sigma(s, k) for k in ("merwe", "julier")}
+        fp["ckf_redraw"] = filterpy_sigma(s, "cubature")
+        with filterpy_ckf_moments_by_unscented_transform():
+            fp["ckf"] = filterpy_sigma(s, "ckf")
         for kind, row in _FILTERPY_ROWS:
-            rows[row].add(s.name, {k: _rel(ours[kind][k], fp[kind][k]) for k in _NL_KEYS})
-        errs = {k: _rel(ours["ckf"][k], fp["ckf_as_is"][k]) for k in _NL_KEYS}
+            rows[row].add(s.name, {k: relative_error(ours[kind][k], fp[kind][k]) for k in _NL_KEYS})
+        errs = {k: relative_error(ours["ckf"][k], fp["ckf_as_is"][k]) for k in _NL_KEYS}
         x2 = float(np.max(fp["ckf_as_is"]["x_prior"] ** 2))
         rows["ckf_vs_filterpy_as_is"].add(s.name, errs, max(1.0, x2 / 1e4))
         if "smoothed_x" in fp["merwe"]:
             errs = {
-                f"{kind}_{k}": _rel(ours[kind][k], fp[kind][k])
+                f"{kind}_{k}": relative_error(ours[kind][k], fp[kind][k])
                 for kind in ("merwe", "julier")
-                for k in _SMOOTHER_KEYS
+                for k in SMOOTHER_KEYS
             }
             rows["urts_vs_filterpy"].add(s.name, errs)
         rows["ekf_finite_difference"].add(
-            s.name, {k: _rel(ours["ekf_fd"][k], ours["ekf"][k]) for k in _NL_KEYS}
+            s.name, {k: relative_error(ours["ekf_fd"][k], ours["ekf"][k]) for k in _NL_KEYS}
         )
-        tor = _run_nonlinear(s, "ekf_autodiff", tnl, torch.float64)
-        errs = {k: _rel(tor[k], ours["ekf"][k]) for k in keys}
+        tor = run_nonlinear(s, "ekf_autodiff", tnl, torch.float64)
+        errs = {k: relative_error(tor[k], ours["ekf"][k]) for k in keys}
         rows["torch64_ekf_vs_reference"].add(s.name, errs)
         errs = {}
         for kind in ("merwe", "julier", "ckf", "ckf_redraw"):
-            tor = _run_nonlinear(s, kind, tnl, torch.float64)
-            errs |= {f"{kind}_{k}": _rel(tor[k], ours[kind][k]) for k in keys}
+            tor = run_nonlinear(s, kind, tnl, torch.float64)
+            errs |= {f"{kind}_{k}": relative_error(tor[k], ours[kind][k]) for k in keys}
         rows["torch64_sigma_vs_reference"].add(s.name, errs)
         # float32: the points with positive weights (Merwe's weights grow as 1/α², and
         # float32 cannot hold their cancellation at the radar's |x| = 2,000).
         errs = {}
         for kind in ("ekf_autodiff", "julier", "ckf"):
-            tor = _run_nonlinear(s, kind, tnl, torch.float32)
+            tor = run_nonlinear(s, kind, tnl, torch.float32)
             ref = ours["ekf" if kind == "ekf_autodiff" else kind]
-            errs |= {f"{kind}_{k}": _rel(tor[k], ref[k]) for k in _NL_KEYS}
+            errs |= {f"{kind}_{k}": relative_error(tor[k], ref[k]) for k in _NL_KEYS}
         scale = max(1.0, _nonlinear_dynamic_range(s, ours["julier"]) / 100)
         # float32 also loses about eps·cond(S) in each solve against S (2 eps cond(S) to first
         # order): 1.3e-4 on a system of cond(S) = 1.3e3 (random 101 of seed 0)

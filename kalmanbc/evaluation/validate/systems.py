@@ -23,7 +23,9 @@ __all__ = [
     "nonlinear_scenarios",
     "partial_system",
     "random_nonlinear_system",
+    "random_spd",
     "random_system",
+    "random_transition",
 ]
 
 
@@ -48,7 +50,7 @@ class System:
         return self.zs.shape[0]
 
 
-def _spd(
+def random_spd(
     rng: np.random.Generator, n: int, cond: float = 10.0, rank: int | None = None
 ) -> np.ndarray:
     """A random symmetric PSD matrix with the given condition number (or rank)."""
@@ -60,7 +62,8 @@ def _spd(
     return 0.5 * (A + A.T)
 
 
-def _transition(rng: np.random.Generator, n: int) -> np.ndarray:
+def random_transition(rng: np.random.Generator, n: int) -> np.ndarray:
+    """A random ``(n, n)`` transition F with spectral radius drawn from [0.5, 1): stable."""
     A = rng.standard_normal((n, n))
     rho = max(np.abs(np.linalg.eigvals(A)).max(), 1e-12)
     return A * (rng.uniform(0.5, 1.0) / rho)
@@ -87,10 +90,10 @@ def random_system(rng: np.random.Generator, max_length: int, index: int) -> Syst
 
     def draw_FHQR() -> tuple[np.ndarray, ...]:
         return (
-            _transition(rng, n),
+            random_transition(rng, n),
             rng.standard_normal((m, n)),
-            scale_q * _spd(rng, n, 10.0, Qrank),
-            scale_r * _spd(rng, m, cond_R),
+            scale_q * random_spd(rng, n, 10.0, Qrank),
+            scale_r * random_spd(rng, m, cond_R),
         )
 
     if time_varying:
@@ -109,7 +112,9 @@ def random_system(rng: np.random.Generator, max_length: int, index: int) -> Syst
         B = rng.standard_normal((T, n, k)) if time_varying else rng.standard_normal((n, k))
         us = rng.standard_normal((T, k))
     x0 = rng.standard_normal(n)
-    P0 = _spd(rng, n, 10.0, Qrank if rng.random() < 0.5 else None) * (scale_q if tiny else 1.0)
+    P0 = random_spd(rng, n, 10.0, Qrank if rng.random() < 0.5 else None) * (
+        scale_q if tiny else 1.0
+    )
     # Simulate observations from the model itself, so the filter is in its operating regime.
     xs = np.empty((T, n))
     x = x0 + np.linalg.cholesky(P0 + 1e-12 * np.eye(n)) @ rng.standard_normal(n)
@@ -416,7 +421,7 @@ def random_nonlinear_system(
     m = int(rng.integers(1, min(n + 1, 4) + 1))
     T = int(np.exp(rng.uniform(np.log(5), np.log(max(max_length, 6)))))
     tags = []
-    A = _transition(rng, n)
+    A = random_transition(rng, n)
     a = rng.uniform(-0.5, 0.5, n)
     B = rng.standard_normal((n, n)) / np.sqrt(n)
     C = rng.standard_normal((m, n))
@@ -431,11 +436,11 @@ def random_nonlinear_system(
     scale_q, scale_r = 10 ** rng.uniform(-3, -1), 10 ** rng.uniform(-2, 0)
     if rng.random() < 0.2:
         tags.append("time-varying Q, R")
-        Q = np.stack([scale_q * _spd(rng, n, 10.0) for _ in range(T)])
-        R = np.stack([scale_r * _spd(rng, m, 100.0) for _ in range(T)])
+        Q = np.stack([scale_q * random_spd(rng, n, 10.0) for _ in range(T)])
+        R = np.stack([scale_r * random_spd(rng, m, 100.0) for _ in range(T)])
     else:
-        Q, R = scale_q * _spd(rng, n, 10.0), scale_r * _spd(rng, m, 100.0)
-    x0, P0 = rng.standard_normal(n), _spd(rng, n, 10.0)
+        Q, R = scale_q * random_spd(rng, n, 10.0), scale_r * random_spd(rng, m, 100.0)
+    x0, P0 = rng.standard_normal(n), random_spd(rng, n, 10.0)
     model = RandomModel(A, a, B, C, c, D, G)
     zs = _simulate(model, Q, R, x0, P0, us, T, rng)
     if rng.random() < 0.3:
