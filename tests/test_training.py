@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from torch.utils.data import Dataset, TensorDataset
 
 from kalmanbc._io import atomic_save
 from kalmanbc.training import TrainConfig, fit, load_checkpoint, predict
+from kalmanbc.training.rundir import TrainState
 
 TESTS = Path(__file__).resolve().parent
 
@@ -380,6 +382,46 @@ def test_resume_with_a_weight_average_gives_the_same_weights(tmp_path) -> None:
     _same_state(a["model"], b["model"])
     _same_state(a["ema"]["avg"], b["ema"]["avg"])
     assert a["ema"]["updates"] == b["ema"]["updates"]
+    _same_state(
+        TinyPolicy.load(run / "best.pt").state_dict(), TinyPolicy.load(ref / "best.pt").state_dict()
+    )
+
+
+#: A run of EMA_CFG killed in epoch 1 (``_crash_mid_epoch``), written by the loop before its state
+#: was a TrainState: the checkpoint format of version 1 as it was on disk.
+V1_RUN = Path(__file__).parent / "data" / "train-checkpoint-v1"
+V1_KEYS = ["format", "version", "epoch", "batch", "running", "history", "best", "since_best"]
+V1_KEYS += ["finished", "stopped_early", "wall_s", "model", "optimizer", "rng", "ema"]
+
+
+def test_train_state_round_trips_the_checkpoint_dictionary() -> None:
+    raw = load_checkpoint(V1_RUN)
+    assert list(raw) == V1_KEYS
+    state = TrainState.from_dict(raw)
+    assert (state.epoch, state.batch, len(state.history), state.finished) == (1, 8, 1, False)
+    assert state.ema is not None and state.extra == {}
+    again = state.to_dict()
+    assert list(again) == V1_KEYS and all(again[k] is raw[k] for k in V1_KEYS[2:])
+    # a fresh state writes the keys it has, in the same order; unknown keys are kept
+    assert list(TrainState().to_dict()) == V1_KEYS[:11]
+    assert list(TrainState.from_dict({**raw, "later": 1}).to_dict()) == [*V1_KEYS, "later"]
+    with pytest.raises(ValueError, match=r"lacks \['since_best'\]"):
+        TrainState.from_dict({k: v for k, v in raw.items() if k != "since_best"})
+
+
+def test_a_version_1_checkpoint_resumes_to_the_same_weights(tmp_path) -> None:
+    run = tmp_path / "run"
+    shutil.copytree(V1_RUN, run)
+    ref = tmp_path / "ref"
+    fit(_policy(), make_windows(N_TRAIN, 1), make_windows(80, 2), EMA_CFG, ref, progress=False)
+    result = _resume(EMA_CFG, run)
+    a, b = load_checkpoint(run), load_checkpoint(ref)
+    assert list(a) == V1_KEYS
+    _same_state(a["model"], b["model"])
+    _same_state(a["ema"]["avg"], b["ema"]["avg"])
+    _same_optimizer(a["optimizer"], b["optimizer"])
+    assert torch.equal(a["rng"]["torch"], b["rng"]["torch"])
+    assert _strip_wall(result.history) == _strip_wall(a["history"]) == _strip_wall(b["history"])
     _same_state(
         TinyPolicy.load(run / "best.pt").state_dict(), TinyPolicy.load(ref / "best.pt").state_dict()
     )

@@ -74,8 +74,7 @@ from kalmanbc.training.losses import (
     score,
 )
 from kalmanbc.training.rundir import (
-    CHECKPOINT_FORMAT,
-    CHECKPOINT_VERSION,
+    TrainState,
     check_run_dir,
     check_same_config,
     check_state_fits,
@@ -92,6 +91,7 @@ from kalmanbc.training.rundir import (
 __all__ = [
     "FitResult",
     "TrainConfig",
+    "TrainState",
     "TrainingDiverged",
     "check_run_dir",
     "fit",
@@ -138,7 +138,7 @@ def _divergence_message(
     batch: int,
     cfg: TrainConfig,
     ckpt_path: Path,
-    state: Mapping[str, Any],
+    state: TrainState,
 ) -> str:
     big = float(obs.abs().max()) if obs.numel() else 0.0
     if big > MAX_ABS_INPUT:
@@ -148,9 +148,9 @@ def _divergence_message(
         )
     else:
         cause = f"the learning rate {cfg.lr:g} is likely too high for this data: try a lower one"
-    if ckpt_path.is_file() and "model" in state:
+    if ckpt_path.is_file() and state.model is not None:
         where = (
-            f"the last checkpoint, {ckpt_path} (epoch {state['epoch']}, batch {state['batch']}), "
+            f"the last checkpoint, {ckpt_path} (epoch {state.epoch}, batch {state.batch}), "
             "holds the weights before the divergence"
         )
     else:
@@ -214,59 +214,46 @@ def _fit_locked(
     optimizer = torch.optim.Adam(params, lr=cfg.lr)
     state = _start_or_resume(policy, optimizer, cfg, run_dir, resume, metadata)
     episodes = is_episodes(train_windows)  # whole episodes (TBPTT chunks) or windows
-    average = None if cfg.ema is None else WeightAverage(policy, cfg.ema, state.get("ema"))
+    average = None if cfg.ema is None else WeightAverage(policy, cfg.ema, state.ema)
 
     t_session = time.perf_counter()
-    wall_before = float(state["wall_s"])
+    wall_before = float(state.wall_s)
 
     def checkpoint(epoch: int, batch: int, running: dict[str, float] | None) -> None:
-        state.update(
-            epoch=epoch,
-            batch=batch,
-            running=running,
-            model=policy.state_dict(),
-            optimizer=optimizer.state_dict(),
-            rng=rng_state(),
-            wall_s=wall_before + time.perf_counter() - t_session,
-        )
+        state.epoch, state.batch, state.running = epoch, batch, running
+        state.model, state.optimizer = policy.state_dict(), optimizer.state_dict()
+        state.rng = rng_state()
+        state.wall_s = wall_before + time.perf_counter() - t_session
         if average is not None:
-            state["ema"] = average.state()
-        save_checkpoint(ckpt_path, state)
+            state.ema = average.state()
+        save_checkpoint(ckpt_path, state.to_dict())
+
+    loop = _Loop(
+        policy, optimizer, params, train_windows, cfg, checkpoint, progress, ckpt_path, episodes,
+        average,
+    )  # fmt: skip
 
     # A bar on a terminal; elsewhere a plain line every so often (kalmanbc.core.progress).
     epochs_bar = progress_bar(
         cfg.epochs,
         f"train {run_dir.name}",
         unit="epoch",
-        enabled=progress and not state["finished"],
-        initial=state["epoch"],
+        enabled=progress and not state.finished,
+        initial=state.epoch,
     )
     policy.train()
-    epoch = state["epoch"]
-    while not state["finished"] and epoch < cfg.epochs:
+    epoch = state.epoch
+    while not state.finished and epoch < cfg.epochs:
         t_epoch = time.perf_counter()
-        run = _train_epoch(
-            policy,
-            optimizer,
-            params,
-            train_windows,
-            cfg,
-            epoch,
-            state,
-            checkpoint,
-            progress,
-            ckpt_path,
-            episodes,
-            average,
-        )
+        run = _train_epoch(loop, epoch, state)
         with average.swapped() if average is not None else contextlib.nullcontext():
             record = _end_epoch(policy, val_windows, cfg, epoch, run, state, run_dir)
         record["epoch_wall_s"] = time.perf_counter() - t_epoch
-        write_metrics(run_dir, state["history"])
-        stop = cfg.patience is not None and state["since_best"] >= cfg.patience
+        write_metrics(run_dir, state.history)
+        stop = cfg.patience is not None and state.since_best >= cfg.patience
         epoch += 1
-        state["finished"] = stop or epoch >= cfg.epochs
-        state["stopped_early"] = stop and epoch < cfg.epochs
+        state.finished = stop or epoch >= cfg.epochs
+        state.stopped_early = stop and epoch < cfg.epochs
         checkpoint(epoch, 0, None)
         epochs_bar.update(1)
         shown = ("val_acc", "val_accuracy") if "val_accuracy" in record else ("val_mse",) * 2
@@ -286,7 +273,7 @@ def _start_or_resume(
     run_dir: Path,
     resume: bool,
     metadata: Mapping[str, Any] | None,
-) -> dict[str, Any]:
+) -> TrainState:
     """The training state: restored from ``run_dir/checkpoint.pt`` (the configuration checked to
     be the same, model, optimizer and RNGs restored), or fresh (``config.json`` written, the RNGs
     seeded from ``cfg.seed``)."""
@@ -300,75 +287,64 @@ def _start_or_resume(
     if resume and (ckpt_path.exists() or ckpt_path.is_symlink()):  # a loop: say so
         stored = read_run_config(run_dir)
         check_same_config(stored, resolved, run_dir)
-        state = load_checkpoint(run_dir)
-        _check_checkpoint_fits(policy, state, ckpt_path, stored)
-        policy.load_state_dict(state["model"])
-        optimizer.load_state_dict(state["optimizer"])
-        set_rng_state(state["rng"])
+        state = TrainState.from_dict(load_checkpoint(run_dir))
+        check_state_fits(policy, state.model, ckpt_path, stored)
+        policy.load_state_dict(state.model)
+        optimizer.load_state_dict(state.optimizer)
+        set_rng_state(state.rng)
         return state
     run_dir.mkdir(parents=True, exist_ok=True)
     atomic_write_json(run_dir / "config.json", resolved)
     seed_everything(cfg.seed)
-    return {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "epoch": 0,
-        "batch": 0,
-        "running": None,
-        "history": [],
-        "best": None,
-        "since_best": 0,
-        "finished": False,
-        "stopped_early": False,
-        "wall_s": 0.0,
-    }
+    return TrainState()
 
 
-def _check_checkpoint_fits(
-    policy: nn.Module, state: Mapping[str, Any], ckpt_path: Path, config: Mapping[str, Any]
-) -> None:
-    """The checkpoint's weights are the configured policy's (:func:`rundir.check_state_fits`)."""
-    check_state_fits(policy, state.get("model"), ckpt_path, config)
+@dataclasses.dataclass
+class _Loop:
+    """What every epoch of one :func:`fit` call trains with: the policy, its optimizer over
+    ``params``, the training windows (whole ``episodes`` or windows), the configuration, the
+    ``checkpoint(epoch, batch, running)`` callback and its file, whether to show progress, and
+    the weight average (``cfg.ema``) or None."""
+
+    policy: nn.Module
+    optimizer: torch.optim.Optimizer
+    params: list[nn.Parameter]
+    train_windows: Dataset
+    cfg: TrainConfig
+    checkpoint: Callable[[int, int, dict[str, float] | None], None]
+    progress: bool
+    ckpt_path: Path
+    episodes: bool
+    average: WeightAverage | None = None
 
 
-def _train_epoch(
-    policy: nn.Module,
-    optimizer: torch.optim.Optimizer,
-    params: list[nn.Parameter],
-    train_windows: Dataset,
-    cfg: TrainConfig,
-    epoch: int,
-    state: Mapping[str, Any],
-    checkpoint: Callable[[int, int, dict[str, float] | None], None],
-    progress: bool,
-    ckpt_path: Path,
-    episodes: bool,
-    average: WeightAverage | None = None,
-) -> dict[str, float]:
-    """One epoch's batches from the saved position ``state["batch"]``; the running sums of the
-    epoch (loss, correct, count, gradient norms, updates). ``checkpoint(epoch, batch, running)``
-    is called every ``cfg.checkpoint_every`` batches; a non-finite loss raises
-    :class:`TrainingDiverged` naming ``ckpt_path``. ``average`` (``cfg.ema``) is updated after
-    every optimizer step."""
+def _train_epoch(loop: _Loop, epoch: int, state: TrainState) -> dict[str, float]:
+    """One epoch's batches from the saved position ``state.batch``; the running sums of the
+    epoch (loss, correct, count, gradient norms, updates). ``loop.checkpoint(epoch, batch,
+    running)`` is called every ``cfg.checkpoint_every`` batches; a non-finite loss raises
+    :class:`TrainingDiverged` naming ``loop.ckpt_path``. ``loop.average`` (``cfg.ema``) is
+    updated after every optimizer step."""
+    policy, optimizer, cfg, average = loop.policy, loop.optimizer, loop.cfg, loop.average
+    train_windows = loop.train_windows
     n = len(train_windows)
     n_batches = math.ceil(n / cfg.batch_size)
     order = _epoch_order(cfg.seed, epoch, n)
-    run = state["running"] or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
+    run = state.running or {"loss_sum": 0.0, "correct": 0, "count": 0, "grad_norm_sum": 0.0}
     batches_bar = progress_bar(
         n_batches,
         f"epoch {epoch}",
         unit="batch",
-        enabled=progress,
-        initial=state["batch"],
+        enabled=loop.progress,
+        initial=state.batch,
         leave=False,
     )
-    for b in range(state["batch"], n_batches):
+    for b in range(state.batch, n_batches):
         idx = order[b * cfg.batch_size : (b + 1) * cfg.batch_size]
         obs, mask, action, prev_action = fetch_batch(train_windows, idx)
         # A window batch is one optimizer step; an episode batch one per TBPTT chunk, the
         # recurrent state carried (detached) from chunk to chunk.
         seq_state = None
-        for piece in _chunks(obs.shape[1], cfg.tbptt) if episodes else [None]:
+        for piece in _chunks(obs.shape[1], cfg.tbptt) if loop.episodes else [None]:
             aux = None
             if piece is None:
                 logits, labels = policy_outputs(policy, obs, mask, prev_action), action
@@ -390,12 +366,12 @@ def _train_epoch(
                 loss = loss + penalty
             if not torch.isfinite(loss):
                 raise TrainingDiverged(
-                    _divergence_message(loss, obs, epoch, b, cfg, ckpt_path, state)
+                    _divergence_message(loss, obs, epoch, b, cfg, loop.ckpt_path, state)
                 )
             optimizer.zero_grad(set_to_none=True)
             loss.backward()
             max_norm = cfg.grad_clip if cfg.grad_clip is not None else math.inf
-            grad_norm = nn.utils.clip_grad_norm_(params, max_norm)
+            grad_norm = nn.utils.clip_grad_norm_(loop.params, max_norm)
             optimizer.step()
             if average is not None:
                 average.update()
@@ -408,7 +384,7 @@ def _train_epoch(
         batches_bar.update(1)
         batches_bar.set_postfix(loss=f"{run['loss_sum'] / run['count']:.4f}", refresh=False)
         if cfg.checkpoint_every and (b + 1) % cfg.checkpoint_every == 0 and b + 1 < n_batches:
-            checkpoint(epoch, b + 1, run)
+            loop.checkpoint(epoch, b + 1, run)
     batches_bar.close()
     run.setdefault("updates", n_batches)
     return run
@@ -420,10 +396,10 @@ def _end_epoch(
     cfg: TrainConfig,
     epoch: int,
     run: Mapping[str, float],
-    state: dict[str, Any],
+    state: TrainState,
     run_dir: Path,
 ) -> dict[str, Any]:
-    """The epoch's record (training sums, validation metrics) appended to ``state["history"]``;
+    """The epoch's record (training sums, validation metrics) appended to ``state.history``;
     the best model so far updated by ``cfg.select`` (``best.pt`` rewritten when it improves)."""
     val_logits, val_labels = predict(policy, val_windows, cfg.eval_batch_size)
     record: dict[str, Any] = {
@@ -443,37 +419,37 @@ def _end_epoch(
             val_accuracy=val["accuracy"],
             **{f"val_{k}": val[k] for k in VAL_KEYS if k not in ("accuracy", "nll")},
         )
-    best = state["best"]
+    best = state.best
     improved = best is None or score(record, cfg.select) > score(best["metrics"], cfg.select)
     record["best"] = improved
     if improved:
-        state["best"] = {"epoch": epoch, "metrics": record, "model": clone_state(policy)}
-        state["since_best"] = 0
+        state.best = {"epoch": epoch, "metrics": record, "model": clone_state(policy)}
+        state.since_best = 0
         policy.save(run_dir / "best.pt")
     else:
-        state["since_best"] += 1
-    state["history"].append(record)
+        state.since_best += 1
+    state.history.append(record)
     return record
 
 
-def _finish(policy: nn.Module, state: Mapping[str, Any], run_dir: Path) -> FitResult:
+def _finish(policy: nn.Module, state: TrainState, run_dir: Path) -> FitResult:
     """``last.pt``, the best weights back into the policy, ``metrics.jsonl`` and ``best.pt``
     repaired from the checkpoint, ``result.json``; the :class:`FitResult`."""
     # Idempotent, so a run killed here and resumed just redoes it. With a weight average the
     # last model is the average (what validation saw), not the raw iterate.
-    policy.load_state_dict(state["ema"]["avg"] if state.get("ema") else state["model"])
+    policy.load_state_dict(state.ema["avg"] if state.ema else state.model)
     policy.save(run_dir / "last.pt")
-    policy.load_state_dict(state["best"]["model"])
-    write_metrics(run_dir, state["history"])
+    policy.load_state_dict(state.best["model"])
+    write_metrics(run_dir, state.history)
     repair_policy_file(policy, run_dir / "best.pt")
     result = FitResult(
         run_dir=run_dir,
-        best_epoch=int(state["best"]["epoch"]),
-        best=dict(state["best"]["metrics"]),
-        history=list(state["history"]),
-        epochs_run=len(state["history"]),
-        stopped_early=bool(state["stopped_early"]),
-        wall_s=float(state["wall_s"]),
+        best_epoch=int(state.best["epoch"]),
+        best=dict(state.best["metrics"]),
+        history=list(state.history),
+        epochs_run=len(state.history),
+        stopped_early=bool(state.stopped_early),
+        wall_s=float(state.wall_s),
     )
     # result.json sits in the run directory: it names it "." (no machine path in the file)
     atomic_write_json(run_dir / "result.json", {**result.to_dict(), "run_dir": "."})

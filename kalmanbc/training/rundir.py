@@ -5,11 +5,13 @@ offline RL learners in :mod:`~kalmanbc.training.offline_rl`) writes the same lay
 ``config.json`` (the resolved configuration: sections ``train``, ``policy``, ``data``),
 ``metrics.jsonl`` (one record per evaluation), ``checkpoint.pt`` (everything needed to continue,
 the torch / numpy / Python RNG states included), the policy files and ``result.json``. Every file is
-written atomically through :mod:`kalmanbc._io`.
+written atomically through :mod:`kalmanbc._io`. :class:`TrainState` is the behavioural-cloning
+loop's state, the contents of its ``checkpoint.pt``.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import random
 import sys
@@ -35,6 +37,7 @@ from kalmanbc._io import (
 __all__ = [
     "CHECKPOINT_FORMAT",
     "CHECKPOINT_VERSION",
+    "TrainState",
     "check_run_dir",
     "check_same_config",
     "check_state_fits",
@@ -50,6 +53,65 @@ __all__ = [
 
 CHECKPOINT_FORMAT = "kalmanbc.train-checkpoint"
 CHECKPOINT_VERSION = 1
+# The keys of a checkpoint after format and version, in the order the loop has always written
+# them: those of every state, then the saved states, each once it exists.
+_ALWAYS = ("epoch", "batch", "running", "history", "best", "since_best", "finished")
+_ALWAYS += ("stopped_early", "wall_s")
+_ONCE_SAVED = ("model", "optimizer", "rng", "ema")
+
+
+@dataclasses.dataclass
+class TrainState:
+    """The state of :func:`kalmanbc.training.fit`'s loop: what ``checkpoint.pt`` holds.
+
+    The position is (``epoch``, ``batch``): the next batch to train, ``running`` the epoch's sums
+    so far (loss, correct, count, gradient norms, updates; None at the start of an epoch).
+    ``history`` holds one record per finished epoch, ``best`` the best one so far
+    (``{"epoch", "metrics", "model"}``, None before the first), ``since_best`` the epochs since
+    it; ``finished`` and ``stopped_early`` say whether and how the run ended; ``wall_s`` is the
+    training time of every session so far. ``model``, ``optimizer`` and ``rng`` (the state dicts
+    and :func:`rng_state`) and ``ema`` (the weight average's state, with ``TrainConfig.ema``) are
+    None until the first checkpoint. The file is the plain dictionary of :meth:`to_dict`, the
+    format of version 1; :meth:`from_dict` reads it back (keys it does not know kept in
+    ``extra``, written back as they were).
+    """
+
+    epoch: int = 0
+    batch: int = 0
+    running: dict[str, float] | None = None
+    history: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+    best: dict[str, Any] | None = None
+    since_best: int = 0
+    finished: bool = False
+    stopped_early: bool = False
+    wall_s: float = 0.0
+    model: dict[str, torch.Tensor] | None = None
+    optimizer: dict[str, Any] | None = None
+    rng: dict[str, Any] | None = None
+    ema: dict[str, Any] | None = None
+    extra: dict[str, Any] = dataclasses.field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The checkpoint's dictionary: ``format``, ``version``, the fields, then the saved
+        states that exist (the tensors themselves, not copies)."""
+        out: dict[str, Any] = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION}
+        out.update((k, getattr(self, k)) for k in _ALWAYS)
+        out.update((k, getattr(self, k)) for k in _ONCE_SAVED if getattr(self, k) is not None)
+        out.update(self.extra)
+        return out
+
+    @classmethod
+    def from_dict(cls, state: Mapping[str, Any]) -> TrainState:
+        """The state of a checkpoint's dictionary (:func:`load_checkpoint` checks its format
+        and version); a key missing is ``ValueError`` naming it."""
+        missing = [k for k in _ALWAYS if k not in state]
+        if missing:
+            raise ValueError(f"training checkpoint lacks {missing}: not a whole checkpoint")
+        known = {*_ALWAYS, *_ONCE_SAVED, "format", "version"}
+        return cls(
+            **{k: state[k] for k in (*_ALWAYS, *_ONCE_SAVED) if k in state},
+            extra={k: v for k, v in state.items() if k not in known},
+        )
 
 
 def rng_state() -> dict[str, Any]:
