@@ -3,6 +3,7 @@ backpropagation, deployment as trained, and the per-decision data of policy_deci
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
@@ -182,20 +183,32 @@ def test_fit_on_episodes_learns_and_resumes_exactly(tmp_path: Path) -> None:
 
 
 def test_tbptt_chunks_are_optimizer_steps(tmp_path: Path) -> None:
+    """An episode batch is one optimizer step per TBPTT chunk of its padded length, one step
+    without truncation: counted on the optimizer itself (a global step hook), so a TBPTT that
+    stopped splitting, or split at another length, fails."""
+    from torch.optim.optimizer import register_optimizer_step_post_hook
+
     ds = _dataset(8)
     tr, va = EpisodeDataset(ds, range(6)), EpisodeDataset(ds, range(6, 8))
-    results = {}
-    for tbptt in (None, 4):
-        cfg = TrainConfig(lr=1e-2, batch_size=6, epochs=1, patience=None, unit="episode")
-        cfg = TrainConfig(**{**cfg.__dict__, "tbptt": tbptt})
-        policy = make_policy("lstm", 3, 2, hidden=4, window=4)
-        before = {k: v.clone() for k, v in policy.state_dict().items()}
-        fit(policy, tr, va, cfg, tmp_path / str(tbptt), progress=False)
-        results[tbptt] = sum(
-            float((policy.state_dict()[k] - v).abs().sum()) for k, v in before.items()
-        )
-    # One batch: one Adam step without truncation, ceil(T/4) of them with it.
-    assert results[4] > 2 * results[None] > 0
+    longest = int(ds.episode_lengths[:6].max())  # the batch's padded length
+    assert longest > 8  # several chunks of 4
+    steps: list[object] = []
+    handle = register_optimizer_step_post_hook(lambda opt, *_: steps.append(opt))
+    try:
+        for tbptt in (None, 4):
+            steps.clear()
+            # one epoch of one batch: all 6 training episodes
+            cfg = TrainConfig(
+                lr=1e-2, batch_size=6, epochs=1, patience=None, unit="episode", tbptt=tbptt
+            )
+            policy = make_policy("lstm", 3, 2, hidden=4, window=4)
+            res = fit(policy, tr, va, cfg, tmp_path / str(tbptt), progress=False)
+            expected = 1 if tbptt is None else math.ceil(longest / tbptt)
+            assert len(steps) == expected, (tbptt, len(steps), expected)
+            assert len({id(o) for o in steps}) == 1  # fit's one optimizer
+            assert res.epochs_run == 1
+    finally:
+        handle.remove()
 
 
 def test_train_bc_on_episodes_deploys_streaming(tmp_path: Path) -> None:
