@@ -77,7 +77,7 @@ def _measure(policy: Any, mode: str | None, env_id: str, wrappers: list, args: A
     rates: dict[str, list[float]] = {"gymnasium": [], "numpy": []}
     returns: dict[str, list[float]] = {}
     steps = 0
-    dkf_cache = getattr(policy, "_window_covariances", None)
+    dkf_cache = getattr(policy, "window_covariances", None)
     for path in rates:  # warm up: the DKF's covariance grid, torch's first calls
         evaluate_online(policy, env_id, wrappers, n_episodes=1, mode=mode, vector_env=path)
     for r in range(args.repeats):
@@ -86,7 +86,7 @@ def _measure(policy: Any, mode: str | None, env_id: str, wrappers: list, args: A
             if dkf_cache is not None:
                 # The old path is the code before the numpy envs AND the DKF's window
                 # covariances read from its grid: this instance recomputes them every step.
-                policy._window_covariances = (lambda T: None) if path == "gymnasium" else dkf_cache
+                policy.window_covariances = (lambda T: None) if path == "gymnasium" else dkf_cache
             t0 = time.perf_counter()
             rep = evaluate_online(policy, env_id, wrappers, n_episodes=args.episodes,
                                   seed=args.seed, mode=mode, n_envs=args.n_envs,
@@ -96,7 +96,7 @@ def _measure(policy: Any, mode: str | None, env_id: str, wrappers: list, args: A
             rates[path].append(steps / seconds)
             returns[path] = rep["returns"]
     if dkf_cache is not None:
-        del policy._window_covariances  # the class's method again
+        del policy.window_covariances  # the class's method again
     old, new = statistics.median(rates["gymnasium"]), statistics.median(rates["numpy"])
     return {
         "mode": rep["runner"]["mode"],

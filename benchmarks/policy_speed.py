@@ -79,11 +79,11 @@ def _dkf_parts(policy: Any, obs: torch.Tensor, repeats: int) -> dict[str, float]
 
     def ode() -> None:
         policy.zero_grad(set_to_none=True)
-        Q, R = policy._covariance_grid(L)
+        Q, R = policy.covariance_grid(L)
         (Q.sum() + R.sum()).backward()
 
     with torch.no_grad():
-        Q0, R0 = (a[:L].clone() for a in policy._covariance_grid(L))
+        Q0, R0 = (a[:L].clone() for a in policy.covariance_grid(L))
 
     def filt() -> None:
         policy.zero_grad(set_to_none=True)

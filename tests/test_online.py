@@ -410,7 +410,7 @@ def test_a_deployed_dkf_reads_its_window_covariances_from_the_grid(
     with torch.inference_mode():
         fast = policy(obs, mask, prev)
         window = policy.filter_window(obs, mask, prev)
-    monkeypatch.setattr(policy, "_window_covariances", lambda T: None)
+    monkeypatch.setattr(policy, "window_covariances", lambda T: None)
     with torch.inference_mode():
         plain = policy(obs, mask, prev)
         plain_window = policy.filter_window(obs, mask, prev)

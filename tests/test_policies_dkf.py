@@ -299,7 +299,7 @@ def test_window_memory_penalty_is_the_closed_loop_norm_and_trains_it_down() -> N
     # by hand: the gain of step L - 1 from the (exact, separately computed) covariance pass
     with torch.no_grad():
         p.eval()
-        _, K = p._gain_grid(5)
+        _, K = p.gain_grid(5)
         A = (torch.eye(4) - K[4] @ p.H) @ p.F
         expected = 0.5 * torch.linalg.matrix_power(A, 5).square().sum()
     torch.testing.assert_close(penalty.detach(), expected, rtol=1e-5, atol=1e-7)

@@ -15,8 +15,11 @@ through public names.
 
 Uses are found with ``ast``: every ``import`` and ``from ... import`` (also inside functions), every
 attribute chain on a name bound to a kalmanbc module (``torchkf._linalg._sym``), and every string
-constant that is a dotted kalmanbc path (``monkeypatch.setattr("kalmanbc.x._y", ...)``). Private
-attributes of objects (``policy._cache``) cannot be resolved statically and are not checked.
+constant passed to a call that is a dotted kalmanbc path (``monkeypatch.setattr("kalmanbc.x._y",
+...)``). An object's private attribute (``policy._gain_grid(T)``) cannot be resolved to its class
+statically: in kalmanbc and the scripts it counts as a use outside its package when only classes
+of other packages define that name (methods, class attributes, ``self._name = ...``); tests are
+not checked for it.
 """
 
 from __future__ import annotations
@@ -31,6 +34,9 @@ PACKAGE = Path(kalmanbc.__file__).resolve().parent
 REPO = PACKAGE.parent
 #: The trees whose Python files are checked (kalmanbc/ itself included).
 TREES = ("kalmanbc", "tests", "benchmarks", "validation", "tools", "examples")
+#: The trees whose use of kalmanbc objects' private attributes is checked: the tests are not
+#: (a test may reach into the objects of the module it is named for, which ``ast`` cannot tell).
+OBJECT_TREES = ("kalmanbc", "benchmarks", "validation", "tools", "examples")
 #: Public methods of namedtuples, underscored so as not to clash with field names.
 NAMEDTUPLE_API = frozenset({"_asdict", "_replace", "_fields", "_make", "_field_defaults"})
 _DOTTED = re.compile(r"kalmanbc(\.[A-Za-z_][A-Za-z0-9_]*)+")
@@ -156,9 +162,73 @@ def violations(root: Path = REPO, trees: tuple[str, ...] = TREES) -> list[str]:
     return sorted(bad)
 
 
+def _members(root: Path) -> dict[str, set[str]]:
+    """The private names kalmanbc defines on its objects (methods and class attributes of its
+    classes, attributes it assigns on ``self``), each with the packages that define it."""
+    out: dict[str, set[str]] = {}
+    for path in (root / "kalmanbc").rglob("*.py"):
+        package = ".".join(path.relative_to(root).parts[:-1])
+        names = set()
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ClassDef):
+                for item in node.body:
+                    if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                        names.add(item.name)
+                    elif isinstance(item, (ast.Assign, ast.AnnAssign)):
+                        targets = item.targets if isinstance(item, ast.Assign) else [item.target]
+                        names.update(t.id for t in targets if isinstance(t, ast.Name))
+            elif (
+                isinstance(node, ast.Attribute)
+                and isinstance(node.ctx, ast.Store)
+                and isinstance(node.value, ast.Name)
+                and node.value.id == "self"
+            ):
+                names.add(node.attr)
+        for name in names:
+            if _is_private(name):
+                out.setdefault(name, set()).add(package)
+    return out
+
+
+def member_violations(root: Path = REPO, trees: tuple[str, ...] = OBJECT_TREES) -> list[str]:
+    """Every use of a private attribute of a kalmanbc object outside the packages that define
+    it: ``x._name`` (x not ``self`` or ``cls``), or ``getattr(x, "_name")`` and its kin, where
+    only classes of other packages define ``_name`` (:func:`_members`); a file outside kalmanbc
+    may use none."""
+    members = _members(root)
+    bad = set()
+    for tree_name in trees:
+        for path in sorted((root / tree_name).rglob("*.py")):
+            if any(p.startswith(".") or p == "__pycache__" for p in path.parts):
+                continue
+            rel = path.relative_to(root)
+            place = ".".join(rel.parts[:-1]) if rel.parts[0] == "kalmanbc" else None
+            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+                name = None
+                if isinstance(node, ast.Attribute) and node.attr in members:
+                    base = node.value
+                    if not (isinstance(base, ast.Name) and base.id in ("self", "cls")):
+                        name = node.attr
+                elif isinstance(node, ast.Call) and len(node.args) >= 2:
+                    fn, arg = node.func, node.args[1]
+                    called = fn.id if isinstance(fn, ast.Name) else getattr(fn, "attr", "")
+                    if called in ("getattr", "setattr", "delattr", "hasattr") and (
+                        isinstance(arg, ast.Constant) and arg.value in members
+                    ):
+                        name = arg.value
+                owners = members.get(name, set()) if name is not None else set()
+                if name is not None and not (
+                    place is not None and any(_within(place, o) for o in owners)
+                ):
+                    bad.add(f"{rel}:{node.lineno}: .{name}")
+    return sorted(bad)
+
+
 def test_no_private_name_is_used_outside_its_package() -> None:
     bad = violations()
     assert not bad, "private names used outside their package:\n" + "\n".join(bad)
+    bad = member_violations()
+    assert not bad, "private attributes of objects used outside their package:\n" + "\n".join(bad)
 
 
 def _plant(root: Path, files: dict[str, str]) -> None:
@@ -167,7 +237,7 @@ def _plant(root: Path, files: dict[str, str]) -> None:
         (root / name).write_text(text)
 
 
-def test_the_scan_finds_a_planted_violation(tmp_path: Path) -> None:
+def test_the_scans_find_a_planted_violation(tmp_path: Path) -> None:
     # A scan that finds nothing would pass vacuously: plant each kind of use in a small tree.
     _plant(
         tmp_path,
@@ -180,6 +250,25 @@ def test_the_scan_finds_a_planted_violation(tmp_path: Path) -> None:
             "kalmanbc/filters/torchkf/ok.py": "from kalmanbc.filters._step import _gain\n",
             "kalmanbc/filters/torchkf/_lin.py": "def _sym(): ...\n",
             "kalmanbc/training/__init__.py": "",
+            "kalmanbc/policies/__init__.py": "",
+            "kalmanbc/policies/base.py": (
+                "class P:\n"
+                "    _kind = 1\n"
+                "    def _grid(self): ...\n"
+                "    def __init__(self):\n"
+                "        self._cache = None\n"
+            ),
+            "kalmanbc/training/loop.py": (
+                "def f(policy):\n    return policy._grid()\n"  # 2: policies' object, in training
+            ),
+            "kalmanbc/policies/more.py": "def g(p):\n    return p._grid()\n",  # allowed
+            "benchmarks/timing.py": (
+                "def f(policy, runner):\n"
+                "    policy._grid()\n"  # 2
+                "    runner._state\n"  # not kalmanbc's: another library's object
+                "    getattr(policy, '_cache', None)\n"  # 4
+                "    return policy._kind, policy.__dict__, (1, 2)._asdict\n"  # 5
+            ),
             "kalmanbc/training/fit.py": (
                 "from kalmanbc.filters._step import _gain\n"  # 1: another package's
                 "from kalmanbc import _io\n"  # allowed: kalmanbc's private module, inside kalmanbc
@@ -217,4 +306,10 @@ def test_the_scan_finds_a_planted_violation(tmp_path: Path) -> None:
         "tests/test_other.py:1: kalmanbc._io._x",
         "tests/test_other.py:3: kalmanbc.filters._step._gain",
         "tests/test_other.py:4: kalmanbc.filters.torchkf._lin._sym",
+    ]
+    assert member_violations(tmp_path) == [
+        "benchmarks/timing.py:2: ._grid",
+        "benchmarks/timing.py:4: ._cache",
+        "benchmarks/timing.py:5: ._kind",
+        "kalmanbc/training/loop.py:2: ._grid",
     ]

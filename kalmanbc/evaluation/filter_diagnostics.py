@@ -119,7 +119,7 @@ def dkf_filter_trace(policy: Any, obs: Any, prev_action: Any = None) -> FilterTr
         a = torch.as_tensor(np.asarray(prev_action))
         if a.shape != (T,) or a.dtype not in (torch.int32, torch.int64):
             raise ValueError(f"prev_action: expected ({T},) ints, got {tuple(a.shape)} {a.dtype}")
-        u = policy._controls(a.long())
+        u = policy.controls(a.long())
     # A float64 copy: the trace is a reference computation, and the caller's policy keeps its dtype.
     p = copy.deepcopy(policy).double()
     with torch.no_grad():

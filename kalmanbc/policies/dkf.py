@@ -290,7 +290,7 @@ class DKFPolicy(Policy):
         """The prior covariance P_0 (n, n), SPD by construction."""
         return covariance(self.p0_theta, self.n, False, self.min_eigenvalue)
 
-    def _controls(self, prev_action: Tensor | None) -> Tensor | None:
+    def controls(self, prev_action: Tensor | None) -> Tensor | None:
         """u = one-hot(prev_action) (..., A) in the model's dtype; zeros where prev_action is -1."""
         if not self.control:
             return None
@@ -299,16 +299,17 @@ class DKFPolicy(Policy):
         return u * (prev_action >= 0).unsqueeze(-1).to(u.dtype)
 
     # The autonomous mode's cached grids (:mod:`kalmanbc.policies.dkf_grids`); methods, so that
-    # the ODE modes, deployment and benchmarks reach them through the policy.
-    def _covariance_grid(self, T: int) -> tuple[Tensor, Tensor]:
+    # the ODE modes and deployment reach them through the policy. The Q, R grid, the gain grid
+    # and a window's covariance pass are public: benchmarks and validation scripts use them.
+    def covariance_grid(self, T: int) -> tuple[Tensor, Tensor]:
         """(Q (≥T, n, n), R (≥T, m, m)) at t_j = j·dt: :func:`~.dkf_grids.covariance_grid`."""
         return dkf_grids.covariance_grid(self, T)
 
-    def _gain_grid(self, T: int) -> tuple[Tensor, Tensor]:
+    def gain_grid(self, T: int) -> tuple[Tensor, Tensor]:
         """(P (≥T, n, n), K (≥T, n, m)) after real step j: :func:`~.dkf_grids.gain_grid`."""
         return dkf_grids.gain_grid(self, T)
 
-    def _window_covariances(self, T: int) -> torchkf.Covariances:
+    def window_covariances(self, T: int) -> torchkf.Covariances:
         """A window's covariance pass from the grid: :func:`~.dkf_grids.window_covariances`."""
         return dkf_grids.window_covariances(self, T)
 
@@ -332,7 +333,7 @@ class DKFPolicy(Policy):
         padded = not bool(mask.all())
         T = int(lengths.max()) if padded else L
         z = shift_real_steps_first(obs, lengths)[:, :T] if padded else obs
-        u = self._controls(prev_action)
+        u = self.controls(prev_action)
         if u is not None and padded:
             u = shift_real_steps_first(u, lengths)[:, :T]
         if self.drift is None:
@@ -484,9 +485,9 @@ class DKFPolicy(Policy):
         """Autonomous mode: filter z (B, T, m) from (x, P) at in-episode step k0 (P shared by
         the batch with linear dynamics; per stream, (B, n, n), or shared with non-linear ones)."""
         T = z.shape[1]
-        Q, R = self._covariance_grid(k0 + T)
+        Q, R = self.covariance_grid(k0 + T)
         if self.drift is not None:
-            u = self._controls(prev_action)
+            u = self.controls(prev_action)
             return dkf_nonlinear.nonlinear_filter(self, z, u, Q[k0 : k0 + T], R[k0 : k0 + T], x, P)
         return torchkf.kalman_filter(
             z,
@@ -497,7 +498,7 @@ class DKFPolicy(Policy):
             x,
             P,
             B=self.B,
-            us=self._controls(prev_action),
+            us=self.controls(prev_action),
             validate=False,
         )
 
@@ -532,8 +533,8 @@ class DKFPolicy(Policy):
         obs = self.check_step(obs, prev_action)
         assert self._state is not None
         if self.drift is not None:
-            return dkf_nonlinear.step(self, obs, self._controls(prev_action))
-        return self.ode_mode.step(self, obs, self._controls(prev_action))
+            return dkf_nonlinear.step(self, obs, self.controls(prev_action))
+        return self.ode_mode.step(self, obs, self.controls(prev_action))
 
     @classmethod
     def hyperparameters(cls) -> dict[str, Any]:

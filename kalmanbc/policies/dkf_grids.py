@@ -10,7 +10,7 @@ bit) and recomputed when a weight, the dtype or the device changes. Windows
 (:func:`window_covariances`) and streams at different step counts (:func:`step_by_count`,
 :func:`state_covariance`) read their covariances from them instead of each running its own pass.
 
-The policy's methods of the same names (``DKFPolicy._covariance_grid`` …) call these; ``policy``
+The policy's methods of the same names (``DKFPolicy.covariance_grid`` …) call these; ``policy``
 is the :class:`~kalmanbc.policies.dkf.DKFPolicy` acting.
 """
 
@@ -81,14 +81,14 @@ def gain_grid(policy: Any, T: int) -> tuple[Tensor, Tensor]:
     recursion, so the extended grid equals the one-shot one) and recomputed when a weight
     changes.
     """
-    Qg, Rg = policy._covariance_grid(T)
+    Qg, Rg = policy.covariance_grid(T)
     params = (policy.F, policy.H, policy.p0_theta, *policy.ode.parameters())
     key = (tuple(p._version for p in params), tuple(id(p) for p in params), Qg.shape[0])
     cache = policy._gain_cache
     if cache is None or cache["key"][:2] != key[:2] or cache["P"].shape[0] < T:
         start = 0 if cache is None or cache["key"][:2] != key[:2] else cache["P"].shape[0]
         stop = max(T, 2 * start, 64)
-        Qg, Rg = policy._covariance_grid(stop)
+        Qg, Rg = policy.covariance_grid(stop)
         P = policy.P0() if start == 0 else cache["P"][-1]
         # The step loop: continuing it from the last P gives the one-shot grid bit for bit
         # (a scan of the pass would agree with it to rounding only).
@@ -109,7 +109,7 @@ def window_covariances(policy: Any, T: int) -> torchkf.Covariances:
     the first T steps of :func:`gain_grid`'s (every window starts from P_0 at t = 0 and
     sees Q(t_j), R(t_j) at its j-th step, so the pass is the same for every window and
     every call; the same loop, so the same bits as filtering the window afresh)."""
-    policy._gain_grid(T)
+    policy.gain_grid(T)
     assert policy._gain_cache is not None
     return torchkf.Covariances(*(a[:T] for a in policy._gain_cache["cov"]))
 
@@ -121,7 +121,7 @@ def step_by_count(policy: Any, obs: Tensor, u: Tensor | None, k: Tensor) -> Tens
     :func:`state_covariance` reads P when it is asked for."""
     s = policy._state
     assert s is not None
-    K = policy._gain_grid(int(k.max()) + 1)[1][k]  # (B, n, m), m ≪ n, not P's (B, n, n)
+    K = policy.gain_grid(int(k.max()) + 1)[1][k]  # (B, n, m), m ≪ n, not P's (B, n, n)
     xp = s["x"] @ policy.F.mT
     if u is not None:
         xp = xp + u @ policy.B.mT
@@ -139,12 +139,12 @@ def state_covariance(policy: Any, state: dict[str, Tensor]) -> Tensor:
     B, n = k.shape[0], policy.n
     c, together = int(k.max()), bool((k == k[0]).all())
     if together and c > 0:
-        return policy._gain_grid(c)[0][c - 1].expand(B, n, n)
+        return policy.gain_grid(c)[0][c - 1].expand(B, n, n)
     with torch.no_grad():
         P0 = policy.P0()
     if together:
         return P0.expand(B, n, n)
-    P_grid = policy._gain_grid(c)[0]
+    P_grid = policy.gain_grid(c)[0]
     return torch.where((k == 0).view(B, 1, 1), P0, P_grid[(k - 1).clamp(min=0)])
 
 

@@ -65,10 +65,10 @@ class AutonomousMode(ODEMode):
     def filter_window(
         self, policy: Any, z: Tensor, u: Tensor | None, T: int
     ) -> tuple[Tensor, Tensor, Tensor]:
-        Q, R = policy._covariance_grid(T)
+        Q, R = policy.covariance_grid(T)
         # Outside autograd (deployment) the covariance pass is read from the grid: it is the
         # same for every window, and was most of a deployed step's cost.
-        cov = None if torch.is_grad_enabled() else policy._window_covariances(T)
+        cov = None if torch.is_grad_enabled() else policy.window_covariances(T)
         # Steps past a row's length are filtered padding: finite, and never read.
         res = torchkf.kalman_filter(
             z,
@@ -99,7 +99,7 @@ class AutonomousMode(ODEMode):
             s["x"], s["steps"] = x, k + 1
             P_k = policy._state_covariance(s) if "logvar" in policy.head_inputs else None
             return policy._head(x, P_k, obs)
-        Qg, Rg = policy._covariance_grid(int(k.max()) + 1)
+        Qg, Rg = policy.covariance_grid(int(k.max()) + 1)
         P = policy._state_covariance(s)
         synchronised = together and P.stride(0) == 0
         if synchronised:

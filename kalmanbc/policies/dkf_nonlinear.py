@@ -181,7 +181,7 @@ def filter_window(
     (B, T))``. P depends on the means, so it is per window; steps past a row's length are
     predicted but not updated, and never read."""
     T = z.shape[1]
-    Q, R = policy._covariance_grid(T)
+    Q, R = policy.covariance_grid(T)
     steps = torch.arange(T, device=z.device)
     real = steps < lengths.unsqueeze(-1) if padded else None
     res = nonlinear_filter(policy, z, u, Q[:T], R[:T], policy.x0, policy.P0(), real)
@@ -195,7 +195,7 @@ def step(policy: Any, obs: Tensor, u: Tensor | None) -> Tensor:
     s = policy._state
     assert s is not None
     k = s["steps"]
-    Qg, Rg = policy._covariance_grid(int(k.max()) + 1)
+    Qg, Rg = policy.covariance_grid(int(k.max()) + 1)
     if bool((k == k[0]).all()):
         Q, R = Qg[int(k[0])], Rg[int(k[0])]
     else:

@@ -119,7 +119,7 @@ def same_weights(a: dict, b: dict) -> bool:
 # A process that holds the lock of the directory argv[1] until it is killed.
 HOLD_LOCK = (
     "import sys, time\n"
-    "from kalmanbc._io import directory_lock\n"
+    "from kalmanbc.files import directory_lock\n"
     "with directory_lock(sys.argv[1], 'a test'):\n"
     "    print('locked', flush=True)\n"
     "    time.sleep(120)\n"

@@ -242,7 +242,7 @@ def test_a_killed_save_leaves_a_temporary_file_that_the_next_save_removes(tmp_pa
         save_torch(target, {"w": torch.zeros(2)})
         code = (
             "import os, sys\n"
-            "from kalmanbc._io import atomic_write\n"
+            "from kalmanbc.files import atomic_write\n"
             "writers = [atomic_write(p) for p in sys.argv[1:]]\n"
             "for w in writers:\n"
             "    f = w.__enter__()\n"

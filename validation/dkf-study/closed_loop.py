@@ -32,7 +32,7 @@ def closed_loop(policy, steps: int) -> dict[str, object]:
     ‖A_{2L} ⋯ A_{L+1}‖₂ (L = the policy's window)."""
     L = policy.window
     with torch.no_grad():
-        _, K = policy._gain_grid(max(steps, 2 * L + 1))
+        _, K = policy.gain_grid(max(steps, 2 * L + 1))
         eye = torch.eye(policy.n, dtype=K.dtype)
         A = (eye - K @ policy.H) @ policy.F  # (steps, n, n)
         product = eye

@@ -29,7 +29,7 @@ def main() -> None:
                 act = torch.as_tensor(ds.action[rows])
                 prev = torch.cat([torch.tensor([-1]), act[:-1]]).unsqueeze(0)
                 x = policy.filter_sequence(obs, prev).x[0, :-1]
-                u = policy._controls(prev[0, 1:])
+                u = policy.controls(prev[0, 1:])
                 drift = policy.dt * policy.drift(x, u)
                 linear = transition(policy, x, u) - drift
                 rms = drift.square().mean().sqrt()
