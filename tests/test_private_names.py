@@ -25,6 +25,7 @@ not checked for it.
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -40,6 +41,12 @@ OBJECT_TREES = ("kalmanbc", "benchmarks", "validation", "tools", "examples")
 #: Public methods of namedtuples, underscored so as not to clash with field names.
 NAMEDTUPLE_API = frozenset({"_asdict", "_replace", "_fields", "_make", "_field_defaults"})
 _DOTTED = re.compile(r"kalmanbc(\.[A-Za-z_][A-Za-z0-9_]*)+")
+
+
+@functools.cache
+def _nodes(path: Path) -> tuple[ast.AST, ...]:
+    """Every node of a file's syntax tree (parsed and walked once per run)."""
+    return tuple(ast.walk(ast.parse(path.read_text(), str(path))))
 
 
 def _is_private(part: str) -> bool:
@@ -100,11 +107,11 @@ def _written(parts: list[str]) -> str:
     return "_".join(p.lstrip("_") for p in parts)
 
 
-def _uses(tree: ast.AST) -> list[tuple[int, str]]:
-    """(line, dotted kalmanbc path) of every use in a parsed file."""
+def _uses(nodes: tuple[ast.AST, ...]) -> list[tuple[int, str]]:
+    """(line, dotted kalmanbc path) of every use in a parsed file (its nodes)."""
     bound: dict[str, str] = {}  # local name -> the kalmanbc path it stands for
     out: list[tuple[int, str]] = []
-    for node in ast.walk(tree):
+    for node in nodes:
         if isinstance(node, ast.Import):
             for a in node.names:
                 if a.name.split(".")[0] == "kalmanbc":
@@ -122,8 +129,8 @@ def _uses(tree: ast.AST) -> list[tuple[int, str]]:
                 value = arg.value if isinstance(arg, ast.Constant) else None
                 if isinstance(value, str) and _DOTTED.fullmatch(value):
                     out.append((arg.lineno, value))
-    inner = {id(n.value) for n in ast.walk(tree) if isinstance(n, ast.Attribute)}
-    for node in ast.walk(tree):
+    inner = {id(n.value) for n in nodes if isinstance(n, ast.Attribute)}
+    for node in nodes:
         # the outermost attribute chains on a bound name: a.b._c -> path of a + .b._c
         if isinstance(node, ast.Attribute) and id(node) not in inner:
             attrs, base = [], node
@@ -148,7 +155,7 @@ def violations(root: Path = REPO, trees: tuple[str, ...] = TREES) -> list[str]:
             if any(p.startswith(".") or p in {"__pycache__", "mutants"} for p in path.parts):
                 continue
             places = _places(path, root, modules, packages)
-            for line, dotted in _uses(ast.parse(path.read_text(), str(path))):
+            for line, dotted in _uses(_nodes(path)):
                 parts = tuple(dotted.split("."))
                 for i, part in enumerate(parts):
                     if not _is_private(part):
@@ -169,7 +176,7 @@ def _members(root: Path) -> dict[str, set[str]]:
     for path in (root / "kalmanbc").rglob("*.py"):
         package = ".".join(path.relative_to(root).parts[:-1])
         names = set()
-        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        for node in _nodes(path):
             if isinstance(node, ast.ClassDef):
                 for item in node.body:
                     if isinstance(item, (ast.FunctionDef, ast.AsyncFunctionDef)):
@@ -203,7 +210,7 @@ def member_violations(root: Path = REPO, trees: tuple[str, ...] = OBJECT_TREES) 
                 continue
             rel = path.relative_to(root)
             place = ".".join(rel.parts[:-1]) if rel.parts[0] == "kalmanbc" else None
-            for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            for node in _nodes(path):
                 name = None
                 if isinstance(node, ast.Attribute) and node.attr in members:
                     base = node.value
