@@ -8,6 +8,7 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -28,6 +29,7 @@ from kalmanbc.data.experts import train as expert_train
 # A point mass on a line: state (x, v); actions push left, coast, push right; reward -x^2 per
 # step; 40 steps. The scripted expert is a PD controller on the TRUE state.
 MODULE_SOURCE = '''
+import gymnasium as gym
 import gymnasium as gym
 import numpy as np
 
@@ -97,6 +99,8 @@ def pointmass(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     yield name
     sys.modules.pop(name, None)
     envs.unregister_env("PointMass1D-v0")
+    assert "PointMass1D-v0" not in gym.registry
+    assert qualified_env_id("PointMass1D-v0") == "PointMass1D-v0"  # the record of its module too
 
 
 def test_module_id_form_imports_the_module_from_the_working_directory(pointmass: str) -> None:
