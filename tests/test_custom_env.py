@@ -30,6 +30,7 @@ from kalmanbc.data.experts import train as expert_train
 # step; 40 steps. The scripted expert is a PD controller on the TRUE state.
 MODULE_SOURCE = '''
 import gymnasium as gym
+import gymnasium as gym
 import numpy as np
 
 
@@ -97,8 +98,9 @@ def pointmass(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> Iterator[str]:
     monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
     yield name
     sys.modules.pop(name, None)
-    gym.registry.pop("PointMass1D-v0", None)
-    envs._REGISTERED_BY.pop("PointMass1D-v0", None)
+    envs.unregister_env("PointMass1D-v0")
+    assert "PointMass1D-v0" not in gym.registry
+    assert qualified_env_id("PointMass1D-v0") == "PointMass1D-v0"  # the record of its module too
 
 
 def test_module_id_form_imports_the_module_from_the_working_directory(pointmass: str) -> None:
