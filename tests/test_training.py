@@ -201,6 +201,40 @@ def test_same_seed_same_weights_and_seed_matters(tmp_path) -> None:
     assert not torch.equal(a.net[0].weight, c.net[0].weight)
 
 
+def test_the_default_batch_size_grows_with_the_dataset() -> None:
+    """None: 32, doubled while an epoch would take over 1,000 batches, at most 512; a given size
+    is kept whatever the data."""
+    from kalmanbc.training.config import resolve_batch_size
+
+    assert TrainConfig().batch_size is None
+    cases = {1: 32, 32_000: 32, 32_001: 64, 64_000: 64, 64_001: 128, 160_000: 256}
+    cases |= {512_001: 512, 10_000_000: 512}
+    for n, want in cases.items():
+        assert resolve_batch_size(None, n) == want, n
+    assert resolve_batch_size(16, 10_000_000) == 16
+
+
+def test_fit_records_the_batch_size_it_used_and_resumes_with_it(tmp_path) -> None:
+    """A run with batch_size None over 33,000 windows trains in batches of 64 (517 updates an
+    epoch) and writes 64 into config.json; resuming that run continues with 64."""
+    tr, va = make_windows(33_000, 1, length=2), make_windows(40, 2, length=2)
+    cfg = TrainConfig(lr=1e-2, epochs=1, patience=None, seed=5, checkpoint_every=0)
+    from torch.optim.optimizer import register_optimizer_step_post_hook
+
+    steps = []
+    hook = register_optimizer_step_post_hook(lambda *a: steps.append(1))
+    try:
+        fit(_policy(), tr, va, cfg, tmp_path / "run", progress=False)
+    finally:
+        hook.remove()
+    written = json.loads((tmp_path / "run" / "config.json").read_text())["train"]
+    assert written["batch_size"] == 64
+    assert len(steps) == -(-33_000 // 64)
+    # The recorded size, not the rule, is the resumed run's: the same config resumes.
+    again = TrainConfig.from_dict(written)
+    fit(_policy(), tr, va, again, tmp_path / "run", resume=True, progress=False)
+
+
 def test_early_stopping_by_loss_and_patience(tmp_path) -> None:
     # lr so large that the validation loss gets worse after the first epochs; patience 1 stops.
     cfg = TrainConfig(

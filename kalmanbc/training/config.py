@@ -22,12 +22,16 @@ from kalmanbc.core.checks import (
 )
 
 __all__ = [
+    "DEFAULT_BATCH_SIZE",
     "DEFAULT_NLL_BETA",
     "MAX_ABS_INPUT",
+    "MAX_BATCHES_PER_EPOCH",
+    "MAX_DEFAULT_BATCH_SIZE",
     "SELECT_METRICS",
     "UNITS",
     "FitResult",
     "TrainConfig",
+    "resolve_batch_size",
 ]
 
 SELECT_METRICS = ("accuracy", "loss")
@@ -38,6 +42,29 @@ UNITS = ("window", "episode")
 MAX_ABS_INPUT = 1e6
 #: β of the β-NLL loss of continuous actions when ``TrainConfig.nll_beta`` is None.
 DEFAULT_NLL_BETA = 0.5
+#: ``TrainConfig.batch_size`` None: this many items, doubled while an epoch would take more than
+#: MAX_BATCHES_PER_EPOCH batches, up to MAX_DEFAULT_BATCH_SIZE (see :func:`resolve_batch_size`)
+DEFAULT_BATCH_SIZE, MAX_BATCHES_PER_EPOCH, MAX_DEFAULT_BATCH_SIZE = 32, 1000, 512
+
+
+def resolve_batch_size(batch_size: int | None, n_items: int) -> int:
+    """The mini-batch size of a run over ``n_items`` training items: ``batch_size`` if given;
+    otherwise :data:`DEFAULT_BATCH_SIZE` (32), doubled while an epoch would take more than
+    :data:`MAX_BATCHES_PER_EPOCH` (1,000) batches, at most :data:`MAX_DEFAULT_BATCH_SIZE` (512).
+
+    Why: a step's cost grows far slower than its batch on small models (the DKF's filter is a
+    sequential pass whatever the batch), so a fixed 32 makes an epoch of a large dataset take
+    thousands of steps. Measured on 800 episodes of a 200-step point mass (160,000 windows), the
+    DKF's defaults, one thread: an epoch took 80 s of CPU at 32 and 11 s at 256, and the
+    20-epoch run at 256 (221 s of CPU) reached a validation accuracy of 0.929 (docs/training.md).
+    Small datasets (up to 32,000 items) keep 32, so their runs are unchanged."""
+    if batch_size is not None:
+        return batch_size
+    size = DEFAULT_BATCH_SIZE
+    while size < MAX_DEFAULT_BATCH_SIZE and -(-n_items // size) > MAX_BATCHES_PER_EPOCH:
+        size *= 2
+    return size
+
 
 # The validation figures logged each epoch (from offline_report's "raw" part).
 _VAL_KEYS = ("accuracy", "nll", "ece", "brier", "auroc", "mean_confidence")
@@ -55,7 +82,9 @@ class TrainConfig:
     ``unit``: what a training item is: ``"window"`` (the last L steps before each decision,
     filtered from the prior: :class:`~kalmanbc.data.WindowDataset`) or ``"episode"`` (whole
     episodes from their first step, a loss at every step, for policies deployed as recursive
-    filters: :class:`~kalmanbc.data.EpisodeDataset`); ``batch_size`` counts items.
+    filters: :class:`~kalmanbc.data.EpisodeDataset`); ``batch_size`` counts items (None: from
+    the number of training items, :func:`resolve_batch_size`; the run's config.json records the
+    size used).
     ``tbptt``: with episodes, the chunk length of truncated backpropagation through time (one
     optimizer step per chunk, the recurrent state carried, detached, into the next chunk);
     ``None``: one step per batch through whole episodes.
@@ -75,7 +104,13 @@ class TrainConfig:
     # Field metadata: "help" is the command line's help text; "cli_none" the number that stands
     # for None on the command line (kalmanbc train/tune build their options from these fields).
     lr: float = field(default=1e-3, metadata={"help": "Adam learning rate"})
-    batch_size: int = field(default=32, metadata={"help": "mini-batch size"})
+    batch_size: int | None = field(
+        default=None,
+        metadata={
+            "help": "mini-batch size",
+            "shown": "32, doubled while an epoch has over 1,000 batches, at most 512",
+        },
+    )
     epochs: int = field(default=20, metadata={"help": "epochs"})
     patience: int | None = field(
         default=5, metadata={"help": "early-stopping patience in epochs, 0 = off", "cli_none": 0}
@@ -125,8 +160,9 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_number("lr", self.lr)
-        for name in ("batch_size", "epochs", "eval_batch_size"):
+        for name in ("epochs", "eval_batch_size"):
             check_positive_int(name, getattr(self, name))
+        check_optional_positive_int("batch_size", self.batch_size)
         check_optional_positive_int("patience", self.patience)
         check_choice("select", self.select, SELECT_METRICS)
         if self.grad_clip is not None:

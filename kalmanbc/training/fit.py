@@ -65,7 +65,7 @@ from kalmanbc.training.batches import (
     policy_outputs,
     predict,
 )
-from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig
+from kalmanbc.training.config import MAX_ABS_INPUT, FitResult, TrainConfig, resolve_batch_size
 from kalmanbc.training.losses import (
     VAL_KEYS,
     bc_loss,
@@ -204,6 +204,10 @@ def _fit_locked(
     """:func:`fit`'s work, with ``run_dir`` checked and locked: the epoch loop of the module
     docstring, one epoch's batches in :func:`_train_epoch`, its validation in :func:`_end_epoch`."""
     cfg = config if isinstance(config, TrainConfig) else TrainConfig.from_dict(config)
+    # The size used is what config.json records, so a resume (which reads it) needs no rule.
+    cfg = dataclasses.replace(
+        cfg, batch_size=resolve_batch_size(cfg.batch_size, len(train_windows))
+    )
     _check_policy(policy)
     resolve_nll_beta(policy, cfg.nll_beta)  # a discrete policy takes none: refuse before work
     obs_shape = check_windows(train_windows, "train_windows", policy)
