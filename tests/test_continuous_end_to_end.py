@@ -16,6 +16,7 @@ from kalmanbc.calibration.continuous import INTERVAL_LEVELS, load_continuous_cal
 from kalmanbc.data.dataset import load_dataset
 
 
+@pytest.mark.slow
 def test_collect_train_evaluate_pendulum(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

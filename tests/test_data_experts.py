@@ -77,6 +77,7 @@ def test_shipped_expert_files_are_small_state_dicts_with_manifests(env_id: str) 
     assert load_expert("CartPole-v0").manifest["env_id"] == "CartPole-v1"  # v1 serves v0
 
 
+@pytest.mark.slow
 def test_loading_and_collecting_need_no_stable_baselines3() -> None:
     code = (
         "import sys; sys.modules['stable_baselines3'] = None\n"
@@ -214,6 +215,7 @@ def test_expert_training_writes_to_a_user_folder_not_the_package(
     assert args.out == "experts"
 
 
+@pytest.mark.slow
 def test_expert_training_without_stable_baselines3_names_the_extra() -> None:
     code = (
         "import sys; sys.modules['stable_baselines3'] = None\n"

@@ -203,6 +203,7 @@ def test_normalised_innovation_whitens() -> None:
 
 
 # ------------------------------------------------------------------ long horizons
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["autonomous", "innovation"])
 def test_q_r_stay_spd_over_10000_steps_with_random_weights(mode: str) -> None:
     """Default settings (pure ODE, no relaxation), float64, random f_φ, Acrobot's dt = 0.2 s.
@@ -231,6 +232,7 @@ def test_q_r_stay_spd_over_10000_steps_with_random_weights(mode: str) -> None:
         assert eig >= 0.99 * eps
 
 
+@pytest.mark.slow
 def test_relaxation_bounds_theta_so_float32_stays_spd() -> None:
     """float32 over 10,000 steps needs a bounded θ: κ > 0 keeps |θ - θ₀| ≤ sup|f| / κ."""
     ode = CovarianceODE(6, 4, zero_init=False, seed=11, relaxation=0.1)

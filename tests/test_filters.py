@@ -163,6 +163,7 @@ def test_float32_close_to_float64_and_keeps_dtype():
     np.testing.assert_allclose(float(r32.log_likelihood), r64.log_likelihood, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_gradcheck_every_input_including_control_and_observations():
     rng = np.random.default_rng(3)
     s = random_system(rng, 6, 1)

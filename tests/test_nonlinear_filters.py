@@ -259,6 +259,7 @@ def test_torch_learned_f_gets_gradients_in_every_input():
         assert (zs.grad[0, 2] == 0).all()  # a missing step adds nothing
 
 
+@pytest.mark.slow
 def test_gradcheck_torch_ekf_and_ukf():
     assert v.gradcheck_nonlinear(seed=0)["passed"]
 
@@ -394,6 +395,7 @@ def test_sigma_points_and_weights_are_filterpys():
         nl.JulierSigmaPoints(2).sigma_points(np.zeros(2), np.diag([1.0, -1.0]))
 
 
+@pytest.mark.slow
 def test_validate_nonlinear_rows_pass_and_can_fail(monkeypatch):
     # (the gradcheck row has its own test above)
     monkeypatch.setattr(v.run, "gradcheck_nonlinear", lambda seed: {"passed": True, "cases": 0})

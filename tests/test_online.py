@@ -224,6 +224,7 @@ def test_cli_evaluate(tiny_run: dict[str, Path], capsys: pytest.CaptureFixture[s
     assert main(["evaluate", str(tiny_run["run"]) + "-nope", "--online-only"]) == 2
 
 
+@pytest.mark.slow
 def test_cli_evaluate_a_dkf_with_probe_and_plots(
     tiny_run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
@@ -419,6 +420,7 @@ def test_a_deployed_dkf_reads_its_window_covariances_from_the_grid(
         assert torch.equal(a, b)
 
 
+@pytest.mark.slow
 def test_cli_evaluate_records_the_online_episodes_for_the_monitor(
     tiny_run: dict[str, Path], tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:

@@ -343,6 +343,7 @@ def _toy_windows(n_episodes: int, T: int, L: int, seed: int):
     return torch.stack(obs_w), torch.stack(mask_w), torch.stack(act_w)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "name, hp, lr",
     [

@@ -106,6 +106,7 @@ def test_trace_is_the_policy_filter() -> None:
     np.testing.assert_allclose(ll.numpy(), win.log_likelihoods[0].numpy(), atol=1e-10)
 
 
+@pytest.mark.slow
 def test_trace_nis_is_one_on_data_from_the_model() -> None:
     policy = _dkf(control=False)
     tr0 = dkf_filter_trace(policy, np.zeros((1, 3)))

@@ -155,6 +155,7 @@ DKF_ARGS = {
 }
 
 
+@pytest.mark.slow
 def test_fit_on_episodes_learns_and_resumes_exactly(tmp_path: Path) -> None:
     ds = _dataset(24)
     tr, va = EpisodeDataset(ds, range(18)), EpisodeDataset(ds, range(18, 24))

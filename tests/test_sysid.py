@@ -41,6 +41,7 @@ def fitted():
     return true, res, zs, us, E
 
 
+@pytest.mark.slow
 def test_fit_heldout_likelihood_within_one_percent_of_the_true_model(fitted):
     true, res, zs, us, E = fitted
     ll_true = true.log_likelihood(zs[E:], us[E:])
@@ -50,6 +51,7 @@ def test_fit_heldout_likelihood_within_one_percent_of_the_true_model(fitted):
     assert res.log_likelihood >= true.log_likelihood(zs[:E], us[:E]) - 1e-6
 
 
+@pytest.mark.slow
 def test_fit_recovers_the_invariants_of_the_generating_model(fitted):
     true, res, *_ = fitted
     a, b = true.invariants(lags=4), res.model.invariants(lags=4)
@@ -59,6 +61,7 @@ def test_fit_recovers_the_invariants_of_the_generating_model(fitted):
     assert np.max(np.abs(a["markov_K"] - b["markov_K"])) < 0.1
 
 
+@pytest.mark.slow
 def test_fit_improves_on_its_start_and_reports_its_history(fitted):
     _, res, zs, us, E = fitted
     assert len(res.history) == res.iterations >= 2
@@ -108,6 +111,7 @@ def test_steady_state_is_a_fixed_point_of_the_riccati_recursion():
     np.testing.assert_allclose(m.H @ S_last.numpy() @ m.H.T + m.R, S, atol=1e-8)
 
 
+@pytest.mark.slow
 def test_the_progress_lines_and_the_result_give_one_log_likelihood_figure():
     """The fit runs on per-channel standardised observations; the per-observation figure of its
     progress lines once differed from the final one by Σ log s_i (1.414 against 2.716 on a
@@ -133,6 +137,7 @@ def test_adam_and_padding():
     assert res.per_observation == pytest.approx(res.log_likelihood / (6 * 40 - 10))
 
 
+@pytest.mark.slow
 def test_against_pykalman_em():
     pykalman = pytest.importorskip("pykalman")
     true = _true_model(control=False)
@@ -171,6 +176,7 @@ def test_dataset_sequences_controls_padding_and_channels():
     assert zs2.shape == (2, 4, 1) and us2 is None
 
 
+@pytest.mark.slow
 def test_fit_dataset_records_channels(tmp_path):
     ds = synthetic_dataset([30, 30, 25], obs_dim=3, n_actions=2, seed=0)
     ds.obs[:, 0] = np.sin(np.arange(ds.n_transitions))  # a bounded, varying channel

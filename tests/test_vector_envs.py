@@ -87,6 +87,7 @@ def test_the_numpy_env_replays_gymnasiums_episodes_bit_for_bit(
     assert (r["terminated"] if env_id.startswith("CartPole") else r["truncated"]).any()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "env_id, wrappers, name, kwargs",
     [
