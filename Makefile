@@ -13,7 +13,7 @@ test:
 
 # The fast loop (docs/testing.md): everything but the tests marked slow.
 fast:
-	$(PY) -m pytest -q -m "not slow"
+	$(PY) -m pytest -q -n 2 -m "not slow"
 
 lint numbers smoke lowest:
 	VENV=$(VENV) .ci/steps $@
