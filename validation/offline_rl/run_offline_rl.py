@@ -56,6 +56,8 @@ ENCODERS: dict[str, dict[str, Any]] = {
     # belief (kalmanbc train --init RUN --freeze-encoder)
     "dkf-bc": {},
 }
+#: the policy kind of an encoder that is a settings variant of another (default: its own name)
+KIND: dict[str, str] = {}
 #: cloning: the FF as on Acrobot, the LSTM and the DKF as on masked CartPole (kalmanbc/configs)
 BC_TRAIN: dict[str, dict[str, Any]] = {
     "ff": {"lr": 1e-3, "batch_size": 128, "epochs": 15, "patience": 4},
@@ -63,7 +65,15 @@ BC_TRAIN: dict[str, dict[str, Any]] = {
     "dkf": {"lr": 1e-2, "batch_size": 512, "epochs": 6, "patience": 3, "ema": 0.995},
 }
 RL_TRAIN = {"batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 1_000}
-RL_ALGO = {"cql": {"alpha": 0.5}, "iql": {"expectile": 0.8, "beta": 3.0}}
+RL_ALGO = {
+    "cql": {"alpha": 0.5},
+    "iql": {"expectile": 0.8, "beta": 3.0},
+    # the IQL paper's (and CORL's) AntMaze settings, a higher expectile and a sharper policy
+    # (its locomotion settings are 0.7 and 3)
+    "iql-e9b10": {"expectile": 0.9, "beta": 10.0},
+}
+#: the learner of each of RL_ALGO's settings (a settings variant is named after its learner)
+LEARNER = {"cql": "cql", "iql": "iql", "iql-e9b10": "iql"}
 #: steps for the recurrent encoders (a DKF step costs about ten FF steps)
 RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000, "dkf-bc": 8_000}
 FQE = {"steps": 3_000, "n_fits": 2}
@@ -72,7 +82,9 @@ FQE = {"steps": 3_000, "n_fits": 2}
 CELLS: list[tuple[str, str, str, str, str]] = [
     *[("acrobot", "mixed", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[("cartpole", "mixed", "full", a, "ff") for a in ("bc", "cql", "iql")],
-    *[("acrobot", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
+    *[("acrobot", "medium", "full", a, "ff") for a in ("bc", "cql", "iql", "iql-e9b10")],
+    # the LSTM encoder of the masked cells on the full observation
+    *[("acrobot", "medium", "full", a, "lstm") for a in ("bc", "iql")],
     *[("cartpole", "medium", "full", a, "ff") for a in ("bc", "cql", "iql")],
     *[
         (env, "medium", "masked", a, e)
@@ -177,26 +189,27 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
     if algo == "bc":
         cfg = TrainConfig(**{**BC_TRAIN[enc], "seed": seed, **({"epochs": 2} if quick else {})})
         resume = (run / "checkpoint.pt").is_file()
+        kind = KIND.get(enc, enc)
         result = train_bc(
-            train_path, enc, run, cfg, policy_args=args, resume=resume, progress=False
+            train_path, kind, run, cfg, policy_args=args, resume=resume, progress=False
         )
         train_info = {"best_epoch": result.best_epoch, "wall_s": result.wall_s}
     else:
         steps = 200 if quick else RL_STEPS[enc]
         cfg = OfflineRLConfig.from_dict(
-            {"algo": algo, **RL_TRAIN, **RL_ALGO[algo], "steps": steps, "seed": seed}
+            {"algo": LEARNER[algo], **RL_TRAIN, **RL_ALGO[algo], "steps": steps, "seed": seed}
             | ({"eval_every": 100, "checkpoint_every": 100} if quick else {})
         )
         if (run / "checkpoint.pt").is_file():
             result = resume_offline(run, progress=False)
-        elif enc == "dkf-bc":  # on the belief of the cell's BC-DKF (trained first if need be)
-            bc = (*cell[:3], "bc", "dkf")
+        elif enc.endswith("-bc"):  # on the belief of the cell's clone (trained first if need be)
+            bc = (*cell[:3], "bc", enc.removesuffix("-bc"))
             run_cell(work, bc, seed, data, quick)
             cfg = dataclasses.replace(cfg, freeze_encoder=True)
-            result = train_offline(train_path, algo, None, run, cfg, progress=False,
+            result = train_offline(train_path, LEARNER[algo], None, run, cfg, progress=False,
                                    init=work / "runs" / cell_name(bc) / f"seed{seed}")  # fmt: skip
         else:
-            result = train_offline(train_path, algo, enc, run, cfg, policy_args=args,
+            result = train_offline(train_path, LEARNER[algo], enc, run, cfg, policy_args=args,
                                    progress=False)  # fmt: skip
         train_info = {
             "updates_per_s": result.updates_per_s,
