@@ -13,6 +13,7 @@ its encoder frozen; run it from the repository root with validation/offline_rl o
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -48,6 +49,7 @@ def screen(work: Path, name: str, data: str, variant: dict, seed: int) -> float:
         )  # fmt: skip
         if init is not None:
             src = work / "screen" / init / data / f"seed{seed}"
+            cfg = dataclasses.replace(cfg, freeze_encoder=True)
             train_offline(train_path, algo, None, run, cfg, progress=False, init=src,
                           policy_args=variant.get("policy_args") or None)  # fmt: skip
         else:
@@ -64,14 +66,31 @@ def screen(work: Path, name: str, data: str, variant: dict, seed: int) -> float:
     return out["mean_return"]
 
 
+def summary(work: Path, out: Path) -> None:
+    """Every screened run's mean return (no per-episode returns) into ``out``."""
+    rows = []
+    for f in sorted((work / "screen").glob("*/*/seed*/online.json")):
+        r = json.loads(f.read_text())
+        rows.append({k: r[k] for k in ("name", "data", "seed", "variant", "mean_return",
+                                       "stderr_return", "train_s", "total_s")})  # fmt: skip
+    atomic_write_json(out, {"online_episodes": study.N_ONLINE, "online_seed": study.ONLINE_SEED,
+                            "screens": rows})  # fmt: skip
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__)
     p.add_argument("--work", type=Path, required=True)
-    p.add_argument("--name", required=True)
+    p.add_argument("--name")
     p.add_argument("--data", default="acrobot-medium")
     p.add_argument("--seeds", default="0")
-    p.add_argument("--variant", required=True)
+    p.add_argument("--variant")
+    p.add_argument("--summary", type=Path, help="only write every screen's result to this file")
     a = p.parse_args()
+    if a.summary is not None:
+        summary(a.work, a.summary)
+        return 0
+    if a.name is None or a.variant is None:
+        p.error("--name and --variant are needed to screen")
     torch.set_num_threads(1)
     for s in [int(x) for x in a.seeds.split(",")]:
         t0 = time.perf_counter()
