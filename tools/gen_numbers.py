@@ -53,6 +53,7 @@ DOCUMENTS = (
     "docs/dkf_study.md",
     "docs/speed.md",
     "docs/monitor.md",
+    "docs/offline_rl.md",
     "validation/reproduce/README.md",
     "validation/lunarlander/README.md",
     "validation/offline_rl/README.md",
