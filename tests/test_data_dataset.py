@@ -358,6 +358,21 @@ def test_summary_names_every_figure() -> None:
     assert _with(ds, state=ds.obs, next_state=ds.next_obs).summary()["has_state"] is True
 
 
+def test_the_summary_of_continuous_actions_gives_each_dimensions_figures() -> None:
+    """Per action dimension: mean, (population) std, min and max, beside the Box; no counts."""
+    ds = synthetic_dataset([2, 1], action_dim=2)
+    ds = _with(ds, action=np.array([[0.0, -1.0], [1.0, -1.0], [2.0, 2.0]], np.float32))
+    s = ds.summary()
+    assert "action_counts" not in s
+    assert s["action_space"] == {"kind": "box", "shape": [2], "low": [-2.0] * 2, "high": [2.0] * 2}
+    stats = s["action_stats"]
+    assert list(stats) == ["mean", "std", "min", "max"]
+    assert stats["mean"] == [1.0, 0.0]
+    assert stats["std"] == pytest.approx([np.sqrt(2 / 3), np.sqrt(2)], rel=1e-15)
+    assert (stats["min"], stats["max"]) == ([0.0, -1.0], [2.0, 2.0])
+    assert all(type(v) is float for vs in stats.values() for v in vs)  # JSON numbers
+
+
 def test_subset_of_a_dataset_without_seeds_and_its_message_at_ten_ids() -> None:
     ds = _with(synthetic_dataset([2, 3]), episode_seed=None)
     assert ds.subset([1]).episode_seed is None

@@ -7,7 +7,7 @@ import pytest
 import torch
 from filterpy.common import Q_discrete_white_noise
 
-from kalmanbc.filters import KalmanFilter, reference, torchkf
+from kalmanbc.filters import KalmanFilter, nonlinear, reference, torchkf
 
 n, m, T = 3, 2, 10
 
@@ -100,6 +100,20 @@ def test_innovation_covariance_not_pd_names_the_step(module):
     assert str(info.value) == (
         "innovation covariance S = H P⁻ Hᵀ + R is not positive definite at step 6; check that R "
         "is positive definite or that H P⁻ Hᵀ is"
+    )
+
+
+def test_a_sigma_point_filter_names_its_own_innovation_covariance() -> None:
+    """A constant h and R = 0 make the cubature filter's S = Σ Wc (Z - ẑ)(Z - ẑ)ᵀ + R zero at
+    step 0; the refusal names that formula, which the filter passes to the reference's
+    factorisation, not the linear filter's default."""
+    with pytest.raises(ValueError) as info:
+        nonlinear.cubature_kalman_filter(np.zeros((3, m)), lambda x, u=None: x,
+                                         lambda x: 0.0 * x[..., :m], 0.1 * np.eye(n),
+                                         np.zeros((m, m)), np.zeros(n), np.eye(n))  # fmt: skip
+    assert str(info.value) == (
+        "innovation covariance S = Σ Wc (Z - ẑ)(Z - ẑ)ᵀ + R is not positive definite at step 0; "
+        "check that R is positive definite or that H P⁻ Hᵀ is"
     )
 
 

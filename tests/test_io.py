@@ -53,6 +53,8 @@ def test_json_files_are_sorted_indented_and_take_numpy_values(tmp_path):
     p = tmp_path / "f.json"
     atomic_write_json(p, {"b": np.float32(1.5), "a": np.arange(2), "c": Path("x")})
     assert p.read_text() == '{\n  "a": [\n    0,\n    1\n  ],\n  "b": 1.5,\n  "c": "x"\n}\n'
+    with pytest.raises(TypeError, match=r"^object of type set is not JSON serialisable$"):
+        atomic_write_json(tmp_path / "g.json", {"a": {1}})  # named by its type
 
 
 def test_a_temporary_file_is_stale_only_when_its_writer_is_gone(tmp_path, monkeypatch):
