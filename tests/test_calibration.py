@@ -277,6 +277,59 @@ def test_json_round_trip(index: int, tmp_path) -> None:
 
 
 # --------------------------------------------------------------------------- errors
+def test_the_position_calibrator_names_each_bad_argument() -> None:
+    P = cal.PositionCalibrator
+    good = P([1.0, 2.0], [0, 3], [True, False], 1.5, 1)  # the smallest: L = 1, an empty bucket
+    assert (good.counts, good.min_count, good.n_positions) == ([0, 3], 1, 1)
+    for args, message in [
+        (([1.0], [1], [False], 1.0), "temperatures: expected L + 1 >= 2 entries (L >= 1 "
+                                     "positions), got 1"),
+        (([1.0, 1.0], [1], [False, False], 1.0), "counts, fallback: expected 2 entries each "
+                                                 "(one per bucket), got 1 and 2"),
+        (([1.0, -1.0], [1, 1], [False, False], 1.0), "temperatures: expected a finite number > "
+                                                     "0, got -1.0"),
+        (([1.0, 1.0], [1, -1], [False, False], 1.0), "counts: expected a non-negative int, got "
+                                                     "-1"),
+        (([1.0, 1.0], [1, 1], [False, False], 0.0), "global_temperature: expected a finite "
+                                                    "number > 0, got 0.0"),
+        (([1.0, 1.0], [1, 1], [False, False], 1.0, 0), "min_count: expected a positive int, "
+                                                       "got 0"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError) as info:
+            P(*args)
+        assert str(info.value) == message
+    # fit: its min_count is checked and kept; buckets no step reaches count 0 and fall back.
+    z, y = _group(2.0, 3, 1)
+    with pytest.raises(ValueError, match=r"^min_count: expected a positive int, got 0$"):
+        P.fit(z, y, {"t": np.zeros(4, int)}, 3, min_count=0)
+    c = P.fit(z, y, {"t": np.array([0, 0, 1, 1])}, 3, min_count=1)
+    assert (c.counts, c.fallback, c.min_count) == ([2, 2, 0, 0], [False, False, True, True], 1)
+
+
+def test_the_uncertainty_calibrator_names_each_bad_argument() -> None:
+    U = cal.UncertaintyCalibrator
+    good = U("trace_P", "log", 0.5, 2.0, -1.0, 1.0, 0.1, 0.2)
+    assert good.required_features == ("trace_P",) and good.std == 2.0
+    ok = ("f", "identity", 0.0, 1.0, 0.0, 1.0, 0.0, 0.0)
+    for i, bad, message in [
+        (0, "", "feature: expected a feature name, got ''"),
+        (0, 3, "feature: expected a feature name, got 3"),
+        (2, "0", "mean: expected a finite number, got '0'"),
+        (4, True, "u_min: expected a finite number, got True"),
+        (5, np.inf, "u_max: expected a finite number, got inf"),
+        (6, np.nan, "a: expected a finite number, got nan"),
+        (7, None, "b: expected a finite number, got None"),
+        (4, 2.0, "u_min, u_max: expected u_min <= u_max, got 2.0 > 1.0"),
+        (3, 0.0, "std: expected a finite number > 0, got 0.0"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            U(*ok[:i], bad, *ok[i + 1 :])  # type: ignore[arg-type]
+        assert str(info.value) == message
+    z, y = _group(2.0, 3, 1)
+    with pytest.raises(ValueError, match=r"^feature: expected a feature name, got 3$"):
+        U.fit(z, y, {"f": np.arange(4.0)}, 3)  # type: ignore[arg-type]
+
+
 def test_argument_errors() -> None:
     z, y = _group(2.0, 3, 1)
     with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):

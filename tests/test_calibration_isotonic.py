@@ -48,6 +48,29 @@ def test_isotonic_map_by_hand() -> None:
     assert calibrator_from_dict(cal.to_dict()) == cal
 
 
+def test_isotonic_keeps_each_blocks_ends_and_spreads_the_rest_over_the_other_actions() -> None:
+    # Correctness 1, 1, 1, 0, 1: PAV pools the first four to 0.75, so g has two blocks and the
+    # fit keeps the first block's ends (0.6, 0.8) and the last point, not all five.
+    c = np.array([0.6, 0.65, 0.7, 0.8, 0.9])
+    z = _logits_of_confidence(c, np.zeros(5, dtype=int))
+    cal = IsotonicCalibrator.fit(z, np.array([0, 0, 0, 1, 0]))
+    np.testing.assert_allclose(cal.x, [0.6, 0.8, 0.9])
+    np.testing.assert_allclose(cal.y, [0.75, 0.75, 1.0])
+    assert cal.n_parameters == 6
+    # One breakpoint is a constant map; with A = 3 the rest, 1 - 0.7, is shared by two actions.
+    one = IsotonicCalibrator([0.5], [0.7], 3)
+    np.testing.assert_allclose(np.exp(one(np.array([[0.0, 2.0, 1.0]]))), [[0.15, 0.7, 0.15]])
+    assert one.x.dtype == one.y.dtype == np.float64
+    assert IsotonicCalibrator([0, 1], [0, 1], 2).x.dtype == np.float64  # ints stored as floats
+    IsotonicCalibrator([0.5, 0.6], [0.0, -1e-12], 2)  # a dip of exactly the tolerance passes
+    with pytest.raises(ValueError, match=r"^x, y: expected finite breakpoints$"):
+        IsotonicCalibrator([0.5, 0.6], [0.5, np.nan], 2)  # y alone not finite
+    with pytest.raises(ValueError, match=r"^x, y: expected non-decreasing breakpoints$"):
+        IsotonicCalibrator([0.6, 0.5], [0.5, 0.6], 2)
+    with pytest.raises(ValueError, match=r"^n_actions: "):
+        IsotonicCalibrator([0.5], [0.7], 1)
+
+
 def test_isotonic_fixes_a_miscalibration_one_temperature_cannot() -> None:
     # The true probability of the top action saturates at 1 beyond a small logit, while the
     # policy's confidence keeps growing slowly: no single temperature matches both ends.

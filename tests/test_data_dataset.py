@@ -330,6 +330,28 @@ def test_the_synthetic_dataset_is_what_its_docstring_says() -> None:
             synthetic_dataset(**kw)
 
 
+def test_the_synthetic_continuous_dataset_is_what_its_docstring_says() -> None:
+    """With ``action_dim`` k: actions (N, k) uniform in [-2, 2]^k, that Box in the metadata and
+    no ``n_actions``; the refusal of a discrete-only use names the Box word for word."""
+    ds = synthetic_dataset([150, 50], action_dim=2)
+    assert ds.metadata == {
+        "env_id": "Synthetic",
+        "n_actions": None,
+        "wrappers": [],
+        "action_space": {"kind": "box", "shape": [2], "low": [-2.0, -2.0], "high": [2.0, 2.0]},
+    }
+    assert ds.action.shape == (200, 2)
+    assert (ds.action.min(axis=0) < -1.9).all() and (ds.action.max(axis=0) > 1.9).all()
+    with pytest.raises(ValueError, match=r"^action_dim: expected a positive int, got 0$"):
+        synthetic_dataset([2], action_dim=0)
+    with pytest.raises(ValueError) as info:
+        synthetic_dataset([2], action_dim=1).require_discrete("d.npz", "cql")
+    assert str(info.value) == (
+        "d.npz: cql needs discrete actions, got a continuous dataset (Box action space of shape "
+        "[1], bounds [[-2.0], [2.0]])"
+    )
+
+
 def test_a_step_marked_done_is_checked_in_every_episode() -> None:
     ds = synthetic_dataset([2, 2, 2])
     early = ds.terminated.copy()

@@ -20,10 +20,13 @@ from kalmanbc._io import (
     atomic_write,
     atomic_write_json,
     atomic_write_text,
+    check_distinct,
     check_writable,
     directory_lock,
+    read_json,
     remove_stale_temporaries,
     safe_load_error,
+    save_torch,
     seed_everything,
 )
 
@@ -55,6 +58,45 @@ def test_json_files_are_sorted_indented_and_take_numpy_values(tmp_path):
     assert p.read_text() == '{\n  "a": [\n    0,\n    1\n  ],\n  "b": 1.5,\n  "c": "x"\n}\n'
     with pytest.raises(TypeError, match=r"^object of type set is not JSON serialisable$"):
         atomic_write_json(tmp_path / "g.json", {"a": {1}})  # named by its type
+
+
+def test_read_json_names_the_file_and_each_fault_word_for_word(tmp_path):
+    p = tmp_path / "m.json"
+    with pytest.raises(FileNotFoundError, match=r"m\.json: no such run manifest file$"):
+        read_json(p, dict, "run manifest")
+    for data, fault in [
+        (b" \n", "the file is empty"),
+        (b"\xff\xfe{}", "not UTF-8 text: a binary file?"),
+        (b"[1]", "expected a JSON object, got a JSON array"),
+        (b"true", "expected a JSON object or number, got a JSON boolean"),
+    ]:
+        p.write_bytes(data)
+        with pytest.raises(ValueError) as info:
+            read_json(p, (dict, int, float) if data == b"true" else dict, "run manifest")
+        assert str(info.value) == f"{p}: not a run manifest ({fault})"
+    p.write_bytes(b"[1]")
+    assert read_json(p, list, "list") == [1]  # one type, not a tuple of them
+    p.write_bytes(b"false")
+    assert read_json(p, (bool, dict), "flag") is False  # a bool where bool is asked for
+
+
+def test_check_distinct_names_both_paths_and_save_torch_its_reserved_key(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.write_text("")
+    b.write_text("")
+    check_distinct({"--out": a}, {"the dataset": b})  # two files that both exist, distinct
+    with pytest.raises(ValueError) as info:
+        check_distinct({"--out": a}, {"the dataset": a})
+    assert str(info.value) == (
+        f"--out {a} is the dataset ({a}): writing it would destroy what the command reads; "
+        "choose another destination"
+    )
+    with pytest.raises(ValueError) as info:
+        check_distinct({"--out": a, "--log": a}, {})
+    assert str(info.value) == f"--out {a} and --log {a} are the same file"
+    with pytest.raises(ValueError) as info:
+        save_torch(tmp_path / "c.pt", {"payload_sha256": "x"})
+    assert str(info.value) == "payload: the key 'payload_sha256' is reserved for the digest"
 
 
 def test_a_temporary_file_is_stale_only_when_its_writer_is_gone(tmp_path, monkeypatch):
