@@ -330,6 +330,38 @@ def test_the_uncertainty_calibrator_names_each_bad_argument() -> None:
         U.fit(z, y, {"f": np.arange(4.0)}, 3)  # type: ignore[arg-type]
 
 
+def test_select_calibrator_names_each_bad_argument_and_notes_what_it_left_out() -> None:
+    z, y, u = _random_case(0, 60)
+    S = selection.select_calibrator
+    for kw, message in [
+        ({"n_positions": 0}, "n_positions: expected a positive int, got 0"),
+        ({"n_folds": 1}, "n_folds: expected an int >= 2, got 1"),
+        ({"seed": -1}, "seed: expected a non-negative int, got -1"),
+        ({"min_count": 0}, "min_count: expected a positive int, got 0"),
+        ({"features": [u]}, "features: expected a mapping of name to (N,) array, got list"),
+        ({"episodes": np.zeros(3)}, "episodes: expected shape (60,) to match logits, got (3,)"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            S(z, y, **kw)
+        assert str(info.value) == message
+    # The smallest values pass; a feature other than t may be negative and fractional.
+    sel = S(z, y, {"logdet_S": u}, n_positions=1, n_folds=2, seed=0, min_count=1)
+    assert sel.notes == [
+        "no step feature 't': the position calibrator was not fitted",
+        "no cross-validation: the isotonic calibrator was not a candidate",
+    ]
+    assert "uncertainty:logdet_S" in sel.calibrators and "position" not in sel.calibrators
+    assert S(z, y, episodes=np.zeros(60)).notes == [
+        "one validation episode: selected by in-sample NLL",
+        "no cross-validation: the isotonic calibrator was not a candidate",
+    ]
+    # The folds are the seed's, 0 by default: the same figures again, others for seed 1.
+    episodes = np.arange(60) // 5
+    cv = [S(z, y, episodes=episodes, **kw).figures["temperature"]["cv_nll"]
+          for kw in ({}, {"seed": 0}, {"seed": 1})]  # fmt: skip
+    assert cv[0] == cv[1] != cv[2]
+
+
 def test_argument_errors() -> None:
     z, y = _group(2.0, 3, 1)
     with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):

@@ -5,6 +5,7 @@ writability probe's refusals; the loaders' one-line refusals, word for word."""
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import random
@@ -23,6 +24,7 @@ from kalmanbc._io import (
     check_distinct,
     check_writable,
     directory_lock,
+    file_sha256,
     read_json,
     remove_stale_temporaries,
     safe_load_error,
@@ -58,6 +60,13 @@ def test_json_files_are_sorted_indented_and_take_numpy_values(tmp_path):
     assert p.read_text() == '{\n  "a": [\n    0,\n    1\n  ],\n  "b": 1.5,\n  "c": "x"\n}\n'
     with pytest.raises(TypeError, match=r"^object of type set is not JSON serialisable$"):
         atomic_write_json(tmp_path / "g.json", {"a": {1}})  # named by its type
+
+
+def test_file_sha256_is_the_digest_of_every_byte(tmp_path):
+    p = tmp_path / "f.bin"
+    data = bytes(range(256)) * (3 << 12) + b"tail"  # 3 MiB and 4 bytes: four chunks
+    p.write_bytes(data)
+    assert file_sha256(p) == hashlib.sha256(data).hexdigest()
 
 
 def test_read_json_names_the_file_and_each_fault_word_for_word(tmp_path):
