@@ -362,6 +362,31 @@ def test_select_calibrator_names_each_bad_argument_and_notes_what_it_left_out() 
     assert cv[0] == cv[1] != cv[2]
 
 
+def test_a_feature_is_checked_by_name_and_the_candidates_come_in_their_order() -> None:
+    z, y, u = _random_case(0, 60)
+    S = selection.select_calibrator
+    for features, message in [
+        ({"b": u, "a": u}, "features: expected a feature 'c' of shape (60,), got ['a', 'b']"),
+        (None, "features: expected a feature 'c' of shape (60,), got []"),
+        ({"c": [[1.0], [1.0, 2.0]]}, "features['c'] must be an array, got list"),
+        ({"c": u.astype(str)}, "features['c']: expected real numbers, got dtype <U32"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            cal.UncertaintyCalibrator.fit(z, y, features, "c")
+        assert str(info.value) == message
+    # float32 is a real feature; the step t enables the position calibrator only with an L, fit
+    # with that L and min_count; the uncertainty features named in the docstring come first.
+    f = {"aa": np.exp(u).astype(np.float32), "trace_P": np.exp(u), "t": np.arange(60) % 4}
+    assert "position" not in S(z, y, f).calibrators
+    sel = S(z, y, f, n_positions=2, min_count=3)
+    assert (sel.calibrators["position"].n_positions, sel.calibrators["position"].min_count) == (
+        2,
+        3,
+    )
+    names = [k for k in sel.calibrators if k.startswith("uncertainty:")]
+    assert names == ["uncertainty:trace_P", "uncertainty:aa"]
+
+
 def test_argument_errors() -> None:
     z, y = _group(2.0, 3, 1)
     with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):

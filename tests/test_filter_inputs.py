@@ -214,6 +214,10 @@ def test_the_reference_step_functions_name_each_bad_argument() -> None:
                 step(**good | {"z": np.array([np.inf])})
             with pytest.raises(ValueError, match=r"^z: expected shape \(\.\.\., m\), got \(\)$"):
                 step(**good | {"z": np.float64(0.0)})
+        with pytest.raises(ValueError, match=r"^x: "):  # the state, by its own name
+            step(**good | {"x": np.array([0.0, np.inf])})
+        with pytest.raises(ValueError, match=r"^P: "):
+            step(**good | {"P": -np.eye(2)})
     for dtype in (np.int64, np.float32):
         xp, Pp = reference.predict(np.array([1, 2], dtype), np.eye(2, dtype=dtype),
                                    np.eye(2, dtype=dtype), np.eye(2, dtype=dtype))  # fmt: skip

@@ -188,6 +188,13 @@ def test_gradcheck_every_input_including_control_and_observations():
     assert torch.autograd.gradcheck(f, tuple(inputs), eps=1e-6, atol=1e-5, rtol=1e-4)
 
 
+def test_the_reference_update_gives_y_zero_at_the_unobserved_entries() -> None:
+    """A partial update (z_0 NaN): y is z - H x at the observed entry and 0 at the other."""
+    up = reference.update(np.array([1.0, 2.0]), np.eye(2), np.array([np.nan, 1.0]), np.eye(2),
+                          np.eye(2))  # fmt: skip
+    np.testing.assert_array_equal(up.y, [0.0, -1.0])
+
+
 @pytest.mark.slow
 def test_torch_compile_traces_the_filter():
     """The filter runs under torch.compile (validate=False); aot_eager keeps the test fast."""
