@@ -27,6 +27,7 @@ from kalmanbc._io import (
     file_sha256,
     read_json,
     remove_stale_temporaries,
+    resolved,
     safe_load_error,
     save_torch,
     seed_everything,
@@ -87,6 +88,16 @@ def test_read_json_names_the_file_and_each_fault_word_for_word(tmp_path):
     assert read_json(p, list, "list") == [1]  # one type, not a tuple of them
     p.write_bytes(b"false")
     assert read_json(p, (bool, dict), "flag") is False  # a bool where bool is asked for
+
+
+def test_a_loop_of_symbolic_links_is_named_as_such(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    with pytest.raises(ValueError) as info:
+        resolved(a, "dataset")
+    assert str(info.value) == f"{a}: a loop of symbolic links, not a dataset"
+    assert resolved(tmp_path / "missing", "dataset") == (tmp_path / "missing").resolve()
 
 
 def test_check_distinct_names_both_paths_and_save_torch_its_reserved_key(tmp_path):
