@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import zipfile
 from pathlib import Path
 
@@ -77,9 +78,15 @@ def test_truncated_file_gives_a_clear_error(tmp_path: Path, keep: float) -> None
 def test_foreign_npz_and_missing_members_are_refused(tmp_path: Path) -> None:
     foreign = tmp_path / "f.npz"
     np.savez(foreign, x=np.zeros(3))
-    with pytest.raises(ValueError, match="not a kalmanbc dataset"):
-        load_dataset(foreign)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(foreign))} is not a kalmanbc dataset "
+                       r"\(no format 'kalmanbc\.dataset'\)$"):  # fmt: skip
+        load_dataset(foreign)  # the file's own refusal, as it is: it names the file already
     path = tmp_path / "d.npz"
+    save_dataset(synthetic_dataset([2, 2]), path)
+    path.write_bytes(path.read_bytes()[:-40])  # the zip's directory cut short
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))} is not a readable kalmanbc "
+                       r"dataset \(truncated or corrupt\?\): "):  # fmt: skip
+        load_dataset(path)
     save_dataset(synthetic_dataset([2, 2]), path)
     buf = io.BytesIO()
     with zipfile.ZipFile(path) as zin, zipfile.ZipFile(buf, "w") as zout:
