@@ -359,6 +359,12 @@ def test_the_synthetic_continuous_dataset_is_what_its_docstring_says() -> None:
     )
 
 
+def test_metadata_that_is_not_an_object_is_refused_by_its_type() -> None:
+    with pytest.raises(ValueError) as info:
+        _with(synthetic_dataset([2]), metadata=["env_id"])
+    assert str(info.value) == "metadata: expected a JSON object (env id, wrappers...), got list"
+
+
 def test_a_step_marked_done_is_checked_in_every_episode() -> None:
     ds = synthetic_dataset([2, 2, 2])
     early = ds.terminated.copy()
