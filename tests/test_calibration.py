@@ -340,6 +340,7 @@ def test_select_calibrator_names_each_bad_argument_and_notes_what_it_left_out() 
         ({"min_count": 0}, "min_count: expected a positive int, got 0"),
         ({"features": [u]}, "features: expected a mapping of name to (N,) array, got list"),
         ({"episodes": np.zeros(3)}, "episodes: expected shape (60,) to match logits, got (3,)"),
+        ({"episodes": [[0], [0, 1]]}, "episodes must be an array, got list"),
     ]:
         with pytest.raises(ValueError) as info:
             S(z, y, **kw)
@@ -385,6 +386,17 @@ def test_a_feature_is_checked_by_name_and_the_candidates_come_in_their_order() -
     )
     names = [k for k in sel.calibrators if k.startswith("uncertainty:")]
     assert names == ["uncertainty:trace_P", "uncertainty:aa"]
+
+
+def test_an_action_of_zero_probability_leaves_the_uncertainty_fit_as_it_is() -> None:
+    """A column of -inf logits (exp(β·(-inf)) = 0) changes no NLL and no gradient: the same
+    (a, b) as without it, not NaN."""
+    z, y, u = _random_case(1, 80)
+    with_zero = np.concatenate([z, np.full((80, 1), -np.inf)], axis=1)
+    plain = cal.UncertaintyCalibrator.fit(z, y, {"u": u}, "u", "identity")
+    extra = cal.UncertaintyCalibrator.fit(with_zero, y, {"u": u}, "u", "identity")
+    assert (extra.a, extra.b) == pytest.approx((plain.a, plain.b), rel=1e-9, abs=1e-12)
+    assert plain.b != 0.0
 
 
 def test_argument_errors() -> None:
