@@ -399,6 +399,20 @@ def test_an_action_of_zero_probability_leaves_the_uncertainty_fit_as_it_is() -> 
     assert plain.b != 0.0
 
 
+def test_a_calibrator_file_with_a_broken_entry_is_named_with_what_it_should_be(tmp_path) -> None:
+    path = tmp_path / "calibrator.json"
+    selection.save_calibrator(path, cal.TemperatureCalibrator(2.0))
+    d = json.loads(path.read_text())
+    d["calibrator"] = {"kind": "temperature"}  # its temperature missing
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError) as info:
+        selection.load_calibrator(path)
+    assert str(info.value) == (
+        f"{path}: not a valid calibrator file (calibrator of kind 'temperature': missing field "
+        "'temperature')"
+    )
+
+
 def test_argument_errors() -> None:
     z, y = _group(2.0, 3, 1)
     with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):
