@@ -361,6 +361,11 @@ def test_select_calibrator_names_each_bad_argument_and_notes_what_it_left_out() 
     cv = [S(z, y, episodes=episodes, **kw).figures["temperature"]["cv_nll"]
           for kw in ({}, {"seed": 0}, {"seed": 1})]  # fmt: skip
     assert cv[0] == cv[1] != cv[2]
+    # The standard error is of each candidate's difference from the lowest: 0 for that one.
+    figures = S(z, y, episodes=episodes).figures
+    lowest = min(figures, key=lambda k: figures[k]["cv_nll"])
+    assert figures[lowest]["cv_se"] == 0.0
+    assert all(f["cv_se"] > 0 for k, f in figures.items() if k != lowest)
 
 
 def test_a_feature_is_checked_by_name_and_the_candidates_come_in_their_order() -> None:
