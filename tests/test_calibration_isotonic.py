@@ -61,7 +61,8 @@ def test_isotonic_keeps_each_blocks_ends_and_spreads_the_rest_over_the_other_act
     one = IsotonicCalibrator([0.5], [0.7], 3)
     np.testing.assert_allclose(np.exp(one(np.array([[0.0, 2.0, 1.0]]))), [[0.15, 0.7, 0.15]])
     assert one.x.dtype == one.y.dtype == np.float64
-    assert IsotonicCalibrator([0, 1], [0, 1], 2).x.dtype == np.float64  # ints stored as floats
+    ints = IsotonicCalibrator([0, 1], [0, 1], 2)
+    assert ints.x.dtype == ints.y.dtype == np.float64  # ints stored as floats
     IsotonicCalibrator([0.5, 0.6], [0.0, -1e-12], 2)  # a dip of exactly the tolerance passes
     with pytest.raises(ValueError, match=r"^x, y: expected finite breakpoints$"):
         IsotonicCalibrator([0.5, 0.6], [0.5, np.nan], 2)  # y alone not finite
