@@ -347,7 +347,7 @@ def test_the_synthetic_continuous_dataset_is_what_its_docstring_says() -> None:
         "wrappers": [],
         "action_space": {"kind": "box", "shape": [2], "low": [-2.0, -2.0], "high": [2.0, 2.0]},
     }
-    assert ds.action.shape == (200, 2)
+    assert ds.action.shape == (200, 2) and ds.action.dtype == np.float32
     assert (ds.action.min(axis=0) < -1.9).all() and (ds.action.max(axis=0) > 1.9).all()
     with pytest.raises(ValueError, match=r"^action_dim: expected a positive int, got 0$"):
         synthetic_dataset([2], action_dim=0)

@@ -117,6 +117,17 @@ def test_a_sigma_point_filter_names_its_own_innovation_covariance() -> None:
     )
 
 
+def test_the_reference_smoother_names_its_transition_matrix() -> None:
+    res = _call(reference, **_good())
+    with pytest.raises(ValueError, match=r"^F: expected real values, got complex"):
+        reference.rts_smoother(res, np.eye(n) + 0j)
+    with pytest.raises(ValueError) as info:
+        reference.rts_smoother(res, np.eye(2))
+    assert str(info.value) == "F: expected shape (3, 3) or (..., T=10, 3, 3), got (2, 2)"
+    F = np.tile(np.eye(n, dtype=np.float32), (T, 1, 1))  # one F a step, float32: cast
+    assert reference.rts_smoother(res, F).x.dtype == np.float64
+
+
 def test_step_functions_check_shapes():
     x = np.zeros(n)
     with pytest.raises(ValueError, match=r"P: expected shape \(\.\.\., 3, 3\) with n=3 from x"):
