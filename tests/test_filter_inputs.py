@@ -126,6 +126,8 @@ def test_the_reference_smoother_names_its_transition_matrix() -> None:
     assert str(info.value) == "F: expected shape (3, 3) or (..., T=10, 3, 3), got (2, 2)"
     F = np.tile(np.eye(n, dtype=np.float32), (T, 1, 1))  # one F a step, float32: cast
     assert reference.rts_smoother(res, F).x.dtype == np.float64
+    batch = _call(reference, **_good() | {"zs": np.stack([_good()["zs"]] * 2)})
+    assert reference.rts_smoother(batch, np.eye(n)).x.shape == (2, T, n)  # T, n from the end
 
 
 def test_step_functions_check_shapes():
