@@ -349,6 +349,10 @@ def test_the_synthetic_continuous_dataset_is_what_its_docstring_says() -> None:
     }
     assert ds.action.shape == (200, 2) and ds.action.dtype == np.float32
     assert (ds.action.min(axis=0) < -1.9).all() and (ds.action.max(axis=0) > 1.9).all()
+    bad = {**ds.metadata, "action_space": {"kind": "box", "shape": [2], "low": [1.0, 1.0],
+                                           "high": [0.0, 0.0]}}  # fmt: skip
+    with pytest.raises(ValueError, match=r"^metadata action_space: "):
+        _with(ds, metadata=bad)
     with pytest.raises(ValueError, match=r"^action_dim: expected a positive int, got 0$"):
         synthetic_dataset([2], action_dim=0)
     with pytest.raises(ValueError) as info:

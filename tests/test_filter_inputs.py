@@ -127,7 +127,8 @@ def test_the_reference_smoother_names_its_transition_matrix() -> None:
     F = np.tile(np.eye(n, dtype=np.float32), (T, 1, 1))  # one F a step, float32: cast
     assert reference.rts_smoother(res, F).x.dtype == np.float64
     batch = _call(reference, **_good() | {"zs": np.stack([_good()["zs"]] * 2)})
-    assert reference.rts_smoother(batch, np.eye(n)).x.shape == (2, T, n)  # T, n from the end
+    sm = reference.rts_smoother(batch, np.eye(n))  # T and n from the end of x's shape
+    assert (sm.x.shape, sm.P.shape, sm.G.shape) == ((2, T, n), (2, T, n, n), (2, T, n, n))
 
 
 def test_step_functions_check_shapes():
