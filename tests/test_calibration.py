@@ -389,6 +389,7 @@ def test_a_feature_is_checked_by_name_and_the_candidates_come_in_their_order() -
         2,
         3,
     )
+    assert sel.notes == ["no cross-validation: the isotonic calibrator was not a candidate"]
     names = [k for k in sel.calibrators if k.startswith("uncertainty:")]
     assert names == ["uncertainty:trace_P", "uncertainty:aa"]
 
