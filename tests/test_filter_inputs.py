@@ -117,6 +117,13 @@ def test_a_sigma_point_filter_names_its_own_innovation_covariance() -> None:
     )
 
 
+def test_the_reference_filter_names_each_complex_argument() -> None:
+    good = _good() | {"B": np.ones((n, 1)), "us": np.ones((T, 1))}
+    for name, value in good.items():
+        with pytest.raises(ValueError, match=rf"^{name}: expected real values, got complex"):
+            reference.kalman_filter(**good | {name: value + 0j})
+
+
 def test_the_reference_smoother_names_its_transition_matrix() -> None:
     res = _call(reference, **_good())
     with pytest.raises(ValueError, match=r"^F: expected real values, got complex"):
