@@ -193,6 +193,9 @@ def test_the_reference_update_gives_y_zero_at_the_unobserved_entries() -> None:
     up = reference.update(np.array([1.0, 2.0]), np.eye(2), np.array([np.nan, 1.0]), np.eye(2),
                           np.eye(2))  # fmt: skip
     np.testing.assert_array_equal(up.y, [0.0, -1.0])
+    full = reference.update(np.array([1.0, 2.0]), np.eye(2), np.array([3.0, 1.0]), np.eye(2),
+                            np.eye(2))  # fmt: skip
+    np.testing.assert_array_equal(full.y, [2.0, -1.0])  # every entry observed: all of z - H x
 
 
 @pytest.mark.slow
