@@ -277,6 +277,148 @@ def test_json_round_trip(index: int, tmp_path) -> None:
 
 
 # --------------------------------------------------------------------------- errors
+def test_the_position_calibrator_names_each_bad_argument() -> None:
+    P = cal.PositionCalibrator
+    good = P([1.0, 2.0], [0, 3], [True, False], 1.5, 1)  # the smallest: L = 1, an empty bucket
+    assert (good.counts, good.min_count, good.n_positions) == ([0, 3], 1, 1)
+    for args, message in [
+        (([1.0], [1], [False], 1.0), "temperatures: expected L + 1 >= 2 entries (L >= 1 "
+                                     "positions), got 1"),
+        (([1.0, 1.0], [1], [False, False], 1.0), "counts, fallback: expected 2 entries each "
+                                                 "(one per bucket), got 1 and 2"),
+        (([1.0, -1.0], [1, 1], [False, False], 1.0), "temperatures: expected a finite number > "
+                                                     "0, got -1.0"),
+        (([1.0, 1.0], [1, -1], [False, False], 1.0), "counts: expected a non-negative int, got "
+                                                     "-1"),
+        (([1.0, 1.0], [1, 1], [False, False], 0.0), "global_temperature: expected a finite "
+                                                    "number > 0, got 0.0"),
+        (([1.0, 1.0], [1, 1], [False, False], 1.0, 0), "min_count: expected a positive int, "
+                                                       "got 0"),
+    ]:  # fmt: skip
+        with pytest.raises(ValueError) as info:
+            P(*args)
+        assert str(info.value) == message
+    # fit: its min_count is checked and kept; buckets no step reaches count 0 and fall back.
+    z, y = _group(2.0, 3, 1)
+    with pytest.raises(ValueError, match=r"^min_count: expected a positive int, got 0$"):
+        P.fit(z, y, {"t": np.zeros(4, int)}, 3, min_count=0)
+    c = P.fit(z, y, {"t": np.array([0, 0, 1, 1])}, 3, min_count=1)
+    assert (c.counts, c.fallback, c.min_count) == ([2, 2, 0, 0], [False, False, True, True], 1)
+
+
+def test_the_uncertainty_calibrator_names_each_bad_argument() -> None:
+    U = cal.UncertaintyCalibrator
+    good = U("trace_P", "log", 0.5, 2.0, -1.0, 1.0, 0.1, 0.2)
+    assert good.required_features == ("trace_P",) and good.std == 2.0
+    ok = ("f", "identity", 0.0, 1.0, 0.0, 1.0, 0.0, 0.0)
+    for i, bad, message in [
+        (0, "", "feature: expected a feature name, got ''"),
+        (0, 3, "feature: expected a feature name, got 3"),
+        (2, "0", "mean: expected a finite number, got '0'"),
+        (4, True, "u_min: expected a finite number, got True"),
+        (5, np.inf, "u_max: expected a finite number, got inf"),
+        (6, np.nan, "a: expected a finite number, got nan"),
+        (7, None, "b: expected a finite number, got None"),
+        (4, 2.0, "u_min, u_max: expected u_min <= u_max, got 2.0 > 1.0"),
+        (3, 0.0, "std: expected a finite number > 0, got 0.0"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            U(*ok[:i], bad, *ok[i + 1 :])  # type: ignore[arg-type]
+        assert str(info.value) == message
+    z, y = _group(2.0, 3, 1)
+    with pytest.raises(ValueError, match=r"^feature: expected a feature name, got 3$"):
+        U.fit(z, y, {"f": np.arange(4.0)}, 3)  # type: ignore[arg-type]
+
+
+def test_select_calibrator_names_each_bad_argument_and_notes_what_it_left_out() -> None:
+    z, y, u = _random_case(0, 60)
+    S = selection.select_calibrator
+    for kw, message in [
+        ({"n_positions": 0}, "n_positions: expected a positive int, got 0"),
+        ({"n_folds": 1}, "n_folds: expected an int >= 2, got 1"),
+        ({"seed": -1}, "seed: expected a non-negative int, got -1"),
+        ({"min_count": 0}, "min_count: expected a positive int, got 0"),
+        ({"features": [u]}, "features: expected a mapping of name to (N,) array, got list"),
+        ({"episodes": np.zeros(3)}, "episodes: expected shape (60,) to match logits, got (3,)"),
+        ({"episodes": [[0], [0, 1]]}, "episodes must be an array, got list"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            S(z, y, **kw)
+        assert str(info.value) == message
+    # The smallest values pass; a feature other than t may be negative and fractional.
+    sel = S(z, y, {"logdet_S": u}, n_positions=1, n_folds=2, seed=0, min_count=1)
+    assert sel.notes == [
+        "no step feature 't': the position calibrator was not fitted",
+        "no cross-validation: the isotonic calibrator was not a candidate",
+    ]
+    assert "uncertainty:logdet_S" in sel.calibrators and "position" not in sel.calibrators
+    assert S(z, y, episodes=np.zeros(60)).notes == [
+        "one validation episode: selected by in-sample NLL",
+        "no cross-validation: the isotonic calibrator was not a candidate",
+    ]
+    # The folds are the seed's, 0 by default: the same figures again, others for seed 1.
+    episodes = np.arange(60) // 5
+    cv = [S(z, y, episodes=episodes, **kw).figures["temperature"]["cv_nll"]
+          for kw in ({}, {"seed": 0}, {"seed": 1})]  # fmt: skip
+    assert cv[0] == cv[1] != cv[2]
+    # The standard error is of each candidate's difference from the lowest: 0 for that one.
+    figures = S(z, y, episodes=episodes).figures
+    lowest = min(figures, key=lambda k: figures[k]["cv_nll"])
+    assert figures[lowest]["cv_se"] == 0.0
+    assert all(f["cv_se"] > 0 for k, f in figures.items() if k != lowest)
+
+
+def test_a_feature_is_checked_by_name_and_the_candidates_come_in_their_order() -> None:
+    z, y, u = _random_case(0, 60)
+    S = selection.select_calibrator
+    for features, message in [
+        ({"b": u, "a": u}, "features: expected a feature 'c' of shape (60,), got ['a', 'b']"),
+        (None, "features: expected a feature 'c' of shape (60,), got []"),
+        ({"c": [[1.0], [1.0, 2.0]]}, "features['c'] must be an array, got list"),
+        ({"c": u.astype(str)}, "features['c']: expected real numbers, got dtype <U32"),
+    ]:
+        with pytest.raises(ValueError) as info:
+            cal.UncertaintyCalibrator.fit(z, y, features, "c")
+        assert str(info.value) == message
+    # float32 is a real feature; the step t enables the position calibrator only with an L, fit
+    # with that L and min_count; the uncertainty features named in the docstring come first.
+    f = {"aa": np.exp(u).astype(np.float32), "trace_P": np.exp(u), "t": np.arange(60) % 4}
+    assert "position" not in S(z, y, f).calibrators
+    sel = S(z, y, f, n_positions=2, min_count=3)
+    assert (sel.calibrators["position"].n_positions, sel.calibrators["position"].min_count) == (
+        2,
+        3,
+    )
+    assert sel.notes == ["no cross-validation: the isotonic calibrator was not a candidate"]
+    names = [k for k in sel.calibrators if k.startswith("uncertainty:")]
+    assert names == ["uncertainty:trace_P", "uncertainty:aa"]
+
+
+def test_an_action_of_zero_probability_leaves_the_uncertainty_fit_as_it_is() -> None:
+    """A column of -inf logits (exp(β·(-inf)) = 0) changes no NLL and no gradient: the same
+    (a, b) as without it, not NaN."""
+    z, y, u = _random_case(1, 80)
+    with_zero = np.concatenate([z, np.full((80, 1), -np.inf)], axis=1)
+    plain = cal.UncertaintyCalibrator.fit(z, y, {"u": u}, "u", "identity")
+    extra = cal.UncertaintyCalibrator.fit(with_zero, y, {"u": u}, "u", "identity")
+    assert (extra.a, extra.b) == pytest.approx((plain.a, plain.b), rel=1e-9, abs=1e-12)
+    assert plain.b != 0.0
+
+
+def test_a_calibrator_file_with_a_broken_entry_is_named_with_what_it_should_be(tmp_path) -> None:
+    path = tmp_path / "calibrator.json"
+    selection.save_calibrator(path, cal.TemperatureCalibrator(2.0))
+    d = json.loads(path.read_text())
+    d["calibrator"] = {"kind": "temperature"}  # its temperature missing
+    path.write_text(json.dumps(d))
+    with pytest.raises(ValueError) as info:
+        selection.load_calibrator(path)
+    assert str(info.value) == (
+        f"{path}: not a valid calibrator file (calibrator of kind 'temperature': missing field "
+        "'temperature')"
+    )
+
+
 def test_argument_errors() -> None:
     z, y = _group(2.0, 3, 1)
     with pytest.raises(ValueError, match=r"logits must have shape \(N, K\)"):

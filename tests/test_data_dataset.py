@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 import zipfile
 from pathlib import Path
 
@@ -77,9 +78,15 @@ def test_truncated_file_gives_a_clear_error(tmp_path: Path, keep: float) -> None
 def test_foreign_npz_and_missing_members_are_refused(tmp_path: Path) -> None:
     foreign = tmp_path / "f.npz"
     np.savez(foreign, x=np.zeros(3))
-    with pytest.raises(ValueError, match="not a kalmanbc dataset"):
-        load_dataset(foreign)
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(foreign))} is not a kalmanbc dataset "
+                       r"\(no format 'kalmanbc\.dataset'\)$"):  # fmt: skip
+        load_dataset(foreign)  # the file's own refusal, as it is: it names the file already
     path = tmp_path / "d.npz"
+    save_dataset(synthetic_dataset([2, 2]), path)
+    path.write_bytes(path.read_bytes()[:-40])  # the zip's directory cut short
+    with pytest.raises(ValueError, match=rf"^{re.escape(str(path))} is not a readable kalmanbc "
+                       r"dataset \(truncated or corrupt\?\): "):  # fmt: skip
+        load_dataset(path)
     save_dataset(synthetic_dataset([2, 2]), path)
     buf = io.BytesIO()
     with zipfile.ZipFile(path) as zin, zipfile.ZipFile(buf, "w") as zout:
@@ -330,6 +337,38 @@ def test_the_synthetic_dataset_is_what_its_docstring_says() -> None:
             synthetic_dataset(**kw)
 
 
+def test_the_synthetic_continuous_dataset_is_what_its_docstring_says() -> None:
+    """With ``action_dim`` k: actions (N, k) uniform in [-2, 2]^k, that Box in the metadata and
+    no ``n_actions``; the refusal of a discrete-only use names the Box word for word."""
+    ds = synthetic_dataset([150, 50], action_dim=2)
+    assert ds.metadata == {
+        "env_id": "Synthetic",
+        "n_actions": None,
+        "wrappers": [],
+        "action_space": {"kind": "box", "shape": [2], "low": [-2.0, -2.0], "high": [2.0, 2.0]},
+    }
+    assert ds.action.shape == (200, 2) and ds.action.dtype == np.float32
+    assert (ds.action.min(axis=0) < -1.9).all() and (ds.action.max(axis=0) > 1.9).all()
+    bad = {**ds.metadata, "action_space": {"kind": "box", "shape": [2], "low": [1.0, 1.0],
+                                           "high": [0.0, 0.0]}}  # fmt: skip
+    with pytest.raises(ValueError, match=r"^metadata action_space: "):
+        _with(ds, metadata=bad)
+    with pytest.raises(ValueError, match=r"^action_dim: expected a positive int, got 0$"):
+        synthetic_dataset([2], action_dim=0)
+    with pytest.raises(ValueError) as info:
+        synthetic_dataset([2], action_dim=1).require_discrete("d.npz", "cql")
+    assert str(info.value) == (
+        "d.npz: cql needs discrete actions, got a continuous dataset (Box action space of shape "
+        "[1], bounds [[-2.0], [2.0]])"
+    )
+
+
+def test_metadata_that_is_not_an_object_is_refused_by_its_type() -> None:
+    with pytest.raises(ValueError) as info:
+        _with(synthetic_dataset([2]), metadata=["env_id"])
+    assert str(info.value) == "metadata: expected a JSON object (env id, wrappers...), got list"
+
+
 def test_a_step_marked_done_is_checked_in_every_episode() -> None:
     ds = synthetic_dataset([2, 2, 2])
     early = ds.terminated.copy()
@@ -356,6 +395,21 @@ def test_summary_names_every_figure() -> None:
         "metadata": {"env_id": "Synthetic", "n_actions": 3, "wrappers": []},
     }
     assert _with(ds, state=ds.obs, next_state=ds.next_obs).summary()["has_state"] is True
+
+
+def test_the_summary_of_continuous_actions_gives_each_dimensions_figures() -> None:
+    """Per action dimension: mean, (population) std, min and max, beside the Box; no counts."""
+    ds = synthetic_dataset([2, 1], action_dim=2)
+    ds = _with(ds, action=np.array([[0.0, -1.0], [1.0, -1.0], [2.0, 2.0]], np.float32))
+    s = ds.summary()
+    assert "action_counts" not in s
+    assert s["action_space"] == {"kind": "box", "shape": [2], "low": [-2.0] * 2, "high": [2.0] * 2}
+    stats = s["action_stats"]
+    assert list(stats) == ["mean", "std", "min", "max"]
+    assert stats["mean"] == [1.0, 0.0]
+    assert stats["std"] == pytest.approx([np.sqrt(2 / 3), np.sqrt(2)], rel=1e-15)
+    assert (stats["min"], stats["max"]) == ([0.0, -1.0], [2.0, 2.0])
+    assert all(type(v) is float for vs in stats.values() for v in vs)  # JSON numbers
 
 
 def test_subset_of_a_dataset_without_seeds_and_its_message_at_ten_ids() -> None:

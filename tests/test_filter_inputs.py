@@ -7,7 +7,7 @@ import pytest
 import torch
 from filterpy.common import Q_discrete_white_noise
 
-from kalmanbc.filters import KalmanFilter, reference, torchkf
+from kalmanbc.filters import KalmanFilter, nonlinear, reference, torchkf
 
 n, m, T = 3, 2, 10
 
@@ -101,6 +101,41 @@ def test_innovation_covariance_not_pd_names_the_step(module):
         "innovation covariance S = H P⁻ Hᵀ + R is not positive definite at step 6; check that R "
         "is positive definite or that H P⁻ Hᵀ is"
     )
+
+
+def test_a_sigma_point_filter_names_its_own_innovation_covariance() -> None:
+    """A constant h and R = 0 make the cubature filter's S = Σ Wc (Z - ẑ)(Z - ẑ)ᵀ + R zero at
+    step 0; the refusal names that formula, which the filter passes to the reference's
+    factorisation, not the linear filter's default."""
+    with pytest.raises(ValueError) as info:
+        nonlinear.cubature_kalman_filter(np.zeros((3, m)), lambda x, u=None: x,
+                                         lambda x: 0.0 * x[..., :m], 0.1 * np.eye(n),
+                                         np.zeros((m, m)), np.zeros(n), np.eye(n))  # fmt: skip
+    assert str(info.value) == (
+        "innovation covariance S = Σ Wc (Z - ẑ)(Z - ẑ)ᵀ + R is not positive definite at step 0; "
+        "check that R is positive definite or that H P⁻ Hᵀ is"
+    )
+
+
+def test_the_reference_filter_names_each_complex_argument() -> None:
+    good = _good() | {"B": np.ones((n, 1)), "us": np.ones((T, 1))}
+    for name, value in good.items():
+        with pytest.raises(ValueError, match=rf"^{name}: expected real values, got complex"):
+            reference.kalman_filter(**good | {name: value + 0j})
+
+
+def test_the_reference_smoother_names_its_transition_matrix() -> None:
+    res = _call(reference, **_good())
+    with pytest.raises(ValueError, match=r"^F: expected real values, got complex"):
+        reference.rts_smoother(res, np.eye(n) + 0j)
+    with pytest.raises(ValueError) as info:
+        reference.rts_smoother(res, np.eye(2))
+    assert str(info.value) == "F: expected shape (3, 3) or (..., T=10, 3, 3), got (2, 2)"
+    F = np.tile(np.eye(n, dtype=np.float32), (T, 1, 1))  # one F a step, float32: cast
+    assert reference.rts_smoother(res, F).x.dtype == np.float64
+    batch = _call(reference, **_good() | {"zs": np.stack([_good()["zs"]] * 2)})
+    sm = reference.rts_smoother(batch, np.eye(n))  # T and n from the end of x's shape
+    assert (sm.x.shape, sm.P.shape, sm.G.shape) == ((2, T, n), (2, T, n, n), (2, T, n, n))
 
 
 def test_step_functions_check_shapes():
@@ -200,6 +235,10 @@ def test_the_reference_step_functions_name_each_bad_argument() -> None:
                 step(**good | {"z": np.array([np.inf])})
             with pytest.raises(ValueError, match=r"^z: expected shape \(\.\.\., m\), got \(\)$"):
                 step(**good | {"z": np.float64(0.0)})
+        with pytest.raises(ValueError, match=r"^x: "):  # the state, by its own name
+            step(**good | {"x": np.array([0.0, np.inf])})
+        with pytest.raises(ValueError, match=r"^P: "):
+            step(**good | {"P": -np.eye(2)})
     for dtype in (np.int64, np.float32):
         xp, Pp = reference.predict(np.array([1, 2], dtype), np.eye(2, dtype=dtype),
                                    np.eye(2, dtype=dtype), np.eye(2, dtype=dtype))  # fmt: skip

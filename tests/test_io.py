@@ -5,6 +5,7 @@ writability probe's refusals; the loaders' one-line refusals, word for word."""
 from __future__ import annotations
 
 import fcntl
+import hashlib
 import json
 import os
 import random
@@ -20,10 +21,15 @@ from kalmanbc._io import (
     atomic_write,
     atomic_write_json,
     atomic_write_text,
+    check_distinct,
     check_writable,
     directory_lock,
+    file_sha256,
+    read_json,
     remove_stale_temporaries,
+    resolved,
     safe_load_error,
+    save_torch,
     seed_everything,
 )
 
@@ -53,6 +59,64 @@ def test_json_files_are_sorted_indented_and_take_numpy_values(tmp_path):
     p = tmp_path / "f.json"
     atomic_write_json(p, {"b": np.float32(1.5), "a": np.arange(2), "c": Path("x")})
     assert p.read_text() == '{\n  "a": [\n    0,\n    1\n  ],\n  "b": 1.5,\n  "c": "x"\n}\n'
+    with pytest.raises(TypeError, match=r"^object of type set is not JSON serialisable$"):
+        atomic_write_json(tmp_path / "g.json", {"a": {1}})  # named by its type
+
+
+def test_file_sha256_is_the_digest_of_every_byte(tmp_path):
+    p = tmp_path / "f.bin"
+    data = bytes(range(256)) * (3 << 12) + b"tail"  # 3 MiB and 4 bytes: four chunks
+    p.write_bytes(data)
+    assert file_sha256(p) == hashlib.sha256(data).hexdigest()
+
+
+def test_read_json_names_the_file_and_each_fault_word_for_word(tmp_path):
+    p = tmp_path / "m.json"
+    with pytest.raises(FileNotFoundError, match=r"m\.json: no such run manifest file$"):
+        read_json(p, dict, "run manifest")
+    for data, fault in [
+        (b" \n", "the file is empty"),
+        (b"\xff\xfe{}", "not UTF-8 text: a binary file?"),
+        (b"[1]", "expected a JSON object, got a JSON array"),
+        (b"true", "expected a JSON object or number, got a JSON boolean"),
+    ]:
+        p.write_bytes(data)
+        with pytest.raises(ValueError) as info:
+            read_json(p, (dict, int, float) if data == b"true" else dict, "run manifest")
+        assert str(info.value) == f"{p}: not a run manifest ({fault})"
+    p.write_bytes(b"[1]")
+    assert read_json(p, list, "list") == [1]  # one type, not a tuple of them
+    p.write_bytes(b"false")
+    assert read_json(p, (bool, dict), "flag") is False  # a bool where bool is asked for
+
+
+def test_a_loop_of_symbolic_links_is_named_as_such(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    with pytest.raises(ValueError) as info:
+        resolved(a, "dataset")
+    assert str(info.value) == f"{a}: a loop of symbolic links, not a dataset"
+    assert resolved(tmp_path / "missing", "dataset") == (tmp_path / "missing").resolve()
+
+
+def test_check_distinct_names_both_paths_and_save_torch_its_reserved_key(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.write_text("")
+    b.write_text("")
+    check_distinct({"--out": a}, {"the dataset": b})  # two files that both exist, distinct
+    with pytest.raises(ValueError) as info:
+        check_distinct({"--out": a}, {"the dataset": a})
+    assert str(info.value) == (
+        f"--out {a} is the dataset ({a}): writing it would destroy what the command reads; "
+        "choose another destination"
+    )
+    with pytest.raises(ValueError) as info:
+        check_distinct({"--out": a, "--log": a}, {})
+    assert str(info.value) == f"--out {a} and --log {a} are the same file"
+    with pytest.raises(ValueError) as info:
+        save_torch(tmp_path / "c.pt", {"payload_sha256": "x"})
+    assert str(info.value) == "payload: the key 'payload_sha256' is reserved for the digest"
 
 
 def test_a_temporary_file_is_stale_only_when_its_writer_is_gone(tmp_path, monkeypatch):
