@@ -38,8 +38,8 @@ reproduce:
 
 # Mutation testing (docs/testing.md), not part of CI: mutmut over the reference filter, the
 # dataset schema, the calibrators and the file helpers (pyproject.toml's [tool.mutmut]), then the
-# score and the surviving mutants. Needs the mutants extra: pip install -e ".[mutants]". One child
-# at normal priority, as measured there; at nice 19 on a busy machine mutmut starves.
+# score and the surviving mutants. Needs the mutants extra: pip install -e ".[mutants]". Two children
+# (two cores) at normal priority, as estimated there from one child's run; at nice 19 mutmut starves.
 mutants:
-	$(VENV)/bin/mutmut run --max-children 1 < /dev/null
+	$(VENV)/bin/mutmut run --max-children 2 < /dev/null
 	$(PY) tools/mutation_report.py
