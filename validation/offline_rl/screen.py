@@ -21,8 +21,8 @@ from pathlib import Path
 import run_offline_rl as study
 import torch
 
-from kalmanbc.files import atomic_write_json
 from kalmanbc.evaluation.evaluate import evaluate
+from kalmanbc.files import atomic_write_json
 from kalmanbc.training import TrainConfig, train_bc
 from kalmanbc.training.offline_rl import OfflineRLConfig, train_offline
 
