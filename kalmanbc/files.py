@@ -8,54 +8,8 @@ private module (``tests/test_private_names.py``).
 
 from __future__ import annotations
 
-from kalmanbc._io import (
-    INTEGRITY_KEY,
-    LOCK_NAME,
-    atomic_save,
-    atomic_write,
-    atomic_write_bytes,
-    atomic_write_json,
-    atomic_write_text,
-    check_distinct,
-    check_input_file,
-    check_writable,
-    directory_lock,
-    file_sha256,
-    json_default,
-    load_torch,
-    payload_sha256,
-    read_json,
-    reading,
-    remove_stale_temporaries,
-    resolved,
-    safe_load_error,
-    save_png,
-    save_torch,
-    seed_everything,
-)
+from kalmanbc import _io
+from kalmanbc._io import *  # noqa: F403  (exactly the names of _io.__all__)
 
-__all__ = [
-    "INTEGRITY_KEY",
-    "LOCK_NAME",
-    "atomic_save",
-    "atomic_write",
-    "atomic_write_bytes",
-    "atomic_write_json",
-    "atomic_write_text",
-    "check_distinct",
-    "check_input_file",
-    "check_writable",
-    "directory_lock",
-    "file_sha256",
-    "json_default",
-    "load_torch",
-    "payload_sha256",
-    "read_json",
-    "reading",
-    "remove_stale_temporaries",
-    "resolved",
-    "safe_load_error",
-    "save_png",
-    "save_torch",
-    "seed_everything",
-]
+#: the same list as the library's: one home for which helpers are public
+__all__ = list(_io.__all__)
