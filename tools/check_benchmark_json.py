@@ -48,14 +48,19 @@ def _positive(row: dict[str, Any], keys: list[str], where: str) -> list[str]:
     return bad
 
 
-def _filter_speed(r: dict[str, Any]) -> list[str]:
+def _rows_positive(r: dict[str, Any], keys: list[str]) -> list[str]:
+    """Every row of the list ``r["results"]`` has each of ``keys`` positive."""
     rows = r.get("results")
     if not isinstance(rows, list) or not rows:
         return ["results: no rows"]
+    return [p for i, row in enumerate(rows) for p in _positive(row, keys, f"results.{i}")]
+
+
+def _filter_speed(r: dict[str, Any]) -> list[str]:
     ours = ("reference", "torch64", "torch32")
     keys = [f"{o}_{case}" for o in ours for case in FILTER_CASES]
     keys += [f"{k}_vs_filterpy" for k in keys] + ["torch32_forward_backward", "B", "T"]
-    return [p for i, row in enumerate(rows) for p in _positive(row, keys, f"results.{i}")]
+    return _rows_positive(r, keys)
 
 
 def _policy_speed(r: dict[str, Any]) -> list[str]:
@@ -93,11 +98,7 @@ def _online_speed(r: dict[str, Any]) -> list[str]:
 
 
 def _offline_rl_speed(r: dict[str, Any]) -> list[str]:
-    rows = r.get("results")
-    if not isinstance(rows, list) or not rows:
-        return ["results: no rows"]
-    keys = ["updates_per_s", "updates_per_cpu_s", "steps"]
-    return [p for i, row in enumerate(rows) for p in _positive(row, keys, f"results.{i}")]
+    return _rows_positive(r, ["updates_per_s", "updates_per_cpu_s", "steps"])
 
 
 CHECKS: dict[str, Callable[[dict[str, Any]], list[str]]] = {
