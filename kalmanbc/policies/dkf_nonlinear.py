@@ -155,12 +155,17 @@ class LatentFlow(LatentDrift):
         return y[-1] - x, J[-1] - eye
 
 
-def transition(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
-    """f(x, u) = F x + B u + Δ_θ(x, u) for x (..., n), u (..., A) (None: no control)."""
+def _linear_part(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
+    """F x + B u (B u left out without control)."""
     xp = x @ policy.F.mT
     if u is not None and policy.B is not None:
         xp = xp + u @ policy.B.mT
-    return xp + policy.drift.increment(x, u, policy.dt)
+    return xp
+
+
+def transition(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
+    """f(x, u) = F x + B u + Δ_θ(x, u) for x (..., n), u (..., A) (None: no control)."""
+    return _linear_part(policy, x, u) + policy.drift.increment(x, u, policy.dt)
 
 
 def transition_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
@@ -170,11 +175,8 @@ def transition_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> Tensor:
 
 def transition_and_jacobian(policy: Any, x: Tensor, u: Tensor | None) -> tuple[Tensor, Tensor]:
     """(f(x, u), ∂f/∂x) in one pass of the drift (one ODE solve for ``dynamics="ode"``)."""
-    xp = x @ policy.F.mT
-    if u is not None and policy.B is not None:
-        xp = xp + u @ policy.B.mT
     d, J = policy.drift.increment_and_jacobian(x, u, policy.dt)
-    return xp + d, policy.F + J
+    return _linear_part(policy, x, u) + d, policy.F + J
 
 
 def nonlinear_filter(
