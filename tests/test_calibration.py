@@ -547,3 +547,18 @@ def test_covariance_features_floor_a_rounded_negative_eigenvalue() -> None:
     P = torch.tensor([[1.0, 1.0], [1.0, 1.0 - 1e-9]], dtype=torch.float64)  # λ ≈ -5e-10, 2
     f = cal.covariance_features(P, floor=1e-4)
     assert f["logdet_P"].item() == pytest.approx(np.log(1e-4) + np.log(2.0), abs=1e-6)
+
+
+def test_the_one_standard_error_rule_uses_the_sample_deviation_of_the_paired_difference() -> None:
+    """raw's per-decision NLL minus the lowest's is (0.5, 0, 0.5): mean 1/3, sample deviation
+    sqrt(1/12), standard error sqrt(1/12) / sqrt(3) = 1/6, so raw (1/3 above) is not chosen."""
+    oof = {"raw": np.array([1.0, 2.0, 3.0]), "t": np.array([0.5, 2.0, 2.5])}
+    figures = {name: {"cv_nll": float(v.mean())} for name, v in oof.items()}
+    assert selection._one_standard_error_choice(oof, figures) == "t"
+    assert figures["raw"]["cv_se"] == pytest.approx(1 / 6, rel=1e-12)
+    assert figures["t"]["cv_se"] == 0.0
+    # A fourth decision at which raw is 0.5 worse: (0.5, 0, 0.5, 0.5), mean 3/8, SE 1/4 / 2.
+    oof = {"raw": np.array([1.0, 2.0, 3.0, 1.0]), "t": np.array([0.5, 2.0, 2.5, 0.5])}
+    figures = {name: {"cv_nll": float(v.mean())} for name, v in oof.items()}
+    assert selection._one_standard_error_choice(oof, figures) == "t"
+    assert figures["raw"]["cv_se"] == pytest.approx(0.125, rel=1e-12)

@@ -430,3 +430,30 @@ def test_the_metadata_is_stored_sorted_as_json(tmp_path: Path) -> None:
     ds.save(path)
     with np.load(path, allow_pickle=False) as z:
         assert str(z["metadata"]) == '{"dt": 0.5, "env_id": "Synthetic", "seed": 3}'
+
+
+def test_a_read_error_of_the_dataset_is_named_and_a_denied_one_passes_up(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """An input/output error while reading (a failing disk, a network file gone) is a one-line
+    refusal naming the file; a permission error passes up as it is, to be reported as one."""
+    path = tmp_path / "d.npz"
+    save_dataset(synthetic_dataset([2, 2]), path)
+
+    def failing(*args: object, **kwargs: object) -> None:
+        raise OSError(5, "Input/output error")
+
+    monkeypatch.setattr(np, "load", failing)
+    with pytest.raises(ValueError) as info:
+        load_dataset(path)
+    assert str(info.value) == (
+        f"{path} is not a readable kalmanbc dataset (truncated or corrupt?): "
+        "[Errno 5] Input/output error"
+    )
+
+    def denied(*args: object, **kwargs: object) -> None:
+        raise PermissionError(13, "Permission denied")
+
+    monkeypatch.setattr(np, "load", denied)
+    with pytest.raises(PermissionError):
+        load_dataset(path)

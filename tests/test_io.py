@@ -10,6 +10,7 @@ import json
 import os
 import random
 import subprocess
+import time
 from pathlib import Path
 
 import numpy as np
@@ -22,9 +23,12 @@ from kalmanbc._io import (
     atomic_write_json,
     atomic_write_text,
     check_distinct,
+    check_input_file,
     check_writable,
     directory_lock,
     file_sha256,
+    load_torch,
+    payload_sha256,
     read_json,
     remove_stale_temporaries,
     resolved,
@@ -282,3 +286,138 @@ def test_seed_everything_seeds_python_numpy_and_torch():
     for bad in (-1, 1.5):
         with pytest.raises(ValueError, match=rf"^seed must be a non-negative int, got {bad}$"):
             seed_everything(bad)
+
+
+def test_the_payload_digest_is_fixed_by_its_format_and_tells_lists_from_tuples():
+    """A file saved by an earlier version must still verify, so the digest of a payload with
+    every kind of entry is a fixed value; a list and a tuple of the same items differ."""
+    payload = {"t": torch.arange(3, dtype=torch.float32).reshape(1, 3), "l": [1, 2.5, "s"],
+               "u": (None, True), "d": torch.float64, "dev": torch.device("cpu")}  # fmt: skip
+    assert payload_sha256(payload) == (
+        "2ed0685157003136c52fc0c41202ae21fc77f6442c2807c9bd1e537c9ee55ddf"
+    )
+    assert payload_sha256([1, 2]) != payload_sha256((1, 2))
+    assert payload_sha256(torch.float32) != payload_sha256(torch.float64)
+    with pytest.raises(TypeError) as info:
+        payload_sha256({"s": {1, 2}})
+    assert str(info.value) == "cannot digest an object of type set in a torch file"
+
+
+def test_load_torch_names_each_fault_word_for_word(tmp_path):
+    missing = tmp_path / "none.pt"
+    with pytest.raises(FileNotFoundError) as info:
+        load_torch(missing, "checkpoint")
+    assert str(info.value) == f"{missing}: no such checkpoint file"
+    junk = tmp_path / "junk.pt"
+    junk.write_bytes(b"not a zip")
+    with pytest.raises(ValueError) as info:
+        load_torch(junk, "checkpoint")
+    assert str(info.value) == (
+        f"{junk}: not a readable checkpoint file (truncated, damaged or not a torch file: "
+        "BadZipFile: File is not a zip file)"
+    )
+    listed = tmp_path / "list.pt"
+    torch.save([1, 2], listed)
+    with pytest.raises(ValueError) as info:
+        load_torch(listed, "checkpoint")
+    assert str(info.value) == f"{listed}: not a checkpoint file (it holds a list)"
+    unsafe = tmp_path / "unsafe.pt"
+    torch.save({"p": Path("x")}, unsafe)  # a pickled class: refused, never imported
+    with pytest.raises(ValueError) as info:
+        load_torch(unsafe, "checkpoint")
+    assert str(info.value).startswith(f"{unsafe}: not a readable checkpoint file: ")
+    assert str(info.value).endswith(safe_load_error(_load_error(unsafe)))
+    odd = tmp_path / "set.pt"  # loadable, but nothing save_torch writes
+    torch.save({"s": {1, 2}, "payload_sha256": "0" * 64}, odd)
+    with pytest.raises(ValueError) as info:
+        load_torch(odd, "checkpoint")
+    assert str(info.value) == (
+        f"{odd}: not a checkpoint file (cannot digest an object of type set in a torch file)"
+    )
+    stale = tmp_path / "stale.pt"
+    torch.save({"w": torch.zeros(2), "payload_sha256": "abcdef0123456789" * 4}, stale)
+    actual = payload_sha256({"w": torch.zeros(2)})
+    with pytest.raises(ValueError) as info:
+        load_torch(stale, "checkpoint")
+    assert str(info.value) == (
+        f"{stale}: damaged checkpoint file (the payload's sha256 {actual[:12]}... differs from "
+        "the stored abcdef012345...)"
+    )
+
+
+def _load_error(path: Path) -> BaseException:
+    try:
+        torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:
+        return exc
+    raise AssertionError(f"{path} loaded")
+
+
+def test_check_input_file_names_a_loop_and_a_file_that_is_not_regular(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    a.symlink_to(b)
+    b.symlink_to(a)
+    with pytest.raises(ValueError) as info:
+        check_input_file(a, "dataset")
+    assert str(info.value) == f"{a}: a loop of symbolic links, not a dataset file"
+    with pytest.raises(ValueError) as info:
+        check_input_file(tmp_path, "dataset")
+    assert str(info.value) == f"{tmp_path}: expected a dataset file, it is a directory"
+    fifo = tmp_path / "pipe"
+    os.mkfifo(fifo)
+    with pytest.raises(ValueError) as info:
+        check_input_file(fifo, "dataset")
+    assert str(info.value) == f"{fifo}: expected a dataset file, it is not a regular file"
+
+
+def test_only_this_files_stale_temporaries_are_removed(tmp_path, monkeypatch):
+    """Another file's temporary and a non-temporary that looks like one stay; a name that fits
+    no pattern does not stop the scan; a pid-less temporary goes only once it is older than the
+    limit; one removed meanwhile by another process does not stop the others' removal."""
+    dead = _dead_pid()
+    p = tmp_path / "f.json"
+    keep = [tmp_path / f".g.json.{dead}-abcd1234.tmp", tmp_path / f".f.json.{dead}-abcd1234.bak"]
+    odd = [tmp_path / f".f.json.odd{i:02d}.tmp" for i in range(12)]
+    first = tmp_path / f".f.json.{dead}-aaaa1111.tmp"
+    last = tmp_path / f".f.json.{dead}-zzzz9999.tmp"
+    for f in [first, *keep, *odd, last]:
+        f.write_text("")
+    assert sorted(remove_stale_temporaries(p)) == sorted([first, last])
+    assert all(f.exists() for f in keep + odd)
+
+    now = 2_000_000_000
+    limit = int(_stale_age())
+    aged = tmp_path / ".f.json.abcd1234.tmp"
+    aged.write_text("")
+    monkeypatch.setattr(time, "time", lambda: float(now))
+    os.utime(aged, ns=((now - limit) * 10**9,) * 2)
+    assert remove_stale_temporaries(p) == [] and aged.exists()  # exactly at the limit: kept
+    os.utime(aged, ns=((now - limit - 1) * 10**9,) * 2)
+    assert remove_stale_temporaries(p) == [aged]
+
+    stale = [tmp_path / f".f.json.{dead}-bbbb{i:04d}.tmp" for i in range(2)]
+    for f in stale:
+        f.write_text("")
+    real_unlink, calls = os.unlink, []
+
+    def unlink_gone_first(path, *args, **kwargs):
+        calls.append(path)
+        if len(calls) == 1:  # another process removed the first one meanwhile
+            real_unlink(path)
+            raise FileNotFoundError(2, "No such file or directory", path)
+        return real_unlink(path, *args, **kwargs)
+
+    monkeypatch.setattr(os, "unlink", unlink_gone_first)
+    assert len(remove_stale_temporaries(p)) == 1 and not any(f.exists() for f in stale)
+
+
+def _dead_pid() -> int:
+    child = subprocess.Popen(["true"])
+    child.wait()
+    return child.pid
+
+
+def _stale_age() -> float:
+    from kalmanbc import _io
+
+    return _io._STALE_TMP_AGE_S
