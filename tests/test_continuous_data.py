@@ -137,3 +137,20 @@ def test_continuous_datasets_merge_and_a_discrete_one_does_not_join_them() -> No
     np.testing.assert_array_equal(merged.action, np.concatenate([a.action, b.action]))
     with pytest.raises(ValueError, match=r"^c: cannot merge datasets that differ in n_actions, ac"):
         concatenate([(a, "a"), (synthetic_dataset([2]), "c")])
+
+
+def test_the_bounds_are_checked_on_both_sides_in_the_actions_float32() -> None:
+    """An action below ``low`` is refused as one above ``high`` is; an action that is the float32
+    rounding of a bound (float32(0.1) > 0.1 in float64) is inside it, as the environment that
+    recorded it in float32 had it."""
+    ds = synthetic_dataset([3, 5], action_dim=2)
+    action = ds.action.copy()
+    action[5, 0] = -2.5
+    with pytest.raises(ValueError, match=r"action: expected values in the action space's bounds "
+                       r"\[\[-2\.0, -2\.0\], \[2\.0, 2\.0\]\], got \[-2\.5, "):  # fmt: skip
+        _box(ds, action=action)
+    space = {"kind": "box", "shape": [2], "low": [-0.1, -0.1], "high": [0.1, 0.1]}
+    edge = np.tile(np.float32([-0.1, 0.1]), (len(ds.action), 1))
+    assert float(edge[0, 1]) > 0.1 and float(edge[0, 0]) < -0.1  # the float32 roundings
+    ok = _box(ds, action=edge, metadata={**ds.metadata, "action_space": space})
+    np.testing.assert_array_equal(ok.action, edge)
