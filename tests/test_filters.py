@@ -1113,3 +1113,78 @@ def test_the_reference_update_takes_its_batch_from_x_p_and_the_mask():
     skipped = reference.update(x0, P0, zs[0], 0 * H, 0 * R, mask=np.array(False))
     np.testing.assert_array_equal(skipped.x, x0)
     np.testing.assert_array_equal(skipped.P, P0)
+
+
+def _tiled(T: int, *mats):
+    """Each matrix repeated at every step: the same system with step reuse turned off."""
+    return [np.broadcast_to(a, (T, *a.shape)).copy() for a in mats]
+
+
+def test_the_reference_filters_float32_inputs_in_float64():
+    """Every input is cast to float64 before any arithmetic: float32 arguments (the control
+    input's B and u included) give the float64 call's numbers exactly, as float64."""
+    F, H, Q, R, x0, P0, zs = _system(seed=5)
+    B = np.random.default_rng(1).standard_normal((4, 1)) / 3
+    us = np.random.default_rng(2).standard_normal((30, 1))
+    args = [zs, F, H, Q, R, x0, P0, B, us]
+    low = [a.astype(np.float32) for a in args]
+    ref = reference.kalman_filter(*[a.astype(np.float64) for a in low])
+    got = reference.kalman_filter(*low)
+    for name in ("x", "P", "x_prior", "P_prior", "log_likelihoods"):
+        assert getattr(got, name).dtype == np.float64, name
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_a_mask_of_zeros_and_ones_is_the_bool_mask():
+    F, H, Q, R, x0, P0, zs = _system(seed=6)
+    mask = np.ones(30, dtype=bool)
+    mask[[3, 4, 17]] = False
+    ref = reference.kalman_filter(zs, F, H, Q, R, x0, P0, mask=mask)
+    got = reference.kalman_filter(zs, F, H, Q, R, x0, P0, mask=mask.astype(np.int64))
+    for name in ("x", "P", "log_likelihoods", "nis"):
+        np.testing.assert_array_equal(getattr(got, name), getattr(ref, name), err_msg=name)
+
+
+def test_validate_false_skips_the_value_checks_only():
+    """``validate=False`` (for callers that checked already) runs on a Q that is asymmetric by
+    1e-3, which the default refuses; the shapes are still checked."""
+    F, H, Q, R, x0, P0, zs = _system(seed=7)
+    Q_bad = Q.copy()
+    Q_bad[0, 1] += 1e-3
+    with pytest.raises(ValueError, match="Q"):
+        reference.kalman_filter(zs, F, H, Q_bad, R, x0, P0)
+    assert np.isfinite(reference.kalman_filter(zs, F, H, Q_bad, R, x0, P0, validate=False).x).all()
+    with pytest.raises(ValueError, match="F"):
+        reference.kalman_filter(zs, F[:3], H, Q, R, x0, P0, validate=False)
+
+
+def test_missing_steps_after_the_steady_state_are_not_reused_from_it():
+    """Constant matrices reach the bitwise steady state (here at step 32); missing
+    steps after it must be predict-only steps, not copies of the steady step (with the steady
+    state frozen only when nothing is missing). Compared with the same system given per step,
+    which reuses nothing."""
+    F, H, Q, R, x0, P0, zs = _system(seed=5, T=300)
+    mask = np.ones(300, dtype=bool)
+    mask[[250, 251, 280]] = False
+    got = reference.kalman_filter(zs, F, H, Q, R, x0, P0, mask=mask)
+    ref = reference.kalman_filter(zs, *_tiled(300, F, H, Q, R), x0, P0, mask=mask)
+    steady = reference.kalman_filter(zs[:200], F, H, Q, R, x0, P0).P
+    assert np.array_equal(steady[-1], steady[-2])  # the bitwise steady state is reached
+    assert not np.allclose(got.P[250], got.P[249])  # a missing step widens P
+    np.testing.assert_allclose(got.P, ref.P, rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(got.x, ref.x, rtol=1e-10, atol=1e-12)
+
+
+def test_a_partial_step_is_not_reused_from_a_full_one_with_the_same_prior():
+    """From the bitwise steady state P*, a fully observed step leaves P* as it is, and a later
+    step seeing only z's first entry starts from that same P*: the reuse index must tell the
+    two apart by which entries are seen, not by the prior and the step's being observed."""
+    F, H, Q, R, x0, P0, zs = _system(seed=1, T=100)
+    P_star = reference.kalman_filter(zs, F, H, Q, R, x0, P0).P[-1]  # steady from step 55
+    zp = zs[:6].copy()
+    zp[3, 1] = np.nan  # step 3 sees z's first entry only
+    got = reference.kalman_filter(zp, F, H, Q, R, x0, P_star)
+    ref = reference.kalman_filter(zp, *_tiled(6, F, H, Q, R), x0, P_star)
+    np.testing.assert_array_equal(got.P[2], P_star)  # full steps keep P* bit for bit
+    assert not np.allclose(got.P[3], P_star)
+    np.testing.assert_allclose(got.P, ref.P, rtol=1e-12, atol=1e-14)
