@@ -562,3 +562,8 @@ def test_the_one_standard_error_rule_uses_the_sample_deviation_of_the_paired_dif
     figures = {name: {"cv_nll": float(v.mean())} for name, v in oof.items()}
     assert selection._one_standard_error_choice(oof, figures) == "t"
     assert figures["raw"]["cv_se"] == pytest.approx(0.125, rel=1e-12)
+    # Two decisions, the fewest cross-validation gives: (0.5, 1.0), SE sqrt(1/8) / sqrt(2) = 1/4.
+    oof = {"raw": np.array([1.0, 3.0]), "t": np.array([0.5, 2.0])}
+    figures = {name: {"cv_nll": float(v.mean())} for name, v in oof.items()}
+    assert selection._one_standard_error_choice(oof, figures) == "t"
+    assert figures["raw"]["cv_se"] == pytest.approx(0.25, rel=1e-12)

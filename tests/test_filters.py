@@ -1188,3 +1188,35 @@ def test_a_partial_step_is_not_reused_from_a_full_one_with_the_same_prior():
     np.testing.assert_array_equal(got.P[2], P_star)  # full steps keep P* bit for bit
     assert not np.allclose(got.P[3], P_star)
     np.testing.assert_allclose(got.P, ref.P, rtol=1e-12, atol=1e-14)
+
+
+def test_an_update_of_a_batch_of_vectors_with_one_covariance_gives_each_ones_statistics():
+    """x and z batched, P one matrix: S and its factor are shared and the batch of innovations is
+    solved against it at once; each element's log-likelihood and NIS are its own update's."""
+    _F, H, _Q, R, x0, P0, zs = _system(10)
+    xs = np.stack([x0, x0 + 1.0, x0 - 2.0])
+    both = reference.update(xs, P0, zs[:3], H, R)
+    for i in range(3):
+        one = reference.update(xs[i], P0, zs[i], H, R)
+        np.testing.assert_allclose(both.log_likelihood[i], one.log_likelihood, rtol=1e-13)
+        np.testing.assert_allclose(both.nis[i], one.nis, rtol=1e-13)
+        np.testing.assert_allclose(both.x[i], one.x, rtol=1e-13)
+
+
+def test_a_partial_update_with_a_measurement_noise_per_sequence_and_step():
+    """R of shape (2, 2, T, m, m), two batch axes, with entries missing: each sequence is its own
+    filter (the unobserved rows' placeholder is I of R's size, not of a batch axis)."""
+    F, H, Q, _R, x0, P0, zs = _system(11, m=3, T=5)
+    rng = np.random.default_rng(0)
+    G = rng.standard_normal((2, 2, 5, 3, 3))
+    R = 0.3 * np.eye(3) + 0.1 * G @ np.swapaxes(G, -1, -2)
+    batch = np.stack([np.stack([zs, zs - 0.5]), np.stack([zs + 0.5, zs * 2])])
+    batch[0, 0, 1, 2] = np.nan
+    batch[1, 0, 3, 0] = np.nan
+    batch[0, 1, 2, 1] = np.nan
+    r = reference.kalman_filter(batch, F, H, Q, R, x0, P0)
+    for i in range(2):
+        for j in range(2):
+            one = reference.kalman_filter(batch[i, j], F, H, Q, R[i, j], x0, P0)
+            for name in ("x", "P", "log_likelihoods"):
+                np.testing.assert_allclose(getattr(r, name)[i, j], getattr(one, name), rtol=1e-12)
