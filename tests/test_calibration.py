@@ -567,3 +567,10 @@ def test_the_one_standard_error_rule_uses_the_sample_deviation_of_the_paired_dif
     figures = {name: {"cv_nll": float(v.mean())} for name, v in oof.items()}
     assert selection._one_standard_error_choice(oof, figures) == "t"
     assert figures["raw"]["cv_se"] == pytest.approx(0.25, rel=1e-12)
+
+
+def test_a_calibrator_prints_as_its_kind_and_fields() -> None:
+    assert (
+        repr(cal.TemperatureCalibrator(1.5))
+        == "TemperatureCalibrator({'kind': 'temperature', 'temperature': 1.5})"
+    )

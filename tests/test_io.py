@@ -33,6 +33,7 @@ from kalmanbc._io import (
     remove_stale_temporaries,
     resolved,
     safe_load_error,
+    save_png,
     save_torch,
     seed_everything,
 )
@@ -421,3 +422,25 @@ def _stale_age() -> float:
     from kalmanbc import _io
 
     return _io._STALE_TMP_AGE_S
+
+
+def test_save_png_writes_the_figure_at_its_dpi_in_place_of_the_old_file(tmp_path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    path = tmp_path / "f.png"
+    path.write_text("old")
+    fig = plt.figure(figsize=(2, 1))
+    sizes = []
+    try:
+        for dpi in (50, None):  # None: the default, 100
+            save_png(fig, path, **({} if dpi is None else {"dpi": dpi}))
+            data = path.read_bytes()
+            assert data[:8] == b"\x89PNG\r\n\x1a\n"
+            sizes.append((int.from_bytes(data[16:20], "big"), int.from_bytes(data[20:24], "big")))
+    finally:
+        plt.close(fig)
+    assert sizes == [(100, 50), (200, 100)]  # 2 x 1 inches at 50 and 100 dots per inch
+    assert [p.name for p in tmp_path.iterdir()] == ["f.png"]  # no temporary file left
