@@ -77,6 +77,27 @@ __all__ = [
 
 
 # --------------------------------------------------------------------------- helpers
+def isotonic_fit(y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The non-decreasing g ``(N,)`` that minimises Σ_i w_i (g_i - y_i)², for y, w ``(N,)``
+    (w > 0), by pool-adjacent-violators: each point joins the block before it while that block's
+    weighted mean is above its own, and a block's value is its weighted mean.
+    """
+    means: list[float] = []
+    weights: list[float] = []
+    sizes: list[int] = []
+    for yi, wi in zip(
+        np.asarray(y, dtype=np.float64), np.asarray(w, dtype=np.float64), strict=True
+    ):
+        m, wt, n = float(yi), float(wi), 1
+        while means and means[-1] > m:
+            m0, w0, n0 = means.pop(), weights.pop(), sizes.pop()
+            m, wt, n = (m0 * w0 + m * wt) / (w0 + wt), w0 + wt, n0 + n
+        means.append(m)
+        weights.append(wt)
+        sizes.append(n)
+    return np.repeat(np.asarray(means), sizes)
+
+
 def _n_rows(logits: Any) -> int:
     z = to_numpy(logits, "logits")
     if z.ndim != 2 or z.shape[0] < 1 or z.shape[1] < 2:
@@ -476,10 +497,11 @@ class IsotonicCalibrator(Calibrator):
         p̃_i,k_i = clip(g(c_i), 1/A + ε, 1 - ε),   p̃_i,k = (1 - p̃_i,k_i) / (A - 1)  (k ≠ k_i)
 
     g is the isotonic (pool-adjacent-violators) regression of the validation decisions'
-    correctness on their confidence, stored as the breakpoints of its piecewise-constant blocks
-    and interpolated linearly between them. It is not a temperature: it reshapes the
-    confidence where one scale cannot, e.g. a linear head's logit that grows with the distance
-    from the decision boundary while the expert's action is certain beyond a short distance.
+    correctness on their confidence, decisions of equal confidence pooled first, stored as the
+    breakpoints of its piecewise-constant blocks and interpolated linearly between them. It is
+    not a temperature: it reshapes the confidence where one scale cannot, e.g. a linear head's
+    logit that grows with the distance from the decision boundary while the expert's action is
+    certain beyond a short distance.
     The greedy action is unchanged (p̃ of k_i stays the largest).
 
     Args:
@@ -511,13 +533,13 @@ class IsotonicCalibrator(Calibrator):
     def fit(
         cls, logits: Any, labels: Any, features: Mapping[str, Any] | None = None
     ) -> IsotonicCalibrator:
-        from scipy.optimize import isotonic_regression
-
         z, y = check_logits_labels(logits, labels)
         conf = softmax(z, axis=1).max(1)
         correct = (z.argmax(1) == y).astype(np.float64)
-        order = np.argsort(conf, kind="stable")
-        c, g = conf[order], isotonic_regression(correct[order]).x
+        # Decisions of equal confidence are one point, their mean correctness weighted by their
+        # number, so that the map does not depend on the order of the decisions.
+        c, inverse, counts = np.unique(conf, return_inverse=True, return_counts=True)
+        g = isotonic_fit(np.bincount(inverse, weights=correct) / counts, counts)
         # Keep each constant block's first and last point: the map, without one knot per row.
         change = np.flatnonzero(np.diff(g) != 0)
         keep = np.unique(np.concatenate([[0, len(g) - 1], change, change + 1]))
