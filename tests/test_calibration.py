@@ -574,3 +574,29 @@ def test_a_calibrator_prints_as_its_kind_and_fields() -> None:
         repr(cal.TemperatureCalibrator(1.5))
         == "TemperatureCalibrator({'kind': 'temperature', 'temperature': 1.5})"
     )
+
+
+def test_the_uncertainty_fit_keeps_its_temperature_within_the_bounds() -> None:
+    """Every decision right: the NLL falls as T -> 0, and the fit stops at the bound T = 1e-2
+    rather than running a to -inf (the slope stays within its own bounds too)."""
+    z, y = _group(0.02, 30, 0)  # a gap of 0.02: at T = 1e-2 the NLL is still log(1 + e^-2)
+    u = np.random.default_rng(0).standard_normal(30)
+    c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": u}, "logdet_S")
+    assert c.a == pytest.approx(math.log(1e-2), abs=1e-9)
+    assert -5.0 <= c.b <= 5.0
+    assert c.temperatures({"logdet_S": u}, 30).min() >= 1e-2 * math.exp(-5.0 * np.abs(c.u_min))
+
+
+def test_a_feature_is_constant_when_its_spread_is_at_most_1e12_of_its_size() -> None:
+    """The slope is fitted only for a feature whose standard deviation is above 1e-12 times
+    max(1, |mean|): exactly at it (0 ± 1e-12) and below it at a large mean (1e6 ± 1e-7) the
+    feature is constant and b = 0; just above it at a mean of 0 (± 1.5e-12) b is fitted."""
+    za, ya = _group(2.0, 6, 2)
+    zb, yb = _group(2.0, 7, 1)
+    z, y = np.concatenate([za, zb]), np.concatenate([ya, yb])
+    sign = np.array([-1.0] * 8 + [1.0] * 8)
+    for mean, spread, constant in ((0.0, 1e-12, True), (1e6, 1e-7, True), (0.0, 1.5e-12, False)):
+        c = cal.UncertaintyCalibrator.fit(z, y, {"logdet_S": mean + spread * sign}, "logdet_S")
+        assert (c.b == 0.0) is constant, (mean, spread)
+        if not constant:
+            assert abs(c.b) > 0.1  # the two levels' temperatures differ (as in the test above)

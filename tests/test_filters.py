@@ -1220,3 +1220,15 @@ def test_a_partial_update_with_a_measurement_noise_per_sequence_and_step():
             one = reference.kalman_filter(batch[i, j], F, H, Q, R[i, j], x0, P0)
             for name in ("x", "P", "log_likelihoods"):
                 np.testing.assert_allclose(getattr(r, name)[i, j], getattr(one, name), rtol=1e-12)
+
+
+def test_the_reference_update_gives_s_at_a_masked_element_too():
+    """S = H P⁻ Hᵀ + R is the innovation covariance whether or not z is used (a gate that decides
+    to mask z reads it first); a masked element's x and P stay as they were."""
+    _F, H, _Q, R, x0, P0, zs = _system(12)
+    P1 = 2.0 * P0
+    up = reference.update(np.stack([x0, x0]), np.stack([P0, P1]), np.stack([zs[0], zs[1]]), H, R,
+                          mask=np.array([True, False]))  # fmt: skip
+    np.testing.assert_allclose(up.S[0], H @ P0 @ H.T + R, rtol=1e-14)
+    np.testing.assert_allclose(up.S[1], H @ P1 @ H.T + R, rtol=1e-14)
+    np.testing.assert_array_equal(up.P[1], P1)

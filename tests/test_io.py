@@ -9,6 +9,7 @@ import hashlib
 import json
 import os
 import random
+import re
 import subprocess
 import time
 from pathlib import Path
@@ -444,3 +445,29 @@ def test_save_png_writes_the_figure_at_its_dpi_in_place_of_the_old_file(tmp_path
         plt.close(fig)
     assert sizes == [(100, 50), (200, 100)]  # 2 x 1 inches at 50 and 100 dots per inch
     assert [p.name for p in tmp_path.iterdir()] == ["f.png"]  # no temporary file left
+
+
+def test_the_writability_probe_is_a_hidden_temporary_named_for_kalmanbc(tmp_path, monkeypatch):
+    """Were the process to die between creating and removing it, the probe left behind would be
+    a hidden ``.kalmanbc-probe-*.tmp``, recognisable as ours."""
+    seen, real_close = [], os.close
+
+    def close_and_look(fd: int) -> None:
+        seen.extend(os.listdir(tmp_path))
+        real_close(fd)
+
+    monkeypatch.setattr(os, "close", close_and_look)
+    check_writable(tmp_path / "out.json", "--out")
+    monkeypatch.undo()
+    assert len(seen) == 1 and re.fullmatch(r"\.kalmanbc-probe-[A-Za-z0-9_]+\.tmp", seen[0])
+    assert os.listdir(tmp_path) == []
+
+
+def test_resolved_passes_up_an_error_that_is_not_a_loop(tmp_path, monkeypatch):
+    """A relative path under a removed working directory is no loop: its error passes up."""
+    gone = tmp_path / "gone"
+    gone.mkdir()
+    monkeypatch.chdir(gone)
+    gone.rmdir()
+    with pytest.raises(FileNotFoundError):
+        resolved("data.npz", "dataset")
