@@ -11,7 +11,9 @@ velocities hidden: Acrobot's angular velocities, CartPole's two velocities). Per
 environment, a dataset, full or masked observation, an algorithm, an encoder) and seed: train
 (``kalmanbc train --algo bc|cql|iql --policy ff|lstm|dkf``), roll the policy out greedily on the
 same 200 online episodes (seed 2) as the behaviour policy itself, and estimate its discounted
-return by fitted Q evaluation on the held-out episodes (``kalmanbc evaluate --ope``).
+return by fitted Q evaluation on the held-out episodes (``kalmanbc evaluate --ope``). With
+``--peers`` the peer's cells run too: d3rlpy's DiscreteCQL (``d3rlpy_anchor.py``, in a venv of its
+own) on the same data, seeds and online episodes, so that the comparison is paired by seed.
 
 Every run directory and its evaluation is kept under ``--work``; running the script again skips
 what is done (an interrupted training resumes). ``--cells`` runs a subset (a substring of the
@@ -55,14 +57,20 @@ ENCODERS: dict[str, dict[str, Any]] = {
     # the BC-DKF of the same cell and seed, its filter fixed: the learners train heads on its
     # belief (kalmanbc train --init RUN --freeze-encoder)
     "dkf-bc": {},
+    # the DKF without the previous action as its control input: on masked Acrobot the data's
+    # actions persist (a_t = a_{t-1} on 62 % of the steps) and a clone that reads a_{t-1} copies it
+    "dkf-nc": {"control": False},
+    "dkf-nc-bc": {},
 }
 #: the policy kind of an encoder that is a settings variant of another (default: its own name)
-KIND: dict[str, str] = {}
+KIND: dict[str, str] = {"dkf-nc": "dkf"}
 #: cloning: the FF as on Acrobot, the LSTM and the DKF as on masked CartPole (kalmanbc/configs)
 BC_TRAIN: dict[str, dict[str, Any]] = {
     "ff": {"lr": 1e-3, "batch_size": 128, "epochs": 15, "patience": 4},
     "lstm": {"lr": 1e-2, "batch_size": 512, "epochs": 6, "patience": 2},
     "dkf": {"lr": 1e-2, "batch_size": 512, "epochs": 6, "patience": 3, "ema": 0.995},
+    # screened on masked Acrobot (screens.json: bcdkf-v1-nocontrol): longer, smaller batches
+    "dkf-nc": {"lr": 3e-3, "batch_size": 128, "epochs": 15, "patience": 4, "ema": 0.99},
 }
 RL_TRAIN = {"batch_size": 256, "lr": 1e-3, "tau": 0.05, "eval_every": 1_000}
 RL_ALGO = {
@@ -75,7 +83,7 @@ RL_ALGO = {
 #: the learner of each of RL_ALGO's settings (a settings variant is named after its learner)
 LEARNER = {"cql": "cql", "iql": "iql", "iql-e9b10": "iql"}
 #: steps for the recurrent encoders (a DKF step costs about ten FF steps)
-RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000, "dkf-bc": 8_000}
+RL_STEPS = {"ff": 8_000, "lstm": 5_000, "dkf": 3_000, "dkf-bc": 8_000, "dkf-nc-bc": 8_000}
 FQE = {"steps": 3_000, "n_fits": 2}
 
 #: (env, dataset, observation, algo, encoder), in the order they run
@@ -97,7 +105,13 @@ CELLS: list[tuple[str, str, str, str, str]] = [
         for env in ("cartpole", "acrobot")
         for a in ("iql", "cql")
     ],
+    ("acrobot", "medium", "masked", "bc", "dkf-nc"),
+    *[("acrobot", "medium", "masked", a, "dkf-nc-bc") for a in ("cql", "iql")],
 ]
+#: the peer on the same data, seeds and online episodes: d3rlpy's DiscreteCQL (its own venv,
+#: d3rlpy_anchor.py), with as many updates as the FF learners; its MLP encoder is 256-256
+PEERS: list[tuple[str, str, str, str, str]] = [("acrobot", "medium", "full", "d3rlpy-cql", "mlp")]
+PEER_STEPS = RL_STEPS["ff"]
 
 
 def log(msg: str) -> None:
@@ -244,6 +258,43 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
     return out
 
 
+def run_peer(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path], quick: bool):
+    """d3rlpy on the cell's data and seed (d3rlpy_anchor.py), kept as ``evaluation.json`` in the
+    layout of the study's own runs (no FQE: the peer's policy is a TorchScript file)."""
+    import d3rlpy_anchor  # beside this script
+
+    _, dname, obs, algo, _ = cell
+    key = dname + ("" if obs == "full" else "-masked")
+    run = work / "runs" / cell_name(cell) / f"seed{seed}"
+    done = run / "evaluation.json"
+    if done.is_file():
+        return json.loads(done.read_text())
+    t0 = time.perf_counter()
+    peer_algo = algo.removeprefix("d3rlpy-")
+    steps, episodes = (200, 12) if quick else (PEER_STEPS, N_ONLINE)
+    argv = ["--data", str(data[key]), "--algos", peer_algo, "--seeds", str(seed),
+            "--steps", str(steps), "--episodes", str(episodes),
+            "--episode-seed", str(ONLINE_SEED), "--out", str(run / "d3rlpy")]  # fmt: skip
+    if d3rlpy_anchor.main(argv) != 0:
+        raise RuntimeError(f"{cell_name(cell)} seed {seed}: d3rlpy_anchor.py failed")
+    r = json.loads((run / "d3rlpy" / "results.json").read_text())["algos"][peer_algo]["seeds"][0]
+    out = {
+        "cell": cell_name(cell),
+        "seed": seed,
+        "mean_return": r["mean_return"],
+        "stderr_return": r["stderr_return"],
+        "returns": r["returns"],
+        "train": {
+            "updates_per_s": r["updates_per_second"],
+            "updates_per_cpu_s": r["updates_per_cpu_second"],
+            "wall_s": r["train_wall_seconds"],
+        },
+        "seconds": {"total": round(time.perf_counter() - t0, 1)},
+    }
+    atomic_write_json(done, out)
+    return out
+
+
 # --------------------------------------------------------------------------- report
 def spearman(a: list[float], b: list[float]) -> float:
     from scipy.stats import spearmanr
@@ -253,7 +304,7 @@ def spearman(a: list[float], b: list[float]) -> float:
 
 def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, Any]:
     cells, fqe_rows = {}, []
-    for cell in CELLS:
+    for cell in CELLS + PEERS:
         runs = []
         for s in seeds:
             p = work / "runs" / cell_name(cell) / f"seed{s}" / "evaluation.json"
@@ -273,6 +324,7 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
             "encoder": cell[4],
             # the clone it is paired with: of the same encoder (the frozen belief's own BC-DKF)
             "bc_cell": cell_name((*cell[:3], "bc", cell[4].removesuffix("-bc"))),
+            "group": cell_name(cell[:3]),
             "seeds": [r["seed"] for r in runs],
             "per_seed": means,
             "return": mean_se(means),
@@ -285,6 +337,8 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
         }
         cells[row["cell"]] = row
         for r in runs:
+            if "fqe" not in r:  # a peer's run
+                continue
             lo, hi = r["fqe"]["interval"]
             fqe_rows.append(
                 {
@@ -297,18 +351,16 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
                     "covered": bool(lo <= r["discounted"]["mean"] <= hi),
                 }
             )
-    # Paired against BC of the same encoder (same seeds, same episodes).
+    # Paired against BC of the same encoder and against the peer of the same data (same seeds,
+    # same episodes).
+    peers = {cell_name(p[:3]): cell_name(p) for p in PEERS}
     for row in cells.values():
-        if row["algo"] == "bc":
-            continue
-        bc = cells.get(row["bc_cell"])
-        if bc is not None:
-            common = [s for s in row["seeds"] if s in bc["seeds"]]
-            d = [
-                row["per_seed"][row["seeds"].index(s)] - bc["per_seed"][bc["seeds"].index(s)]
-                for s in common
-            ]
-            row["minus_bc"] = mean_se(d) if d else None
+        if row["algo"] != "bc" and row["bc_cell"] in cells:
+            row["minus_bc"] = paired(row, cells[row["bc_cell"]])
+        peer = peers.get(row["group"])
+        if peer in cells and peer != row["cell"]:
+            row["minus_peer"] = paired(row, cells[peer])
+            row["peer_cell"] = peer
     ope = {}
     if len(fqe_rows) >= 3:
         ope = {
@@ -342,6 +394,16 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
     return results
 
 
+def paired(row: dict[str, Any], other: dict[str, Any]) -> dict[str, Any] | None:
+    """Mean ± SE over the seeds both have of ``row``'s return minus ``other``'s."""
+    d = [
+        row["per_seed"][row["seeds"].index(s)] - other["per_seed"][other["seeds"].index(s)]
+        for s in row["seeds"]
+        if s in other["seeds"]
+    ]
+    return mean_se(d) if d else None
+
+
 def _fmt(x: dict[str, Any] | None, digits: int = 1, sign: str = "+") -> str:
     if not x or "mean" not in x:
         return ""
@@ -371,17 +433,18 @@ def markdown(res: dict[str, Any]) -> str:
         f"rolled out greedily on the same {res['settings']['n_online']} online episodes (seed "
         f"{res['settings']['online_seed']}); mean ± standard error over seeds. 'minus behaviour' "
         "and 'minus BC' are paired differences (the same episodes; BC of the same encoder and "
-        "seed).",
+        "seed), and so is 'minus the peer' (d3rlpy's DiscreteCQL on the same data and seed).",
         "",
         "| env | data | obs | algo | encoder | seeds | return | minus behaviour | minus BC | "
-        "behaviour | per seed |",
-        "|---|---|---|---|---|---|---|---|---|---|---|",
+        "minus the peer | behaviour | per seed |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in res["cells"].values():
         lines.append(
             f"| {r['env']} | {r['data']} | {r['obs']} | {r['algo'].upper()} | "
             f"{r['encoder'].upper()} | {r['return']['n']} | {_fmt(r['return'], sign='')} | "
             f"{_fmt(r['minus_behaviour'])} | {_fmt(r.get('minus_bc'))} | "
+            f"{_fmt(r.get('minus_peer'))} | "
             f"{r['behaviour']['mean']:.1f} | {', '.join(f'{x:.1f}' for x in r['per_seed'])} |"
         )
     if res["ope"]:
@@ -460,6 +523,9 @@ def main() -> int:
     p.add_argument("--report", action="store_true", help="only write the report")
     p.add_argument("--out", type=Path, default=HERE)
     p.add_argument("--work", type=Path, help="datasets and runs (default OUT/work)")
+    p.add_argument(
+        "--peers", action="store_true", help="run the peers' cells too (d3rlpy, in its own venv)"
+    )
     args = p.parse_args()
     torch.set_num_threads(1)
     seeds = [int(s) for s in args.seeds.split(",")]
@@ -467,7 +533,8 @@ def main() -> int:
         seeds = [0]
     work = args.work or args.out / "work"
     wanted = [c for c in args.cells.split(",") if c]
-    cells = [c for c in CELLS if not wanted or any(w in cell_name(c) for w in wanted)]
+    cells = [c for c in CELLS + (PEERS if args.peers else [])
+             if not wanted or any(w in cell_name(c) for w in wanted)]  # fmt: skip
     if args.quick:  # every algorithm and encoder once, on CartPole (short random episodes)
         cells = [c for c in cells if c[0] == "cartpole" and c[1] == "medium"]
     if not args.report:
@@ -475,11 +542,13 @@ def main() -> int:
         for cell in cells:
             for seed in seeds:
                 t0 = time.perf_counter()
-                r = run_cell(work, cell, seed, data[cell[0]], args.quick)
+                run = run_peer if cell in PEERS else run_cell
+                r = run(work, cell, seed, data[cell[0]], args.quick)
+                fqe = (f"; FQE {r['fqe']['estimate']:.1f} vs online discounted "
+                       f"{r['discounted']['mean']:.1f}" if "fqe" in r else "")  # fmt: skip
                 log(
                     f"{cell_name(cell)} seed {seed}: {r['mean_return']:.1f} ± "
-                    f"{r['stderr_return']:.1f}; FQE {r['fqe']['estimate']:.1f} vs online "
-                    f"discounted {r['discounted']['mean']:.1f} ({time.perf_counter() - t0:.0f} s)"
+                    f"{r['stderr_return']:.1f}{fqe} ({time.perf_counter() - t0:.0f} s)"
                 )
     res = report(work, args.out, seeds, args.quick)
     log(f"{len(res['cells'])} cells reported to {args.out / 'results.md'}")
