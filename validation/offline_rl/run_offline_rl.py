@@ -543,7 +543,11 @@ def main() -> int:
             for seed in seeds:
                 t0 = time.perf_counter()
                 run = run_peer if cell in PEERS else run_cell
-                r = run(work, cell, seed, data[cell[0]], args.quick)
+                try:
+                    r = run(work, cell, seed, data[cell[0]], args.quick)
+                except (ValueError, RuntimeError) as exc:  # a refused resume, a failed peer
+                    print(f"error: {cell_name(cell)} seed {seed}: {exc}", flush=True)
+                    return 1
                 fqe = (f"; FQE {r['fqe']['estimate']:.1f} vs online discounted "
                        f"{r['discounted']['mean']:.1f}" if "fqe" in r else "")  # fmt: skip
                 log(
