@@ -108,25 +108,26 @@ def test_isotonic_checks_its_arguments() -> None:
         cal.temperatures(None, 4)
 
 
-def test_the_weighted_isotonic_fit_equals_scipys_and_hand_values() -> None:
+def test_the_weighted_isotonic_fit_by_hand_and_against_scipy() -> None:
     from kalmanbc.calibration.calibrators import isotonic_fit
 
+    # By hand: 3 then 1 of weight 3 pool to (3 + 3) / 4 = 1.5, below the 2 after them; 3 then 1
+    # of weight 1 pool to 2, which the 1.5 after them joins: (2 * 2 + 1.5) / 3.
+    np.testing.assert_allclose(isotonic_fit(np.array([3.0, 1.0, 2.0]), np.array([1, 3, 1])),
+                               [1.5, 1.5, 2.0])  # fmt: skip
+    np.testing.assert_allclose(isotonic_fit(np.array([3.0, 1.0, 1.5]), np.ones(3)), [11 / 6] * 3)
+    with pytest.raises(ValueError):  # a weight for every point
+        isotonic_fit(np.ones(3), np.ones(2))
     try:  # scipy 1.12 and later; kalmanbc's own fit serves scipy from 1.10
         from scipy.optimize import isotonic_regression
     except ImportError:
         pytest.skip("scipy.optimize.isotonic_regression needs scipy 1.12")
-
     rng = np.random.default_rng(0)
     for n in (1, 2, 7, 200):
         y, w = rng.random(n), rng.integers(1, 5, n).astype(float)
         g = isotonic_fit(y, w)
         assert (np.diff(g) >= 0).all()
         np.testing.assert_allclose(g, isotonic_regression(y, weights=w).x, rtol=1e-12, atol=1e-15)
-    # By hand: 3 then 1 of weight 3 pool to (3 + 3) / 4 = 1.5, below the 2 after them; 3 then 1
-    # of weight 1 pool to 2, which the 1.5 after them joins: (2 * 2 + 1.5) / 3.
-    np.testing.assert_allclose(isotonic_fit(np.array([3.0, 1.0, 2.0]), np.array([1, 3, 1])),
-                               [1.5, 1.5, 2.0])  # fmt: skip
-    np.testing.assert_allclose(isotonic_fit(np.array([3.0, 1.0, 1.5]), np.ones(3)), [11 / 6] * 3)
 
 
 def test_decisions_of_equal_confidence_are_one_point_whatever_their_order() -> None:
