@@ -190,11 +190,20 @@ def behaviour_online(work: Path, env: str, data: str, obs: str, n: int) -> dict[
 
 
 # --------------------------------------------------------------------------- one run
+def run_dir(work: Path, cell: tuple[str, ...], seed: int) -> Path:
+    """Where one cell's run of one seed lives (its ``evaluation.json`` once done)."""
+    return work / "runs" / cell_name(cell) / f"seed{seed}"
+
+
+def data_key(cell: tuple[str, ...]) -> str:
+    """The cell's training dataset in :func:`datasets`' names (``KEY-test``: its held-out one)."""
+    return cell[1] + ("" if cell[2] == "full" else "-masked")
+
+
 def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path], quick: bool):
-    _, dname, obs, algo, enc = cell
-    key = dname + ("" if obs == "full" else "-masked")
-    train_path, test_path = data[key], data[key + "-test"]
-    run = work / "runs" / cell_name(cell) / f"seed{seed}"
+    algo, enc = cell[3], cell[4]
+    train_path, test_path = data[data_key(cell)], data[data_key(cell) + "-test"]
+    run = run_dir(work, cell, seed)
     done = run / "evaluation.json"
     if done.is_file():
         return json.loads(done.read_text())
@@ -221,7 +230,7 @@ def run_cell(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
             run_cell(work, bc, seed, data, quick)
             cfg = dataclasses.replace(cfg, freeze_encoder=True)
             result = train_offline(train_path, LEARNER[algo], None, run, cfg, progress=False,
-                                   init=work / "runs" / cell_name(bc) / f"seed{seed}")  # fmt: skip
+                                   init=run_dir(work, bc, seed))  # fmt: skip
         else:
             result = train_offline(train_path, LEARNER[algo], enc, run, cfg, policy_args=args,
                                    progress=False)  # fmt: skip
@@ -263,20 +272,18 @@ def run_peer(work: Path, cell: tuple[str, ...], seed: int, data: dict[str, Path]
     layout of the study's own runs (no FQE: the peer's policy is a TorchScript file)."""
     import d3rlpy_anchor  # beside this script
 
-    _, dname, obs, algo, _ = cell
-    key = dname + ("" if obs == "full" else "-masked")
-    run = work / "runs" / cell_name(cell) / f"seed{seed}"
+    run = run_dir(work, cell, seed)
     done = run / "evaluation.json"
     if done.is_file():
         return json.loads(done.read_text())
     t0 = time.perf_counter()
-    peer_algo = algo.removeprefix("d3rlpy-")
+    peer_algo = cell[3].removeprefix("d3rlpy-")
     steps, episodes = (200, 12) if quick else (PEER_STEPS, N_ONLINE)
-    argv = ["--data", str(data[key]), "--algos", peer_algo, "--seeds", str(seed),
+    argv = ["--data", str(data[data_key(cell)]), "--algos", peer_algo, "--seeds", str(seed),
             "--steps", str(steps), "--episodes", str(episodes),
             "--episode-seed", str(ONLINE_SEED), "--out", str(run / "d3rlpy")]  # fmt: skip
     if d3rlpy_anchor.main(argv) != 0:
-        raise RuntimeError(f"{cell_name(cell)} seed {seed}: d3rlpy_anchor.py failed")
+        raise RuntimeError("d3rlpy_anchor.py failed (its error is above)")
     r = json.loads((run / "d3rlpy" / "results.json").read_text())["algos"][peer_algo]["seeds"][0]
     out = {
         "cell": cell_name(cell),
@@ -307,7 +314,7 @@ def report(work: Path, out: Path, seeds: list[int], quick: bool) -> dict[str, An
     for cell in CELLS + PEERS:
         runs = []
         for s in seeds:
-            p = work / "runs" / cell_name(cell) / f"seed{s}" / "evaluation.json"
+            p = run_dir(work, cell, s) / "evaluation.json"
             if p.is_file():
                 runs.append(json.loads(p.read_text()))
         if not runs:
