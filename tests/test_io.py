@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from kalmanbc._io import (
+    _STALE_TMP_AGE_S,
     LOCK_NAME,
     atomic_write,
     atomic_write_json,
@@ -96,10 +97,16 @@ def test_read_json_names_the_file_and_each_fault_word_for_word(tmp_path):
     assert read_json(p, (bool, dict), "flag") is False  # a bool where bool is asked for
 
 
-def test_a_loop_of_symbolic_links_is_named_as_such(tmp_path):
+def _symlink_loop(tmp_path: Path) -> Path:
+    """``a -> b -> a`` in ``tmp_path``; returns ``a``."""
     a, b = tmp_path / "a", tmp_path / "b"
     a.symlink_to(b)
     b.symlink_to(a)
+    return a
+
+
+def test_a_loop_of_symbolic_links_is_named_as_such(tmp_path):
+    a = _symlink_loop(tmp_path)
     with pytest.raises(ValueError) as info:
         resolved(a, "dataset")
     assert str(info.value) == f"{a}: a loop of symbolic links, not a dataset"
@@ -356,9 +363,7 @@ def _load_error(path: Path) -> BaseException:
 
 
 def test_check_input_file_names_a_loop_and_a_file_that_is_not_regular(tmp_path):
-    a, b = tmp_path / "a", tmp_path / "b"
-    a.symlink_to(b)
-    b.symlink_to(a)
+    a = _symlink_loop(tmp_path)
     with pytest.raises(ValueError) as info:
         check_input_file(a, "dataset")
     assert str(info.value) == f"{a}: a loop of symbolic links, not a dataset file"
@@ -388,7 +393,7 @@ def test_only_this_files_stale_temporaries_are_removed(tmp_path, monkeypatch):
     assert all(f.exists() for f in keep + odd)
 
     now = 2_000_000_000
-    limit = int(_stale_age())
+    limit = int(_STALE_TMP_AGE_S)
     aged = tmp_path / ".f.json.abcd1234.tmp"
     aged.write_text("")
     monkeypatch.setattr(time, "time", lambda: float(now))
@@ -417,12 +422,6 @@ def _dead_pid() -> int:
     child = subprocess.Popen(["true"])
     child.wait()
     return child.pid
-
-
-def _stale_age() -> float:
-    from kalmanbc import _io
-
-    return _io._STALE_TMP_AGE_S
 
 
 def test_save_png_writes_the_figure_at_its_dpi_in_place_of_the_old_file(tmp_path):
