@@ -1,8 +1,11 @@
 """Offline RL against behavioural cloning and the behaviour policy, on D4RL-style datasets.
 
-    python validation/offline_rl/run_offline_rl.py --seeds 0,1,2            # the committed run
+    python validation/offline_rl/run_offline_rl.py --seeds 0,1,2            # train and evaluate
+    python validation/offline_rl/run_offline_rl.py --seeds 0,1,2 --peers --cells d3rlpy
     python validation/offline_rl/run_offline_rl.py --quick --out results/offline-rl-quick
-    python validation/offline_rl/run_offline_rl.py --report                  # tables and plots only
+    python validation/offline_rl/run_offline_rl.py --report --seeds 0,1,2,3,4,5,6,7,8,9
+                                                  # the committed tables and plots (some cells
+                                                  # have 10 seeds, most 1 or 3)
 
 Per environment (Acrobot-v1, CartPole-v1): the datasets of ``kalmanbc collect --recipe`` (400
 training and 100 held-out episodes each): ``medium`` (the early DQN checkpoint, epsilon 0.1) and
